@@ -1,0 +1,1 @@
+"""One MAV's companion computer: localization of anonymous neighbours and the swarm rules."""

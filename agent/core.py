@@ -1,0 +1,128 @@
+"""The agent's pipeline, free of I/O: sensor frame -> tracks -> swarm force -> acceleration setpoint.
+
+1. Rotate body-frame measurements into the local level frame with the MAV's own attitude.
+2. Integrate the MAV's velocity into an odometry position (the trackers' frame).
+3. Track neighbours, obstacles and the target.
+4. Apply eqs. (2)-(11) and saturate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.rules import Forces, RuleParams, flight_direction, swarm_force
+from agent.tracker import Tracker, TrackerParams, TrackView
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) unit quaternion -> (3, 3) rotation matrix."""
+    x, y, z, w = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+@dataclass(frozen=True)
+class SensorInput:
+    """One decoded sensor frame (see wire SensorFrame); body-frame vectors, local-frame attitude/velocity."""
+
+    t: float  # [s] sim time
+    tick: int
+    q_local_body: np.ndarray  # (4,) x, y, z, w
+    v_local: np.ndarray  # (3,) [m/s]
+    neighbours_body: np.ndarray  # (M, 3) [m]
+    obstacles_body: np.ndarray  # (K, 3) [m] centres
+    obstacle_radius: np.ndarray  # (K,) [m]
+    target_body: np.ndarray | None  # (3,) [m] or None
+
+
+@dataclass(frozen=True)
+class CameraNoise:
+    """What the agent knows of its camera rig's noise (the same WhyCon model the world simulates)."""
+
+    focal_px: float = 240.0
+    pattern_diameter: float = 0.2
+    sigma_a_px: float = 0.2
+    sigma_bearing_px: float = 0.1
+    obstacle_sigma: float = 0.02  # [m] noise on obstacle centres
+    target_sigma: float = 0.02  # [m] noise on the target vector
+
+    def sigma_range(self, z: np.ndarray) -> np.ndarray:
+        return 2.0 * z**2 * self.sigma_a_px / (self.focal_px * self.pattern_diameter)
+
+    @property
+    def sigma_bearing(self) -> float:
+        return self.sigma_bearing_px / self.focal_px
+
+
+@dataclass(frozen=True)
+class AgentOutput:
+    accel: np.ndarray  # (3,) local frame [m/s^2]
+    forces: Forces
+    tracks: TrackView  # confirmed neighbour tracks relative to the MAV, local frame axes
+    tentative: int
+
+
+@dataclass
+class SwarmAgent:
+    rules: RuleParams = field(default_factory=RuleParams)
+    camera: CameraNoise = field(default_factory=CameraNoise)
+    tracker_params: TrackerParams = field(default_factory=TrackerParams)
+    p_odom: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    t_last: float | None = None
+    v_last: np.ndarray | None = None
+    H_prev: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.neighbours = Tracker(self.tracker_params, self.camera.sigma_range, self.camera.sigma_bearing)
+        backend = self.tracker_params.backend
+        cam = self.camera
+        # obstacles and the target: isotropic noise (min_sigma), slow motion; the target is unique, so it
+        # is never gated out
+        obst = TrackerParams(accel_sigma=1.0, confirm_hits=2, max_misses=15, merge_distance=0.3,
+                             min_sigma=max(cam.obstacle_sigma, 1e-3), backend=backend)
+        goal = TrackerParams(accel_sigma=0.5, confirm_hits=1, max_misses=30, merge_distance=1e9, gate_chi2=1e12,
+                             min_sigma=max(cam.target_sigma, 1e-3), backend=backend)
+        zero = lambda z: np.zeros_like(z)  # noqa: E731 - no range-dependent part
+        self.obstacles = Tracker(obst, zero, 0.0)
+        self.target = Tracker(goal, zero, 0.0)
+
+    def step(self, s: SensorInput) -> AgentOutput:
+        dt = 0.0 if self.t_last is None else max(s.t - self.t_last, 0.0)
+        self.t_last = s.t
+        R_lb = quat_to_matrix(s.q_local_body)
+        v = s.v_local
+        # odometry: trapezoidal integration of the velocity (an end-point rule would bias every track's
+        # velocity by a dt / 2 and feed the MAV's own acceleration back through the damper of eq. 3)
+        v_prev = v if self.v_last is None else self.v_last
+        self.p_odom = self.p_odom + 0.5 * (v_prev + v) * dt
+        self.v_last = v
+
+        # 1. body -> local level frame: rel_local = R_local_body rel_body (row-wise: rel @ R^T)
+        nb = s.neighbours_body @ R_lb.T
+        ob = s.obstacles_body @ R_lb.T
+        tg = None if s.target_body is None else R_lb @ s.target_body
+
+        # 2.-3. tracking in the odometry frame
+        self.neighbours.step(dt, self.p_odom, v, nb)
+        self.obstacles.step(dt, self.p_odom, v, ob, extra=s.obstacle_radius)
+        self.target.step(dt, self.p_odom, v, tg.reshape(1, 3) if tg is not None else np.zeros((0, 3)))
+
+        nb_view = self.neighbours.view(self.p_odom, v)
+        L, dL = nb_view.rel, nb_view.vrel
+        ob_view = self.obstacles.view(self.p_odom, v)
+        L_oi, dL_oi = -ob_view.rel, -ob_view.vrel  # obstacle -> MAV
+        g_view = self.target.view(self.p_odom, v)
+        L_ig = g_view.rel[0] if len(g_view.ids) else None
+        dL_ig = g_view.vrel[0] if len(g_view.ids) else None
+
+        # 4. eqs. (2)-(11)
+        H = flight_direction(v, self.H_prev, self.rules)
+        self.H_prev = H
+        forces = swarm_force(L, dL, L_ig, dL_ig, L_oi, dL_oi, ob_view.extra, H, self.rules)
+        tentative = len(self.neighbours) - len(nb_view.ids)
+        return AgentOutput(forces.accel, forces, nb_view, tentative)

@@ -1,0 +1,170 @@
+"""The agent process: one MAV's companion computer on Zenoh.
+
+Subscribes only to its own sensor key, publishes only its own setpoint and status. A frame it already
+answered (the world re-sends unanswered frames) is answered again from a cache, so lockstep never
+double-steps the filters. Malformed sensor messages are counted (in every AgentStatus) and dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from agent.core import AgentOutput, CameraNoise, SensorInput, SwarmAgent
+from mavswarm.scenario import Scenario
+from wire import codec, keys, pb
+from wire.channel import Latest
+
+log = logging.getLogger("mavswarm.agent")
+
+
+def camera_noise(sc: Scenario) -> CameraNoise:
+    s = sc.sensors
+    return CameraNoise(s.focal_px, s.pattern_diameter, s.sigma_a_px, s.sigma_bearing_px, s.obstacle_sigma, s.target_sigma)
+
+
+def make_agent(sc: Scenario) -> SwarmAgent:
+    return SwarmAgent(rules=sc.rules, camera=camera_noise(sc), tracker_params=sc.tracker)
+
+
+def _arr(v: pb.Vector3) -> list[float]:
+    return [v.x, v.y, v.z]
+
+
+def sensor_input(msg: pb.SensorFrame) -> SensorInput:
+    """Decode a SensorFrame into arrays; raises codec.Malformed on non-finite or degenerate content."""
+    nb = np.array([_arr(d.p_body) for d in msg.neighbours], float).reshape(-1, 3)
+    oc = np.array([_arr(o.center_body) for o in msg.obstacles], float).reshape(-1, 3)
+    orad = np.array([o.radius for o in msg.obstacles], float)
+    q = np.array([msg.q_local_body.x, msg.q_local_body.y, msg.q_local_body.z, msg.q_local_body.w])
+    v = np.array(_arr(msg.v_local))
+    tg = np.array(_arr(msg.target.p_body)) if msg.has_target else None
+    parts = [nb.ravel(), oc.ravel(), orad, q, v] + ([tg] if tg is not None else [])
+    if not all(np.isfinite(p).all() for p in parts):
+        raise codec.Malformed("sensor frame holds a non-finite number")
+    if abs(np.linalg.norm(q) - 1.0) > 1e-3:
+        raise codec.Malformed(f"attitude quaternion has norm {np.linalg.norm(q):.3f}, not 1")
+    if (orad <= 0).any():
+        raise codec.Malformed("obstacle with a non-positive radius")
+    return SensorInput(msg.header.stamp_ns * 1e-9, msg.tick, q, v, nb, oc, orad, tg)
+
+
+def _vec(v: pb.Vector3, a: np.ndarray) -> None:
+    v.x, v.y, v.z = float(a[0]), float(a[1]), float(a[2])
+
+
+@dataclass
+class Counters:
+    frames: int = 0
+    malformed: int = 0
+    duplicates: int = 0
+
+
+class AgentNode:
+    def __init__(self, session: zenoh.Session, agent_id: int, scenario: Scenario, ns: str):
+        self.session = session
+        self.id = agent_id
+        self.sc = scenario
+        self.ns = ns
+        self.agent = make_agent(scenario)
+        self.counters = Counters()
+        self.stop = threading.Event()
+        self.inbox = Latest()
+        self.last_tick: int | None = None
+        self.cached: pb.Setpoint | None = None
+        self.pub_sp = codec.declare(session, keys.setpoint(ns, agent_id), pb.Setpoint, realtime=True)
+        self.pub_status = codec.declare(session, keys.status(ns, agent_id), pb.AgentStatus)
+        self.sub = session.declare_subscriber(keys.sensors(ns, agent_id), self.inbox.push)
+        # declared last: whoever sees the token can rely on the subscriber being there
+        self.token = session.liveliness().declare_token(keys.alive_agent(ns, agent_id))
+
+    def handle(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = codec.decode(pb.SensorFrame, sample.payload.to_bytes(), codec.schema_of(sample.encoding))
+            if msg.agent_id != self.id:
+                raise codec.Malformed(f"frame for agent {msg.agent_id} on agent {self.id}'s key")
+            frame = sensor_input(msg)
+        except codec.Malformed as exc:
+            self.counters.malformed += 1
+            if self.counters.malformed <= 3 or self.counters.malformed % 100 == 0:
+                log.warning("agent %d dropped malformed sensor message #%d: %s", self.id, self.counters.malformed, exc)
+            return
+        if self.last_tick is not None and frame.tick == self.last_tick and self.cached is not None:
+            self.counters.duplicates += 1
+            self.pub_sp.put(self.cached)
+            return
+        if self.last_tick is not None and frame.tick < self.last_tick:
+            log.info("agent %d: tick went back from %d to %d: the world restarted; resetting", self.id, self.last_tick, frame.tick)
+            self.agent = make_agent(self.sc)
+        self.counters.frames += 1
+        t0 = time.perf_counter()
+        out = self.agent.step(frame)
+        step_us = (time.perf_counter() - t0) * 1e6
+        sp = pb.Setpoint(agent_id=self.id, tick=frame.tick, frame=pb.SETPOINT_FRAME_LOCAL)
+        sp.header.stamp_ns = msg.header.stamp_ns
+        sp.header.frame_id = f"mav{self.id}/local"
+        _vec(sp.accel, out.accel)
+        self.pub_sp.put(sp)
+        self.cached = sp
+        self.last_tick = frame.tick
+        self.pub_status.put(self.status(msg.header.stamp_ns, frame.tick, out, step_us))
+
+    def status(self, stamp_ns: int, tick: int, out: AgentOutput, step_us: float) -> pb.AgentStatus:
+        st = pb.AgentStatus(agent_id=self.id, tick=tick, step_time_us=step_us, tentative_tracks=out.tentative)
+        st.header.stamp_ns = stamp_ns
+        st.header.frame_id = f"mav{self.id}/local"
+        tv = out.tracks
+        for k in range(len(tv.ids)):
+            tr = st.tracks.add(id=int(tv.ids[k]), hits=int(tv.hits[k]))
+            _vec(tr.p_rel_local, tv.rel[k])
+            _vec(tr.v_rel_local, tv.vrel[k])
+        f = out.forces
+        _vec(st.f_ind, f.f_ind)
+        _vec(st.f_goal, f.f_goal)
+        _vec(st.f_obs, f.f_obs)
+        _vec(st.f_swarm, f.f_swarm)
+        _vec(st.accel_cmd, f.accel)
+        st.rx_frames = self.counters.frames
+        st.rx_malformed = self.counters.malformed
+        st.rx_duplicates = self.counters.duplicates
+        return st
+
+    def spin(self) -> None:
+        while not self.stop.is_set():
+            sample = self.inbox.get(0.2)
+            if sample is not None:
+                self.handle(sample)
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.sub.undeclare()
+
+
+def main(conf: zenoh.Config, agent_id: int, scenario: Scenario, ns: str, exit_with_world: bool = False) -> int:
+    with zenoh.open(conf) as session:
+        node = AgentNode(session, agent_id, scenario, ns)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: node.stop.set())
+        watcher = None
+        if exit_with_world:
+            seen = threading.Event()
+
+            def on_world(sample: zenoh.Sample) -> None:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    seen.set()
+                elif seen.is_set():
+                    node.stop.set()
+
+            watcher = session.liveliness().declare_subscriber(keys.alive_world(ns), on_world, history=True)
+        log.info("agent %d up on %s", agent_id, keys.sensors(ns, agent_id))
+        node.spin()
+        if watcher is not None:
+            watcher.undeclare()
+        node.close()
+    return 0

@@ -1,0 +1,176 @@
+"""The swarm rules of Saska, Vakula, Preucil (ICRA 2014), eqs. (2)-(11), as pure functions.
+
+All vectors are in the MAV's local level frame (its own frame's axes, origin at the MAV), shapes noted.
+Ambiguities of the paper resolved as in DESIGN.md section 6:
+- L_oi points from the obstacle to the MAV; Psi_io is the angle between the flight direction and the
+  direction towards the obstacle, so delta = 2 flying straight at it, 1 passing, 0 flying away.
+- d_oi is the clearance to the obstacle's surface, not the distance to its centre.
+- H_oi is undefined when H_i is parallel to F_io: then the push falls back to F_io's own direction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RuleParams:
+    """The paper's constants are the defaults; Lr is chosen per scenario (see docs/lr.md)."""
+
+    a: float = 5.0  # [1/m] e_ij steepness
+    b: float = 4.0  # [-] e_ij offset
+    c: float = 0.6  # [-] e_ij peak limiter
+    Kd: float = 1.5  # [1/s^2 per m] spring gain, eq. (3)
+    Dd: float = 2.0  # [1/s] damper gain, eq. (3)
+    Lr: float = 1.5  # [m] rest length of the spring
+    Kg: float = 1.1  # [m/s^2] goal attraction, eq. (5)
+    Dg: float = 2.0  # [1/s] goal damping, eq. (5)
+    ao: float = -3.0  # [1/m] obstacle weight decay, eq. (7)
+    bo: float = 100.0  # [m/s^2] obstacle weight scale, eq. (7)
+    Ko: float = 1.5  # [1/s^2] obstacle spring, eq. (10)
+    Do: float = 2.0  # [1/s] obstacle damper, eq. (10)
+    a_max: float = 3.5  # [m/s^2] setpoint saturation
+    min_speed: float = 0.1  # [m/s] below this the flight direction is the previous one
+    goal_arrival_radius: float = 3.0  # [m] inside it the goal pull falls linearly to 0; 0 = eq. (5) literally
+    saturation: str = "prioritized"  # "prioritized" (F_ind, then F_obs, then F_goal) or "uniform" (scale F_swarm)
+    nearest: int = 0  # [-] > 0: react only to this many nearest tracked neighbours (topological range); 0 = all
+    n_ref: float = 3.0  # [-] F_ind is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally (see docs/rules.md)
+
+
+@dataclass(frozen=True)
+class Forces:
+    f_ind: np.ndarray  # (3,) eqs (2)-(4)
+    f_goal: np.ndarray  # (3,) eq (5)
+    f_obs: np.ndarray  # (3,) eqs (6)-(10)
+    f_swarm: np.ndarray  # (3,) eq (11)
+    accel: np.ndarray  # (3,) saturated setpoint
+
+
+def weight(dist: np.ndarray, p: RuleParams) -> np.ndarray:
+    """Eq. (4): e_ij = 1/(exp(a|L| - b) + c) + 1/(exp(0.5 a |L| - b) + c), |L| in metres."""
+    return 1.0 / (np.exp(p.a * dist - p.b) + p.c) + 1.0 / (np.exp(0.5 * p.a * dist - p.b) + p.c)
+
+
+def f_individual(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> np.ndarray:
+    """Eqs. (2)-(3): sum_j e_ij [Kd (|L_ij| - Lr) L_ij + Dd dL_ij/dt]; L, dL (M, 3) -> (3,)."""
+    if L.shape[0] == 0:
+        return np.zeros(3)
+    dist = np.linalg.norm(L, axis=1)
+    if 0 < p.nearest < L.shape[0]:
+        idx = np.argpartition(dist, int(p.nearest))[: int(p.nearest)]
+        L, dL, dist = L[idx], dL[idx], dist[idx]
+    e = weight(dist, p)
+    # F_ij = e_ij [Kd (|L_ij| - Lr) L_ij + Dd dL_ij/dt]
+    total = (e[:, None] * (p.Kd * (dist - p.Lr)[:, None] * L + p.Dd * dL)).sum(axis=0)
+    if p.n_ref > 0 and L.shape[0] > p.n_ref:
+        total = total * (p.n_ref / L.shape[0])
+    return total
+
+
+def f_goal(L_ig: np.ndarray | None, dL_ig: np.ndarray | None, p: RuleParams) -> np.ndarray:
+    """Eq. (5): Kg L_ig/|L_ig| + Dg dL_ig/dt; zero without a target.
+
+    With ``goal_arrival_radius`` R > 0 the pull is Kg L_ig / max(|L_ig|, R) (Reynolds' "arrival"): the
+    same as eq. (5) farther than R, falling linearly to zero at the goal, so a swarm that has arrived is not
+    squeezed onto the goal point by a constant pull on every MAV.
+    """
+    if L_ig is None:
+        return np.zeros(3)
+    n = float(np.linalg.norm(L_ig))
+    scale = max(n, p.goal_arrival_radius)
+    pull = L_ig / scale if scale > 1e-9 else np.zeros(3)
+    return p.Kg * pull + p.Dg * (dL_ig if dL_ig is not None else 0.0)
+
+
+def obstacle_delta(H_i: np.ndarray, L_oi: np.ndarray) -> np.ndarray:
+    """Eq. (8): delta = 1 + cos(Psi_io), Psi_io between H_i (3,) and the direction towards each obstacle.
+
+    L_oi (K, 3) points from obstacle to MAV, so the direction towards the obstacle is -L_oi.
+    """
+    n = np.linalg.norm(L_oi, axis=1)
+    towards = -L_oi / np.maximum(n, 1e-12)[:, None]
+    return 1.0 + towards @ H_i
+
+
+def lateral_push(H_i: np.ndarray, F_io: np.ndarray) -> np.ndarray:
+    """Eq. (9): unit H_oi = (H_i x F_io) x H_i per obstacle (K, 3); F_io's direction where H_i || F_io."""
+    H = np.cross(np.cross(H_i[None, :], F_io), H_i[None, :])
+    nH = np.linalg.norm(H, axis=1)
+    nF = np.linalg.norm(F_io, axis=1)
+    parallel = nH <= 1e-6 * np.maximum(nF, 1e-12)
+    out = np.where(parallel[:, None], F_io / np.maximum(nF, 1e-12)[:, None], H / np.maximum(nH, 1e-12)[:, None])
+    out[nF <= 1e-12] = 0.0
+    return out
+
+
+def f_obstacles(
+    L_oi: np.ndarray, dL_oi: np.ndarray, radius: np.ndarray, H_i: np.ndarray, p: RuleParams
+) -> np.ndarray:
+    """Eqs. (6)-(10): sum_o delta e_oi H_oi/|H_oi|.
+
+    L_oi (K, 3) obstacle centre -> MAV, dL_oi (K, 3) its rate, radius (K,), H_i (3,) unit flight direction.
+    """
+    if L_oi.shape[0] == 0:
+        return np.zeros(3)
+    d = np.linalg.norm(L_oi, axis=1) - radius  # clearance to the surface
+    e = p.bo * np.exp(p.ao * d)  # eq. (7)
+    delta = obstacle_delta(H_i, L_oi)  # eq. (8)
+    F_io = p.Ko * L_oi + p.Do * dL_oi  # eq. (10)
+    return ((delta * e)[:, None] * lateral_push(H_i, F_io)).sum(axis=0)  # eq. (6), (9)
+
+
+def saturate(a: np.ndarray, a_max: float) -> np.ndarray:
+    n = np.linalg.norm(a)
+    return a * (a_max / n) if n > a_max else a
+
+
+def allocate(parts: tuple[np.ndarray, ...], a_max: float) -> np.ndarray:
+    """Reynolds' prioritized acceleration allocation: take the requests in order, each truncated to what is
+    left of the magnitude budget ``a_max``, so a lower-priority request never dilutes a higher one."""
+    total = np.zeros(3)
+    left = a_max
+    for f in parts:
+        n = float(np.linalg.norm(f))
+        if left <= 0.0:
+            break
+        if n <= left:
+            total = total + f
+            left -= n
+        else:
+            total = total + f * (left / n)
+            left = 0.0
+    return total
+
+
+def flight_direction(v: np.ndarray, previous: np.ndarray | None, p: RuleParams) -> np.ndarray | None:
+    """Unit H_i from the MAV's velocity; the previous direction when slower than ``min_speed``."""
+    s = np.linalg.norm(v)
+    if s >= p.min_speed:
+        return v / s
+    return previous
+
+
+def swarm_force(
+    L: np.ndarray, dL: np.ndarray,
+    L_ig: np.ndarray | None, dL_ig: np.ndarray | None,
+    L_oi: np.ndarray, dL_oi: np.ndarray, radius: np.ndarray,
+    H_i: np.ndarray | None, p: RuleParams,
+) -> Forces:
+    """Eq. (11): F_swarm = F_ind + F_goal + F_obs, and the setpoint saturated to ``a_max``.
+
+    Without a flight direction (hovering from the start) delta = 1 and the push is along F_io.
+    """
+    fi = f_individual(L, dL, p)
+    fg = f_goal(L_ig, dL_ig, p)
+    if H_i is None and L_oi.shape[0]:
+        d = np.linalg.norm(L_oi, axis=1) - radius
+        F_io = p.Ko * L_oi + p.Do * dL_oi
+        nF = np.maximum(np.linalg.norm(F_io, axis=1), 1e-12)
+        fo = ((p.bo * np.exp(p.ao * d))[:, None] * F_io / nF[:, None]).sum(axis=0)
+    else:
+        fo = f_obstacles(L_oi, dL_oi, radius, H_i, p) if H_i is not None else np.zeros(3)
+    fs = fi + fg + fo
+    accel = allocate((fi, fo, fg), p.a_max) if p.saturation == "prioritized" else saturate(fs, p.a_max)
+    return Forces(fi, fg, fo, fs, accel)

@@ -1,0 +1,257 @@
+"""Multi-target tracking of anonymous point detections (neighbours, obstacles, the target).
+
+One constant-velocity Kalman filter per target, state [p, v] (6,) in the agent's odometry frame (local
+frame axes, origin wherever its integrated velocity puts it), so the MAV's own accelerations do not enter
+the targets' motion model. Detections (relative positions, local frame axes) are shifted by the MAV's
+odometry position, gated by Mahalanobis distance (chi-square, 3 dof) and assigned with
+``scipy.optimize.linear_sum_assignment``. Tracks are born tentative, confirmed after ``confirm_hits`` hits
+and deleted after ``max_misses`` (tentative: ``tentative_misses``) consecutive misses.
+
+The filters run in a bank. ``FilterpyBank`` keeps one filterpy ``KalmanFilter`` per track; ``BatchedBank``
+runs the same equations (predict x = F x, P = F P F^T + Q; update with the Joseph form, as filterpy does)
+for all tracks at once in numpy, about ten times faster per track, which is what lets 27+ agent processes
+fly at real time on two cores. Tests hold the two to the same numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+from scipy.optimize import linear_sum_assignment
+
+H = np.hstack([np.eye(3), np.zeros((3, 3))])  # measurement model: position
+_BIG = 1e9
+_I6 = np.eye(6)
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    accel_sigma: float = 5.0  # [m/s^2] white-acceleration process noise of targets (MAVs accelerate at a_max and more)
+    gate_chi2: float = 16.27  # chi-square 3 dof, 99.9 %
+    confirm_hits: int = 3
+    tentative_misses: int = 2
+    max_misses: int = 8  # [frames] a confirmed track coasts this long through occlusions
+    init_speed_sigma: float = 1.0  # [m/s] initial velocity uncertainty (about the MAV's own velocity)
+    merge_distance: float = 0.12  # [m] two tracks this close are one target: the younger is dropped
+    min_sigma: float = 0.01  # [m] floor on the measurement noise per axis (calibration, timing, attitude errors)
+    backend: str = "batched"  # "batched" (numpy bank) or "filterpy" (one KalmanFilter per track)
+
+
+def los_covariance(
+    rel: np.ndarray, sigma_range: Callable[[np.ndarray], np.ndarray], sigma_bearing: float, min_sigma: float = 0.0
+) -> np.ndarray:
+    """Measurement covariances (M, 3, 3) anisotropic along the lines of sight ``rel`` (M, 3):
+    R = s_r^2 u u^T + s_t^2 (I - u u^T), s_r = sigma_range(r), s_t = r sigma_bearing, each >= min_sigma."""
+    r = np.maximum(np.linalg.norm(rel, axis=1), 1e-6)
+    u = rel / r[:, None]
+    uu = u[:, :, None] * u[:, None, :]
+    sr2 = np.maximum(sigma_range(r), min_sigma) ** 2
+    st2 = np.maximum(r * sigma_bearing, max(min_sigma, 1e-4)) ** 2
+    return sr2[:, None, None] * uu + st2[:, None, None] * (np.eye(3) - uu)
+
+
+def cv_model(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Constant-velocity transition F (6, 6) and discrete white-acceleration noise Q (6, 6), state [p, v]."""
+    F = np.eye(6)
+    F[:3, 3:] = dt * np.eye(3)
+    Q = Q_discrete_white_noise(dim=2, dt=dt, var=accel_sigma**2, block_size=3, order_by_dim=False)
+    return F, Q
+
+
+class KalmanBank(Protocol):
+    x: np.ndarray  # (T, 6)
+    P: np.ndarray  # (T, 6, 6)
+
+    def predict(self, F: np.ndarray, Q: np.ndarray) -> None: ...
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None: ...
+    def add(self, x0: np.ndarray, P0: np.ndarray) -> None: ...
+    def keep(self, mask: np.ndarray) -> None: ...
+
+
+class BatchedBank:
+    """All tracks' filters as arrays: x (T, 6), P (T, 6, 6)."""
+
+    def __init__(self) -> None:
+        self.x = np.zeros((0, 6))
+        self.P = np.zeros((0, 6, 6))
+
+    def predict(self, F: np.ndarray, Q: np.ndarray) -> None:
+        # x = F x;  P = F P F^T + Q
+        self.x = self.x @ F.T
+        self.P = F @ self.P @ F.T + Q
+
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+        x, P = self.x[rows], self.P[rows]
+        # S = H P H^T + R;  K = P H^T S^-1
+        S = P[:, :3, :3] + R
+        K = P[:, :, :3] @ np.linalg.inv(S)
+        # x = x + K (z - H x)
+        x = x + np.einsum("tij,tj->ti", K, z - x[:, :3])
+        # P = (I - K H) P (I - K H)^T + K R K^T   (Joseph form)
+        IKH = _I6 - K @ H
+        P = IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
+        self.x[rows], self.P[rows] = x, P
+
+    def add(self, x0: np.ndarray, P0: np.ndarray) -> None:
+        self.x = np.concatenate([self.x, x0[None]])
+        self.P = np.concatenate([self.P, P0[None]])
+
+    def keep(self, mask: np.ndarray) -> None:
+        self.x, self.P = self.x[mask], self.P[mask]
+
+
+class FilterpyBank:
+    """One filterpy ``KalmanFilter`` per track (the reference implementation)."""
+
+    def __init__(self) -> None:
+        self.filters: list[KalmanFilter] = []
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.array([kf.x[:, 0] for kf in self.filters]).reshape(-1, 6)
+
+    @property
+    def P(self) -> np.ndarray:
+        return np.array([kf.P for kf in self.filters]).reshape(-1, 6, 6)
+
+    def predict(self, F: np.ndarray, Q: np.ndarray) -> None:
+        for kf in self.filters:
+            kf.predict(F=F, Q=Q)
+
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+        for r, zz, RR in zip(rows, z, R):
+            self.filters[r].update(zz.reshape(3, 1), R=RR)
+
+    def add(self, x0: np.ndarray, P0: np.ndarray) -> None:
+        kf = KalmanFilter(dim_x=6, dim_z=3)
+        kf.x = x0.reshape(6, 1).copy()
+        kf.P = P0.copy()
+        kf.H = H.copy()
+        self.filters.append(kf)
+
+    def keep(self, mask: np.ndarray) -> None:
+        self.filters = [kf for kf, k in zip(self.filters, mask) if k]
+
+
+@dataclass(frozen=True)
+class TrackView:
+    """Confirmed tracks relative to the MAV."""
+
+    ids: np.ndarray  # (M,)
+    rel: np.ndarray  # (M, 3) position relative to the MAV [m], local frame axes
+    vrel: np.ndarray  # (M, 3) relative velocity [m/s]
+    hits: np.ndarray  # (M,)
+    extra: np.ndarray  # (M,) filtered scalar attribute (an obstacle's radius)
+
+
+@dataclass
+class Tracker:
+    params: TrackerParams
+    sigma_range: Callable[[np.ndarray], np.ndarray]
+    sigma_bearing: float
+    bank: KalmanBank = field(init=False)
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    hits: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    misses: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    extra: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    _next_id: int = 1
+    _model_cache: dict[float, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.params.backend == "batched":
+            self.bank = BatchedBank()
+        elif self.params.backend == "filterpy":
+            self.bank = FilterpyBank()
+        else:
+            raise ValueError(f"tracker backend {self.params.backend!r}: allowed 'batched', 'filterpy'")
+
+    def __len__(self) -> int:
+        return self.ids.shape[0]
+
+    def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        key = round(dt, 9)
+        if key not in self._model_cache:
+            if len(self._model_cache) > 16:
+                self._model_cache.clear()
+            self._model_cache[key] = cv_model(max(dt, 1e-4), self.params.accel_sigma)
+        return self._model_cache[key]
+
+    def step(self, dt: float, own_p: np.ndarray, own_v: np.ndarray, rel: np.ndarray, extra: np.ndarray | None = None) -> None:
+        """Predict all tracks by ``dt`` [s] and update them with detections ``rel`` (M, 3) relative to the
+        MAV (local frame axes). ``own_p``/``own_v`` (3,) are the MAV's odometry position and velocity."""
+        p = self.params
+        if len(self):
+            F, Q = self._model(dt)
+            self.bank.predict(F, Q)
+        m = rel.shape[0]
+        z = rel + own_p[None, :]
+        Rm = los_covariance(rel, self.sigma_range, self.sigma_bearing, p.min_sigma) if m else np.zeros((0, 3, 3))
+        t_hit = np.zeros(len(self), bool)
+        m_used = np.zeros(m, bool)
+        if len(self) and m:
+            xs = self.bank.x[:, :3]
+            # innovation covariance with the noise of each track's own line of sight
+            S = self.bank.P[:, :3, :3] + los_covariance(xs - own_p[None, :], self.sigma_range, self.sigma_bearing, p.min_sigma)
+            y = z[None, :, :] - xs[:, None, :]  # (T, M, 3)
+            d2 = np.einsum("tmi,tij,tmj->tm", y, np.linalg.inv(S), y)
+            cost = np.where(d2 <= p.gate_chi2, d2, _BIG)
+            rows, cols = linear_sum_assignment(cost)
+            ok = cost[rows, cols] < _BIG
+            rows, cols = rows[ok], cols[ok]
+            if rows.size:
+                self.bank.update(rows, z[cols], Rm[cols])
+                t_hit[rows] = True
+                m_used[cols] = True
+                if extra is not None:
+                    self.extra[rows] += 0.2 * (extra[cols] - self.extra[rows])
+        self.hits = self.hits + t_hit
+        self.misses = np.where(t_hit, 0, self.misses + 1)
+        self.confirmed = self.confirmed | (self.hits >= p.confirm_hits)
+        limit = np.where(self.confirmed, p.max_misses, p.tentative_misses)
+        self._keep((self.misses <= limit) & self._not_duplicate())
+        for c in np.flatnonzero(~m_used):
+            self._birth(z[c], own_v, Rm[c], 0.0 if extra is None else float(extra[c]))
+
+    def _keep(self, mask: np.ndarray) -> None:
+        if mask.all():
+            return
+        self.bank.keep(mask)
+        self.ids, self.hits, self.misses = self.ids[mask], self.hits[mask], self.misses[mask]
+        self.confirmed, self.extra = self.confirmed[mask], self.extra[mask]
+
+    def _not_duplicate(self) -> np.ndarray:
+        """False for the weaker of any two tracks closer than ``merge_distance`` (fewer hits, then younger)."""
+        keep = np.ones(len(self), bool)
+        if len(self) < 2:
+            return keep
+        xs = self.bank.x[:, :3]
+        d = np.linalg.norm(xs[:, None, :] - xs[None, :, :], axis=2)
+        for a, b in np.argwhere(np.triu(d < self.params.merge_distance, k=1)):
+            if keep[a] and keep[b]:
+                weaker = b if (self.hits[a], -self.ids[a]) >= (self.hits[b], -self.ids[b]) else a
+                keep[weaker] = False
+        return keep
+
+    def _birth(self, z: np.ndarray, own_v: np.ndarray, R: np.ndarray, extra: float) -> None:
+        P0 = np.zeros((6, 6))
+        P0[:3, :3] = R
+        P0[3:, 3:] = self.params.init_speed_sigma**2 * np.eye(3)
+        self.bank.add(np.concatenate([z, own_v]), P0)
+        self.ids = np.append(self.ids, self._next_id)
+        self.hits = np.append(self.hits, 1)
+        self.misses = np.append(self.misses, 0)
+        self.confirmed = np.append(self.confirmed, self.params.confirm_hits <= 1)
+        self.extra = np.append(self.extra, extra)
+        self._next_id += 1
+
+    def view(self, own_p: np.ndarray, own_v: np.ndarray) -> TrackView:
+        """Confirmed tracks relative to the MAV at odometry position ``own_p`` and velocity ``own_v``."""
+        c = self.confirmed
+        x = self.bank.x[c] if len(self) else np.zeros((0, 6))
+        return TrackView(self.ids[c], x[:, :3] - own_p, x[:, 3:] - own_v, self.hits[c], self.extra[c])

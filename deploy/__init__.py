@@ -1,0 +1,1 @@
+"""Starting mavswarm's processes: the router, and the launcher behind ``mavswarm run``."""

@@ -1,0 +1,329 @@
+"""``mavswarm run``: router, world and one OS process per MAV on this machine, a progress bar, metrics.
+
+The launcher starts every process with ``subprocess`` before it opens its own Zenoh session, waits for
+their liveliness tokens, follows the run on the world's clock, and on completion or Ctrl-C stops every
+process it started (SIGINT, then SIGKILL after a grace period), so none is left behind.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from mavswarm import __version__
+from mavswarm.scenario import BUILTIN, Scenario, load
+from recorder.observer import RunObserver
+from wire import codec, keys, zconf
+from wire.channel import Inbox
+
+
+class LaunchError(Exception):
+    """Something the user can fix (a port in use, a process that did not come up)."""
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def check_endpoint_free(endpoint: str) -> None:
+    proto, _, addr = endpoint.partition("/")
+    if proto != "tcp":
+        return
+    host, _, port = addr.rpartition(":")
+    host = host.strip("[]")
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind((host, int(port)))
+    except OSError as exc:
+        raise LaunchError(f"--listen {endpoint}: cannot listen there ({exc.strerror}); choose a free port") from None
+    except ValueError:
+        raise LaunchError(f"--listen {endpoint}: {port!r} is not a port number") from None
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path | None
+
+
+@dataclass
+class ProcessGroup:
+    """The processes a run started; ``stop_all`` leaves none behind."""
+
+    children: list[Child] = field(default_factory=list)
+
+    def start(self, name: str, argv: list[str], log: Path | None, *, pipe_stdout: bool = False) -> Child:
+        out = subprocess.PIPE if pipe_stdout else (open(log, "wb") if log else subprocess.DEVNULL)
+        err = open(log.with_suffix(".err.log"), "wb") if log else subprocess.DEVNULL
+        proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, start_new_session=True)
+        for f in (out, err):
+            if hasattr(f, "close") and f not in (subprocess.PIPE, subprocess.DEVNULL):
+                f.close()
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def stop_all(self, grace_s: float = 5.0) -> None:
+        for c in reversed(self.children):  # agents first, router last
+            if c.proc.poll() is None:
+                try:
+                    c.proc.send_signal(signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for c in self.children:
+            left = deadline - time.monotonic()
+            try:
+                c.proc.wait(timeout=max(left, 0.05))
+            except subprocess.TimeoutExpired:
+                c.proc.kill()
+                c.proc.wait()
+        for c in self.children:
+            if c.proc.stdout:
+                c.proc.stdout.close()
+
+
+def _python_cmd() -> list[str]:
+    return [sys.executable, "-m", "mavswarm"]
+
+
+def _wait_router(child: Child, timeout: float) -> None:
+    assert child.proc.stdout is not None
+    deadline = time.monotonic() + timeout
+    os.set_blocking(child.proc.stdout.fileno(), False)
+    buf = b""
+    while time.monotonic() < deadline:
+        if child.proc.poll() is not None:
+            err = child.log.with_suffix(".err.log").read_text().strip() if child.log else ""
+            raise LaunchError(err.splitlines()[-1] if err else "the router exited at start")
+        try:
+            chunk = child.proc.stdout.read()
+        except BlockingIOError:
+            chunk = None
+        if chunk:
+            buf += chunk
+            if b"ready" in buf:
+                if child.log:
+                    child.log.write_bytes(buf)
+                return
+        time.sleep(0.02)
+    raise LaunchError(f"the router did not come up within {timeout:.0f} s")
+
+
+class Progress:
+    def __init__(self, duration: float, quiet: bool):
+        self.duration = duration
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+        self.last_print = 0.0
+        self.last_decile = -1
+
+    def show(self, t: float, rtf: float, collisions: int, alive: int, agents: int) -> None:
+        if self.quiet:
+            return
+        frac = min(max(t / self.duration, 0.0), 1.0) if self.duration > 0 else 0.0
+        line = (f"[{'#' * int(frac * 30):<30}] t={t:6.1f}/{self.duration:.1f} s  rtf {rtf:4.2f}  "
+                f"collisions {collisions}  agents {alive}/{agents}")
+        if self.tty:
+            now = time.monotonic()
+            if now - self.last_print > 0.2 or frac >= 1.0:
+                sys.stderr.write("\r" + line)
+                sys.stderr.flush()
+                self.last_print = now
+        elif int(frac * 10) > self.last_decile:
+            self.last_decile = int(frac * 10)
+            print(line, file=sys.stderr, flush=True)
+
+    def done(self) -> None:
+        if not self.quiet and self.tty:
+            sys.stderr.write("\n")
+
+
+def parse_kill(spec: str | None, n: int) -> tuple[int, float] | None:
+    if spec is None:
+        return None
+    i, sep, t = spec.partition("@")
+    try:
+        ii, tt = int(i), float(t)
+    except ValueError:
+        ii, tt = -1, -1.0
+    if not sep or not 0 <= ii < n or not (tt > 0 and math.isfinite(tt)):
+        raise LaunchError(f"--kill-agent {spec!r}: expected I@T with 0 <= I < {n} and T > 0 seconds, e.g. 3@10")
+    return ii, tt
+
+
+def summary_table(metrics: dict) -> str:
+    rows = [(k, "null" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))) for k, v in metrics.items()
+            if not isinstance(v, (dict, list))]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
+
+
+def main(args) -> int:
+    sc: Scenario = load(args.scenario).with_overrides(agents=args.agents, duration_s=args.duration, seed=args.seed)
+    n = sc.swarm.agents
+    ns = args.namespace
+    try:
+        kill = parse_kill(args.kill_agent, n)
+        if args.listen:
+            check_endpoint_free(args.listen)
+        listen = args.listen or f"tcp/127.0.0.1:{free_port()}"
+        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        out: Path = args.out or Path("runs") / f"{sc.name}-{stamp}"
+        logs = out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        (out / "scenario.toml").write_text(sc.source)
+        scenario_arg = args.scenario if args.scenario in BUILTIN else str(Path(args.scenario).resolve())
+        return _run(args, sc, scenario_arg, listen, ns, out, logs, kill)
+    except LaunchError as exc:
+        print(f"mavswarm run: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path, logs: Path, kill) -> int:
+    n = sc.swarm.agents
+    group = ProcessGroup()
+    interrupted = False
+    prev_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_signal)
+    common = ["--connect", listen, "--namespace", ns]
+    try:
+        router = group.start("router", _python_cmd() + ["router", "--listen", listen], logs / "router.log", pipe_stdout=True)
+        _wait_router(router, 30.0)
+        world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
+                                     "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
+                                     "--mode", args.mode, "--await", "launcher"] + common
+        world = group.start("world", world_cmd, logs / "world.log")
+        agents = [group.start(f"agent{i}", _python_cmd() + ["agent", "--id", str(i), "--scenario", scenario_arg,
+                                                            "--exit-with-world"] + common, logs / f"agent{i}.log")
+                  for i in range(n)]
+        conf = zconf.make_config("client", [listen])
+        with zenoh.open(conf) as session:
+            result = _follow(args, sc, session, ns, group, world, agents, kill)
+        metrics, wall_ok = result
+    except KeyboardInterrupt:
+        interrupted = True
+        metrics = None
+    finally:
+        group.stop_all()
+        for s, h in prev_handlers.items():
+            signal.signal(s, h)
+    if interrupted:
+        print("\nmavswarm run: interrupted; all processes stopped", file=sys.stderr)
+        return 130
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    print(f"\nmavswarm run: {sc.name}, {n} agents, {args.mode}, seed {sc.run.seed} -> {out}")
+    print(summary_table(metrics))
+    return 0 if wall_ok else 1
+
+
+def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill):
+    n = sc.swarm.agents
+    inbox = Inbox(1_000_000)
+    obs = RunObserver(sc, ns)
+    alive: set[str] = set()
+    subs = [
+        session.declare_subscriber(keys.truth(ns), inbox.tagged("msg")),
+        session.declare_subscriber(keys.status_any(ns), inbox.tagged("msg")),
+        session.declare_subscriber(keys.events(ns), inbox.tagged("msg")),
+        session.declare_subscriber(keys.clock(ns), inbox.tagged("msg")),
+        session.liveliness().declare_subscriber(keys.alive_any(ns), inbox.tagged("alive"), history=True),
+    ]
+    token = session.liveliness().declare_token(f"{ns}/alive/launcher")
+    progress = Progress(sc.run.duration_s, args.quiet)
+    want = {keys.alive_world(ns)} | {keys.alive_agent(ns, i) for i in range(n)}
+    deadline = time.monotonic() + args.ready_timeout
+    t_start = t_end = None
+    killed = False
+
+    def drain(timeout: float) -> None:
+        nonlocal t_start, t_end
+        item = inbox.get(timeout)
+        while item is not None:
+            tag, sample = item
+            key = str(sample.key_expr)
+            if tag == "alive":
+                (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(key)
+            else:
+                was_started, was_finished = obs.started, obs.finished
+                obs.feed(key, sample.payload.to_bytes(), codec.schema_of(sample.encoding))
+                if obs.started and not was_started:
+                    t_start = time.monotonic()
+                if obs.finished and not was_finished:
+                    t_end = time.monotonic()
+            item = inbox.get_nowait()
+
+    try:
+        # 1. everyone up
+        while not want <= alive:
+            for c in [world, *agents]:
+                if c.proc.poll() is not None:
+                    err = c.log.with_suffix(".err.log").read_text().strip().splitlines() if c.log else []
+                    raise LaunchError(f"{c.name} exited with status {c.proc.returncode} before the run started"
+                                      + (f": {err[-1]}" if err else ""))
+            if time.monotonic() > deadline:
+                missing = sorted(want - alive)
+                raise LaunchError(f"{len(missing)} processes did not come up within {args.ready_timeout:.0f} s: {', '.join(missing[:5])}")
+            drain(0.1)
+        # 2. the run, until the world is done
+        while world.proc.poll() is None or not obs.finished:
+            drain(0.1)
+            c = obs.clock
+            if c is not None:
+                t = c.header.stamp_ns * 1e-9
+                progress.show(t, c.rtf, c.collisions, c.agents_alive, n)
+                if kill and not killed and t >= kill[1]:
+                    agents[kill[0]].proc.kill()
+                    killed = True
+            if world.proc.poll() is not None and not obs.finished:
+                drain(0.5)
+                if not obs.finished:
+                    raise LaunchError(f"the world exited with status {world.proc.returncode} before the run finished "
+                                      f"(see {world.log.with_suffix('.err.log') if world.log else 'its log'})")
+        # 3. the last messages in flight
+        drain(0.3)
+        progress.done()
+    finally:
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+    wall = (t_end - t_start) if (t_start and t_end) else None
+    metrics = obs.metrics.result(wall)
+    step = np.asarray(obs.step_us)
+    from wire import pb
+
+    metrics.update({
+        "scenario": sc.name,
+        "seed": sc.run.seed,
+        "mode": args.mode,
+        "world_collision_events": obs.count(pb.EVENT_KIND_COLLISION),
+        "world_obstacle_collision_events": obs.count(pb.EVENT_KIND_OBSTACLE_COLLISION),
+        "failsafe_events": obs.count(pb.EVENT_KIND_FAILSAFE_ENTERED),
+        "agent_left_events": obs.count(pb.EVENT_KIND_AGENT_LEFT),
+        "agent_step_us_p50": None if not step.size else round(float(np.percentile(step, 50)), 1),
+        "agent_step_us_p99": None if not step.size else round(float(np.percentile(step, 99)), 1),
+        "mavswarm_version": __version__,
+    })
+    if obs.clock is not None:
+        metrics["world_malformed_setpoints"] = int(obs.clock.rx_malformed)
+    metrics["agent_malformed_frames"] = int(sum(obs.agent_malformed.values()))
+    return metrics, world.proc.wait() == 0

@@ -1,0 +1,5 @@
+import sys
+
+from mavswarm.cli import main
+
+sys.exit(main())

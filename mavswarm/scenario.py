@@ -1,0 +1,275 @@
+"""Scenarios: versioned TOML files, validated into frozen dataclasses with errors that name the field.
+
+A scenario holds everything a run needs: the swarm's start, target, obstacles, the rule constants, the
+sensor, vehicle and autopilot parameters, and how metrics are computed. Built-in scenarios live in
+``mavswarm/scenarios/*.toml``; any other path is read as a user's file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.rules import RuleParams
+from agent.tracker import TrackerParams
+from world.autopilot import AutopilotParams
+from world.env import Obstacles
+from world.sensors import SensorParams
+from world.vehicle import VehicleParams
+
+SCENARIO_VERSION = 1
+BUILTIN = ("sim1", "sim2", "exp3", "exp4")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the message names the file, the field and what is allowed."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    duration_s: float = 60.0  # [s] sim time
+    seed: int = 0
+    sensor_rate_hz: float = 30.0  # camera frame rate = agent rate = lockstep tick rate
+    physics_substeps: int = 20  # physics steps per sensor frame (600 Hz at 30 Hz)
+    scene_rate_hz: float = 10.0  # scene and tf publication rate
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    agents: int = 27
+    spacing_m: float = 0.5  # [m] grid spacing of the start block
+    center: tuple[float, float, float] = (0.0, 0.0, 3.0)  # [m] world ENU
+    yaw_offset_deg: float = 180.0  # local frames' yaw offsets are drawn uniformly in +-this
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    position: tuple[float, float, float] = (20.0, 0.0, 3.0)  # [m]
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    center: tuple[float, float, float] = (10.0, 0.0, 3.0)  # [m] at t = 0
+    radius: float = 1.0  # [m]
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [m/s]
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    settled_window_s: tuple[float, float] = (4.0, 8.0)  # window whose mean closest-neighbour distance is "settled"
+    equilibrium_band: float = 0.10  # +-10 %
+    equilibrium_hold_s: float = 2.0
+    goal_radius_m: float = 1.5
+
+
+@dataclass(frozen=True)
+class Scenario:
+    version: int
+    name: str
+    description: str = ""
+    run: RunConfig = field(default_factory=RunConfig)
+    swarm: SwarmConfig = field(default_factory=SwarmConfig)
+    target: TargetConfig | None = None
+    obstacles: tuple[ObstacleConfig, ...] = ()
+    rules: RuleParams = field(default_factory=RuleParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    autopilot: AutopilotParams = field(default_factory=AutopilotParams)
+    tracker: TrackerParams = field(default_factory=TrackerParams)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    source: str = ""  # the TOML text it was read from
+
+    @property
+    def dt(self) -> float:
+        """[s] sensor frame period."""
+        return 1.0 / self.run.sensor_rate_hz
+
+    @property
+    def n_ticks(self) -> int:
+        return int(round(self.run.duration_s * self.run.sensor_rate_hz))
+
+    def start_positions(self) -> np.ndarray:
+        """(N, 3) start block: the first N points of a centred cubic grid (DESIGN.md section 10)."""
+        n = self.swarm.agents
+        side = max(1, math.ceil(round(n ** (1.0 / 3.0), 9)))
+        idx = np.array([(i, j, k) for k in range(side) for j in range(side) for i in range(side)][:n], float)
+        idx -= idx.mean(axis=0)
+        return np.asarray(self.swarm.center) + self.swarm.spacing_m * idx
+
+    def yaw_offsets(self) -> np.ndarray:
+        """(N,) [rad] each MAV's local-frame yaw in the world, drawn from the seed."""
+        rng = np.random.default_rng([self.run.seed, 1])
+        lim = math.radians(self.swarm.yaw_offset_deg)
+        return rng.uniform(-lim, lim, self.swarm.agents)
+
+    def obstacle_set(self) -> Obstacles:
+        if not self.obstacles:
+            return Obstacles.none()
+        return Obstacles(
+            c0=np.array([o.center for o in self.obstacles], float),
+            vel=np.array([o.velocity for o in self.obstacles], float),
+            radius=np.array([o.radius for o in self.obstacles], float),
+        )
+
+    def with_overrides(self, *, agents: int | None = None, duration_s: float | None = None, seed: int | None = None) -> "Scenario":
+        run, swarm = self.run, self.swarm
+        if agents is not None:
+            if agents < 1:
+                raise ScenarioError(f"--agents {agents}: must be an integer >= 1")
+            swarm = dataclasses.replace(swarm, agents=agents)
+        if duration_s is not None:
+            if not (duration_s > 0 and math.isfinite(duration_s)):
+                raise ScenarioError(f"--duration {duration_s}: must be a number of seconds > 0")
+            run = dataclasses.replace(run, duration_s=duration_s)
+        if seed is not None:
+            if seed < 0:
+                raise ScenarioError(f"--seed {seed}: must be an integer >= 0")
+            run = dataclasses.replace(run, seed=seed)
+        return dataclasses.replace(self, run=run, swarm=swarm)
+
+
+# ---- loading and validation -------------------------------------------------------------------------
+
+_SECTIONS: dict[str, type] = {
+    "run": RunConfig, "swarm": SwarmConfig, "target": TargetConfig, "rules": RuleParams,
+    "sensors": SensorParams, "vehicle": VehicleParams, "autopilot": AutopilotParams,
+    "tracker": TrackerParams, "metrics": MetricsConfig,
+}
+_TOP = {"version", "name", "description", "obstacles", *_SECTIONS}
+
+# fields that must be > 0 (the rest are free, or checked below)
+_POSITIVE = {
+    "duration_s", "sensor_rate_hz", "physics_substeps", "scene_rate_hz", "agents", "spacing_m", "radius",
+    "a", "c", "a_max", "mass", "arm", "thrust_to_weight", "collision_radius", "fov_deg", "image_px",
+    "pattern_diameter", "min_pixels", "v_max", "tilt_max_deg", "setpoint_timeout", "reset_distance",
+    "equilibrium_hold_s", "goal_radius_m", "equilibrium_band", "gate_chi2", "confirm_hits", "Lr",
+}
+_NONNEGATIVE = {"seed", "yaw_offset_deg", "dropout", "drag", "motor_tau", "sigma_a_px", "sigma_bearing_px",
+                "occluder_radius", "obstacle_range", "obstacle_sigma", "target_sigma", "Kd", "Dd", "Kg", "Dg",
+                "bo", "Ko", "Do", "min_speed", "k_x", "k_v", "k_R", "k_W", "accel_sigma", "tentative_misses",
+                "max_misses", "init_speed_sigma", "merge_distance"}
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0])}"
+        return f"a list of {len(args)} numbers"
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(tp, str(tp))
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ScenarioError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{k}]") for k, v in enumerate(value))
+        if len(value) != len(args):
+            raise ScenarioError(f"{where}: expected {_type_name(tp)}, got {len(value)} values")
+        return tuple(_coerce(v, a, f"{where}[{k}]") for k, (v, a) in enumerate(zip(value, args)))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ScenarioError(f"{where}: expected a finite number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{where}: expected a string, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{where}: expected true or false, got {value!r}")
+        return value
+    raise ScenarioError(f"{where}: unsupported field type {tp}")  # pragma: no cover
+
+
+def _build(cls: type, table: Any, where: str) -> Any:
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: expected a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    kwargs = {}
+    for key, value in table.items():
+        if key not in names:
+            raise ScenarioError(f"{where}: unknown field {key!r}; allowed: {', '.join(names)}")
+        fw = f"{where}.{key}"
+        v = _coerce(value, hints[key], fw)
+        for item in (v if isinstance(v, tuple) and key != "camera_axes" else (v,)):
+            if isinstance(item, (int, float)) and not isinstance(item, bool):
+                if key in _POSITIVE and not item > 0:
+                    raise ScenarioError(f"{fw}: must be > 0, got {v!r}")
+                if key in _NONNEGATIVE and not item >= 0:
+                    raise ScenarioError(f"{fw}: must be >= 0, got {v!r}")
+        kwargs[key] = v
+    if cls is SensorParams and "camera_axes" in kwargs:
+        axes = kwargs["camera_axes"]
+        if not axes or any(len(a) != 3 or np.linalg.norm(a) == 0 for a in axes):
+            raise ScenarioError(f"{where}.camera_axes: expected a non-empty list of non-zero [x, y, z] axes")
+    return cls(**kwargs)
+
+
+def parse(text: str, origin: str) -> Scenario:
+    """Parse and validate TOML ``text``; ``origin`` names the file in errors."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{origin}: not valid TOML: {exc}") from None
+    for key in data:
+        if key not in _TOP:
+            raise ScenarioError(f"{origin}: unknown field {key!r}; allowed: {', '.join(sorted(_TOP))}")
+    if "version" not in data:
+        raise ScenarioError(f"{origin}: missing field 'version' (allowed: {SCENARIO_VERSION})")
+    if data["version"] != SCENARIO_VERSION or isinstance(data["version"], bool):
+        raise ScenarioError(f"{origin}: version {data['version']!r} is not supported (allowed: {SCENARIO_VERSION})")
+    if not isinstance(data.get("name"), str) or not data["name"]:
+        raise ScenarioError(f"{origin}: field 'name' must be a non-empty string")
+    kwargs: dict[str, Any] = {
+        "version": SCENARIO_VERSION, "name": data["name"],
+        "description": _coerce(data.get("description", ""), str, f"{origin}: description"),
+    }
+    for section, cls in _SECTIONS.items():
+        if section in data:
+            kwargs[section] = _build(cls, data[section], f"{origin}: [{section}]")
+    obstacles = data.get("obstacles", [])
+    if not isinstance(obstacles, list):
+        raise ScenarioError(f"{origin}: [[obstacles]] must be an array of tables")
+    kwargs["obstacles"] = tuple(_build(ObstacleConfig, o, f"{origin}: [[obstacles]][{k}]") for k, o in enumerate(obstacles))
+    sc = Scenario(**kwargs, source=text)
+    w = sc.metrics.settled_window_s
+    if not w[0] < w[1]:
+        raise ScenarioError(f"{origin}: [metrics].settled_window_s: expected [start, end] with start < end, got {list(w)}")
+    if sc.sensors.dropout >= 1.0:
+        raise ScenarioError(f"{origin}: [sensors].dropout: must be in [0, 1), got {sc.sensors.dropout}")
+    return sc
+
+
+def load(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a user's TOML file by path."""
+    if name_or_path in BUILTIN:
+        text = resources.files("mavswarm").joinpath("scenarios", f"{name_or_path}.toml").read_text()
+        return parse(text, f"{name_or_path}.toml")
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise ScenarioError(
+            f"unknown scenario {name_or_path!r}: give a built-in name ({', '.join(BUILTIN)}) or the path of a TOML file"
+        )
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc}") from None
+    return parse(text, str(path))

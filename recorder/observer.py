@@ -1,0 +1,77 @@
+"""Turns the run's messages (live from Zenoh, or read back from a recording) into metrics and progress."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+
+from mavswarm.scenario import Scenario
+from recorder.metrics import MetricsAccumulator
+from wire import codec, pb
+from world.viz import truth_positions
+
+
+def accumulator_for(sc: Scenario) -> MetricsAccumulator:
+    m = sc.metrics
+    return MetricsAccumulator(
+        agents=sc.swarm.agents,
+        collision_radius=sc.vehicle.collision_radius,
+        sensing_range=sc.sensors.max_range,
+        obstacles=sc.obstacle_set(),
+        goal=None if sc.target is None else np.asarray(sc.target.position, float),
+        settled_window_s=m.settled_window_s,
+        band=m.equilibrium_band,
+        hold_s=m.equilibrium_hold_s,
+        goal_radius_m=m.goal_radius_m,
+    )
+
+
+@dataclass
+class RunObserver:
+    """Feed it (key, payload, schema) of every message; it keeps metrics, progress and the world's events."""
+
+    scenario: Scenario
+    ns: str
+    metrics: MetricsAccumulator = field(init=False)
+    clock: pb.Clock | None = None
+    started: bool = False
+    finished: bool = False
+    events: list[pb.WorldEvent] = field(default_factory=list)
+    malformed: int = 0
+    step_us: list[float] = field(default_factory=list)
+    agent_malformed: dict[int, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.metrics = accumulator_for(self.scenario)
+
+    def feed(self, key: str, payload: bytes, schema: str | None) -> None:
+        ns = self.ns
+        try:
+            if key == f"{ns}/world/truth":
+                msg = codec.decode(PosesInFrame, payload, schema)
+                stamp = msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos
+                self.metrics.add_truth(stamp, truth_positions(msg))
+            elif key.startswith(f"{ns}/agent/") and key.endswith("/status"):
+                st = codec.decode(pb.AgentStatus, payload, schema)
+                rel = np.array([[t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z] for t in st.tracks], float).reshape(-1, 3)
+                self.metrics.add_status(st.agent_id, st.header.stamp_ns, rel)
+                self.step_us.append(st.step_time_us)
+                self.agent_malformed[st.agent_id] = st.rx_malformed
+            elif key == f"{ns}/world/events":
+                ev = codec.decode(pb.WorldEvent, payload, schema)
+                self.events.append(ev)
+                if ev.kind == pb.EVENT_KIND_RUN_STARTED:
+                    self.started = True
+                elif ev.kind == pb.EVENT_KIND_RUN_FINISHED:
+                    self.finished = True
+                elif ev.kind == pb.EVENT_KIND_AGENT_JOINED and ev.HasField("local_origin_world") and ev.agents:
+                    self.metrics.add_local_frame(ev.agents[0], ev.local_yaw_world)
+            elif key == f"{ns}/world/clock":
+                self.clock = codec.decode(pb.Clock, payload, schema)
+        except codec.Malformed:
+            self.malformed += 1
+
+    def count(self, kind: int) -> int:
+        return sum(1 for e in self.events if e.kind == kind)

@@ -1,0 +1,225 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class ClockMode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CLOCK_MODE_UNSPECIFIED: _ClassVar[ClockMode]
+    CLOCK_MODE_LOCKSTEP: _ClassVar[ClockMode]
+    CLOCK_MODE_REALTIME: _ClassVar[ClockMode]
+
+class SetpointFrame(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    SETPOINT_FRAME_UNSPECIFIED: _ClassVar[SetpointFrame]
+    SETPOINT_FRAME_LOCAL: _ClassVar[SetpointFrame]
+
+class EventKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    EVENT_KIND_UNSPECIFIED: _ClassVar[EventKind]
+    EVENT_KIND_RUN_STARTED: _ClassVar[EventKind]
+    EVENT_KIND_RUN_FINISHED: _ClassVar[EventKind]
+    EVENT_KIND_AGENT_JOINED: _ClassVar[EventKind]
+    EVENT_KIND_AGENT_LEFT: _ClassVar[EventKind]
+    EVENT_KIND_COLLISION: _ClassVar[EventKind]
+    EVENT_KIND_OBSTACLE_COLLISION: _ClassVar[EventKind]
+    EVENT_KIND_FAILSAFE_ENTERED: _ClassVar[EventKind]
+    EVENT_KIND_FAILSAFE_EXITED: _ClassVar[EventKind]
+    EVENT_KIND_MALFORMED_INPUT: _ClassVar[EventKind]
+CLOCK_MODE_UNSPECIFIED: ClockMode
+CLOCK_MODE_LOCKSTEP: ClockMode
+CLOCK_MODE_REALTIME: ClockMode
+SETPOINT_FRAME_UNSPECIFIED: SetpointFrame
+SETPOINT_FRAME_LOCAL: SetpointFrame
+EVENT_KIND_UNSPECIFIED: EventKind
+EVENT_KIND_RUN_STARTED: EventKind
+EVENT_KIND_RUN_FINISHED: EventKind
+EVENT_KIND_AGENT_JOINED: EventKind
+EVENT_KIND_AGENT_LEFT: EventKind
+EVENT_KIND_COLLISION: EventKind
+EVENT_KIND_OBSTACLE_COLLISION: EventKind
+EVENT_KIND_FAILSAFE_ENTERED: EventKind
+EVENT_KIND_FAILSAFE_EXITED: EventKind
+EVENT_KIND_MALFORMED_INPUT: EventKind
+
+class Header(_message.Message):
+    __slots__ = ("stamp_ns", "seq", "frame_id")
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    FRAME_ID_FIELD_NUMBER: _ClassVar[int]
+    stamp_ns: int
+    seq: int
+    frame_id: str
+    def __init__(self, stamp_ns: _Optional[int] = ..., seq: _Optional[int] = ..., frame_id: _Optional[str] = ...) -> None: ...
+
+class Vector3(_message.Message):
+    __slots__ = ("x", "y", "z")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
+
+class Quaternion(_message.Message):
+    __slots__ = ("x", "y", "z", "w")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    W_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    w: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., w: _Optional[float] = ...) -> None: ...
+
+class Clock(_message.Message):
+    __slots__ = ("header", "tick", "mode", "rtf", "duration_s", "collisions", "rx_malformed", "agents_alive")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    RTF_FIELD_NUMBER: _ClassVar[int]
+    DURATION_S_FIELD_NUMBER: _ClassVar[int]
+    COLLISIONS_FIELD_NUMBER: _ClassVar[int]
+    RX_MALFORMED_FIELD_NUMBER: _ClassVar[int]
+    AGENTS_ALIVE_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    tick: int
+    mode: ClockMode
+    rtf: float
+    duration_s: float
+    collisions: int
+    rx_malformed: int
+    agents_alive: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., tick: _Optional[int] = ..., mode: _Optional[_Union[ClockMode, str]] = ..., rtf: _Optional[float] = ..., duration_s: _Optional[float] = ..., collisions: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., agents_alive: _Optional[int] = ...) -> None: ...
+
+class Detection(_message.Message):
+    __slots__ = ("p_body",)
+    P_BODY_FIELD_NUMBER: _ClassVar[int]
+    p_body: Vector3
+    def __init__(self, p_body: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
+
+class ObstacleDetection(_message.Message):
+    __slots__ = ("center_body", "radius")
+    CENTER_BODY_FIELD_NUMBER: _ClassVar[int]
+    RADIUS_FIELD_NUMBER: _ClassVar[int]
+    center_body: Vector3
+    radius: float
+    def __init__(self, center_body: _Optional[_Union[Vector3, _Mapping]] = ..., radius: _Optional[float] = ...) -> None: ...
+
+class TargetDetection(_message.Message):
+    __slots__ = ("p_body",)
+    P_BODY_FIELD_NUMBER: _ClassVar[int]
+    p_body: Vector3
+    def __init__(self, p_body: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
+
+class SensorFrame(_message.Message):
+    __slots__ = ("header", "agent_id", "tick", "q_local_body", "omega_body", "v_local", "neighbours", "obstacles", "has_target", "target")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    AGENT_ID_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    Q_LOCAL_BODY_FIELD_NUMBER: _ClassVar[int]
+    OMEGA_BODY_FIELD_NUMBER: _ClassVar[int]
+    V_LOCAL_FIELD_NUMBER: _ClassVar[int]
+    NEIGHBOURS_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
+    HAS_TARGET_FIELD_NUMBER: _ClassVar[int]
+    TARGET_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    agent_id: int
+    tick: int
+    q_local_body: Quaternion
+    omega_body: Vector3
+    v_local: Vector3
+    neighbours: _containers.RepeatedCompositeFieldContainer[Detection]
+    obstacles: _containers.RepeatedCompositeFieldContainer[ObstacleDetection]
+    has_target: bool
+    target: TargetDetection
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., q_local_body: _Optional[_Union[Quaternion, _Mapping]] = ..., omega_body: _Optional[_Union[Vector3, _Mapping]] = ..., v_local: _Optional[_Union[Vector3, _Mapping]] = ..., neighbours: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., obstacles: _Optional[_Iterable[_Union[ObstacleDetection, _Mapping]]] = ..., has_target: _Optional[bool] = ..., target: _Optional[_Union[TargetDetection, _Mapping]] = ...) -> None: ...
+
+class Setpoint(_message.Message):
+    __slots__ = ("header", "agent_id", "tick", "frame", "accel", "has_yaw", "yaw")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    AGENT_ID_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    ACCEL_FIELD_NUMBER: _ClassVar[int]
+    HAS_YAW_FIELD_NUMBER: _ClassVar[int]
+    YAW_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    agent_id: int
+    tick: int
+    frame: SetpointFrame
+    accel: Vector3
+    has_yaw: bool
+    yaw: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., frame: _Optional[_Union[SetpointFrame, str]] = ..., accel: _Optional[_Union[Vector3, _Mapping]] = ..., has_yaw: _Optional[bool] = ..., yaw: _Optional[float] = ...) -> None: ...
+
+class Track(_message.Message):
+    __slots__ = ("id", "p_rel_local", "v_rel_local", "hits")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    P_REL_LOCAL_FIELD_NUMBER: _ClassVar[int]
+    V_REL_LOCAL_FIELD_NUMBER: _ClassVar[int]
+    HITS_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    p_rel_local: Vector3
+    v_rel_local: Vector3
+    hits: int
+    def __init__(self, id: _Optional[int] = ..., p_rel_local: _Optional[_Union[Vector3, _Mapping]] = ..., v_rel_local: _Optional[_Union[Vector3, _Mapping]] = ..., hits: _Optional[int] = ...) -> None: ...
+
+class AgentStatus(_message.Message):
+    __slots__ = ("header", "agent_id", "tick", "tracks", "f_ind", "f_goal", "f_obs", "f_swarm", "accel_cmd", "step_time_us", "rx_frames", "rx_malformed", "rx_duplicates", "tentative_tracks")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    AGENT_ID_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    TRACKS_FIELD_NUMBER: _ClassVar[int]
+    F_IND_FIELD_NUMBER: _ClassVar[int]
+    F_GOAL_FIELD_NUMBER: _ClassVar[int]
+    F_OBS_FIELD_NUMBER: _ClassVar[int]
+    F_SWARM_FIELD_NUMBER: _ClassVar[int]
+    ACCEL_CMD_FIELD_NUMBER: _ClassVar[int]
+    STEP_TIME_US_FIELD_NUMBER: _ClassVar[int]
+    RX_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    RX_MALFORMED_FIELD_NUMBER: _ClassVar[int]
+    RX_DUPLICATES_FIELD_NUMBER: _ClassVar[int]
+    TENTATIVE_TRACKS_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    agent_id: int
+    tick: int
+    tracks: _containers.RepeatedCompositeFieldContainer[Track]
+    f_ind: Vector3
+    f_goal: Vector3
+    f_obs: Vector3
+    f_swarm: Vector3
+    accel_cmd: Vector3
+    step_time_us: float
+    rx_frames: int
+    rx_malformed: int
+    rx_duplicates: int
+    tentative_tracks: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., tracks: _Optional[_Iterable[_Union[Track, _Mapping]]] = ..., f_ind: _Optional[_Union[Vector3, _Mapping]] = ..., f_goal: _Optional[_Union[Vector3, _Mapping]] = ..., f_obs: _Optional[_Union[Vector3, _Mapping]] = ..., f_swarm: _Optional[_Union[Vector3, _Mapping]] = ..., accel_cmd: _Optional[_Union[Vector3, _Mapping]] = ..., step_time_us: _Optional[float] = ..., rx_frames: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., rx_duplicates: _Optional[int] = ..., tentative_tracks: _Optional[int] = ...) -> None: ...
+
+class WorldEvent(_message.Message):
+    __slots__ = ("header", "kind", "agents", "obstacle", "distance_m", "detail", "local_origin_world", "local_yaw_world")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    AGENTS_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLE_FIELD_NUMBER: _ClassVar[int]
+    DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
+    DETAIL_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_ORIGIN_WORLD_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_YAW_WORLD_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    kind: EventKind
+    agents: _containers.RepeatedScalarFieldContainer[int]
+    obstacle: int
+    distance_m: float
+    detail: str
+    local_origin_world: Vector3
+    local_yaw_world: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., kind: _Optional[_Union[EventKind, str]] = ..., agents: _Optional[_Iterable[int]] = ..., obstacle: _Optional[int] = ..., distance_m: _Optional[float] = ..., detail: _Optional[str] = ..., local_origin_world: _Optional[_Union[Vector3, _Mapping]] = ..., local_yaw_world: _Optional[float] = ...) -> None: ...

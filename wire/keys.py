@@ -1,0 +1,87 @@
+"""Every Zenoh key expression mavswarm uses, in one place (DESIGN.md section 3)."""
+
+from __future__ import annotations
+
+import re
+
+DEFAULT_NAMESPACE = "mavswarm"
+_NS_RE = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
+
+
+def check_namespace(ns: str) -> str:
+    """Return ``ns`` if it is a valid namespace (key chunks of letters, digits, '_' and '-')."""
+    if not _NS_RE.match(ns):
+        raise ValueError(
+            f"namespace {ns!r} is invalid: use '/'-separated chunks of letters, digits, '_' or '-'"
+        )
+    return ns
+
+
+def clock(ns: str) -> str:
+    return f"{ns}/world/clock"
+
+
+def truth(ns: str) -> str:
+    return f"{ns}/world/truth"
+
+
+def scene(ns: str) -> str:
+    return f"{ns}/world/scene"
+
+
+def tf(ns: str) -> str:
+    return f"{ns}/world/tf"
+
+
+def events(ns: str) -> str:
+    return f"{ns}/world/events"
+
+
+def sensors(ns: str, i: int) -> str:
+    return f"{ns}/agent/{i}/sensors"
+
+
+def camera(ns: str, i: int, c: int) -> str:
+    return f"{ns}/agent/{i}/camera/{c}"
+
+
+def setpoint(ns: str, i: int) -> str:
+    return f"{ns}/agent/{i}/setpoint"
+
+
+def setpoint_any(ns: str) -> str:
+    return f"{ns}/agent/*/setpoint"
+
+
+def status(ns: str, i: int) -> str:
+    return f"{ns}/agent/{i}/status"
+
+
+def status_any(ns: str) -> str:
+    return f"{ns}/agent/*/status"
+
+
+def alive_world(ns: str) -> str:
+    return f"{ns}/alive/world"
+
+
+def alive_agent(ns: str, i: int) -> str:
+    return f"{ns}/alive/agent/{i}"
+
+
+def alive_any(ns: str) -> str:
+    return f"{ns}/alive/**"
+
+
+def everything(ns: str) -> str:
+    return f"{ns}/**"
+
+
+def agent_id_from_key(key: str, ns: str) -> int | None:
+    """Agent index in ``<ns>/agent/<i>/...`` or ``<ns>/alive/agent/<i>``; None when the key is not one."""
+    for prefix in (f"{ns}/agent/", f"{ns}/alive/agent/"):
+        if key.startswith(prefix):
+            head = key[len(prefix):].split("/", 1)[0]
+            if head.isdigit():
+                return int(head)
+    return None

@@ -1,0 +1,52 @@
+"""Build a Zenoh ``Config`` from the ``--connect``/``--listen``/``--config`` flags every command shares."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+def add_args(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
+    parser.add_argument(
+        "--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ROUTER} for clients)",
+    )
+    parser.add_argument(
+        "--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on (repeatable)",
+    )
+    parser.add_argument("--config", "-c", type=Path, default=None, help="Zenoh JSON5 config file")
+    parser.add_argument("--namespace", default="mavswarm", help="key namespace (default: mavswarm)")
+    parser.set_defaults(zenoh_mode=default_mode)
+
+
+def make_config(
+    mode: str,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    config_file: Path | None = None,
+) -> zenoh.Config:
+    """A Zenoh config in ``mode`` ("client", "peer" or "router") with multicast scouting off.
+
+    Clients connect to ``connect`` (default the local router); nothing is discovered implicitly, so
+    which process talks to which is exactly what the flags say.
+    """
+    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "client" and not connect:
+        connect = [DEFAULT_ROUTER]
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    return conf
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    return make_config(args.zenoh_mode, args.connect, args.listen, args.config)

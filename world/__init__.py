@@ -1,0 +1,1 @@
+"""The world: simulated quadrotors with autopilots, the environment, and per-agent sensors."""

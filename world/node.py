@@ -1,0 +1,293 @@
+"""The world process: runs WorldSim and talks Zenoh (DESIGN.md sections 3-5).
+
+Lockstep: publish tick k's truth and sensor frames, wait until every live agent answered with a setpoint
+stamped k (re-sending a frame an agent has not answered within ``resend_s``), integrate, repeat. An agent
+whose liveliness token vanishes is no longer waited for and its vehicle enters failsafe after 0.5 s.
+Realtime: advance with the wall clock and apply the newest setpoint each agent sent.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+from scipy.spatial.transform import Rotation
+
+from mavswarm.scenario import Scenario
+from wire import codec, keys, pb
+from wire.channel import Inbox
+from world import viz
+from world.sim import AgentSensors, Contact, WorldSim
+
+log = logging.getLogger("mavswarm.world")
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # noqa: E402
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame  # noqa: E402
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # noqa: E402
+
+
+@dataclass
+class WorldStats:
+    ticks: int = 0
+    rx_setpoints: int = 0
+    rx_malformed: int = 0
+    rx_stale: int = 0
+    resends: int = 0
+    wall_s: float = 0.0
+    publish_s: float = 0.0  # wall time spent sensing and publishing
+    wait_s: float = 0.0  # wall time waiting for setpoints (lockstep)
+    physics_s: float = 0.0  # wall time integrating
+
+
+def _vec(v: pb.Vector3, a: np.ndarray) -> None:
+    v.x, v.y, v.z = float(a[0]), float(a[1]), float(a[2])
+
+
+def sensor_message(s: AgentSensors, frame_id: str) -> pb.SensorFrame:
+    msg = pb.SensorFrame(agent_id=s.agent_id, tick=s.tick)
+    msg.header.stamp_ns = s.stamp_ns
+    msg.header.frame_id = frame_id
+    q = msg.q_local_body
+    q.x, q.y, q.z, q.w = (float(v) for v in s.q_local_body)
+    _vec(msg.omega_body, s.omega_body)
+    _vec(msg.v_local, s.v_local)
+    for p in s.neighbours_body:
+        _vec(msg.neighbours.add().p_body, p)
+    for c, r in zip(s.obstacles_body, s.obstacle_radius):
+        o = msg.obstacles.add(radius=float(r))
+        _vec(o.center_body, c)
+    if s.target_body is not None:
+        msg.has_target = True
+        _vec(msg.target.p_body, s.target_body)
+    return msg
+
+
+class WorldNode:
+    def __init__(self, session: zenoh.Session, scenario: Scenario, ns: str, mode: str, await_tokens: tuple[str, ...] = ()):
+        self.session = session
+        self.sc = scenario
+        self.ns = ns
+        self.mode = mode
+        self.await_tokens = await_tokens
+        self.sim = WorldSim(scenario)
+        self.n = self.sim.n
+        self.stats = WorldStats()
+        self.stop = threading.Event()
+        self.inbox = Inbox(100000)
+        self.alive: set[int] = set()
+        self.others: set[str] = set()
+        self.pub_sensors = [codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True) for i in range(self.n)]
+        self.pub_truth = codec.declare(session, keys.truth(ns), PosesInFrame)
+        self.pub_scene = codec.declare(session, keys.scene(ns), SceneUpdate, reliable=False)
+        self.pub_tf = codec.declare(session, keys.tf(ns), FrameTransforms, reliable=False)
+        self.pub_events = codec.declare(session, keys.events(ns), pb.WorldEvent)
+        self.pub_clock = codec.declare(session, keys.clock(ns), pb.Clock)
+        self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), self.inbox.tagged("sp"))
+        self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), self.inbox.tagged("alive"), history=True)
+        self.token = session.liveliness().declare_token(keys.alive_world(ns))
+        self.scene_every = max(1, int(round(scenario.run.sensor_rate_hz / scenario.run.scene_rate_hz)))
+        self.t_wall0 = time.monotonic()
+
+    # ---- inputs ------------------------------------------------------------------------------------
+
+    def _handle(self, item: tuple[str, zenoh.Sample], pending: set[int] | None) -> None:
+        tag, sample = item
+        key = str(sample.key_expr)
+        if tag == "alive":
+            i = keys.agent_id_from_key(key, self.ns)
+            if i is None:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.others.add(key)
+                else:
+                    self.others.discard(key)
+                return
+            if not 0 <= i < self.n:
+                log.warning("agent %d is not in this scenario (0..%d); ignored", i, self.n - 1)
+                return
+            if sample.kind == zenoh.SampleKind.PUT and i not in self.alive:
+                self.alive.add(i)
+                self._event(pb.EVENT_KIND_AGENT_JOINED, [i], detail="liveliness token declared", frame_of=i)
+            elif sample.kind == zenoh.SampleKind.DELETE and i in self.alive:
+                self.alive.discard(i)
+                if pending is not None:
+                    pending.discard(i)
+                self._event(pb.EVENT_KIND_AGENT_LEFT, [i], detail="liveliness token gone")
+            return
+        # a setpoint
+        self.stats.rx_setpoints += 1
+        i = keys.agent_id_from_key(key, self.ns)
+        try:
+            sp = codec.decode_sample(pb.Setpoint, sample)
+            if i is None or sp.agent_id != i or not 0 <= i < self.n:
+                raise codec.Malformed(f"setpoint on {key} names agent {sp.agent_id}")
+            if sp.frame not in (pb.SETPOINT_FRAME_LOCAL, pb.SETPOINT_FRAME_UNSPECIFIED):
+                raise codec.Malformed(f"setpoint frame {sp.frame} is not supported")
+        except codec.Malformed as exc:
+            self.stats.rx_malformed += 1
+            if self.stats.rx_malformed <= 3 or self.stats.rx_malformed % 100 == 0:
+                log.warning("dropped malformed setpoint #%d on %s: %s", self.stats.rx_malformed, key, exc)
+            return
+        a = np.array([sp.accel.x, sp.accel.y, sp.accel.z])
+        if self.mode == "lockstep":
+            if sp.tick != self.sim.tick or pending is None or i not in pending:
+                self.stats.rx_stale += 1
+                return
+            pending.discard(i)
+        elif sp.tick < self.last_tick_applied.get(i, -1):
+            self.stats.rx_stale += 1
+            return
+        self.last_tick_applied[i] = sp.tick
+        self.sim.set_setpoint(i, a)
+
+    # ---- outputs -----------------------------------------------------------------------------------
+
+    def _event(self, kind: int, agents: list[int], *, obstacle: int = -1, distance: float = 0.0, detail: str = "", frame_of: int | None = None) -> None:
+        ev = pb.WorldEvent(kind=kind, agents=agents, obstacle=obstacle, distance_m=distance, detail=detail)
+        ev.header.stamp_ns = self.sim.stamp_ns
+        ev.header.frame_id = viz.WORLD_FRAME
+        if frame_of is not None:
+            _vec(ev.local_origin_world, self.sim.local_origin[frame_of])
+            ev.local_yaw_world = float(self.sim.local_yaw[frame_of])
+        self.pub_events.put(ev)
+
+    def _publish_state(self) -> None:
+        sim = self.sim
+        q = Rotation.from_matrix(sim.vs.R).as_quat()
+        self.pub_truth.put(viz.truth(sim.stamp_ns, sim.vs.x, q))
+        clock = pb.Clock(tick=sim.tick, mode=pb.CLOCK_MODE_LOCKSTEP if self.mode == "lockstep" else pb.CLOCK_MODE_REALTIME)
+        clock.header.stamp_ns = sim.stamp_ns
+        clock.rtf = sim.t / max(time.monotonic() - self.t_wall0, 1e-9)
+        clock.duration_s = self.sc.run.duration_s
+        clock.collisions = sim.collisions
+        clock.rx_malformed = self.stats.rx_malformed
+        clock.agents_alive = len(self.alive)
+        self.pub_clock.put(clock)
+        if sim.tick % self.scene_every == 0:
+            self.pub_tf.put(viz.tf(sim.stamp_ns, sim.vs.x, q))
+            self.pub_scene.put(viz.scene(
+                sim.stamp_ns, sim.vs.x, sim.vp.collision_radius, sim.ap.failsafe,
+                sim.obstacles.centres(sim.t), sim.obstacles.radius, sim.goal))
+
+    def _publish_sensors(self, only: set[int] | None = None) -> None:
+        active = np.zeros(self.n, bool)
+        active[list(self.alive if only is None else only)] = True
+        for s in self.sim.sense(active):
+            self.pub_sensors[s.agent_id].put(sensor_message(s, f"{viz.mav_frame(s.agent_id)}/base_link"))
+
+    def _after_advance(self, entered: list[int], exited: list[int], contacts: list[Contact]) -> None:
+        for i in entered:
+            self._event(pb.EVENT_KIND_FAILSAFE_ENTERED, [i], detail="setpoint lost: holding position")
+        for i in exited:
+            self._event(pb.EVENT_KIND_FAILSAFE_EXITED, [i], detail="setpoints resumed")
+        for c in contacts:
+            if c.kind == "pair":
+                self._event(pb.EVENT_KIND_COLLISION, [c.a, c.b], distance=c.distance, detail="MAVs in contact")
+            else:
+                self._event(pb.EVENT_KIND_OBSTACLE_COLLISION, [c.a], obstacle=c.b, distance=c.distance, detail="MAV touches obstacle")
+        self.stats.ticks += 1
+
+    # ---- loops -------------------------------------------------------------------------------------
+
+    def wait_ready(self, timeout: float | None) -> bool:
+        """Wait for every agent of the scenario (and the awaited tokens) to be alive."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        want = {f"{self.ns}/alive/{t}" for t in self.await_tokens}
+        while not self.stop.is_set():
+            if len(self.alive) == self.n and want <= self.others:
+                return True
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            item = self.inbox.get(0.2)
+            if item is not None:
+                self._handle(item, None)
+        return False
+
+    def run(self, resend_s: float = 1.0) -> WorldStats:
+        self.last_tick_applied: dict[int, int] = {}
+        self.t_wall0 = time.monotonic()
+        self._event(pb.EVENT_KIND_RUN_STARTED, sorted(self.alive), detail=f"{self.sc.name} seed {self.sc.run.seed} {self.mode}")
+        for i in range(self.n):
+            # every agent's local frame (truth, for analysis): origin and yaw in the world
+            self._event(pb.EVENT_KIND_AGENT_JOINED, [i], detail="local frame", frame_of=i)
+        # agents that are up now have "answered" tick 0: their failsafe clocks start now
+        n_ticks = self.sc.n_ticks
+        if self.mode == "lockstep":
+            self._lockstep(n_ticks, resend_s)
+        else:
+            self._realtime(n_ticks)
+        self._publish_state()
+        self.stats.wall_s = time.monotonic() - self.t_wall0
+        self._event(pb.EVENT_KIND_RUN_FINISHED, sorted(self.alive), detail=f"ticks {self.stats.ticks} wall {self.stats.wall_s:.2f} s")
+        return self.stats
+
+    def _lockstep(self, n_ticks: int, resend_s: float) -> None:
+        st = self.stats
+        while self.sim.tick < n_ticks and not self.stop.is_set():
+            t0 = time.monotonic()
+            self._publish_state()
+            pending = set(self.alive)
+            self._publish_sensors(pending)
+            sent = t1 = time.monotonic()
+            while pending and not self.stop.is_set():
+                item = self.inbox.get(0.05)
+                if item is not None:
+                    self._handle(item, pending)
+                    continue
+                if time.monotonic() - sent > resend_s:
+                    # an agent has not answered: send its frame again (it answers a repeat from its cache)
+                    self.stats.resends += len(pending)
+                    self._publish_sensors(pending)
+                    sent = time.monotonic()
+            t2 = time.monotonic()
+            self._after_advance(*self.sim.advance())
+            st.publish_s += t1 - t0
+            st.wait_s += t2 - t1
+            st.physics_s += time.monotonic() - t2
+
+    def _realtime(self, n_ticks: int) -> None:
+        dt = self.sim.dt_frame
+        start = time.monotonic()
+        while self.sim.tick < n_ticks and not self.stop.is_set():
+            while (item := self.inbox.get_nowait()) is not None:
+                self._handle(item, None)
+            self._publish_state()
+            self._publish_sensors()
+            self._after_advance(*self.sim.advance())
+            delay = start + self.sim.tick * dt - time.monotonic()
+            if delay > 0:
+                self.stop.wait(delay)
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.sub_sp.undeclare()
+        self.sub_alive.undeclare()
+
+
+def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: float | None, await_tokens: tuple[str, ...]) -> int:
+    with zenoh.open(conf) as session:
+        node = WorldNode(session, scenario, ns, mode, await_tokens)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: node.stop.set())
+        log.info("world up: %s, %d agents, %s; waiting for agents", scenario.name, node.n, mode)
+        if not node.wait_ready(wait_s):
+            if node.stop.is_set():
+                node.close()
+                return 130
+            print(f"mavswarm world: error: only {len(node.alive)} of {node.n} agents came up within {wait_s} s", file=sys.stderr)
+            node.close()
+            return 3
+        stats = node.run()
+        node.close()
+        print(
+            f"world: {stats.ticks} ticks in {stats.wall_s:.2f} s, setpoints {stats.rx_setpoints}, "
+            f"malformed {stats.rx_malformed}, stale {stats.rx_stale}, resends {stats.resends}, collisions {node.sim.collisions}; "
+            f"per tick: publish {1e3 * stats.publish_s / max(stats.ticks, 1):.2f} ms, wait {1e3 * stats.wait_s / max(stats.ticks, 1):.2f} ms, "
+            f"physics {1e3 * stats.physics_s / max(stats.ticks, 1):.2f} ms",
+            file=sys.stderr,
+        )
+        return 130 if node.stop.is_set() else 0

@@ -1,0 +1,156 @@
+"""The world's simulation core, free of I/O: vehicles, autopilots, environment and sensors.
+
+``WorldSim.sense()`` gives each agent's sensor data for the current tick; ``WorldSim.advance()`` applies
+the setpoints received for it and integrates one sensor period. The Zenoh node (world/node.py) and the
+in-process harness (tests, benchmarks) both drive it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from mavswarm.scenario import Scenario
+from world.autopilot import AutopilotState, control, reference_step
+from world.sensors import SensorModel
+from world.vehicle import Mixer, VehicleState, step
+
+
+@dataclass(frozen=True)
+class AgentSensors:
+    """One agent's sensor data for one tick (all in its body frame, or its local frame where named)."""
+
+    agent_id: int
+    tick: int
+    stamp_ns: int
+    q_local_body: np.ndarray  # (4,) x, y, z, w
+    omega_body: np.ndarray  # (3,)
+    v_local: np.ndarray  # (3,)
+    neighbours_body: np.ndarray  # (M, 3)
+    obstacles_body: np.ndarray  # (K, 3)
+    obstacle_radius: np.ndarray  # (K,)
+    target_body: np.ndarray | None  # (3,)
+
+
+@dataclass(frozen=True)
+class Contact:
+    kind: str  # "pair" or "obstacle"
+    a: int
+    b: int  # other vehicle or obstacle index
+    distance: float  # [m] centre distance (pair) or surface clearance (obstacle)
+    t: float
+
+
+def yaw_matrices(yaw: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.zeros((yaw.shape[0], 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+@dataclass
+class WorldSim:
+    scenario: Scenario
+    tick: int = 0
+    rng: np.random.Generator = field(init=False)
+
+    def __post_init__(self) -> None:
+        sc = self.scenario
+        self.rng = np.random.default_rng([sc.run.seed, 2])
+        self.vp = sc.vehicle
+        self.app = sc.autopilot
+        self.mixer = Mixer.for_params(self.vp)
+        self.sensors = SensorModel(sc.sensors)
+        self.obstacles = sc.obstacle_set()
+        self.goal = None if sc.target is None else np.asarray(sc.target.position, float)
+        self.n = sc.swarm.agents
+        x0 = sc.start_positions()
+        # each MAV's local frame: origin at its take-off point, z up, yaw offset unknown to its agent;
+        # the vehicle takes off facing its local x axis
+        self.local_origin = x0.copy()
+        self.local_yaw = sc.yaw_offsets()
+        self.R_world_local = yaw_matrices(self.local_yaw)
+        self.vs = VehicleState.hover(x0, self.local_yaw, self.vp)
+        self.ap = AutopilotState.at(self.vs, self.local_yaw)
+        self.a_cmd_world = np.zeros((self.n, 3))
+        self.last_setpoint_t = np.zeros(self.n)  # [s] sim time of each vehicle's newest setpoint
+        self.substeps = sc.run.physics_substeps
+        self.dt_frame = sc.dt
+        self.dt_phys = sc.dt / self.substeps
+        self._pair_contacts: set[tuple[int, int]] = set()
+        self._obst_contacts: set[tuple[int, int]] = set()
+        self.collisions = 0
+
+    @property
+    def t(self) -> float:
+        return self.tick * self.dt_frame
+
+    @property
+    def stamp_ns(self) -> int:
+        return int(round(self.tick * self.dt_frame * 1e9))
+
+    def sense(self, active: np.ndarray | None = None) -> list[AgentSensors]:
+        """Sensor data of every vehicle at the current tick (``active`` marks whose detections to compute)."""
+        vs, t = self.vs, self.t
+        det = self.sensors.detect(vs.x, vs.R, self.obstacles, t, self.rng, active)
+        R_local_body = np.swapaxes(self.R_world_local, 1, 2) @ vs.R
+        q = Rotation.from_matrix(R_local_body).as_quat()  # (N, 4) x, y, z, w
+        v_local = np.einsum("nji,nj->ni", self.R_world_local, vs.v)
+        out = []
+        for i in range(self.n):
+            if active is not None and not active[i]:
+                continue
+            oc, orad = self.sensors.sense_obstacles(vs.x[i], vs.R[i], self.obstacles, t, self.rng)
+            tb = None
+            if self.goal is not None:
+                tb = (self.goal - vs.x[i]) @ vs.R[i]
+                tb = tb + self.scenario.sensors.target_sigma * self.rng.standard_normal(3)
+            out.append(AgentSensors(i, self.tick, self.stamp_ns, q[i], vs.W[i].copy(), v_local[i], det[i], oc, orad, tb))
+        return out
+
+    def set_setpoint(self, i: int, accel_local: np.ndarray) -> None:
+        """Apply agent ``i``'s acceleration setpoint (its local frame) from now on."""
+        self.a_cmd_world[i] = self.R_world_local[i] @ accel_local
+        self.last_setpoint_t[i] = self.t
+
+    def advance(self) -> tuple[list[int], list[int], list[Contact]]:
+        """Integrate one sensor period. Returns (vehicles entering failsafe, leaving it, new contacts)."""
+        stale = (self.t - self.last_setpoint_t) > self.app.setpoint_timeout + 1e-9
+        entered = np.flatnonzero(stale & ~self.ap.failsafe).tolist()
+        exited = np.flatnonzero(~stale & self.ap.failsafe).tolist()
+        if entered:
+            self.ap.hold[entered] = self.vs.x[entered]
+            self.a_cmd_world[entered] = 0.0
+        if exited:
+            self.ap.x_d[exited] = self.vs.x[exited]
+            self.ap.v_d[exited] = self.vs.v[exited]
+        self.ap.failsafe = stale
+        for _ in range(self.substeps):
+            a_ff = reference_step(self.ap, self.vs, self.a_cmd_world, self.dt_phys, self.app)
+            rotor = control(self.ap, self.vs, a_ff, self.vp, self.app, self.mixer)
+            self.vs = step(self.vs, rotor, self.dt_phys, self.vp, self.mixer)
+        self.tick += 1
+        return entered, exited, self._contacts()
+
+    def _contacts(self) -> list[Contact]:
+        """New contacts at the current state (counted once per contact: a pair must separate to count again)."""
+        x, t = self.vs.x, self.t
+        r2 = 2.0 * self.vp.collision_radius
+        pairs = {(int(a), int(b)) for a, b in cKDTree(x).query_pairs(r2)}
+        new = []
+        for a, b in sorted(pairs - self._pair_contacts):
+            new.append(Contact("pair", a, b, float(np.linalg.norm(x[a] - x[b])), t))
+        self._pair_contacts = pairs
+        obst = set()
+        if len(self.obstacles):
+            clear = self.obstacles.clearance(x, t) - self.vp.collision_radius
+            for a, k in zip(*np.nonzero(clear < 0.0)):
+                obst.add((int(a), int(k)))
+            for a, k in sorted(obst - self._obst_contacts):
+                new.append(Contact("obstacle", a, k, float(clear[a, k]), t))
+        self._obst_contacts = obst
+        self.collisions += len(new)
+        return new

@@ -1,0 +1,83 @@
+"""Truth, scene and tf as Foxglove messages, so a recording opens in Foxglove's 3D panel as it is."""
+
+from __future__ import annotations
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+from google.protobuf.timestamp_pb2 import Timestamp
+
+WORLD_FRAME = "world"
+
+
+def mav_frame(i: int) -> str:
+    return f"mav{i}"
+
+
+def _stamp(stamp_ns: int) -> Timestamp:
+    ts = Timestamp()
+    ts.FromNanoseconds(int(stamp_ns))
+    return ts
+
+
+def truth(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray) -> PosesInFrame:
+    """Vehicle k's pose in the world frame as pose k."""
+    msg = PosesInFrame(timestamp=_stamp(stamp_ns), frame_id=WORLD_FRAME)
+    for p, q in zip(x.tolist(), q_xyzw.tolist()):
+        pose = msg.poses.add()
+        pose.position.x, pose.position.y, pose.position.z = p
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
+    return msg
+
+
+def truth_positions(msg: PosesInFrame) -> np.ndarray:
+    """(N, 3) positions from a truth message."""
+    return np.array([(p.position.x, p.position.y, p.position.z) for p in msg.poses], float).reshape(-1, 3)
+
+
+def tf(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray) -> FrameTransforms:
+    msg = FrameTransforms()
+    ts = _stamp(stamp_ns)
+    for i, (p, q) in enumerate(zip(x.tolist(), q_xyzw.tolist())):
+        t = msg.transforms.add()
+        t.timestamp.CopyFrom(ts)
+        t.parent_frame_id, t.child_frame_id = WORLD_FRAME, mav_frame(i)
+        t.translation.x, t.translation.y, t.translation.z = p
+        t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = q
+    return msg
+
+
+def _sphere(entity: SceneEntity, center: np.ndarray, diameter: float, rgba: tuple[float, float, float, float]) -> None:
+    s: SpherePrimitive = entity.spheres.add()
+    s.pose.position.x, s.pose.position.y, s.pose.position.z = (float(v) for v in center)
+    s.pose.orientation.w = 1.0
+    s.size.x = s.size.y = s.size.z = float(diameter)
+    s.color.CopyFrom(Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]))
+
+
+def scene(
+    stamp_ns: int, x: np.ndarray, collision_radius: float, failsafe: np.ndarray,
+    obstacle_centres: np.ndarray, obstacle_radius: np.ndarray, goal: np.ndarray | None,
+) -> SceneUpdate:
+    """Vehicles (blue, red in failsafe), obstacles (grey) and the goal (green) in the world frame."""
+    msg = SceneUpdate()
+    ts = _stamp(stamp_ns)
+    for i, p in enumerate(x):
+        e = msg.entities.add(timestamp=ts, frame_id=WORLD_FRAME, id=f"mav{i}")
+        _sphere(e, p, 2 * collision_radius, (0.9, 0.2, 0.2, 0.9) if failsafe[i] else (0.2, 0.5, 0.95, 0.9))
+    for k, (c, r) in enumerate(zip(obstacle_centres, obstacle_radius)):
+        e = msg.entities.add(timestamp=ts, frame_id=WORLD_FRAME, id=f"obstacle{k}")
+        _sphere(e, c, 2 * r, (0.6, 0.6, 0.6, 0.7))
+    if goal is not None:
+        e = msg.entities.add(timestamp=ts, frame_id=WORLD_FRAME, id="goal")
+        _sphere(e, goal, 0.3, (0.2, 0.85, 0.3, 0.9))
+    return msg
+
+
+__all__ = ["truth", "truth_positions", "tf", "scene", "mav_frame", "WORLD_FRAME", "Pose"]
