@@ -34,9 +34,11 @@ class RuleParams:
     a_max: float = 3.5  # [m/s^2] setpoint saturation
     min_speed: float = 0.1  # [m/s] below this the flight direction is the previous one
     goal_arrival_radius: float = 3.0  # [m] inside it the goal pull falls linearly to 0; 0 = eq. (5) literally
-    saturation: str = "prioritized"  # "prioritized" (F_ind, then F_obs, then F_goal) or "uniform" (scale F_swarm)
+    saturation: str = "prioritized"  # "prioritized" (in the order of ``priority``) or "uniform" (scale F_swarm)
+    # prioritized order (Reynolds 1987): close neighbours, obstacles, the other neighbours, the goal
     nearest: int = 0  # [-] > 0: react only to this many nearest tracked neighbours (topological range); 0 = all
-    n_ref: float = 3.0  # [-] F_ind is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally (see docs/rules.md)
+    n_ref: float = 6.0  # [-] F_ind beyond d_close is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally
+    d_close: float = 0.7  # [m] neighbours nearer than this act at full strength and first (collision avoidance)
 
 
 @dataclass(frozen=True)
@@ -53,20 +55,42 @@ def weight(dist: np.ndarray, p: RuleParams) -> np.ndarray:
     return 1.0 / (np.exp(p.a * dist - p.b) + p.c) + 1.0 / (np.exp(0.5 * p.a * dist - p.b) + p.c)
 
 
-def f_individual(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> np.ndarray:
-    """Eqs. (2)-(3): sum_j e_ij [Kd (|L_ij| - Lr) L_ij + Dd dL_ij/dt]; L, dL (M, 3) -> (3,)."""
+def pair_forces(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> np.ndarray:
+    """Eqs. (3)-(4) per neighbour: e_ij [Kd (|L_ij| - Lr) L_ij + Dd dL_ij/dt]; L, dL (M, 3) -> (M, 3)."""
+    dist = np.linalg.norm(L, axis=1)
+    e = weight(dist, p)
+    return e[:, None] * (p.Kd * (dist - p.Lr)[:, None] * L + p.Dd * dL)
+
+
+def individual_parts(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (2) split in two: (close, rest), both (3,).
+
+    ``close`` sums the neighbours nearer than ``d_close`` at full strength. ``rest`` sums the others, scaled
+    by min(1, n_ref / M) when the MAV tracks M > n_ref neighbours: eq. (2) sums over every neighbour, so
+    its stiffness and damping grow with the crowd (Dd * sum e_ij ~ 75 1/s in a 27-MAV block) far past what
+    a 30 Hz camera loop and a real vehicle's response can close stably. With few neighbours, or n_ref = 0,
+    and d_close = 0, this is eq. (2) exactly.
+    """
     if L.shape[0] == 0:
-        return np.zeros(3)
+        return np.zeros(3), np.zeros(3)
     dist = np.linalg.norm(L, axis=1)
     if 0 < p.nearest < L.shape[0]:
         idx = np.argpartition(dist, int(p.nearest))[: int(p.nearest)]
         L, dL, dist = L[idx], dL[idx], dist[idx]
-    e = weight(dist, p)
-    # F_ij = e_ij [Kd (|L_ij| - Lr) L_ij + Dd dL_ij/dt]
-    total = (e[:, None] * (p.Kd * (dist - p.Lr)[:, None] * L + p.Dd * dL)).sum(axis=0)
-    if p.n_ref > 0 and L.shape[0] > p.n_ref:
-        total = total * (p.n_ref / L.shape[0])
-    return total
+    F = pair_forces(L, dL, p)
+    near = dist < p.d_close
+    close = F[near].sum(axis=0)
+    rest = F[~near].sum(axis=0)
+    m = L.shape[0]
+    if p.n_ref > 0 and m > p.n_ref:
+        rest = rest * (p.n_ref / m)
+    return close, rest
+
+
+def f_individual(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> np.ndarray:
+    """Eq. (2): F_ind = sum_j e_ij F_ij (see ``individual_parts`` for the crowd scaling); (M, 3) -> (3,)."""
+    close, rest = individual_parts(L, dL, p)
+    return close + rest
 
 
 def f_goal(L_ig: np.ndarray | None, dL_ig: np.ndarray | None, p: RuleParams) -> np.ndarray:
@@ -162,7 +186,8 @@ def swarm_force(
 
     Without a flight direction (hovering from the start) delta = 1 and the push is along F_io.
     """
-    fi = f_individual(L, dL, p)
+    f_close, f_rest = individual_parts(L, dL, p)
+    fi = f_close + f_rest
     fg = f_goal(L_ig, dL_ig, p)
     if H_i is None and L_oi.shape[0]:
         d = np.linalg.norm(L_oi, axis=1) - radius
@@ -172,5 +197,8 @@ def swarm_force(
     else:
         fo = f_obstacles(L_oi, dL_oi, radius, H_i, p) if H_i is not None else np.zeros(3)
     fs = fi + fg + fo
-    accel = allocate((fi, fo, fg), p.a_max) if p.saturation == "prioritized" else saturate(fs, p.a_max)
+    if p.saturation == "prioritized":
+        accel = allocate((f_close, fo, f_rest, fg), p.a_max)
+    else:
+        accel = saturate(fs, p.a_max)
     return Forces(fi, fg, fo, fs, accel)

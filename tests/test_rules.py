@@ -1,0 +1,131 @@
+"""The swarm rules (eqs. 2-11) against hand-computed values and invariants."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent import rules
+from agent.rules import RuleParams
+
+P = RuleParams()
+LITERAL = dataclasses.replace(P, n_ref=0.0, d_close=0.0, goal_arrival_radius=0.0, saturation="uniform")
+
+
+@pytest.mark.parametrize(
+    "d, expected",
+    [(0.0, 3.2345939), (0.5, 2.7210624), (1.0, 1.5162355), (1.5, 0.7549279), (2.0, 0.3038359), (3.0, 0.0296767)],
+)
+def test_weight_eq4_hand_values(d, expected):
+    # e = 1/(exp(5 d - 4) + 0.6) + 1/(exp(2.5 d - 4) + 0.6)
+    assert rules.weight(np.array([d]), P)[0] == pytest.approx(expected, abs=1e-6)
+
+
+def test_weight_support_matches_camera_range():
+    peak = rules.weight(np.array([0.0]), P)[0]
+    assert rules.weight(np.array([3.0]), P)[0] / peak < 0.01
+    assert rules.weight(np.array([2.5]), P)[0] / peak > 0.01
+
+
+def test_spring_term_single_neighbour():
+    # neighbour 2 m ahead on x, at rest: F = e(2) Kd (2 - Lr) L
+    Lr = 1.5
+    p = dataclasses.replace(LITERAL, Lr=Lr)
+    L = np.array([[2.0, 0.0, 0.0]])
+    f = rules.f_individual(L, np.zeros((1, 3)), p)
+    assert f == pytest.approx([0.3038359 * 1.5 * 0.5 * 2.0, 0, 0], abs=1e-6)
+    # closer than Lr: repulsion
+    f = rules.f_individual(np.array([[0.0, 1.0, 0.0]]), np.zeros((1, 3)), p)
+    assert f == pytest.approx([0, 1.5162355 * 1.5 * (1.0 - Lr) * 1.0, 0], abs=1e-6)
+    # at the rest length only the damper acts: e(Lr) Dd dL
+    f = rules.f_individual(np.array([[Lr, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.5]]), p)
+    assert f == pytest.approx([0, 0, 0.7549279 * 2.0 * 0.5], abs=1e-6)
+
+
+def test_two_agent_equilibrium_is_rest_length():
+    p = dataclasses.replace(LITERAL, Lr=1.5)
+    assert np.allclose(rules.f_individual(np.array([[0.0, 0.0, 1.5]]), np.zeros((1, 3)), p), 0.0)
+
+
+def test_neighbour_normalisation_scales_only_crowds():
+    p = dataclasses.replace(P, n_ref=3.0)
+    L = np.array([[1.0, 0, 0], [-1.0, 0.2, 0], [0, 1.0, 0]])
+    assert np.allclose(rules.f_individual(L, np.zeros((3, 3)), p), rules.f_individual(L, np.zeros((3, 3)), LITERAL))
+    L6 = np.vstack([L, L + 0.1])
+    full = rules.f_individual(L6, np.zeros((6, 3)), LITERAL)
+    assert np.allclose(rules.f_individual(L6, np.zeros((6, 3)), p), full * 3.0 / 6.0)
+
+
+def test_goal_term_eq5():
+    L_ig = np.array([10.0, 0.0, 0.0])
+    v = np.array([0.5, 0.0, 0.0])
+    f = rules.f_goal(L_ig, -v, LITERAL)  # static goal: dL_ig/dt = -v
+    assert f == pytest.approx([1.1 - 2.0 * 0.5, 0, 0])
+    # arrival: inside the radius the pull falls linearly
+    p = dataclasses.replace(P, goal_arrival_radius=3.0)
+    assert rules.f_goal(np.array([1.5, 0, 0]), np.zeros(3), p) == pytest.approx([1.1 * 0.5, 0, 0])
+    assert rules.f_goal(L_ig, np.zeros(3), p) == pytest.approx([1.1, 0, 0])
+    assert np.all(rules.f_goal(None, None, P) == 0)
+
+
+@pytest.mark.parametrize("psi_deg, delta", [(0.0, 2.0), (90.0, 1.0), (180.0, 0.0)])
+def test_obstacle_delta_ratio(psi_deg, delta):
+    # obstacle straight ahead on +x; the MAV flies at angle psi from the direction towards it
+    L_oi = np.array([[-3.0, 0.0, 0.0]])  # obstacle -> MAV
+    psi = np.radians(psi_deg)
+    H = np.array([np.cos(psi), np.sin(psi), 0.0])
+    assert rules.obstacle_delta(H, L_oi)[0] == pytest.approx(delta, abs=1e-12)
+
+
+def test_obstacle_weight_uses_surface_clearance():
+    H = np.array([0.0, 1.0, 0.0])  # passing tangentially: delta = 1
+    L_oi = np.array([[-1.5, 0.0, 0.0]])
+    small = rules.f_obstacles(L_oi, np.zeros((1, 3)), np.array([0.5]), H, P)
+    big = rules.f_obstacles(L_oi + np.array([[-1.0, 0, 0]]), np.zeros((1, 3)), np.array([1.5]), H, P)
+    # same clearance (1 m), same weight: bo exp(ao * 1)
+    assert np.linalg.norm(small) == pytest.approx(100 * np.exp(-3.0), rel=1e-9)
+    assert np.linalg.norm(big) == pytest.approx(np.linalg.norm(small), rel=1e-9)
+    # the push is perpendicular to the flight direction and away from the obstacle
+    assert abs(small @ H) < 1e-9 and small[0] < 0  # the obstacle is on +x
+
+
+def test_obstacle_parallel_case_is_finite():
+    H = np.array([1.0, 0.0, 0.0])
+    L_oi = np.array([[-2.0, 0.0, 0.0]])  # flying straight at it: H || F_io
+    f = rules.f_obstacles(L_oi, np.zeros((1, 3)), np.array([0.5]), H, P)
+    assert np.all(np.isfinite(f))
+    assert f[0] < 0  # falls back to F_io's own direction: away from the obstacle
+    f0 = rules.f_obstacles(np.zeros((1, 3)), np.zeros((1, 3)), np.array([0.5]), H, P)
+    assert np.all(np.isfinite(f0))
+
+
+def test_prioritized_allocation():
+    hi = np.array([3.0, 0, 0])
+    lo = np.array([0, 2.0, 0])
+    out = rules.allocate((hi, lo), 3.5)
+    assert out == pytest.approx([3.0, 0.5, 0])
+    assert rules.allocate((np.array([0, 0, 10.0]), lo), 3.5) == pytest.approx([0, 0, 3.5])
+
+
+vec = st.lists(st.floats(-5, 5, allow_nan=False), min_size=3, max_size=3).map(np.array)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(vec, min_size=0, max_size=8), st.lists(vec, min_size=0, max_size=3), vec, vec)
+def test_swarm_force_always_finite_and_saturated(nbrs, obst, v, goal):
+    L = np.array(nbrs).reshape(-1, 3)
+    Lo = np.array(obst).reshape(-1, 3)
+    H = rules.flight_direction(v, None, P)
+    f = rules.swarm_force(L, L * 0.1, goal, -v, Lo, Lo * 0.1, np.full(len(Lo), 0.3), H, P)
+    for part in (f.f_ind, f.f_goal, f.f_obs, f.f_swarm, f.accel):
+        assert np.all(np.isfinite(part))
+    assert np.linalg.norm(f.accel) <= P.a_max + 1e-9
+
+
+def test_pairwise_forces_are_symmetric():
+    # eq. (3) is antisymmetric in i, j: F_ij = -F_ji
+    L = np.array([[0.7, -0.3, 0.2]])
+    dL = np.array([[0.1, 0.2, -0.1]])
+    assert np.allclose(rules.f_individual(L, dL, LITERAL), -rules.f_individual(-L, -dL, LITERAL))

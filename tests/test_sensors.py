@@ -1,0 +1,97 @@
+"""The detections-mode sensor model: range, field of view, occlusion, noise statistics."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from world.env import Obstacles
+from world.sensors import SensorModel, SensorParams
+
+NOISELESS = SensorParams(sigma_a_px=0.0, sigma_bearing_px=0.0, dropout=0.0)
+I3 = np.eye(3)
+
+
+def detect(params, x, R=None, obstacles=None, seed=0):
+    R = np.repeat(I3[None], len(x), axis=0) if R is None else R
+    return SensorModel(params).detect(x, R, obstacles or Obstacles.none(), 0.0, np.random.default_rng(seed))
+
+
+def test_default_rig_geometry():
+    p = SensorParams()
+    assert p.focal_px == pytest.approx(240.0)
+    assert p.max_range == pytest.approx(240 * 0.2 / 14)  # ~3.4 m: the pattern spans 14 px
+    # WhyCon range noise at 2 m: 2 z^2 sigma_a / (f D)
+    assert p.sigma_range(np.array([2.0]))[0] == pytest.approx(2 * 4 * 0.2 / (240 * 0.2))
+
+
+def test_range_limit():
+    r = NOISELESS.max_range
+    x = np.array([[0, 0, 0], [r - 0.01, 0, 0], [0, r + 0.01, 0]], float)
+    det = detect(NOISELESS, x)
+    assert len(det[0]) == 1 and det[0][0] == pytest.approx([r - 0.01, 0, 0])
+    assert len(det[2]) == 0  # beyond range of everyone (2 is 4.8 m from 1)
+
+
+def test_full_sphere_coverage_of_default_rig():
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(500, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    assert SensorModel(NOISELESS).in_view(u).all()
+
+
+def test_field_of_view_of_a_single_camera():
+    p = dataclasses.replace(NOISELESS, camera_axes=((1.0, 0.0, 0.0),), fov_deg=90.0)
+    m = SensorModel(p)
+    inside = np.array([[1, 0.99, 0], [1, 0, -0.99], [1, 0.5, 0.5]], float)
+    outside = np.array([[1, 1.01, 0], [-1, 0, 0], [0, 0, 1]], float)
+    assert m.in_view(inside).all() and not m.in_view(outside).any()
+
+
+def test_detections_are_in_body_frame():
+    yaw = np.pi / 2  # observer faces +y (world); a neighbour at +y world is straight ahead (+x body)
+    R = np.array([[[0, -1, 0], [1, 0, 0], [0, 0, 1]], [[1, 0, 0], [0, 1, 0], [0, 0, 1]]], float)
+    assert np.allclose(R[0], [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    x = np.array([[0, 0, 0], [0, 2, 0]], float)
+    det = detect(NOISELESS, x, R)
+    assert det[0][0] == pytest.approx([2, 0, 0], abs=1e-12)
+
+
+def test_occlusion_by_another_mav_and_by_obstacle():
+    x = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 2, 0]], float)
+    det = detect(NOISELESS, x)
+    seen = {tuple(np.round(d, 6)) for d in det[0]}
+    assert (1.0, 0.0, 0.0) in seen and (2.0, 0.0, 0.0) not in seen  # 2 hides behind 1
+    assert (0.0, 2.0, 0.0) in seen
+    obst = Obstacles(np.array([[0, 1.0, 0]]), np.zeros((1, 3)), np.array([0.3]))
+    det = detect(NOISELESS, x, obstacles=obst)
+    seen = {tuple(np.round(d, 6)) for d in det[0]}
+    assert (0.0, 2.0, 0.0) not in seen and (1.0, 0.0, 0.0) in seen
+
+
+def test_detections_are_anonymous_and_shuffled():
+    x = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0]], float)
+    orders = {tuple(map(tuple, np.round(detect(NOISELESS, x, seed=s)[0], 6))) for s in range(10)}
+    assert len(orders) > 1
+
+
+def test_noise_statistics_match_whycon_formula():
+    p = dataclasses.replace(SensorParams(), dropout=0.0)
+    m = SensorModel(p)
+    rng = np.random.default_rng(7)
+    z = 2.5
+    L = np.tile([[0.0, 0.0, z]], (20000, 1))
+    noisy = m.add_noise(L, rng)
+    r = np.linalg.norm(noisy, axis=1)
+    assert np.std(r - z) == pytest.approx(p.sigma_range(np.array([z]))[0], rel=0.03)
+    assert abs(np.mean(r - z)) < 3 * p.sigma_range(np.array([z]))[0] / np.sqrt(len(r))
+    bearing = np.arccos(np.clip(noisy[:, 2] / r, -1, 1))
+    # the angle off the true line of sight is Rayleigh with scale sigma_theta (two perpendicular axes)
+    assert np.sqrt(np.mean(bearing**2) / 2) == pytest.approx(p.sigma_bearing, rel=0.03)
+
+
+def test_dropout_rate():
+    p = dataclasses.replace(NOISELESS, dropout=0.2)
+    x = np.array([[0, 0, 0], [1, 0, 0]], float)
+    seen = sum(len(detect(p, x, seed=s)[0]) for s in range(2000))
+    assert seen / 2000 == pytest.approx(0.8, abs=0.03)

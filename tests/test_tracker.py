@@ -1,0 +1,148 @@
+"""Tracking anonymous neighbours: synthesise detections from known trajectories, recover them."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from agent.core import CameraNoise
+from agent.tracker import BatchedBank, FilterpyBank, Tracker, TrackerParams, cv_model, los_covariance
+
+CAM = CameraNoise()
+DT = 1 / 30
+
+
+def crossing(t):
+    """Two neighbours crossing 0.3 m apart (vertically) in front of a static observer at the origin."""
+    s = 0.8 * t
+    a = np.array([-2.0 + s, 1.0 - 0.5 * s, 1.5 + 0.15])
+    b = np.array([-2.0 + s, -1.0 + 0.5 * s, 1.5 - 0.15])
+    return np.stack([a, b])
+
+
+def noisy(truth, rng):
+    r = np.linalg.norm(truth, axis=1)
+    u = truth / r[:, None]
+    n = rng.standard_normal(truth.shape)
+    n -= np.einsum("ij,ij->i", n, u)[:, None] * u
+    u2 = u + CAM.sigma_bearing * n
+    u2 /= np.linalg.norm(u2, axis=1, keepdims=True)
+    return u2 * (r + CAM.sigma_range(r) * rng.standard_normal(len(r)))[:, None]
+
+
+def run(params, seconds=5.0, seed=3, dropout=0.0):
+    rng = np.random.default_rng(seed)
+    tr = Tracker(params, CAM.sigma_range, CAM.sigma_bearing)
+    zero = np.zeros(3)
+    history = []
+    for k in range(int(seconds / DT)):
+        truth = crossing(k * DT)
+        det = noisy(truth, rng)
+        keep = rng.random(2) >= dropout
+        det = det[keep]
+        det = det[rng.permutation(len(det))]  # anonymous, shuffled
+        tr.step(DT if k else 0.0, zero, zero, det)
+        history.append((truth, tr.view(zero, zero)))
+    return tr, history
+
+
+def test_crossing_neighbours_recovered_without_swap():
+    tr, history = run(TrackerParams())
+    errs = []
+    owner = {}  # track id -> which truth it follows
+    for truth, view in history[10:]:
+        assert len(view.ids) == 2
+        for tid, p in zip(view.ids, view.rel):
+            d = np.linalg.norm(truth - p, axis=1)
+            who = int(d.argmin())
+            owner.setdefault(int(tid), who)
+            assert owner[int(tid)] == who, "track swapped neighbours"
+            errs.append(d.min())
+    assert len(owner) == 2
+    rmse = float(np.sqrt(np.mean(np.square(errs))))
+    assert rmse < 0.03
+
+
+def test_velocity_estimate_is_unbiased():
+    _, history = run(TrackerParams())
+    truth_v = crossing(1.0) - crossing(0.0)  # constant velocities [m/s]
+    errs = []
+    for truth, view in history[-30:]:  # the last second
+        for p, v in zip(view.rel, view.vrel):
+            who = int(np.linalg.norm(truth - p, axis=1).argmin())
+            errs.append(v - truth_v[who])
+    errs = np.array(errs)
+    assert np.linalg.norm(errs.mean(axis=0)) < 0.1  # no bias
+    assert np.sqrt((errs**2).sum(axis=1).mean()) < 0.3  # noise a 30 Hz camera allows
+
+
+def test_lifecycle_tentative_confirmed_deleted():
+    p = TrackerParams(confirm_hits=3, max_misses=4, tentative_misses=1)
+    tr = Tracker(p, CAM.sigma_range, CAM.sigma_bearing)
+    z = np.zeros(3)
+    one = np.array([[1.0, 0.0, 0.0]])
+    tr.step(0.0, z, z, one)
+    assert len(tr) == 1 and not tr.confirmed[0]
+    tr.step(DT, z, z, one)
+    tr.step(DT, z, z, one)
+    assert tr.confirmed[0] and len(tr.view(z, z).ids) == 1
+    for _ in range(4):
+        tr.step(DT, z, z, np.zeros((0, 3)))
+    assert len(tr) == 1  # coasting through misses
+    tr.step(DT, z, z, np.zeros((0, 3)))
+    assert len(tr) == 0
+    # a tentative track dies quickly
+    tr.step(DT, z, z, one)
+    tr.step(DT, z, z, np.zeros((0, 3)))
+    tr.step(DT, z, z, np.zeros((0, 3)))
+    assert len(tr) == 0
+
+
+def test_dropouts_do_not_break_tracks():
+    tr, history = run(TrackerParams(), dropout=0.1, seed=5)
+    ids = {int(i) for _, v in history[30:] for i in v.ids}
+    assert len(ids) == 2
+
+
+def test_los_covariance_is_anisotropic():
+    rel = np.array([[0.0, 0.0, 2.0]])
+    R = los_covariance(rel, CAM.sigma_range, CAM.sigma_bearing)[0]
+    assert R[2, 2] == pytest.approx(CAM.sigma_range(np.array([2.0]))[0] ** 2)
+    assert R[0, 0] == pytest.approx((2.0 * CAM.sigma_bearing) ** 2, rel=1e-3)
+    assert R[2, 2] > 100 * R[0, 0]
+
+
+def test_batched_bank_equals_filterpy_kalmanfilter():
+    rng = np.random.default_rng(0)
+    F, Q = cv_model(DT, 5.0)
+    batched, reference = BatchedBank(), FilterpyBank()
+    for _ in range(4):
+        x0 = rng.normal(size=6)
+        P0 = np.diag(rng.uniform(0.01, 1.0, 6))
+        batched.add(x0, P0)
+        reference.add(x0, P0)
+    for _ in range(50):
+        batched.predict(F, Q)
+        reference.predict(F, Q)
+        rows = np.flatnonzero(rng.random(4) < 0.7)
+        z = rng.normal(size=(len(rows), 3))
+        R = los_covariance(z + 2.0, CAM.sigma_range, CAM.sigma_bearing, 0.01)
+        batched.update(rows, z, R)
+        reference.update(rows, z, R)
+    assert np.allclose(batched.x, reference.x, atol=1e-9)
+    assert np.allclose(batched.P, reference.P, atol=1e-9)
+    assert isinstance(reference.filters[0], KalmanFilter)
+
+
+def test_both_backends_give_the_same_tracks():
+    a, ha = run(TrackerParams(backend="batched"), seconds=2.0)
+    b, hb = run(TrackerParams(backend="filterpy"), seconds=2.0)
+    for (_, va), (_, vb) in zip(ha, hb):
+        assert np.array_equal(va.ids, vb.ids)
+        assert np.allclose(va.rel, vb.rel, atol=1e-9)
+
+
+def test_unknown_backend_is_refused():
+    with pytest.raises(ValueError, match="allowed"):
+        Tracker(dataclasses.replace(TrackerParams(), backend="magic"), CAM.sigma_range, CAM.sigma_bearing)

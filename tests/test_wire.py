@@ -1,0 +1,115 @@
+"""The wire contract: protobuf round trips, schema names, sequence attachments, malformed input."""
+
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+
+from wire import codec, keys, pb
+from world import viz
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_sensor_frame_round_trip():
+    msg = pb.SensorFrame(agent_id=3, tick=42, has_target=True)
+    msg.header.stamp_ns = 1_400_000_000
+    msg.q_local_body.w = 1.0
+    msg.neighbours.add().p_body.x = 1.25
+    o = msg.obstacles.add(radius=0.8)
+    o.center_body.y = -2.0
+    msg.target.p_body.z = 3.0
+    back = codec.decode(pb.SensorFrame, msg.SerializeToString(), "mavswarm.v1.SensorFrame")
+    assert back == msg
+
+
+@pytest.mark.parametrize("cls", [pb.Setpoint, pb.AgentStatus, pb.WorldEvent, pb.Clock, pb.SensorFrame])
+def test_every_message_round_trips(cls):
+    msg = cls()
+    msg.header.stamp_ns = 123
+    msg.header.seq = 7
+    assert codec.decode(cls, msg.SerializeToString(), cls.DESCRIPTOR.full_name) == msg
+
+
+def test_encoding_carries_the_schema_name():
+    enc = codec.encoding_for(pb.Setpoint)
+    assert str(enc) == "application/protobuf;mavswarm.v1.Setpoint"
+    assert codec.schema_of(enc) == "mavswarm.v1.Setpoint"
+    assert codec.schema_of(codec.encoding_for(PosesInFrame)) == "foxglove.PosesInFrame"
+
+
+def test_malformed_payloads_are_rejected():
+    with pytest.raises(codec.Malformed):
+        codec.decode(pb.Setpoint, b"\xff\xff\xff\xff", "mavswarm.v1.Setpoint")
+    with pytest.raises(codec.Malformed, match="schema"):
+        codec.decode(pb.Setpoint, pb.Setpoint().SerializeToString(), "mavswarm.v1.SensorFrame")
+    bad = pb.Setpoint()
+    bad.accel.x = float("nan")
+    with pytest.raises(codec.Malformed, match="non-finite"):
+        codec.decode(pb.Setpoint, bad.SerializeToString(), "mavswarm.v1.Setpoint")
+
+
+def test_sequence_attachment():
+    assert codec.unpack_seq(codec.pack_seq(2**40 + 5)) == 2**40 + 5
+    assert codec.unpack_seq(b"abc") is None
+    assert codec.unpack_seq(None) is None
+
+
+def test_keys():
+    ns = "swarmA"
+    assert keys.sensors(ns, 4) == "swarmA/agent/4/sensors"
+    assert keys.agent_id_from_key("swarmA/agent/12/setpoint", ns) == 12
+    assert keys.agent_id_from_key("swarmA/alive/agent/3", ns) == 3
+    assert keys.agent_id_from_key("swarmA/world/truth", ns) is None
+    with pytest.raises(ValueError):
+        keys.check_namespace("bad ns/*")
+
+
+def test_truth_message_round_trip():
+    x = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, 2.0]])
+    q = np.array([[0, 0, 0, 1.0], [0, 0, np.sin(0.5), np.cos(0.5)]])
+    msg = viz.truth(1_500_000_000, x, q)
+    back = PosesInFrame.FromString(msg.SerializeToString())
+    assert back.frame_id == "world" and back.timestamp.seconds == 1 and back.timestamp.nanos == 500_000_000
+    assert np.allclose(viz.truth_positions(back), x)
+
+
+def test_generated_code_is_in_sync_with_the_proto(tmp_path):
+    out = tmp_path / "gen"
+    out.mkdir()
+    subprocess.run(
+        [sys.executable, "-m", "grpc_tools.protoc", "-I", str(ROOT / "wire/proto"), f"--python_out={out}",
+         str(ROOT / "wire/proto/mavswarm/v1/messages.proto")],
+        check=True,
+    )
+    fresh = (out / "mavswarm/v1/messages_pb2.py").read_text()
+    committed = (ROOT / "wire/gen/mavswarm/v1/messages_pb2.py").read_text()
+    assert fresh == committed, "run `make proto` after editing messages.proto"
+
+
+def test_seq_publisher_numbers_every_put():
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    got = []
+    done = threading.Event()
+
+    def on(smp):
+        got.append((codec.unpack_seq(smp.attachment), codec.schema_of(smp.encoding)))
+        if len(got) == 3:
+            done.set()
+
+    with zenoh.open(conf) as s:
+        sub = s.declare_subscriber("test/seq", on)
+        pub = codec.declare(s, "test/seq", pb.Clock)
+        for _ in range(3):
+            pub.put(pb.Clock())
+        assert done.wait(10)
+        sub.undeclare()
+    assert got == [(1, "mavswarm.v1.Clock"), (2, "mavswarm.v1.Clock"), (3, "mavswarm.v1.Clock")]
