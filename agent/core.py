@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.rules import Forces, RuleParams, flight_direction, swarm_force
-from agent.tracker import Tracker, TrackerParams, TrackView
+from agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -81,15 +81,12 @@ class SwarmAgent:
         self.neighbours = Tracker(self.tracker_params, self.camera.sigma_range, self.camera.sigma_bearing)
         backend = self.tracker_params.backend
         cam = self.camera
-        # obstacles and the target: isotropic noise (min_sigma), slow motion; the target is unique, so it
-        # is never gated out
+        # obstacles: isotropic noise (min_sigma), slow motion; the target has a filter of its own
         obst = TrackerParams(accel_sigma=1.0, confirm_hits=2, max_misses=15, merge_distance=0.3,
                              min_sigma=max(cam.obstacle_sigma, 1e-3), backend=backend)
-        goal = TrackerParams(accel_sigma=0.5, confirm_hits=1, max_misses=30, merge_distance=1e9, gate_chi2=1e12,
-                             min_sigma=max(cam.target_sigma, 1e-3), backend=backend)
         zero = lambda z: np.zeros_like(z)  # noqa: E731 - no range-dependent part
         self.obstacles = Tracker(obst, zero, 0.0)
-        self.target = Tracker(goal, zero, 0.0)
+        self.target = TargetFilter(sigma=max(cam.target_sigma, 1e-3))
 
     def step(self, s: SensorInput) -> AgentOutput:
         dt = 0.0 if self.t_last is None else max(s.t - self.t_last, 0.0)
@@ -110,15 +107,13 @@ class SwarmAgent:
         # 2.-3. tracking in the odometry frame
         self.neighbours.step(dt, self.p_odom, v, nb)
         self.obstacles.step(dt, self.p_odom, v, ob, extra=s.obstacle_radius)
-        self.target.step(dt, self.p_odom, v, tg.reshape(1, 3) if tg is not None else np.zeros((0, 3)))
+        self.target.step(dt, self.p_odom, v, tg)
 
         nb_view = self.neighbours.view(self.p_odom, v)
         L, dL = nb_view.rel, nb_view.vrel
         ob_view = self.obstacles.view(self.p_odom, v)
         L_oi, dL_oi = -ob_view.rel, -ob_view.vrel  # obstacle -> MAV
-        g_view = self.target.view(self.p_odom, v)
-        L_ig = g_view.rel[0] if len(g_view.ids) else None
-        dL_ig = g_view.vrel[0] if len(g_view.ids) else None
+        L_ig, dL_ig = self.target.relative(self.p_odom, v)
 
         # 4. eqs. (2)-(11)
         H = flight_direction(v, self.H_prev, self.rules)

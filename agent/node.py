@@ -8,7 +8,9 @@ double-steps the filters. Malformed sensor messages are counted (in every AgentS
 from __future__ import annotations
 
 import logging
+import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -19,7 +21,7 @@ import zenoh
 from agent.core import AgentOutput, CameraNoise, SensorInput, SwarmAgent
 from mavswarm.scenario import Scenario
 from wire import codec, keys, pb
-from wire.channel import Latest
+from wire.channel import drain, ring
 
 log = logging.getLogger("mavswarm.agent")
 
@@ -59,42 +61,65 @@ def _vec(v: pb.Vector3, a: np.ndarray) -> None:
     v.x, v.y, v.z = float(a[0]), float(a[1]), float(a[2])
 
 
+class Shutdown(BaseException):
+    """Raised by the SIGINT/SIGTERM handler to leave the blocking receive."""
+
+
+def _raise_shutdown(*_: object) -> None:
+    raise Shutdown
+
+
 @dataclass
 class Counters:
     frames: int = 0
     malformed: int = 0
     duplicates: int = 0
+    skipped: int = 0  # valid frames superseded by a newer one before they were processed (realtime)
 
 
 class AgentNode:
-    def __init__(self, session: zenoh.Session, agent_id: int, scenario: Scenario, ns: str):
+    def __init__(self, session: zenoh.Session, agent_id: int, scenario: Scenario, ns: str, status_every: int = 3):
         self.session = session
+        self.status_every = status_every
         self.id = agent_id
         self.sc = scenario
         self.ns = ns
         self.agent = make_agent(scenario)
         self.counters = Counters()
-        self.stop = threading.Event()
-        self.inbox = Latest()
         self.last_tick: int | None = None
         self.cached: pb.Setpoint | None = None
         self.pub_sp = codec.declare(session, keys.setpoint(ns, agent_id), pb.Setpoint, realtime=True)
         self.pub_status = codec.declare(session, keys.status(ns, agent_id), pb.AgentStatus)
-        self.sub = session.declare_subscriber(keys.sensors(ns, agent_id), self.inbox.push)
+        self.sub = session.declare_subscriber(keys.sensors(ns, agent_id), ring(16))
         # declared last: whoever sees the token can rely on the subscriber being there
         self.token = session.liveliness().declare_token(keys.alive_agent(ns, agent_id))
 
-    def handle(self, sample: zenoh.Sample) -> None:
+    def decode(self, sample: zenoh.Sample) -> tuple[pb.SensorFrame, SensorInput] | None:
+        """The frame in ``sample``, or None (counted) when it is malformed or not addressed to this agent."""
         try:
-            msg = codec.decode(pb.SensorFrame, sample.payload.to_bytes(), codec.schema_of(sample.encoding))
+            msg = codec.decode(pb.SensorFrame, sample.payload.to_bytes(), codec.schema_of(sample.encoding), check_finite=False)
             if msg.agent_id != self.id:
                 raise codec.Malformed(f"frame for agent {msg.agent_id} on agent {self.id}'s key")
-            frame = sensor_input(msg)
+            return msg, sensor_input(msg)
         except codec.Malformed as exc:
             self.counters.malformed += 1
             if self.counters.malformed <= 3 or self.counters.malformed % 100 == 0:
                 log.warning("agent %d dropped malformed sensor message #%d: %s", self.id, self.counters.malformed, exc)
+            return None
+
+    def handle(self, samples: list[zenoh.Sample]) -> None:
+        """Answer the newest valid frame among ``samples`` (everything that arrived since the last step)."""
+        newest = None
+        for sample in samples:
+            got = self.decode(sample)
+            if got is None:
+                continue
+            if newest is not None:
+                self.counters.skipped += 1
+            newest = got
+        if newest is None:
             return
+        msg, frame = newest
         if self.last_tick is not None and frame.tick == self.last_tick and self.cached is not None:
             self.counters.duplicates += 1
             self.pub_sp.put(self.cached)
@@ -113,7 +138,8 @@ class AgentNode:
         self.pub_sp.put(sp)
         self.cached = sp
         self.last_tick = frame.tick
-        self.pub_status.put(self.status(msg.header.stamp_ns, frame.tick, out, step_us))
+        if frame.tick % self.status_every == 0:
+            self.pub_status.put(self.status(msg.header.stamp_ns, frame.tick, out, step_us))
 
     def status(self, stamp_ns: int, tick: int, out: AgentOutput, step_us: float) -> pb.AgentStatus:
         st = pb.AgentStatus(agent_id=self.id, tick=tick, step_time_us=step_us, tentative_tracks=out.tentative)
@@ -136,21 +162,25 @@ class AgentNode:
         return st
 
     def spin(self) -> None:
-        while not self.stop.is_set():
-            sample = self.inbox.get(0.2)
-            if sample is not None:
-                self.handle(sample)
+        """Answer frames until a signal raises :class:`Shutdown` (the blocking recv is interruptible)."""
+        try:
+            while True:
+                first = self.sub.recv()
+                self.handle([first, *drain(self.sub)])
+        except Shutdown:
+            pass
 
     def close(self) -> None:
         self.token.undeclare()
         self.sub.undeclare()
 
 
-def main(conf: zenoh.Config, agent_id: int, scenario: Scenario, ns: str, exit_with_world: bool = False) -> int:
+def main(conf: zenoh.Config, agent_id: int, scenario: Scenario, ns: str, exit_with_world: bool = False,
+         status_every: int = 3) -> int:
     with zenoh.open(conf) as session:
-        node = AgentNode(session, agent_id, scenario, ns)
+        node = AgentNode(session, agent_id, scenario, ns, status_every)
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: node.stop.set())
+            signal.signal(sig, _raise_shutdown)
         watcher = None
         if exit_with_world:
             seen = threading.Event()
@@ -159,11 +189,17 @@ def main(conf: zenoh.Config, agent_id: int, scenario: Scenario, ns: str, exit_wi
                 if sample.kind == zenoh.SampleKind.PUT:
                     seen.set()
                 elif seen.is_set():
-                    node.stop.set()
+                    os.kill(os.getpid(), signal.SIGTERM)  # wakes the main thread out of its receive
 
             watcher = session.liveliness().declare_subscriber(keys.alive_world(ns), on_world, history=True)
         log.info("agent %d up on %s", agent_id, keys.sensors(ns, agent_id))
+        cpu0, wall0 = time.process_time(), time.monotonic()
         node.spin()
+        c = node.counters
+        cpu = time.process_time() - cpu0
+        print(f"agent {agent_id}: frames {c.frames}, malformed {c.malformed}, duplicates {c.duplicates}, "
+              f"skipped {c.skipped}; cpu {cpu:.2f} s in {time.monotonic() - wall0:.1f} s "
+              f"({1e3 * cpu / max(c.frames, 1):.2f} ms per frame, startup excluded)", file=sys.stderr)
         if watcher is not None:
             watcher.undeclare()
         node.close()

@@ -68,7 +68,7 @@ class KalmanBank(Protocol):
     P: np.ndarray  # (T, 6, 6)
 
     def predict(self, F: np.ndarray, Q: np.ndarray) -> None: ...
-    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None: ...
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray, S_inv: np.ndarray | None = None) -> None: ...
     def add(self, x0: np.ndarray, P0: np.ndarray) -> None: ...
     def keep(self, mask: np.ndarray) -> None: ...
 
@@ -85,21 +85,25 @@ class BatchedBank:
         self.x = self.x @ F.T
         self.P = F @ self.P @ F.T + Q
 
-    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray, S_inv: np.ndarray | None = None) -> None:
+        """Update tracks ``rows`` with measurements z (K, 3) of noise R (K, 3, 3); ``S_inv`` may pass the
+        already computed inverse innovation covariances (H P H^T + R)^-1 of those rows."""
         x, P = self.x[rows], self.P[rows]
         # S = H P H^T + R;  K = P H^T S^-1
-        S = P[:, :3, :3] + R
-        K = P[:, :, :3] @ np.linalg.inv(S)
+        if S_inv is None:
+            S_inv = np.linalg.inv(P[:, :3, :3] + R)
+        K = P[:, :, :3] @ S_inv
         # x = x + K (z - H x)
-        x = x + np.einsum("tij,tj->ti", K, z - x[:, :3])
+        x = x + (K @ (z - x[:, :3])[:, :, None])[:, :, 0]
         # P = (I - K H) P (I - K H)^T + K R K^T   (Joseph form)
         IKH = _I6 - K @ H
         P = IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
         self.x[rows], self.P[rows] = x, P
 
     def add(self, x0: np.ndarray, P0: np.ndarray) -> None:
-        self.x = np.concatenate([self.x, x0[None]])
-        self.P = np.concatenate([self.P, P0[None]])
+        """Append tracks: x0 (K, 6), P0 (K, 6, 6)."""
+        self.x = np.concatenate([self.x, x0])
+        self.P = np.concatenate([self.P, P0])
 
     def keep(self, mask: np.ndarray) -> None:
         self.x, self.P = self.x[mask], self.P[mask]
@@ -123,16 +127,17 @@ class FilterpyBank:
         for kf in self.filters:
             kf.predict(F=F, Q=Q)
 
-    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray, S_inv: np.ndarray | None = None) -> None:
         for r, zz, RR in zip(rows, z, R):
             self.filters[r].update(zz.reshape(3, 1), R=RR)
 
     def add(self, x0: np.ndarray, P0: np.ndarray) -> None:
-        kf = KalmanFilter(dim_x=6, dim_z=3)
-        kf.x = x0.reshape(6, 1).copy()
-        kf.P = P0.copy()
-        kf.H = H.copy()
-        self.filters.append(kf)
+        for x, P in zip(x0, P0):
+            kf = KalmanFilter(dim_x=6, dim_z=3)
+            kf.x = x.reshape(6, 1).copy()
+            kf.P = P.copy()
+            kf.H = H.copy()
+            self.filters.append(kf)
 
     def keep(self, mask: np.ndarray) -> None:
         self.filters = [kf for kf, k in zip(self.filters, mask) if k]
@@ -186,37 +191,44 @@ class Tracker:
         """Predict all tracks by ``dt`` [s] and update them with detections ``rel`` (M, 3) relative to the
         MAV (local frame axes). ``own_p``/``own_v`` (3,) are the MAV's odometry position and velocity."""
         p = self.params
+        m = rel.shape[0]
+        if len(self) == 0 and m == 0:
+            return
         if len(self):
             F, Q = self._model(dt)
             self.bank.predict(F, Q)
-        m = rel.shape[0]
         z = rel + own_p[None, :]
-        Rm = los_covariance(rel, self.sigma_range, self.sigma_bearing, p.min_sigma) if m else np.zeros((0, 3, 3))
         t_hit = np.zeros(len(self), bool)
         m_used = np.zeros(m, bool)
         if len(self) and m:
             xs = self.bank.x[:, :3]
-            # innovation covariance with the noise of each track's own line of sight
-            S = self.bank.P[:, :3, :3] + los_covariance(xs - own_p[None, :], self.sigma_range, self.sigma_bearing, p.min_sigma)
+            # innovation covariance, with the noise of each track's predicted line of sight
+            R_t = los_covariance(xs - own_p[None, :], self.sigma_range, self.sigma_bearing, p.min_sigma)
+            S_inv = np.linalg.inv(self.bank.P[:, :3, :3] + R_t)
             y = z[None, :, :] - xs[:, None, :]  # (T, M, 3)
-            d2 = np.einsum("tmi,tij,tmj->tm", y, np.linalg.inv(S), y)
-            cost = np.where(d2 <= p.gate_chi2, d2, _BIG)
-            rows, cols = linear_sum_assignment(cost)
-            ok = cost[rows, cols] < _BIG
+            d2 = ((y @ S_inv) * y).sum(axis=2)  # Mahalanobis distances (T, M)
+            if len(self) == 1 and m == 1:
+                rows, cols = np.zeros(1, int), np.zeros(1, int)
+            else:
+                cost = np.where(d2 <= p.gate_chi2, d2, _BIG)
+                rows, cols = linear_sum_assignment(cost)
+            ok = d2[rows, cols] <= p.gate_chi2
             rows, cols = rows[ok], cols[ok]
             if rows.size:
-                self.bank.update(rows, z[cols], Rm[cols])
+                self.bank.update(rows, z[cols], R_t[rows], S_inv[rows])
                 t_hit[rows] = True
                 m_used[cols] = True
                 if extra is not None:
                     self.extra[rows] += 0.2 * (extra[cols] - self.extra[rows])
-        self.hits = self.hits + t_hit
-        self.misses = np.where(t_hit, 0, self.misses + 1)
-        self.confirmed = self.confirmed | (self.hits >= p.confirm_hits)
-        limit = np.where(self.confirmed, p.max_misses, p.tentative_misses)
-        self._keep((self.misses <= limit) & self._not_duplicate())
-        for c in np.flatnonzero(~m_used):
-            self._birth(z[c], own_v, Rm[c], 0.0 if extra is None else float(extra[c]))
+        if len(self):
+            self.hits = self.hits + t_hit
+            self.misses = np.where(t_hit, 0, self.misses + 1)
+            self.confirmed |= self.hits >= p.confirm_hits
+            limit = np.where(self.confirmed, p.max_misses, p.tentative_misses)
+            self._keep((self.misses <= limit) & self._not_duplicate())
+        if not m_used.all():
+            new = ~m_used
+            self._birth(z[new], own_v, rel[new], None if extra is None else extra[new])
 
     def _keep(self, mask: np.ndarray) -> None:
         if mask.all():
@@ -231,27 +243,77 @@ class Tracker:
         if len(self) < 2:
             return keep
         xs = self.bank.x[:, :3]
-        d = np.linalg.norm(xs[:, None, :] - xs[None, :, :], axis=2)
-        for a, b in np.argwhere(np.triu(d < self.params.merge_distance, k=1)):
+        diff = xs[:, None, :] - xs[None, :, :]
+        close = (diff * diff).sum(axis=2) < self.params.merge_distance**2
+        np.fill_diagonal(close, False)
+        if not close.any():
+            return keep
+        for a, b in np.argwhere(np.triu(close, k=1)):
             if keep[a] and keep[b]:
                 weaker = b if (self.hits[a], -self.ids[a]) >= (self.hits[b], -self.ids[b]) else a
                 keep[weaker] = False
         return keep
 
-    def _birth(self, z: np.ndarray, own_v: np.ndarray, R: np.ndarray, extra: float) -> None:
-        P0 = np.zeros((6, 6))
-        P0[:3, :3] = R
-        P0[3:, 3:] = self.params.init_speed_sigma**2 * np.eye(3)
-        self.bank.add(np.concatenate([z, own_v]), P0)
-        self.ids = np.append(self.ids, self._next_id)
-        self.hits = np.append(self.hits, 1)
-        self.misses = np.append(self.misses, 0)
-        self.confirmed = np.append(self.confirmed, self.params.confirm_hits <= 1)
-        self.extra = np.append(self.extra, extra)
-        self._next_id += 1
+    def _birth(self, z: np.ndarray, own_v: np.ndarray, rel: np.ndarray, extra: np.ndarray | None) -> None:
+        """New tentative tracks at measurements z (K, 3), moving with the MAV, position noise of the detection."""
+        k = z.shape[0]
+        P0 = np.zeros((k, 6, 6))
+        P0[:, :3, :3] = los_covariance(rel, self.sigma_range, self.sigma_bearing, self.params.min_sigma)
+        P0[:, 3:, 3:] = self.params.init_speed_sigma**2 * np.eye(3)
+        self.bank.add(np.hstack([z, np.tile(own_v, (k, 1))]), P0)
+        self.ids = np.concatenate([self.ids, np.arange(self._next_id, self._next_id + k)])
+        self.hits = np.concatenate([self.hits, np.ones(k, int)])
+        self.misses = np.concatenate([self.misses, np.zeros(k, int)])
+        self.confirmed = np.concatenate([self.confirmed, np.full(k, self.params.confirm_hits <= 1)])
+        self.extra = np.concatenate([self.extra, np.zeros(k) if extra is None else np.asarray(extra, float)])
+        self._next_id += k
 
     def view(self, own_p: np.ndarray, own_v: np.ndarray) -> TrackView:
         """Confirmed tracks relative to the MAV at odometry position ``own_p`` and velocity ``own_v``."""
         c = self.confirmed
         x = self.bank.x[c] if len(self) else np.zeros((0, 6))
         return TrackView(self.ids[c], x[:, :3] - own_p, x[:, 3:] - own_v, self.hits[c], self.extra[c])
+
+
+@dataclass
+class TargetFilter:
+    """The target (goal) is unique and never anonymous: one constant-velocity Kalman filter, no association.
+    It gives L_ig and dL_ig/dt of eq. (5); it coasts up to ``max_misses`` frames without a measurement."""
+
+    sigma: float  # [m] isotropic measurement noise
+    accel_sigma: float = 0.5  # [m/s^2]
+    max_misses: int = 30
+    bank: BatchedBank = field(default_factory=BatchedBank)
+    misses: int = 0
+    _model_cache: dict[float, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    def step(self, dt: float, own_p: np.ndarray, own_v: np.ndarray, rel: np.ndarray | None) -> None:
+        """Predict by ``dt`` and update with ``rel`` (3,), the goal relative to the MAV, or None."""
+        has = self.bank.x.shape[0] == 1
+        if has:
+            key = round(dt, 9)
+            if key not in self._model_cache:
+                self._model_cache = {key: cv_model(max(dt, 1e-4), self.accel_sigma)}
+            self.bank.predict(*self._model_cache[key])
+        if rel is None:
+            self.misses += 1
+            if has and self.misses > self.max_misses:
+                self.bank.keep(np.zeros(1, bool))
+            return
+        z = (rel + own_p)[None, :]
+        R = (self.sigma**2 * np.eye(3))[None]
+        if has:
+            self.bank.update(np.zeros(1, int), z, R)
+        else:
+            P0 = np.zeros((1, 6, 6))
+            P0[0, :3, :3] = R[0]
+            P0[0, 3:, 3:] = np.eye(3)
+            self.bank.add(np.hstack([z, own_v[None, :]]), P0)
+        self.misses = 0
+
+    def relative(self, own_p: np.ndarray, own_v: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(L_ig, dL_ig/dt) relative to the MAV, or (None, None) without a target."""
+        if self.bank.x.shape[0] == 0:
+            return None, None
+        x = self.bank.x[0]
+        return x[:3] - own_p, x[3:] - own_v

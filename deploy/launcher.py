@@ -26,7 +26,9 @@ from mavswarm import __version__
 from mavswarm.scenario import BUILTIN, Scenario, load
 from recorder.observer import RunObserver
 from wire import codec, keys, zconf
-from wire.channel import Inbox
+from wire.channel import drain, fifo
+
+
 
 
 class LaunchError(Exception):
@@ -213,9 +215,21 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
                                      "--mode", args.mode, "--await", "launcher"] + common
         world = group.start("world", world_cmd, logs / "world.log")
-        agents = [group.start(f"agent{i}", _python_cmd() + ["agent", "--id", str(i), "--scenario", scenario_arg,
+        # agents run at a lower CPU priority than the world and the router: on one machine they share the
+        # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
+        nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
+        agents = [group.start(f"agent{i}", nice + _python_cmd() + ["agent", "--id", str(i), "--scenario", scenario_arg,
                                                             "--exit-with-world"] + common, logs / f"agent{i}.log")
                   for i in range(n)]
+        if args.pin and hasattr(os, "sched_setaffinity"):
+            cpus = sorted(os.sched_getaffinity(0))
+            if len(cpus) > 1:
+                # each agent stays on one core: 27 processes hopping between cores keep every cache cold
+                for i, a in enumerate(agents):
+                    try:
+                        os.sched_setaffinity(a.proc.pid, {cpus[i % len(cpus)]})
+                    except OSError:
+                        pass
         conf = zconf.make_config("client", [listen])
         with zenoh.open(conf) as session:
             result = _follow(args, sc, session, ns, group, world, agents, kill)
@@ -238,16 +252,12 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
 
 def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill):
     n = sc.swarm.agents
-    inbox = Inbox(1_000_000)
     obs = RunObserver(sc, ns)
     alive: set[str] = set()
-    subs = [
-        session.declare_subscriber(keys.truth(ns), inbox.tagged("msg")),
-        session.declare_subscriber(keys.status_any(ns), inbox.tagged("msg")),
-        session.declare_subscriber(keys.events(ns), inbox.tagged("msg")),
-        session.declare_subscriber(keys.clock(ns), inbox.tagged("msg")),
-        session.liveliness().declare_subscriber(keys.alive_any(ns), inbox.tagged("alive"), history=True),
-    ]
+    data = [session.declare_subscriber(k, fifo(1 << 17)) for k in
+            (keys.truth(ns), keys.status_any(ns), keys.events(ns), keys.clock(ns))]
+    lively = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
+    subs = [*data, lively]
     token = session.liveliness().declare_token(f"{ns}/alive/launcher")
     progress = Progress(sc.run.duration_s, args.quiet)
     want = {keys.alive_world(ns)} | {keys.alive_agent(ns, i) for i in range(n)}
@@ -255,22 +265,21 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     t_start = t_end = None
     killed = False
 
-    def drain(timeout: float) -> None:
+    def pump(wait: float) -> None:
+        """Sleep ``wait`` seconds, then handle everything that arrived."""
         nonlocal t_start, t_end
-        item = inbox.get(timeout)
-        while item is not None:
-            tag, sample = item
+        time.sleep(wait)
+        for sample in drain(lively):
             key = str(sample.key_expr)
-            if tag == "alive":
-                (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(key)
-            else:
+            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(key)
+        for sub in data:
+            for sample in drain(sub):
                 was_started, was_finished = obs.started, obs.finished
-                obs.feed(key, sample.payload.to_bytes(), codec.schema_of(sample.encoding))
+                obs.feed(str(sample.key_expr), sample.payload.to_bytes(), codec.schema_of(sample.encoding))
                 if obs.started and not was_started:
                     t_start = time.monotonic()
                 if obs.finished and not was_finished:
                     t_end = time.monotonic()
-            item = inbox.get_nowait()
 
     try:
         # 1. everyone up
@@ -283,10 +292,10 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
             if time.monotonic() > deadline:
                 missing = sorted(want - alive)
                 raise LaunchError(f"{len(missing)} processes did not come up within {args.ready_timeout:.0f} s: {', '.join(missing[:5])}")
-            drain(0.1)
+            pump(0.1)
         # 2. the run, until the world is done
         while world.proc.poll() is None or not obs.finished:
-            drain(0.1)
+            pump(0.05)
             c = obs.clock
             if c is not None:
                 t = c.header.stamp_ns * 1e-9
@@ -295,12 +304,12 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                     agents[kill[0]].proc.kill()
                     killed = True
             if world.proc.poll() is not None and not obs.finished:
-                drain(0.5)
+                pump(0.5)
                 if not obs.finished:
                     raise LaunchError(f"the world exited with status {world.proc.returncode} before the run finished "
                                       f"(see {world.log.with_suffix('.err.log') if world.log else 'its log'})")
         # 3. the last messages in flight
-        drain(0.3)
+        pump(0.3)
         progress.done()
     finally:
         token.undeclare()

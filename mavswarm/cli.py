@@ -97,6 +97,10 @@ def build_parser() -> Parser:
                      help="kill agent I's process at sim time T seconds (failsafe demonstration)")
     run.add_argument("--ready-timeout", type=positive_float, default=180.0, help="seconds to wait for all processes")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--agent-nice", type=nonnegative_int, default=10, metavar="N",
+                     help="run agents at this nice level, below the world and router (default 10; 0 = same)")
+    run.add_argument("--no-pin", dest="pin", action="store_false",
+                     help="do not pin each agent process to one core (pinning keeps caches warm)")
 
     world = sub.add_parser("world", help="the simulated world (vehicles, autopilots, sensors)")
     world.add_argument("--scenario", default="sim1")
@@ -113,6 +117,8 @@ def build_parser() -> Parser:
     agent.add_argument("--id", type=nonnegative_int, required=True, help="the MAV's index")
     agent.add_argument("--scenario", default="sim1", help="scenario whose rules/sensor parameters to use")
     agent.add_argument("--exit-with-world", action="store_true", help="exit when the world's liveliness token goes")
+    agent.add_argument("--status-every", type=positive_int, default=3, metavar="K",
+                       help="publish AgentStatus every K-th frame (default 3: 10 Hz at a 30 Hz camera)")
     _zenoh_args(agent, "client")
 
     router = sub.add_parser("router", help="a Zenoh router for agents, world and tools")
@@ -150,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
             sc = _scenario(args)
             if args.id >= sc.swarm.agents:
                 raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
-            return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world)
+            return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every)
         if args.command == "router":
             from deploy import router
 

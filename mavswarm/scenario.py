@@ -38,7 +38,7 @@ class RunConfig:
     duration_s: float = 60.0  # [s] sim time
     seed: int = 0
     sensor_rate_hz: float = 30.0  # camera frame rate = agent rate = lockstep tick rate
-    physics_substeps: int = 20  # physics steps per sensor frame (600 Hz at 30 Hz)
+    physics_substeps: int = 17  # physics steps per sensor frame (510 Hz at 30 Hz)
     scene_rate_hz: float = 10.0  # scene and tf publication rate
 
 
@@ -250,6 +250,16 @@ def parse(text: str, origin: str) -> Scenario:
         raise ScenarioError(f"{origin}: [[obstacles]] must be an array of tables")
     kwargs["obstacles"] = tuple(_build(ObstacleConfig, o, f"{origin}: [[obstacles]][{k}]") for k, o in enumerate(obstacles))
     sc = Scenario(**kwargs, source=text)
+    physics_hz = sc.run.sensor_rate_hz * sc.run.physics_substeps
+    if physics_hz < 500:
+        raise ScenarioError(
+            f"{origin}: [run]: physics at {physics_hz:g} Hz (sensor_rate_hz x physics_substeps); must be >= 500 Hz"
+        )
+    choices = {("tracker", "backend"): ("batched", "filterpy"), ("rules", "saturation"): ("prioritized", "uniform")}
+    for (section, name), allowed in choices.items():
+        value = getattr(getattr(sc, section), name)
+        if value not in allowed:
+            raise ScenarioError(f"{origin}: [{section}].{name}: must be one of {', '.join(allowed)}, got {value!r}")
     w = sc.metrics.settled_window_s
     if not w[0] < w[1]:
         raise ScenarioError(f"{origin}: [metrics].settled_window_s: expected [start, end] with start < end, got {list(w)}")

@@ -50,12 +50,17 @@ class RunObserver:
         ns = self.ns
         try:
             if key == f"{ns}/world/truth":
-                msg = codec.decode(PosesInFrame, payload, schema)
+                msg = codec.decode(PosesInFrame, payload, schema, check_finite=False)
                 stamp = msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos
-                self.metrics.add_truth(stamp, truth_positions(msg))
+                x = truth_positions(msg)
+                if not np.isfinite(x).all():
+                    raise codec.Malformed("truth with a non-finite position")
+                self.metrics.add_truth(stamp, x)
             elif key.startswith(f"{ns}/agent/") and key.endswith("/status"):
-                st = codec.decode(pb.AgentStatus, payload, schema)
+                st = codec.decode(pb.AgentStatus, payload, schema, check_finite=False)
                 rel = np.array([[t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z] for t in st.tracks], float).reshape(-1, 3)
+                if not np.isfinite(rel).all():
+                    raise codec.Malformed("status track with a non-finite position")
                 self.metrics.add_status(st.agent_id, st.header.stamp_ns, rel)
                 self.step_us.append(st.step_time_us)
                 self.agent_malformed[st.agent_id] = st.rx_malformed

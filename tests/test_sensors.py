@@ -95,3 +95,48 @@ def test_dropout_rate():
     x = np.array([[0, 0, 0], [1, 0, 0]], float)
     seen = sum(len(detect(p, x, seed=s)[0]) for s in range(2000))
     assert seen / 2000 == pytest.approx(0.8, abs=0.03)
+
+
+def brute_force_visible(params, x, obst):
+    """Per pair, per occluder loops: who sees whom (noise-free), for checking the vectorised model."""
+    m = SensorModel(params)
+    seen = set()
+    for i in range(len(x)):
+        for j in range(len(x)):
+            if i == j:
+                continue
+            L = x[j] - x[i]
+            r = np.linalg.norm(L)
+            if params.focal_px * params.pattern_diameter / r < params.min_pixels or not m.in_view(L[None] / r)[0]:
+                continue
+            u = L / r
+            blocked = False
+            for k in range(len(x)):
+                if k in (i, j):
+                    continue
+                tk = u @ (x[k] - x[i])
+                if 0 < tk < r - 1e-6 and np.sum((x[k] - x[i]) ** 2) - tk**2 < params.occluder_radius**2:
+                    blocked = True
+            for c, rad in zip(obst.c0, obst.radius):
+                to = u @ (c - x[i])
+                perp2 = np.sum((c - x[i]) ** 2) - to**2
+                if perp2 < rad**2 and to > 0 and to - np.sqrt(max(rad**2 - perp2, 0)) < r:
+                    blocked = True
+            if not blocked:
+                seen.add((i, j))
+    return seen
+
+
+def test_vectorised_model_matches_brute_force():
+    rng = np.random.default_rng(11)
+    x = rng.uniform(-1.5, 1.5, size=(25, 3))
+    obst = Obstacles(np.array([[0.3, 0.2, 0.1]]), np.zeros((1, 3)), np.array([0.4]))
+    x = x[np.linalg.norm(x - obst.c0[0], axis=1) > 0.5]
+    det = detect(NOISELESS, x, obstacles=obst)
+    got = set()
+    for i, d in enumerate(det):
+        for rel in d:
+            j = int(np.argmin(np.linalg.norm(x - (x[i] + rel), axis=1)))
+            got.add((i, j))
+    assert got == brute_force_visible(NOISELESS, x, obst)
+    assert len(got) > 50

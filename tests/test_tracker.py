@@ -120,8 +120,8 @@ def test_batched_bank_equals_filterpy_kalmanfilter():
     for _ in range(4):
         x0 = rng.normal(size=6)
         P0 = np.diag(rng.uniform(0.01, 1.0, 6))
-        batched.add(x0, P0)
-        reference.add(x0, P0)
+        batched.add(x0[None], P0[None])
+        reference.add(x0[None], P0[None])
     for _ in range(50):
         batched.predict(F, Q)
         reference.predict(F, Q)
@@ -146,3 +146,21 @@ def test_both_backends_give_the_same_tracks():
 def test_unknown_backend_is_refused():
     with pytest.raises(ValueError, match="allowed"):
         Tracker(dataclasses.replace(TrackerParams(), backend="magic"), CAM.sigma_range, CAM.sigma_bearing)
+
+
+def test_target_filter_gives_vector_and_rate():
+    from agent.tracker import TargetFilter
+
+    rng = np.random.default_rng(2)
+    f = TargetFilter(sigma=0.02)
+    own_p, own_v = np.zeros(3), np.array([0.5, 0.0, 0.0])
+    goal = np.array([20.0, 0.0, 3.0])
+    for k in range(90):
+        own_p = own_v * k * DT
+        f.step(DT if k else 0.0, own_p, own_v, goal - own_p + 0.02 * rng.standard_normal(3))
+    L, dL = f.relative(own_p, own_v)
+    assert L == pytest.approx(goal - own_p, abs=0.03)
+    assert dL == pytest.approx(-own_v, abs=0.05)  # static goal: dL_ig/dt = -v
+    for _ in range(31):
+        f.step(DT, own_p, own_v, None)
+    assert f.relative(own_p, own_v) == (None, None)  # lost after max_misses

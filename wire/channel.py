@@ -1,64 +1,33 @@
-"""Hand samples from Zenoh callbacks to the process's own loop without ever blocking the callback."""
+"""Receiving without Python callbacks: Zenoh's own channels, drained by the process's loop.
+
+A Python callback runs on Zenoh's receive thread and needs the GIL; while the process's main thread is
+busy (integrating physics, running a tracker) that thread waits for the GIL and the whole link stalls,
+and with BLOCK congestion control the stall spreads back through the router to every publisher. Zenoh's
+native FIFO/ring channels queue samples on the Rust side instead, so the receive path never waits on
+Python.
+"""
 
 from __future__ import annotations
 
-import queue
-from collections.abc import Callable
-from typing import Any
+import zenoh
 
 
-class Inbox:
-    """A bounded FIFO. ``push`` never blocks: when full, the item is dropped and counted."""
-
-    def __init__(self, maxsize: int = 10000) -> None:
-        self._q: queue.Queue[Any] = queue.Queue(maxsize)
-        self.dropped = 0
-
-    def push(self, item: Any) -> None:
-        try:
-            self._q.put_nowait(item)
-        except queue.Full:
-            self.dropped += 1
-
-    def tagged(self, tag: str) -> Callable[[Any], None]:
-        """A Zenoh callback that pushes ``(tag, sample)``."""
-        return lambda sample: self.push((tag, sample))
-
-    def get(self, timeout: float | None) -> Any | None:
-        """The next item, or None after ``timeout`` seconds."""
-        try:
-            return self._q.get(timeout=timeout)
-        except queue.Empty:
-            return None
-
-    def get_nowait(self) -> Any | None:
-        try:
-            return self._q.get_nowait()
-        except queue.Empty:
-            return None
+def fifo(depth: int = 4096) -> zenoh.handlers.FifoChannel:
+    """A bounded FIFO for what must not be lost (setpoints, recorder traffic)."""
+    return zenoh.handlers.FifoChannel(depth)
 
 
-class Latest:
-    """Newest-wins slot of depth ``depth``: older items are discarded (and counted) when newer ones arrive."""
+def ring(depth: int = 8) -> zenoh.handlers.RingChannel:
+    """Newest-wins: the oldest samples are dropped when full (sensor frames: only the newest matters)."""
+    return zenoh.handlers.RingChannel(depth)
 
-    def __init__(self, depth: int = 1) -> None:
-        self._q: queue.Queue[Any] = queue.Queue()
-        self.depth = depth
-        self.skipped = 0
 
-    def push(self, item: Any) -> None:
-        self._q.put_nowait(item)
-
-    def get(self, timeout: float | None) -> Any | None:
-        """The newest item (discarding older ones), or None after ``timeout`` seconds."""
-        try:
-            item = self._q.get(timeout=timeout)
-        except queue.Empty:
-            return None
-        while True:
-            try:
-                newer = self._q.get_nowait()
-            except queue.Empty:
-                return item
-            self.skipped += 1
-            item = newer
+def drain(sub: zenoh.Subscriber, limit: int = 1_000_000) -> list[zenoh.Sample]:
+    """Every sample waiting on ``sub`` (a subscriber declared with a channel), without blocking."""
+    out = []
+    while len(out) < limit:
+        s = sub.try_recv()
+        if s is None:
+            break
+        out.append(s)
+    return out

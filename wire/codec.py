@@ -61,8 +61,9 @@ def _all_finite(msg: Message) -> bool:
     return True
 
 
-def decode(msg_type: type[M], payload: bytes, schema: str | None) -> M:
-    """Parse ``payload`` as ``msg_type``; raise :class:`Malformed` on a wrong schema, bad bytes or non-finite floats."""
+def decode(msg_type: type[M], payload: bytes, schema: str | None, *, check_finite: bool = True) -> M:
+    """Parse ``payload`` as ``msg_type``; raise :class:`Malformed` on a wrong schema, bad bytes or (with
+    ``check_finite``) non-finite floats. High-rate receivers that check their arrays with numpy pass False."""
     if schema is not None and schema != msg_type.DESCRIPTOR.full_name:
         raise Malformed(f"schema {schema!r} is not {msg_type.DESCRIPTOR.full_name}")
     msg = msg_type()
@@ -70,7 +71,7 @@ def decode(msg_type: type[M], payload: bytes, schema: str | None) -> M:
         msg.ParseFromString(payload)
     except (DecodeError, ValueError, RuntimeError) as exc:
         raise Malformed(f"cannot parse {msg_type.DESCRIPTOR.full_name}: {exc}") from None
-    if not _all_finite(msg):
+    if check_finite and not _all_finite(msg):
         raise Malformed(f"{msg_type.DESCRIPTOR.full_name} holds a non-finite number")
     return msg
 

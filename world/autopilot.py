@@ -94,14 +94,16 @@ def control(
     b3 = vs.R[:, :, 2]
     f = np.einsum("ij,ij->i", A, b3)
     b3d = A / np.linalg.norm(A, axis=1, keepdims=True)
-    b1c = np.stack([np.cos(ap.yaw_d), np.sin(ap.yaw_d), np.zeros_like(ap.yaw_d)], axis=1)
-    b2d = cross(b3d, b1c)
+    cy, sy = np.cos(ap.yaw_d), np.sin(ap.yaw_d)
+    # b2d = b3d x b1c with b1c = (cos yaw, sin yaw, 0)
+    b2d = np.stack([-b3d[:, 2] * sy, b3d[:, 2] * cy, b3d[:, 0] * sy - b3d[:, 1] * cy], axis=1)
     b2d /= np.linalg.norm(b2d, axis=1, keepdims=True)
     b1d = cross(b2d, b3d)
     R_d = np.stack([b1d, b2d, b3d], axis=2)
-    Rt = np.swapaxes(vs.R, 1, 2)
-    e_R = 0.5 * vee(np.swapaxes(R_d, 1, 2) @ vs.R - Rt @ R_d)
+    X = np.swapaxes(R_d, 1, 2) @ vs.R  # e_R = vee(R_d^T R - R^T R_d) / 2 = vee(X - X^T) / 2
+    e_R = 0.5 * np.stack([X[:, 2, 1] - X[:, 1, 2], X[:, 0, 2] - X[:, 2, 0], X[:, 1, 0] - X[:, 0, 1]], axis=1)
     e_W = vs.W
     Jd = np.asarray(vp.inertia)
-    M = -p.k_R * e_R - p.k_W * e_W + cross(vs.W, vs.W * Jd)
+    W = vs.W
+    M = -p.k_R * e_R - p.k_W * e_W + W[:, [1, 2, 0]] * W[:, [2, 0, 1]] * (Jd[[2, 0, 1]] - Jd[[1, 2, 0]])  # + W x J W
     return allocate(np.maximum(f, 0.0), M, vp, mixer)

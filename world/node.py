@@ -21,11 +21,12 @@ from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
 from wire import codec, keys, pb
-from wire.channel import Inbox
+from wire.channel import drain, fifo
 from world import viz
 from world.sim import AgentSensors, Contact, WorldSim
 
 log = logging.getLogger("mavswarm.world")
+POLL_S = 3e-4  # [s] lockstep: sleep between polls of the setpoint channel
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # noqa: E402
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame  # noqa: E402
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # noqa: E402
@@ -78,7 +79,6 @@ class WorldNode:
         self.n = self.sim.n
         self.stats = WorldStats()
         self.stop = threading.Event()
-        self.inbox = Inbox(100000)
         self.alive: set[int] = set()
         self.others: set[str] = set()
         self.pub_sensors = [codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True) for i in range(self.n)]
@@ -87,16 +87,25 @@ class WorldNode:
         self.pub_tf = codec.declare(session, keys.tf(ns), FrameTransforms, reliable=False)
         self.pub_events = codec.declare(session, keys.events(ns), pb.WorldEvent)
         self.pub_clock = codec.declare(session, keys.clock(ns), pb.Clock)
-        self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), self.inbox.tagged("sp"))
-        self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), self.inbox.tagged("alive"), history=True)
+        self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), fifo(65536))
+        self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
         self.token = session.liveliness().declare_token(keys.alive_world(ns))
         self.scene_every = max(1, int(round(scenario.run.sensor_rate_hz / scenario.run.scene_rate_hz)))
         self.t_wall0 = time.monotonic()
 
     # ---- inputs ------------------------------------------------------------------------------------
 
-    def _handle(self, item: tuple[str, zenoh.Sample], pending: set[int] | None) -> None:
-        tag, sample = item
+    def _poll(self, pending: set[int] | None) -> bool:
+        """Handle every liveliness change and setpoint waiting; True when there was any."""
+        alive = drain(self.sub_alive)
+        for sample in alive:
+            self._handle("alive", sample, pending)
+        sps = drain(self.sub_sp)
+        for sample in sps:
+            self._handle("sp", sample, pending)
+        return bool(alive or sps)
+
+    def _handle(self, tag: str, sample: zenoh.Sample, pending: set[int] | None) -> None:
         key = str(sample.key_expr)
         if tag == "alive":
             i = keys.agent_id_from_key(key, self.ns)
@@ -202,9 +211,8 @@ class WorldNode:
                 return True
             if deadline is not None and time.monotonic() > deadline:
                 return False
-            item = self.inbox.get(0.2)
-            if item is not None:
-                self._handle(item, None)
+            if not self._poll(None):
+                self.stop.wait(0.01)
         return False
 
     def run(self, resend_s: float = 1.0) -> WorldStats:
@@ -234,10 +242,9 @@ class WorldNode:
             self._publish_sensors(pending)
             sent = t1 = time.monotonic()
             while pending and not self.stop.is_set():
-                item = self.inbox.get(0.05)
-                if item is not None:
-                    self._handle(item, pending)
+                if self._poll(pending):
                     continue
+                time.sleep(POLL_S)
                 if time.monotonic() - sent > resend_s:
                     # an agent has not answered: send its frame again (it answers a repeat from its cache)
                     self.stats.resends += len(pending)
@@ -253,8 +260,7 @@ class WorldNode:
         dt = self.sim.dt_frame
         start = time.monotonic()
         while self.sim.tick < n_ticks and not self.stop.is_set():
-            while (item := self.inbox.get_nowait()) is not None:
-                self._handle(item, None)
+            self._poll(None)
             self._publish_state()
             self._publish_sensors()
             self._after_advance(*self.sim.advance())

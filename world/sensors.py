@@ -84,36 +84,12 @@ class SensorModel:
 
     def in_view(self, b_body: np.ndarray) -> np.ndarray:
         """(M,) bool: which body-frame bearings (M, 3) fall inside at least one camera's field of view."""
-        c = np.einsum("cij,mj->cmi", self.bases, b_body)  # (C, M, 3) in camera frames
+        nc = self.bases.shape[0]
+        c = (b_body @ self.bases.reshape(nc * 3, 3).T).reshape(-1, nc, 3)  # (M, C, 3) in camera frames
         z = c[:, :, 2]
-        ok = (z > 1e-9) & (np.abs(c[:, :, 0]) <= self.tan_half * z) & (np.abs(c[:, :, 1]) <= self.tan_half * z)
-        return ok.any(axis=0)
-
-    def visible(
-        self, i: int, x: np.ndarray, R_i: np.ndarray, cand: np.ndarray, obst_c: np.ndarray, obst_r: np.ndarray
-    ) -> np.ndarray:
-        """Indices of the candidates ``cand`` that observer ``i`` sees (noise-free geometry)."""
-        p = self.params
-        L = x[cand] - x[i]  # (M, 3) world
-        rng_ = np.linalg.norm(L, axis=1)
-        ok = (rng_ > 1e-6) & (p.focal_px * p.pattern_diameter / np.maximum(rng_, 1e-9) >= p.min_pixels)
-        u = L / np.maximum(rng_, 1e-9)[:, None]
-        ok &= self.in_view(u @ R_i)  # world -> body: R^T u, row-wise u @ R
-        if len(cand) > 1:
-            # occlusion by other MAVs: k blocks j when it lies between i and j within occluder_radius of the ray
-            t = u @ L.T  # t[j, k] = projection of L_k on the ray to j
-            perp2 = (rng_ ** 2)[None, :] - t ** 2
-            blocks = (t > 0) & (t < rng_[:, None] - 1e-6) & (perp2 < p.occluder_radius ** 2)
-            np.fill_diagonal(blocks, False)
-            ok &= ~blocks.any(axis=1)
-        if obst_r.size:
-            # occlusion by obstacles: the segment i -> j meets the sphere before j
-            oc = obst_c - x[i]  # (K, 3)
-            t = u @ oc.T  # (M, K)
-            perp2 = (oc ** 2).sum(axis=1)[None, :] - t ** 2
-            hit = (perp2 < obst_r[None, :] ** 2) & (t > 0) & (t - np.sqrt(np.maximum(obst_r[None, :] ** 2 - perp2, 0)) < rng_[:, None])
-            ok &= ~hit.any(axis=1)
-        return cand[ok]
+        lim = self.tan_half * z
+        ok = (z > 1e-9) & (np.abs(c[:, :, 0]) <= lim) & (np.abs(c[:, :, 1]) <= lim)
+        return ok.any(axis=1)
 
     def detect(
         self, x: np.ndarray, R: np.ndarray, obstacles: Obstacles, t: float, rng: np.random.Generator,
@@ -122,28 +98,61 @@ class SensorModel:
         """Noisy, shuffled neighbour detections for every vehicle: a list of (M_i, 3) arrays in body frames.
 
         ``x`` (N, 3) positions, ``R`` (N, 3, 3) attitudes (body -> world). ``active`` marks the observers
-        to compute (others get an empty array); all vehicles can be seen.
+        to compute (others get an empty array); all vehicles can be seen. Vectorised over observers: the
+        candidates of each (from a KD-tree) are padded to (N, M) and every test runs on the whole batch.
         """
         p = self.params
         n = x.shape[0]
-        tree = cKDTree(x)
-        cand_lists = tree.query_ball_point(x, r=p.max_range)
-        oc, orad = obstacles.centres(t), obstacles.radius
-        out: list[np.ndarray] = []
+        empty = [np.zeros((0, 3)) for _ in range(n)]
+        pairs = cKDTree(x).query_pairs(r=p.max_range, output_type="ndarray")
+        if pairs.size == 0:
+            return empty
+        I = np.concatenate([pairs[:, 0], pairs[:, 1]])  # observer
+        J = np.concatenate([pairs[:, 1], pairs[:, 0]])  # candidate
+        if active is not None:
+            keep = active[I]
+            I, J = I[keep], J[keep]
+            if I.size == 0:
+                return empty
+        order = np.lexsort((J, I))
+        I, J = I[order], J[order]
+        counts = np.bincount(I, minlength=n)
+        m = int(counts.max())
+        slot = np.arange(I.size) - (np.cumsum(counts) - counts)[I]
+        L = np.zeros((n, m, 3))  # world-frame relative positions, padded
+        mask = np.zeros((n, m), bool)
+        L[I, slot] = x[J] - x[I]
+        mask[I, slot] = True
+        r = np.linalg.norm(L, axis=2)
+        r_safe = np.where(mask & (r > 1e-9), r, 1.0)
+        ok = mask & (r > 1e-6) & (p.focal_px * p.pattern_diameter / r_safe >= p.min_pixels)
+        u = L / r_safe[:, :, None]
+        L_body = L @ R  # R^T L per observer (row vectors)
+        ok &= self.in_view((L_body / r_safe[:, :, None]).reshape(-1, 3)).reshape(n, m)
+        # occlusion by other MAVs: k blocks j when it lies between i and j within occluder_radius of the ray
+        tt = u @ np.swapaxes(L, 1, 2)  # tt[n, j, k]: projection of L_k on the ray to j
+        perp2 = (r**2)[:, None, :] - tt**2
+        blocks = mask[:, None, :] & (tt > 0) & (tt < r[:, :, None] - 1e-6) & (perp2 < p.occluder_radius**2)
+        idx = np.arange(m)
+        blocks[:, idx, idx] = False
+        ok &= ~blocks.any(axis=2)
+        if len(obstacles):
+            # occlusion by obstacles: the segment i -> j meets a sphere before j
+            oc = obstacles.centres(t)[None, :, :] - x[:, None, :]  # (N, K, 3)
+            rad2 = obstacles.radius[None, None, :] ** 2
+            to = u @ np.swapaxes(oc, 1, 2)  # (N, M, K)
+            perp2o = (oc**2).sum(axis=2)[:, None, :] - to**2
+            entry = to - np.sqrt(np.maximum(rad2 - perp2o, 0.0))
+            hit = (perp2o < rad2) & (to > 0) & (entry < r[:, :, None])
+            ok &= ~hit.any(axis=2)
+        ok &= rng.random((n, m)) >= p.dropout
+        noisy = np.zeros_like(L_body)
+        noisy[ok] = self.add_noise(L_body[ok], rng)
+        shuffle = rng.random((n, m))
+        out = []
         for i in range(n):
-            if active is not None and not active[i]:
-                out.append(np.zeros((0, 3)))
-                continue
-            cand = np.asarray([j for j in cand_lists[i] if j != i], dtype=int)
-            if cand.size == 0:
-                out.append(np.zeros((0, 3)))
-                continue
-            seen = self.visible(i, x, R[i], cand, oc, orad)
-            keep = rng.random(seen.size) >= p.dropout
-            seen = seen[keep]
-            rng.shuffle(seen)
-            L_body = (x[seen] - x[i]) @ R[i]
-            out.append(self.add_noise(L_body, rng))
+            sel = np.flatnonzero(ok[i])
+            out.append(noisy[i, sel[np.argsort(shuffle[i, sel])]])
         return out
 
     def add_noise(self, L_body: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -161,14 +170,14 @@ class SensorModel:
         return u_noisy * r_noisy[:, None]
 
     def sense_obstacles(
-        self, x_i: np.ndarray, R_i: np.ndarray, obstacles: Obstacles, t: float, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Obstacles within ``obstacle_range`` of one MAV: centres in body frame (K', 3) and radii (K',)."""
+        self, x: np.ndarray, R: np.ndarray, obstacles: Obstacles, t: float, rng: np.random.Generator
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per vehicle, the obstacles within ``obstacle_range`` of its surface: centres in its body frame
+        (K_i, 3) and radii (K_i,). ``x`` (N, 3), ``R`` (N, 3, 3)."""
+        n = x.shape[0]
         if len(obstacles) == 0:
-            return np.zeros((0, 3)), np.zeros(0)
-        c = obstacles.centres(t)
-        rel = c - x_i
-        near = np.linalg.norm(rel, axis=1) - obstacles.radius <= self.params.obstacle_range
-        rel_body = rel[near] @ R_i
-        rel_body = rel_body + self.params.obstacle_sigma * rng.standard_normal(rel_body.shape)
-        return rel_body, obstacles.radius[near]
+            return [(np.zeros((0, 3)), np.zeros(0))] * n
+        rel = obstacles.centres(t)[None, :, :] - x[:, None, :]  # (N, K, 3) world
+        near = np.linalg.norm(rel, axis=2) - obstacles.radius[None, :] <= self.params.obstacle_range
+        rel_body = rel @ R + self.params.obstacle_sigma * rng.standard_normal(rel.shape)
+        return [(rel_body[i, near[i]], obstacles.radius[near[i]]) for i in range(n)]

@@ -99,16 +99,17 @@ class WorldSim:
         R_local_body = np.swapaxes(self.R_world_local, 1, 2) @ vs.R
         q = Rotation.from_matrix(R_local_body).as_quat()  # (N, 4) x, y, z, w
         v_local = np.einsum("nji,nj->ni", self.R_world_local, vs.v)
+        obst = self.sensors.sense_obstacles(vs.x, vs.R, self.obstacles, t, self.rng)
+        target = None
+        if self.goal is not None:
+            target = ((self.goal[None, :] - vs.x)[:, None, :] @ vs.R)[:, 0, :]  # body frame
+            target = target + self.scenario.sensors.target_sigma * self.rng.standard_normal(target.shape)
         out = []
         for i in range(self.n):
             if active is not None and not active[i]:
                 continue
-            oc, orad = self.sensors.sense_obstacles(vs.x[i], vs.R[i], self.obstacles, t, self.rng)
-            tb = None
-            if self.goal is not None:
-                tb = (self.goal - vs.x[i]) @ vs.R[i]
-                tb = tb + self.scenario.sensors.target_sigma * self.rng.standard_normal(3)
-            out.append(AgentSensors(i, self.tick, self.stamp_ns, q[i], vs.W[i].copy(), v_local[i], det[i], oc, orad, tb))
+            tb = None if target is None else target[i]
+            out.append(AgentSensors(i, self.tick, self.stamp_ns, q[i], vs.W[i], v_local[i], det[i], obst[i][0], obst[i][1], tb))
         return out
 
     def set_setpoint(self, i: int, accel_local: np.ndarray) -> None:

@@ -147,31 +147,23 @@ def step(
     f, M = wrench[:, 0], wrench[:, 1:]
     m = params.mass
 
-    # m v' = -m g e3 + f R e3 - c_d v (+ disturbance): force held over the step, RK4 on (x, v)
-    thrust_acc = (f / m)[:, None] * s.R[:, :, 2] - G * E3
+    # m v' = -m g e3 + f R e3 - c_d v (+ disturbance), force held over the step: the ODE is linear,
+    # v' = c - k v, and RK4 applied to it reduces to the closed form below (same numbers, fewer operations)
+    c = (f / m)[:, None] * s.R[:, :, 2]
+    c[:, 2] -= G
     if disturbance is not None:
-        thrust_acc = thrust_acc + disturbance / m
-    kd = params.drag / m
+        c = c + disturbance / m
+    kap = params.drag / m * dt
+    acc = c - (params.drag / m) * s.v
+    v_new = s.v + (dt * (1.0 - kap / 2.0 + kap**2 / 6.0 - kap**3 / 24.0)) * acc
+    x_new = s.x + dt * s.v + (dt * dt * (0.5 - kap / 6.0 + kap**2 / 24.0)) * acc
 
-    def acc(v: np.ndarray) -> np.ndarray:
-        return thrust_acc - kd * v
-
-    k1v = acc(s.v)
-    k1x = s.v
-    k2v = acc(s.v + 0.5 * dt * k1v)
-    k2x = s.v + 0.5 * dt * k1v
-    k3v = acc(s.v + 0.5 * dt * k2v)
-    k3x = s.v + 0.5 * dt * k2v
-    k4v = acc(s.v + dt * k3v)
-    k4x = s.v + dt * k3v
-    v_new = s.v + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-    x_new = s.x + dt / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
-
-    # J W' = M - W x J W: RK4 on W
+    # J W' = M - W x J W: RK4 on W. With J diagonal, W x J W = (Wy Wz (Jz - Jy), Wz Wx (Jx - Jz), Wx Wy (Jy - Jx))
     Jd = np.asarray(params.inertia)
+    gyro = Jd[[2, 0, 1]] - Jd[[1, 2, 0]]
 
     def wdot(W: np.ndarray) -> np.ndarray:
-        return (M - cross(W, W * Jd)) / Jd
+        return (M - W[:, [1, 2, 0]] * W[:, [2, 0, 1]] * gyro) / Jd
 
     k1 = wdot(s.W)
     k2 = wdot(s.W + 0.5 * dt * k1)
@@ -181,6 +173,5 @@ def step(
 
     # R' = R hat(W): exponential map with the mid-step rate, then R <- R (3I - R^T R) / 2
     R_new = s.R @ expm_so3(0.5 * (s.W + W_new) * dt)
-    RtR = np.swapaxes(R_new, 1, 2) @ R_new
-    R_new = R_new @ (1.5 * np.eye(3) - 0.5 * RtR)
+    R_new = 1.5 * R_new - 0.5 * (R_new @ (np.swapaxes(R_new, 1, 2) @ R_new))
     return VehicleState(x=x_new, v=v_new, R=R_new, W=W_new, rotor=rotor)

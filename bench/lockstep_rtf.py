@@ -1,0 +1,59 @@
+"""Benchmark: lockstep real-time factor of `mavswarm run` for N agent processes, and the agent step time.
+
+Each configuration is run ``--repeat`` times; medians are printed. Not a test: figures go in the README.
+
+    .venv/bin/python bench/lockstep_rtf.py [--agents 10 27 50] [--duration 20] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def one(n: int, duration: float, scenario: str) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        r = subprocess.run(
+            [sys.executable, "-m", "mavswarm", "run", "--scenario", scenario, "--agents", str(n),
+             "--duration", str(duration), "--out", str(out), "--quiet"],
+            cwd=ROOT, capture_output=True, text=True,
+        )
+        if r.returncode != 0:
+            raise SystemExit(f"run failed for N={n}: {r.stderr[-1000:]}")
+        m = json.loads((out / "metrics.json").read_text())
+        world_log = (out / "logs" / "world.err.log").read_text().strip().splitlines()
+        m["world_line"] = world_log[-1] if world_log else ""
+        return m
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--agents", type=int, nargs="+", default=[10, 27, 50])
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--scenario", default="sim1")
+    a = ap.parse_args()
+    print(f"# lockstep, scenario {a.scenario}, {a.duration:g} s sim, {a.repeat} runs each, "
+          f"{platform.processor() or platform.machine()}, {platform.python_version()}")
+    print("| agents | rtf (median) | rtf (min..max) | agent step p50 [us] | agent step p99 [us] |")
+    print("|---:|---:|---:|---:|---:|")
+    for n in a.agents:
+        runs = [one(n, a.duration, a.scenario) for _ in range(a.repeat)]
+        rtf = [r["rtf"] for r in runs]
+        p50 = statistics.median(r["agent_step_us_p50"] for r in runs)
+        p99 = statistics.median(r["agent_step_us_p99"] for r in runs)
+        print(f"| {n} | {statistics.median(rtf):.2f} | {min(rtf):.2f}..{max(rtf):.2f} | {p50:.0f} | {p99:.0f} |", flush=True)
+        print(f"<!-- N={n}: {runs[-1]['world_line']} -->", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MAVSWARM = [sys.executable, "-m", "mavswarm"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Procs:
+    """Processes a test starts; all are killed at teardown, whatever happened."""
+
+    def __init__(self):
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, args, **kw) -> subprocess.Popen:
+        kw.setdefault("stdout", subprocess.DEVNULL)
+        kw.setdefault("stderr", subprocess.PIPE)
+        p = subprocess.Popen(MAVSWARM + args, cwd=ROOT, start_new_session=True, stdin=subprocess.DEVNULL, **kw)
+        self.procs.append(p)
+        return p
+
+    def stop_all(self):
+        for p in self.procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        deadline = time.monotonic() + 10
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            for f in (p.stdout, p.stderr):
+                if f:
+                    f.close()
+
+
+@pytest.fixture
+def procs():
+    pr = Procs()
+    yield pr
+    pr.stop_all()
+
+
+@pytest.fixture
+def namespace():
+    return f"t{uuid.uuid4().hex[:10]}"
+
+
+def start_router(procs: Procs) -> str:
+    """Start a router on a free loopback port and wait for its ready line; returns the endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    p = procs.start(["router", "--listen", endpoint], stdout=subprocess.PIPE)
+    line = p.stdout.readline().decode()
+    assert "ready" in line, f"router did not start: {line!r} {p.stderr.read().decode() if p.poll() is not None else ''}"
+    return endpoint
+
+
+def leftover(tag: str) -> list[str]:
+    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout.splitlines()
+    return [line for line in out if "pgrep" not in line]

@@ -1,0 +1,67 @@
+"""Bad input gets one line naming what is wrong, exit status 2, no traceback, nothing left running."""
+
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import MAVSWARM, ROOT
+
+
+def run_cli(*args, timeout=60):
+    return subprocess.run(MAVSWARM + list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["run", "--scenario", "nosuch"], "unknown scenario 'nosuch'"),
+        (["run", "--agents", "0"], "--agents: 0 is not an integer >= 1"),
+        (["run", "--agents", "x"], "not an integer"),
+        (["run", "--duration", "-3"], "--duration: -3 is not a number > 0"),
+        (["run", "--mode", "fast"], "invalid choice: 'fast'"),
+        (["run", "--kill-agent", "99@3"], "--kill-agent '99@3'"),
+        (["world", "--connect", "nonsense"], "not a Zenoh endpoint"),
+        (["agent", "--id", "40"], "scenario sim1 has agents 0..26"),
+        (["agent"], "--id"),
+        (["run", "--namespace", "a b"], "namespace"),
+    ],
+)
+def test_bad_flags(args, needle):
+    r = run_cli(*args)
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr
+    assert "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_bad_scenario_file_names_the_field(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text('version = 1\nname = "x"\n[rules]\nLr = -1.0\n')
+    r = run_cli("run", "--scenario", str(f))
+    assert r.returncode == 2 and "[rules].Lr: must be > 0" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_port_in_use_is_refused(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = run_cli("run", "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path))
+    assert r.returncode == 2 and "cannot listen there" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_router_port_in_use(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = run_cli("router", "--listen", f"tcp/127.0.0.1:{port}", timeout=30)
+    assert r.returncode == 2 and "cannot listen" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_version():
+    r = run_cli("--version")
+    assert r.returncode == 0 and r.stdout.startswith("mavswarm ")
+    assert sys.executable

@@ -1,0 +1,100 @@
+"""Real processes over Zenoh: router, world and agent processes, waiting on liveliness and messages."""
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import threading
+
+import zenoh
+
+from tests.conftest import MAVSWARM, ROOT, leftover, start_router
+from wire import codec, keys, pb, zconf
+
+
+def test_run_four_agents_lockstep(tmp_path, namespace):
+    """`mavswarm run`: router + world + 4 agent processes, ~10 s of sim; converges, no collision, nothing left."""
+    out = tmp_path / "run"
+    r = subprocess.run(
+        MAVSWARM + ["run", "--scenario", "exp4", "--agents", "4", "--duration", "10", "--out", str(out),
+                    "--namespace", namespace, "--quiet"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["agents"] == 4 and m["sim_duration_s"] >= 9.9
+    assert m["collisions"] == 0 and m["min_pair_distance_m"] > 0.4
+    assert m["equilibrium_time_s"] is not None and m["final_components"] == 1
+    assert m["localization_rmse_m"] is not None and m["localization_rmse_m"] < 0.1
+    assert m["localization_samples"] > 0
+    assert m["agent_malformed_frames"] == 0 and m["world_malformed_setpoints"] == 0
+    assert "collisions" in r.stdout  # the summary table
+    assert leftover(namespace) == []
+
+
+def test_by_hand_processes_survive_malformed_input_and_a_killed_agent(procs, namespace):
+    """Router, world and agents started separately fly together; garbage on an agent's sensor key and on
+    the world's setpoint key is counted and dropped; a killed agent's vehicle hovers and the run finishes."""
+    endpoint = start_router(procs)
+    common = ["--connect", endpoint, "--namespace", namespace]
+    world = procs.start(["world", "--scenario", "exp4", "--agents", "4", "--duration", "6", "--await", "tester"] + common)
+    agents = [procs.start(["agent", "--id", str(i), "--scenario", "exp4"] + common) for i in range(4)]
+
+    inbox: queue.Queue = queue.Queue()
+    conf = zconf.make_config("client", [endpoint])
+    with zenoh.open(conf) as s:
+        subs = [
+            s.declare_subscriber(keys.events(namespace), lambda smp: inbox.put(("event", smp.payload.to_bytes()))),
+            s.declare_subscriber(keys.clock(namespace), lambda smp: inbox.put(("clock", smp.payload.to_bytes()))),
+            s.declare_subscriber(keys.status(namespace, 0), lambda smp: inbox.put(("status0", smp.payload.to_bytes()))),
+        ]
+        token = s.liveliness().declare_token(f"{namespace}/alive/tester")
+        injected = killed = False
+        events, last_status, last_clock = [], None, None
+        while True:
+            kind, payload = inbox.get(timeout=120)
+            if kind == "event":
+                ev = pb.WorldEvent.FromString(payload)
+                events.append(ev)
+                if ev.kind == pb.EVENT_KIND_RUN_FINISHED:
+                    break
+            elif kind == "status0":
+                last_status = pb.AgentStatus.FromString(payload)
+            else:
+                last_clock = pb.Clock.FromString(payload)
+                t = last_clock.header.stamp_ns * 1e-9
+                if t >= 1.0 and not injected:
+                    injected = True
+                    s.put(keys.sensors(namespace, 0), b"\xff\x00garbage", encoding=codec.encoding_for(pb.SensorFrame))
+                    s.put(keys.sensors(namespace, 0), b"not protobuf at all")
+                    s.put(keys.setpoint(namespace, 1), b"\x08\x96\x01\xff\xff", encoding=codec.encoding_for(pb.Setpoint))
+                    s.put(keys.setpoint(namespace, 1), pb.Setpoint(agent_id=3).SerializeToString(),
+                          encoding=codec.encoding_for(pb.Setpoint))  # agent 3's setpoint on agent 1's key
+                if t >= 2.0 and not killed:
+                    killed = True
+                    os.killpg(agents[2].pid, signal.SIGKILL)
+        # drain the last status of agent 0
+        try:
+            while True:
+                kind, payload = inbox.get(timeout=1.0)
+                if kind == "status0":
+                    last_status = pb.AgentStatus.FromString(payload)
+        except queue.Empty:
+            pass
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()
+    assert world.wait(timeout=30) == 0
+    kinds = [e.kind for e in events]
+    assert pb.EVENT_KIND_AGENT_LEFT in kinds and pb.EVENT_KIND_FAILSAFE_ENTERED in kinds
+    left = [e for e in events if e.kind == pb.EVENT_KIND_AGENT_LEFT]
+    fs = [e for e in events if e.kind == pb.EVENT_KIND_FAILSAFE_ENTERED]
+    assert list(left[0].agents) == [2] and list(fs[0].agents) == [2]
+    # the failsafe comes 0.5 s (sim) after the agent's last setpoint
+    assert 0.4 <= (fs[0].header.stamp_ns - left[0].header.stamp_ns) * 1e-9 <= 0.7
+    assert pb.EVENT_KIND_COLLISION not in kinds  # the others avoid the hovering MAV
+    assert last_clock.rx_malformed >= 2  # world counted and dropped both bad setpoints
+    assert last_status.rx_malformed >= 2 and last_status.tick >= 170  # agent 0 counted them and kept flying
+    for a in (agents[0], agents[1], agents[3]):
+        assert a.poll() is None  # still running until we stop them

@@ -1,0 +1,64 @@
+"""Scenario files: the built-ins load, and every kind of mistake names its field."""
+
+import numpy as np
+import pytest
+
+from mavswarm.scenario import BUILTIN, ScenarioError, load, parse
+
+
+@pytest.mark.parametrize("name", BUILTIN)
+def test_builtins_load(name):
+    sc = load(name)
+    assert sc.name == name and sc.version == 1
+    x = sc.start_positions()
+    assert x.shape == (sc.swarm.agents, 3)
+    d = np.linalg.norm(x[:, None] - x[None], axis=2) + np.eye(len(x)) * 9
+    assert d.min() >= 2 * sc.vehicle.collision_radius  # nobody starts in contact
+
+
+def test_sim_scenarios_match_the_paper():
+    s1, s2, e3, e4 = (load(n) for n in BUILTIN)
+    assert s1.swarm.agents == 27 and len(s1.obstacles) == 1 and s1.target is not None
+    assert np.linalg.norm(np.subtract(s1.target.position, s1.swarm.center)) == pytest.approx(20.0)
+    assert len(s2.obstacles) == 3
+    assert e3.swarm.agents == 10 and np.linalg.norm(e3.obstacles[0].velocity) > 0
+    assert e4.target is None and e4.swarm.agents == 10
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ('name = "x"', "missing field 'version'"),
+        ('version = 2\nname = "x"', "version 2 is not supported (allowed: 1)"),
+        ('version = 1\nname = "x"\n[rules]\nfoo = 1', "[rules]: unknown field 'foo'; allowed: a, b, c"),
+        ('version = 1\nname = "x"\n[swarm]\nagents = 2.5', "[swarm].agents: expected an integer"),
+        ('version = 1\nname = "x"\n[swarm]\ncenter = [1, 2]', "[swarm].center: expected a list of 3 numbers, got 2 values"),
+        ('version = 1\nname = "x"\n[[obstacles]]\nradius = 0', "[[obstacles]][0].radius: must be > 0"),
+        ('version = 1\nname = "x"\n[run]\nduration_s = -1', "[run].duration_s: must be > 0"),
+        ('version = 1\nname = "x"\n[sensors]\ndropout = 1.5', "[sensors].dropout: must be in [0, 1)"),
+        ('version = 1\nname = "x"\nextra = 3', "unknown field 'extra'"),
+        ("version = 1\nname = ", "not valid TOML"),
+        ('version = 1\nname = "x"\n[tracker]\nbackend = "gpu"', "[tracker].backend: must be one of batched, filterpy"),
+        ('version = 1\nname = "x"\n[run]\nphysics_substeps = 2', "[run]: physics at 60 Hz"),
+    ],
+)
+def test_errors_name_the_field(text, needle):
+    with pytest.raises(ScenarioError) as err:
+        parse(text, "my.toml")
+    assert needle in str(err.value)
+    assert str(err.value).startswith("my.toml")
+
+
+def test_overrides_are_checked():
+    sc = load("sim1")
+    assert sc.with_overrides(agents=4).swarm.agents == 4
+    with pytest.raises(ScenarioError, match="--agents"):
+        sc.with_overrides(agents=0)
+    with pytest.raises(ScenarioError, match="--duration"):
+        sc.with_overrides(duration_s=-1.0)
+
+
+def test_yaw_offsets_are_seeded():
+    a, b, c = load("sim1"), load("sim1"), load("sim1").with_overrides(seed=1)
+    assert np.array_equal(a.yaw_offsets(), b.yaw_offsets())
+    assert not np.array_equal(a.yaw_offsets(), c.yaw_offsets())
