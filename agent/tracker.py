@@ -308,7 +308,7 @@ class TargetFilter:
             P0 = np.zeros((1, 6, 6))
             P0[0, :3, :3] = R[0]
             P0[0, 3:, 3:] = np.eye(3)
-            self.bank.add(np.hstack([z, own_v[None, :]]), P0)
+            self.bank.add(np.hstack([z, np.zeros((1, 3))]), P0)  # a goal is assumed still until seen moving
         self.misses = 0
 
     def relative(self, own_p: np.ndarray, own_v: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -155,12 +155,15 @@ def test_target_filter_gives_vector_and_rate():
     f = TargetFilter(sigma=0.02)
     own_p, own_v = np.zeros(3), np.array([0.5, 0.0, 0.0])
     goal = np.array([20.0, 0.0, 3.0])
-    for k in range(90):
+    rates = []
+    for k in range(150):
         own_p = own_v * k * DT
         f.step(DT if k else 0.0, own_p, own_v, goal - own_p + 0.02 * rng.standard_normal(3))
+        if k >= 90:
+            rates.append(f.relative(own_p, own_v)[1])
     L, dL = f.relative(own_p, own_v)
     assert L == pytest.approx(goal - own_p, abs=0.03)
-    assert dL == pytest.approx(-own_v, abs=0.05)  # static goal: dL_ig/dt = -v
+    assert np.mean(rates, axis=0) == pytest.approx(-own_v, abs=0.03)  # static goal: dL_ig/dt = -v
     for _ in range(31):
         f.step(DT, own_p, own_v, None)
     assert f.relative(own_p, own_v) == (None, None)  # lost after max_misses
