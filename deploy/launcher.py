@@ -265,21 +265,24 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     t_start = t_end = None
     killed = False
 
-    def pump(wait: float) -> None:
-        """Sleep ``wait`` seconds, then handle everything that arrived."""
+    def pump(wait: float) -> int:
+        """Sleep ``wait`` seconds, then handle everything that arrived; returns how many messages."""
         nonlocal t_start, t_end
         time.sleep(wait)
+        n = 0
         for sample in drain(lively):
             key = str(sample.key_expr)
             (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(key)
         for sub in data:
             for sample in drain(sub):
+                n += 1
                 was_started, was_finished = obs.started, obs.finished
                 obs.feed(str(sample.key_expr), sample.payload.to_bytes(), codec.schema_of(sample.encoding))
                 if obs.started and not was_started:
                     t_start = time.monotonic()
                 if obs.finished and not was_finished:
                     t_end = time.monotonic()
+        return n
 
     try:
         # 1. everyone up
@@ -308,8 +311,10 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                 if not obs.finished:
                     raise LaunchError(f"the world exited with status {world.proc.returncode} before the run finished "
                                       f"(see {world.log.with_suffix('.err.log') if world.log else 'its log'})")
-        # 3. the last messages in flight
-        pump(0.3)
+        # 3. the last messages in flight: until 0.5 s pass without any (at most 10 s)
+        quiet_until = time.monotonic() + 10.0
+        while pump(0.5) and time.monotonic() < quiet_until:
+            pass
         progress.done()
     finally:
         token.undeclare()

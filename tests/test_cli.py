@@ -43,21 +43,14 @@ def test_bad_scenario_file_names_the_field(tmp_path):
     assert r.returncode == 2 and "[rules].Lr: must be > 0" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_port_in_use_is_refused(tmp_path):
+@pytest.mark.parametrize("command", ["run", "router"])
+def test_port_in_use_is_refused(tmp_path, command):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        r = run_cli("run", "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path))
-    assert r.returncode == 2 and "cannot listen there" in r.stderr and "Traceback" not in r.stderr
-
-
-def test_router_port_in_use(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen()
-        port = s.getsockname()[1]
-        r = run_cli("router", "--listen", f"tcp/127.0.0.1:{port}", timeout=30)
+        extra = ["--out", str(tmp_path)] if command == "run" else []
+        r = run_cli(command, "--listen", f"tcp/127.0.0.1:{port}", *extra)
     assert r.returncode == 2 and "cannot listen" in r.stderr and "Traceback" not in r.stderr
 
 

@@ -1,0 +1,52 @@
+"""Lockstep is deterministic: the same scenario and seed give the same truth and metrics."""
+
+import json
+import subprocess
+
+import numpy as np
+
+from agent.node import make_agent
+from mavswarm.scenario import load
+from tests.conftest import MAVSWARM, ROOT
+from world.sim import WorldSim
+
+
+def fly_in_process(seed: int, ticks: int = 60) -> np.ndarray:
+    sc = load("exp4").with_overrides(agents=5, seed=seed)
+    w = WorldSim(sc)
+    agents = [make_agent(sc) for _ in range(w.n)]
+    from agent.core import SensorInput
+
+    out = []
+    for _ in range(ticks):
+        for s in w.sense():
+            frame = SensorInput(s.stamp_ns * 1e-9, s.tick, s.q_local_body, s.v_local, s.neighbours_body,
+                                s.obstacles_body, s.obstacle_radius, s.target_body)
+            w.set_setpoint(s.agent_id, agents[s.agent_id].step(frame).accel)
+        w.advance()
+        out.append(w.vs.x.copy())
+    return np.array(out)
+
+
+def test_same_seed_same_flight_in_process():
+    a, b = fly_in_process(3), fly_in_process(3)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, fly_in_process(4))
+
+
+def test_same_seed_same_metrics_over_zenoh(tmp_path):
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"r{k}"
+        r = subprocess.run(
+            MAVSWARM + ["run", "--scenario", "exp4", "--agents", "3", "--duration", "3", "--seed", "7",
+                        "--out", str(out), "--namespace", f"det{k}{tmp_path.name[-6:]}", "--quiet"],
+            cwd=ROOT, capture_output=True, text=True, timeout=240,
+        )
+        assert r.returncode == 0, r.stderr[-1500:]
+        m = json.loads((out / "metrics.json").read_text())
+        for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99"):
+            m.pop(timing)
+        runs.append(m)
+    diff = {k: (runs[0][k], runs[1].get(k)) for k in runs[0] if runs[0][k] != runs[1].get(k)}
+    assert not diff
