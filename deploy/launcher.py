@@ -219,7 +219,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
         agents = [group.start(f"agent{i}", nice + _python_cmd() + ["agent", "--id", str(i), "--scenario", scenario_arg,
-                                                            "--exit-with-world"] + common, logs / f"agent{i}.log")
+                                                                   "--agents", str(n), "--exit-with-world"] + common,
+                              logs / f"agent{i}.log")
                   for i in range(n)]
         if args.pin and hasattr(os, "sched_setaffinity"):
             cpus = sorted(os.sched_getaffinity(0))

@@ -116,6 +116,7 @@ def build_parser() -> Parser:
     agent = sub.add_parser("agent", help="one MAV's agent (localization + swarm rules)")
     agent.add_argument("--id", type=nonnegative_int, required=True, help="the MAV's index")
     agent.add_argument("--scenario", default="sim1", help="scenario whose rules/sensor parameters to use")
+    agent.add_argument("--agents", type=positive_int, default=None, help="swarm size, when it differs from the scenario's")
     agent.add_argument("--exit-with-world", action="store_true", help="exit when the world's liveliness token goes")
     agent.add_argument("--status-every", type=positive_int, default=3, metavar="K",
                        help="publish AgentStatus every K-th frame (default 3: 10 Hz at a 30 Hz camera)")

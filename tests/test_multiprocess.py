@@ -98,3 +98,19 @@ def test_by_hand_processes_survive_malformed_input_and_a_killed_agent(procs, nam
     assert last_status.rx_malformed >= 2 and last_status.tick >= 170  # agent 0 counted them and kept flying
     for a in (agents[0], agents[1], agents[3]):
         assert a.poll() is None  # still running until we stop them
+
+
+def test_realtime_mode_and_killed_agent_via_launcher(tmp_path, namespace):
+    """Realtime mode follows the wall clock; `--kill-agent` kills a process mid-run and the run finishes."""
+    out = tmp_path / "rt"
+    r = subprocess.run(
+        MAVSWARM + ["run", "--scenario", "exp4", "--agents", "3", "--duration", "4", "--mode", "realtime",
+                    "--kill-agent", "1@1.5", "--out", str(out), "--namespace", namespace, "--quiet"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "realtime" and m["collisions"] == 0
+    assert 0.7 <= m["rtf"] <= 1.1  # paced by the wall clock
+    assert m["agent_left_events"] == 1 and m["failsafe_events"] == 1
+    assert leftover(namespace) == []
