@@ -29,8 +29,6 @@ from wire import codec, keys, zconf
 from wire.channel import drain, fifo
 
 
-
-
 class LaunchError(Exception):
     """Something the user can fix (a port in use, a process that did not come up)."""
 

@@ -5,7 +5,6 @@ import os
 import queue
 import signal
 import subprocess
-import threading
 
 import zenoh
 

@@ -17,6 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import zenoh
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
@@ -27,9 +30,6 @@ from world.sim import AgentSensors, Contact, WorldSim
 
 log = logging.getLogger("mavswarm.world")
 POLL_S = 3e-4  # [s] lockstep: sleep between polls of the setpoint channel
-from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # noqa: E402
-from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame  # noqa: E402
-from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # noqa: E402
 
 
 @dataclass
@@ -222,7 +222,6 @@ class WorldNode:
         for i in range(self.n):
             # every agent's local frame (truth, for analysis): origin and yaw in the world
             self._event(pb.EVENT_KIND_AGENT_JOINED, [i], detail="local frame", frame_of=i)
-        # agents that are up now have "answered" tick 0: their failsafe clocks start now
         n_ticks = self.sc.n_ticks
         if self.mode == "lockstep":
             self._lockstep(n_ticks, resend_s)
