@@ -67,10 +67,17 @@ class ProcessGroup:
 
     children: list[Child] = field(default_factory=list)
 
-    def start(self, name: str, argv: list[str], log: Path | None, *, pipe_stdout: bool = False) -> Child:
+    def start(self, name: str, argv: list[str], log: Path | None, *, pipe_stdout: bool = False, boost: bool = False) -> Child:
         out = subprocess.PIPE if pipe_stdout else (open(log, "wb") if log else subprocess.DEVNULL)
         err = open(log.with_suffix(".err.log"), "wb") if log else subprocess.DEVNULL
         proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, start_new_session=True)
+        if boost:
+            # the world and the router carry the serial part of every lockstep tick: raise them above
+            # nice 0 where permitted (root); otherwise they keep nice 0, still above the agents' nice 10
+            try:
+                os.setpriority(os.PRIO_PROCESS, proc.pid, -5)
+            except (PermissionError, OSError):
+                pass
         for f in (out, err):
             if hasattr(f, "close") and f not in (subprocess.PIPE, subprocess.DEVNULL):
                 f.close()
@@ -207,12 +214,13 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     signal.signal(signal.SIGTERM, on_signal)
     common = ["--connect", listen, "--namespace", ns]
     try:
-        router = group.start("router", _python_cmd() + ["router", "--listen", listen], logs / "router.log", pipe_stdout=True)
+        router = group.start("router", _python_cmd() + ["router", "--listen", listen], logs / "router.log", pipe_stdout=True,
+                             boost=True)
         _wait_router(router, 30.0)
         world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
                                      "--mode", args.mode, "--await", "launcher"] + common
-        world = group.start("world", world_cmd, logs / "world.log")
+        world = group.start("world", world_cmd, logs / "world.log", boost=True)
         # agents run at a lower CPU priority than the world and the router: on one machine they share the
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
