@@ -195,6 +195,8 @@ def main(conf: zenoh.Config, agent_id: int, scenario: Scenario, ns: str, exit_wi
         log.info("agent %d up on %s", agent_id, keys.sensors(ns, agent_id))
         cpu0, wall0 = time.process_time(), time.monotonic()
         node.spin()
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a second signal must not interrupt the cleanup
+            signal.signal(sig, signal.SIG_IGN)
         c = node.counters
         cpu = time.process_time() - cpu0
         print(f"agent {agent_id}: frames {c.frames}, malformed {c.malformed}, duplicates {c.duplicates}, "

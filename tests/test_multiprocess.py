@@ -113,3 +113,39 @@ def test_realtime_mode_and_killed_agent_via_launcher(tmp_path, namespace):
     assert 0.7 <= m["rtf"] <= 1.1  # paced by the wall clock
     assert m["agent_left_events"] == 1 and m["failsafe_events"] == 1
     assert leftover(namespace) == []
+
+
+def test_world_resends_an_unanswered_frame_unchanged(procs, namespace):
+    """A frame an agent does not answer is sent again after 1 s with the same content; answering it goes on."""
+    endpoint = start_router(procs)
+    common = ["--connect", endpoint, "--namespace", namespace]
+    world = procs.start(["world", "--scenario", "exp4", "--agents", "2", "--duration", "0.5"] + common)
+    procs.start(["agent", "--id", "0", "--scenario", "exp4", "--agents", "2"] + common)
+    conf = zconf.make_config("client", [endpoint])
+    frames = []
+    with zenoh.open(conf) as s:
+        sub = s.declare_subscriber(keys.sensors(namespace, 1), zenoh.handlers.FifoChannel(64))
+        pub = codec.declare(s, keys.setpoint(namespace, 1), pb.Setpoint, realtime=True)
+        token = s.liveliness().declare_token(keys.alive_agent(namespace, 1))  # we play agent 1
+        while True:
+            try:
+                sample = sub.recv()
+            except Exception:  # pragma: no cover - the session closes under us
+                break
+            f = pb.SensorFrame.FromString(sample.payload.to_bytes())
+            frames.append(f)
+            if len(frames) == 1:
+                continue  # ignore tick 0 once: the world must send it again
+            sp = pb.Setpoint(agent_id=1, tick=f.tick, frame=pb.SETPOINT_FRAME_LOCAL)
+            sp.header.stamp_ns = f.header.stamp_ns
+            pub.put(sp)
+            if f.tick == 14:  # the last tick of 0.5 s at 30 Hz
+                break
+        token.undeclare()
+        sub.undeclare()
+    assert world.wait(timeout=60) == 0
+    first, again = frames[0], frames[1]
+    assert first.tick == again.tick == 0
+    assert list(first.neighbours) == list(again.neighbours) and first.q_local_body == again.q_local_body
+    assert again.header.seq > first.header.seq
+    assert [f.tick for f in frames[1:]] == list(range(15))

@@ -90,6 +90,7 @@ class WorldNode:
         self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), fifo(65536))
         self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
         self.token = session.liveliness().declare_token(keys.alive_world(ns))
+        self.sent_frames: dict[int, pb.SensorFrame] = {}
         self.scene_every = max(1, int(round(scenario.run.sensor_rate_hz / scenario.run.scene_rate_hz)))
         self.t_wall0 = time.monotonic()
 
@@ -183,10 +184,20 @@ class WorldNode:
                 sim.obstacles.centres(sim.t), sim.obstacles.radius, sim.goal))
 
     def _publish_sensors(self, only: set[int] | None = None) -> None:
+        """Sense and publish this tick's frames (for ``only`` those agents); keeps them for re-sending."""
         active = np.zeros(self.n, bool)
         active[list(self.alive if only is None else only)] = True
+        self.sent_frames = {}
         for s in self.sim.sense(active):
-            self.pub_sensors[s.agent_id].put(sensor_message(s, f"{viz.mav_frame(s.agent_id)}/base_link"))
+            msg = sensor_message(s, f"{viz.mav_frame(s.agent_id)}/base_link")
+            self.sent_frames[s.agent_id] = msg
+            self.pub_sensors[s.agent_id].put(msg)
+
+    def _resend(self, agents: set[int]) -> None:
+        """Put the same frames again (same bytes, same noise: a re-send never changes the run)."""
+        for i in agents:
+            if i in self.sent_frames:
+                self.pub_sensors[i].put(self.sent_frames[i])
 
     def _after_advance(self, entered: list[int], exited: list[int], contacts: list[Contact]) -> None:
         for i in entered:
@@ -247,7 +258,7 @@ class WorldNode:
                 if time.monotonic() - sent > resend_s:
                     # an agent has not answered: send its frame again (it answers a repeat from its cache)
                     self.stats.resends += len(pending)
-                    self._publish_sensors(pending)
+                    self._resend(pending)
                     sent = time.monotonic()
             t2 = time.monotonic()
             self._after_advance(*self.sim.advance())
