@@ -202,7 +202,7 @@ def main(args) -> int:
         return 2
 
 
-def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path, logs: Path, kill) -> int:
+def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path, logs: Path, kill) -> int:  # noqa: C901
     n = sc.swarm.agents
     group = ProcessGroup()
     interrupted = False
@@ -217,9 +217,17 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         router = group.start("router", _python_cmd() + ["router", "--listen", listen], logs / "router.log", pipe_stdout=True,
                              boost=True)
         _wait_router(router, 30.0)
+        awaited = ["--await", "launcher"]
+        if args.record:
+            facts = {"scenario": sc.name, "seed": sc.run.seed, "agents": n, "mode": args.mode,
+                     "duration_s": sc.run.duration_s, "mavswarm_version": __version__, "host": socket.gethostname()}
+            rec_cmd = _python_cmd() + ["record", "--out", str(out / "run.mcap"), "--attach", str(out / "scenario.toml")]
+            rec_cmd += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
+            group.start("recorder", rec_cmd + common, logs / "recorder.log")
+            awaited += ["--await", "recorder"]
         world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
-                                     "--mode", args.mode, "--await", "launcher"] + common
+                                     "--mode", args.mode] + awaited + common
         world = group.start("world", world_cmd, logs / "world.log", boost=True)
         # agents run at a lower CPU priority than the world and the router: on one machine they share the
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
@@ -254,6 +262,13 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     print(f"\nmavswarm run: {sc.name}, {n} agents, {args.mode}, seed {sc.run.seed} -> {out}")
     print(summary_table(metrics))
+    if args.record:
+        lines = (logs / "recorder.log").read_text().strip().splitlines() if (logs / "recorder.log").exists() else []
+        try:
+            rec = json.loads(lines[-1])
+            print(f"  recording: {rec['file']}: {rec['messages']} messages on {rec['keys']} keys, {rec['gaps']} gaps")
+        except (IndexError, ValueError, KeyError):
+            print("  recording: the recorder did not report (see logs/recorder.err.log)")
     return 0 if wall_ok else 1
 
 

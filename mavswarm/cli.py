@@ -97,6 +97,7 @@ def build_parser() -> Parser:
                      help="kill agent I's process at sim time T seconds (failsafe demonstration)")
     run.add_argument("--ready-timeout", type=positive_float, default=180.0, help="seconds to wait for all processes")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--no-record", dest="record", action="store_false", help="do not record OUT/run.mcap")
     run.add_argument("--agent-nice", type=nonnegative_int, default=10, metavar="N",
                      help="run agents at this nice level, below the world and router (default 10; 0 = same)")
     run.add_argument("--no-pin", dest="pin", action="store_false",
@@ -121,6 +122,12 @@ def build_parser() -> Parser:
     agent.add_argument("--status-every", type=positive_int, default=3, metavar="K",
                        help="publish AgentStatus every K-th frame (default 3: 10 Hz at a 30 Hz camera)")
     _zenoh_args(agent, "client")
+
+    record = sub.add_parser("record", help="record every message of a namespace to MCAP")
+    record.add_argument("--out", type=Path, default=None, help="MCAP file (default runs/record-<UTC time>.mcap)")
+    record.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="run facts to store as metadata")
+    record.add_argument("--attach", action="append", default=[], type=Path, metavar="FILE", help="file to attach (a scenario)")
+    _zenoh_args(record, "client")
 
     router = sub.add_parser("router", help="a Zenoh router for agents, world and tools")
     _zenoh_args(router, "router")
@@ -158,6 +165,22 @@ def main(argv: list[str] | None = None) -> int:
             if args.id >= sc.swarm.agents:
                 raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
             return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every)
+        if args.command == "record":
+            import datetime as dt
+
+            from recorder import node
+
+            meta = {}
+            for item in args.meta:
+                k, sep, v = item.partition("=")
+                if not sep or not k:
+                    raise CliError(f"--meta {item!r}: expected KEY=VALUE")
+                meta[k] = v
+            for f in args.attach:
+                if not f.is_file():
+                    raise CliError(f"--attach {f}: no such file")
+            out = args.out or Path("runs") / f"record-{dt.datetime.now(dt.timezone.utc):%Y%m%dT%H%M%SZ}.mcap"
+            return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach)
         if args.command == "router":
             from deploy import router
 
