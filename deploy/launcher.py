@@ -19,7 +19,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from mavswarm import __version__
@@ -343,23 +342,5 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         for s in subs:
             s.undeclare()
     wall = (t_end - t_start) if (t_start and t_end) else None
-    metrics = obs.metrics.result(wall)
-    step = np.asarray(obs.step_us)
-    from wire import pb
-
-    metrics.update({
-        "scenario": sc.name,
-        "seed": sc.run.seed,
-        "mode": args.mode,
-        "world_collision_events": obs.count(pb.EVENT_KIND_COLLISION),
-        "world_obstacle_collision_events": obs.count(pb.EVENT_KIND_OBSTACLE_COLLISION),
-        "failsafe_events": obs.count(pb.EVENT_KIND_FAILSAFE_ENTERED),
-        "agent_left_events": obs.count(pb.EVENT_KIND_AGENT_LEFT),
-        "agent_step_us_p50": None if not step.size else round(float(np.percentile(step, 50)), 1),
-        "agent_step_us_p99": None if not step.size else round(float(np.percentile(step, 99)), 1),
-        "mavswarm_version": __version__,
-    })
-    if obs.clock is not None:
-        metrics["world_malformed_setpoints"] = int(obs.clock.rx_malformed)
-    metrics["agent_malformed_frames"] = int(sum(obs.agent_malformed.values()))
+    metrics = obs.report(wall)
     return metrics, world.proc.wait() == 0

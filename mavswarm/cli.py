@@ -129,6 +129,10 @@ def build_parser() -> Parser:
     record.add_argument("--attach", action="append", default=[], type=Path, metavar="FILE", help="file to attach (a scenario)")
     _zenoh_args(record, "client")
 
+    analyze = sub.add_parser("analyze", help="metrics of a run from its MCAP recording alone")
+    analyze.add_argument("file", type=Path)
+    analyze.add_argument("--out", type=Path, default=None, help="folder for metrics.json (default: the file's)")
+
     router = sub.add_parser("router", help="a Zenoh router for agents, world and tools")
     _zenoh_args(router, "router")
     return p
@@ -181,6 +185,14 @@ def main(argv: list[str] | None = None) -> int:
                     raise CliError(f"--attach {f}: no such file")
             out = args.out or Path("runs") / f"record-{dt.datetime.now(dt.timezone.utc):%Y%m%dT%H%M%SZ}.mcap"
             return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach)
+        if args.command == "analyze":
+            from recorder.analyze import AnalyzeError
+            from recorder.analyze import main as analyze_main
+
+            try:
+                return analyze_main(args.file, args.out)
+            except AnalyzeError as exc:
+                raise CliError(str(exc)) from None
         if args.command == "router":
             from deploy import router
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
+from mavswarm import __version__
 from mavswarm.scenario import Scenario
 from recorder.metrics import MetricsAccumulator
 from wire import codec, pb
@@ -80,3 +81,26 @@ class RunObserver:
 
     def count(self, kind: int) -> int:
         return sum(1 for e in self.events if e.kind == kind)
+
+    def report(self, wall_s: float | None) -> dict:
+        """metrics.json: the truth metrics plus the run's counters (the same for a live run and a recording)."""
+        m = self.metrics.result(wall_s)
+        step = np.asarray(self.step_us)
+        mode = None
+        if self.clock is not None:
+            mode = "lockstep" if self.clock.mode == pb.CLOCK_MODE_LOCKSTEP else "realtime"
+        m.update({
+            "scenario": self.scenario.name,
+            "seed": self.scenario.run.seed,
+            "mode": mode,
+            "world_collision_events": self.count(pb.EVENT_KIND_COLLISION),
+            "world_obstacle_collision_events": self.count(pb.EVENT_KIND_OBSTACLE_COLLISION),
+            "failsafe_events": self.count(pb.EVENT_KIND_FAILSAFE_ENTERED),
+            "agent_left_events": self.count(pb.EVENT_KIND_AGENT_LEFT),
+            "agent_step_us_p50": None if not step.size else round(float(np.percentile(step, 50)), 1),
+            "agent_step_us_p99": None if not step.size else round(float(np.percentile(step, 99)), 1),
+            "mavswarm_version": __version__,
+            "world_malformed_setpoints": None if self.clock is None else int(self.clock.rx_malformed),
+            "agent_malformed_frames": int(sum(self.agent_malformed.values())),
+        })
+        return m

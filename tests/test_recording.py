@@ -49,4 +49,20 @@ def test_run_records_every_key_with_embedded_schemas(tmp_path, namespace):
     assert "gaps=0" in meta["mavswarm.counts"][f"{namespace}/agent/1/sensors"]
     assert b"name = \"exp4\"" in attachments["scenario.toml"]
     assert leftover(namespace) == []
-    assert json.loads((out / "metrics.json").read_text())["collisions"] == 0
+    live = json.loads((out / "metrics.json").read_text())
+    assert live["collisions"] == 0
+
+    # the same metrics from the file alone (timings aside: they come from the recorder's clock)
+    a = subprocess.run(MAVSWARM + ["analyze", str(path), "--out", str(tmp_path / "an")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert a.returncode == 0, a.stderr
+    offline = json.loads((tmp_path / "an" / "metrics.json").read_text())
+    for timing in ("wall_s", "rtf"):
+        assert abs(offline.pop(timing) - live.pop(timing)) < 0.5 * live.get("sim_duration_s", 3)
+    assert offline == live
+
+    # a truncated file is refused with one clear line, never a traceback
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    a = subprocess.run(MAVSWARM + ["analyze", str(cut)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert a.returncode == 2 and "Traceback" not in a.stderr and "cut.mcap" in a.stderr
