@@ -91,6 +91,7 @@ class WorldNode:
         self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
         self.token = session.liveliness().declare_token(keys.alive_world(ns))
         self.sent_frames: dict[int, pb.SensorFrame] = {}
+        self.running = False
         self.scene_every = max(1, int(round(scenario.run.sensor_rate_hz / scenario.run.scene_rate_hz)))
         self.t_wall0 = time.monotonic()
 
@@ -119,14 +120,18 @@ class WorldNode:
             if not 0 <= i < self.n:
                 log.warning("agent %d is not in this scenario (0..%d); ignored", i, self.n - 1)
                 return
+            # before the run starts nothing is published (a recorder may not be up yet): RUN_STARTED and
+            # the AGENT_JOINED events that follow it describe who is there
             if sample.kind == zenoh.SampleKind.PUT and i not in self.alive:
                 self.alive.add(i)
-                self._event(pb.EVENT_KIND_AGENT_JOINED, [i], detail="liveliness token declared", frame_of=i)
+                if self.running:
+                    self._event(pb.EVENT_KIND_AGENT_JOINED, [i], detail="liveliness token declared", frame_of=i)
             elif sample.kind == zenoh.SampleKind.DELETE and i in self.alive:
                 self.alive.discard(i)
                 if pending is not None:
                     pending.discard(i)
-                self._event(pb.EVENT_KIND_AGENT_LEFT, [i], detail="liveliness token gone")
+                if self.running:
+                    self._event(pb.EVENT_KIND_AGENT_LEFT, [i], detail="liveliness token gone")
             return
         # a setpoint
         self.stats.rx_setpoints += 1
@@ -229,6 +234,7 @@ class WorldNode:
     def run(self, resend_s: float = 1.0) -> WorldStats:
         self.last_tick_applied: dict[int, int] = {}
         self.t_wall0 = time.monotonic()
+        self.running = True
         self._event(pb.EVENT_KIND_RUN_STARTED, sorted(self.alive), detail=f"{self.sc.name} seed {self.sc.run.seed} {self.mode}")
         for i in range(self.n):
             # every agent's local frame (truth, for analysis): origin and yaw in the world
