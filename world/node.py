@@ -83,8 +83,8 @@ class WorldNode:
         self.others: set[str] = set()
         self.pub_sensors = [codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True) for i in range(self.n)]
         self.pub_truth = codec.declare(session, keys.truth(ns), PosesInFrame)
-        self.pub_scene = codec.declare(session, keys.scene(ns), SceneUpdate, reliable=False)
-        self.pub_tf = codec.declare(session, keys.tf(ns), FrameTransforms, reliable=False)
+        self.pub_scene = codec.declare(session, keys.scene(ns), SceneUpdate)  # 10 Hz: BLOCK, so recordings are whole
+        self.pub_tf = codec.declare(session, keys.tf(ns), FrameTransforms)
         self.pub_events = codec.declare(session, keys.events(ns), pb.WorldEvent)
         self.pub_clock = codec.declare(session, keys.clock(ns), pb.Clock)
         self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), fifo(65536))
