@@ -72,3 +72,11 @@ def start_router(procs: Procs) -> str:
 def leftover(tag: str) -> list[str]:
     out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout.splitlines()
     return [line for line in out if "pgrep" not in line]
+
+
+def fly(out: Path, namespace: str, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    """`mavswarm run ARGS --out OUT --namespace NS --quiet`; asserts it completed, returns the process."""
+    r = subprocess.run(MAVSWARM + ["run", *args, "--out", str(out), "--namespace", namespace, "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r

@@ -1,13 +1,12 @@
 """Lockstep is deterministic: the same scenario and seed give the same truth and metrics."""
 
 import json
-import subprocess
 
 import numpy as np
 
 from agent.node import make_agent
 from mavswarm.scenario import load
-from tests.conftest import MAVSWARM, ROOT
+from tests.conftest import fly
 from world.sim import WorldSim
 
 
@@ -38,12 +37,7 @@ def test_same_seed_same_metrics_over_zenoh(tmp_path):
     runs = []
     for k in range(2):
         out = tmp_path / f"r{k}"
-        r = subprocess.run(
-            MAVSWARM + ["run", "--scenario", "exp4", "--agents", "3", "--duration", "3", "--seed", "7",
-                        "--out", str(out), "--namespace", f"det{k}{tmp_path.name[-6:]}", "--quiet"],
-            cwd=ROOT, capture_output=True, text=True, timeout=240,
-        )
-        assert r.returncode == 0, r.stderr[-1500:]
+        fly(out, f"det{k}{tmp_path.name[-6:]}", "--scenario", "exp4", "--agents", "3", "--duration", "3", "--seed", "7")
         m = json.loads((out / "metrics.json").read_text())
         for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99"):
             m.pop(timing)

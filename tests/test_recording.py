@@ -7,18 +7,13 @@ from collections import Counter
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from tests.conftest import MAVSWARM, ROOT, leftover
+from tests.conftest import MAVSWARM, ROOT, fly, leftover
 from wire import pb
 
 
 def test_run_records_every_key_with_embedded_schemas(tmp_path, namespace):
     out = tmp_path / "run"
-    r = subprocess.run(
-        MAVSWARM + ["run", "--scenario", "exp4", "--agents", "3", "--duration", "3", "--out", str(out),
-                    "--namespace", namespace, "--quiet"],
-        cwd=ROOT, capture_output=True, text=True, timeout=240,
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
+    r = fly(out, namespace, "--scenario", "exp4", "--agents", "3", "--duration", "3")
     assert "0 gaps" in r.stdout
     path = out / "run.mcap"
     assert path.exists() and not (out / "run.mcap.active").exists()
