@@ -36,7 +36,6 @@ class RuleParams:
     goal_arrival_radius: float = 3.0  # [m] inside it the goal pull falls linearly to 0; 0 = eq. (5) literally
     saturation: str = "prioritized"  # "prioritized" (in the order of ``priority``) or "uniform" (scale F_swarm)
     # prioritized order (Reynolds 1987): close neighbours, obstacles, the other neighbours, the goal
-    nearest: int = 0  # [-] > 0: react only to this many nearest tracked neighbours (topological range); 0 = all
     n_ref: float = 6.0  # [-] F_ind beyond d_close is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally
     d_close: float = 0.7  # [m] neighbours nearer than this act at full strength and first (collision avoidance)
 
@@ -74,9 +73,6 @@ def individual_parts(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> tuple[np.n
     if L.shape[0] == 0:
         return np.zeros(3), np.zeros(3)
     dist = np.linalg.norm(L, axis=1)
-    if 0 < p.nearest < L.shape[0]:
-        idx = np.argpartition(dist, int(p.nearest))[: int(p.nearest)]
-        L, dL, dist = L[idx], dL[idx], dist[idx]
     F = pair_forces(L, dL, p)
     near = dist < p.d_close
     close = F[near].sum(axis=0)

@@ -51,11 +51,6 @@ class AutopilotState:
         )
 
 
-def vee(S: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) skew-symmetric -> (N, 3)."""
-    return np.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], axis=1)
-
-
 def reference_step(ap: AutopilotState, vs: VehicleState, a_d: np.ndarray, dt: float, p: AutopilotParams) -> np.ndarray:
     """Advance the reference model in place; returns the feed-forward acceleration actually used (N, 3)."""
     a_ff = np.where(ap.failsafe[:, None], 0.0, a_d)
