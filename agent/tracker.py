@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
@@ -53,6 +54,19 @@ def los_covariance(
     sr2 = np.maximum(sigma_range(r), min_sigma) ** 2
     st2 = np.maximum(r * sigma_bearing, max(min_sigma, 1e-4)) ** 2
     return sr2[:, None, None] * uu + st2[:, None, None] * (np.eye(3) - uu)
+
+
+@lru_cache(maxsize=64)
+def _cv_model_cached(dt_key: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    F, Q = cv_model(max(dt_key, 1e-4), accel_sigma)
+    F.setflags(write=False)
+    Q.setflags(write=False)
+    return F, Q
+
+
+def cv_model_for(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """``cv_model`` for a frame period, cached (frames mostly share one dt); the arrays are read-only."""
+    return _cv_model_cached(round(dt, 9), accel_sigma)
 
 
 def cv_model(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -166,7 +180,6 @@ class Tracker:
     confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     extra: np.ndarray = field(default_factory=lambda: np.zeros(0))
     _next_id: int = 1
-    _model_cache: dict[float, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.params.backend == "batched":
@@ -179,14 +192,6 @@ class Tracker:
     def __len__(self) -> int:
         return self.ids.shape[0]
 
-    def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        key = round(dt, 9)
-        if key not in self._model_cache:
-            if len(self._model_cache) > 16:
-                self._model_cache.clear()
-            self._model_cache[key] = cv_model(max(dt, 1e-4), self.params.accel_sigma)
-        return self._model_cache[key]
-
     def step(self, dt: float, own_p: np.ndarray, own_v: np.ndarray, rel: np.ndarray, extra: np.ndarray | None = None) -> None:
         """Predict all tracks by ``dt`` [s] and update them with detections ``rel`` (M, 3) relative to the
         MAV (local frame axes). ``own_p``/``own_v`` (3,) are the MAV's odometry position and velocity."""
@@ -195,8 +200,7 @@ class Tracker:
         if len(self) == 0 and m == 0:
             return
         if len(self):
-            F, Q = self._model(dt)
-            self.bank.predict(F, Q)
+            self.bank.predict(*cv_model_for(dt, p.accel_sigma))
         z = rel + own_p[None, :]
         t_hit = np.zeros(len(self), bool)
         m_used = np.zeros(m, bool)
@@ -285,16 +289,12 @@ class TargetFilter:
     max_misses: int = 30
     bank: BatchedBank = field(default_factory=BatchedBank)
     misses: int = 0
-    _model_cache: dict[float, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     def step(self, dt: float, own_p: np.ndarray, own_v: np.ndarray, rel: np.ndarray | None) -> None:
         """Predict by ``dt`` and update with ``rel`` (3,), the goal relative to the MAV, or None."""
         has = self.bank.x.shape[0] == 1
         if has:
-            key = round(dt, 9)
-            if key not in self._model_cache:
-                self._model_cache = {key: cv_model(max(dt, 1e-4), self.accel_sigma)}
-            self.bank.predict(*self._model_cache[key])
+            self.bank.predict(*cv_model_for(dt, self.accel_sigma))
         if rel is None:
             self.misses += 1
             if has and self.misses > self.max_misses:

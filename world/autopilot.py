@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from world.vehicle import E3, G, Mixer, VehicleParams, VehicleState, allocate, cross
+from world.vehicle import E3, G, Mixer, VehicleParams, VehicleState, allocate, cross, gyroscopic
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,5 @@ def control(
     e_R = 0.5 * np.stack([X[:, 2, 1] - X[:, 1, 2], X[:, 0, 2] - X[:, 2, 0], X[:, 1, 0] - X[:, 0, 1]], axis=1)
     e_W = vs.W
     Jd = np.asarray(vp.inertia)
-    W = vs.W
-    M = -p.k_R * e_R - p.k_W * e_W + W[:, [1, 2, 0]] * W[:, [2, 0, 1]] * (Jd[[2, 0, 1]] - Jd[[1, 2, 0]])  # + W x J W
+    M = -p.k_R * e_R - p.k_W * e_W + gyroscopic(vs.W, Jd)
     return allocate(np.maximum(f, 0.0), M, vp, mixer)

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from mavswarm.scenario import Scenario
 from world.autopilot import AutopilotState, control, reference_step
 from world.sensors import SensorModel
-from world.vehicle import Mixer, VehicleState, step
+from world.vehicle import Mixer, VehicleState, step, yaw_matrices
 
 
 @dataclass(frozen=True)
@@ -42,13 +42,6 @@ class Contact:
     b: int  # other vehicle or obstacle index
     distance: float  # [m] centre distance (pair) or surface clearance (obstacle)
     t: float
-
-
-def yaw_matrices(yaw: np.ndarray) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    R = np.zeros((yaw.shape[0], 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-    return R
 
 
 @dataclass

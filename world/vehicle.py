@@ -75,11 +75,21 @@ class VehicleState:
     @staticmethod
     def hover(x: np.ndarray, yaw: np.ndarray, params: VehicleParams) -> "VehicleState":
         n = x.shape[0]
-        c, s = np.cos(yaw), np.sin(yaw)
-        R = np.zeros((n, 3, 3))
-        R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
         rotor = np.full((n, 4), params.mass * G / 4.0)
-        return VehicleState(x=x.astype(float).copy(), v=np.zeros((n, 3)), R=R, W=np.zeros((n, 3)), rotor=rotor)
+        return VehicleState(x=x.astype(float).copy(), v=np.zeros((n, 3)), R=yaw_matrices(yaw), W=np.zeros((n, 3)), rotor=rotor)
+
+
+def yaw_matrices(yaw: np.ndarray) -> np.ndarray:
+    """(N,) yaw angles [rad] -> (N, 3, 3) rotations about z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.zeros((yaw.shape[0], 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def gyroscopic(W: np.ndarray, J_diag: np.ndarray) -> np.ndarray:
+    """W x J W for a diagonal inertia J: (Wy Wz (Jz - Jy), Wz Wx (Jx - Jz), Wx Wy (Jy - Jx)); W (N, 3)."""
+    return W[:, [1, 2, 0]] * W[:, [2, 0, 1]] * (J_diag[[2, 0, 1]] - J_diag[[1, 2, 0]])
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -158,12 +168,11 @@ def step(
     v_new = s.v + (dt * (1.0 - kap / 2.0 + kap**2 / 6.0 - kap**3 / 24.0)) * acc
     x_new = s.x + dt * s.v + (dt * dt * (0.5 - kap / 6.0 + kap**2 / 24.0)) * acc
 
-    # J W' = M - W x J W: RK4 on W. With J diagonal, W x J W = (Wy Wz (Jz - Jy), Wz Wx (Jx - Jz), Wx Wy (Jy - Jx))
+    # J W' = M - W x J W: RK4 on W
     Jd = np.asarray(params.inertia)
-    gyro = Jd[[2, 0, 1]] - Jd[[1, 2, 0]]
 
     def wdot(W: np.ndarray) -> np.ndarray:
-        return (M - W[:, [1, 2, 0]] * W[:, [2, 0, 1]] * gyro) / Jd
+        return (M - gyroscopic(W, Jd)) / Jd
 
     k1 = wdot(s.W)
     k2 = wdot(s.W + 0.5 * dt * k1)
