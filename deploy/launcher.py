@@ -24,6 +24,7 @@ import zenoh
 from mavswarm import __version__
 from mavswarm.scenario import BUILTIN, Scenario, load
 from recorder.observer import RunObserver
+from recorder.report import write_report
 from wire import codec, keys, zconf
 from wire.channel import drain, fifo
 
@@ -247,10 +248,10 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         conf = zconf.make_config("client", [listen])
         with zenoh.open(conf) as session:
             result = _follow(args, sc, session, ns, group, world, agents, kill)
-        metrics, wall_ok = result
+        metrics, wall_ok, obs = result
     except KeyboardInterrupt:
         interrupted = True
-        metrics = None
+        metrics = obs = None
     finally:
         group.stop_all()
         for s, h in prev_handlers.items():
@@ -259,13 +260,18 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         print("\nmavswarm run: interrupted; all processes stopped", file=sys.stderr)
         return 130
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    report = write_report(out, metrics, obs.metrics)
     print(f"\nmavswarm run: {sc.name}, {n} agents, {args.mode}, seed {sc.run.seed} -> {out}")
     print(summary_table(metrics))
+    print(f"  report: {report}")
     if args.record:
         lines = (logs / "recorder.log").read_text().strip().splitlines() if (logs / "recorder.log").exists() else []
         try:
             rec = json.loads(lines[-1])
-            print(f"  recording: {rec['file']}: {rec['messages']} messages on {rec['keys']} keys, {rec['gaps']} gaps")
+            print(f"  recording: {', '.join(rec['files'])}: {rec['messages']} messages on {rec['keys']} keys, "
+                  f"{rec['dropped']} dropped, {rec['gaps']} gaps")
+            for key, c in rec["lossy_keys"].items():
+                print(f"    {key}: {c['dropped']} dropped, {c['gaps']} gaps")
         except (IndexError, ValueError, KeyError):
             print("  recording: the recorder did not report (see logs/recorder.err.log)")
     return 0 if wall_ok else 1
@@ -343,4 +349,4 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
             s.undeclare()
     wall = (t_end - t_start) if (t_start and t_end) else None
     metrics = obs.report(wall)
-    return metrics, world.proc.wait() == 0
+    return metrics, world.proc.wait() == 0, obs

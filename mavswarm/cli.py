@@ -127,11 +127,37 @@ def build_parser() -> Parser:
     record.add_argument("--out", type=Path, default=None, help="MCAP file (default runs/record-<UTC time>.mcap)")
     record.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="run facts to store as metadata")
     record.add_argument("--attach", action="append", default=[], type=Path, metavar="FILE", help="file to attach (a scenario)")
+    record.add_argument("--split-size", type=positive_float, default=None, metavar="MB",
+                        help="start a new file <stem>_<k>.mcap after this many MB")
+    record.add_argument("--split-duration", type=positive_float, default=None, metavar="S",
+                        help="start a new file <stem>_<k>.mcap after this many seconds")
+    record.add_argument("--queue-mb", type=positive_float, default=256.0, metavar="MB",
+                        help="the writer's queue; what does not fit is dropped and counted (default 256)")
     _zenoh_args(record, "client")
 
-    analyze = sub.add_parser("analyze", help="metrics of a run from its MCAP recording alone")
-    analyze.add_argument("file", type=Path)
-    analyze.add_argument("--out", type=Path, default=None, help="folder for metrics.json (default: the file's)")
+    analyze = sub.add_parser("analyze", help="metrics, figures and report of a run from its MCAP recording alone")
+    analyze.add_argument("file", type=Path, nargs="+", help="the recording (the parts of a split one in order)")
+    analyze.add_argument("--out", type=Path, default=None, help="folder for metrics.json, figures and report.md (default: the file's)")
+
+    recover = sub.add_parser("recover", help="a valid, indexed MCAP from a recording whose writer was killed")
+    recover.add_argument("file", type=Path)
+    recover.add_argument("-o", "--out", type=Path, default=None,
+                         help="output (default: X.mcap for X.mcap.active, else X.recovered.mcap)")
+
+    replay = sub.add_parser("replay", help="republish a recording over Zenoh with its recorded timing")
+    replay.add_argument("file", type=Path, nargs="+", help="the recording (the parts of a split one in order)")
+    replay.add_argument("--rate", type=float, default=1.0, help="playback speed, > 0 (default 1: as recorded)")
+    replay.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    replay.add_argument("--loop", action="store_true", help="play again from the start until interrupted")
+    replay.add_argument("--topics", nargs="+", default=[], metavar="KEY", help="only these keys (Zenoh key expressions)")
+    replay.add_argument("--exclude-topics", nargs="+", default=[], metavar="KEY", help="not these keys (key expressions)")
+    replay.add_argument("--clock", type=positive_float, nargs="?", const=100.0, default=None, metavar="HZ",
+                        help="publish the playback time on <ns>/replay/clock (default 100 Hz)")
+    _zenoh_args(replay, "client")
+    for a in replay._actions:
+        if a.dest == "namespace":
+            a.default = None
+            a.help = "namespace for --clock and the replay's token (default: the recording's)"
 
     router = sub.add_parser("router", help="a Zenoh router for agents, world and tools")
     _zenoh_args(router, "router")
@@ -184,7 +210,11 @@ def main(argv: list[str] | None = None) -> int:
                 if not f.is_file():
                     raise CliError(f"--attach {f}: no such file")
             out = args.out or Path("runs") / f"record-{dt.datetime.now(dt.timezone.utc):%Y%m%dT%H%M%SZ}.mcap"
-            return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach)
+            if out.suffix != ".mcap":
+                raise CliError(f"--out {out}: the file name must end in .mcap")
+            return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
+                             split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
+                             split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)))
         if args.command == "analyze":
             from recorder.analyze import AnalyzeError
             from recorder.analyze import main as analyze_main
@@ -192,6 +222,28 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 return analyze_main(args.file, args.out)
             except AnalyzeError as exc:
+                raise CliError(str(exc)) from None
+        if args.command == "recover":
+            from recorder.recover import RecoverError
+            from recorder.recover import main as recover_main
+
+            try:
+                return recover_main(args.file, args.out)
+            except RecoverError as exc:
+                raise CliError(str(exc)) from None
+        if args.command == "replay":
+            from recorder import replay
+            from recorder.reading import RecordingError
+
+            if not (args.rate > 0 and math.isfinite(args.rate)):
+                raise CliError(f"--rate {args.rate}: must be a number > 0 (1 = recorded speed, 10 = ten times faster)")
+            if not (args.start_offset >= 0 and math.isfinite(args.start_offset)):
+                raise CliError(f"--start-offset {args.start_offset}: must be a number of seconds >= 0")
+            try:
+                return replay.main(zconf.config_from_args(args), args.file, rate=args.rate, start_offset=args.start_offset,
+                                   loop=args.loop, topics=args.topics, exclude=args.exclude_topics, clock_hz=args.clock,
+                                   namespace=args.namespace)
+            except (replay.ReplayError, RecordingError) as exc:
                 raise CliError(str(exc)) from None
         if args.command == "router":
             from deploy import router

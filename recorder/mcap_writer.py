@@ -1,13 +1,19 @@
 """Writing Zenoh traffic to MCAP: one channel per key, the bytes as they came, schemas embedded.
 
-``RunWriter`` is a context manager: it writes to ``<path>.active`` and renames to ``<path>`` when closed,
-so a file without the suffix is always complete and indexed. Every protobuf schema named in a sample's
-encoding is embedded as a FileDescriptorSet (mavswarm's own types and Foxglove's), so any MCAP reader can
-decode the file without mavswarm.
+``RunWriter`` is a context manager. Each file is written as ``<name>.active`` and renamed to ``<name>``
+when it is closed, so a file without the suffix is always complete and indexed. Every protobuf schema named
+in a sample's encoding is embedded as a FileDescriptorSet (mavswarm's own types and Foxglove's), so any
+MCAP reader decodes the file without mavswarm. Liveliness tokens are recorded on a channel named after the
+token, as JSON ``{"alive": true|false}``.
+
+With ``split_bytes`` or ``split_s`` the recording rolls over to ``<stem>_0.mcap``, ``<stem>_1.mcap``, ...
+(the rosbag2 naming); every file holds the run metadata, the attachments and the schemas it needs, and the
+per-key counts of its own span.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +30,11 @@ from mavswarm import __version__
 from wire import pb  # noqa: F401  (registers mavswarm.v1 types)
 
 PROFILE = "mavswarm"
+LIVELINESS_SCHEMA = "mavswarm.Liveliness"
+_LIVELINESS_JSONSCHEMA = json.dumps({
+    "title": LIVELINESS_SCHEMA, "type": "object",
+    "properties": {"alive": {"type": "boolean", "description": "the token was declared (true) or undeclared"}},
+}).encode()
 
 
 def message_class(schema: str) -> Any | None:
@@ -35,100 +46,173 @@ def message_class(schema: str) -> Any | None:
     return message_factory.GetMessageClass(desc)
 
 
-def stamp_ns(msg: Any) -> int | None:
-    """The sim time a message carries: our Header, or a Foxglove timestamp."""
-    fields = msg.DESCRIPTOR.fields_by_name
-    if "header" in fields:
-        return int(msg.header.stamp_ns)
-    if "timestamp" in fields:
-        return msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos
-    for name in ("transforms", "entities"):
-        if name in fields and len(getattr(msg, name)):
-            ts = getattr(msg, name)[0].timestamp
-            return ts.seconds * 1_000_000_000 + ts.nanos
-    return None
-
-
 @dataclass
 class KeyCounts:
+    """What one key brought: messages written, dropped by the recorder's own queue, missing upstream."""
+
     received: int = 0
-    gaps: int = 0  # messages missing by the publisher's sequence numbers
+    dropped: int = 0
+    gaps: int = 0  # messages missing by the publisher's sequence numbers (lost before the recorder)
     last_seq: int | None = None
 
-    def see(self, seq: int | None) -> None:
-        self.received += 1
-        if seq is not None:
-            if self.last_seq is not None and seq > self.last_seq + 1:
-                self.gaps += seq - self.last_seq - 1
-            self.last_seq = seq
+    def text(self) -> str:
+        return f"received={self.received} dropped={self.dropped} gaps={self.gaps} last_seq={self.last_seq}"
+
+
+def parse_counts(text: str) -> dict[str, int | None]:
+    """The fields of a ``mavswarm.counts`` metadata value."""
+    out: dict[str, int | None] = {}
+    for item in text.split():
+        k, _, v = item.partition("=")
+        out[k] = None if v == "None" else int(v)
+    return out
+
+
+def split_names(path: Path, index: int) -> Path:
+    return path.with_name(f"{path.stem}_{index}{path.suffix}")
 
 
 @dataclass
 class RunWriter:
+    """One recording, possibly split over several files; ``write`` takes each sample as it came."""
+
     path: Path
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: list[tuple[str, bytes, str, int]] = field(default_factory=list)
+    split_bytes: int | None = None
+    split_s: float | None = None
     chunk_size: int = 1 << 20
-    counts: dict[str, KeyCounts] = field(default_factory=dict)
-    undecodable: int = 0
+    files: list[Path] = field(default_factory=list)
+    totals: dict[str, KeyCounts] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.path = Path(self.path)
-        self.active = self.path.with_name(self.path.name + ".active")
+        self._index = 0
+        self._f = None
+        self._open()
+
+    # ---- files ---------------------------------------------------------------------------------
+
+    @property
+    def split(self) -> bool:
+        return self.split_bytes is not None or self.split_s is not None
+
+    @property
+    def current(self) -> Path:
+        return split_names(self.path, self._index) if self.split else self.path
+
+    @property
+    def active(self) -> Path:
+        return self.current.with_name(self.current.name + ".active")
+
+    def _open(self) -> None:
         self._f = open(self.active, "wb")
         self._w = Writer(self._f, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library=f"mavswarm {__version__}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self.counts: dict[str, KeyCounts] = {}
+        self._first_log: int | None = None
+        for name, data in self.metadata.items():
+            self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
+        for name, data, media, t in self.attachments:
+            self._w.add_attachment(create_time=t, log_time=t, name=name, media_type=media, data=data)
+
+    def _close_file(self) -> None:
+        self._w.add_metadata("mavswarm.counts", {k: c.text() for k, c in sorted(self.counts.items())})
+        self._w.finish()
+        self._f.close()
+        os.replace(self.active, self.current)
+        self.files.append(self.current)
+
+    def _maybe_split(self, log_time_ns: int) -> None:
+        if self._first_log is None:
+            self._first_log = log_time_ns
+            return
+        by_size = self.split_bytes is not None and self._f.tell() >= self.split_bytes
+        by_time = self.split_s is not None and log_time_ns - self._first_log >= self.split_s * 1e9
+        if by_size or by_time:
+            self._close_file()
+            self._index += 1
+            self._open()
+            self._first_log = log_time_ns
+
+    # ---- records -------------------------------------------------------------------------------
+
+    def _schema_id(self, schema: str) -> int:
+        if schema not in self._schemas:
+            if schema == LIVELINESS_SCHEMA:
+                self._schemas[schema] = self._w.register_schema(schema, "jsonschema", _LIVELINESS_JSONSCHEMA)
+            else:
+                cls = message_class(schema) if schema else None
+                if cls is None:
+                    self._schemas[schema] = 0  # an unknown type: stored as raw bytes without a schema
+                else:
+                    fds = build_file_descriptor_set(cls)
+                    self._schemas[schema] = self._w.register_schema(schema, "protobuf", fds.SerializeToString())
+        return self._schemas[schema]
+
+    def _channel(self, key: str, schema: str) -> int:
+        ch = self._channels.get(key)
+        if ch is None:
+            sid = self._schema_id(schema)
+            encoding = "json" if schema == LIVELINESS_SCHEMA else ("protobuf" if sid else "")
+            ch = self._channels[key] = self._w.register_channel(key, encoding, sid, {"schema": schema})
+        return ch
+
+    def _counts(self, key: str) -> tuple[KeyCounts, KeyCounts]:
+        """This file's counts of ``key`` and the recording's."""
+        c = self.counts.get(key)
+        if c is None:
+            c = self.counts[key] = KeyCounts()
+        t = self.totals.get(key)
+        if t is None:
+            t = self.totals[key] = KeyCounts()
+        return c, t
+
+    def write(self, key: str, payload: bytes, schema: str, log_time_ns: int, seq: int | None,
+              stamp_ns: int | None) -> None:
+        """One sample: ``payload`` as it came on ``key``, its encoding's ``schema`` name, sequence number and
+        sim stamp (``publish_time``; the arrival time where the publisher sent none)."""
+        if self.split:
+            self._maybe_split(log_time_ns)
+        ch = self._channel(key, schema)
+        for c in self._counts(key):
+            c.received += 1
+            if seq is not None:
+                c.last_seq = seq
+        self._w.add_message(ch, log_time=log_time_ns, data=payload,
+                            publish_time=log_time_ns if stamp_ns is None or stamp_ns < 0 else stamp_ns,
+                            sequence=(seq or 0) & 0xFFFFFFFF)
+
+    def liveliness(self, key: str, alive: bool, log_time_ns: int) -> None:
+        if self.split:
+            self._maybe_split(log_time_ns)
+        ch = self._channel(key, LIVELINESS_SCHEMA)
+        for c in self._counts(key):
+            c.received += 1
+        self._w.add_message(ch, log_time=log_time_ns, data=b'{"alive": true}' if alive else b'{"alive": false}',
+                            publish_time=log_time_ns, sequence=0)
+
+    def account(self, key: str, dropped: int = 0, gaps: int = 0) -> None:
+        """``dropped`` samples of ``key`` the recorder's own queue could not hold and ``gaps`` that never
+        reached it (by the sequence numbers), counted since the last call."""
+        for c in self._counts(key):
+            c.dropped += dropped
+            c.gaps += gaps
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the disk: a killed writer loses at most what came since."""
+        self._w.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        if self._f is None or self._f.closed:
+            return
+        self._close_file()
 
     def __enter__(self) -> "RunWriter":
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    def _schema_id(self, schema: str) -> int:
-        if schema not in self._schemas:
-            cls = message_class(schema) if schema else None
-            if cls is None:
-                self._schemas[schema] = 0  # no schema: raw bytes
-            else:
-                fds = build_file_descriptor_set(cls)
-                self._schemas[schema] = self._w.register_schema(schema, "protobuf", fds.SerializeToString())
-        return self._schemas[schema]
-
-    def write(self, key: str, payload: bytes, schema: str, log_time_ns: int, seq: int | None) -> None:
-        """One sample: ``payload`` as it came on ``key``, its encoding's ``schema`` name and sequence number."""
-        if key not in self._channels:
-            sid = self._schema_id(schema)
-            self._channels[key] = self._w.register_channel(key, "protobuf" if sid else "", sid, {"schema": schema})
-        cls = message_class(schema) if schema else None
-        publish = log_time_ns
-        if cls is not None:
-            try:
-                stamp = stamp_ns(cls.FromString(payload))
-                publish = stamp if stamp is not None else log_time_ns
-            except Exception:  # a malformed sample is recorded as it came, stamped on arrival
-                self.undecodable += 1
-        counts = self.counts.setdefault(key, KeyCounts())
-        counts.see(seq)
-        self._w.add_message(self._channels[key], log_time=log_time_ns, data=payload, publish_time=publish,
-                            sequence=(seq or 0) & 0xFFFFFFFF)
-
-    def metadata(self, name: str, data: dict[str, str]) -> None:
-        self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
-
-    def attachment(self, name: str, data: bytes, media_type: str, time_ns: int) -> None:
-        self._w.add_attachment(create_time=time_ns, log_time=time_ns, name=name, media_type=media_type, data=data)
-
-    def flush(self) -> None:
-        """Close the chunk in progress and push it to the file: a killed writer loses at most what came since."""
-        self._w.flush()
-        os.fsync(self._f.fileno())
-
-    def close(self) -> None:
-        if self._f.closed:
-            return
-        self.metadata("mavswarm.counts", {k: f"received={c.received} gaps={c.gaps} last_seq={c.last_seq}"
-                                          for k, c in sorted(self.counts.items())})
-        self._w.finish()
-        self._f.close()
-        os.replace(self.active, self.path)

@@ -59,6 +59,7 @@ class MetricsAccumulator:
     _x_final: np.ndarray | None = None
     _err2_sum: float = 0.0
     _err_n: int = 0
+    loc_samples: list[np.ndarray] = field(default_factory=list)  # (M, 2) per status: true range, error [m]
 
     def add_local_frame(self, i: int, yaw: float) -> None:
         self.local_yaw[i] = yaw
@@ -120,9 +121,23 @@ class MetricsAccumulator:
         c, s = math.cos(yaw), math.sin(yaw)
         R_world_local = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         true_rel = np.delete(x - x[agent], agent, axis=0) @ R_world_local  # world -> local axes
-        d = np.linalg.norm(rel_local[:, None, :] - true_rel[None, :, :], axis=2).min(axis=1)
+        dist = np.linalg.norm(rel_local[:, None, :] - true_rel[None, :, :], axis=2)
+        nearest = dist.argmin(axis=1)
+        d = dist[np.arange(len(nearest)), nearest]
+        self.loc_samples.append(np.column_stack([np.linalg.norm(true_rel[nearest], axis=1), d]))
         self._err2_sum += float((d**2).sum())
         self._err_n += d.size
+
+    def truth_history(self) -> tuple[np.ndarray, np.ndarray]:
+        """(T,) sim times [s] and (T, N, 3) positions of every truth sample, in time order."""
+        stamps = sorted(self._truth)
+        if not stamps:
+            return np.zeros(0), np.zeros((0, self.agents, 3))
+        return np.array(stamps) * 1e-9, np.stack([self._truth[s] for s in stamps])
+
+    def localization_errors(self) -> np.ndarray:
+        """(K, 2): for every confirmed track published, the true range to its neighbour and its error [m]."""
+        return np.concatenate(self.loc_samples) if self.loc_samples else np.zeros((0, 2))
 
     def equilibrium(self) -> tuple[float | None, float | None]:
         """(equilibrium time [s], settled mean closest-neighbour distance [m])."""

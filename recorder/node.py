@@ -1,4 +1,12 @@
-"""``mavswarm record``: every message under ``<ns>/**`` into one MCAP file, as it came."""
+"""``mavswarm record``: every message under ``<ns>/**`` and every liveliness token into MCAP, as it came.
+
+Two threads. The main thread drains Zenoh's own FIFO (Rust side, so the network never waits on Python),
+stamps each sample's arrival, counts sequence gaps per key and hands the sample to a bounded queue; when
+the queue is full the sample is dropped and counted, never blocking the swarm behind the recorder. The
+writer thread empties the queue into the ``mcap`` writer and flushes a chunk at least every
+``FLUSH_S`` seconds, so a killed recorder loses at most that much (``mavswarm recover`` reads the rest).
+SIGINT and SIGTERM finalise the file.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +15,8 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
@@ -15,37 +25,161 @@ from recorder.mcap_writer import RunWriter
 from wire import codec, keys
 from wire.channel import drain, fifo
 
-FLUSH_S = 1.0  # [s] at most this much is lost when the recorder is killed
+FLUSH_S = 0.5  # [s] between chunk flushes: at most this much (plus the queue) is lost to a kill -9
+IDLE_S = 0.001  # [s] the reader sleeps when Zenoh had nothing
+QUIET_S = 0.2  # [s] on SIGINT/SIGTERM, what is still arriving is recorded until this long passes without any
+LINGER_S = 3.0  # [s] ... but no longer than this
 
 
-def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: list[Path]) -> int:
+@dataclass
+class Ledger:
+    """Per key, since the writer last looked: samples the queue dropped and sequence numbers never seen."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    last_seq: dict[str, int] = field(default_factory=dict)
+    pending: dict[str, list[int]] = field(default_factory=dict)  # key -> [dropped, gaps]
+
+    def see(self, key: str, seq: int | None) -> None:
+        if seq is None:
+            return
+        last = self.last_seq.get(key)
+        self.last_seq[key] = seq
+        if last is not None and seq > last + 1:
+            with self.lock:
+                self.pending.setdefault(key, [0, 0])[1] += seq - last - 1
+
+    def drop(self, key: str) -> None:
+        with self.lock:
+            self.pending.setdefault(key, [0, 0])[0] += 1
+
+    def take(self) -> dict[str, list[int]]:
+        with self.lock:
+            out, self.pending = self.pending, {}
+        return out
+
+
+@dataclass
+class Queue:
+    """Bounded by bytes: ``offer`` refuses (and the caller counts a drop) instead of blocking."""
+
+    max_bytes: int
+    items: deque = field(default_factory=deque)
+    size: int = 0
+    closed: bool = False
+    cond: threading.Condition = field(default_factory=threading.Condition)
+
+    def offer(self, item: tuple, nbytes: int) -> bool:
+        with self.cond:
+            if self.size + nbytes > self.max_bytes:
+                return False
+            self.items.append((item, nbytes))
+            self.size += nbytes
+            self.cond.notify()
+            return True
+
+    def take_all(self, timeout: float) -> list[tuple]:
+        with self.cond:
+            if not self.items and not self.closed:
+                self.cond.wait(timeout)
+            out = [item for item, _ in self.items]
+            self.items.clear()
+            self.size = 0
+            return out
+
+    def close(self) -> None:
+        with self.cond:
+            self.closed = True
+            self.cond.notify()
+
+
+def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseException]) -> None:
+    last_flush = time.monotonic()
+    try:
+        while True:
+            batch = q.take_all(timeout=0.1)
+            for kind, key, payload, schema, t, seq, stamp in batch:
+                if kind == "data":
+                    w.write(key, payload, schema, t, seq, stamp)
+                else:
+                    w.liveliness(key, kind == "alive", t)
+            for key, (dropped, gaps) in ledger.take().items():
+                w.account(key, dropped, gaps)
+            if time.monotonic() - last_flush >= FLUSH_S:
+                w.flush()
+                last_flush = time.monotonic()
+            if q.closed and not batch and not q.items:
+                break
+    except BaseException as exc:  # a full disk: stop writing, report, let the main thread finish
+        errors.append(exc)
+
+
+def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: list[Path], *,
+         split_bytes: int | None = None, split_s: float | None = None, queue_bytes: int = 256 << 20) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     out.parent.mkdir(parents=True, exist_ok=True)
-    with zenoh.open(conf) as session, RunWriter(out) as w:
-        w.metadata("mavswarm.run", {**meta, "namespace": ns})
-        for path in attach:
-            w.attachment(path.name, path.read_bytes(), "application/toml", time.time_ns())
-        sub = session.declare_subscriber(keys.everything(ns), fifo(1 << 16))
-        token = session.liveliness().declare_token(f"{ns}/alive/recorder")
-        print(f"mavswarm record: writing {w.active}", file=sys.stderr, flush=True)
-        last_flush = time.monotonic()
-        while True:
-            batch = drain(sub)
-            for s in batch:
-                w.write(str(s.key_expr), s.payload.to_bytes(), codec.schema_of(s.encoding), time.time_ns(),
-                        codec.unpack_seq(s.attachment))
-            if time.monotonic() - last_flush >= FLUSH_S:
-                w.flush()
-                last_flush = time.monotonic()
-            if stop.is_set() and not batch:
-                break
-            if not batch:
-                time.sleep(0.01)
-        token.undeclare()
-        sub.undeclare()
-        summary = {"file": str(out), "keys": len(w.counts), "messages": sum(c.received for c in w.counts.values()),
-                   "gaps": sum(c.gaps for c in w.counts.values()), "undecodable": w.undecodable}
+    now = time.time_ns()
+    w = RunWriter(out, metadata={"mavswarm.run": {**meta, "namespace": ns}},
+                  attachments=[(p.name, p.read_bytes(), "application/toml" if p.suffix == ".toml" else "application/octet-stream", now)
+                               for p in attach],
+                  split_bytes=split_bytes, split_s=split_s)
+    q = Queue(queue_bytes)
+    ledger = Ledger()
+    errors: list[BaseException] = []
+    writer = threading.Thread(target=_writer_loop, args=(w, q, ledger, errors), name="mcap-writer", daemon=True)
+    writer.start()
+    try:
+        with zenoh.open(conf) as session:
+            sub = session.declare_subscriber(keys.everything(ns), fifo(1 << 16))
+            live = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
+            token = session.liveliness().declare_token(f"{ns}/alive/recorder")
+            print(f"mavswarm record: writing {w.active}", file=sys.stderr, flush=True)
+            quiet_since = linger_until = None
+            while not errors:
+                got = False
+                for s in drain(live):
+                    got = True
+                    kind = "alive" if s.kind == zenoh.SampleKind.PUT else "gone"
+                    item = (kind, str(s.key_expr), b"", "", time.time_ns(), None, None)
+                    if not q.offer(item, 64):
+                        ledger.drop(item[1])
+                for s in drain(sub, 4096):
+                    got = True
+                    key = str(s.key_expr)
+                    payload = s.payload.to_bytes()
+                    seq, stamp = codec.unpack_attachment(s.attachment)
+                    ledger.see(key, seq)
+                    if not q.offer(("data", key, payload, codec.schema_of(s.encoding), time.time_ns(), seq, stamp),
+                                   len(payload) + 128):
+                        ledger.drop(key)
+                now = time.monotonic()
+                if stop.is_set():
+                    if linger_until is None:
+                        linger_until = now + LINGER_S
+                    if got:
+                        quiet_since = None
+                    elif quiet_since is None:
+                        quiet_since = now
+                    if (quiet_since is not None and now - quiet_since >= QUIET_S) or now >= linger_until:
+                        break
+                if not got:
+                    time.sleep(IDLE_S)
+            token.undeclare()
+            live.undeclare()
+            sub.undeclare()
+    finally:
+        q.close()
+        writer.join()
+        if not errors:
+            w.close()
+    if errors:
+        print(f"mavswarm record: error: writing {w.active} failed: {errors[0]}", file=sys.stderr)
+        return 1
+    lossy = {k: {"dropped": c.dropped, "gaps": c.gaps} for k, c in sorted(w.totals.items()) if c.dropped or c.gaps}
+    summary = {"files": [str(p) for p in w.files], "keys": len(w.totals),
+               "messages": sum(c.received for c in w.totals.values()),
+               "dropped": sum(c.dropped for c in w.totals.values()),
+               "gaps": sum(c.gaps for c in w.totals.values()), "lossy_keys": lossy}
     print(json.dumps(summary), flush=True)
     return 0

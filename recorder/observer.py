@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
 from mavswarm import __version__
 from mavswarm.scenario import Scenario
+from recorder.mcap_writer import message_class
 from recorder.metrics import MetricsAccumulator
 from wire import codec, pb
 from world.viz import truth_positions
@@ -31,15 +32,20 @@ def accumulator_for(sc: Scenario) -> MetricsAccumulator:
 
 @dataclass
 class RunObserver:
-    """Feed it (key, payload, schema) of every message; it keeps metrics, progress and the world's events."""
+    """Feed it (key, payload, schema) of every message; it keeps metrics, progress and the world's events.
+
+    ``types`` resolves a schema name to the class that decodes it: mavswarm's generated classes for a live
+    run, classes built from the recording's own schemas for ``mavswarm analyze``.
+    """
 
     scenario: Scenario
     ns: str
+    types: Callable[[str], type | None] = message_class
     metrics: MetricsAccumulator = field(init=False)
-    clock: pb.Clock | None = None
+    clock: object | None = None
     started: bool = False
     finished: bool = False
-    events: list[pb.WorldEvent] = field(default_factory=list)
+    events: list = field(default_factory=list)
     malformed: int = 0
     step_us: list[float] = field(default_factory=list)
     agent_malformed: dict[int, int] = field(default_factory=dict)
@@ -47,18 +53,24 @@ class RunObserver:
     def __post_init__(self) -> None:
         self.metrics = accumulator_for(self.scenario)
 
+    def _decode(self, name: str, payload: bytes, schema: str | None, check_finite: bool = True):
+        cls = self.types(name)
+        if cls is None:
+            raise codec.Malformed(f"no schema {name}")
+        return codec.decode(cls, payload, schema, check_finite=check_finite)
+
     def feed(self, key: str, payload: bytes, schema: str | None) -> None:
         ns = self.ns
         try:
             if key == f"{ns}/world/truth":
-                msg = codec.decode(PosesInFrame, payload, schema, check_finite=False)
+                msg = self._decode("foxglove.PosesInFrame", payload, schema, check_finite=False)
                 stamp = msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos
                 x = truth_positions(msg)
                 if not np.isfinite(x).all():
                     raise codec.Malformed("truth with a non-finite position")
                 self.metrics.add_truth(stamp, x)
             elif key.startswith(f"{ns}/agent/") and key.endswith("/status"):
-                st = codec.decode(pb.AgentStatus, payload, schema, check_finite=False)
+                st = self._decode("mavswarm.v1.AgentStatus", payload, schema, check_finite=False)
                 rel = np.array([[t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z] for t in st.tracks], float).reshape(-1, 3)
                 if not np.isfinite(rel).all():
                     raise codec.Malformed("status track with a non-finite position")
@@ -66,7 +78,7 @@ class RunObserver:
                 self.step_us.append(st.step_time_us)
                 self.agent_malformed[st.agent_id] = st.rx_malformed
             elif key == f"{ns}/world/events":
-                ev = codec.decode(pb.WorldEvent, payload, schema)
+                ev = self._decode("mavswarm.v1.WorldEvent", payload, schema)
                 self.events.append(ev)
                 if ev.kind == pb.EVENT_KIND_RUN_STARTED:
                     self.started = True
@@ -75,7 +87,7 @@ class RunObserver:
                 elif ev.kind == pb.EVENT_KIND_AGENT_JOINED and ev.HasField("local_origin_world") and ev.agents:
                     self.metrics.add_local_frame(ev.agents[0], ev.local_yaw_world)
             elif key == f"{ns}/world/clock":
-                self.clock = codec.decode(pb.Clock, payload, schema)
+                self.clock = self._decode("mavswarm.v1.Clock", payload, schema)
         except codec.Malformed:
             self.malformed += 1
 

@@ -1,53 +1,91 @@
-"""`mavswarm run` records every key to MCAP; a third-party reader decodes it with the embedded schemas."""
+"""Recording: `mavswarm run` records every key; the recorder finalises on SIGTERM, splits, counts drops;
+`recover` reads what a killed recorder left; a third-party reader decodes with the embedded schemas."""
 
 import json
+import os
+import signal
 import subprocess
+import time
 from collections import Counter
+from pathlib import Path
 
+import pytest
+import zenoh
+from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from tests.conftest import MAVSWARM, ROOT, fly, leftover
-from wire import pb
+from recorder.mcap_writer import RunWriter, parse_counts
+from recorder.recover import RecoverError, recover
+from tests.conftest import MAVSWARM, ROOT, fly, leftover, start_router
+from wire import codec, keys, pb, zconf
 
 
-def test_run_records_every_key_with_embedded_schemas(tmp_path, namespace):
-    out = tmp_path / "run"
-    r = fly(out, namespace, "--scenario", "exp4", "--agents", "3", "--duration", "3")
-    assert "0 gaps" in r.stdout
+class JsonDecoderFactory(McapDecoderFactory):
+    """What any MCAP tool does for a ``json`` channel (the liveliness channels)."""
+
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+def read_all(path: Path):
+    """(topic, sequence, publish_time, decoded) for every message, decoded with the file's own schemas only."""
+    out = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        for _, channel, message, decoded in reader.iter_decoded_messages():
+            out.append((channel.topic, message.sequence, message.publish_time, decoded))
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    return out, meta
+
+
+@pytest.fixture(scope="module")
+def exp4_run(tmp_path_factory):
+    """One short recorded run shared by the tests that read it."""
+    import uuid
+
+    ns = f"t{uuid.uuid4().hex[:10]}"
+    out = tmp_path_factory.mktemp("exp4") / "run"
+    r = fly(out, ns, "--scenario", "exp4", "--agents", "3", "--duration", "3")
+    return out, ns, r
+
+
+def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
+    out, namespace, r = exp4_run
+    assert "0 dropped, 0 gaps" in r.stdout
     path = out / "run.mcap"
     assert path.exists() and not (out / "run.mcap.active").exists()
+    msgs, meta = read_all(path)
     counts, last_seq, types = Counter(), {}, {}
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        summary = reader.get_summary()
-        assert summary is not None and summary.statistics.message_count > 0
-        for schema, channel, message, decoded in reader.iter_decoded_messages():
-            counts[channel.topic] += 1
-            last_seq[channel.topic] = message.sequence
-            types[channel.topic] = type(decoded)
-            assert message.publish_time <= 3_100_000_000  # sim stamps, not wall time
-        meta = {m.name: m.metadata for m in reader.iter_metadata()}
-        attachments = {a.name: a.data for a in reader.iter_attachments()}
-    expected = {f"{namespace}/world/{k}" for k in ("truth", "scene", "tf", "events", "clock")}
-    expected |= {f"{namespace}/agent/{i}/{k}" for i in range(3) for k in ("sensors", "setpoint", "status")}
-    assert set(counts) == expected
+    for topic, seq, publish, decoded in msgs:
+        counts[topic] += 1
+        last_seq[topic] = seq
+        types[topic] = type(decoded)
+        if not topic.startswith(f"{namespace}/alive/"):
+            assert publish <= 3_100_000_000  # sim stamps from the attachment, not wall time
+    world = {f"{namespace}/world/{k}" for k in ("truth", "scene", "tf", "events", "clock")}
+    agents = {f"{namespace}/agent/{i}/{k}" for i in range(3) for k in ("sensors", "setpoint", "status")}
+    alive = {f"{namespace}/alive/{k}" for k in ("world", "launcher", "recorder", "agent/0", "agent/1", "agent/2")}
+    assert set(counts) == world | agents | alive
     # every publisher numbers its puts 1, 2, 3, ...: the last sequence number equals the count (0 lost)
-    for topic, n in counts.items():
-        assert last_seq[topic] == n, topic
+    for topic in world | agents:
+        assert last_seq[topic] == counts[topic], topic
+        c = parse_counts(meta["mavswarm.counts"][topic])
+        assert c == {"received": counts[topic], "dropped": 0, "gaps": 0, "last_seq": counts[topic]}
     # decoded with classes built from the file's own FileDescriptorSets, not mavswarm's
     assert types[f"{namespace}/agent/0/setpoint"] is not pb.Setpoint
     assert types[f"{namespace}/agent/0/setpoint"].DESCRIPTOR.full_name == "mavswarm.v1.Setpoint"
     assert types[f"{namespace}/world/truth"].DESCRIPTOR.full_name == "foxglove.PosesInFrame"
+    assert types[f"{namespace}/world/scene"].DESCRIPTOR.full_name == "foxglove.SceneUpdate"
     assert counts[f"{namespace}/world/truth"] == 91  # ticks 0..90, every tick
+    assert [d for t, _, _, d in msgs if t == f"{namespace}/alive/agent/1"][0] == {"alive": True}
     assert meta["mavswarm.run"]["scenario"] == "exp4" and meta["mavswarm.run"]["agents"] == "3"
-    assert "gaps=0" in meta["mavswarm.counts"][f"{namespace}/agent/1/sensors"]
-    assert b"name = \"exp4\"" in attachments["scenario.toml"]
     assert leftover(namespace) == []
-    live = json.loads((out / "metrics.json").read_text())
-    assert live["collisions"] == 0
+    # the report `mavswarm run` writes next to metrics.json
+    assert (out / "report.md").exists() and (out / "snapshots.png").stat().st_size > 10_000
 
-    # the same metrics from the file alone (timings aside: they come from the recorder's clock)
+    # the same metrics and report from the file alone (timings aside: they come from the recorder's clock)
+    live = json.loads((out / "metrics.json").read_text())
     a = subprocess.run(MAVSWARM + ["analyze", str(path), "--out", str(tmp_path / "an")], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert a.returncode == 0, a.stderr
@@ -55,9 +93,199 @@ def test_run_records_every_key_with_embedded_schemas(tmp_path, namespace):
     for timing in ("wall_s", "rtf"):
         assert abs(offline.pop(timing) - live.pop(timing)) < 0.5 * live.get("sim_duration_s", 3)
     assert offline == live
+    report = (tmp_path / "an" / "report.md").read_text()
+    for fig in ("neighbour_distance.png", "snapshots.png", "localization_error.png"):
+        assert f"]({fig})" in report and (tmp_path / "an" / fig).stat().st_size > 5_000
+    assert "| `collisions` | 0 |" in report
 
-    # a truncated file is refused with one clear line, never a traceback
+    # a truncated file is refused with one clear line that says what to do, never a traceback
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     a = subprocess.run(MAVSWARM + ["analyze", str(cut)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert a.returncode == 2 and "Traceback" not in a.stderr and "cut.mcap" in a.stderr
+    assert a.returncode == 2 and "Traceback" not in a.stderr and "cut.mcap" in a.stderr and "recover" in a.stderr
+
+
+# ---- the recorder on its own ---------------------------------------------------------------------
+
+
+def _wait_token(session, key: str, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(str(r.ok.key_expr) == key for r in session.liveliness().get(key, timeout=1.0) if r.ok):
+            return
+    raise AssertionError(f"no liveliness token {key}")
+
+
+def _start_recorder(procs, endpoint, namespace, out, *extra):
+    p = procs.start(["record", "--out", str(out), "--connect", endpoint, "--namespace", namespace, *extra],
+                    stdout=subprocess.PIPE)
+    return p
+
+
+def _publish(session, key: str, n: int, size: int = 200, period_s: float = 0.0, msg_type=pb.AgentStatus):
+    """``n`` messages of about ``size`` bytes on ``key`` (sequence numbers 1..n, stamp k ms)."""
+    pub = codec.declare(session, key, msg_type)
+    t0 = time.perf_counter()
+    for k in range(1, n + 1):
+        msg = pb.AgentStatus(agent_id=k % 7)
+        msg.header.stamp_ns = k * 1_000_000
+        msg.header.frame_id = "x" * max(0, size - 20)
+        pub.put(msg)
+        if period_s:
+            delay = t0 + k * period_s - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+    pub.undeclare()
+
+
+def _summary(p: subprocess.Popen) -> dict:
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err.decode()[-2000:]
+    return json.loads(out.decode().strip().splitlines()[-1])
+
+
+def test_sigterm_finalises_the_file_with_nothing_lost(procs, namespace, tmp_path):
+    endpoint = start_router(procs)
+    out = tmp_path / "rec.mcap"
+    rec = _start_recorder(procs, endpoint, namespace, out)
+    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
+        _wait_token(s, f"{namespace}/alive/recorder")
+        for i in range(4):
+            _publish(s, f"{namespace}/pub/{i}", 500, msg_type=pb.AgentStatus)
+        # SIGTERM right after the last put: what was sent before it is still recorded, then the file closes
+        rec.send_signal(signal.SIGTERM)
+        summary = _summary(rec)
+    assert out.exists() and not out.with_name("rec.mcap.active").exists()
+    msgs, meta = read_all(out)
+    for i in range(4):
+        seqs = [seq for t, seq, _, _ in msgs if t == f"{namespace}/pub/{i}"]
+        assert seqs == list(range(1, 501))
+        assert parse_counts(meta["mavswarm.counts"][f"{namespace}/pub/{i}"])["received"] == 500
+    stamps = [p for t, _, p, _ in msgs if t == f"{namespace}/pub/0"]
+    assert stamps == [k * 1_000_000 for k in range(1, 501)]  # publish_time = the message's sim stamp
+    assert summary["messages"] >= 2000 and summary["dropped"] == 0 and summary["gaps"] == 0
+
+
+def test_split_by_duration_and_a_full_queue_drops_and_counts(procs, namespace, tmp_path):
+    endpoint = start_router(procs)
+    split = tmp_path / "split.mcap"
+    tiny = tmp_path / "tiny.mcap"
+    ns2 = namespace + "b"
+    r1 = _start_recorder(procs, endpoint, namespace, split, "--split-duration", "0.5")
+    r2 = _start_recorder(procs, endpoint, ns2, tiny, "--queue-mb", "0.02")
+    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
+        _wait_token(s, f"{namespace}/alive/recorder")
+        _wait_token(s, f"{ns2}/alive/recorder")
+        _publish(s, f"{namespace}/slow", 150, period_s=0.01, msg_type=pb.AgentStatus)  # 1.5 s
+        _publish(s, f"{ns2}/burst", 3000, size=4000, msg_type=pb.AgentStatus)  # 12 MB at once
+        r1.send_signal(signal.SIGTERM)
+        r2.send_signal(signal.SIGTERM)
+        s1, s2 = _summary(r1), _summary(r2)
+    parts = [Path(p) for p in s1["files"]]
+    assert len(parts) >= 3 and parts[0].name == "split_0.mcap"
+    seqs = []
+    total = 0
+    for p in parts:
+        msgs, meta = read_all(p)  # each part is a complete MCAP with its own schemas and metadata
+        assert meta["mavswarm.run"]["namespace"] == namespace
+        seqs += [seq for t, seq, _, _ in msgs if t == f"{namespace}/slow"]
+        total += parse_counts(meta["mavswarm.counts"].get(f"{namespace}/slow", "received=0"))["received"]
+    assert seqs == list(range(1, 151)) and total == 150
+    # the 20 kB queue cannot hold a 12 MB burst: drops are counted per key, and they are not gaps
+    lossy = s2["lossy_keys"].get(f"{ns2}/burst")
+    assert lossy is not None and lossy["dropped"] > 0 and lossy["gaps"] == 0
+    msgs, meta = read_all(tiny)
+    c = parse_counts(meta["mavswarm.counts"][f"{ns2}/burst"])
+    assert c["received"] + c["dropped"] == 3000 and c["received"] == sum(1 for t, *_ in msgs if t == f"{ns2}/burst")
+
+
+def test_kill9_then_recover_keeps_all_but_the_last_second(procs, namespace, tmp_path):
+    endpoint = start_router(procs)
+    out = tmp_path / "run.mcap"
+    rec = _start_recorder(procs, endpoint, namespace, out)
+    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
+        _wait_token(s, f"{namespace}/alive/recorder")
+        pub = codec.declare(s, f"{namespace}/steady", pb.AgentStatus)
+        t0 = time.perf_counter()
+        k = 0
+        while time.perf_counter() - t0 < 3.0:
+            k += 1
+            msg = pb.AgentStatus(agent_id=1)
+            msg.header.stamp_ns = k
+            pub.put(msg)
+            time.sleep(0.005)
+        os.killpg(rec.pid, signal.SIGKILL)
+        killed_ns = time.time_ns()
+        rec.wait()
+        pub.undeclare()
+    active = out.with_name("run.mcap.active")
+    assert active.exists() and not out.exists()
+    with open(active, "rb") as f:  # what a killed writer leaves cannot be opened as it is
+        with pytest.raises(Exception):
+            make_reader(f).get_summary().statistics
+    r = subprocess.run(MAVSWARM + ["recover", str(active)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "kept" in r.stdout and str(out) in r.stdout
+    msgs, meta = read_all(out)
+    steady = [(seq, p) for t, seq, p, _ in msgs if t == f"{namespace}/steady"]
+    seqs = [s_ for s_, _ in steady]
+    assert seqs == list(range(1, len(seqs) + 1))  # a prefix, in order, nothing missing inside it
+    kept = int(r.stdout.split("kept ")[1].split()[0])
+    assert kept == len(msgs)
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        last_log = reader.get_summary().statistics.message_end_time
+    assert killed_ns - last_log <= 1.0e9, f"lost {(killed_ns - last_log) * 1e-9:.2f} s"
+    assert meta["mavswarm.recover"]["counts_recomputed"] == "true"
+    assert parse_counts(meta["mavswarm.counts"][f"{namespace}/steady"])["gaps"] == 0
+    # recovering again refuses to overwrite
+    r = subprocess.run(MAVSWARM + ["recover", str(active)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "exists" in r.stderr and "Traceback" not in r.stderr
+
+
+def _sample_recording(path: Path, n: int = 600) -> Path:
+    """A recording with many small chunks (a flush every 40 messages), attachments and metadata."""
+    w = RunWriter(path, metadata={"mavswarm.run": {"scenario": "x"}}, attachments=[("a.toml", b"x = 1", "application/toml", 1)])
+    for k in range(1, n + 1):
+        msg = pb.AgentStatus(agent_id=k % 3)
+        msg.header.stamp_ns = k
+        w.write(f"ns/key{k % 3}", msg.SerializeToString(), "mavswarm.v1.AgentStatus", 1_000_000 * k, k, k)
+        if k % 40 == 0:
+            w.flush()
+    w.liveliness("ns/alive/world", True, 5)
+    w.close()
+    return path
+
+
+def test_truncated_at_any_offset_recovers_or_fails_clearly(tmp_path):
+    import random
+
+    src = _sample_recording(tmp_path / "full.mcap")
+    data = src.read_bytes()
+    rng = random.Random(0)
+    cuts = sorted(set([0, 1, 7, 8, 9, 16, 17, 40, len(data) - 1, len(data) - 8, len(data)]
+                      + [rng.randrange(len(data)) for _ in range(150)]))
+    recovered = failed = 0
+    best = 0
+    for cut in cuts:
+        part = tmp_path / f"cut{cut}.mcap.active"
+        part.write_bytes(data[:cut])
+        out = tmp_path / f"out{cut}.mcap"
+        try:
+            res = recover(part, out)
+        except RecoverError as exc:
+            assert str(part) in str(exc)
+            failed += 1
+            continue
+        recovered += 1
+        with open(out, "rb") as f:
+            reader = make_reader(f)
+            st = reader.get_summary().statistics
+            assert st.message_count == res.messages
+            seqs = [m.sequence for _, _, m in reader.iter_messages(log_time_order=False) if m.sequence]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        best = max(best, res.messages)
+        part.unlink()
+        out.unlink()
+    assert recovered > 100 and failed >= 3
+    assert best == 601  # the whole file (600 messages and a liveliness change) from the complete copy

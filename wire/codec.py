@@ -1,7 +1,9 @@
 """Encoding, sequence numbers and validation at the Zenoh edge.
 
-Every put carries ``application/protobuf;<full type name>`` as its encoding and the publisher's sequence
-number as an 8-byte little-endian attachment (DESIGN.md section 3). Decoding checks the schema name,
+Every put carries ``application/protobuf;<full type name>`` as its encoding and a 16-byte little-endian
+attachment: the publisher's sequence number (u64) and the message's sim stamp in ns (i64), so a recorder
+stores both without decoding the payload (DESIGN.md section 3; an 8-byte attachment, the sequence number
+alone, is read too). Decoding checks the schema name,
 parses, and checks that every float is finite; anything else raises :class:`Malformed`, which callers
 count and drop.
 """
@@ -17,6 +19,7 @@ import zenoh
 from google.protobuf.message import DecodeError, Message
 
 _SEQ = struct.Struct("<Q")
+_SEQ_STAMP = struct.Struct("<Qq")
 M = TypeVar("M", bound=Message)
 
 
@@ -35,17 +38,26 @@ def schema_of(encoding: zenoh.Encoding) -> str:
     return schema
 
 
-def pack_seq(seq: int) -> bytes:
-    return _SEQ.pack(seq)
+def pack_seq(seq: int, stamp_ns: int | None = None) -> bytes:
+    """The attachment of a put: ``seq`` alone, or ``seq`` and the sim stamp ``stamp_ns``."""
+    return _SEQ.pack(seq) if stamp_ns is None else _SEQ_STAMP.pack(seq, stamp_ns)
+
+
+def unpack_attachment(attachment: zenoh.ZBytes | bytes | None) -> tuple[int | None, int | None]:
+    """(sequence number, sim stamp ns) from an attachment; None for what it does not hold."""
+    if attachment is None:
+        return None, None
+    raw = attachment if isinstance(attachment, bytes) else attachment.to_bytes()
+    if len(raw) == _SEQ_STAMP.size:
+        seq, stamp = _SEQ_STAMP.unpack(raw)
+        return seq, stamp
+    if len(raw) == _SEQ.size:
+        return _SEQ.unpack(raw)[0], None
+    return None, None
 
 
 def unpack_seq(attachment: zenoh.ZBytes | bytes | None) -> int | None:
-    if attachment is None:
-        return None
-    raw = bytes(attachment) if not isinstance(attachment, bytes) else attachment
-    if len(raw) != _SEQ.size:
-        return None
-    return _SEQ.unpack(raw)[0]
+    return unpack_attachment(attachment)[0]
 
 
 def _all_finite(msg: Message) -> bool:
@@ -87,14 +99,17 @@ class SeqPublisher:
     publisher: zenoh.Publisher
     seq: int = 0
 
-    def put(self, msg: Message) -> int:
-        """Serialise and put ``msg``; if it has a ``header`` its ``seq`` is set. Returns the sequence number."""
+    def put(self, msg: Message, stamp_ns: int | None = None) -> int:
+        """Serialise and put ``msg``; if it has a ``header`` its ``seq`` is set and its stamp goes into the
+        attachment (else ``stamp_ns``, for Foxglove types). Returns the sequence number."""
         self.seq += 1
-        if hasattr(msg, "header") and msg.DESCRIPTOR.fields_by_name.get("header") is not None:
+        if "header" in msg.DESCRIPTOR.fields_by_name:
             header = msg.header
-            if header.DESCRIPTOR.fields_by_name.get("seq") is not None:
+            if "seq" in header.DESCRIPTOR.fields_by_name:
                 header.seq = self.seq
-        self.publisher.put(msg.SerializeToString(), attachment=_SEQ.pack(self.seq))
+            if stamp_ns is None:
+                stamp_ns = header.stamp_ns
+        self.publisher.put(msg.SerializeToString(), attachment=pack_seq(self.seq, stamp_ns))
         return self.seq
 
     def undeclare(self) -> None:

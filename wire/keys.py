@@ -21,6 +21,10 @@ def clock(ns: str) -> str:
     return f"{ns}/world/clock"
 
 
+def replay_clock(ns: str) -> str:
+    return f"{ns}/replay/clock"
+
+
 def truth(ns: str) -> str:
     return f"{ns}/world/truth"
 

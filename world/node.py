@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,6 +94,7 @@ class WorldNode:
         self.sent_frames: dict[int, pb.SensorFrame] = {}
         self.running = False
         self.scene_every = max(1, int(round(scenario.run.sensor_rate_hz / scenario.run.scene_rate_hz)))
+        self.trail: deque[np.ndarray] = deque(maxlen=max(2, int(round(viz.TRAIL_S * scenario.run.scene_rate_hz))))
         self.t_wall0 = time.monotonic()
 
     # ---- inputs ------------------------------------------------------------------------------------
@@ -173,7 +175,7 @@ class WorldNode:
     def _publish_state(self) -> None:
         sim = self.sim
         q = Rotation.from_matrix(sim.vs.R).as_quat()
-        self.pub_truth.put(viz.truth(sim.stamp_ns, sim.vs.x, q))
+        self.pub_truth.put(viz.truth(sim.stamp_ns, sim.vs.x, q), sim.stamp_ns)
         clock = pb.Clock(tick=sim.tick, mode=pb.CLOCK_MODE_LOCKSTEP if self.mode == "lockstep" else pb.CLOCK_MODE_REALTIME)
         clock.header.stamp_ns = sim.stamp_ns
         clock.rtf = sim.t / max(time.monotonic() - self.t_wall0, 1e-9)
@@ -183,10 +185,11 @@ class WorldNode:
         clock.agents_alive = len(self.alive)
         self.pub_clock.put(clock)
         if sim.tick % self.scene_every == 0:
-            self.pub_tf.put(viz.tf(sim.stamp_ns, sim.vs.x, q))
+            self.trail.append(sim.vs.x.copy())
+            self.pub_tf.put(viz.tf(sim.stamp_ns, sim.vs.x, q), sim.stamp_ns)
             self.pub_scene.put(viz.scene(
                 sim.stamp_ns, sim.vs.x, sim.vp.collision_radius, sim.ap.failsafe,
-                sim.obstacles.centres(sim.t), sim.obstacles.radius, sim.goal))
+                sim.obstacles.centres(sim.t), sim.obstacles.radius, sim.goal, np.stack(self.trail)), sim.stamp_ns)
 
     def _publish_sensors(self, only: set[int] | None = None) -> None:
         """Sense and publish this tick's frames (for ``only`` those agents); keeps them for re-sending."""

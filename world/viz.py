@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
@@ -13,6 +14,7 @@ from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from google.protobuf.timestamp_pb2 import Timestamp
 
 WORLD_FRAME = "world"
+TRAIL_S = 3.0  # [s] of each MAV's path drawn behind it in the scene
 
 
 def mav_frame(i: int) -> str:
@@ -63,13 +65,22 @@ def _sphere(entity: SceneEntity, center: np.ndarray, diameter: float, rgba: tupl
 def scene(
     stamp_ns: int, x: np.ndarray, collision_radius: float, failsafe: np.ndarray,
     obstacle_centres: np.ndarray, obstacle_radius: np.ndarray, goal: np.ndarray | None,
+    trail: np.ndarray | None = None,
 ) -> SceneUpdate:
-    """Vehicles (blue, red in failsafe), obstacles (grey) and the goal (green) in the world frame."""
+    """Vehicles (blue, red in failsafe) with their trails ``trail`` (T, N, 3, oldest first), obstacles (grey)
+    and the goal (green) in the world frame."""
     msg = SceneUpdate()
     ts = _stamp(stamp_ns)
     for i, p in enumerate(x):
         e = msg.entities.add(timestamp=ts, frame_id=WORLD_FRAME, id=f"mav{i}")
         _sphere(e, p, 2 * collision_radius, (0.9, 0.2, 0.2, 0.9) if failsafe[i] else (0.2, 0.5, 0.95, 0.9))
+        if trail is not None and len(trail) >= 2:
+            line = e.lines.add(type=LinePrimitive.LINE_STRIP, thickness=0.03, scale_invariant=False)
+            line.pose.orientation.w = 1.0
+            line.color.CopyFrom(Color(r=0.2, g=0.5, b=0.95, a=0.5))
+            for q in trail[:, i].tolist():
+                pt = line.points.add()
+                pt.x, pt.y, pt.z = q
     for k, (c, r) in enumerate(zip(obstacle_centres, obstacle_radius)):
         e = msg.entities.add(timestamp=ts, frame_id=WORLD_FRAME, id=f"obstacle{k}")
         _sphere(e, c, 2 * r, (0.6, 0.6, 0.6, 0.7))

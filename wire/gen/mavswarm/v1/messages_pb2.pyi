@@ -12,6 +12,7 @@ class ClockMode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     CLOCK_MODE_UNSPECIFIED: _ClassVar[ClockMode]
     CLOCK_MODE_LOCKSTEP: _ClassVar[ClockMode]
     CLOCK_MODE_REALTIME: _ClassVar[ClockMode]
+    CLOCK_MODE_REPLAY: _ClassVar[ClockMode]
 
 class SetpointFrame(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -33,6 +34,7 @@ class EventKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
 CLOCK_MODE_UNSPECIFIED: ClockMode
 CLOCK_MODE_LOCKSTEP: ClockMode
 CLOCK_MODE_REALTIME: ClockMode
+CLOCK_MODE_REPLAY: ClockMode
 SETPOINT_FRAME_UNSPECIFIED: SetpointFrame
 SETPOINT_FRAME_LOCAL: SetpointFrame
 EVENT_KIND_UNSPECIFIED: EventKind
