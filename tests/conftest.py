@@ -80,3 +80,12 @@ def fly(out: Path, namespace: str, *args: str, timeout: float = 240) -> subproce
                        cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr[-2000:]
     return r
+
+
+@pytest.fixture(scope="session")
+def exp4_run(tmp_path_factory):
+    """One short recorded run (exp4, 3 agents, 3 s) shared by the tests that read it: (OUT, namespace, process)."""
+    ns = f"t{uuid.uuid4().hex[:10]}"
+    out = tmp_path_factory.mktemp("exp4") / "run"
+    r = fly(out, ns, "--scenario", "exp4", "--agents", "3", "--duration", "3")
+    return out, ns, r

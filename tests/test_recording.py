@@ -39,17 +39,6 @@ def read_all(path: Path):
     return out, meta
 
 
-@pytest.fixture(scope="module")
-def exp4_run(tmp_path_factory):
-    """One short recorded run shared by the tests that read it."""
-    import uuid
-
-    ns = f"t{uuid.uuid4().hex[:10]}"
-    out = tmp_path_factory.mktemp("exp4") / "run"
-    r = fly(out, ns, "--scenario", "exp4", "--agents", "3", "--duration", "3")
-    return out, ns, r
-
-
 def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
     out, namespace, r = exp4_run
     assert "0 dropped, 0 gaps" in r.stdout
@@ -289,3 +278,31 @@ def test_truncated_at_any_offset_recovers_or_fails_clearly(tmp_path):
         out.unlink()
     assert recovered > 100 and failed >= 3
     assert best == 601  # the whole file (600 messages and a liveliness change) from the complete copy
+
+
+def test_foxglove_layout_matches_what_a_recording_holds(exp4_run):
+    """The shipped layout's topics exist in a recording; the scene and tf the 3D panel draws are consistent."""
+    out, ns, _ = exp4_run
+    layout = json.loads((ROOT / "docs" / "foxglove" / "mavswarm-layout.json").read_text())
+    panels = layout["configById"]
+    three_d = next(v for k, v in panels.items() if k.startswith("3D!"))
+    assert three_d["followTf"] == "world"
+    msgs, _ = read_all(out / "run.mcap")
+    topics = {t for t, *_ in msgs}
+    named = set(three_d["topics"])
+    for k, v in panels.items():
+        for p in v.get("paths", []):
+            named.add(p["value"].split('"')[1])
+        if "topicPath" in v:
+            named.add(v["topicPath"].split('"')[1])
+    assert named and {t.replace("mavswarm/", f"{ns}/", 1) for t in named} <= topics
+    frames = {"world"}
+    for t, _, _, d in msgs:
+        if t == f"{ns}/world/tf":
+            frames |= {tr.child_frame_id for tr in d.transforms}
+    assert frames == {"world", "mav0", "mav1", "mav2"}
+    scenes = [d for t, _, _, d in msgs if t == f"{ns}/world/scene"]
+    last = scenes[-1]
+    assert {e.frame_id for e in last.entities} == {"world"}
+    mavs = [e for e in last.entities if e.id.startswith("mav")]
+    assert len(mavs) == 3 and all(len(e.spheres) == 1 and len(e.lines) == 1 and len(e.lines[0].points) >= 10 for e in mavs)

@@ -1,0 +1,188 @@
+"""`mavswarm replay`: the recorded messages, in order, with the recorded spacing; rate, start offset, topic
+filters, loop and clock; and a run's sensor frames re-run an agent's localization open-loop."""
+
+import random
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from recorder.mcap_writer import RunWriter
+from tests.conftest import MAVSWARM, ROOT, start_router
+from wire import codec, keys, pb, zconf
+
+T0 = 1_700_000_000_000_000_000  # log times: wall-clock ns, as the recorder writes them
+
+
+def make_recording(path: Path, ns: str, n: int = 150) -> list[tuple[str, bytes, int, int]]:
+    """``n`` messages on three keys, 5-20 ms apart (seeded), a liveliness token; returns (key, data, log, seq)."""
+    rng = random.Random(1)
+    w = RunWriter(path, metadata={"mavswarm.run": {"namespace": ns}})
+    w.liveliness(f"{ns}/alive/world", True, T0)
+    out = []
+    t = T0
+    seqs = {}
+    for k in range(n):
+        t += rng.randint(5_000_000, 20_000_000)
+        key = f"{ns}/key{k % 3}"
+        seqs[key] = seqs.get(key, 0) + 1
+        msg = pb.AgentStatus(agent_id=k)
+        msg.header.stamp_ns = 1000 * k
+        data = msg.SerializeToString()
+        w.write(key, data, "mavswarm.v1.AgentStatus", t, seqs[key], 1000 * k)
+        out.append((key, data, t, seqs[key]))
+    w.liveliness(f"{ns}/alive/world", False, t + 1_000_000)
+    w.close()
+    return out
+
+
+class Inbox:
+    """Everything under ``ns/**`` (and its liveliness) with its arrival time; callbacks only append."""
+
+    def __init__(self, session, ns):
+        self.items: list[tuple[str, bytes, int, int | None, int | None, str]] = []
+        self.alive: list[tuple[str, bool]] = []
+        self.event = threading.Event()
+        self.want = 0
+
+        def on_data(s):
+            seq, stamp = codec.unpack_attachment(s.attachment)
+            self.items.append((str(s.key_expr), s.payload.to_bytes(), time.perf_counter_ns(), seq, stamp, str(s.encoding)))
+            if self.want and len(self.items) >= self.want:
+                self.event.set()
+
+        self.subs = [session.declare_subscriber(f"{ns}/**", on_data),
+                     session.liveliness().declare_subscriber(f"{ns}/alive/**",
+                                                             lambda s: self.alive.append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)))]
+
+    def data(self, prefix: str):
+        return [i for i in self.items if i[0].startswith(prefix) and "/alive/" not in i[0] and "/replay/" not in i[0]]
+
+
+def replay(endpoint, path, *args, timeout=60):
+    return subprocess.run(MAVSWARM + ["replay", str(path), "--connect", endpoint, *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_replay_rate_offset_filters_and_clock(procs, namespace, tmp_path):
+    path = tmp_path / "rec.mcap"
+    rec = make_recording(path, namespace)
+    endpoint = start_router(procs)
+    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
+        # rate 1: the same messages in the same order, spaced as recorded
+        box = Inbox(s, namespace)
+        r = replay(endpoint, path)
+        assert r.returncode == 0, r.stderr
+        got = box.data(f"{namespace}/key")
+        assert [(k, d) for k, d, *_ in got] == [(k, d) for k, d, _, _ in rec]
+        assert [g[3] for g in got] == [q for *_, q in rec]  # recorded sequence numbers travel on
+        assert [g[4] for g in got] == [1000 * k for k in range(len(rec))]  # and the stamps
+        assert got[0][5] == "application/protobuf;mavswarm.v1.AgentStatus"
+        err = [abs((got[k][2] - got[k - 1][2]) - (rec[k][2] - rec[k - 1][2])) * 1e-6 for k in range(1, len(rec))]
+        assert max(err) <= 5.0, f"spacing off by up to {max(err):.2f} ms (median {sorted(err)[len(err) // 2]:.2f})"
+        world = [alive for k, alive in box.alive if k == f"{namespace}/alive/world"]
+        assert world == [True, False]  # the recorded token, declared and undeclared again
+        for sub in box.subs:
+            sub.undeclare()
+
+        # rate 10 with a clock: a tenth of the time
+        box = Inbox(s, namespace)
+        r = replay(endpoint, path, "--rate", "10", "--clock", "200")
+        assert r.returncode == 0, r.stderr
+        got = box.data(f"{namespace}/key")
+        assert len(got) == len(rec)
+        span_rec = (rec[-1][2] - rec[0][2]) * 1e-9
+        span = (got[-1][2] - got[0][2]) * 1e-9
+        assert abs(span - span_rec / 10) < 0.05, (span, span_rec)
+        clocks = [pb.Clock.FromString(d) for k, d, *_ in box.items if k == keys.replay_clock(namespace)]
+        assert len(clocks) >= 10 and all(c.mode == pb.CLOCK_MODE_REPLAY and c.rtf == 10 for c in clocks)
+        assert clocks[0].header.stamp_ns < clocks[-1].header.stamp_ns <= rec[-1][2] + 10_000_000
+        for sub in box.subs:
+            sub.undeclare()
+
+        # start offset 1 s and topic filters (Zenoh key expressions)
+        box = Inbox(s, namespace)
+        r = replay(endpoint, path, "--start-offset", "1.0", "--topics", f"{namespace}/*",
+                   "--exclude-topics", f"{namespace}/key1", "--rate", "5")
+        assert r.returncode == 0, r.stderr
+        start = T0  # the recording starts with the liveliness record at T0
+        want = [(k, d) for k, d, t, _ in rec if t >= start + 1_000_000_000 and k != f"{namespace}/key1"]
+        assert [(k, d) for k, d, *_ in box.data(f"{namespace}/")] == want
+        assert [k for k, _ in box.alive if not k.endswith("/replay")] == []  # alive/world: not matched by ns/*
+        for sub in box.subs:
+            sub.undeclare()
+
+        # loop: plays again until interrupted
+        box = Inbox(s, namespace)
+        box.want = int(2.5 * len(rec))
+        p = procs.start(["replay", str(path), "--connect", endpoint, "--loop", "--rate", "20"])
+        assert box.event.wait(30), f"{len(box.items)} messages"
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=10) == 0
+        seq0 = [g[3] for g in box.data(f"{namespace}/key0")]
+        assert seq0[: 2 * 50] == list(range(1, 51)) * 2
+        for sub in box.subs:
+            sub.undeclare()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--rate", "0"], "--rate 0.0: must be a number > 0"),
+    (["--rate", "-2"], "--rate -2.0: must be a number > 0"),
+    (["--start-offset", "-1"], "--start-offset -1.0"),
+    (["--start-offset", "99"], "the recording lasts only"),
+    (["--topics", "a//b"], "--topics 'a//b' is not a Zenoh key expression"),
+])
+def test_replay_bad_flags_are_refused(tmp_path, flags, message, namespace, procs):
+    path = tmp_path / "rec.mcap"
+    make_recording(path, namespace, n=10)
+    endpoint = start_router(procs)
+    r = replay(endpoint, path, *flags)
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_replay_refuses_an_unfinished_file(tmp_path, procs):
+    path = tmp_path / "x.mcap.active"
+    path.write_bytes(b"\x89MCAP0\r\n" + b"\x01" * 40)
+    endpoint = start_router(procs)
+    r = replay(endpoint, path)
+    assert r.returncode == 2 and "recover" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_replayed_sensor_frames_rerun_an_agent_open_loop(exp4_run, procs):
+    """The world absent, a fresh agent 0 fed the recorded frames computes the recorded setpoints and tracks."""
+    out, ns, _ = exp4_run
+    path = out / "run.mcap"
+    recorded_sp, recorded_st = {}, {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=[keys.setpoint(ns, 0), keys.status(ns, 0)]):
+            if channel.topic == keys.setpoint(ns, 0):
+                sp = pb.Setpoint.FromString(message.data)
+                recorded_sp[sp.header.stamp_ns] = (sp.accel.x, sp.accel.y, sp.accel.z)
+            else:
+                st = pb.AgentStatus.FromString(message.data)
+                recorded_st[st.header.stamp_ns] = [(t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z) for t in st.tracks]
+    endpoint = start_router(procs)
+    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
+        sps, sts = {}, {}
+        s.declare_subscriber(keys.setpoint(ns, 0), lambda smp: sps.setdefault(
+            (m := pb.Setpoint.FromString(smp.payload.to_bytes())).header.stamp_ns, (m.accel.x, m.accel.y, m.accel.z)))
+        s.declare_subscriber(keys.status(ns, 0), lambda smp: sts.setdefault(
+            (m := pb.AgentStatus.FromString(smp.payload.to_bytes())).header.stamp_ns,
+            [(t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z) for t in m.tracks]))
+        seen = threading.Event()
+        s.liveliness().declare_subscriber(keys.alive_agent(ns, 0), lambda smp: seen.set(), history=True)
+        procs.start(["agent", "--id", "0", "--scenario", "exp4", "--agents", "3", "--connect", endpoint, "--namespace", ns])
+        assert seen.wait(60), "the agent did not come up"
+        r = replay(endpoint, path, "--topics", keys.sensors(ns, 0), "--rate", "2", timeout=120)
+        assert r.returncode == 0, r.stderr
+        deadline = time.monotonic() + 10
+        while len(sps) < len(recorded_sp) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert len(recorded_sp) > 80 and set(sps) == set(recorded_sp)
+    assert sps == recorded_sp  # bit for bit: the same frames give the same localization and rules
+    assert sts == recorded_st and sum(len(v) for v in sts.values()) > 0
