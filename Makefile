@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: run test test-slow bench proto clean
+.PHONY: run test test-slow bench bench-record proto clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -29,6 +29,9 @@ test-slow: $(TEST_STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/lockstep_rtf.py
+
+bench-record: $(STAMP)
+	$(BIN)/python bench/recorder_throughput.py
 
 proto: $(TEST_STAMP)
 	$(BIN)/python -m grpc_tools.protoc -I wire/proto --python_out=wire/gen --pyi_out=wire/gen wire/proto/mavswarm/v1/messages.proto

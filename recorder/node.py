@@ -180,6 +180,7 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     summary = {"files": [str(p) for p in w.files], "keys": len(w.totals),
                "messages": sum(c.received for c in w.totals.values()),
                "dropped": sum(c.dropped for c in w.totals.values()),
-               "gaps": sum(c.gaps for c in w.totals.values()), "lossy_keys": lossy}
+               "gaps": sum(c.gaps for c in w.totals.values()), "lossy_keys": lossy,
+               "received": {k: c.received for k, c in sorted(w.totals.items())}}
     print(json.dumps(summary), flush=True)
     return 0

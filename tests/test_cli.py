@@ -26,6 +26,14 @@ def run_cli(*args, timeout=60):
         (["agent", "--id", "40"], "scenario sim1 has agents 0..26"),
         (["agent"], "--id"),
         (["run", "--namespace", "a b"], "namespace"),
+        (["record", "--out", "x.bag"], "--out x.bag: the file name must end in .mcap"),
+        (["record", "--split-size", "0"], "--split-size: 0 is not a number > 0"),
+        (["record", "--attach", "/nonexistent.toml"], "--attach /nonexistent.toml: no such file"),
+        (["recover", "/nonexistent.mcap"], "/nonexistent.mcap: No such file"),
+        (["analyze", "/nonexistent.mcap"], "no such file"),
+        (["replay", "/nonexistent.mcap"], "no such file"),
+        (["replay", "x.mcap", "--rate", "0"], "--rate 0.0: must be a number > 0"),
+        (["replay", "x.mcap", "--clock", "-5"], "--clock: -5 is not a number > 0"),
     ],
 )
 def test_bad_flags(args, needle):
@@ -58,3 +66,10 @@ def test_version():
     r = run_cli("--version")
     assert r.returncode == 0 and r.stdout.startswith("mavswarm ")
     assert sys.executable
+
+
+def test_recover_refuses_what_is_not_mcap(tmp_path):
+    f = tmp_path / "notes.mcap"
+    f.write_text("hello, this is not a recording\n")
+    r = run_cli("recover", str(f))
+    assert r.returncode == 2 and "not an MCAP file" in r.stderr and "Traceback" not in r.stderr

@@ -2,6 +2,7 @@
 `recover` reads what a killed recorder left; a third-party reader decodes with the embedded schemas."""
 
 import json
+import random
 import os
 import signal
 import subprocess
@@ -141,6 +142,10 @@ def test_sigterm_finalises_the_file_with_nothing_lost(procs, namespace, tmp_path
         _wait_token(s, f"{namespace}/alive/recorder")
         for i in range(4):
             _publish(s, f"{namespace}/pub/{i}", 500, msg_type=pb.AgentStatus)
+        # a publisher whose sequence numbers skip 3 and 4 (and 7..9): 5 messages lost upstream
+        for seq in (1, 2, 5, 6, 10):
+            s.put(f"{namespace}/holey", b"\x08\x01", encoding=codec.encoding_for(pb.AgentStatus),
+                  attachment=codec.pack_seq(seq, seq))
         # SIGTERM right after the last put: what was sent before it is still recorded, then the file closes
         rec.send_signal(signal.SIGTERM)
         summary = _summary(rec)
@@ -152,7 +157,9 @@ def test_sigterm_finalises_the_file_with_nothing_lost(procs, namespace, tmp_path
         assert parse_counts(meta["mavswarm.counts"][f"{namespace}/pub/{i}"])["received"] == 500
     stamps = [p for t, _, p, _ in msgs if t == f"{namespace}/pub/0"]
     assert stamps == [k * 1_000_000 for k in range(1, 501)]  # publish_time = the message's sim stamp
-    assert summary["messages"] >= 2000 and summary["dropped"] == 0 and summary["gaps"] == 0
+    assert parse_counts(meta["mavswarm.counts"][f"{namespace}/holey"]) == {"received": 5, "dropped": 0, "gaps": 5, "last_seq": 10}
+    assert summary["messages"] >= 2000 and summary["dropped"] == 0 and summary["gaps"] == 5
+    assert summary["lossy_keys"] == {f"{namespace}/holey": {"dropped": 0, "gaps": 5}}
 
 
 def test_split_by_duration_and_a_full_queue_drops_and_counts(procs, namespace, tmp_path):
@@ -247,7 +254,6 @@ def _sample_recording(path: Path, n: int = 600) -> Path:
 
 
 def test_truncated_at_any_offset_recovers_or_fails_clearly(tmp_path):
-    import random
 
     src = _sample_recording(tmp_path / "full.mcap")
     data = src.read_bytes()
@@ -306,3 +312,22 @@ def test_foxglove_layout_matches_what_a_recording_holds(exp4_run):
     assert {e.frame_id for e in last.entities} == {"world"}
     mavs = [e for e in last.entities if e.id.startswith("mav")]
     assert len(mavs) == 3 and all(len(e.spheres) == 1 and len(e.lines) == 1 and len(e.lines[0].points) >= 10 for e in mavs)
+
+
+def test_split_by_size_gives_complete_parts(tmp_path):
+    w = RunWriter(tmp_path / "s.mcap", metadata={"mavswarm.run": {"scenario": "x"}}, split_bytes=20_000, chunk_size=4096)
+    payload = random.Random(0).randbytes(1024)  # incompressible: the file grows by the payload
+    for k in range(1, 201):
+        w.write("ns/big", payload, "", 1_000 * k, k, k)
+        if k % 10 == 0:
+            w.flush()
+    w.close()
+    assert len(w.files) >= 3 and [p.name for p in w.files[:2]] == ["s_0.mcap", "s_1.mcap"]
+    assert all(p.stat().st_size >= 20_000 for p in w.files[:-1])
+    seqs = []
+    for p in w.files:
+        with open(p, "rb") as f:
+            r = make_reader(f)
+            seqs += [m.sequence for _, _, m in r.iter_messages()]
+            assert {m.name for m in r.iter_metadata()} == {"mavswarm.run", "mavswarm.counts"}
+    assert seqs == list(range(1, 201))

@@ -4,10 +4,39 @@ import json
 import subprocess
 
 import pytest
+from mcap.reader import make_reader
 
+from recorder.mcap_writer import parse_counts
 from tests.conftest import MAVSWARM, ROOT
 
 pytestmark = pytest.mark.slow
+
+
+def check_recording(out, live):
+    """The run's recording holds every key of the world and of all agents, nothing lost, and gives the same
+    metrics from the file alone."""
+    with open(out / "run.mcap", "rb") as f:
+        counts = {k: parse_counts(v) for m in make_reader(f).iter_metadata() if m.name == "mavswarm.counts"
+                  for k, v in m.metadata.items()}
+    ns = "mavswarm"
+    world = {f"{ns}/world/{k}" for k in ("truth", "scene", "tf", "events", "clock")}
+    agents = {f"{ns}/agent/{i}/{k}" for i in range(live["agents"]) for k in ("sensors", "setpoint", "status")}
+    assert world | agents <= set(counts)
+    for key in world | agents:
+        c = counts[key]
+        assert c["dropped"] == 0 and c["gaps"] == 0 and c["received"] == c["last_seq"] > 0, (key, c)
+    ticks = counts[f"{ns}/world/truth"]["received"]
+    for i in range(live["agents"]):
+        sensors = counts[f"{ns}/agent/{i}/sensors"]["received"]
+        assert sensors >= ticks - 1 and counts[f"{ns}/agent/{i}/setpoint"]["received"] == sensors
+    a = subprocess.run(MAVSWARM + ["analyze", str(out / "run.mcap"), "--out", str(out / "an")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=900)
+    assert a.returncode == 0, a.stderr
+    offline = json.loads((out / "an" / "metrics.json").read_text())
+    live = dict(live)
+    for timing in ("wall_s", "rtf"):
+        offline.pop(timing), live.pop(timing)
+    assert offline == live
 
 
 def run(tmp_path, scenario):
@@ -20,6 +49,7 @@ def run(tmp_path, scenario):
 
 def test_sim1_defaults(tmp_path):
     m = run(tmp_path, "sim1")
+    check_recording(tmp_path / "sim1", m)
     assert m["agents"] == 27 and m["collisions"] == 0
     assert m["min_obstacle_clearance_m"] > 0
     assert m["goal_reached_time_s"] is not None
