@@ -291,6 +291,8 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     deadline = time.monotonic() + args.ready_timeout
     t_start = t_end = None
     killed = False
+    deferred: list[tuple[str, bytes, str]] = []
+    deferred_keys = {keys.truth(ns)}
 
     def pump(wait: float) -> int:
         """Sleep ``wait`` seconds, then handle everything that arrived; returns how many messages."""
@@ -303,8 +305,13 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         for sub in data:
             for sample in drain(sub):
                 n += 1
+                key = str(sample.key_expr)
+                item = (key, sample.payload.to_bytes(), codec.schema_of(sample.encoding))
+                if key in deferred_keys or key.endswith("/status"):
+                    deferred.append(item)  # truth and tracks: metrics after the run, off the run's CPU
+                    continue
                 was_started, was_finished = obs.started, obs.finished
-                obs.feed(str(sample.key_expr), sample.payload.to_bytes(), codec.schema_of(sample.encoding))
+                obs.feed(*item)
                 if obs.started and not was_started:
                     t_start = time.monotonic()
                 if obs.finished and not was_finished:
@@ -348,5 +355,7 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         for s in subs:
             s.undeclare()
     wall = (t_end - t_start) if (t_start and t_end) else None
+    for item in deferred:  # in arrival order, as a recording is read back
+        obs.feed(*item)
     metrics = obs.report(wall)
     return metrics, world.proc.wait() == 0, obs
