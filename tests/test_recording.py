@@ -1,6 +1,7 @@
 """Recording: `mavswarm run` records every key; the recorder finalises on SIGTERM, splits, counts drops;
 `recover` reads what a killed recorder left; a third-party reader decodes with the embedded schemas."""
 
+import contextlib
 import json
 import random
 import os
@@ -128,6 +129,16 @@ def _publish(session, key: str, n: int, size: int = 200, period_s: float = 0.0, 
     pub.undeclare()
 
 
+@contextlib.contextmanager
+def recorder_session(procs, namespace, out, *extra):
+    """A router, a recorder on ``namespace`` writing ``out``, and a client session once the recorder is up."""
+    endpoint = start_router(procs)
+    rec = _start_recorder(procs, endpoint, namespace, out, *extra)
+    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
+        _wait_token(s, f"{namespace}/alive/recorder")
+        yield s, rec
+
+
 def _summary(p: subprocess.Popen) -> dict:
     out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err.decode()[-2000:]
@@ -135,11 +146,8 @@ def _summary(p: subprocess.Popen) -> dict:
 
 
 def test_sigterm_finalises_the_file_with_nothing_lost(procs, namespace, tmp_path):
-    endpoint = start_router(procs)
     out = tmp_path / "rec.mcap"
-    rec = _start_recorder(procs, endpoint, namespace, out)
-    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
-        _wait_token(s, f"{namespace}/alive/recorder")
+    with recorder_session(procs, namespace, out) as (s, rec):
         for i in range(4):
             _publish(s, f"{namespace}/pub/{i}", 500, msg_type=pb.AgentStatus)
         # a publisher whose sequence numbers skip 3 and 4 (and 7..9): 5 messages lost upstream
@@ -196,11 +204,8 @@ def test_split_by_duration_and_a_full_queue_drops_and_counts(procs, namespace, t
 
 
 def test_kill9_then_recover_keeps_all_but_the_last_second(procs, namespace, tmp_path):
-    endpoint = start_router(procs)
     out = tmp_path / "run.mcap"
-    rec = _start_recorder(procs, endpoint, namespace, out)
-    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
-        _wait_token(s, f"{namespace}/alive/recorder")
+    with recorder_session(procs, namespace, out) as (s, rec):
         pub = codec.declare(s, f"{namespace}/steady", pb.AgentStatus)
         t0 = time.perf_counter()
         k = 0
