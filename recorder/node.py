@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import sys
 import threading
 import time
@@ -21,6 +22,7 @@ from pathlib import Path
 
 import zenoh
 
+from mavswarm import __version__
 from recorder.mcap_writer import RunWriter
 from wire import codec, keys
 from wire.channel import drain, fifo
@@ -120,7 +122,9 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
         signal.signal(sig, lambda *_: stop.set())
     out.parent.mkdir(parents=True, exist_ok=True)
     now = time.time_ns()
-    w = RunWriter(out, metadata={"mavswarm.run": {**meta, "namespace": ns}},
+    facts = {"mavswarm_version": __version__, "host": socket.gethostname(),
+             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now / 1e9)), **meta, "namespace": ns}
+    w = RunWriter(out, metadata={"mavswarm.run": facts},
                   attachments=[(p.name, p.read_bytes(), "application/toml" if p.suffix == ".toml" else "application/octet-stream", now)
                                for p in attach],
                   split_bytes=split_bytes, split_s=split_s)

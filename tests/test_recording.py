@@ -70,7 +70,9 @@ def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
     assert types[f"{namespace}/world/scene"].DESCRIPTOR.full_name == "foxglove.SceneUpdate"
     assert counts[f"{namespace}/world/truth"] == 91  # ticks 0..90, every tick
     assert [d for t, _, _, d in msgs if t == f"{namespace}/alive/agent/1"][0] == {"alive": True}
-    assert meta["mavswarm.run"]["scenario"] == "exp4" and meta["mavswarm.run"]["agents"] == "3"
+    run = meta["mavswarm.run"]
+    assert run["scenario"] == "exp4" and run["agents"] == "3" and run["seed"] == "0" and run["namespace"] == namespace
+    assert run["mavswarm_version"] and run["host"]
     assert leftover(namespace) == []
     # the report `mavswarm run` writes next to metrics.json
     assert (out / "report.md").exists() and (out / "snapshots.png").stat().st_size > 10_000
