@@ -1,6 +1,7 @@
 """The paper's scenarios end to end through `mavswarm run` (minutes each: `make test-slow`)."""
 
 import json
+import re
 import subprocess
 
 import pytest
@@ -25,10 +26,15 @@ def check_recording(out, live):
     for key in world | agents:
         c = counts[key]
         assert c["dropped"] == 0 and c["gaps"] == 0 and c["received"] == c["last_seq"] > 0, (key, c)
-    ticks = counts[f"{ns}/world/truth"]["received"]
-    for i in range(live["agents"]):
-        sensors = counts[f"{ns}/agent/{i}/sensors"]["received"]
-        assert sensors >= ticks - 1 and counts[f"{ns}/agent/{i}/setpoint"]["received"] == sensors
+    # what the publishers sent, by the world's own count: 'world: T ticks ..., setpoints S, ..., resends R'
+    line = (out / "logs" / "world.err.log").read_text().strip().splitlines()[-1]
+    ticks = int(re.search(r"world: (\d+) ticks", line).group(1))
+    setpoints = int(re.search(r"setpoints (\d+)", line).group(1))
+    resends = int(re.search(r"resends (\d+)", line).group(1))
+    n = live["agents"]
+    assert counts[f"{ns}/world/truth"]["received"] == counts[f"{ns}/world/clock"]["received"] == ticks + 1
+    assert sum(counts[f"{ns}/agent/{i}/sensors"]["received"] for i in range(n)) == n * ticks + resends
+    assert sum(counts[f"{ns}/agent/{i}/setpoint"]["received"] for i in range(n)) == setpoints
     a = subprocess.run(MAVSWARM + ["analyze", str(out / "run.mcap"), "--out", str(out / "an")], cwd=ROOT,
                        capture_output=True, text=True, timeout=900)
     assert a.returncode == 0, a.stderr
