@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from recorder.mcap_writer import RunWriter, parse_counts
+from recorder.reading import Recording, recording_paths
 from recorder.recover import RecoverError, recover
 from tests.conftest import MAVSWARM, ROOT, fly, leftover, start_router
 from wire import codec, keys, pb, zconf
@@ -197,6 +198,11 @@ def test_split_by_duration_and_a_full_queue_drops_and_counts(procs, namespace, t
         seqs += [seq for t, seq, _, _ in msgs if t == f"{namespace}/slow"]
         total += parse_counts(meta["mavswarm.counts"].get(f"{namespace}/slow", "received=0"))["received"]
     assert seqs == list(range(1, 151)) and total == 150
+    # the parts read back as one recording, in log-time order (what analyze and replay use)
+    rec = Recording.open(recording_paths(split))
+    merged = [m for _, ch, m in rec.messages() if ch.topic == f"{namespace}/slow"]
+    assert [m.sequence for m in merged] == list(range(1, 151)) and rec.topics[f"{namespace}/slow"] == 150
+    assert [m.log_time for m in merged] == sorted(m.log_time for m in merged)
     # the 20 kB queue cannot hold a 12 MB burst: drops are counted per key, and they are not gaps
     lossy = s2["lossy_keys"].get(f"{ns2}/burst")
     assert lossy is not None and lossy["dropped"] > 0 and lossy["gaps"] == 0
