@@ -31,6 +31,8 @@ FLUSH_S = 0.5  # [s] between chunk flushes: at most this much (plus the queue) i
 IDLE_S = 0.001  # [s] the reader sleeps when Zenoh had nothing
 QUIET_S = 0.2  # [s] on SIGINT/SIGTERM, what is still arriving is recorded until this long passes without any
 LINGER_S = 3.0  # [s] ... but no longer than this
+WRITER_ROUND_S = 0.05  # [s] the writer takes what queued up this often: one wake-up per batch, not per message
+WAKE_BYTES = 4 << 20  # ... or as soon as this much is waiting
 
 
 @dataclass
@@ -76,7 +78,8 @@ class Queue:
                 return False
             self.items.append((item, nbytes))
             self.size += nbytes
-            self.cond.notify()
+            if self.size >= WAKE_BYTES:  # else the writer takes the batch on its next round (WRITER_ROUND_S)
+                self.cond.notify()
             return True
 
     def take_all(self, timeout: float) -> list[tuple]:
@@ -98,7 +101,7 @@ def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseExcept
     last_flush = time.monotonic()
     try:
         while True:
-            batch = q.take_all(timeout=0.1)
+            batch = q.take_all(timeout=WRITER_ROUND_S)
             for kind, key, payload, schema, t, seq, stamp in batch:
                 if kind == "data":
                     w.write(key, payload, schema, t, seq, stamp)
