@@ -292,7 +292,7 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     t_start = t_end = None
     killed = False
     deferred: list[tuple[str, bytes, str]] = []
-    deferred_keys = {keys.truth(ns)}
+    live_keys = {keys.events(ns), keys.clock(ns)}  # what progress and the run's start and end need now
 
     def pump(wait: float) -> int:
         """Sleep ``wait`` seconds, then handle everything that arrived; returns how many messages."""
@@ -307,7 +307,7 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                 n += 1
                 key = str(sample.key_expr)
                 item = (key, sample.payload.to_bytes(), codec.schema_of(sample.encoding))
-                if key in deferred_keys or key.endswith("/status"):
+                if key not in live_keys:
                     deferred.append(item)  # truth and tracks: metrics after the run, off the run's CPU
                     continue
                 was_started, was_finished = obs.started, obs.finished

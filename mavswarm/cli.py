@@ -218,10 +218,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "analyze":
             from recorder.analyze import AnalyzeError
             from recorder.analyze import main as analyze_main
+            from recorder.reading import RecordingError
 
             try:
                 return analyze_main(args.file, args.out)
-            except AnalyzeError as exc:
+            except (AnalyzeError, RecordingError) as exc:
                 raise CliError(str(exc)) from None
         if args.command == "recover":
             from recorder.recover import RecoverError

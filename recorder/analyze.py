@@ -49,21 +49,8 @@ def observe(paths: list[Path]) -> tuple[RunObserver, float | None]:
     return obs, wall
 
 
-def analyze(path: Path) -> dict:
-    """The metrics.json of the run recorded in ``path`` (the same numbers `mavswarm run` reports)."""
-    obs, wall = observe(recording_paths_or_error(path))
-    return obs.report(wall)
-
-
-def recording_paths_or_error(path: Path) -> list[Path]:
-    try:
-        return recording_paths(path)
-    except RecordingError as exc:
-        raise AnalyzeError(str(exc)) from None
-
-
 def main(files: list[Path], out: Path | None) -> int:
-    paths = [p for f in files for p in recording_paths_or_error(f)]
+    paths = [p for f in files for p in recording_paths(f)]
     obs, wall = observe(paths)
     metrics = obs.report(wall)
     out = out or paths[0].parent

@@ -59,6 +59,12 @@ class KeyCounts:
         return f"received={self.received} dropped={self.dropped} gaps={self.gaps} last_seq={self.last_seq}"
 
 
+def missing(last_seq: int | None, seq: int) -> int:
+    """How many sequence numbers lie between the last one seen and ``seq`` (0 for the first, a repeat or a
+    restart): messages lost before they reached the recorder."""
+    return seq - last_seq - 1 if last_seq is not None and seq > last_seq + 1 else 0
+
+
 def parse_counts(text: str) -> dict[str, int | None]:
     """The fields of a ``mavswarm.counts`` metadata value."""
     out: dict[str, int | None] = {}

@@ -23,7 +23,7 @@ from pathlib import Path
 import zenoh
 
 from mavswarm import __version__
-from recorder.mcap_writer import RunWriter
+from recorder.mcap_writer import RunWriter, missing
 from wire import codec, keys
 from wire.channel import drain, fifo
 
@@ -46,11 +46,11 @@ class Ledger:
     def see(self, key: str, seq: int | None) -> None:
         if seq is None:
             return
-        last = self.last_seq.get(key)
+        gap = missing(self.last_seq.get(key), seq)
         self.last_seq[key] = seq
-        if last is not None and seq > last + 1:
+        if gap:
             with self.lock:
-                self.pending.setdefault(key, [0, 0])[1] += seq - last - 1
+                self.pending.setdefault(key, [0, 0])[1] += gap
 
     def drop(self, key: str) -> None:
         with self.lock:

@@ -19,6 +19,9 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 
+from recorder.mcap_writer import split_names
+from recorder.recover import MAGIC
+
 
 class RecordingError(Exception):
     """A file that cannot be read as a finalised MCAP recording; the message says what to do."""
@@ -90,8 +93,12 @@ class Recording:
         rec = cls([Path(p) for p in paths])
         for p in rec.paths:
             with _reader(p) as (f, reader):
-                f.seek(-8, 2) if os.fstat(f.fileno()).st_size >= 16 else None
-                finished = f.read(8) == b"\x89MCAP0\r\n"
+                # a finalised file ends with the magic; a killed writer's does not (the reader would
+                # wander through it looking for a footer)
+                finished = False
+                if os.fstat(f.fileno()).st_size >= 2 * len(MAGIC):
+                    f.seek(-len(MAGIC), os.SEEK_END)
+                    finished = f.read(len(MAGIC)) == MAGIC
                 try:
                     summary = reader.get_summary() if finished else None
                 except (McapError, OSError, ValueError, EOFError, struct.error):
@@ -160,10 +167,8 @@ def recording_paths(path: Path) -> list[Path]:
     if path.exists():
         return [path]
     parts = []
-    k = 0
-    while (p := path.with_name(f"{path.stem}_{k}{path.suffix}")).exists():
+    while (p := split_names(path, len(parts))).exists():
         parts.append(p)
-        k += 1
     if not parts:
         raise RecordingError(f"{path}: no such file (nor split parts {path.stem}_0{path.suffix}, ...)")
     return parts

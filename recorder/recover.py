@@ -19,7 +19,7 @@ from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, 
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from recorder.mcap_writer import PROFILE, KeyCounts
+from recorder.mcap_writer import PROFILE, KeyCounts, missing
 
 MAGIC = b"\x89MCAP0\r\n"
 _OPCODE_FOOTER = 0x02
@@ -153,8 +153,7 @@ def _copy(header: Header, records, out: Path, res: RecoverResult) -> None:
                 c = res.counts.setdefault(topics[rec.channel_id], KeyCounts())
                 c.received += 1
                 if rec.sequence:
-                    if c.last_seq is not None and rec.sequence > c.last_seq + 1:
-                        c.gaps += rec.sequence - c.last_seq - 1
+                    c.gaps += missing(c.last_seq, rec.sequence)
                     c.last_seq = rec.sequence
             elif isinstance(rec, Attachment):
                 w.add_attachment(create_time=rec.create_time, log_time=rec.log_time, name=rec.name,

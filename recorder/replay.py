@@ -58,16 +58,20 @@ class Replayer:
         if self.start_offset_s < 0:
             raise ReplayError(f"--start-offset {self.start_offset_s}: must be >= 0 seconds")
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._selected: dict[str, bool] = {}
         self._tokens: dict[str, zenoh.LivelinessToken] = {}
         self._clock = None
         if self.clock_hz is not None:
             self._clock = codec.declare(self.session, keys.replay_clock(self.clock_ns), pb.Clock)
 
     def selected(self, topic: str) -> bool:
-        k = zenoh.KeyExpr(topic)
-        if self.topics and not any(p.intersects(k) for p in self.topics):
-            return False
-        return not any(p.intersects(k) for p in self.exclude)
+        """Whether ``topic`` passes the filters (decided once per topic)."""
+        ok = self._selected.get(topic)
+        if ok is None:
+            k = zenoh.KeyExpr(topic)
+            ok = self._selected[topic] = (not self.topics or any(p.intersects(k) for p in self.topics)) and \
+                not any(p.intersects(k) for p in self.exclude)
+        return ok
 
     def _publisher(self, topic: str, schema: str) -> zenoh.Publisher:
         pub = self._pubs.get(topic)
@@ -143,8 +147,6 @@ class Replayer:
 
 def main(conf: zenoh.Config, files: list[Path], *, rate: float, start_offset: float, loop: bool,
          topics: list[str], exclude: list[str], clock_hz: float | None, namespace: str | None) -> int:
-    if not rate > 0:
-        raise ReplayError(f"--rate {rate}: must be > 0 (1 = recorded speed)")
     inc, exc = key_filter(topics, "--topics"), key_filter(exclude, "--exclude-topics")
     paths = [p for f in files for p in recording_paths(f)]
     rec = Recording.open(paths)

@@ -20,8 +20,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from recorder.mcap_writer import RunWriter, parse_counts
 from recorder.reading import Recording, recording_paths
 from recorder.recover import RecoverError, recover
-from tests.conftest import MAVSWARM, ROOT, fly, leftover, start_router
-from wire import codec, keys, pb, zconf
+from tests.conftest import MAVSWARM, ROOT, leftover, start_router
+from wire import codec, pb, zconf
 
 
 class JsonDecoderFactory(McapDecoderFactory):
