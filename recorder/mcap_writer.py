@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+from functools import lru_cache
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,8 +38,10 @@ _LIVELINESS_JSONSCHEMA = json.dumps({
 }).encode()
 
 
+@lru_cache(maxsize=256)
 def message_class(schema: str) -> Any | None:
-    """The protobuf class registered under ``schema`` (a full type name), or None."""
+    """The protobuf class registered under ``schema`` (a full type name), or None (looked up once per name:
+    the observer asks for every message)."""
     try:
         desc = descriptor_pool.Default().FindMessageTypeByName(schema)
     except KeyError:

@@ -60,6 +60,8 @@ class MetricsAccumulator:
     _err2_sum: float = 0.0
     _err_n: int = 0
     loc_samples: list[np.ndarray] = field(default_factory=list)  # (M, 2) per status: true range, error [m]
+    nn_hist: list[np.ndarray] = field(default_factory=list)  # (N,) per truth sample: closest-neighbour distance
+    obstacle_hist: list[np.ndarray] = field(default_factory=list)  # (N,) per truth sample: to the closest obstacle surface
 
     def add_local_frame(self, i: int, yaw: float) -> None:
         self.local_yaw[i] = yaw
@@ -77,6 +79,7 @@ class MetricsAccumulator:
         tree = cKDTree(x)
         d, _ = tree.query(x, k=2)
         nn = d[:, 1]
+        self.nn_hist.append(nn)
         self.t.append(t)
         self.mean_nn.append(float(nn.mean()))
         self.min_pair = min(self.min_pair, float(nn.min()))
@@ -84,7 +87,9 @@ class MetricsAccumulator:
         self.collisions += len(pairs - self._contacts)
         self._contacts = pairs
         if len(self.obstacles):
-            clear = self.obstacles.clearance(x, t) - self.collision_radius
+            surface = self.obstacles.clearance(x, t)
+            self.obstacle_hist.append(surface.min(axis=1))
+            clear = surface - self.collision_radius
             self.min_clear = min(self.min_clear, float(clear.min()))
             touching = {(int(a), int(k)) for a, k in zip(*np.nonzero(clear < 0.0))}
             self.obstacle_collisions += len(touching - self._obst_contacts)
@@ -129,11 +134,10 @@ class MetricsAccumulator:
         self._err_n += d.size
 
     def truth_history(self) -> tuple[np.ndarray, np.ndarray]:
-        """(T,) sim times [s] and (T, N, 3) positions of every truth sample, in time order."""
-        stamps = sorted(self._truth)
-        if not stamps:
+        """(T,) sim times [s] and (T, N, 3) positions of every truth sample, in the order they came."""
+        if not self.t:
             return np.zeros(0), np.zeros((0, self.agents, 3))
-        return np.array(stamps) * 1e-9, np.stack([self._truth[s] for s in stamps])
+        return np.asarray(self.t), np.stack(list(self._truth.values()))
 
     def localization_errors(self) -> np.ndarray:
         """(K, 2): for every confirmed track published, the true range to its neighbour and its error [m]."""

@@ -19,28 +19,12 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
 
 from recorder.metrics import MetricsAccumulator  # noqa: E402
 
 SNAPSHOTS = 4
 TRAIL_S = 3.0
 FIGURES = ("obstacle_distance.png", "neighbour_distance.png", "snapshots.png", "localization_error.png")
-
-
-def _closest_neighbour(X: np.ndarray) -> np.ndarray:
-    """(T, N) distance of each MAV to its closest neighbour."""
-    out = np.full(X.shape[:2], np.nan)
-    if X.shape[1] < 2:
-        return out
-    for k, x in enumerate(X):
-        out[k] = cKDTree(x).query(x, k=2)[0][:, 1]
-    return out
-
-
-def _obstacle_distance(acc: MetricsAccumulator, t: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """(T, N) distance of each MAV's centre to the surface of its closest obstacle."""
-    return np.stack([acc.obstacles.clearance(x, tk).min(axis=1) for tk, x in zip(t, X)])
 
 
 def _time_plot(path: Path, t: np.ndarray, D: np.ndarray, title: str, ylabel: str, lines: list[tuple[float, str]]) -> None:
@@ -130,9 +114,10 @@ def write_report(out: Path, metrics: dict, acc: MetricsAccumulator) -> Path:
     t, X = acc.truth_history()
     figs: list[tuple[str, str]] = []
     if len(t):
-        D = _closest_neighbour(X)
+        D = np.stack(acc.nn_hist)
+        D[~np.isfinite(D)] = np.nan  # a lone MAV has no neighbour
         if len(acc.obstacles):
-            _time_plot(out / FIGURES[0], t, _obstacle_distance(acc, t, X), "Distance to the closest obstacle (Fig. 3/6)",
+            _time_plot(out / FIGURES[0], t, np.stack(acc.obstacle_hist), "Distance to the closest obstacle (Fig. 3/6)",
                        "distance to obstacle surface [m]", [(acc.collision_radius, "collision radius")])
             figs.append(("Distance of each MAV to the closest obstacle", FIGURES[0]))
         _time_plot(out / FIGURES[1], t, D, "Distance to the closest neighbour (Fig. 4/7)", "distance [m]",
