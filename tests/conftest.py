@@ -74,10 +74,14 @@ def leftover(tag: str) -> list[str]:
     return [line for line in out if "pgrep" not in line]
 
 
+def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """`mavswarm ARGS` from the repository root, output captured as text."""
+    return subprocess.run(MAVSWARM + list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
 def fly(out: Path, namespace: str, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     """`mavswarm run ARGS --out OUT --namespace NS --quiet`; asserts it completed, returns the process."""
-    r = subprocess.run(MAVSWARM + ["run", *args, "--out", str(out), "--namespace", namespace, "--quiet"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    r = run_cli("run", *args, "--out", str(out), "--namespace", namespace, "--quiet", timeout=timeout)
     assert r.returncode == 0, r.stderr[-2000:]
     return r
 

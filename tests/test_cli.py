@@ -1,16 +1,11 @@
 """Bad input gets one line naming what is wrong, exit status 2, no traceback, nothing left running."""
 
 import socket
-import subprocess
 import sys
 
 import pytest
 
-from tests.conftest import MAVSWARM, ROOT
-
-
-def run_cli(*args, timeout=60):
-    return subprocess.run(MAVSWARM + list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+from tests.conftest import run_cli
 
 
 @pytest.mark.parametrize(

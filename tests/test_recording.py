@@ -20,7 +20,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from recorder.mcap_writer import RunWriter, parse_counts
 from recorder.reading import Recording, recording_paths
 from recorder.recover import RecoverError, recover
-from tests.conftest import MAVSWARM, ROOT, leftover, start_router
+from tests.conftest import ROOT, leftover, run_cli, start_router
 from wire import codec, pb, zconf
 
 
@@ -80,8 +80,7 @@ def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
 
     # the same metrics and report from the file alone (timings aside: they come from the recorder's clock)
     live = json.loads((out / "metrics.json").read_text())
-    a = subprocess.run(MAVSWARM + ["analyze", str(path), "--out", str(tmp_path / "an")], cwd=ROOT,
-                       capture_output=True, text=True, timeout=120)
+    a = run_cli("analyze", str(path), "--out", str(tmp_path / "an"))
     assert a.returncode == 0, a.stderr
     offline = json.loads((tmp_path / "an" / "metrics.json").read_text())
     for timing in ("wall_s", "rtf"):
@@ -95,7 +94,7 @@ def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
     # a truncated file is refused with one clear line that says what to do, never a traceback
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    a = subprocess.run(MAVSWARM + ["analyze", str(cut)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    a = run_cli("analyze", str(cut))
     assert a.returncode == 2 and "Traceback" not in a.stderr and "cut.mcap" in a.stderr and "recover" in a.stderr
 
 
@@ -232,7 +231,7 @@ def test_kill9_then_recover_keeps_all_but_the_last_second(procs, namespace, tmp_
     with open(active, "rb") as f:  # what a killed writer leaves cannot be opened as it is
         with pytest.raises(Exception):
             make_reader(f).get_summary().statistics
-    r = subprocess.run(MAVSWARM + ["recover", str(active)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = run_cli("recover", str(active))
     assert r.returncode == 0, r.stderr
     assert "kept" in r.stdout and str(out) in r.stdout
     msgs, meta = read_all(out)
@@ -248,7 +247,7 @@ def test_kill9_then_recover_keeps_all_but_the_last_second(procs, namespace, tmp_
     assert meta["mavswarm.recover"]["counts_recomputed"] == "true"
     assert parse_counts(meta["mavswarm.counts"][f"{namespace}/steady"])["gaps"] == 0
     # recovering again refuses to overwrite
-    r = subprocess.run(MAVSWARM + ["recover", str(active)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = run_cli("recover", str(active))
     assert r.returncode == 2 and "exists" in r.stderr and "Traceback" not in r.stderr
 
 

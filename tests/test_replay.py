@@ -3,7 +3,6 @@ filters, loop and clock; and a run's sensor frames re-run an agent's localizatio
 
 import random
 import signal
-import subprocess
 import threading
 import time
 from pathlib import Path
@@ -13,7 +12,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from recorder.mcap_writer import RunWriter
-from tests.conftest import MAVSWARM, ROOT, start_router
+from tests.conftest import run_cli, start_router
 from wire import codec, keys, pb, zconf
 
 T0 = 1_700_000_000_000_000_000  # log times: wall-clock ns, as the recorder writes them
@@ -65,8 +64,7 @@ class Inbox:
 
 
 def replay(endpoint, path, *args, timeout=60):
-    return subprocess.run(MAVSWARM + ["replay", str(path), "--connect", endpoint, *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)
+    return run_cli("replay", str(path), "--connect", endpoint, *args, timeout=timeout)
 
 
 def test_replay_rate_offset_filters_and_clock(procs, namespace, tmp_path):

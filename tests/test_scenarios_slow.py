@@ -2,13 +2,12 @@
 
 import json
 import re
-import subprocess
 
 import pytest
 from mcap.reader import make_reader
 
 from recorder.mcap_writer import parse_counts
-from tests.conftest import MAVSWARM, ROOT
+from tests.conftest import run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -35,8 +34,7 @@ def check_recording(out, live):
     assert counts[f"{ns}/world/truth"]["received"] == counts[f"{ns}/world/clock"]["received"] == ticks + 1
     assert sum(counts[f"{ns}/agent/{i}/sensors"]["received"] for i in range(n)) == n * ticks + resends
     assert sum(counts[f"{ns}/agent/{i}/setpoint"]["received"] for i in range(n)) == setpoints
-    a = subprocess.run(MAVSWARM + ["analyze", str(out / "run.mcap"), "--out", str(out / "an")], cwd=ROOT,
-                       capture_output=True, text=True, timeout=900)
+    a = run_cli("analyze", str(out / "run.mcap"), "--out", str(out / "an"), timeout=900)
     assert a.returncode == 0, a.stderr
     offline = json.loads((out / "an" / "metrics.json").read_text())
     live = dict(live)
@@ -47,8 +45,7 @@ def check_recording(out, live):
 
 def run(tmp_path, scenario):
     out = tmp_path / scenario
-    r = subprocess.run(MAVSWARM + ["run", "--scenario", scenario, "--out", str(out), "--quiet"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    r = run_cli("run", "--scenario", scenario, "--out", str(out), "--quiet", timeout=1800)
     assert r.returncode == 0, r.stderr[-2000:]
     return json.loads((out / "metrics.json").read_text())
 
