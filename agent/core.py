@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.rules import Forces, RuleParams, flight_direction, swarm_force
+from agent import kernel
+from agent.rules import Forces, RuleParams, flight_direction
 from agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
 
 
@@ -24,6 +25,12 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def kernel_params(p: RuleParams) -> np.ndarray:
+    """RuleParams as the parameter vector of ``agent.kernel.swarm_force``."""
+    return np.array([p.a, p.b, p.c, p.Kd, p.Dd, p.Lr, p.Kg, p.Dg, p.ao, p.bo, p.Ko, p.Do, p.a_max,
+                     p.goal_arrival_radius, p.n_ref, p.d_close], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -51,8 +58,13 @@ class CameraNoise:
     obstacle_sigma: float = 0.02  # [m] noise on obstacle centres
     target_sigma: float = 0.02  # [m] noise on the target vector
 
+    @property
+    def range_coeff(self) -> float:
+        """[1/m] WhyCon's range noise is sigma_r = range_coeff z^2 (z the distance)."""
+        return 2.0 * self.sigma_a_px / (self.focal_px * self.pattern_diameter)
+
     def sigma_range(self, z: np.ndarray) -> np.ndarray:
-        return 2.0 * z**2 * self.sigma_a_px / (self.focal_px * self.pattern_diameter)
+        return self.range_coeff * z**2
 
     @property
     def sigma_bearing(self) -> float:
@@ -78,15 +90,15 @@ class SwarmAgent:
     H_prev: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        self.neighbours = Tracker(self.tracker_params, self.camera.sigma_range, self.camera.sigma_bearing)
+        self.neighbours = Tracker(self.tracker_params, self.camera.range_coeff, self.camera.sigma_bearing)
         backend = self.tracker_params.backend
         cam = self.camera
         # obstacles: isotropic noise (min_sigma), slow motion; the target has a filter of its own
         obst = TrackerParams(accel_sigma=1.0, confirm_hits=2, max_misses=15, merge_distance=0.3,
                              min_sigma=max(cam.obstacle_sigma, 1e-3), backend=backend)
-        zero = lambda z: np.zeros_like(z)  # noqa: E731 - no range-dependent part
-        self.obstacles = Tracker(obst, zero, 0.0)
+        self.obstacles = Tracker(obst, 0.0, 0.0)  # no range-dependent part
         self.target = TargetFilter(sigma=max(cam.target_sigma, 1e-3))
+        self._rule_prm = kernel_params(self.rules)
 
     def step(self, s: SensorInput) -> AgentOutput:
         dt = 0.0 if self.t_last is None else max(s.t - self.t_last, 0.0)
@@ -118,6 +130,10 @@ class SwarmAgent:
         # 4. eqs. (2)-(11)
         H = flight_direction(v, self.H_prev, self.rules)
         self.H_prev = H
-        forces = swarm_force(L, dL, L_ig, dL_ig, L_oi, dL_oi, ob_view.extra, H, self.rules)
+        none = np.zeros(3)
+        f = kernel.swarm_force(L, dL, L_ig is not None, none if L_ig is None else L_ig, none if dL_ig is None else dL_ig,
+                               L_oi, dL_oi, ob_view.extra, H is not None, none if H is None else H, self._rule_prm,
+                               self.rules.saturation == "prioritized")
+        forces = Forces(f[0], f[1], f[2], f[3], f[4])
         tentative = len(self.neighbours) - len(nb_view.ids)
         return AgentOutput(forces.accel, forces, nb_view, tentative)

@@ -8,6 +8,7 @@ double-steps the filters. Malformed sensor messages are counted (in every AgentS
 from __future__ import annotations
 
 import logging
+import math
 import os
 import signal
 import sys
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from agent import kernel
 from agent.core import AgentOutput, CameraNoise, SensorInput, SwarmAgent
 from mavswarm.scenario import Scenario
 from wire import codec, keys, pb
@@ -35,26 +37,28 @@ def make_agent(sc: Scenario) -> SwarmAgent:
     return SwarmAgent(rules=sc.rules, camera=camera_noise(sc), tracker_params=sc.tracker)
 
 
-def _arr(v: pb.Vector3) -> list[float]:
-    return [v.x, v.y, v.z]
-
-
 def sensor_input(msg: pb.SensorFrame) -> SensorInput:
-    """Decode a SensorFrame into arrays; raises codec.Malformed on non-finite or degenerate content."""
-    nb = np.array([_arr(d.p_body) for d in msg.neighbours], float).reshape(-1, 3)
-    oc = np.array([_arr(o.center_body) for o in msg.obstacles], float).reshape(-1, 3)
-    orad = np.array([o.radius for o in msg.obstacles], float)
-    q = np.array([msg.q_local_body.x, msg.q_local_body.y, msg.q_local_body.z, msg.q_local_body.w])
-    v = np.array(_arr(msg.v_local))
-    tg = np.array(_arr(msg.target.p_body)) if msg.has_target else None
-    parts = [nb.ravel(), oc.ravel(), orad, q, v] + ([tg] if tg is not None else [])
-    if not all(np.isfinite(p).all() for p in parts):
+    """Decode a SensorFrame into arrays; raises codec.Malformed on non-finite or degenerate content.
+
+    Every number goes into one array (one conversion, one finiteness check: a frame is decoded 30 times a
+    second by every agent); the fields are views of it."""
+    nb, oc, orad = msg.neighbours_p_body, msg.obstacles_center_body, msg.obstacles_radius
+    n_nb, n_oc, n_or = len(nb), len(oc), len(orad)
+    if n_nb % 3 or n_oc != 3 * n_or:
+        raise codec.Malformed(f"sensor frame packs {n_nb} neighbour and {n_oc} obstacle coordinates for "
+                              f"{n_or} radii (3 per detection, one radius per obstacle)")
+    q, v, t = msg.q_local_body, msg.v_local, msg.target.p_body
+    flat = np.array([q.x, q.y, q.z, q.w, v.x, v.y, v.z, t.x, t.y, t.z, *orad, *oc, *nb], float)
+    if not np.isfinite(flat).all():
         raise codec.Malformed("sensor frame holds a non-finite number")
-    if abs(np.linalg.norm(q) - 1.0) > 1e-3:
-        raise codec.Malformed(f"attitude quaternion has norm {np.linalg.norm(q):.3f}, not 1")
-    if (orad <= 0).any():
+    qn = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    if abs(qn - 1.0) > 1e-3:
+        raise codec.Malformed(f"attitude quaternion has norm {qn:.3f}, not 1")
+    if any(r <= 0.0 for r in orad):
         raise codec.Malformed("obstacle with a non-positive radius")
-    return SensorInput(msg.header.stamp_ns * 1e-9, msg.tick, q, v, nb, oc, orad, tg)
+    k = 10 + n_or
+    return SensorInput(msg.header.stamp_ns * 1e-9, msg.tick, flat[:4], flat[4:7], flat[k + n_oc:].reshape(-1, 3),
+                       flat[k:k + n_oc].reshape(-1, 3), flat[10:k], flat[7:10] if msg.has_target else None)
 
 
 def _vec(v: pb.Vector3, a: np.ndarray) -> None:
@@ -85,6 +89,7 @@ class AgentNode:
         self.sc = scenario
         self.ns = ns
         self.agent = make_agent(scenario)
+        kernel.warm_up()  # compiled code loaded before the token is declared, not on the first frame
         self.counters = Counters()
         self.last_tick: int | None = None
         self.cached: pb.Setpoint | None = None

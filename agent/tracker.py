@@ -9,13 +9,13 @@ and deleted after ``max_misses`` (tentative: ``tentative_misses``) consecutive m
 
 The filters run in a bank. ``FilterpyBank`` keeps one filterpy ``KalmanFilter`` per track; ``BatchedBank``
 runs the same equations (predict x = F x, P = F P F^T + Q; update with the Joseph form, as filterpy does)
-for all tracks at once in numpy, about ten times faster per track, which is what lets 27+ agent processes
-fly at real time on two cores. Tests hold the two to the same numbers.
+for all tracks at once in compiled kernels (``agent.kernel``, as are the gating and the track lifecycle),
+which is what lets 27+ agent processes fly at real time on two cores. Tests hold the two to the same
+numbers.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Protocol
@@ -25,9 +25,10 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
+from agent import kernel
+
 H = np.hstack([np.eye(3), np.zeros((3, 3))])  # measurement model: position
 _BIG = 1e9
-_I6 = np.eye(6)
 
 
 @dataclass(frozen=True)
@@ -43,15 +44,14 @@ class TrackerParams:
     backend: str = "batched"  # "batched" (numpy bank) or "filterpy" (one KalmanFilter per track)
 
 
-def los_covariance(
-    rel: np.ndarray, sigma_range: Callable[[np.ndarray], np.ndarray], sigma_bearing: float, min_sigma: float = 0.0
-) -> np.ndarray:
+def los_covariance(rel: np.ndarray, range_coeff: float, sigma_bearing: float, min_sigma: float = 0.0) -> np.ndarray:
     """Measurement covariances (M, 3, 3) anisotropic along the lines of sight ``rel`` (M, 3):
-    R = s_r^2 u u^T + s_t^2 (I - u u^T), s_r = sigma_range(r), s_t = r sigma_bearing, each >= min_sigma."""
+    R = s_r^2 u u^T + s_t^2 (I - u u^T), s_r = range_coeff r^2 (WhyCon's range noise), s_t = r sigma_bearing,
+    each >= min_sigma. The numpy twin of ``agent.kernel.los_cov``, which the tracker runs."""
     r = np.maximum(np.linalg.norm(rel, axis=1), 1e-6)
     u = rel / r[:, None]
     uu = u[:, :, None] * u[:, None, :]
-    sr2 = np.maximum(sigma_range(r), min_sigma) ** 2
+    sr2 = np.maximum(range_coeff * r**2, min_sigma) ** 2
     st2 = np.maximum(r * sigma_bearing, max(min_sigma, 1e-4)) ** 2
     return sr2[:, None, None] * uu + st2[:, None, None] * (np.eye(3) - uu)
 
@@ -82,37 +82,24 @@ class KalmanBank(Protocol):
     P: np.ndarray  # (T, 6, 6)
 
     def predict(self, F: np.ndarray, Q: np.ndarray) -> None: ...
-    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray, S_inv: np.ndarray | None = None) -> None: ...
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None: ...
     def add(self, x0: np.ndarray, P0: np.ndarray) -> None: ...
     def keep(self, mask: np.ndarray) -> None: ...
 
 
 class BatchedBank:
-    """All tracks' filters as arrays: x (T, 6), P (T, 6, 6)."""
+    """All tracks' filters as arrays: x (T, 6), P (T, 6, 6), run by the compiled kernels."""
 
     def __init__(self) -> None:
         self.x = np.zeros((0, 6))
         self.P = np.zeros((0, 6, 6))
 
     def predict(self, F: np.ndarray, Q: np.ndarray) -> None:
-        # x = F x;  P = F P F^T + Q
-        self.x = self.x @ F.T
-        self.P = F @ self.P @ F.T + Q
+        kernel.predict(self.x, self.P, F, Q)  # x = F x;  P = F P F^T + Q
 
-    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray, S_inv: np.ndarray | None = None) -> None:
-        """Update tracks ``rows`` with measurements z (K, 3) of noise R (K, 3, 3); ``S_inv`` may pass the
-        already computed inverse innovation covariances (H P H^T + R)^-1 of those rows."""
-        x, P = self.x[rows], self.P[rows]
-        # S = H P H^T + R;  K = P H^T S^-1
-        if S_inv is None:
-            S_inv = np.linalg.inv(P[:, :3, :3] + R)
-        K = P[:, :, :3] @ S_inv
-        # x = x + K (z - H x)
-        x = x + (K @ (z - x[:, :3])[:, :, None])[:, :, 0]
-        # P = (I - K H) P (I - K H)^T + K R K^T   (Joseph form)
-        IKH = _I6 - K @ H
-        P = IKH @ P @ np.swapaxes(IKH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
-        self.x[rows], self.P[rows] = x, P
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+        """Update tracks ``rows`` with measurements z (K, 3) of noise R (K, 3, 3)."""
+        kernel.update(self.x, self.P, np.asarray(rows, np.int64), np.ascontiguousarray(z), np.ascontiguousarray(R))
 
     def add(self, x0: np.ndarray, P0: np.ndarray) -> None:
         """Append tracks: x0 (K, 6), P0 (K, 6, 6)."""
@@ -141,7 +128,7 @@ class FilterpyBank:
         for kf in self.filters:
             kf.predict(F=F, Q=Q)
 
-    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray, S_inv: np.ndarray | None = None) -> None:
+    def update(self, rows: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
         for r, zz, RR in zip(rows, z, R):
             self.filters[r].update(zz.reshape(3, 1), R=RR)
 
@@ -171,8 +158,8 @@ class TrackView:
 @dataclass
 class Tracker:
     params: TrackerParams
-    sigma_range: Callable[[np.ndarray], np.ndarray]
-    sigma_bearing: float
+    range_coeff: float  # [1/m] range noise sigma = range_coeff r^2 (0: none beyond min_sigma)
+    sigma_bearing: float  # [rad]
     bank: KalmanBank = field(init=False)
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     hits: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
@@ -201,16 +188,12 @@ class Tracker:
             return
         if len(self):
             self.bank.predict(*cv_model_for(dt, p.accel_sigma))
-        z = rel + own_p[None, :]
+        z = np.ascontiguousarray(rel + own_p[None, :])
         t_hit = np.zeros(len(self), bool)
         m_used = np.zeros(m, bool)
         if len(self) and m:
-            xs = self.bank.x[:, :3]
             # innovation covariance, with the noise of each track's predicted line of sight
-            R_t = los_covariance(xs - own_p[None, :], self.sigma_range, self.sigma_bearing, p.min_sigma)
-            S_inv = np.linalg.inv(self.bank.P[:, :3, :3] + R_t)
-            y = z[None, :, :] - xs[:, None, :]  # (T, M, 3)
-            d2 = ((y @ S_inv) * y).sum(axis=2)  # Mahalanobis distances (T, M)
+            d2, R_t, _ = kernel.gate(self.bank.x, self.bank.P, z, own_p, self.range_coeff, self.sigma_bearing, p.min_sigma)
             if len(self) == 1 and m == 1:
                 rows, cols = np.zeros(1, int), np.zeros(1, int)
             else:
@@ -219,17 +202,15 @@ class Tracker:
             ok = d2[rows, cols] <= p.gate_chi2
             rows, cols = rows[ok], cols[ok]
             if rows.size:
-                self.bank.update(rows, z[cols], R_t[rows], S_inv[rows])
+                self.bank.update(rows, z[cols], R_t[rows])
                 t_hit[rows] = True
                 m_used[cols] = True
                 if extra is not None:
                     self.extra[rows] += 0.2 * (extra[cols] - self.extra[rows])
         if len(self):
-            self.hits = self.hits + t_hit
-            self.misses = np.where(t_hit, 0, self.misses + 1)
-            self.confirmed |= self.hits >= p.confirm_hits
-            limit = np.where(self.confirmed, p.max_misses, p.tentative_misses)
-            self._keep((self.misses <= limit) & self._not_duplicate())
+            # hits, misses, confirmation; keep tracks within their miss limit and not duplicates
+            self._keep(kernel.lifecycle(self.bank.x, self.ids, self.hits, self.misses, self.confirmed, t_hit,
+                                        p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2))
         if not m_used.all():
             new = ~m_used
             self._birth(z[new], own_v, rel[new], None if extra is None else extra[new])
@@ -241,28 +222,11 @@ class Tracker:
         self.ids, self.hits, self.misses = self.ids[mask], self.hits[mask], self.misses[mask]
         self.confirmed, self.extra = self.confirmed[mask], self.extra[mask]
 
-    def _not_duplicate(self) -> np.ndarray:
-        """False for the weaker of any two tracks closer than ``merge_distance`` (fewer hits, then younger)."""
-        keep = np.ones(len(self), bool)
-        if len(self) < 2:
-            return keep
-        xs = self.bank.x[:, :3]
-        diff = xs[:, None, :] - xs[None, :, :]
-        close = (diff * diff).sum(axis=2) < self.params.merge_distance**2
-        np.fill_diagonal(close, False)
-        if not close.any():
-            return keep
-        for a, b in np.argwhere(np.triu(close, k=1)):
-            if keep[a] and keep[b]:
-                weaker = b if (self.hits[a], -self.ids[a]) >= (self.hits[b], -self.ids[b]) else a
-                keep[weaker] = False
-        return keep
-
     def _birth(self, z: np.ndarray, own_v: np.ndarray, rel: np.ndarray, extra: np.ndarray | None) -> None:
         """New tentative tracks at measurements z (K, 3), moving with the MAV, position noise of the detection."""
         k = z.shape[0]
         P0 = np.zeros((k, 6, 6))
-        P0[:, :3, :3] = los_covariance(rel, self.sigma_range, self.sigma_bearing, self.params.min_sigma)
+        P0[:, :3, :3] = kernel.los_covariances(np.ascontiguousarray(rel), self.range_coeff, self.sigma_bearing, self.params.min_sigma)
         P0[:, 3:, 3:] = self.params.init_speed_sigma**2 * np.eye(3)
         self.bank.add(np.hstack([z, np.tile(own_v, (k, 1))]), P0)
         self.ids = np.concatenate([self.ids, np.arange(self._next_id, self._next_id + k)])

@@ -70,7 +70,10 @@ class ProcessGroup:
     def start(self, name: str, argv: list[str], log: Path | None, *, pipe_stdout: bool = False, boost: bool = False) -> Child:
         out = subprocess.PIPE if pipe_stdout else (open(log, "wb") if log else subprocess.DEVNULL)
         err = open(log.with_suffix(".err.log"), "wb") if log else subprocess.DEVNULL
-        proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, start_new_session=True)
+        # a process group of its own (Ctrl-C reaches the launcher, which stops the children in order) but the
+        # launcher's session: with autogroup scheduling (most desktop kernels) every new session is a CPU
+        # group of its own, and the agents' nice value would count for nothing against the world
+        proc = subprocess.Popen(argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, process_group=0)
         if boost:
             # the world and the router carry the serial part of every lockstep tick: raise them above
             # nice 0 where permitted (root); otherwise they keep nice 0, still above the agents' nice 10
@@ -214,6 +217,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     signal.signal(signal.SIGTERM, on_signal)
     common = ["--connect", listen, "--namespace", ns]
     try:
+        warm_up_kernels()
         router = group.start("router", _python_cmd() + ["router", "--listen", listen], logs / "router.log", pipe_stdout=True,
                              boost=True)
         _wait_router(router, 30.0)
@@ -275,6 +279,17 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         except (IndexError, ValueError, KeyError):
             print("  recording: the recorder did not report (see logs/recorder.err.log)")
     return 0 if wall_ok else 1
+
+
+def warm_up_kernels() -> None:
+    """Compile the agent's and the world's Numba kernels once, here, before any process starts (and before
+    this process opens Zenoh): with an empty cache 27 agents would otherwise each compile the same code at
+    the same time; with a warm cache this only loads it."""
+    from agent import kernel as agent_kernel
+    from world import kernel as world_kernel
+
+    agent_kernel.warm_up()
+    world_kernel.warm_up()
 
 
 def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill):

@@ -13,6 +13,14 @@ ROOT = Path(__file__).resolve().parents[1]
 MAVSWARM = [sys.executable, "-m", "mavswarm"]
 
 
+def pytest_sessionstart(session):
+    """Compile the Numba kernels once before any test starts agent and world processes (as `mavswarm run`
+    does), so a fresh clone's first multi-process test does not compile them in every process at once."""
+    from deploy.launcher import warm_up_kernels
+
+    warm_up_kernels()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

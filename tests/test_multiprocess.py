@@ -136,6 +136,6 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace):
     assert world.wait(timeout=60) == 0
     first, again = frames[0], frames[1]
     assert first.tick == again.tick == 0
-    assert list(first.neighbours) == list(again.neighbours) and first.q_local_body == again.q_local_body
+    assert list(first.neighbours_p_body) == list(again.neighbours_p_body) and first.q_local_body == again.q_local_body
     assert again.header.seq > first.header.seq
     assert [f.tick for f in frames[1:]] == list(range(15))

@@ -129,3 +129,33 @@ def test_pairwise_forces_are_symmetric():
     L = np.array([[0.7, -0.3, 0.2]])
     dL = np.array([[0.1, 0.2, -0.1]])
     assert np.allclose(rules.f_individual(L, dL, LITERAL), -rules.f_individual(-L, -dL, LITERAL))
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("saturation", ["prioritized", "uniform"])
+def test_compiled_swarm_force_matches_the_numpy_rules(seed, saturation):
+    """agent.kernel.swarm_force (what the agent runs) equals rules.swarm_force, with and without a
+    target, a flight direction and obstacles, and with H parallel to F_io."""
+    import dataclasses
+
+    from agent import kernel
+    from agent.core import kernel_params
+
+    rng = np.random.default_rng(seed)
+    p = dataclasses.replace(RuleParams(), saturation=saturation)
+    m, k = int(rng.integers(0, 12)), int(rng.integers(0, 3))
+    L, dL = rng.normal(scale=1.5, size=(m, 3)), rng.normal(size=(m, 3))
+    L_oi, dL_oi = rng.normal(scale=3.0, size=(k, 3)), rng.normal(size=(k, 3))
+    radius = rng.uniform(0.3, 1.0, k)
+    goal = rng.random() < 0.7
+    L_ig, dL_ig = (rng.normal(scale=5.0, size=3), rng.normal(size=3)) if goal else (None, None)
+    H = None if seed == 0 else rules.flight_direction(rng.normal(size=3), None, p)
+    if seed == 5 and k:
+        dL_oi[0] = 0.0
+        H = L_oi[0] / np.linalg.norm(L_oi[0])  # H parallel to F_io
+    ref = rules.swarm_force(L, dL, L_ig, dL_ig, L_oi, dL_oi, radius, H, p)
+    z = np.zeros(3)
+    out = kernel.swarm_force(L, dL, goal, z if L_ig is None else L_ig, z if dL_ig is None else dL_ig, L_oi, dL_oi,
+                             radius, H is not None, z if H is None else H, kernel_params(p), saturation == "prioritized")
+    for row, want in zip(out, (ref.f_ind, ref.f_goal, ref.f_obs, ref.f_swarm, ref.accel)):
+        assert np.allclose(row, want, rtol=1e-12, atol=1e-12)

@@ -33,7 +33,7 @@ def noisy(truth, rng):
 
 def run(params, seconds=5.0, seed=3, dropout=0.0):
     rng = np.random.default_rng(seed)
-    tr = Tracker(params, CAM.sigma_range, CAM.sigma_bearing)
+    tr = Tracker(params, CAM.range_coeff, CAM.sigma_bearing)
     zero = np.zeros(3)
     history = []
     for k in range(int(seconds / DT)):
@@ -79,7 +79,7 @@ def test_velocity_estimate_is_unbiased():
 
 def test_lifecycle_tentative_confirmed_deleted():
     p = TrackerParams(confirm_hits=3, max_misses=4, tentative_misses=1)
-    tr = Tracker(p, CAM.sigma_range, CAM.sigma_bearing)
+    tr = Tracker(p, CAM.range_coeff, CAM.sigma_bearing)
     z = np.zeros(3)
     one = np.array([[1.0, 0.0, 0.0]])
     tr.step(0.0, z, z, one)
@@ -107,7 +107,7 @@ def test_dropouts_do_not_break_tracks():
 
 def test_los_covariance_is_anisotropic():
     rel = np.array([[0.0, 0.0, 2.0]])
-    R = los_covariance(rel, CAM.sigma_range, CAM.sigma_bearing)[0]
+    R = los_covariance(rel, CAM.range_coeff, CAM.sigma_bearing)[0]
     assert R[2, 2] == pytest.approx(CAM.sigma_range(np.array([2.0]))[0] ** 2)
     assert R[0, 0] == pytest.approx((2.0 * CAM.sigma_bearing) ** 2, rel=1e-3)
     assert R[2, 2] > 100 * R[0, 0]
@@ -127,7 +127,7 @@ def test_batched_bank_equals_filterpy_kalmanfilter():
         reference.predict(F, Q)
         rows = np.flatnonzero(rng.random(4) < 0.7)
         z = rng.normal(size=(len(rows), 3))
-        R = los_covariance(z + 2.0, CAM.sigma_range, CAM.sigma_bearing, 0.01)
+        R = los_covariance(z + 2.0, CAM.range_coeff, CAM.sigma_bearing, 0.01)
         batched.update(rows, z, R)
         reference.update(rows, z, R)
     assert np.allclose(batched.x, reference.x, atol=1e-9)
@@ -145,7 +145,7 @@ def test_both_backends_give_the_same_tracks():
 
 def test_unknown_backend_is_refused():
     with pytest.raises(ValueError, match="allowed"):
-        Tracker(dataclasses.replace(TrackerParams(), backend="magic"), CAM.sigma_range, CAM.sigma_bearing)
+        Tracker(dataclasses.replace(TrackerParams(), backend="magic"), CAM.range_coeff, CAM.sigma_bearing)
 
 
 def test_target_filter_gives_vector_and_rate():
@@ -167,3 +167,69 @@ def test_target_filter_gives_vector_and_rate():
     for _ in range(31):
         f.step(DT, own_p, own_v, None)
     assert f.relative(own_p, own_v) == (None, None)  # lost after max_misses
+
+
+def test_compiled_gating_matches_numpy():
+    from agent import kernel
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(scale=3.0, size=(7, 6))
+    A = rng.normal(size=(7, 6, 6))
+    P = A @ np.swapaxes(A, 1, 2) * 0.05 + np.eye(6) * 0.01
+    z = rng.normal(scale=3.0, size=(5, 3))
+    own = np.array([0.3, -0.2, 0.1])
+    d2, R_t, S_inv = kernel.gate(x, P, z, own, CAM.range_coeff, CAM.sigma_bearing, 0.01)
+    R_ref = los_covariance(x[:, :3] - own, CAM.range_coeff, CAM.sigma_bearing, 0.01)
+    S_ref = np.linalg.inv(P[:, :3, :3] + R_ref)
+    y = z[None, :, :] - x[:, None, :3]
+    assert np.allclose(R_t, R_ref, rtol=1e-12, atol=1e-15)
+    assert np.allclose(S_inv, S_ref, rtol=1e-9)
+    assert np.allclose(d2, ((y @ S_ref) * y).sum(axis=2), rtol=1e-9)
+    assert np.allclose(kernel.los_covariances(z, CAM.range_coeff, CAM.sigma_bearing, 0.01),
+                       los_covariance(z, CAM.range_coeff, CAM.sigma_bearing, 0.01), rtol=1e-12, atol=1e-15)
+
+
+def test_duplicate_tracks_are_merged_keeping_the_stronger():
+    """Two tracks closer than merge_distance: the one with fewer hits (then the younger) goes."""
+    p = TrackerParams()
+    tr = Tracker(p, CAM.range_coeff, CAM.sigma_bearing)
+    own = np.zeros(3)
+    for _ in range(5):
+        tr.step(DT, own, own, np.array([[2.0, 0.0, 0.0]]))
+    assert len(tr) == 1 and tr.hits[0] == 5
+    # a second detection 5 cm away is born as a new track, then both are updated onto the same point
+    tr.step(DT, own, own, np.array([[2.0, 0.0, 0.0], [2.05, 0.0, 0.0]]))
+    assert len(tr) == 2
+    old_id = tr.ids[0]
+    for _ in range(3):
+        tr.step(DT, own, own, np.array([[2.0, 0.0, 0.0], [2.03, 0.0, 0.0]]))
+    assert len(tr) == 1 and tr.ids[0] == old_id
+
+
+def test_warm_up_compiles_what_the_agent_runs():
+    """After warm_up() an agent's frames (and the world's ticks) need no further compilation (else every agent process
+    would compile on its first frame, at the same time as the others, and stall the first lockstep tick)."""
+    from agent import kernel
+    from agent.node import make_agent
+    from mavswarm.scenario import load
+    from world import kernel as world_kernel
+    from world.sim import WorldSim
+
+    kernel.warm_up()
+    world_kernel.warm_up()
+    names = ("predict", "gate", "update", "lifecycle", "los_covariances", "swarm_force")
+    before = {n: len(getattr(kernel, n).signatures) for n in names}
+    before["advance"] = len(world_kernel.advance.signatures)
+    sc = load("exp3")
+    sim = WorldSim(sc)
+    agents = [make_agent(sc) for _ in range(sim.n)]
+    from agent.node import sensor_input
+    from world.node import sensor_message
+
+    for _ in range(20):
+        for a, s in zip(agents, sim.sense()):
+            sim.set_setpoint(s.agent_id, a.step(sensor_input(sensor_message(s, "x"))).accel)
+        sim.advance()
+    after = {n: len(getattr(kernel, n).signatures) for n in names}
+    after["advance"] = len(world_kernel.advance.signatures)
+    assert after == before

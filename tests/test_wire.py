@@ -20,12 +20,50 @@ def test_sensor_frame_round_trip():
     msg = pb.SensorFrame(agent_id=3, tick=42, has_target=True)
     msg.header.stamp_ns = 1_400_000_000
     msg.q_local_body.w = 1.0
-    msg.neighbours.add().p_body.x = 1.25
-    o = msg.obstacles.add(radius=0.8)
-    o.center_body.y = -2.0
+    msg.neighbours_p_body.extend([1.25, 0.0, -0.5, 2.0, 1.0, 0.0])
+    msg.obstacles_center_body.extend([0.0, -2.0, 0.0])
+    msg.obstacles_radius.append(0.8)
     msg.target.p_body.z = 3.0
     back = codec.decode(pb.SensorFrame, msg.SerializeToString(), "mavswarm.v1.SensorFrame")
     assert back == msg
+
+
+def test_sensor_input_unpacks_frames_and_refuses_bad_packing():
+    from agent.node import sensor_input
+
+    msg = pb.SensorFrame(agent_id=1, tick=2, has_target=True)
+    msg.q_local_body.w = 1.0
+    msg.v_local.x = 0.5
+    msg.neighbours_p_body.extend([1.25, 0.0, -0.5, 2.0, 1.0, 0.0])
+    msg.obstacles_center_body.extend([0.0, -2.0, 0.0])
+    msg.obstacles_radius.append(0.8)
+    msg.target.p_body.z = 3.0
+    f = sensor_input(msg)
+    assert f.neighbours_body.tolist() == [[1.25, 0.0, -0.5], [2.0, 1.0, 0.0]]
+    assert f.obstacles_body.tolist() == [[0.0, -2.0, 0.0]] and f.obstacle_radius.tolist() == [0.8]
+    assert f.target_body.tolist() == [0.0, 0.0, 3.0] and f.v_local.tolist() == [0.5, 0.0, 0.0]
+    assert f.q_local_body.tolist() == [0.0, 0.0, 0.0, 1.0]
+    bad = pb.SensorFrame()
+    bad.CopyFrom(msg)
+    bad.neighbours_p_body.append(1.0)
+    with pytest.raises(codec.Malformed, match="3 per detection"):
+        sensor_input(bad)
+    bad.CopyFrom(msg)
+    bad.obstacles_radius.append(0.5)
+    with pytest.raises(codec.Malformed, match="one radius per obstacle"):
+        sensor_input(bad)
+    bad.CopyFrom(msg)
+    bad.obstacles_radius[0] = -1.0
+    with pytest.raises(codec.Malformed, match="non-positive radius"):
+        sensor_input(bad)
+    bad.CopyFrom(msg)
+    bad.neighbours_p_body[4] = float("nan")
+    with pytest.raises(codec.Malformed, match="non-finite"):
+        sensor_input(bad)
+    bad.CopyFrom(msg)
+    bad.q_local_body.w = 2.0
+    with pytest.raises(codec.Malformed, match="norm"):
+        sensor_input(bad)
 
 
 @pytest.mark.parametrize("cls", [pb.Setpoint, pb.AgentStatus, pb.WorldEvent, pb.Clock, pb.SensorFrame])

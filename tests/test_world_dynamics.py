@@ -111,3 +111,33 @@ def test_failsafe_holds_position():
     vs = fly(vs, ap, lambda t: np.array([[1.0, 0.0, 0.0]]), 6.0)  # the setpoint is ignored in failsafe
     assert np.linalg.norm(vs.x - held) < 0.6  # stops within its braking distance and comes back
     assert np.linalg.norm(vs.v) < 0.05
+
+
+@pytest.mark.parametrize("motor_tau", [0.0, 0.02])
+def test_compiled_physics_matches_the_numpy_reference(motor_tau):
+    """world.kernel.advance runs the same equations as reference_step/control/step: equal to 1e-7 over 5 s
+    of hard random manoeuvres (rounding differences grow along the flight), a vehicle in failsafe, the
+    speed limit and the reference reset included."""
+    import dataclasses
+
+    from mavswarm.scenario import load
+    from world.sim import WorldSim
+
+    sc = load("exp4")
+    sc = dataclasses.replace(sc, vehicle=dataclasses.replace(sc.vehicle, motor_tau=motor_tau))
+    fast, ref = WorldSim(sc), WorldSim(sc)
+    ref.physics = "numpy"
+    rng = np.random.default_rng(7)
+    for tick in range(150):
+        accel = rng.normal(scale=4.0, size=(fast.n, 3))
+        for i in range(fast.n):
+            if i == 2 and 40 <= tick < 90:
+                continue  # setpoint loss: failsafe, then resumed
+            fast.set_setpoint(i, accel[i])
+            ref.set_setpoint(i, accel[i])
+        assert fast.advance()[:2] == ref.advance()[:2]
+    assert fast.ap.failsafe.sum() == 0 and np.abs(ref.vs.v).max() > 1.0
+    for name in ("x", "v", "R", "W", "rotor"):
+        assert np.allclose(getattr(fast.vs, name), getattr(ref.vs, name), rtol=0, atol=1e-7), name
+    for name in ("x_d", "v_d", "hold"):
+        assert np.allclose(getattr(fast.ap, name), getattr(ref.ap, name), rtol=0, atol=1e-7), name

@@ -9,6 +9,9 @@ Python.
 
 from __future__ import annotations
 
+import queue
+import threading
+
 import zenoh
 
 
@@ -31,3 +34,42 @@ def drain(sub: zenoh.Subscriber, limit: int = 1_000_000) -> list[zenoh.Sample]:
             break
         out.append(s)
     return out
+
+
+class Pump:
+    """A subscriber's channel emptied by a thread into a queue that the caller waits on with a timeout.
+
+    Zenoh's ``recv()`` waits on the Rust side without holding the GIL but takes no timeout, and polling
+    ``try_recv()`` between sleeps costs a wake-up (and a preempted agent) per poll. The thread ends when
+    the session closes (``recv()`` then raises); until then ``recv()`` keeps the subscriber borrowed, so
+    a pumped subscriber is not undeclared by hand: closing the session undeclares it.
+    """
+
+    def __init__(self, sub: zenoh.Subscriber, name: str):
+        self._q: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, args=(sub,), name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self, sub: zenoh.Subscriber) -> None:
+        while True:
+            try:
+                sample = sub.recv()
+            except zenoh.ZError:  # the session closed
+                return
+            self._q.put(sample)
+
+    def get(self, timeout: float) -> zenoh.Sample | None:
+        """The next sample, waiting up to ``timeout`` seconds; None when none came."""
+        try:
+            return self._q.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def drain(self) -> list[zenoh.Sample]:
+        """Every sample already waiting, without blocking."""
+        out = []
+        while True:
+            try:
+                out.append(self._q.get_nowait())
+            except queue.Empty:
+                return out

@@ -25,12 +25,12 @@ from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
 from wire import codec, keys, pb
-from wire.channel import drain, fifo
-from world import viz
+from wire.channel import Pump, drain, fifo
+from world import kernel, viz
 from world.sim import AgentSensors, Contact, WorldSim
 
 log = logging.getLogger("mavswarm.world")
-POLL_S = 3e-4  # [s] lockstep: sleep between polls of the setpoint channel
+WAKE_S = 0.05  # [s] lockstep: longest wait for a setpoint before liveliness and re-sends are looked at
 
 
 @dataclass
@@ -44,6 +44,9 @@ class WorldStats:
     publish_s: float = 0.0  # wall time spent sensing and publishing
     wait_s: float = 0.0  # wall time waiting for setpoints (lockstep)
     physics_s: float = 0.0  # wall time integrating
+    publish_cpu_s: float = 0.0  # CPU time of the world's main thread in each phase
+    wait_cpu_s: float = 0.0
+    physics_cpu_s: float = 0.0
 
 
 def _vec(v: pb.Vector3, a: np.ndarray) -> None:
@@ -58,11 +61,9 @@ def sensor_message(s: AgentSensors, frame_id: str) -> pb.SensorFrame:
     q.x, q.y, q.z, q.w = (float(v) for v in s.q_local_body)
     _vec(msg.omega_body, s.omega_body)
     _vec(msg.v_local, s.v_local)
-    for p in s.neighbours_body:
-        _vec(msg.neighbours.add().p_body, p)
-    for c, r in zip(s.obstacles_body, s.obstacle_radius):
-        o = msg.obstacles.add(radius=float(r))
-        _vec(o.center_body, c)
+    msg.neighbours_p_body.extend(s.neighbours_body.ravel().tolist())
+    msg.obstacles_center_body.extend(s.obstacles_body.ravel().tolist())
+    msg.obstacles_radius.extend(s.obstacle_radius.tolist())
     if s.target_body is not None:
         msg.has_target = True
         _vec(msg.target.p_body, s.target_body)
@@ -77,6 +78,7 @@ class WorldNode:
         self.mode = mode
         self.await_tokens = await_tokens
         self.sim = WorldSim(scenario)
+        kernel.warm_up()  # compiled physics loaded before the token is declared
         self.n = self.sim.n
         self.stats = WorldStats()
         self.stop = threading.Event()
@@ -89,6 +91,7 @@ class WorldNode:
         self.pub_events = codec.declare(session, keys.events(ns), pb.WorldEvent)
         self.pub_clock = codec.declare(session, keys.clock(ns), pb.Clock)
         self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), fifo(65536))
+        self.setpoints = Pump(self.sub_sp, "setpoints")  # waited on, not polled
         self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
         self.token = session.liveliness().declare_token(keys.alive_world(ns))
         self.sent_frames: dict[int, pb.SensorFrame] = {}
@@ -104,7 +107,7 @@ class WorldNode:
         alive = drain(self.sub_alive)
         for sample in alive:
             self._handle("alive", sample, pending)
-        sps = drain(self.sub_sp)
+        sps = self.setpoints.drain()
         for sample in sps:
             self._handle("sp", sample, pending)
         return bool(alive or sps)
@@ -255,25 +258,32 @@ class WorldNode:
     def _lockstep(self, n_ticks: int, resend_s: float) -> None:
         st = self.stats
         while self.sim.tick < n_ticks and not self.stop.is_set():
-            t0 = time.monotonic()
+            t0, c0 = time.monotonic(), time.thread_time()
             self._publish_state()
             pending = set(self.alive)
             self._publish_sensors(pending)
             sent = t1 = time.monotonic()
+            c1 = time.thread_time()
             while pending and not self.stop.is_set():
                 if self._poll(pending):
                     continue
-                time.sleep(POLL_S)
+                sample = self.setpoints.get(WAKE_S)
+                if sample is not None:
+                    self._handle("sp", sample, pending)
+                    continue
                 if time.monotonic() - sent > resend_s:
                     # an agent has not answered: send its frame again (it answers a repeat from its cache)
                     self.stats.resends += len(pending)
                     self._resend(pending)
                     sent = time.monotonic()
-            t2 = time.monotonic()
+            t2, c2 = time.monotonic(), time.thread_time()
             self._after_advance(*self.sim.advance())
             st.publish_s += t1 - t0
             st.wait_s += t2 - t1
             st.physics_s += time.monotonic() - t2
+            st.publish_cpu_s += c1 - c0
+            st.wait_cpu_s += c2 - c1
+            st.physics_cpu_s += time.thread_time() - c2
 
     def _realtime(self, n_ticks: int) -> None:
         dt = self.sim.dt_frame
@@ -289,8 +299,7 @@ class WorldNode:
 
     def close(self) -> None:
         self.token.undeclare()
-        self.sub_sp.undeclare()
-        self.sub_alive.undeclare()
+        self.sub_alive.undeclare()  # sub_sp is pumped: the session's close undeclares it
 
 
 def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: float | None, await_tokens: tuple[str, ...]) -> int:
@@ -312,7 +321,9 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
             f"world: {stats.ticks} ticks in {stats.wall_s:.2f} s, setpoints {stats.rx_setpoints}, "
             f"malformed {stats.rx_malformed}, stale {stats.rx_stale}, resends {stats.resends}, collisions {node.sim.collisions}; "
             f"per tick: publish {1e3 * stats.publish_s / max(stats.ticks, 1):.2f} ms, wait {1e3 * stats.wait_s / max(stats.ticks, 1):.2f} ms, "
-            f"physics {1e3 * stats.physics_s / max(stats.ticks, 1):.2f} ms",
+            f"physics {1e3 * stats.physics_s / max(stats.ticks, 1):.2f} ms; "
+            f"cpu per tick: publish {1e3 * stats.publish_cpu_s / max(stats.ticks, 1):.2f} ms, "
+            f"wait {1e3 * stats.wait_cpu_s / max(stats.ticks, 1):.2f} ms, physics {1e3 * stats.physics_cpu_s / max(stats.ticks, 1):.2f} ms",
             file=sys.stderr,
         )
         return 130 if node.stop.is_set() else 0

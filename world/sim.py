@@ -14,9 +14,10 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
+from world import kernel
 from world.autopilot import AutopilotState, control, reference_step
 from world.sensors import SensorModel
-from world.vehicle import Mixer, VehicleState, step, yaw_matrices
+from world.vehicle import G, Mixer, VehicleState, step, yaw_matrices
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,8 @@ class WorldSim:
         self.substeps = sc.run.physics_substeps
         self.dt_frame = sc.dt
         self.dt_phys = sc.dt / self.substeps
+        self.physics = "compiled"  # or "numpy": the batched reference implementation (tests compare the two)
+        self._prm = kernel.params_vector(self.vp, self.app, G, self.dt_phys)
         self._pair_contacts: set[tuple[int, int]] = set()
         self._obst_contacts: set[tuple[int, int]] = set()
         self.collisions = 0
@@ -122,10 +125,20 @@ class WorldSim:
             self.ap.x_d[exited] = self.vs.x[exited]
             self.ap.v_d[exited] = self.vs.v[exited]
         self.ap.failsafe = stale
-        for _ in range(self.substeps):
-            a_ff = reference_step(self.ap, self.vs, self.a_cmd_world, self.dt_phys, self.app)
-            rotor = control(self.ap, self.vs, a_ff, self.vp, self.app, self.mixer)
-            self.vs = step(self.vs, rotor, self.dt_phys, self.vp, self.mixer)
+        if self.physics == "compiled":
+            # fresh arrays: views handed out before (AgentSensors) keep this tick's values
+            vs, ap = self.vs, self.ap
+            vs = VehicleState(x=vs.x.copy(), v=vs.v.copy(), R=vs.R.copy(), W=vs.W.copy(), rotor=vs.rotor.copy())
+            ap.x_d, ap.v_d, ap.hold = ap.x_d.copy(), ap.v_d.copy(), ap.hold.copy()
+            kernel.advance(vs.x, vs.v, vs.R, vs.W, vs.rotor, ap.x_d, ap.v_d, np.ascontiguousarray(ap.yaw_d, float),
+                           ap.failsafe, ap.hold, self.a_cmd_world, self.mixer.A, self.mixer.A_inv, self._prm,
+                           self.dt_phys, self.substeps)
+            self.vs = vs
+        else:
+            for _ in range(self.substeps):
+                a_ff = reference_step(self.ap, self.vs, self.a_cmd_world, self.dt_phys, self.app)
+                rotor = control(self.ap, self.vs, a_ff, self.vp, self.app, self.mixer)
+                self.vs = step(self.vs, rotor, self.dt_phys, self.vp, self.mixer)
         self.tick += 1
         return entered, exited, self._contacts()
 

@@ -100,20 +100,6 @@ class Clock(_message.Message):
     agents_alive: int
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., tick: _Optional[int] = ..., mode: _Optional[_Union[ClockMode, str]] = ..., rtf: _Optional[float] = ..., duration_s: _Optional[float] = ..., collisions: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., agents_alive: _Optional[int] = ...) -> None: ...
 
-class Detection(_message.Message):
-    __slots__ = ("p_body",)
-    P_BODY_FIELD_NUMBER: _ClassVar[int]
-    p_body: Vector3
-    def __init__(self, p_body: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
-
-class ObstacleDetection(_message.Message):
-    __slots__ = ("center_body", "radius")
-    CENTER_BODY_FIELD_NUMBER: _ClassVar[int]
-    RADIUS_FIELD_NUMBER: _ClassVar[int]
-    center_body: Vector3
-    radius: float
-    def __init__(self, center_body: _Optional[_Union[Vector3, _Mapping]] = ..., radius: _Optional[float] = ...) -> None: ...
-
 class TargetDetection(_message.Message):
     __slots__ = ("p_body",)
     P_BODY_FIELD_NUMBER: _ClassVar[int]
@@ -121,28 +107,30 @@ class TargetDetection(_message.Message):
     def __init__(self, p_body: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
 
 class SensorFrame(_message.Message):
-    __slots__ = ("header", "agent_id", "tick", "q_local_body", "omega_body", "v_local", "neighbours", "obstacles", "has_target", "target")
+    __slots__ = ("header", "agent_id", "tick", "q_local_body", "omega_body", "v_local", "has_target", "target", "neighbours_p_body", "obstacles_center_body", "obstacles_radius")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
     Q_LOCAL_BODY_FIELD_NUMBER: _ClassVar[int]
     OMEGA_BODY_FIELD_NUMBER: _ClassVar[int]
     V_LOCAL_FIELD_NUMBER: _ClassVar[int]
-    NEIGHBOURS_FIELD_NUMBER: _ClassVar[int]
-    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
     HAS_TARGET_FIELD_NUMBER: _ClassVar[int]
     TARGET_FIELD_NUMBER: _ClassVar[int]
+    NEIGHBOURS_P_BODY_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_CENTER_BODY_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_RADIUS_FIELD_NUMBER: _ClassVar[int]
     header: Header
     agent_id: int
     tick: int
     q_local_body: Quaternion
     omega_body: Vector3
     v_local: Vector3
-    neighbours: _containers.RepeatedCompositeFieldContainer[Detection]
-    obstacles: _containers.RepeatedCompositeFieldContainer[ObstacleDetection]
     has_target: bool
     target: TargetDetection
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., q_local_body: _Optional[_Union[Quaternion, _Mapping]] = ..., omega_body: _Optional[_Union[Vector3, _Mapping]] = ..., v_local: _Optional[_Union[Vector3, _Mapping]] = ..., neighbours: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., obstacles: _Optional[_Iterable[_Union[ObstacleDetection, _Mapping]]] = ..., has_target: _Optional[bool] = ..., target: _Optional[_Union[TargetDetection, _Mapping]] = ...) -> None: ...
+    neighbours_p_body: _containers.RepeatedScalarFieldContainer[float]
+    obstacles_center_body: _containers.RepeatedScalarFieldContainer[float]
+    obstacles_radius: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., q_local_body: _Optional[_Union[Quaternion, _Mapping]] = ..., omega_body: _Optional[_Union[Vector3, _Mapping]] = ..., v_local: _Optional[_Union[Vector3, _Mapping]] = ..., has_target: _Optional[bool] = ..., target: _Optional[_Union[TargetDetection, _Mapping]] = ..., neighbours_p_body: _Optional[_Iterable[float]] = ..., obstacles_center_body: _Optional[_Iterable[float]] = ..., obstacles_radius: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Setpoint(_message.Message):
     __slots__ = ("header", "agent_id", "tick", "frame", "accel", "has_yaw", "yaw")
