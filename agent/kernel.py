@@ -63,29 +63,39 @@ def _inv3(A, out):
 
 
 @njit(cache=True)
+def _sandwich(A, P, tmp, out):
+    """out = A P A^T for (6, 6) matrices (tmp, out: scratch (6, 6), neither aliasing P)."""
+    for a in range(6):
+        for b in range(6):
+            s = 0.0
+            for k in range(6):
+                s += A[a, k] * P[k, b]
+            tmp[a, b] = s
+    for a in range(6):
+        for b in range(6):
+            s = 0.0
+            for k in range(6):
+                s += tmp[a, k] * A[b, k]
+            out[a, b] = s
+
+
+@njit(cache=True)
 def predict(x, P, F, Q):
     """In place for every track: x = F x, P = F P F^T + Q; x (T, 6), P (T, 6, 6)."""
     xn = np.empty(6)
-    FP = np.empty((6, 6))
+    tmp = np.empty((6, 6))
+    FPF = np.empty((6, 6))
     for t in range(x.shape[0]):
         for a in range(6):
             s = 0.0
             for b in range(6):
                 s += F[a, b] * x[t, b]
             xn[a] = s
-        for a in range(6):
-            x[t, a] = xn[a]
-            for b in range(6):
-                s = 0.0
-                for k in range(6):
-                    s += F[a, k] * P[t, k, b]
-                FP[a, b] = s
+        x[t, :] = xn
+        _sandwich(F, P[t], tmp, FPF)
         for a in range(6):
             for b in range(6):
-                s = 0.0
-                for k in range(6):
-                    s += FP[a, k] * F[b, k]
-                P[t, a, b] = s + Q[a, b]
+                P[t, a, b] = FPF[a, b] + Q[a, b]
 
 
 @njit(cache=True)
@@ -119,6 +129,7 @@ def update(x, P, rows, z, R):
     K = np.empty((6, 3))
     IKH = np.empty((6, 6))
     tmp = np.empty((6, 6))
+    out = np.empty((6, 6))
     S = np.empty((3, 3))
     S_inv = np.empty((3, 3))
     for j in range(rows.shape[0]):
@@ -139,24 +150,16 @@ def update(x, P, rows, z, R):
         for a in range(6):
             for b in range(6):
                 IKH[a, b] = (1.0 if a == b else 0.0) - (K[a, b] if b < 3 else 0.0)
+        _sandwich(IKH, P[t], tmp, out)
         for a in range(6):
             for b in range(6):
-                s = 0.0
-                for k in range(6):
-                    s += IKH[a, k] * P[t, k, b]
-                tmp[a, b] = s
-        for a in range(6):
-            for b in range(6):
-                s = 0.0
-                for k in range(6):
-                    s += tmp[a, k] * IKH[b, k]
                 kr = 0.0
                 for k in range(3):
                     kk = 0.0
                     for l in range(3):  # noqa: E741
                         kk += R[j, k, l] * K[b, l]
                     kr += K[a, k] * kk
-                P[t, a, b] = s + kr
+                P[t, a, b] = out[a, b] + kr
 
 
 @njit(cache=True)

@@ -1,6 +1,9 @@
 """Benchmark: lockstep real-time factor of `mavswarm run` for N agent processes, and the agent step time.
 
-Each configuration is run ``--repeat`` times; medians are printed. Not a test: figures go in the README.
+Each configuration is run ``--repeat`` times (recording on, as `mavswarm run` does by default); medians
+are printed, with the share of time the hypervisor gave to other guests meanwhile (steal, from
+/proc/stat): on a shared virtual machine that, more than anything in mavswarm, moves the figures. Not a
+test: figures go in the README.
 
     .venv/bin/python bench/lockstep_rtf.py [--agents 10 27 50] [--duration 20] [--repeat 3]
 """
@@ -19,7 +22,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def cpu_times() -> list[int] | None:
+    """The machine's /proc/stat cpu line (jiffies), or None off Linux."""
+    try:
+        return [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:9]]
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def steal_percent(before: list[int] | None, after: list[int] | None) -> float | None:
+    """Share of the machine's time a hypervisor gave to other guests between two cpu_times() [%]."""
+    if before is None or after is None:
+        return None
+    d = [b - a for a, b in zip(before, after)]
+    return 100.0 * d[7] / max(sum(d), 1)
+
+
 def one(n: int, duration: float, scenario: str) -> dict:
+    before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         r = subprocess.run(
@@ -32,6 +52,7 @@ def one(n: int, duration: float, scenario: str) -> dict:
         m = json.loads((out / "metrics.json").read_text())
         world_log = (out / "logs" / "world.err.log").read_text().strip().splitlines()
         m["world_line"] = world_log[-1] if world_log else ""
+        m["steal"] = steal_percent(before, cpu_times())
         return m
 
 
@@ -44,14 +65,16 @@ def main() -> None:
     a = ap.parse_args()
     print(f"# lockstep, scenario {a.scenario}, {a.duration:g} s sim, {a.repeat} runs each, "
           f"{platform.processor() or platform.machine()}, {platform.python_version()}")
-    print("| agents | rtf (median) | rtf (min..max) | agent step p50 [us] | agent step p99 [us] |")
-    print("|---:|---:|---:|---:|---:|")
+    print("| agents | rtf (median) | rtf (min..max) | agent step p50 [us] | agent step p99 [us] | host steal [%] |")
+    print("|---:|---:|---:|---:|---:|---:|")
     for n in a.agents:
         runs = [one(n, a.duration, a.scenario) for _ in range(a.repeat)]
         rtf = [r["rtf"] for r in runs]
         p50 = statistics.median(r["agent_step_us_p50"] for r in runs)
         p99 = statistics.median(r["agent_step_us_p99"] for r in runs)
-        print(f"| {n} | {statistics.median(rtf):.2f} | {min(rtf):.2f}..{max(rtf):.2f} | {p50:.0f} | {p99:.0f} |", flush=True)
+        steal = [r["steal"] for r in runs if r["steal"] is not None]
+        st = f"{min(steal):.0f}..{max(steal):.0f}" if steal else "n/a"
+        print(f"| {n} | {statistics.median(rtf):.2f} | {min(rtf):.2f}..{max(rtf):.2f} | {p50:.0f} | {p99:.0f} | {st} |", flush=True)
         print(f"<!-- N={n}: {runs[-1]['world_line']} -->", flush=True)
 
 

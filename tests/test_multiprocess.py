@@ -64,6 +64,13 @@ def test_by_hand_processes_survive_malformed_input_and_a_killed_agent(procs, nam
                     s.put(keys.setpoint(namespace, 1), b"\x08\x96\x01\xff\xff", encoding=codec.encoding_for(pb.Setpoint))
                     s.put(keys.setpoint(namespace, 1), pb.Setpoint(agent_id=3).SerializeToString(),
                           encoding=codec.encoding_for(pb.Setpoint))  # agent 3's setpoint on agent 1's key
+                    nan_sp = pb.Setpoint(agent_id=1, tick=1)
+                    nan_sp.accel.x = float("nan")
+                    s.put(keys.setpoint(namespace, 1), nan_sp.SerializeToString(), encoding=codec.encoding_for(pb.Setpoint))
+                    nan_frame = pb.SensorFrame(agent_id=0, tick=1)
+                    nan_frame.q_local_body.w = 1.0
+                    nan_frame.neighbours_p_body.extend([1.0, float("inf"), 0.0])
+                    s.put(keys.sensors(namespace, 0), nan_frame.SerializeToString(), encoding=codec.encoding_for(pb.SensorFrame))
                 if t >= 2.0 and not killed:
                     killed = True
                     os.killpg(agents[2].pid, signal.SIGKILL)
@@ -87,8 +94,8 @@ def test_by_hand_processes_survive_malformed_input_and_a_killed_agent(procs, nam
     # the failsafe comes 0.5 s (sim) after the agent's last setpoint
     assert 0.4 <= (fs[0].header.stamp_ns - left[0].header.stamp_ns) * 1e-9 <= 0.7
     assert pb.EVENT_KIND_COLLISION not in kinds  # the others avoid the hovering MAV
-    assert last_clock.rx_malformed >= 2  # world counted and dropped both bad setpoints
-    assert last_status.rx_malformed >= 2 and last_status.tick >= 170  # agent 0 counted them and kept flying
+    assert last_clock.rx_malformed >= 3  # world counted and dropped the bad setpoints (garbage, wrong agent, NaN)
+    assert last_status.rx_malformed >= 3 and last_status.tick >= 170  # agent 0 counted its three and kept flying
     for a in (agents[0], agents[1], agents[3]):
         assert a.poll() is None  # still running until we stop them
 

@@ -16,14 +16,21 @@ from world import viz
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_sensor_frame_round_trip():
-    msg = pb.SensorFrame(agent_id=3, tick=42, has_target=True)
+def sensor_frame() -> pb.SensorFrame:
+    """A frame with two neighbours, one obstacle and the target."""
+    msg = pb.SensorFrame(agent_id=1, tick=42, has_target=True)
     msg.header.stamp_ns = 1_400_000_000
     msg.q_local_body.w = 1.0
+    msg.v_local.x = 0.5
     msg.neighbours_p_body.extend([1.25, 0.0, -0.5, 2.0, 1.0, 0.0])
     msg.obstacles_center_body.extend([0.0, -2.0, 0.0])
     msg.obstacles_radius.append(0.8)
     msg.target.p_body.z = 3.0
+    return msg
+
+
+def test_sensor_frame_round_trip():
+    msg = sensor_frame()
     back = codec.decode(pb.SensorFrame, msg.SerializeToString(), "mavswarm.v1.SensorFrame")
     assert back == msg
 
@@ -31,13 +38,7 @@ def test_sensor_frame_round_trip():
 def test_sensor_input_unpacks_frames_and_refuses_bad_packing():
     from agent.node import sensor_input
 
-    msg = pb.SensorFrame(agent_id=1, tick=2, has_target=True)
-    msg.q_local_body.w = 1.0
-    msg.v_local.x = 0.5
-    msg.neighbours_p_body.extend([1.25, 0.0, -0.5, 2.0, 1.0, 0.0])
-    msg.obstacles_center_body.extend([0.0, -2.0, 0.0])
-    msg.obstacles_radius.append(0.8)
-    msg.target.p_body.z = 3.0
+    msg = sensor_frame()
     f = sensor_input(msg)
     assert f.neighbours_body.tolist() == [[1.25, 0.0, -0.5], [2.0, 1.0, 0.0]]
     assert f.obstacles_body.tolist() == [[0.0, -2.0, 0.0]] and f.obstacle_radius.tolist() == [0.8]

@@ -9,6 +9,7 @@ Realtime: advance with the wall clock and apply the newest setpoint each agent s
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import sys
 import threading
@@ -142,7 +143,10 @@ class WorldNode:
         self.stats.rx_setpoints += 1
         i = keys.agent_id_from_key(key, self.ns)
         try:
-            sp = codec.decode_sample(pb.Setpoint, sample)
+            sp = codec.decode(pb.Setpoint, sample.payload.to_bytes(), codec.schema_of(sample.encoding), check_finite=False)
+            acc = sp.accel
+            if not all(math.isfinite(v) for v in (acc.x, acc.y, acc.z, sp.yaw)):  # every float of a Setpoint
+                raise codec.Malformed("setpoint holds a non-finite number")
             if i is None or sp.agent_id != i or not 0 <= i < self.n:
                 raise codec.Malformed(f"setpoint on {key} names agent {sp.agent_id}")
             if sp.frame not in (pb.SETPOINT_FRAME_LOCAL, pb.SETPOINT_FRAME_UNSPECIFIED):
@@ -152,7 +156,7 @@ class WorldNode:
             if self.stats.rx_malformed <= 3 or self.stats.rx_malformed % 100 == 0:
                 log.warning("dropped malformed setpoint #%d on %s: %s", self.stats.rx_malformed, key, exc)
             return
-        a = np.array([sp.accel.x, sp.accel.y, sp.accel.z])
+        a = np.array([acc.x, acc.y, acc.z])
         if self.mode == "lockstep":
             if sp.tick != self.sim.tick or pending is None or i not in pending:
                 self.stats.rx_stale += 1
