@@ -1,7 +1,8 @@
 """The agent's per-frame arithmetic compiled with Numba: Kalman bank, gating, track lifecycle, swarm rules.
 
-Each function has a readable numpy twin that the tests hold it to (``agent.tracker.los_covariance`` and
-``FilterpyBank``, ``agent.rules.swarm_force``). A 27-MAV crowd makes every agent run ~200 small numpy
+The tests hold the Kalman bank to ``FilterpyBank``, the gating to ``agent.tracker.los_covariance`` and
+numpy's inverse, and ``swarm_force`` to ``agent.rules.swarm_force``; the track lifecycle (hits, misses,
+duplicate merging) is tested through the tracker's behaviour. A 27-MAV crowd makes every agent run ~200 small numpy
 operations per camera frame, and on two shared cores each of them runs cold (the other 26 processes ran
 in between): ~1.3 ms of CPU per frame where a compiled pass over the same numbers takes a few tens of µs.
 The assignment itself stays with ``scipy.optimize.linear_sum_assignment``.

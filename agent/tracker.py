@@ -41,7 +41,7 @@ class TrackerParams:
     init_speed_sigma: float = 1.0  # [m/s] initial velocity uncertainty (about the MAV's own velocity)
     merge_distance: float = 0.12  # [m] two tracks this close are one target: the younger is dropped
     min_sigma: float = 0.01  # [m] floor on the measurement noise per axis (calibration, timing, attitude errors)
-    backend: str = "batched"  # "batched" (numpy bank) or "filterpy" (one KalmanFilter per track)
+    backend: str = "batched"  # "batched" (compiled bank) or "filterpy" (one KalmanFilter per track)
 
 
 def los_covariance(rel: np.ndarray, range_coeff: float, sigma_bearing: float, min_sigma: float = 0.0) -> np.ndarray:

@@ -47,8 +47,7 @@ class Pump:
 
     def __init__(self, sub: zenoh.Subscriber, name: str):
         self._q: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, args=(sub,), name=name, daemon=True)
-        self._thread.start()
+        threading.Thread(target=self._run, args=(sub,), name=name, daemon=True).start()
 
     def _run(self, sub: zenoh.Subscriber) -> None:
         while True:

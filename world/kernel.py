@@ -2,10 +2,10 @@
 
 ``world.autopilot`` and ``world.vehicle`` hold the same equations in batched numpy: they are the readable
 reference and what the dynamics tests exercise; ``tests/test_world_dynamics.py`` holds this kernel to them
-to 1e-9. The numpy form costs ~150 array operations per substep whatever the swarm's size (8 ms per 30 Hz
-tick at 510 Hz physics, the serial part of every lockstep tick); compiled, a tick of 27 vehicles takes
-~0.1 ms. Vehicles are independent between sensor frames, so the loop runs each vehicle through all
-substeps in turn.
+to 1e-7 after 5 s of hard manoeuvres. The numpy form costs ~150 array operations per substep whatever the
+swarm's size (8 ms per 30 Hz tick at 510 Hz physics, the serial part of every lockstep tick); compiled, a
+tick of 27 vehicles takes ~0.2 ms. Vehicles are independent between sensor frames, so the loop runs each
+vehicle through all substeps in turn.
 
 Numba caches the compiled code next to this file (``cache=True``); the first process to run it compiles
 (a few seconds), later ones load it.

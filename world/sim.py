@@ -126,10 +126,10 @@ class WorldSim:
             self.ap.v_d[exited] = self.vs.v[exited]
         self.ap.failsafe = stale
         if self.physics == "compiled":
-            # fresh arrays: views handed out before (AgentSensors) keep this tick's values
+            # a fresh vehicle state: views of it handed out before (AgentSensors) keep this tick's values;
+            # the autopilot's arrays are handed to no one and are integrated in place
             vs, ap = self.vs, self.ap
             vs = VehicleState(x=vs.x.copy(), v=vs.v.copy(), R=vs.R.copy(), W=vs.W.copy(), rotor=vs.rotor.copy())
-            ap.x_d, ap.v_d, ap.hold = ap.x_d.copy(), ap.v_d.copy(), ap.hold.copy()
             kernel.advance(vs.x, vs.v, vs.R, vs.W, vs.rotor, ap.x_d, ap.v_d, np.ascontiguousarray(ap.yaw_d, float),
                            ap.failsafe, ap.hold, self.a_cmd_world, self.mixer.A, self.mixer.A_inv, self._prm,
                            self.dt_phys, self.substeps)
