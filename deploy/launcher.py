@@ -39,6 +39,28 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def free_udp_ports(n: int, host: str = "127.0.0.1", tries: int = 50) -> int:
+    """A base port B such that UDP B .. B+n-1 are free on ``host`` now (MAVLink vehicle i uses B + i)."""
+    import random
+
+    rng = random.Random()
+    for _ in range(tries):
+        base = rng.randrange(20000, 60000 - n)
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind((host, base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise LaunchError(f"no {n} consecutive free UDP ports found on {host}")
+
+
 def check_endpoint_free(endpoint: str) -> None:
     proto, _, addr = endpoint.partition("/")
     if proto != "tcp":
@@ -189,6 +211,11 @@ def main(args) -> int:
     n = sc.swarm.agents
     ns = args.namespace
     try:
+        if args.vehicles == "mavlink":
+            if args.mode == "lockstep":
+                raise LaunchError("--mode lockstep: MAVLink vehicles fly on the wall clock; use --mode realtime or leave it out")
+            args.mode = "realtime"
+        args.mode = args.mode or "lockstep"
         kill = parse_kill(args.kill_agent, n)
         if args.listen:
             check_endpoint_free(args.listen)
@@ -223,7 +250,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         _wait_router(router, 30.0)
         awaited = ["--await", "launcher"]
         if args.record:
-            facts = {"scenario": sc.name, "seed": sc.run.seed, "agents": n, "mode": args.mode,
+            facts = {"scenario": sc.name, "seed": sc.run.seed, "agents": n, "mode": args.mode, "vehicles": args.vehicles,
                      "duration_s": sc.run.duration_s, "mavswarm_version": __version__, "host": socket.gethostname()}
             rec_cmd = _python_cmd() + ["record", "--out", str(out / "run.mcap"), "--attach", str(out / "scenario.toml")]
             rec_cmd += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
@@ -232,7 +259,20 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
                                      "--mode", args.mode] + awaited + common
+        mavlink = args.vehicles == "mavlink"
+        if mavlink:
+            mav_port = free_udp_ports(n)
+            world_cmd += ["--mavlink", "--flavour", args.flavour, "--mavlink-port", str(mav_port)]
+            # MAVLink vehicles do not wait for agents by themselves; the run starts when every agent is up
+            world_cmd += [a for i in range(n) for a in ("--await", f"agent/{i}")]
         world = group.start("world", world_cmd, logs / "world.log", boost=True)
+        vehicles = []
+        if mavlink:
+            # one bridge per MAV, as on each MAV's companion computer: the world's autopilot i talks to UDP port + i
+            vehicles = [group.start(f"vehicle{i}", _python_cmd() + [
+                "vehicle", "--id", str(i), "--mavlink", f"udpin:127.0.0.1:{mav_port + i}", "--flavour", args.flavour,
+                "--scenario", scenario_arg, "--agents", str(n), "--heartbeat-timeout", str(args.ready_timeout)] + common,
+                logs / f"vehicle{i}.log") for i in range(n)]
         # agents run at a lower CPU priority than the world and the router: on one machine they share the
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
@@ -251,7 +291,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                         pass
         conf = zconf.make_config("client", [listen])
         with zenoh.open(conf) as session:
-            result = _follow(args, sc, session, ns, group, world, agents, kill)
+            result = _follow(args, sc, session, ns, group, world, agents, kill, vehicles)
         metrics, wall_ok, obs = result
     except KeyboardInterrupt:
         interrupted = True
@@ -292,17 +332,20 @@ def warm_up_kernels() -> None:
     world_kernel.warm_up()
 
 
-def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill):
+def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill,
+            vehicles: list[Child]):
     n = sc.swarm.agents
     obs = RunObserver(sc, ns)
     alive: set[str] = set()
     data = [session.declare_subscriber(k, fifo(1 << 17)) for k in
-            (keys.truth(ns), keys.status_any(ns), keys.events(ns), keys.clock(ns))]
+            (keys.truth(ns), keys.status_any(ns), keys.events(ns), keys.clock(ns), keys.vehicle_status_any(ns))]
     lively = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
     subs = [*data, lively]
     token = session.liveliness().declare_token(f"{ns}/alive/launcher")
     progress = Progress(sc.run.duration_s, args.quiet)
     want = {keys.alive_world(ns)} | {keys.alive_agent(ns, i) for i in range(n)}
+    if vehicles:
+        want |= {keys.alive_vehicle(ns, i) for i in range(n)}
     deadline = time.monotonic() + args.ready_timeout
     t_start = t_end = None
     killed = False
@@ -336,7 +379,7 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     try:
         # 1. everyone up
         while not want <= alive:
-            for c in [world, *agents]:
+            for c in [world, *agents, *vehicles]:
                 if c.proc.poll() is not None:
                     err = c.log.with_suffix(".err.log").read_text().strip().splitlines() if c.log else []
                     raise LaunchError(f"{c.name} exited with status {c.proc.returncode} before the run started"

@@ -53,6 +53,27 @@ def positive_float(text: str) -> float:
     return v
 
 
+def port_number(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number (1-65535)") from None
+    if not 1 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{v} is not a port number (1-65535)")
+    return v
+
+
+def vector3(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        v = tuple(float(p) for p in parts)
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(math.isfinite(c) for c in v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not three numbers X,Y,Z")
+    return v  # type: ignore[return-value]
+
+
 def namespace(text: str) -> str:
     try:
         return check_namespace(text)
@@ -89,7 +110,12 @@ def build_parser() -> Parser:
     run.add_argument("--agents", type=positive_int, default=None, help="number of MAVs (overrides the scenario)")
     run.add_argument("--duration", type=positive_float, default=None, help="sim seconds (overrides the scenario)")
     run.add_argument("--seed", type=nonnegative_int, default=None, help="random seed (overrides the scenario)")
-    run.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    run.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                     help="lockstep (default) or realtime; MAVLink vehicles always fly in realtime")
+    run.add_argument("--vehicles", choices=("sim", "mavlink"), default="sim",
+                     help="sim: the world flies the vehicles; mavlink: it is a fleet of MAVLink autopilots, "
+                          "each flown by a vehicle bridge (mavswarm vehicle)")
+    run.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4", help="with --vehicles mavlink")
     run.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-<UTC time>/)")
     run.add_argument("--listen", type=endpoint, default=None, help="router endpoint (default a free 127.0.0.1 port)")
     run.add_argument("--namespace", type=namespace, default="mavswarm")
@@ -112,6 +138,14 @@ def build_parser() -> Parser:
     world.add_argument("--wait", type=positive_float, default=None, help="seconds to wait for the agents (default forever)")
     world.add_argument("--await", dest="await_tokens", action="append", default=[], metavar="NAME",
                        help="also wait for the liveliness token <ns>/alive/NAME (e.g. launcher, recorder)")
+    world.add_argument("--mavlink", action="store_true",
+                       help="every vehicle is also a MAVLink autopilot (SITL-like); runs on the wall clock")
+    world.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4", help="autopilot the vehicles behave as")
+    world.add_argument("--mavlink-host", default="127.0.0.1", help="address the vehicles bind and send to")
+    world.add_argument("--mavlink-port", type=port_number, default=14540, metavar="PORT",
+                       help="vehicle i sends to UDP PORT + i (default 14540, PX4's offboard API ports)")
+    world.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                       help="MAVLink 2 signing: the vehicles sign and accept only signed messages")
     _zenoh_args(world, "client")
 
     agent = sub.add_parser("agent", help="one MAV's agent (localization + swarm rules)")
@@ -122,6 +156,31 @@ def build_parser() -> Parser:
     agent.add_argument("--status-every", type=positive_int, default=3, metavar="K",
                        help="publish AgentStatus every K-th frame (default 3: 10 Hz at a 30 Hz camera)")
     _zenoh_args(agent, "client")
+
+    vehicle = sub.add_parser("vehicle", help="a vehicle bridge: one MAV's MAVLink autopilot <-> its agent's keys")
+    vehicle.add_argument("--id", type=nonnegative_int, required=True, help="the MAV's index (its agent's --id)")
+    vehicle.add_argument("--mavlink", required=True, metavar="URL",
+                         help="the autopilot link: udpin:0.0.0.0:14540, udpout:HOST:PORT, tcp:HOST:PORT, "
+                              "/dev/ttyUSB0,57600, or MAVSDK's udpin://0.0.0.0:14540, serial:///dev/ttyUSB0:57600")
+    vehicle.add_argument("--flavour", choices=("px4", "ardupilot"), default=None,
+                         help="autopilot family (default: what its heartbeat says)")
+    vehicle.add_argument("--scenario", default="sim1", help="scenario whose a_max, camera rate and target to use")
+    vehicle.add_argument("--agents", type=positive_int, default=None, help="swarm size, when it differs from the scenario's")
+    vehicle.add_argument("--camera", choices=("world", "none"), default="world",
+                         help="detections from the simulated world (<ns>/agent/<i>/camera/detections) or none")
+    vehicle.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                         help="MAVLink 2 signing key (64 hex digits or a passphrase); unsigned messages are refused")
+    vehicle.add_argument("--takeoff-altitude", type=positive_float, default=None, metavar="M",
+                         help="climb to M metres before the agent flies (default: the scenario's [mavlink])")
+    vehicle.add_argument("--no-arm", dest="arm", action="store_false",
+                         help="do not arm or take off: wait for a pilot to do so and switch to OFFBOARD/GUIDED")
+    vehicle.add_argument("--heartbeat-timeout", type=positive_float, default=30.0, metavar="S",
+                         help="give up when no autopilot heartbeat came within S seconds (default 30)")
+    vehicle.add_argument("--sysid", type=positive_int, default=None, help="the autopilot's system id (default: the first seen)")
+    vehicle.add_argument("--target-local", type=vector3, default=None, metavar="E,N,U",
+                         help="the goal in the vehicle's local ENU frame [m] (default: the scenario's target, in "
+                              "the take-off frame the scenario gives this vehicle)")
+    _zenoh_args(vehicle, "client")
 
     record = sub.add_parser("record", help="record every message of a namespace to MCAP")
     record.add_argument("--out", type=Path, default=None, help="MCAP file (default runs/record-<UTC time>.mcap)")
@@ -187,7 +246,21 @@ def main(argv: list[str] | None = None) -> int:
             from world import node
 
             sc = _scenario(args)
-            return node.main(zconf.config_from_args(args), sc, args.namespace, args.mode, args.wait, tuple(args.await_tokens))
+            mav = None
+            if args.mavlink:
+                from vehicle.mavlink import SigningKeyError, load_signing_key
+
+                try:
+                    key = None if args.signing_key is None else load_signing_key(args.signing_key)
+                except SigningKeyError as exc:
+                    raise CliError(str(exc)) from None
+                if args.mavlink_port + sc.swarm.agents - 1 > 65535:
+                    raise CliError(f"--mavlink-port {args.mavlink_port}: {sc.swarm.agents} vehicles need ports up to "
+                                   f"{args.mavlink_port + sc.swarm.agents - 1} (> 65535)")
+                mav = node.MavlinkOptions(args.flavour, args.mavlink_host, args.mavlink_port, key)
+            elif args.signing_key is not None:
+                raise CliError("--signing-key needs --mavlink")
+            return node.main(zconf.config_from_args(args), sc, args.namespace, args.mode, args.wait, tuple(args.await_tokens), mav)
         if args.command == "agent":
             from agent import node
 
@@ -195,6 +268,26 @@ def main(argv: list[str] | None = None) -> int:
             if args.id >= sc.swarm.agents:
                 raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
             return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every)
+        if args.command == "vehicle":
+            from vehicle import node as vnode
+            from vehicle.bridge import BridgeConfig
+            from vehicle.frames import world_to_local
+            from vehicle.mavlink import flavour
+
+            sc = _scenario(args)
+            if args.id >= sc.swarm.agents:
+                raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
+            target = args.target_local
+            if target is None and sc.target is not None:
+                origin, yaw = sc.home_pose(args.id)
+                target = tuple(float(c) for c in world_to_local(sc.target.position, origin, yaw))
+            cfg = BridgeConfig(
+                agent_id=args.id, flavour=None if args.flavour is None else flavour(args.flavour),
+                takeoff_altitude_m=args.takeoff_altitude or sc.mavlink.takeoff_altitude_m, arm=args.arm,
+                a_max=sc.rules.a_max, setpoint_timeout_s=sc.autopilot.setpoint_timeout,
+                heartbeat_timeout_s=args.heartbeat_timeout, camera_rate_hz=sc.run.sensor_rate_hz, camera=args.camera,
+                sysid=args.sysid, target_local=target)
+            return vnode.main(zconf.config_from_args(args), cfg, args.mavlink, args.namespace, args.signing_key)
         if args.command == "record":
             import datetime as dt
 

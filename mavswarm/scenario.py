@@ -71,6 +71,17 @@ class MetricsConfig:
 
 
 @dataclass(frozen=True)
+class MavlinkConfig:
+    """The simulated fleet as MAVLink autopilots (``mavswarm world --mavlink``) and its vehicle bridges."""
+
+    takeoff_altitude_m: float = 3.0  # [m] above the take-off point, where bridges hand over to the agents
+    ground_spacing_m: float = 1.0  # [m] the vehicles stand on a square grid on the ground at this spacing
+    origin_lat_deg: float = 47.397742  # world origin on the globe (HOME_POSITION); PX4 SITL's default
+    origin_lon_deg: float = 8.545594
+    origin_alt_m: float = 488.0  # [m] AMSL of the ground
+
+
+@dataclass(frozen=True)
 class Scenario:
     version: int
     name: str
@@ -85,6 +96,7 @@ class Scenario:
     autopilot: AutopilotParams = field(default_factory=AutopilotParams)
     tracker: TrackerParams = field(default_factory=TrackerParams)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     source: str = ""  # the TOML text it was read from
 
     @property
@@ -103,6 +115,20 @@ class Scenario:
         idx = np.array([(i, j, k) for k in range(side) for j in range(side) for i in range(side)][:n], float)
         idx -= idx.mean(axis=0)
         return np.asarray(self.swarm.center) + self.swarm.spacing_m * idx
+
+    def ground_positions(self) -> np.ndarray:
+        """(N, 3) take-off points of the MAVLink fleet: a square grid on the ground (z = 0) around the
+        swarm's centre, ``[mavlink].ground_spacing_m`` apart, filled row by row."""
+        n = self.swarm.agents
+        side = max(1, math.ceil(round(math.sqrt(n), 9)))
+        idx = np.array([(i, j) for j in range(side) for i in range(side)][:n], float)
+        idx -= idx.mean(axis=0)
+        xy = np.asarray(self.swarm.center[:2]) + self.mavlink.ground_spacing_m * idx
+        return np.column_stack([xy, np.zeros(n)])
+
+    def home_pose(self, i: int) -> tuple[np.ndarray, float]:
+        """MAVLink fleet: vehicle ``i``'s local frame in the world, (origin [m], yaw [rad])."""
+        return self.ground_positions()[i], float(self.yaw_offsets()[i])
 
     def yaw_offsets(self) -> np.ndarray:
         """(N,) [rad] each MAV's local-frame yaw in the world, drawn from the seed."""
@@ -141,7 +167,7 @@ class Scenario:
 _SECTIONS: dict[str, type] = {
     "run": RunConfig, "swarm": SwarmConfig, "target": TargetConfig, "rules": RuleParams,
     "sensors": SensorParams, "vehicle": VehicleParams, "autopilot": AutopilotParams,
-    "tracker": TrackerParams, "metrics": MetricsConfig,
+    "tracker": TrackerParams, "metrics": MetricsConfig, "mavlink": MavlinkConfig,
 }
 _TOP = {"version", "name", "description", "obstacles", *_SECTIONS}
 
@@ -151,6 +177,7 @@ _POSITIVE = {
     "a", "c", "a_max", "mass", "arm", "thrust_to_weight", "collision_radius", "fov_deg", "image_px",
     "pattern_diameter", "min_pixels", "v_max", "tilt_max_deg", "setpoint_timeout", "reset_distance",
     "equilibrium_hold_s", "goal_radius_m", "equilibrium_band", "gate_chi2", "confirm_hits", "Lr",
+    "takeoff_altitude_m", "ground_spacing_m",
 }
 _NONNEGATIVE = {"seed", "yaw_offset_deg", "dropout", "drag", "motor_tau", "sigma_a_px", "sigma_bearing_px",
                 "occluder_radius", "obstacle_range", "obstacle_sigma", "target_sigma", "Kd", "Dd", "Kg", "Dg",

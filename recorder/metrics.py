@@ -44,6 +44,7 @@ class MetricsAccumulator:
     mean_nn: list[float] = field(default_factory=list)
     local_yaw: dict[int, float] = field(default_factory=dict)
     _truth: dict[int, np.ndarray] = field(default_factory=dict)
+    _truth_stamps: list[int] = field(default_factory=list)
     _pending_status: list[tuple[int, int, np.ndarray]] = field(default_factory=list)
     _contacts: set[tuple[int, int]] = field(default_factory=set)
     _obst_contacts: set[tuple[int, int]] = field(default_factory=set)
@@ -76,6 +77,7 @@ class MetricsAccumulator:
             return  # a repeated final sample
         t = stamp_ns * 1e-9
         self._truth[stamp_ns] = x
+        self._truth_stamps.append(stamp_ns)  # truth comes in time order
         tree = cKDTree(x)
         d, _ = tree.query(x, k=2)
         nn = d[:, 1]
@@ -116,6 +118,11 @@ class MetricsAccumulator:
     def add_status(self, agent: int, stamp_ns: int, rel_local: np.ndarray) -> None:
         """Agent ``agent``'s confirmed tracks (M, 3), relative positions in its local frame axes, at ``stamp_ns``."""
         x = self._truth.get(stamp_ns)
+        if x is None and self._truth:
+            # a stamp from an autopilot's clock (MAVLink mode: whole milliseconds) names the truth sample
+            # within a millisecond of it
+            near = self._truth_near(stamp_ns)
+            x = None if near is None else self._truth[near]
         yaw = self.local_yaw.get(agent)
         if x is None or yaw is None:
             if len(self._pending_status) < 100000:
@@ -132,6 +139,14 @@ class MetricsAccumulator:
         self.loc_samples.append(np.column_stack([np.linalg.norm(true_rel[nearest], axis=1), d]))
         self._err2_sum += float((d**2).sum())
         self._err_n += d.size
+
+    def _truth_near(self, stamp_ns: int, tol_ns: int = 1_000_000) -> int | None:
+        import bisect
+
+        stamps = self._truth_stamps
+        k = bisect.bisect_left(stamps, stamp_ns)
+        best = min((stamps[j] for j in (k - 1, k) if 0 <= j < len(stamps)), key=lambda s: abs(s - stamp_ns), default=None)
+        return best if best is not None and abs(best - stamp_ns) <= tol_ns else None
 
     def truth_history(self) -> tuple[np.ndarray, np.ndarray]:
         """(T,) sim times [s] and (T, N, 3) positions of every truth sample, in the order they came."""

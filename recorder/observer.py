@@ -49,6 +49,7 @@ class RunObserver:
     malformed: int = 0
     step_us: list[float] = field(default_factory=list)
     agent_malformed: dict[int, int] = field(default_factory=dict)
+    vehicles: dict[int, object] = field(default_factory=dict)  # newest VehicleStatus of each vehicle bridge
 
     def __post_init__(self) -> None:
         self.metrics = accumulator_for(self.scenario)
@@ -86,6 +87,9 @@ class RunObserver:
                     self.finished = True
                 elif ev.kind == pb.EVENT_KIND_AGENT_JOINED and ev.HasField("local_origin_world") and ev.agents:
                     self.metrics.add_local_frame(ev.agents[0], ev.local_yaw_world)
+            elif key.startswith(f"{ns}/vehicle/") and key.endswith("/status"):
+                vs = self._decode("mavswarm.v1.VehicleStatus", payload, schema)
+                self.vehicles[vs.agent_id] = vs
             elif key == f"{ns}/world/clock":
                 self.clock = self._decode("mavswarm.v1.Clock", payload, schema)
         except codec.Malformed:
@@ -115,4 +119,20 @@ class RunObserver:
             "world_malformed_setpoints": None if self.clock is None else int(self.clock.rx_malformed),
             "agent_malformed_frames": int(sum(self.agent_malformed.values())),
         })
+        if self.vehicles:
+            m.update(self.vehicle_report())
         return m
+
+    def vehicle_report(self) -> dict:
+        """MAVLink mode: the bridges' counters, summed, and each bridge's own (from its last VehicleStatus)."""
+        vs = [self.vehicles[i] for i in sorted(self.vehicles)]
+        fields = ("mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign",
+                  "frames_published", "frames_unpaired", "setpoints_sent", "setpoints_rejected")
+        out: dict = {f"vehicle_{f}" if not f.startswith("mavlink") else f: int(sum(getattr(v, f) for v in vs)) for f in fields}
+        out["vehicle_frame_age_p99_ms"] = round(max(v.frame_age_p99_ms for v in vs), 2)
+        out["vehicles"] = {str(v.agent_id): {"system_id": v.system_id, "flavour": v.flavour, "phase": v.phase,
+                                             "mode": v.autopilot_mode, "detail": v.detail,
+                                             "frame_age_p50_ms": round(v.frame_age_p50_ms, 2),
+                                             "frame_age_p99_ms": round(v.frame_age_p99_ms, 2),
+                                             **{f: int(getattr(v, f)) for f in fields}} for v in vs}
+        return out

@@ -45,8 +45,10 @@ class Pump:
     a pumped subscriber is not undeclared by hand: closing the session undeclares it.
     """
 
-    def __init__(self, sub: zenoh.Subscriber, name: str):
-        self._q: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+    def __init__(self, sub: zenoh.Subscriber, name: str, into: queue.SimpleQueue | None = None):
+        """``into``: a queue shared with other sources; each sample then arrives as ``(name, sample)``."""
+        self._q: queue.SimpleQueue = queue.SimpleQueue() if into is None else into
+        self._tag = None if into is None else name
         threading.Thread(target=self._run, args=(sub,), name=name, daemon=True).start()
 
     def _run(self, sub: zenoh.Subscriber) -> None:
@@ -55,7 +57,7 @@ class Pump:
                 sample = sub.recv()
             except zenoh.ZError:  # the session closed
                 return
-            self._q.put(sample)
+            self._q.put(sample if self._tag is None else (self._tag, sample))
 
     def get(self, timeout: float) -> zenoh.Sample | None:
         """The next sample, waiting up to ``timeout`` seconds; None when none came."""

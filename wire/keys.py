@@ -49,6 +49,23 @@ def camera(ns: str, i: int, c: int) -> str:
     return f"{ns}/agent/{i}/camera/{c}"
 
 
+def camera_detections(ns: str, i: int) -> str:
+    """MAVLink mode: what MAV i's cameras detect (world -> vehicle bridge i)."""
+    return f"{ns}/agent/{i}/camera/detections"
+
+
+def vehicle_status(ns: str, i: int) -> str:
+    return f"{ns}/vehicle/{i}/status"
+
+
+def vehicle_status_any(ns: str) -> str:
+    return f"{ns}/vehicle/*/status"
+
+
+def alive_vehicle(ns: str, i: int) -> str:
+    return f"{ns}/alive/vehicle/{i}"
+
+
 def setpoint(ns: str, i: int) -> str:
     return f"{ns}/agent/{i}/setpoint"
 

@@ -71,28 +71,58 @@ def sensor_message(s: AgentSensors, frame_id: str) -> pb.SensorFrame:
     return msg
 
 
+def detections_message(s: AgentSensors, frame_id: str) -> pb.CameraDetections:
+    msg = pb.CameraDetections(agent_id=s.agent_id, frame=s.tick)
+    msg.header.stamp_ns = s.stamp_ns
+    msg.header.frame_id = frame_id
+    msg.neighbours_p_body.extend(s.neighbours_body.ravel().tolist())
+    msg.obstacles_center_body.extend(s.obstacles_body.ravel().tolist())
+    msg.obstacles_radius.extend(s.obstacle_radius.tolist())
+    return msg
+
+
+@dataclass(frozen=True)
+class MavlinkOptions:
+    """``mavswarm world --mavlink``: every vehicle is also a MAVLink autopilot (world/sitl.py)."""
+
+    flavour: str = "px4"
+    host: str = "127.0.0.1"
+    remote_base: int = 14540  # vehicle i sends to UDP remote_base + i (PX4's offboard API ports)
+    signing_key: bytes | None = None
+
+
 class WorldNode:
-    def __init__(self, session: zenoh.Session, scenario: Scenario, ns: str, mode: str, await_tokens: tuple[str, ...] = ()):
+    def __init__(self, session: zenoh.Session, scenario: Scenario, ns: str, mode: str, await_tokens: tuple[str, ...] = (),
+                 mavlink: MavlinkOptions | None = None):
         self.session = session
         self.sc = scenario
         self.ns = ns
-        self.mode = mode
+        self.mode = "realtime" if mavlink else mode  # MAVLink vehicles fly on the wall clock
         self.await_tokens = await_tokens
-        self.sim = WorldSim(scenario)
+        self.mavlink = mavlink
+        self.fleet = None
+        self.sim = WorldSim(scenario, ground=mavlink is not None)
         kernel.warm_up()  # compiled physics loaded before the token is declared
         self.n = self.sim.n
         self.stats = WorldStats()
         self.stop = threading.Event()
         self.alive: set[int] = set()
         self.others: set[str] = set()
-        self.pub_sensors = [codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True) for i in range(self.n)]
+        if mavlink is None:
+            self.pub_sensors = [codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True) for i in range(self.n)]
+        else:
+            # the bridges take each MAV's own state from its autopilot: the world gives them what the cameras see
+            self.pub_sensors = [codec.declare(session, keys.camera_detections(ns, i), pb.CameraDetections, realtime=True)
+                                for i in range(self.n)]
         self.pub_truth = codec.declare(session, keys.truth(ns), PosesInFrame)
         self.pub_scene = codec.declare(session, keys.scene(ns), SceneUpdate)  # 10 Hz: BLOCK, so recordings are whole
         self.pub_tf = codec.declare(session, keys.tf(ns), FrameTransforms)
         self.pub_events = codec.declare(session, keys.events(ns), pb.WorldEvent)
         self.pub_clock = codec.declare(session, keys.clock(ns), pb.Clock)
-        self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), fifo(65536))
-        self.setpoints = Pump(self.sub_sp, "setpoints")  # waited on, not polled
+        self.setpoints = None  # MAVLink mode: setpoints reach the vehicles through their bridges, not here
+        if mavlink is None:
+            self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), fifo(65536))
+            self.setpoints = Pump(self.sub_sp, "setpoints")  # waited on, not polled
         self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
         self.token = session.liveliness().declare_token(keys.alive_world(ns))
         self.sent_frames: dict[int, pb.SensorFrame] = {}
@@ -108,7 +138,7 @@ class WorldNode:
         alive = drain(self.sub_alive)
         for sample in alive:
             self._handle("alive", sample, pending)
-        sps = self.setpoints.drain()
+        sps = self.setpoints.drain() if self.setpoints is not None else []
         for sample in sps:
             self._handle("sp", sample, pending)
         return bool(alive or sps)
@@ -199,13 +229,18 @@ class WorldNode:
                 sim.obstacles.centres(sim.t), sim.obstacles.radius, sim.goal, np.stack(self.trail)), sim.stamp_ns)
 
     def _publish_sensors(self, only: set[int] | None = None) -> None:
-        """Sense and publish this tick's frames (for ``only`` those agents); keeps them for re-sending."""
+        """Sense and publish this tick's frames (for ``only`` those agents); keeps them for re-sending.
+        MAVLink mode: each vehicle's telemetry goes out just before its camera detections, so its bridge
+        has the state they belong to and waits for nothing else."""
         active = np.zeros(self.n, bool)
         active[list(self.alive if only is None else only)] = True
         self.sent_frames = {}
+        build = sensor_message if self.mavlink is None else detections_message
         for s in self.sim.sense(active):
-            msg = sensor_message(s, f"{viz.mav_frame(s.agent_id)}/base_link")
+            msg = build(s, f"{viz.mav_frame(s.agent_id)}/base_link")
             self.sent_frames[s.agent_id] = msg
+            if self.fleet is not None:
+                self.fleet.telemetry_one(self.sim, s.agent_id, self.sim.t)
             self.pub_sensors[s.agent_id].put(msg)
 
     def _resend(self, agents: set[int]) -> None:
@@ -233,7 +268,9 @@ class WorldNode:
         deadline = None if timeout is None else time.monotonic() + timeout
         want = {f"{self.ns}/alive/{t}" for t in self.await_tokens}
         while not self.stop.is_set():
-            if len(self.alive) == self.n and want <= self.others:
+            # MAVLink vehicles do not wait for their agents: their bridges connect once the autopilots are up
+            have = self.others | {keys.alive_agent(self.ns, i) for i in self.alive}
+            if (self.mavlink is not None or len(self.alive) == self.n) and want <= have:
                 return True
             if deadline is not None and time.monotonic() > deadline:
                 return False
@@ -250,7 +287,9 @@ class WorldNode:
             # every agent's local frame (truth, for analysis): origin and yaw in the world
             self._event(pb.EVENT_KIND_AGENT_JOINED, [i], detail="local frame", frame_of=i)
         n_ticks = self.sc.n_ticks
-        if self.mode == "lockstep":
+        if self.mavlink is not None:
+            self._mavlink_loop(n_ticks)
+        elif self.mode == "lockstep":
             self._lockstep(n_ticks, resend_s)
         else:
             self._realtime(n_ticks)
@@ -301,17 +340,49 @@ class WorldNode:
             if delay > 0:
                 self.stop.wait(delay)
 
+    def _mavlink_loop(self, n_ticks: int) -> None:
+        """Realtime with the fleet's MAVLink: commands in, the firmwares' control, physics, telemetry out
+        (before the camera detections of the same instant, so a bridge has the state they belong to)."""
+        from vehicle.mavlink import flavour
+        from world.sitl import MavlinkFleet
+
+        opt = self.mavlink
+        fleet = self.fleet = MavlinkFleet(self.sc, flavour(opt.flavour), opt.host, opt.remote_base, opt.signing_key)
+        log.info("MAVLink fleet (%s): vehicle i sends to %s:%d + i", opt.flavour, opt.host, opt.remote_base)
+        dt = self.sim.dt_frame
+        start = time.monotonic()
+        all_agents = set(range(self.n))
+        try:
+            fleet.telemetry(self.sim, self.sim.t)
+            while self.sim.tick < n_ticks and not self.stop.is_set():
+                self._poll(None)
+                fleet.receive(self.sim.t)
+                fleet.control(self.sim, self.sim.t)
+                self._after_advance(*self.sim.advance())
+                self._publish_sensors(all_agents)  # with each vehicle's telemetry
+                self._publish_state()
+                for v in fleet.vehicles:
+                    for text in v.events:
+                        self._event(pb.EVENT_KIND_AUTOPILOT, [v.index], detail=text)
+                    v.events.clear()
+                delay = start + self.sim.tick * dt - time.monotonic()
+                if delay > 0:
+                    self.stop.wait(delay)
+        finally:
+            fleet.close()
+
     def close(self) -> None:
         self.token.undeclare()
         self.sub_alive.undeclare()  # sub_sp is pumped: the session's close undeclares it
 
 
-def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: float | None, await_tokens: tuple[str, ...]) -> int:
+def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: float | None, await_tokens: tuple[str, ...],
+         mavlink: MavlinkOptions | None = None) -> int:
     with zenoh.open(conf) as session:
-        node = WorldNode(session, scenario, ns, mode, await_tokens)
+        node = WorldNode(session, scenario, ns, mode, await_tokens, mavlink)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: node.stop.set())
-        log.info("world up: %s, %d agents, %s; waiting for agents", scenario.name, node.n, mode)
+        log.info("world up: %s, %d agents, %s; waiting for agents", scenario.name, node.n, node.mode)
         if not node.wait_ready(wait_s):
             if node.stop.is_set():
                 node.close()
@@ -321,6 +392,10 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
             return 3
         stats = node.run()
         node.close()
+        if node.fleet is not None:
+            c = node.fleet.counters
+            print(f"world: MAVLink: {c.rx} messages in, {c.tx} out, malformed {c.malformed}, for other systems "
+                  f"{c.foreign}, unsupported commands {c.unsupported}", file=sys.stderr)
         print(
             f"world: {stats.ticks} ticks in {stats.wall_s:.2f} s, setpoints {stats.rx_setpoints}, "
             f"malformed {stats.rx_malformed}, stale {stats.rx_stale}, resends {stats.resends}, collisions {node.sim.collisions}; "

@@ -49,6 +49,7 @@ class Contact:
 class WorldSim:
     scenario: Scenario
     tick: int = 0
+    ground: bool = False  # MAVLink fleet: start disarmed on the ground (z = 0), which holds landed vehicles
     rng: np.random.Generator = field(init=False)
 
     def __post_init__(self) -> None:
@@ -61,7 +62,7 @@ class WorldSim:
         self.obstacles = sc.obstacle_set()
         self.goal = None if sc.target is None else np.asarray(sc.target.position, float)
         self.n = sc.swarm.agents
-        x0 = sc.start_positions()
+        x0 = sc.ground_positions() if self.ground else sc.start_positions()
         # each MAV's local frame: origin at its take-off point, z up, yaw offset unknown to its agent;
         # the vehicle takes off facing its local x axis
         self.local_origin = x0.copy()
@@ -69,6 +70,9 @@ class WorldSim:
         self.R_world_local = yaw_matrices(self.local_yaw)
         self.vs = VehicleState.hover(x0, self.local_yaw, self.vp)
         self.ap = AutopilotState.at(self.vs, self.local_yaw)
+        self.armed = np.full(self.n, not self.ground)  # a disarmed vehicle rests where it is, motors off
+        if self.ground:
+            self.vs.rotor[:] = 0.0
         self.a_cmd_world = np.zeros((self.n, 3))
         self.last_setpoint_t = np.zeros(self.n)  # [s] sim time of each vehicle's newest setpoint
         self.substeps = sc.run.physics_substeps
@@ -113,6 +117,28 @@ class WorldSim:
         self.a_cmd_world[i] = self.R_world_local[i] @ accel_local
         self.last_setpoint_t[i] = self.t
 
+    def set_yaw(self, i: int, yaw_local: float) -> None:
+        """Vehicle ``i`` turns to ``yaw_local`` [rad] in its local frame."""
+        self.ap.yaw_d[i] = self.local_yaw[i] + yaw_local
+
+    def _ground_contact(self, before: VehicleState) -> None:
+        """Disarmed vehicles rest as they were; armed ones cannot sink below the ground (z = 0), where they
+        stop, and the autopilot's reference does not dig into it."""
+        vs, ap = self.vs, self.ap
+        rest = ~self.armed
+        if rest.any():
+            vs.x[rest], vs.R[rest] = before.x[rest], before.R[rest]
+            vs.v[rest], vs.W[rest], vs.rotor[rest] = 0.0, 0.0, 0.0
+            ap.x_d[rest], ap.v_d[rest] = vs.x[rest], 0.0
+        low = vs.x[:, 2] < 0.0
+        if low.any():
+            vs.x[low, 2] = 0.0
+            vs.v[low] = 0.0
+        dig = ap.x_d[:, 2] < 0.0
+        if dig.any():
+            ap.x_d[dig, 2] = 0.0
+            ap.v_d[dig, 2] = np.maximum(ap.v_d[dig, 2], 0.0)
+
     def advance(self) -> tuple[list[int], list[int], list[Contact]]:
         """Integrate one sensor period. Returns (vehicles entering failsafe, leaving it, new contacts)."""
         stale = (self.t - self.last_setpoint_t) > self.app.setpoint_timeout + 1e-9
@@ -125,6 +151,7 @@ class WorldSim:
             self.ap.x_d[exited] = self.vs.x[exited]
             self.ap.v_d[exited] = self.vs.v[exited]
         self.ap.failsafe = stale
+        before = self.vs
         if self.physics == "compiled":
             # a fresh vehicle state: views of it handed out before (AgentSensors) keep this tick's values;
             # the autopilot's arrays are handed to no one and are integrated in place
@@ -139,6 +166,8 @@ class WorldSim:
                 a_ff = reference_step(self.ap, self.vs, self.a_cmd_world, self.dt_phys, self.app)
                 rotor = control(self.ap, self.vs, a_ff, self.vp, self.app, self.mixer)
                 self.vs = step(self.vs, rotor, self.dt_phys, self.vp, self.mixer)
+        if self.ground:
+            self._ground_contact(before)
         self.tick += 1
         return entered, exited, self._contacts()
 

@@ -31,6 +31,7 @@ class EventKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     EVENT_KIND_FAILSAFE_ENTERED: _ClassVar[EventKind]
     EVENT_KIND_FAILSAFE_EXITED: _ClassVar[EventKind]
     EVENT_KIND_MALFORMED_INPUT: _ClassVar[EventKind]
+    EVENT_KIND_AUTOPILOT: _ClassVar[EventKind]
 CLOCK_MODE_UNSPECIFIED: ClockMode
 CLOCK_MODE_LOCKSTEP: ClockMode
 CLOCK_MODE_REALTIME: ClockMode
@@ -47,6 +48,7 @@ EVENT_KIND_OBSTACLE_COLLISION: EventKind
 EVENT_KIND_FAILSAFE_ENTERED: EventKind
 EVENT_KIND_FAILSAFE_EXITED: EventKind
 EVENT_KIND_MALFORMED_INPUT: EventKind
+EVENT_KIND_AUTOPILOT: EventKind
 
 class Header(_message.Message):
     __slots__ = ("stamp_ns", "seq", "frame_id")
@@ -213,3 +215,65 @@ class WorldEvent(_message.Message):
     local_origin_world: Vector3
     local_yaw_world: float
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., kind: _Optional[_Union[EventKind, str]] = ..., agents: _Optional[_Iterable[int]] = ..., obstacle: _Optional[int] = ..., distance_m: _Optional[float] = ..., detail: _Optional[str] = ..., local_origin_world: _Optional[_Union[Vector3, _Mapping]] = ..., local_yaw_world: _Optional[float] = ...) -> None: ...
+
+class CameraDetections(_message.Message):
+    __slots__ = ("header", "agent_id", "frame", "neighbours_p_body", "obstacles_center_body", "obstacles_radius")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    AGENT_ID_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    NEIGHBOURS_P_BODY_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_CENTER_BODY_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_RADIUS_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    agent_id: int
+    frame: int
+    neighbours_p_body: _containers.RepeatedScalarFieldContainer[float]
+    obstacles_center_body: _containers.RepeatedScalarFieldContainer[float]
+    obstacles_radius: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., frame: _Optional[int] = ..., neighbours_p_body: _Optional[_Iterable[float]] = ..., obstacles_center_body: _Optional[_Iterable[float]] = ..., obstacles_radius: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class VehicleStatus(_message.Message):
+    __slots__ = ("header", "agent_id", "system_id", "flavour", "phase", "autopilot_mode", "armed", "link_ok", "mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign", "frames_published", "setpoints_sent", "setpoints_rejected", "frame_age_p50_ms", "frame_age_p99_ms", "detail", "frames_unpaired", "cpu_s")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    AGENT_ID_FIELD_NUMBER: _ClassVar[int]
+    SYSTEM_ID_FIELD_NUMBER: _ClassVar[int]
+    FLAVOUR_FIELD_NUMBER: _ClassVar[int]
+    PHASE_FIELD_NUMBER: _ClassVar[int]
+    AUTOPILOT_MODE_FIELD_NUMBER: _ClassVar[int]
+    ARMED_FIELD_NUMBER: _ClassVar[int]
+    LINK_OK_FIELD_NUMBER: _ClassVar[int]
+    MAVLINK_RX_FIELD_NUMBER: _ClassVar[int]
+    MAVLINK_TX_FIELD_NUMBER: _ClassVar[int]
+    MAVLINK_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    MAVLINK_MALFORMED_FIELD_NUMBER: _ClassVar[int]
+    MAVLINK_FOREIGN_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_PUBLISHED_FIELD_NUMBER: _ClassVar[int]
+    SETPOINTS_SENT_FIELD_NUMBER: _ClassVar[int]
+    SETPOINTS_REJECTED_FIELD_NUMBER: _ClassVar[int]
+    FRAME_AGE_P50_MS_FIELD_NUMBER: _ClassVar[int]
+    FRAME_AGE_P99_MS_FIELD_NUMBER: _ClassVar[int]
+    DETAIL_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_UNPAIRED_FIELD_NUMBER: _ClassVar[int]
+    CPU_S_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    agent_id: int
+    system_id: int
+    flavour: str
+    phase: str
+    autopilot_mode: str
+    armed: bool
+    link_ok: bool
+    mavlink_rx: int
+    mavlink_tx: int
+    mavlink_dropped: int
+    mavlink_malformed: int
+    mavlink_foreign: int
+    frames_published: int
+    setpoints_sent: int
+    setpoints_rejected: int
+    frame_age_p50_ms: float
+    frame_age_p99_ms: float
+    detail: str
+    frames_unpaired: int
+    cpu_s: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., system_id: _Optional[int] = ..., flavour: _Optional[str] = ..., phase: _Optional[str] = ..., autopilot_mode: _Optional[str] = ..., armed: _Optional[bool] = ..., link_ok: _Optional[bool] = ..., mavlink_rx: _Optional[int] = ..., mavlink_tx: _Optional[int] = ..., mavlink_dropped: _Optional[int] = ..., mavlink_malformed: _Optional[int] = ..., mavlink_foreign: _Optional[int] = ..., frames_published: _Optional[int] = ..., setpoints_sent: _Optional[int] = ..., setpoints_rejected: _Optional[int] = ..., frame_age_p50_ms: _Optional[float] = ..., frame_age_p99_ms: _Optional[float] = ..., detail: _Optional[str] = ..., frames_unpaired: _Optional[int] = ..., cpu_s: _Optional[float] = ...) -> None: ...

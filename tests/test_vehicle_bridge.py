@@ -1,0 +1,269 @@
+"""The vehicle bridge's core against the simulated fleet, in one process over real MAVLink on a UDP loopback
+pair: the world's simulated autopilot on one socket, the bridge's pymavlink connection on the other, both
+driven by the simulation's clock (no Zenoh, no wall time)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mavswarm.scenario import load
+from tests.conftest import free_port
+from vehicle import frames
+from vehicle.bridge import Bridge, BridgeConfig, BridgeError
+from vehicle.mavlink import ARDUPILOT, PX4, PX4_POSCTL, mav2, mavutil
+from wire import pb
+from world.sim import WorldSim
+from world.sitl import MavlinkFleet
+
+
+class Harness:
+    """One simulated vehicle (WorldSim on the ground + its SimAutopilot) and one Bridge, stepped together."""
+
+    def __init__(self, flavour, agents=1, **cfg):
+        self.sc = load("exp4").with_overrides(agents=agents, duration_s=60)
+        port = free_port()
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1,
+                                               source_component=mav2.MAV_COMP_ID_ONBOARD_COMPUTER)
+        self.sim = WorldSim(self.sc, ground=True)
+        self.fleet = MavlinkFleet(self.sc, flavour, "127.0.0.1", port)
+        self.ap = self.fleet.vehicles[0]
+        self.bridge = Bridge(BridgeConfig(0, **cfg), self.conn, 0.0)
+        self.sent: list = []  # what the bridge sent, decoded again
+        self.silent = False  # the autopilot stops talking (a cut link)
+
+    def step(self, setpoint_enu=None, detections=True) -> list[pb.SensorFrame]:
+        sim, fleet, b = self.sim, self.fleet, self.bridge
+        fleet.receive(sim.t)
+        fleet.control(sim, sim.t)
+        sim.advance()
+        t = sim.t
+        if not self.silent:
+            fleet.telemetry(sim, t)
+        while True:
+            m = self.conn.recv_msg()
+            if m is None:
+                break
+            b.on_mavlink(m, t)
+        if setpoint_enu is not None:
+            sp = pb.Setpoint(agent_id=0, tick=sim.tick, frame=pb.SETPOINT_FRAME_LOCAL)
+            sp.accel.x, sp.accel.y, sp.accel.z = setpoint_enu
+            b.on_setpoint(sp, t)
+        if detections and not self.silent:
+            det = pb.CameraDetections(agent_id=0, frame=sim.tick)
+            det.header.stamp_ns = sim.stamp_ns
+            b.on_detections(det, t)
+        b.poll(t)
+        return b.take_frames()
+
+    def run_until(self, cond, max_s=30.0, **kw):
+        for _ in range(int(max_s * self.sc.run.sensor_rate_hz)):
+            self.step(**kw)
+            if cond():
+                return
+        raise AssertionError(f"not reached in {max_s} s: phase {self.bridge.phase}, mode {self.bridge.mode_name()}")
+
+    def close(self):
+        self.fleet.close()
+        self.conn.close()
+
+
+@pytest.fixture
+def px4():
+    h = Harness(PX4)
+    yield h
+    h.close()
+
+
+@pytest.fixture
+def ardupilot():
+    h = Harness(ARDUPILOT)
+    yield h
+    h.close()
+
+
+def phases_until_flying(h: Harness) -> list[str]:
+    seen = ["connecting"]
+    set_phase = h.bridge._set_phase
+
+    def record(phase, now, detail=None):
+        if phase != seen[-1]:
+            seen.append(phase)
+        set_phase(phase, now, detail)
+
+    h.bridge._set_phase = record
+    h.run_until(lambda: h.bridge.phase == "flying", max_s=20.0, setpoint_enu=(0.0, 0.0, 0.0))
+    return seen
+
+
+def fly(h: Harness, setpoint=(0.0, 0.0, 0.0)):
+    h.run_until(lambda: h.bridge.phase == "flying", setpoint_enu=setpoint)
+
+
+def local_position(h: Harness) -> np.ndarray:
+    return h.ap.truth.p_local
+
+
+def test_px4_takes_off_by_setpoints_then_flies_the_agents_accelerations(px4):
+    h = px4
+    phases = phases_until_flying(h)
+    assert phases == ["connecting", "configuring", "prestream", "set_mode", "arming", "taking_off", "flying"]
+    assert h.bridge.mode_name() == "OFFBOARD" and h.ap.armed
+    assert local_position(h)[2] == pytest.approx(h.sc.mavlink.takeoff_altitude_m, abs=0.2)
+    # the agent asks for 1 m/s^2 towards local north (+y ENU): the vehicle goes that way, nowhere else
+    p0 = local_position(h).copy()
+    for _ in range(30):
+        h.step(setpoint_enu=(0.0, 1.0, 0.0))
+    d = local_position(h) - p0
+    assert d[1] > 0.3 and abs(d[0]) < 0.05 and abs(d[2]) < 0.1
+    assert h.bridge.counters.setpoints_sent > 0 and h.bridge.counters.setpoints_rejected == 0
+
+
+def test_ardupilot_guided_arm_takeoff_then_flies(ardupilot):
+    h = ardupilot
+    phases = phases_until_flying(h)
+    assert phases == ["connecting", "configuring", "set_mode", "arming", "takeoff_cmd", "taking_off", "flying"]
+    assert h.bridge.mode_name() == "GUIDED"
+    p0 = local_position(h).copy()
+    for _ in range(30):
+        h.step(setpoint_enu=(-1.0, 0.0, 0.0))  # local west
+    assert local_position(h)[0] - p0[0] < -0.3
+
+
+def test_sensor_frame_is_the_vehicles_state_in_enu_flu(px4):
+    h = px4
+    fly(h)
+    for _ in range(20):
+        frames_out = h.step(setpoint_enu=(0.5, -0.5, 0.2))
+    (f,) = frames_out
+    tr = h.ap.truth  # the state the world integrated, in the vehicle's local ENU frame
+    q = np.array([f.q_local_body.x, f.q_local_body.y, f.q_local_body.z, f.q_local_body.w])
+    assert np.allclose(frames.quat_to_matrix(q), tr.R_local_body, atol=1e-5)  # float32 on the wire
+    assert [f.v_local.x, f.v_local.y, f.v_local.z] == pytest.approx(tr.v_local.tolist(), abs=1e-5)
+    assert [f.omega_body.x, f.omega_body.y, f.omega_body.z] == pytest.approx(tr.omega_body.tolist(), abs=1e-5)
+    assert f.header.stamp_ns == int(h.sim.t * 1000) * 1_000_000  # the autopilot's clock, whole ms
+    assert f.agent_id == 0 and f.header.frame_id == "mav0/base_link"
+
+
+def test_target_vector_in_the_body_frame():
+    h = Harness(PX4, target_local=(10.0, 0.0, 3.0))
+    try:
+        fly(h)
+        (f,) = h.step(setpoint_enu=(0.0, 0.0, 0.0))
+        tr = h.ap.truth
+        want = tr.R_local_body.T @ (np.array([10.0, 0.0, 3.0]) - tr.p_local)
+        assert f.has_target and [f.target.p_body.x, f.target.p_body.y, f.target.p_body.z] == pytest.approx(want.tolist(), abs=1e-4)
+    finally:
+        h.close()
+
+
+def test_agent_silence_commands_hold_and_setpoints_resume_flight(px4):
+    h = px4
+    fly(h)
+    h.run_until(lambda: h.bridge.phase == "holding", max_s=2.0)  # no setpoint for 0.5 s
+    h.run_until(lambda: h.ap.custom_mode == PX4.hold_mode, max_s=1.0)
+    h.run_until(lambda: h.bridge.mode_name() == "AUTO_LOITER", max_s=1.5)  # its next heartbeat says so
+    held = local_position(h).copy()
+    for _ in range(60):
+        h.step()
+    assert np.linalg.norm(local_position(h) - held) < 0.2  # it holds instead of repeating an acceleration
+    h.run_until(lambda: h.ap.custom_mode == PX4.offboard_mode, max_s=2.0, setpoint_enu=(0.0, 0.0, 0.0))
+    assert h.bridge.phase == "flying"
+
+
+def test_a_pilots_mode_change_stops_the_bridge_commanding(px4):
+    h = px4
+    fly(h)
+    h.ap._set_mode(PX4_POSCTL, h.sim.t)  # the pilot flips the RC mode switch to Position
+    h.run_until(lambda: h.bridge.phase == "pilot", max_s=3.0, setpoint_enu=(1.0, 0.0, 0.0))
+    assert "POSCTL" in h.bridge.detail
+    sent = h.bridge.counters.setpoints_sent
+    for _ in range(60):
+        h.step(setpoint_enu=(1.0, 0.0, 0.0))
+    assert h.bridge.counters.setpoints_sent == sent  # not one more setpoint
+    assert h.ap.custom_mode == PX4_POSCTL  # and it never switched back
+
+
+def test_link_loss_stops_sensor_frames_and_is_reported(px4):
+    h = px4
+    fly(h)
+    assert h.step(setpoint_enu=(0.0, 0.0, 0.0))
+    h.silent = True
+    got = []
+    for _ in range(45):  # 1.5 s without a word from the autopilot
+        got += h.step(setpoint_enu=(0.0, 0.0, 0.0))
+    assert h.bridge.phase == "link_lost" and not h.bridge.link_ok
+    assert "from the autopilot" in h.bridge.detail
+    assert h.bridge.status(h.sim.t).link_ok is False
+    h.silent = False
+    h.run_until(lambda: h.bridge.link_ok, max_s=2.0, setpoint_enu=(0.0, 0.0, 0.0))
+    assert h.step(setpoint_enu=(0.0, 0.0, 0.0))  # frames again
+
+
+def test_non_finite_or_huge_setpoints_never_reach_the_autopilot(px4):
+    h = px4
+    fly(h)
+    sent = h.bridge.counters.setpoints_sent
+    sp = pb.Setpoint(agent_id=0, frame=pb.SETPOINT_FRAME_LOCAL)
+    sp.accel.x = math.nan
+    h.bridge.on_setpoint(sp, h.sim.t)
+    sp.accel.x, sp.accel.y = math.inf, 0.0
+    h.bridge.on_setpoint(sp, h.sim.t)
+    assert h.bridge.counters.setpoints_rejected == 2 and h.bridge.counters.setpoints_sent == sent
+    sp.accel.x, sp.accel.y = 100.0, 0.0  # clamped to a_max
+    h.bridge.on_setpoint(sp, h.sim.t)
+    assert np.linalg.norm(h.bridge.sp_ned) == pytest.approx(h.bridge.cfg.a_max)
+    h.step()
+    assert h.ap.sp_target.kind == "accel" and np.linalg.norm(h.ap.sp_target.vec) == pytest.approx(h.bridge.cfg.a_max, rel=1e-6)
+
+
+def test_refused_arming_is_one_line_naming_the_vehicle(px4):
+    h = px4
+    h.ap.prearm_failure = "Battery low"
+    with pytest.raises(BridgeError, match=r"vehicle 0 \(system 1\): arming refused by the autopilot \(MAV_RESULT_DENIED\)"):
+        h.run_until(lambda: False, max_s=10.0)
+    assert not h.ap.armed
+
+
+def test_not_a_multicopter_is_refused():
+    conn_port = free_port()
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{conn_port}")
+    b = Bridge(BridgeConfig(0), conn, 0.0)
+    enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    hb = enc.heartbeat_encode(mav2.MAV_TYPE_FIXED_WING, mav2.MAV_AUTOPILOT_PX4, 0, 0, mav2.MAV_STATE_STANDBY)
+    hb.pack(enc)
+    try:
+        with pytest.raises(BridgeError, match="not a multicopter"):
+            b.on_mavlink(hb, 0.0)
+    finally:
+        conn.close()
+
+
+def test_no_heartbeat_times_out():
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{free_port()}")
+    b = Bridge(BridgeConfig(0, heartbeat_timeout_s=2.0), conn, 0.0)
+    try:
+        b.poll(1.9)
+        with pytest.raises(BridgeError, match="no heartbeat from an autopilot within 2 s"):
+            b.poll(2.1)
+    finally:
+        conn.close()
+
+
+def test_garbage_and_other_systems_on_the_link_are_counted_not_fatal():
+    h = Harness(PX4, agents=2)
+    try:
+        h.step()
+        assert h.bridge.sysid == 1
+        # vehicle 2 (system 2) talks on the same link; so does a radio with garbage bytes
+        other = h.fleet.vehicles[1]
+        other.mav.file.peers.append(h.conn.port.getsockname())
+        h.fleet.telemetry(h.sim, h.sim.t)
+        h.fleet.socks[0].sendto(b"\xfd\x09\x00\x00garbage-garbage" + bytes(range(40)), h.conn.port.getsockname())
+        for _ in range(3):
+            h.step()
+        c = h.bridge.counters
+        assert c.foreign > 0 and c.malformed > 0
+        assert h.bridge.phase != "connecting" and h.bridge.sysid == 1
+    finally:
+        h.close()

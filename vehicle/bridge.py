@@ -1,0 +1,529 @@
+"""The vehicle bridge's core, free of Zenoh and of threads (DESIGN.md section 8).
+
+``Bridge`` sits between one MAV's autopilot (a pymavlink connection, passed in) and its agent: it turns
+the autopilot's telemetry plus the camera's detections into the agent's ``SensorFrame`` (NED/FRD ->
+ENU/FLU), and the agent's acceleration ``Setpoint`` into SET_POSITION_TARGET_LOCAL_NED (ENU -> NED,
+clamped to a_max). Around that it runs the flight's life: wait for the heartbeat, request telemetry
+(SET_MESSAGE_INTERVAL), take off in the flavour's way (PX4: stream setpoints, OFFBOARD, arm, climb by
+setpoints; ArduPilot: GUIDED, arm, NAV_TAKEOFF), fly, hold when the agent falls silent, stop commanding
+when a pilot changes the mode, and say when the link is lost.
+
+Time comes in as arguments (``now``: seconds on any monotonic clock), so tests drive it with their own.
+Everything that goes wrong in a way the user must fix raises :class:`BridgeError` (one line).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vehicle import frames
+from vehicle.mavlink import ACCEL_ONLY, MULTICOPTERS, POSITION_ONLY, Flavour, flavour_of_autopilot, mav2, mode_name
+from wire import pb
+
+log = logging.getLogger("mavswarm.vehicle")
+
+COMMAND_RETRY_S = 1.0  # [s] a command not acknowledged is sent again after this
+COMMAND_TRIES = 3
+MODE_SETTLE_S = 1.5  # [s] after a mode command, the heartbeat may still show the old mode
+PRESTREAM_S = 1.0  # [s] PX4: setpoints streamed before OFFBOARD is asked for
+CLIMB_SPEED = 1.0  # [m/s] PX4 take-off by position setpoints
+ALT_TOLERANCE = 0.1  # [m] take-off done when this close to the take-off altitude ...
+REST_SPEED = 0.1  # [m/s] ... and this slow
+PAIR_MS = 5.0  # [ms] telemetry this close to a camera frame's stamp (or newer) is of its instant
+
+
+class BridgeError(Exception):
+    """Something the user must fix: no heartbeat, not a multicopter, a refused command, ..."""
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    agent_id: int
+    flavour: Flavour | None = None  # None: whatever the heartbeat says (PX4 or ArduPilot)
+    takeoff_altitude_m: float = 3.0
+    arm: bool = True  # False (--no-arm): a pilot arms, takes off and switches to OFFBOARD/GUIDED
+    a_max: float = 3.5  # [m/s^2] setpoints are clamped to this norm
+    setpoint_timeout_s: float = 0.5  # agent silent this long -> hold
+    heartbeat_timeout_s: float = 30.0  # at start
+    link_timeout_s: float = 1.0  # autopilot silent (heartbeat and telemetry) this long -> link lost
+    stream_period_s: float = 0.05  # setpoints reach the autopilot at >= 20 Hz
+    camera_rate_hz: float = 30.0
+    camera: str = "world"  # "world": detections from <ns>/agent/<i>/camera/detections; "none": own state only
+    sysid: int | None = None  # insist on this autopilot system id
+    target_local: tuple[float, float, float] | None = None  # [m] the goal in the vehicle's local ENU frame
+
+
+@dataclass
+class Counters:
+    rx: int = 0
+    tx: int = 0
+    malformed: int = 0
+    foreign: int = 0
+    frames: int = 0
+    setpoints_sent: int = 0
+    setpoints_rejected: int = 0
+    unpaired: int = 0  # camera frames sent without telemetry of their instant (it came too late)
+
+
+@dataclass
+class _Pending:
+    """A COMMAND_LONG waiting for its COMMAND_ACK."""
+
+    command: int
+    params: tuple[float, ...]
+    what: str
+    sent_at: float
+    tries: int = 1
+
+
+@dataclass
+class Telemetry:
+    q_wxyz: np.ndarray | None = None  # body FRD -> local NED
+    rates_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    p_ned: np.ndarray | None = None
+    v_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    att_ms: int = 0
+    att_rx: float = -math.inf
+    pos_rx: float = -math.inf
+    armed: bool = False
+    custom_mode: int | None = None
+    landed_state: int = mav2.MAV_LANDED_STATE_UNDEFINED
+    heartbeat_rx: float = -math.inf
+    any_rx: float = -math.inf  # newest message of any kind from the autopilot
+    # the last samples (time_boot_ms, ..., rx time), to pair a camera frame with the state of its instant
+    att_hist: deque = field(default_factory=lambda: deque(maxlen=16))
+    pos_hist: deque = field(default_factory=lambda: deque(maxlen=16))
+
+
+def _nearest(hist: deque, ms: float):
+    """The sample of ``hist`` whose time_boot_ms is nearest ``ms``."""
+    return min(hist, key=lambda h: abs(h[0] - ms))
+
+
+class Bridge:
+    def __init__(self, cfg: BridgeConfig, conn, now: float):
+        """``conn``: a pymavlink connection (``mavutil.mavlink_connection``); only ``conn.mav`` is used to send."""
+        self.cfg = cfg
+        self.conn = conn
+        self.fl: Flavour | None = cfg.flavour
+        self.sysid: int | None = cfg.sysid
+        self.tm = Telemetry()
+        self.counters = Counters()
+        self.phase = "connecting"
+        self.detail = ""
+        self.t_start = now
+        self.t_phase = now
+        self.pending: _Pending | None = None
+        self.expected_mode: int | None = None
+        self.mode_cmd_at = -math.inf
+        self.last_hb_sent = -math.inf
+        self.last_stream = -math.inf
+        self.sp_ned: np.ndarray | None = None  # newest agent acceleration, NED [m/s^2]
+        self.sp_rx = -math.inf
+        self.sp_tick = -1
+        self.climb_z: float | None = None  # PX4 take-off: the position setpoint's altitude, climbing [m up]
+        self.hold_xy: np.ndarray | None = None
+        self.link_ok = False
+        self.intervals_acked = 0
+        self.ages_ms: deque[float] = deque(maxlen=4096)
+        self.last_frame_pos_rx = -math.inf
+        self._phase_before_loss = "configuring"
+        self.pending_det: pb.CameraDetections | None = None
+        self.frames_out: list[pb.SensorFrame] = []
+        self.t_intervals = now
+
+    # ---- small helpers -----------------------------------------------------------------------------
+
+    @property
+    def commanding(self) -> bool:
+        """True while the bridge sends the vehicle setpoints or commands."""
+        return self.phase in ("prestream", "set_mode", "arming", "takeoff_cmd", "taking_off", "flying", "holding")
+
+    def _set_phase(self, phase: str, now: float, detail: str | None = None) -> None:
+        if phase != self.phase:
+            log.info("vehicle %d: %s -> %s%s", self.cfg.agent_id, self.phase, phase, f" ({detail})" if detail else "")
+        self.phase, self.t_phase = phase, now
+        if detail is not None:
+            self.detail = detail
+
+    def _send(self, msg) -> None:
+        self.conn.mav.send(msg)
+        self.counters.tx += 1
+
+    def _command(self, command: int, params: tuple[float, ...], what: str, now: float) -> None:
+        p = tuple(params) + (0.0,) * (7 - len(params))
+        self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, command, 0, *p))
+        self.pending = _Pending(command, p, what, now)
+
+    def _set_mode(self, mode: int, what: str, now: float) -> None:
+        self.expected_mode = mode
+        self.mode_cmd_at = now
+        self._command(mav2.MAV_CMD_DO_SET_MODE, self.fl.set_mode_params(mode), what, now)
+
+    def mode_name(self) -> str:
+        if self.tm.custom_mode is None or self.fl is None:
+            return ""
+        return mode_name(self.fl.name, self.tm.custom_mode)
+
+    def _fail(self, why: str) -> None:
+        raise BridgeError(f"vehicle {self.cfg.agent_id}{'' if self.sysid is None else f' (system {self.sysid})'}: {why}")
+
+    # ---- inputs ------------------------------------------------------------------------------------
+
+    def on_mavlink(self, msg, now: float) -> None:
+        self.counters.rx += 1
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters.malformed += 1
+            return
+        src = msg.get_srcSystem()
+        if self.sysid is None:
+            if mtype == "HEARTBEAT" and msg.get_srcComponent() == mav2.MAV_COMP_ID_AUTOPILOT1 \
+                    and msg.autopilot != mav2.MAV_AUTOPILOT_INVALID:
+                self.sysid = src
+            else:  # before the autopilot's heartbeat: nothing to act on yet
+                return
+        if src != self.sysid:
+            self.counters.foreign += 1
+            return
+        tm = self.tm
+        tm.any_rx = now
+        if mtype == "HEARTBEAT":
+            if msg.get_srcComponent() != mav2.MAV_COMP_ID_AUTOPILOT1:
+                return
+            self._heartbeat(msg, now)
+        elif mtype == "ATTITUDE_QUATERNION":
+            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
+            n = float(np.linalg.norm(q))
+            if not np.isfinite(q).all() or abs(n - 1.0) > 1e-2:
+                self.counters.malformed += 1
+                return
+            tm.q_wxyz = q / n
+            tm.rates_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
+            tm.att_ms, tm.att_rx = msg.time_boot_ms, now
+            tm.att_hist.append((msg.time_boot_ms, tm.q_wxyz, tm.rates_frd, now))
+            self._try_pending(now)
+        elif mtype == "LOCAL_POSITION_NED":
+            p, v = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
+            if not (np.isfinite(p).all() and np.isfinite(v).all()):
+                self.counters.malformed += 1
+                return
+            tm.p_ned, tm.v_ned, tm.pos_rx = p, v, now
+            tm.pos_hist.append((msg.time_boot_ms, p, v, now))
+            self._try_pending(now)
+        elif mtype == "EXTENDED_SYS_STATE":
+            tm.landed_state = msg.landed_state
+        elif mtype == "COMMAND_ACK":
+            self._ack(msg, now)
+        elif mtype == "STATUSTEXT":
+            log.info("vehicle %d autopilot: %s", self.cfg.agent_id, msg.text)
+
+    def _heartbeat(self, msg, now: float) -> None:
+        tm = self.tm
+        if self.fl is None:
+            self.fl = flavour_of_autopilot(msg.autopilot)
+            if self.fl is None:
+                self._fail(f"autopilot type {msg.autopilot} is neither PX4 nor ArduPilot (use --flavour)")
+        elif self.phase == "connecting" and flavour_of_autopilot(msg.autopilot) not in (None, self.fl):
+            self._fail(f"--flavour {self.fl.name}, but the heartbeat says autopilot {msg.autopilot} "
+                       f"({flavour_of_autopilot(msg.autopilot).name})")
+        if msg.type not in MULTICOPTERS:
+            self._fail(f"MAV_TYPE {msg.type} is not a multicopter; the swarm rules fly multicopters only")
+        tm.armed = bool(msg.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED)
+        tm.custom_mode = msg.custom_mode
+        tm.heartbeat_rx = now
+        if not self.link_ok:
+            self.link_ok = True
+            if self.phase == "link_lost":
+                self._set_phase(self._phase_before_loss, now, "link back")
+        if self.phase == "connecting":
+            self.conn.mav.srcSystem = self.sysid
+            self._set_phase("configuring", now, f"{self.fl.name} autopilot, system {self.sysid}")
+            self._request_intervals(now)
+        self._check_pilot(now)
+
+    def _request_intervals(self, now: float) -> None:
+        interval_us = 1e6 / self.cfg.camera_rate_hz
+        for mid in (mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+            self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1,
+                                                         mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, interval_us, 0, 0, 0, 0, 0))
+        self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, mav2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                                     0, mav2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2e5, 0, 0, 0, 0, 0))
+        self.t_intervals = now
+
+    def _ack(self, msg, now: float) -> None:
+        if msg.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if msg.result == mav2.MAV_RESULT_ACCEPTED:
+                self.intervals_acked += 1
+            return
+        p = self.pending
+        if p is None or msg.command != p.command:
+            return
+        self.pending = None
+        if msg.result == mav2.MAV_RESULT_IN_PROGRESS:
+            self.pending = p
+            return
+        if msg.result != mav2.MAV_RESULT_ACCEPTED:
+            result = mav2.enums["MAV_RESULT"][msg.result].name if msg.result in mav2.enums["MAV_RESULT"] else str(msg.result)
+            self._fail(f"{p.what} refused by the autopilot ({result})")
+        self._advance_startup(now, acked=p.command)
+
+    def on_setpoint(self, sp: pb.Setpoint, now: float) -> None:
+        """The agent's newest acceleration setpoint (local ENU); not finite -> dropped and counted."""
+        a = np.array([sp.accel.x, sp.accel.y, sp.accel.z])
+        if not np.isfinite(a).all() or sp.frame not in (pb.SETPOINT_FRAME_LOCAL, pb.SETPOINT_FRAME_UNSPECIFIED):
+            self.counters.setpoints_rejected += 1
+            return
+        n = float(np.linalg.norm(a))
+        if n > self.cfg.a_max:
+            a *= self.cfg.a_max / n
+        self.sp_ned, self.sp_rx, self.sp_tick = frames.enu_to_ned(a), now, sp.tick
+        if self.phase == "flying":
+            self._stream_accel(now)
+        elif self.phase == "holding":
+            self._resume(now)
+
+    # ---- the agent's sensor frame ------------------------------------------------------------------
+
+    def on_detections(self, det: pb.CameraDetections, now: float) -> None:
+        """A camera frame: it becomes a SensorFrame (in ``frames_out``) with the autopilot's state of the same
+        instant, at once when that telemetry is here, else when it comes (at most one frame waits: a newer
+        camera frame sends the waiting one with the nearest state there is)."""
+        if self.pending_det is not None:
+            self.emit_frame(self.pending_det, now)
+            self.counters.unpaired += 1
+        self.pending_det = det
+        self._try_pending(now)
+
+    def _try_pending(self, now: float) -> None:
+        det, tm = self.pending_det, self.tm
+        if det is None or not tm.att_hist or not tm.pos_hist:
+            return
+        ms = det.header.stamp_ns * 1e-6
+        if tm.att_hist[-1][0] >= ms - PAIR_MS and tm.pos_hist[-1][0] >= ms - PAIR_MS:
+            self.pending_det = None
+            self.emit_frame(det, now)
+
+    def emit_frame(self, det: pb.CameraDetections | None, now: float) -> None:
+        f = self.frame(det, now)
+        if f is not None:
+            self.frames_out.append(f)
+
+    def take_frames(self) -> list[pb.SensorFrame]:
+        out, self.frames_out = self.frames_out, []
+        return out
+
+    def frame(self, det: pb.CameraDetections | None, now: float) -> pb.SensorFrame | None:
+        """The SensorFrame for the agent from the telemetry nearest ``det``'s instant (None: no camera, the
+        newest); None while the link is down or the state is not known yet."""
+        tm = self.tm
+        if not self.link_ok or not tm.att_hist or not tm.pos_hist or self.phase == "connecting":
+            return None
+        if det is not None:
+            # the state at the camera's instant (the same clock in simulation), not merely the newest
+            ms = det.header.stamp_ns * 1e-6
+            att_ms, q_wxyz, rates, att_rx = _nearest(tm.att_hist, ms)
+            _, p_ned, v_ned, pos_rx = _nearest(tm.pos_hist, ms)
+        else:
+            att_ms, q_wxyz, rates, att_rx = tm.att_hist[-1]
+            _, p_ned, v_ned, pos_rx = tm.pos_hist[-1]
+        msg = pb.SensorFrame(agent_id=self.cfg.agent_id, tick=self.counters.frames)
+        msg.header.stamp_ns = int(att_ms) * 1_000_000  # the autopilot's clock
+        msg.header.frame_id = f"mav{self.cfg.agent_id}/base_link"
+        q = frames.q_enu_flu_from_mavlink(q_wxyz)
+        msg.q_local_body.x, msg.q_local_body.y, msg.q_local_body.z, msg.q_local_body.w = (float(c) for c in q)
+        w = frames.frd_to_flu(rates)
+        msg.omega_body.x, msg.omega_body.y, msg.omega_body.z = (float(c) for c in w)
+        v = frames.ned_to_enu(v_ned)
+        msg.v_local.x, msg.v_local.y, msg.v_local.z = (float(c) for c in v)
+        if det is not None:
+            msg.neighbours_p_body.extend(det.neighbours_p_body)
+            msg.obstacles_center_body.extend(det.obstacles_center_body)
+            msg.obstacles_radius.extend(det.obstacles_radius)
+        if self.cfg.target_local is not None:
+            R_local_body = frames.quat_to_matrix(q)
+            tb = R_local_body.T @ (np.asarray(self.cfg.target_local, float) - frames.ned_to_enu(p_ned))
+            msg.has_target = True
+            msg.target.p_body.x, msg.target.p_body.y, msg.target.p_body.z = (float(c) for c in tb)
+        self.counters.frames += 1
+        self.ages_ms.append(1e3 * (now - min(att_rx, pos_rx)))
+        self.last_frame_pos_rx = tm.pos_rx
+        return msg
+
+    def frame_due(self) -> bool:
+        """camera = none: a frame for every new position sample."""
+        return self.tm.pos_rx > self.last_frame_pos_rx and self.tm.att_rx > -math.inf
+
+    # ---- outputs -----------------------------------------------------------------------------------
+
+    def _stream_accel(self, now: float) -> None:
+        a = self.sp_ned
+        self._send(self.conn.mav.set_position_target_local_ned_encode(
+            int(1e3 * (now - self.t_start)) & 0xFFFFFFFF, self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1,
+            mav2.MAV_FRAME_LOCAL_NED, ACCEL_ONLY, 0, 0, 0, 0, 0, 0, float(a[0]), float(a[1]), float(a[2]), 0, 0))
+        self.counters.setpoints_sent += 1
+        self.last_stream = now
+
+    def _stream_position(self, p_ned: np.ndarray, now: float) -> None:
+        self._send(self.conn.mav.set_position_target_local_ned_encode(
+            int(1e3 * (now - self.t_start)) & 0xFFFFFFFF, self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1,
+            mav2.MAV_FRAME_LOCAL_NED, POSITION_ONLY, float(p_ned[0]), float(p_ned[1]), float(p_ned[2]), 0, 0, 0, 0, 0, 0, 0, 0))
+        self.counters.setpoints_sent += 1
+        self.last_stream = now
+
+    def _hold_point(self) -> np.ndarray:
+        p = self.tm.p_ned
+        z = -self.climb_z if self.climb_z is not None else p[2]
+        return np.array([self.hold_xy[0], self.hold_xy[1], z]) if self.hold_xy is not None else np.array([p[0], p[1], z])
+
+    # ---- the flight's life -------------------------------------------------------------------------
+
+    def _advance_startup(self, now: float, acked: int | None = None) -> None:
+        fl, tm = self.fl, self.tm
+        if self.phase == "configuring":
+            if tm.q_wxyz is None or tm.p_ned is None:
+                return
+            if not self.cfg.arm:
+                self._set_phase("waiting_pilot", now, "waiting for a pilot to arm, take off and switch to "
+                                + ("OFFBOARD" if fl.name == "px4" else "GUIDED"))
+                return
+            if tm.armed and tm.landed_state == mav2.MAV_LANDED_STATE_IN_AIR:
+                self._fail("the vehicle is already flying; start the bridge with --no-arm to take it over in the air")
+            self.hold_xy = tm.p_ned[:2].copy()
+            if fl.name == "px4":
+                self.climb_z = -tm.p_ned[2]
+                self._set_phase("prestream", now, "streaming setpoints before OFFBOARD")
+            else:
+                self._set_phase("set_mode", now)
+                self._set_mode(fl.offboard_mode, "mode change to GUIDED", now)
+        elif self.phase == "prestream" and now - self.t_phase >= PRESTREAM_S:
+            self._set_phase("set_mode", now)
+            self._set_mode(fl.offboard_mode, "mode change to OFFBOARD", now)
+        elif self.phase == "set_mode" and acked == mav2.MAV_CMD_DO_SET_MODE:
+            self._set_phase("arming", now)
+            self._command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "arming", now)
+        elif self.phase == "arming" and acked == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
+            if fl.name == "px4":
+                self._set_phase("taking_off", now, f"climbing to {self.cfg.takeoff_altitude_m:g} m by setpoints")
+            else:
+                self._set_phase("takeoff_cmd", now)
+                self._command(mav2.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, self.cfg.takeoff_altitude_m), "take-off", now)
+        elif self.phase == "takeoff_cmd" and acked == mav2.MAV_CMD_NAV_TAKEOFF:
+            self._set_phase("taking_off", now, f"climbing to {self.cfg.takeoff_altitude_m:g} m")
+
+    def _resume(self, now: float) -> None:
+        """Agent setpoints came back while holding: fly again (PX4 needs them streaming before OFFBOARD)."""
+        if self.fl.name == "px4":
+            self._stream_accel(now)
+        self._set_mode(self.fl.offboard_mode, "mode change back to " + mode_name(self.fl.name, self.fl.offboard_mode), now)
+        self.pending = None  # a refusal here is not fatal: the vehicle keeps holding and we try again
+        self._set_phase("flying", now, "agent setpoints resumed")
+
+    def _check_pilot(self, now: float) -> None:
+        """Someone else changed the mode or disarmed the vehicle: stop commanding it."""
+        if self.phase not in ("taking_off", "flying", "holding") or self.expected_mode is None:
+            return
+        if now - self.mode_cmd_at < MODE_SETTLE_S:
+            return
+        tm = self.tm
+        if tm.custom_mode != self.expected_mode or not tm.armed:
+            what = "disarmed" if not tm.armed else f"mode changed to {self.mode_name()}"
+            self._set_phase("pilot", now, f"{what} by a pilot or a failsafe: not commanding this vehicle any more")
+            log.warning("vehicle %d: %s", self.cfg.agent_id, self.detail)
+
+    def poll(self, now: float) -> None:
+        """Timed work: heartbeat out, link watchdog, command retries, setpoint streaming, phase timeouts."""
+        cfg, tm = self.cfg, self.tm
+        if now - self.last_hb_sent >= 1.0:
+            self._send(self.conn.mav.heartbeat_encode(mav2.MAV_TYPE_ONBOARD_CONTROLLER, mav2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                      mav2.MAV_STATE_ACTIVE))
+            self.last_hb_sent = now
+        if self.phase == "connecting":
+            if now - self.t_start > cfg.heartbeat_timeout_s:
+                self._fail(f"no heartbeat from an autopilot within {cfg.heartbeat_timeout_s:g} s (--heartbeat-timeout)")
+            return
+        # lost: nothing at all for link_timeout, or a heartbeat (1 Hz) more than link_timeout late
+        silent = now - tm.any_rx > cfg.link_timeout_s
+        if self.link_ok and (silent or now - tm.heartbeat_rx > 1.0 + cfg.link_timeout_s):
+            self.link_ok = False
+            self._phase_before_loss = self.phase
+            what = "no message" if silent else "no heartbeat"
+            self._set_phase("link_lost", now, f"{what} from the autopilot for {cfg.link_timeout_s:g} s: sensor frames stopped")
+            log.warning("vehicle %d: MAVLink link lost", cfg.agent_id)
+        if self.phase == "link_lost":
+            return
+        p = self.pending
+        if p is not None and now - p.sent_at > COMMAND_RETRY_S:
+            if p.tries >= COMMAND_TRIES:
+                self._fail(f"{p.what}: no COMMAND_ACK after {COMMAND_TRIES} tries")
+            self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, p.command, p.tries, *p.params))
+            p.sent_at, p.tries = now, p.tries + 1
+        if self.phase == "configuring":
+            if now - self.t_intervals > 5.0 and (tm.q_wxyz is None or tm.p_ned is None):
+                self._fail("no ATTITUDE_QUATERNION / LOCAL_POSITION_NED telemetry 5 s after asking for it")
+            self._advance_startup(now)
+        elif self.phase == "prestream":
+            if now - self.last_stream >= cfg.stream_period_s:
+                self._stream_position(self._hold_point(), now)
+            self._advance_startup(now)
+        elif self.phase in ("set_mode", "arming") and self.fl.name == "px4":
+            if now - self.last_stream >= cfg.stream_period_s:
+                self._stream_position(self._hold_point(), now)
+        elif self.phase == "taking_off":
+            alt = -tm.p_ned[2]
+            if self.fl.name == "px4":
+                self.climb_z = min(self.climb_z + CLIMB_SPEED * max(now - self.last_stream, 0.0), cfg.takeoff_altitude_m) \
+                    if self.last_stream > -math.inf else self.climb_z
+                if now - self.last_stream >= cfg.stream_period_s:
+                    self._stream_position(self._hold_point(), now)
+            # done when there and at rest: accelerations alone would carry a climb rate on for ever
+            if abs(alt - cfg.takeoff_altitude_m) < ALT_TOLERANCE and float(np.linalg.norm(tm.v_ned)) < REST_SPEED:
+                self._set_phase("flying", now, "at take-off altitude: the agent flies")
+                if now - self.sp_rx >= cfg.setpoint_timeout_s:
+                    self._hold(now)
+        elif self.phase == "flying":
+            if now - self.sp_rx >= cfg.setpoint_timeout_s:
+                self._hold(now)
+            elif now - self.last_stream >= cfg.stream_period_s:
+                self._stream_accel(now)
+        elif self.phase == "waiting_pilot":
+            if self.fl.name == "px4" and now - self.last_stream >= cfg.stream_period_s:
+                self.hold_xy, self.climb_z = tm.p_ned[:2].copy(), -tm.p_ned[2]
+                self._stream_position(self._hold_point(), now)  # lets the pilot switch to OFFBOARD
+            if tm.armed and tm.custom_mode == self.fl.offboard_mode and tm.landed_state == mav2.MAV_LANDED_STATE_IN_AIR:
+                self.expected_mode = self.fl.offboard_mode
+                self._set_phase("flying", now, "the pilot handed over")
+        self._check_pilot(now)
+
+    def _hold(self, now: float) -> None:
+        self._set_phase("holding", now, f"no agent setpoint for {self.cfg.setpoint_timeout_s:g} s: holding position")
+        self._set_mode(self.fl.hold_mode, "mode change to " + mode_name(self.fl.name, self.fl.hold_mode), now)
+        self.pending = None  # best effort: a vehicle that refuses holds by its own offboard-loss failsafe
+
+    def stop(self, now: float) -> None:
+        """Leaving: a vehicle we were flying is told to hold, so none is left being commanded."""
+        if self.phase in ("taking_off", "flying", "set_mode", "arming", "takeoff_cmd") and self.fl is not None and self.link_ok:
+            self._set_mode(self.fl.hold_mode, "hold on exit", now)
+            self.pending = None
+        self._set_phase("stopped", now)
+
+    def status(self, now: float) -> pb.VehicleStatus:
+        c = self.counters
+        st = pb.VehicleStatus(agent_id=self.cfg.agent_id, system_id=self.sysid or 0, flavour=self.fl.name if self.fl else "",
+                              phase=self.phase, autopilot_mode=self.mode_name(), armed=self.tm.armed, link_ok=self.link_ok,
+                              mavlink_rx=c.rx, mavlink_tx=c.tx, mavlink_malformed=c.malformed, mavlink_foreign=c.foreign,
+                              frames_published=c.frames, setpoints_sent=c.setpoints_sent,
+                              setpoints_rejected=c.setpoints_rejected, detail=self.detail,
+                              frames_unpaired=c.unpaired)
+        st.mavlink_dropped = int(getattr(self.conn, "mav_loss", 0))
+        st.header.stamp_ns = int(self.tm.att_ms) * 1_000_000
+        st.header.frame_id = f"mav{self.cfg.agent_id}/base_link"
+        if self.ages_ms:
+            a = np.asarray(self.ages_ms)
+            st.frame_age_p50_ms, st.frame_age_p99_ms = float(np.percentile(a, 50)), float(np.percentile(a, 99))
+        return st

@@ -1,0 +1,125 @@
+"""Frame conversions between mavswarm (ENU world/local, FLU body) and MAVLink (NED local, FRD body).
+
+Pure functions, each its own inverse where the maths is (DESIGN.md section 4; REP 103 and MAVLink's
+MAV_FRAME_LOCAL_NED / body FRD conventions):
+
+    p_ned = M p_enu,  M = [[0, 1, 0], [1, 0, 0], [0, 0, -1]]      (x north = y north, y east = x east, z down)
+    v_frd = F v_flu,  F = diag(1, -1, -1)                          (forward, right, down)
+    R_ned_frd = M R_enu_flu F                                      (body -> local, both conventions)
+    yaw_ned = pi/2 - yaw_enu                                       (heading from north, clockwise)
+
+Quaternions: mavswarm (and Foxglove) order (x, y, z, w); MAVLink's ``q`` fields are (w, x, y, z).
+A vehicle's local frame (origin at its take-off point, its own yaw offset in the world) is the same set of
+axes in either convention: ``world_to_local`` / ``local_to_world`` handle the offset on the ENU side.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+M_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # its own inverse and transpose
+F_FLU_FRD = np.diag([1.0, -1.0, -1.0])  # its own inverse and transpose
+
+
+def enu_to_ned(v: np.ndarray) -> np.ndarray:
+    """(..., 3) vectors from ENU (east, north, up) to NED (north, east, down)."""
+    v = np.asarray(v, float)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+ned_to_enu = enu_to_ned  # the swap is its own inverse
+
+
+def flu_to_frd(v: np.ndarray) -> np.ndarray:
+    """(..., 3) body vectors from FLU (forward, left, up) to FRD (forward, right, down)."""
+    v = np.asarray(v, float)
+    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+
+
+frd_to_flu = flu_to_frd
+
+
+def R_ned_frd_from_enu_flu(R_enu_flu: np.ndarray) -> np.ndarray:
+    """(3, 3) attitude body FLU -> ENU as body FRD -> NED."""
+    return M_ENU_NED @ np.asarray(R_enu_flu, float) @ F_FLU_FRD
+
+
+R_enu_flu_from_ned_frd = R_ned_frd_from_enu_flu  # M and F are involutions
+
+
+def quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, float)
+    return np.array([q[1], q[2], q[3], q[0]])
+
+
+def quat_xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, float)
+    return np.array([q[3], q[0], q[1], q[2]])
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (x, y, z, w) quaternions: R(a b) = R(a) R(b)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
+
+
+# M and F as rotations: M is 180 deg about (1, 1, 0)/sqrt(2), F is 180 deg about x
+Q_M = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])
+Q_F = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def q_enu_flu_from_mavlink(q_wxyz: np.ndarray) -> np.ndarray:
+    """MAVLink attitude (w, x, y, z; body FRD -> local NED) as (x, y, z, w) body FLU -> local ENU:
+    R_enu_flu = M R_ned_frd F, i.e. q_M q q_F (quaternion arithmetic: this runs for every frame)."""
+    q = quat_mul(quat_mul(Q_M, quat_wxyz_to_xyzw(q_wxyz)), Q_F)
+    return q if q[3] >= 0 else -q
+
+
+def mavlink_q_from_enu_flu(q_xyzw: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) body FLU -> local ENU as MAVLink's (w, x, y, z) body FRD -> local NED, w >= 0."""
+    q = quat_xyzw_to_wxyz(quat_mul(quat_mul(Q_M, np.asarray(q_xyzw, float)), Q_F))
+    return q if q[0] >= 0 else -q
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) unit quaternion -> (3, 3) rotation matrix."""
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def wrap_pi(a: float) -> float:
+    """Angle in [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def yaw_enu_to_ned(yaw_enu: float) -> float:
+    """Yaw from the x (east) axis counter-clockwise -> heading from north clockwise [rad]."""
+    return wrap_pi(math.pi / 2.0 - yaw_enu)
+
+
+yaw_ned_to_enu = yaw_enu_to_ned
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def world_to_local(p_world: np.ndarray, origin_world: np.ndarray, yaw_world: float) -> np.ndarray:
+    """A world ENU point in a local ENU frame whose origin is ``origin_world`` and whose x axis points at
+    ``yaw_world`` [rad] in the world."""
+    return yaw_matrix(yaw_world).T @ (np.asarray(p_world, float) - np.asarray(origin_world, float))
+
+
+def local_to_world(p_local: np.ndarray, origin_world: np.ndarray, yaw_world: float) -> np.ndarray:
+    return yaw_matrix(yaw_world) @ np.asarray(p_local, float) + np.asarray(origin_world, float)
