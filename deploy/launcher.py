@@ -216,6 +216,10 @@ def main(args) -> int:
                 raise LaunchError("--mode lockstep: MAVLink vehicles fly on the wall clock; use --mode realtime or leave it out")
             args.mode = "realtime"
         args.mode = args.mode or "lockstep"
+        if args.agent_nice is None:
+            # lockstep: the world's serial part of each tick must not wait behind the agents; realtime: an
+            # agent starved behind the others skips frames and flies late, and nothing waits for it
+            args.agent_nice = 10 if args.mode == "lockstep" else 0
         kill = parse_kill(args.kill_agent, n)
         if args.listen:
             check_endpoint_free(args.listen)
@@ -403,7 +407,15 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                 if not obs.finished:
                     raise LaunchError(f"the world exited with status {world.proc.returncode} before the run finished "
                                       f"(see {world.log.with_suffix('.err.log') if world.log else 'its log'})")
-        # 3. the last messages in flight: until 0.5 s pass without any (at most 10 s)
+        # 3. the vehicle bridges leave first, so their final status (counters, how each flight ended) is
+        #    part of the run for the launcher and the recorder alike
+        for v in vehicles:
+            if v.proc.poll() is None:
+                v.proc.send_signal(signal.SIGINT)
+        bridges_gone = time.monotonic() + 10.0
+        while any(v.proc.poll() is None for v in vehicles) and time.monotonic() < bridges_gone:
+            pump(0.1)
+        # 4. the last messages in flight: until 0.5 s pass without any (at most 10 s)
         quiet_until = time.monotonic() + 10.0
         while pump(0.5) and time.monotonic() < quiet_until:
             pass

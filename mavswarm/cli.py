@@ -124,8 +124,9 @@ def build_parser() -> Parser:
     run.add_argument("--ready-timeout", type=positive_float, default=180.0, help="seconds to wait for all processes")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--no-record", dest="record", action="store_false", help="do not record OUT/run.mcap")
-    run.add_argument("--agent-nice", type=nonnegative_int, default=10, metavar="N",
-                     help="run agents at this nice level, below the world and router (default 10; 0 = same)")
+    run.add_argument("--agent-nice", type=nonnegative_int, default=None, metavar="N",
+                     help="run agents at this nice level, below the world and router (default 10 in lockstep, "
+                          "0 in realtime and with MAVLink vehicles, where nobody waits for a late agent)")
     run.add_argument("--no-pin", dest="pin", action="store_false",
                      help="do not pin each agent process to one core (pinning keeps caches warm)")
 

@@ -29,6 +29,18 @@ from tests.conftest import run_cli
         (["replay", "/nonexistent.mcap"], "no such file"),
         (["replay", "x.mcap", "--rate", "0"], "--rate 0.0: must be a number > 0"),
         (["replay", "x.mcap", "--clock", "-5"], "--clock: -5 is not a number > 0"),
+        (["vehicle", "--id", "0", "--mavlink", "bogus"], "--mavlink 'bogus': expected udpin:HOST:PORT"),
+        (["vehicle", "--id", "0", "--mavlink", "ftp://host:1"], "scheme 'ftp' is not one of"),
+        (["vehicle", "--id", "0", "--mavlink", "udpin:127.0.0.1:9", "--signing-key", "/nonexistent.key"],
+         "--signing-key /nonexistent.key: cannot read"),
+        (["vehicle", "--id", "40", "--mavlink", "udpin:127.0.0.1:9"], "scenario sim1 has agents 0..26"),
+        (["vehicle", "--id", "0", "--mavlink", "udpin:127.0.0.1:9", "--camera", "usb"], "invalid choice: 'usb'"),
+        (["vehicle", "--id", "0"], "--mavlink"),
+        (["run", "--vehicles", "mavlink", "--mode", "lockstep"], "--mode lockstep: MAVLink vehicles fly on the wall clock"),
+        (["run", "--vehicles", "px4"], "invalid choice: 'px4'"),
+        (["world", "--signing-key", "k.key"], "--signing-key needs --mavlink"),
+        (["world", "--mavlink", "--mavlink-port", "70000"], "--mavlink-port: 70000 is not a port number"),
+        (["world", "--mavlink", "--mavlink-port", "65530"], "vehicles need ports up to"),
     ],
 )
 def test_bad_flags(args, needle):
@@ -68,3 +80,11 @@ def test_recover_refuses_what_is_not_mcap(tmp_path):
     f.write_text("hello, this is not a recording\n")
     r = run_cli("recover", str(f))
     assert r.returncode == 2 and "not an MCAP file" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_vehicle_bridge_on_a_port_in_use_is_one_line():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        r = run_cli("vehicle", "--id", "0", "--mavlink", f"udpin:127.0.0.1:{s.getsockname()[1]}")
+    assert r.returncode == 2 and "cannot open" in r.stderr and "vehicle 0" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

@@ -4,6 +4,7 @@ import json
 import os
 import queue
 import signal
+import socket
 
 import zenoh
 
@@ -146,3 +147,40 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace):
     assert list(first.neighbours_p_body) == list(again.neighbours_p_body) and first.q_local_body == again.q_local_body
     assert again.header.seq > first.header.seq
     assert [f.tick for f in frames[1:]] == list(range(15))
+
+
+def test_mavlink_vehicles_fly_with_bridges(tmp_path, namespace):
+    """`mavswarm run --vehicles mavlink`: the world as 3 PX4-like autopilots, a vehicle bridge and an agent
+    per MAV: they take off, the agents fly them, nothing collides, and the bridges' MAVLink counters reach
+    metrics.json and the recording."""
+    from mcap.reader import make_reader
+
+    out = tmp_path / "mav"
+    fly(out, namespace, "--scenario", "exp4", "--agents", "3", "--duration", "15", "--vehicles", "mavlink")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "realtime" and m["collisions"] == 0 and m["final_components"] == 1
+    assert m["min_pair_distance_m"] > 0.5
+    assert m["localization_rmse_m"] is not None and m["localization_rmse_m"] < 0.1
+    assert set(m["vehicles"]) == {"0", "1", "2"}
+    for v in m["vehicles"].values():
+        assert v["flavour"] == "px4" and v["mavlink_rx"] > 300 and v["mavlink_malformed"] == 0
+        assert v["frames_published"] > 300 and v["setpoints_sent"] > 100 and v["setpoints_rejected"] == 0
+    assert m["mavlink_rx"] == sum(v["mavlink_rx"] for v in m["vehicles"].values())
+    with open(out / "run.mcap", "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    for i in range(3):
+        assert {keys.vehicle_status(namespace, i), keys.camera_detections(namespace, i), keys.sensors(namespace, i),
+                keys.setpoint(namespace, i)} <= topics
+    assert leftover(namespace) == []
+
+
+def test_vehicle_bridge_without_heartbeat_exits_2(procs, namespace):
+    endpoint = start_router(procs)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    p = procs.start(["vehicle", "--id", "0", "--mavlink", f"udpin:127.0.0.1:{port}", "--scenario", "exp4",
+                     "--heartbeat-timeout", "1", "--connect", endpoint, "--namespace", namespace])
+    assert p.wait(timeout=60) == 2
+    err = p.stderr.read().decode()
+    assert "vehicle 0: no heartbeat from an autopilot within 1 s" in err and "Traceback" not in err

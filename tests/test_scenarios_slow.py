@@ -68,3 +68,27 @@ def test_other_scenarios_collision_free(tmp_path, scenario):
     assert m["collisions"] == 0 and m["obstacle_collisions"] == 0
     if scenario == "exp4":
         assert m["final_components"] == 1
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_exp4_on_mavlink_vehicles(tmp_path, flavour):
+    """10 simulated autopilots, 10 vehicle bridges, 10 agents, router and recorder: collision-free, one
+    component, every bridge flew its vehicle to the end, and the recording gives the same metrics."""
+    out = tmp_path / flavour
+    r = run_cli("run", "--scenario", "exp4", "--vehicles", "mavlink", "--flavour", flavour, "--out", str(out),
+                "--quiet", timeout=1800)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["agents"] == 10 and m["mode"] == "realtime"
+    assert m["collisions"] == 0 and m["final_components"] == 1
+    assert m["localization_rmse_m"] <= 0.10
+    assert len(m["vehicles"]) == 10 and m["mavlink_malformed"] == 0 and m["vehicle_setpoints_rejected"] == 0
+    for v in m["vehicles"].values():
+        assert v["flavour"] == flavour and v["frames_published"] > 600
+    a = run_cli("analyze", str(out / "run.mcap"), "--out", str(out / "an"), timeout=900)
+    assert a.returncode == 0, a.stderr
+    offline = json.loads((out / "an" / "metrics.json").read_text())
+    for timing in ("wall_s", "rtf"):
+        offline.pop(timing), m.pop(timing)
+    assert offline == m
+    print(flavour, "min pair", m["min_pair_distance_m"], "frame age p99", m["vehicle_frame_age_p99_ms"])

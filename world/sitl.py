@@ -35,11 +35,12 @@ log = logging.getLogger("mavswarm.world.sitl")
 # position controller of the simulated firmware, acting on the world autopilot's reference model
 KP_POS = 1.0  # [1/s^2]
 KD_POS = 1.8  # [1/s]
-KV = 2.0  # [1/s] velocity tracking
+KV = 4.0  # [1/s] velocity tracking (about 0.25 s to a new velocity, as a tuned PX4)
 A_LIMIT = 4.0  # [m/s^2] the shaped acceleration is limited to this
 CLIMB_SPEED = 1.0  # [m/s] take-off
 LAND_SPEED = 0.7  # [m/s] landing (PX4 MPC_LAND_SPEED)
 LANDED_ALT = 0.05  # [m] below this, slow and descending = on the ground
+YAW_RATE_MAX = math.radians(60.0)  # [rad/s] a yaw setpoint is approached at this rate (PX4 MPC_YAWRAUTO_MAX)
 EARTH_R = 6_378_137.0  # [m] WGS-84 equatorial radius (flat-earth conversion of the small world)
 
 SENSORS = (mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav2.MAV_SYS_STATUS_SENSOR_3D_ACCEL | mav2.MAV_SYS_STATUS_SENSOR_3D_MAG
@@ -140,6 +141,7 @@ class SimAutopilot:
         self.truth: VehicleTruth | None = None
         self.events: list[str] = []  # what a log or the world's events should say (drained by the caller)
         self.prearm_failure: str | None = None  # a failing pre-arm check (tests): arming is refused with it
+        self.yaw_cmd: float | None = None  # [rad] local ENU yaw handed to the attitude controller, slewing
 
     # ---- helpers -----------------------------------------------------------------------------------
 
@@ -463,6 +465,19 @@ class SimAutopilot:
         tg = self.target
         if not self.armed or tg.kind == "idle":
             return self.armed, np.zeros(3), None
+        yaw = None
+        if tg.yaw is not None:
+            # turn towards the setpoint's yaw at a bounded rate: a 90 deg step handed to the attitude
+            # controller at once would saturate the rotors and cost height
+            if self.yaw_cmd is None:
+                R = self.truth.R_local_body
+                self.yaw_cmd = math.atan2(R[1, 0], R[0, 0])
+            err = frames.wrap_pi(tg.yaw - self.yaw_cmd)
+            step = YAW_RATE_MAX * self.sc.dt
+            self.yaw_cmd = frames.wrap_pi(self.yaw_cmd + max(-step, min(step, err)))
+            yaw = self.yaw_cmd
+        else:
+            self.yaw_cmd = None
         if tg.kind == "position":
             a = KP_POS * (tg.vec - x_d) - KD_POS * v_d
         elif tg.kind == "velocity":
@@ -472,7 +487,7 @@ class SimAutopilot:
         n = float(np.linalg.norm(a))
         if n > A_LIMIT:
             a *= A_LIMIT / n
-        return True, a, tg.yaw
+        return True, a, yaw
 
     # ---- telemetry ---------------------------------------------------------------------------------
 
