@@ -26,22 +26,10 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from agent import kernel
+from agent.params import TrackerParams
 
 H = np.hstack([np.eye(3), np.zeros((3, 3))])  # measurement model: position
 _BIG = 1e9
-
-
-@dataclass(frozen=True)
-class TrackerParams:
-    accel_sigma: float = 5.0  # [m/s^2] white-acceleration process noise of targets (MAVs accelerate at a_max and more)
-    gate_chi2: float = 16.27  # chi-square 3 dof, 99.9 %
-    confirm_hits: int = 3
-    tentative_misses: int = 2
-    max_misses: int = 8  # [frames] a confirmed track coasts this long through occlusions
-    init_speed_sigma: float = 1.0  # [m/s] initial velocity uncertainty (about the MAV's own velocity)
-    merge_distance: float = 0.12  # [m] two tracks this close are one target: the younger is dropped
-    min_sigma: float = 0.01  # [m] floor on the measurement noise per axis (calibration, timing, attitude errors)
-    backend: str = "batched"  # "batched" (compiled bank) or "filterpy" (one KalmanFilter per track)
 
 
 def los_covariance(rel: np.ndarray, range_coeff: float, sigma_bearing: float, min_sigma: float = 0.0) -> np.ndarray:

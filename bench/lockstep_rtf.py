@@ -30,6 +30,17 @@ def cpu_times() -> list[int] | None:
         return None
 
 
+def cpu_model() -> str:
+    """The host's CPU model from /proc/cpuinfo (platform.processor() is empty on most Linux)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def steal_percent(before: list[int] | None, after: list[int] | None) -> float | None:
     """Share of the machine's time a hypervisor gave to other guests between two cpu_times() [%]."""
     if before is None or after is None:
@@ -64,7 +75,7 @@ def main() -> None:
     ap.add_argument("--scenario", default="sim1")
     a = ap.parse_args()
     print(f"# lockstep, scenario {a.scenario}, {a.duration:g} s sim, {a.repeat} runs each, "
-          f"{platform.processor() or platform.machine()}, {platform.python_version()}")
+          f"{cpu_model()}, {platform.python_version()}")
     print("| agents | rtf (median) | rtf (min..max) | agent step p50 [us] | agent step p99 [us] | host steal [%] |")
     print("|---:|---:|---:|---:|---:|---:|")
     for n in a.agents:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from agent.rules import RuleParams
-from agent.tracker import TrackerParams
+from agent.params import TrackerParams
 from world.autopilot import AutopilotParams
 from world.env import Obstacles
 from world.sensors import SensorParams

@@ -40,11 +40,12 @@ class Harness:
         t = sim.t
         if not self.silent:
             fleet.telemetry(sim, t)
-        while True:
-            m = self.conn.recv_msg()
-            if m is None:
+        while True:  # as vehicle.node.LinkReader reads the link
+            data = self.conn.recv(4096)
+            if not data:
                 break
-            b.on_mavlink(m, t)
+            for m in self.conn.mav.parse_buffer(data) or []:
+                b.on_mavlink(m, t)
         if setpoint_enu is not None:
             sp = pb.Setpoint(agent_id=0, tick=sim.tick, frame=pb.SETPOINT_FRAME_LOCAL)
             sp.accel.x, sp.accel.y, sp.accel.z = setpoint_enu
@@ -267,3 +268,18 @@ def test_garbage_and_other_systems_on_the_link_are_counted_not_fatal():
         assert h.bridge.phase != "connecting" and h.bridge.sysid == 1
     finally:
         h.close()
+
+
+def test_sequence_gaps_count_as_dropped(px4):
+    h = px4
+    h.step()
+    enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    drops = []
+    for seq in (10, 11, 15):  # 12, 13 and 14 lost on the way
+        enc.seq = seq
+        hb = enc.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4, 0, 0, mav2.MAV_STATE_STANDBY)
+        (msg,) = h.conn.mav.parse_buffer(hb.pack(enc))
+        h.bridge.on_mavlink(msg, h.sim.t)
+        drops.append(h.bridge.counters.dropped)
+    assert drops[1] - drops[0] == 0 and drops[2] - drops[1] == 3
+    assert h.bridge.status(h.sim.t).mavlink_dropped == h.bridge.counters.dropped

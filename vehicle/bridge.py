@@ -68,6 +68,7 @@ class Counters:
     setpoints_sent: int = 0
     setpoints_rejected: int = 0
     unpaired: int = 0  # camera frames sent without telemetry of their instant (it came too late)
+    dropped: int = 0  # messages from the autopilot lost on the link (sequence gaps)
 
 
 @dataclass
@@ -134,6 +135,7 @@ class Bridge:
         self.last_frame_pos_rx = -math.inf
         self._phase_before_loss = "configuring"
         self.pending_det: pb.CameraDetections | None = None
+        self._last_seq: dict[int, int] = {}
         self.frames_out: list[pb.SensorFrame] = []
         self.t_intervals = now
 
@@ -191,6 +193,12 @@ class Bridge:
         if src != self.sysid:
             self.counters.foreign += 1
             return
+        # sequence gaps per component: messages lost on the link
+        comp, seq = msg.get_srcComponent(), msg.get_seq()
+        last = self._last_seq.get(comp)
+        if last is not None:
+            self.counters.dropped += (seq - last - 1) % 256
+        self._last_seq[comp] = seq
         tm = self.tm
         tm.any_rx = now
         if mtype == "HEARTBEAT":
@@ -520,7 +528,7 @@ class Bridge:
                               frames_published=c.frames, setpoints_sent=c.setpoints_sent,
                               setpoints_rejected=c.setpoints_rejected, detail=self.detail,
                               frames_unpaired=c.unpaired)
-        st.mavlink_dropped = int(getattr(self.conn, "mav_loss", 0))
+        st.mavlink_dropped = c.dropped
         st.header.stamp_ns = int(self.tm.att_ms) * 1_000_000
         st.header.frame_id = f"mav{self.cfg.agent_id}/base_link"
         if self.ages_ms:

@@ -51,7 +51,11 @@ def open_link(url: str, signing_key: Path | None):
 
 
 class LinkReader:
-    """Drains the MAVLink link in its own thread into the main loop's queue as ("mav", msg, t_rx)."""
+    """Drains the MAVLink link in its own thread into the main loop's queue as ("mav", [msg, ...], t_rx).
+
+    It parses with the link's ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
+    per-message bookkeeping (mode strings, parameter tables, timestamps) cost the bridge more CPU than
+    everything else it does; the bridge counts sequence gaps itself."""
 
     def __init__(self, conn, into: queue.SimpleQueue):
         self.conn = conn
@@ -61,20 +65,22 @@ class LinkReader:
         self.thread.start()
 
     def _run(self) -> None:
+        conn = self.conn
         while not self.stopped.is_set():
             try:
-                msg = self.conn.recv_msg()
+                data = conn.recv(4096)  # a datagram (UDP), or what a serial port or TCP stream has
+                msgs = conn.mav.parse_buffer(data) if data else None
             except Exception as exc:  # noqa: BLE001 - a serial unplugged, a socket error: the watchdog reports it
                 log.debug("link read: %s", exc)
                 self.stopped.wait(0.05)
                 continue
-            if msg is None:
+            if msgs:
+                self.into.put(("mav", msgs, time.monotonic()))
+            elif not data:
                 try:
-                    self.conn.select(0.2)
+                    conn.select(0.2)
                 except (OSError, ValueError):
                     self.stopped.wait(0.05)
-                continue
-            self.into.put(("mav", msg, time.monotonic()))
 
     def stop(self) -> None:
         self.stopped.set()
@@ -103,7 +109,7 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
         bridge = Bridge(cfg, conn, time.monotonic())
         token = None
         last_status = -math.inf
-        cpu0 = time.process_time()
+        cpu0, wall0 = time.process_time(), time.monotonic()
         log.info("vehicle %d: waiting for a heartbeat on %s", i, url)
         try:
             while not stop.is_set():
@@ -115,7 +121,8 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
                 if item is not None:
                     tag = item[0]
                     if tag == "mav":
-                        bridge.on_mavlink(item[1], item[2])
+                        for msg in item[1]:
+                            bridge.on_mavlink(msg, item[2])
                     elif tag == "sp":
                         try:
                             sp = codec.decode_sample(pb.Setpoint, item[1])
@@ -141,10 +148,10 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
                 bridge.poll(now)
                 if token is None and bridge.phase != "connecting":
                     token = session.liveliness().declare_token(keys.alive_vehicle(ns, i))
-                    cpu0 = time.process_time()  # the bridge's CPU is counted from the first heartbeat on
+                    cpu0, wall0 = time.process_time(), now  # the bridge's CPU is counted from the first heartbeat on
                 if now - last_status >= STATUS_PERIOD_S:
                     st = bridge.status(now)
-                    st.cpu_s = time.process_time() - cpu0
+                    st.cpu_s, st.connected_s = time.process_time() - cpu0, now - wall0
                     pub_status.put(st)
                     last_status = now
         except BridgeError as exc:
@@ -162,7 +169,7 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
             except BridgeError:
                 pass
             st = bridge.status(time.monotonic())
-            st.cpu_s = time.process_time() - cpu0
+            st.cpu_s, st.connected_s = time.process_time() - cpu0, time.monotonic() - wall0
             pub_status.put(st)
             reader.stop()
             if token is not None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from world.env import Obstacles
 
@@ -101,6 +100,8 @@ class SensorModel:
         to compute (others get an empty array); all vehicles can be seen. Vectorised over observers: the
         candidates of each (from a KD-tree) are padded to (N, M) and every test runs on the whole batch.
         """
+        from scipy.spatial import cKDTree  # here: whoever reads a scenario (a vehicle bridge) needs no scipy
+
         p = self.params
         n = x.shape[0]
         empty = [np.zeros((0, 3)) for _ in range(n)]

@@ -233,7 +233,7 @@ class CameraDetections(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., frame: _Optional[int] = ..., neighbours_p_body: _Optional[_Iterable[float]] = ..., obstacles_center_body: _Optional[_Iterable[float]] = ..., obstacles_radius: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class VehicleStatus(_message.Message):
-    __slots__ = ("header", "agent_id", "system_id", "flavour", "phase", "autopilot_mode", "armed", "link_ok", "mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign", "frames_published", "setpoints_sent", "setpoints_rejected", "frame_age_p50_ms", "frame_age_p99_ms", "detail", "frames_unpaired", "cpu_s")
+    __slots__ = ("header", "agent_id", "system_id", "flavour", "phase", "autopilot_mode", "armed", "link_ok", "mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign", "frames_published", "setpoints_sent", "setpoints_rejected", "frame_age_p50_ms", "frame_age_p99_ms", "detail", "frames_unpaired", "cpu_s", "connected_s")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     SYSTEM_ID_FIELD_NUMBER: _ClassVar[int]
@@ -255,6 +255,7 @@ class VehicleStatus(_message.Message):
     DETAIL_FIELD_NUMBER: _ClassVar[int]
     FRAMES_UNPAIRED_FIELD_NUMBER: _ClassVar[int]
     CPU_S_FIELD_NUMBER: _ClassVar[int]
+    CONNECTED_S_FIELD_NUMBER: _ClassVar[int]
     header: Header
     agent_id: int
     system_id: int
@@ -276,4 +277,5 @@ class VehicleStatus(_message.Message):
     detail: str
     frames_unpaired: int
     cpu_s: float
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., system_id: _Optional[int] = ..., flavour: _Optional[str] = ..., phase: _Optional[str] = ..., autopilot_mode: _Optional[str] = ..., armed: _Optional[bool] = ..., link_ok: _Optional[bool] = ..., mavlink_rx: _Optional[int] = ..., mavlink_tx: _Optional[int] = ..., mavlink_dropped: _Optional[int] = ..., mavlink_malformed: _Optional[int] = ..., mavlink_foreign: _Optional[int] = ..., frames_published: _Optional[int] = ..., setpoints_sent: _Optional[int] = ..., setpoints_rejected: _Optional[int] = ..., frame_age_p50_ms: _Optional[float] = ..., frame_age_p99_ms: _Optional[float] = ..., detail: _Optional[str] = ..., frames_unpaired: _Optional[int] = ..., cpu_s: _Optional[float] = ...) -> None: ...
+    connected_s: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., system_id: _Optional[int] = ..., flavour: _Optional[str] = ..., phase: _Optional[str] = ..., autopilot_mode: _Optional[str] = ..., armed: _Optional[bool] = ..., link_ok: _Optional[bool] = ..., mavlink_rx: _Optional[int] = ..., mavlink_tx: _Optional[int] = ..., mavlink_dropped: _Optional[int] = ..., mavlink_malformed: _Optional[int] = ..., mavlink_foreign: _Optional[int] = ..., frames_published: _Optional[int] = ..., setpoints_sent: _Optional[int] = ..., setpoints_rejected: _Optional[int] = ..., frame_age_p50_ms: _Optional[float] = ..., frame_age_p99_ms: _Optional[float] = ..., detail: _Optional[str] = ..., frames_unpaired: _Optional[int] = ..., cpu_s: _Optional[float] = ..., connected_s: _Optional[float] = ...) -> None: ...
