@@ -1,20 +1,13 @@
 """The simulated fleet (``mavswarm world --mavlink``) flown by MAVLink clients nobody here wrote: MAVSDK
 (PX4 flavour) and pymavlink's mavutil as a ground station (ArduPilot flavour), and MAVLink 2 signing."""
 
-import socket
 import subprocess
 import time
 
 import pytest
 
-from tests.conftest import start_router
+from tests.conftest import free_udp_port, start_router
 from vehicle.mavlink import mav2, mavutil
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_world(procs, namespace, flavour, port, *extra):

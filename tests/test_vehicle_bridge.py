@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mavswarm.scenario import load
-from tests.conftest import free_port
+from tests.conftest import free_udp_port
 from vehicle import frames
 from vehicle.bridge import Bridge, BridgeConfig, BridgeError
 from vehicle.mavlink import ARDUPILOT, PX4, PX4_POSCTL, mav2, mavutil
@@ -22,7 +22,7 @@ class Harness:
 
     def __init__(self, flavour, agents=1, **cfg):
         self.sc = load("exp4").with_overrides(agents=agents, duration_s=60)
-        port = free_port()
+        port = free_udp_port()
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1,
                                                source_component=mav2.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.sim = WorldSim(self.sc, ground=True)
@@ -227,7 +227,7 @@ def test_refused_arming_is_one_line_naming_the_vehicle(px4):
 
 
 def test_not_a_multicopter_is_refused():
-    conn_port = free_port()
+    conn_port = free_udp_port()
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{conn_port}")
     b = Bridge(BridgeConfig(0), conn, 0.0)
     enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -241,7 +241,7 @@ def test_not_a_multicopter_is_refused():
 
 
 def test_no_heartbeat_times_out():
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{free_port()}")
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{free_udp_port()}")
     b = Bridge(BridgeConfig(0, heartbeat_timeout_s=2.0), conn, 0.0)
     try:
         b.poll(1.9)

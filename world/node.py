@@ -62,22 +62,26 @@ def sensor_message(s: AgentSensors, frame_id: str) -> pb.SensorFrame:
     q.x, q.y, q.z, q.w = (float(v) for v in s.q_local_body)
     _vec(msg.omega_body, s.omega_body)
     _vec(msg.v_local, s.v_local)
-    msg.neighbours_p_body.extend(s.neighbours_body.ravel().tolist())
-    msg.obstacles_center_body.extend(s.obstacles_body.ravel().tolist())
-    msg.obstacles_radius.extend(s.obstacle_radius.tolist())
+    _detections(msg, s)
     if s.target_body is not None:
         msg.has_target = True
         _vec(msg.target.p_body, s.target_body)
     return msg
 
 
-def detections_message(s: AgentSensors, frame_id: str) -> pb.CameraDetections:
-    msg = pb.CameraDetections(agent_id=s.agent_id, frame=s.tick)
-    msg.header.stamp_ns = s.stamp_ns
-    msg.header.frame_id = frame_id
+def _detections(msg: pb.SensorFrame | pb.CameraDetections, s: AgentSensors) -> None:
+    """The camera's detections, packed (the same fields in both messages)."""
     msg.neighbours_p_body.extend(s.neighbours_body.ravel().tolist())
     msg.obstacles_center_body.extend(s.obstacles_body.ravel().tolist())
     msg.obstacles_radius.extend(s.obstacle_radius.tolist())
+
+
+def detections_message(s: AgentSensors, frame_id: str) -> pb.CameraDetections:
+    """MAVLink mode: what the cameras see, without the MAV's own state (its bridge has that from MAVLink)."""
+    msg = pb.CameraDetections(agent_id=s.agent_id, frame=s.tick)
+    msg.header.stamp_ns = s.stamp_ns
+    msg.header.frame_id = frame_id
+    _detections(msg, s)
     return msg
 
 

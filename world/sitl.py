@@ -49,6 +49,12 @@ SENSORS = (mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav2.MAV_SYS_STATUS_SENSOR_3D_AC
            | mav2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mav2.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
            | mav2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav2.MAV_SYS_STATUS_AHRS | mav2.MAV_SYS_STATUS_PREARM_CHECK)
 
+# modes in which the simulated firmware holds its position (no RC here: the manual ones hold too)
+HOLDING_MODES = {
+    "px4": {PX4_HOLD, PX4_POSCTL},
+    "ardupilot": {AP_BRAKE, AP_STABILIZE, AP_MODES["LOITER"], AP_MODES["POSHOLD"], AP_MODES["ALT_HOLD"]},
+}
+
 # message id -> default interval [s] (0: only on request)
 DEFAULT_INTERVALS = {
     mav2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -167,9 +173,8 @@ class SimAutopilot:
         if mode != self.custom_mode:
             log.info("vehicle %d: mode %s -> %s", self.index, mode_name(self.fl.name, self.custom_mode), mode_name(self.fl.name, mode))
         self.custom_mode = mode
-        self.landing = mode in (PX4_LAND, AP_LAND) if self.fl is PX4 else mode == AP_LAND
-        if mode in (PX4_HOLD, PX4_POSCTL, AP_BRAKE, AP_MODES["LOITER"], AP_MODES["POSHOLD"], AP_STABILIZE, AP_MODES["ALT_HOLD"]) \
-                and self.takeoff_alt is None:
+        self.landing = mode == (PX4_LAND if self.fl is PX4 else AP_LAND)
+        if mode in HOLDING_MODES[self.fl.name] and self.takeoff_alt is None:
             self._hold_here()
 
     @property
@@ -293,7 +298,7 @@ class SimAutopilot:
                 self.takeoff_alt = None
                 self._enter(mode)
                 return A.MAV_RESULT_ACCEPTED
-            if mode in (PX4_HOLD, PX4_POSCTL):
+            if mode in HOLDING_MODES["px4"]:
                 self.takeoff_alt = None
                 self._enter(mode)
                 return A.MAV_RESULT_ACCEPTED
@@ -307,7 +312,7 @@ class SimAutopilot:
             return A.MAV_RESULT_UNSUPPORTED
         if mode not in AP_MODES.values():
             return A.MAV_RESULT_UNSUPPORTED
-        if mode not in (AP_GUIDED, AP_BRAKE, AP_LAND, AP_STABILIZE, AP_MODES["LOITER"], AP_MODES["POSHOLD"], AP_MODES["ALT_HOLD"]):
+        if mode not in HOLDING_MODES["ardupilot"] | {AP_GUIDED, AP_LAND}:
             return A.MAV_RESULT_DENIED
         if mode == AP_LAND and self.landed:
             self._enter(mode)
