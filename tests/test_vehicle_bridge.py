@@ -125,6 +125,8 @@ def test_ardupilot_guided_arm_takeoff_then_flies(ardupilot):
     phases = phases_until_flying(h)
     assert phases == ["connecting", "configuring", "set_mode", "arming", "takeoff_cmd", "taking_off", "flying"]
     assert h.bridge.mode_name() == "GUIDED"
+    # ArduPilot does not send ODOMETRY: the bridge asked, was refused, and flies on the pair instead
+    assert h.bridge.telemetry_source == "attitude+position"
     p0 = local_position(h).copy()
     for _ in range(30):
         h.step(setpoint_enu=(-1.0, 0.0, 0.0))  # local west
@@ -142,7 +144,8 @@ def test_sensor_frame_is_the_vehicles_state_in_enu_flu(px4):
     assert np.allclose(frames.quat_to_matrix(q), tr.R_local_body, atol=1e-5)  # float32 on the wire
     assert [f.v_local.x, f.v_local.y, f.v_local.z] == pytest.approx(tr.v_local.tolist(), abs=1e-5)
     assert [f.omega_body.x, f.omega_body.y, f.omega_body.z] == pytest.approx(tr.omega_body.tolist(), abs=1e-5)
-    assert f.header.stamp_ns == int(h.sim.t * 1000) * 1_000_000  # the autopilot's clock, whole ms
+    assert f.header.stamp_ns == int(h.sim.t * 1e6) * 1000  # the autopilot's clock: ODOMETRY's microseconds
+    assert h.bridge.telemetry_source == "odometry"
     assert f.agent_id == 0 and f.header.frame_id == "mav0/base_link"
 
 
@@ -283,3 +286,16 @@ def test_sequence_gaps_count_as_dropped(px4):
         drops.append(h.bridge.counters.dropped)
     assert drops[1] - drops[0] == 0 and drops[2] - drops[1] == 3
     assert h.bridge.status(h.sim.t).mavlink_dropped == h.bridge.counters.dropped
+
+
+def test_sensor_frame_from_attitude_and_position_when_there_is_no_odometry(ardupilot):
+    h = ardupilot
+    fly(h)
+    for _ in range(10):
+        frames_out = h.step(setpoint_enu=(0.3, 0.2, 0.0))
+    (f,) = frames_out
+    tr = h.ap.truth
+    q = np.array([f.q_local_body.x, f.q_local_body.y, f.q_local_body.z, f.q_local_body.w])
+    assert np.allclose(frames.quat_to_matrix(q), tr.R_local_body, atol=1e-5)
+    assert [f.v_local.x, f.v_local.y, f.v_local.z] == pytest.approx(tr.v_local.tolist(), abs=1e-5)
+    assert f.header.stamp_ns == int(h.sim.t * 1000) * 1_000_000  # ATTITUDE_QUATERNION's whole milliseconds

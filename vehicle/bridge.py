@@ -88,7 +88,7 @@ class Telemetry:
     rates_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
     p_ned: np.ndarray | None = None
     v_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    att_ms: int = 0
+    att_ms: float = 0.0  # [ms] autopilot clock of the newest attitude
     att_rx: float = -math.inf
     pos_rx: float = -math.inf
     armed: bool = False
@@ -138,6 +138,7 @@ class Bridge:
         self._last_seq: dict[int, int] = {}
         self.frames_out: list[pb.SensorFrame] = []
         self.t_intervals = now
+        self.telemetry_source = ""  # "odometry?" (asked), "odometry" or "attitude+position"
 
     # ---- small helpers -----------------------------------------------------------------------------
 
@@ -205,7 +206,7 @@ class Bridge:
             if msg.get_srcComponent() != mav2.MAV_COMP_ID_AUTOPILOT1:
                 return
             self._heartbeat(msg, now)
-        elif mtype == "ATTITUDE_QUATERNION":
+        elif mtype == "ATTITUDE_QUATERNION" and self.telemetry_source != "odometry":
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
             n = float(np.linalg.norm(q))
             if not np.isfinite(q).all() or abs(n - 1.0) > 1e-2:
@@ -216,7 +217,7 @@ class Bridge:
             tm.att_ms, tm.att_rx = msg.time_boot_ms, now
             tm.att_hist.append((msg.time_boot_ms, tm.q_wxyz, tm.rates_frd, now))
             self._try_pending(now)
-        elif mtype == "LOCAL_POSITION_NED":
+        elif mtype == "LOCAL_POSITION_NED" and self.telemetry_source != "odometry":
             p, v = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
             if not (np.isfinite(p).all() and np.isfinite(v).all()):
                 self.counters.malformed += 1
@@ -224,12 +225,46 @@ class Bridge:
             tm.p_ned, tm.v_ned, tm.pos_rx = p, v, now
             tm.pos_hist.append((msg.time_boot_ms, p, v, now))
             self._try_pending(now)
+        elif mtype == "ODOMETRY":
+            self._odometry(msg, now)
         elif mtype == "EXTENDED_SYS_STATE":
             tm.landed_state = msg.landed_state
         elif mtype == "COMMAND_ACK":
             self._ack(msg, now)
         elif mtype == "STATUSTEXT":
             log.info("vehicle %d autopilot: %s", self.cfg.agent_id, msg.text)
+
+    def _odometry(self, msg, now: float) -> None:
+        """ODOMETRY in the local NED frame, body FRD child frame (PX4's): one sample of attitude, rates,
+        position and velocity (the velocity in the child frame, as MAVLink specifies)."""
+        tm = self.tm
+        if msg.frame_id not in (mav2.MAV_FRAME_LOCAL_NED, mav2.MAV_FRAME_LOCAL_FRD) or msg.child_frame_id not in (
+                mav2.MAV_FRAME_BODY_FRD, mav2.MAV_FRAME_BODY_NED):
+            self.counters.malformed += 1
+            return
+        q = np.array(msg.q, float)
+        p = np.array([msg.x, msg.y, msg.z])
+        v_body = np.array([msg.vx, msg.vy, msg.vz])
+        w = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
+        n = float(np.linalg.norm(q))
+        if not (np.isfinite(q).all() and np.isfinite(p).all() and np.isfinite(v_body).all() and abs(n - 1.0) < 1e-2):
+            self.counters.malformed += 1
+            return
+        q = q / n
+        # v_ned = R_ned_frd v_frd, R from the quaternion (w, x, y, z)
+        v = frames.quat_to_matrix(frames.quat_wxyz_to_xyzw(q)) @ v_body
+        ms = msg.time_usec * 1e-3
+        if self.telemetry_source != "odometry":
+            self.telemetry_source = "odometry"
+            log.info("vehicle %d: telemetry from ODOMETRY", self.cfg.agent_id)
+            # the companion link does not need the pair any more (PX4 streams both by default)
+            for mid in (mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+                self._interval(mid, -1)
+        tm.q_wxyz, tm.rates_frd, tm.att_ms, tm.att_rx = q, w, ms, now
+        tm.p_ned, tm.v_ned, tm.pos_rx = p, v, now
+        tm.att_hist.append((ms, q, w, now))
+        tm.pos_hist.append((ms, p, v, now))
+        self._try_pending(now)
 
     def _heartbeat(self, msg, now: float) -> None:
         tm = self.tm
@@ -255,19 +290,32 @@ class Bridge:
             self._request_intervals(now)
         self._check_pilot(now)
 
+    def _interval(self, mid: int, interval_us: float) -> None:
+        self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1,
+                                                     mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, interval_us, 0, 0, 0, 0, 0))
+
     def _request_intervals(self, now: float) -> None:
-        interval_us = 1e6 / self.cfg.camera_rate_hz
+        """ODOMETRY at the camera rate (attitude, position, velocity and rates in one message, microsecond
+        stamps: half the messages to parse); EXTENDED_SYS_STATE at 5 Hz. An autopilot that refuses ODOMETRY
+        or does not send it within a second gets the pair ATTITUDE_QUATERNION + LOCAL_POSITION_NED."""
+        self._interval(mav2.MAVLINK_MSG_ID_ODOMETRY, 1e6 / self.cfg.camera_rate_hz)
+        self._interval(mav2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2e5)
+        self.t_intervals = now
+        self.telemetry_source = "odometry?"
+
+    def _fall_back_to_attitude_and_position(self, now: float, why: str) -> None:
+        log.info("vehicle %d: %s: asking for ATTITUDE_QUATERNION and LOCAL_POSITION_NED", self.cfg.agent_id, why)
         for mid in (mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
-            self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1,
-                                                         mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, interval_us, 0, 0, 0, 0, 0))
-        self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, mav2.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                                     0, mav2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2e5, 0, 0, 0, 0, 0))
+            self._interval(mid, 1e6 / self.cfg.camera_rate_hz)
+        self.telemetry_source = "attitude+position"
         self.t_intervals = now
 
     def _ack(self, msg, now: float) -> None:
         if msg.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
             if msg.result == mav2.MAV_RESULT_ACCEPTED:
                 self.intervals_acked += 1
+            elif self.telemetry_source == "odometry?":
+                self._fall_back_to_attitude_and_position(now, "ODOMETRY refused")
             return
         p = self.pending
         if p is None or msg.command != p.command:
@@ -341,7 +389,7 @@ class Bridge:
             att_ms, q_wxyz, rates, att_rx = tm.att_hist[-1]
             _, p_ned, v_ned, pos_rx = tm.pos_hist[-1]
         msg = pb.SensorFrame(agent_id=self.cfg.agent_id, tick=self.counters.frames)
-        msg.header.stamp_ns = int(att_ms) * 1_000_000  # the autopilot's clock
+        msg.header.stamp_ns = int(round(att_ms * 1e6))  # the autopilot's clock (ms or, from ODOMETRY, us)
         msg.header.frame_id = f"mav{self.cfg.agent_id}/base_link"
         q = frames.q_enu_flu_from_mavlink(q_wxyz)
         msg.q_local_body.x, msg.q_local_body.y, msg.q_local_body.z, msg.q_local_body.w = (float(c) for c in q)
@@ -472,8 +520,10 @@ class Bridge:
             self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, p.command, p.tries, *p.params))
             p.sent_at, p.tries = now, p.tries + 1
         if self.phase == "configuring":
-            if now - self.t_intervals > 5.0 and (tm.q_wxyz is None or tm.p_ned is None):
-                self._fail("no ATTITUDE_QUATERNION / LOCAL_POSITION_NED telemetry 5 s after asking for it")
+            if self.telemetry_source == "odometry?" and now - self.t_intervals > 1.0:
+                self._fall_back_to_attitude_and_position(now, "no ODOMETRY within 1 s")
+            elif now - self.t_intervals > 5.0 and (tm.q_wxyz is None or tm.p_ned is None):
+                self._fail(f"no attitude and position telemetry ({self.telemetry_source}) 5 s after asking for it")
             self._advance_startup(now)
         elif self.phase == "prestream":
             if now - self.last_stream >= cfg.stream_period_s:
@@ -529,7 +579,7 @@ class Bridge:
                               setpoints_rejected=c.setpoints_rejected, detail=self.detail,
                               frames_unpaired=c.unpaired)
         st.mavlink_dropped = c.dropped
-        st.header.stamp_ns = int(self.tm.att_ms) * 1_000_000
+        st.header.stamp_ns = int(round(self.tm.att_ms * 1e6))
         st.header.frame_id = f"mav{self.cfg.agent_id}/base_link"
         if self.ages_ms:
             a = np.asarray(self.ages_ms)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
 import signal
 import sys
 import threading
@@ -25,7 +24,8 @@ from wire import codec, keys, pb
 from wire.channel import Pump, ring
 
 log = logging.getLogger("mavswarm.vehicle")
-STATUS_PERIOD_S = 0.5
+STATUS_PERIOD_S = 0.5  # [s] VehicleStatus
+TICK_S = 0.02  # [s] the timers' period (streaming at >= 20 Hz needs < 50 ms)
 
 
 def open_link(url: str, signing_key: Path | None):
@@ -51,15 +51,15 @@ def open_link(url: str, signing_key: Path | None):
 
 
 class LinkReader:
-    """Drains the MAVLink link in its own thread into the main loop's queue as ("mav", [msg, ...], t_rx).
+    """Drains the MAVLink link in its own thread and hands every message to ``handle(msgs, t_rx)``.
 
     It parses with the link's ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
     per-message bookkeeping (mode strings, parameter tables, timestamps) cost the bridge more CPU than
     everything else it does; the bridge counts sequence gaps itself."""
 
-    def __init__(self, conn, into: queue.SimpleQueue):
+    def __init__(self, conn, handle):
         self.conn = conn
-        self.into = into
+        self.handle = handle
         self.stopped = threading.Event()
         self.thread = threading.Thread(target=self._run, name="mavlink-reader", daemon=True)
         self.thread.start()
@@ -75,7 +75,7 @@ class LinkReader:
                 self.stopped.wait(0.05)
                 continue
             if msgs:
-                self.into.put(("mav", msgs, time.monotonic()))
+                self.handle(msgs, time.monotonic())
             elif not data:
                 try:
                     conn.select(0.2)
@@ -87,98 +87,137 @@ class LinkReader:
         self.thread.join(timeout=1.0)
 
 
+class BridgeNode:
+    """The bridge on Zenoh. Each source is handled in the thread that receives it — the link reader, one
+    pump thread per subscription — under one lock, so a sample costs one thread wake-up and not two (a
+    shared queue and a main loop that took every item measured twice the CPU); the main thread only runs
+    the timers (heartbeat, streaming, watchdogs, status) every 20 ms. A BridgeError in any thread ends
+    the bridge with one line."""
+
+    def __init__(self, session: zenoh.Session, cfg: BridgeConfig, conn, url: str, ns: str):
+        self.session, self.cfg, self.conn, self.url, self.ns = session, cfg, conn, url, ns
+        i = cfg.agent_id
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.error: BridgeError | None = None
+        self.bridge = Bridge(cfg, conn, time.monotonic())
+        self.pub_frames = codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True)
+        self.pub_status = codec.declare(session, keys.vehicle_status(ns, i), pb.VehicleStatus)
+        Pump(session.declare_subscriber(keys.setpoint(ns, i), ring(16)), "setpoints", handler=self._guard(self.on_setpoint))
+        if cfg.camera == "world":
+            Pump(session.declare_subscriber(keys.camera_detections(ns, i), ring(16)), "detections",
+                 handler=self._guard(self.on_detections))
+        self.token = None
+        self.cpu0, self.wall0 = time.process_time(), time.monotonic()
+        self.reader = LinkReader(conn, self._guard(self.on_mavlink))
+
+    def _guard(self, fn):
+        def run(*args):
+            if self.stop.is_set():
+                return
+            try:
+                with self.lock:
+                    fn(*args)
+                    for frame in self.bridge.take_frames():
+                        self.pub_frames.put(frame)
+            except BridgeError as exc:
+                self.error = self.error or exc
+                self.stop.set()
+        return run
+
+    def on_mavlink(self, msgs: list, t_rx: float) -> None:
+        for msg in msgs:
+            self.bridge.on_mavlink(msg, t_rx)
+
+    def on_setpoint(self, sample: zenoh.Sample) -> None:
+        i = self.cfg.agent_id
+        try:
+            sp = codec.decode_sample(pb.Setpoint, sample)
+            if sp.agent_id != i:
+                raise codec.Malformed(f"setpoint for agent {sp.agent_id} on agent {i}'s key")
+        except codec.Malformed as exc:
+            self.bridge.counters.setpoints_rejected += 1
+            log.warning("vehicle %d: dropped a setpoint: %s", i, exc)
+            return
+        self.bridge.on_setpoint(sp, time.monotonic())
+
+    def on_detections(self, sample: zenoh.Sample) -> None:
+        try:
+            det = codec.decode_sample(pb.CameraDetections, sample)
+        except codec.Malformed as exc:
+            log.warning("vehicle %d: dropped camera detections: %s", self.cfg.agent_id, exc)
+            return
+        if det.agent_id == self.cfg.agent_id:
+            self.bridge.on_detections(det, time.monotonic())
+
+    def tick(self, now: float) -> None:
+        b = self.bridge
+        if self.cfg.camera == "none" and b.frame_due():
+            b.emit_frame(None, now)
+        b.poll(now)
+        if self.token is None and b.phase != "connecting":
+            self.token = self.session.liveliness().declare_token(keys.alive_vehicle(self.ns, self.cfg.agent_id))
+            self.cpu0, self.wall0 = time.process_time(), now  # the bridge's CPU is counted from the first heartbeat on
+
+    def status(self, now: float) -> pb.VehicleStatus:
+        st = self.bridge.status(now)
+        st.cpu_s, st.connected_s = time.process_time() - self.cpu0, now - self.wall0
+        return st
+
+    def run(self) -> None:
+        last_status = -math.inf
+        guarded_tick = self._guard(self.tick)
+        while not self.stop.wait(TICK_S):
+            now = time.monotonic()
+            guarded_tick(now)
+            if now - last_status >= STATUS_PERIOD_S:
+                self.pub_status.put(self.status(now))
+                last_status = now
+
+    def close(self) -> pb.VehicleStatus:
+        """Stop every thread's work, tell a vehicle being flown to hold, publish the final status."""
+        self.stop.set()
+        self.reader.stop()
+        with self.lock:
+            try:
+                self.bridge.stop(time.monotonic())
+            except BridgeError:
+                pass
+            st = self.status(time.monotonic())
+            self.pub_status.put(st)
+        if self.token is not None:
+            self.token.undeclare()
+        return st
+
+
 def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: Path | None) -> int:
     try:
         conn = open_link(url, signing_key)
     except BridgeError as exc:
         print(f"mavswarm vehicle: error: vehicle {cfg.agent_id}: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-    i = cfg.agent_id
     code = 0
     with zenoh.open(conf) as session:
-        pub_frames = codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True)
-        pub_status = codec.declare(session, keys.vehicle_status(ns, i), pb.VehicleStatus)
-        Pump(session.declare_subscriber(keys.setpoint(ns, i), ring(16)), "sp", into=inbox)
-        if cfg.camera == "world":
-            Pump(session.declare_subscriber(keys.camera_detections(ns, i), ring(16)), "det", into=inbox)
-        reader = LinkReader(conn, inbox)
-        bridge = Bridge(cfg, conn, time.monotonic())
-        token = None
-        last_status = -math.inf
-        cpu0, wall0 = time.process_time(), time.monotonic()
-        log.info("vehicle %d: waiting for a heartbeat on %s", i, url)
-        try:
-            while not stop.is_set():
-                try:
-                    item = inbox.get(timeout=0.02)
-                except queue.Empty:
-                    item = None
-                now = time.monotonic()
-                if item is not None:
-                    tag = item[0]
-                    if tag == "mav":
-                        for msg in item[1]:
-                            bridge.on_mavlink(msg, item[2])
-                    elif tag == "sp":
-                        try:
-                            sp = codec.decode_sample(pb.Setpoint, item[1])
-                            if sp.agent_id != i:
-                                raise codec.Malformed(f"setpoint for agent {sp.agent_id} on agent {i}'s key")
-                        except codec.Malformed as exc:
-                            bridge.counters.setpoints_rejected += 1
-                            log.warning("vehicle %d: dropped a setpoint: %s", i, exc)
-                        else:
-                            bridge.on_setpoint(sp, now)
-                    elif tag == "det":
-                        try:
-                            det = codec.decode_sample(pb.CameraDetections, item[1])
-                        except codec.Malformed as exc:
-                            log.warning("vehicle %d: dropped camera detections: %s", i, exc)
-                            det = None
-                        if det is not None and det.agent_id == i:
-                            bridge.on_detections(det, time.monotonic())
-                if cfg.camera == "none" and bridge.frame_due():
-                    bridge.emit_frame(None, now)
-                for frame in bridge.take_frames():
-                    pub_frames.put(frame)
-                bridge.poll(now)
-                if token is None and bridge.phase != "connecting":
-                    token = session.liveliness().declare_token(keys.alive_vehicle(ns, i))
-                    cpu0, wall0 = time.process_time(), now  # the bridge's CPU is counted from the first heartbeat on
-                if now - last_status >= STATUS_PERIOD_S:
-                    st = bridge.status(now)
-                    st.cpu_s, st.connected_s = time.process_time() - cpu0, now - wall0
-                    pub_status.put(st)
-                    last_status = now
-        except BridgeError as exc:
+        node = BridgeNode(session, cfg, conn, url, ns)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: node.stop.set())
+        log.info("vehicle %d: waiting for a heartbeat on %s", cfg.agent_id, url)
+        node.run()
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a second signal must not interrupt the cleanup
+            signal.signal(sig, signal.SIG_IGN)
+        st = node.close()
+        if node.error is not None:
             extra = ""
             rejected = conn.mav.signing.reject_count if conn.mav.signing.secret_key is not None else 0
-            if rejected and bridge.phase == "connecting":
+            if rejected and st.phase in ("connecting", "stopped") and not st.system_id:
                 extra = f"; {rejected} unsigned or wrongly signed messages refused: the autopilot must sign with the same key"
-            print(f"mavswarm vehicle: error: {exc}{extra}", file=sys.stderr)
+            print(f"mavswarm vehicle: error: {node.error}{extra}", file=sys.stderr)
             code = 2
-        finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):  # a second signal must not interrupt the cleanup
-                signal.signal(sig, signal.SIG_IGN)
-            try:
-                bridge.stop(time.monotonic())
-            except BridgeError:
-                pass
-            st = bridge.status(time.monotonic())
-            st.cpu_s, st.connected_s = time.process_time() - cpu0, time.monotonic() - wall0
-            pub_status.put(st)
-            reader.stop()
-            if token is not None:
-                token.undeclare()
-        c = bridge.counters
-        print(f"vehicle {i}: phase {st.phase}, mode {st.autopilot_mode or '-'}; MAVLink in {c.rx}, out {c.tx}, "
+        c = node.bridge.counters
+        print(f"vehicle {cfg.agent_id}: phase {st.phase}, mode {st.autopilot_mode or '-'}; MAVLink in {c.rx}, out {c.tx}, "
               f"malformed {c.malformed}, other systems {c.foreign}, lost {st.mavlink_dropped}; frames {c.frames}, "
               f"setpoints sent {c.setpoints_sent}, rejected {c.setpoints_rejected}; frame age p50 "
               f"{st.frame_age_p50_ms:.2f} ms, p99 {st.frame_age_p99_ms:.2f} ms, unpaired {c.unpaired}; "
-              f"cpu {st.cpu_s:.2f} s", file=sys.stderr)
+              f"cpu {st.cpu_s:.2f} s in {st.connected_s:.1f} s", file=sys.stderr)
     conn.close()
     return code

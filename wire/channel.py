@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
+from collections.abc import Callable
 
 import zenoh
 
@@ -45,10 +46,11 @@ class Pump:
     a pumped subscriber is not undeclared by hand: closing the session undeclares it.
     """
 
-    def __init__(self, sub: zenoh.Subscriber, name: str, into: queue.SimpleQueue | None = None):
-        """``into``: a queue shared with other sources; each sample then arrives as ``(name, sample)``."""
-        self._q: queue.SimpleQueue = queue.SimpleQueue() if into is None else into
-        self._tag = None if into is None else name
+    def __init__(self, sub: zenoh.Subscriber, name: str, handler: Callable[[zenoh.Sample], None] | None = None):
+        """``handler``: called with each sample in the pump's thread instead of queueing it (it must not
+        block for long: the subscriber's channel fills meanwhile)."""
+        self._q: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+        self._handler = handler
         threading.Thread(target=self._run, args=(sub,), name=name, daemon=True).start()
 
     def _run(self, sub: zenoh.Subscriber) -> None:
@@ -57,7 +59,10 @@ class Pump:
                 sample = sub.recv()
             except zenoh.ZError:  # the session closed
                 return
-            self._q.put(sample if self._tag is None else (self._tag, sample))
+            if self._handler is None:
+                self._q.put(sample)
+            else:
+                self._handler(sample)
 
     def get(self, timeout: float) -> zenoh.Sample | None:
         """The next sample, waiting up to ``timeout`` seconds; None when none came."""

@@ -141,6 +141,8 @@ class SimAutopilot:
         self.last_sp_t = -math.inf  # [s] newest SET_POSITION_TARGET_LOCAL_NED
         self.sp_target: Target | None = None
         self.intervals = dict(DEFAULT_INTERVALS)
+        if fl is ARDUPILOT:
+            del self.intervals[mav2.MAVLINK_MSG_ID_ODOMETRY]  # ArduPilot takes ODOMETRY (from a VIO) but does not send it
         self.last_sent: dict[int, float] = {}
         self.counters = Counters()
         self.t = 0.0
