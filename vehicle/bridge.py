@@ -238,8 +238,7 @@ class Bridge:
         """ODOMETRY in the local NED frame, body FRD child frame (PX4's): one sample of attitude, rates,
         position and velocity (the velocity in the child frame, as MAVLink specifies)."""
         tm = self.tm
-        if msg.frame_id not in (mav2.MAV_FRAME_LOCAL_NED, mav2.MAV_FRAME_LOCAL_FRD) or msg.child_frame_id not in (
-                mav2.MAV_FRAME_BODY_FRD, mav2.MAV_FRAME_BODY_NED):
+        if msg.frame_id not in (mav2.MAV_FRAME_LOCAL_NED, mav2.MAV_FRAME_LOCAL_FRD) or msg.child_frame_id != mav2.MAV_FRAME_BODY_FRD:
             self.counters.malformed += 1
             return
         q = np.array(msg.q, float)
