@@ -184,3 +184,19 @@ def test_vehicle_bridge_without_heartbeat_exits_2(procs, namespace):
     assert p.wait(timeout=60) == 2
     err = p.stderr.read().decode()
     assert "vehicle 0: no heartbeat from an autopilot within 1 s" in err and "Traceback" not in err
+
+
+def test_vehicle_bridge_with_a_key_refuses_an_unsigned_autopilot(procs, namespace, tmp_path):
+    from tests.conftest import free_udp_port
+
+    endpoint = start_router(procs)
+    port = free_udp_port()
+    procs.start(["world", "--mavlink", "--scenario", "exp4", "--agents", "1", "--duration", "60", "--mavlink-port",
+                 str(port), "--connect", endpoint, "--namespace", namespace])
+    key = tmp_path / "k.key"
+    key.write_text("0123456789abcdef" * 4)
+    p = procs.start(["vehicle", "--id", "0", "--mavlink", f"udpin:127.0.0.1:{port}", "--scenario", "exp4",
+                     "--signing-key", str(key), "--heartbeat-timeout", "5", "--connect", endpoint, "--namespace", namespace])
+    assert p.wait(timeout=60) == 2
+    err = p.stderr.read().decode()
+    assert "no heartbeat from an autopilot within 5 s" in err and "unsigned or wrongly signed messages refused" in err

@@ -299,3 +299,70 @@ def test_sensor_frame_from_attitude_and_position_when_there_is_no_odometry(ardup
     assert np.allclose(frames.quat_to_matrix(q), tr.R_local_body, atol=1e-5)
     assert [f.v_local.x, f.v_local.y, f.v_local.z] == pytest.approx(tr.v_local.tolist(), abs=1e-5)
     assert f.header.stamp_ns == int(h.sim.t * 1000) * 1_000_000  # ATTITUDE_QUATERNION's whole milliseconds
+
+
+def test_no_arm_waits_for_the_pilot_then_flies():
+    """--no-arm: the bridge arms nothing; a pilot arms, takes off and switches to OFFBOARD (possible because
+    the bridge streams hold setpoints meanwhile); from then on the agent flies the vehicle."""
+    from vehicle.mavlink import PX4_OFFBOARD
+
+    h = Harness(PX4, arm=False)
+    try:
+        h.run_until(lambda: h.bridge.phase == "waiting_pilot", max_s=3.0)
+        for _ in range(60):
+            h.step(setpoint_enu=(0.0, 0.0, 0.0))
+        assert not h.ap.armed and h.bridge.counters.setpoints_sent > 0  # hold setpoints, no commands
+        h.ap._arm(True, force=False, now=h.sim.t)  # the pilot
+        h.ap._takeoff(float("nan"))
+        h.run_until(lambda: h.ap.takeoff_alt is None and h.ap.truth.p_local[2] > 2.8, max_s=15.0, setpoint_enu=(0.0, 0.0, 0.0))
+        assert h.ap._set_mode(PX4_OFFBOARD, h.sim.t) == mav2.MAV_RESULT_ACCEPTED  # needs the streamed setpoints
+        h.run_until(lambda: h.bridge.phase == "flying", max_s=3.0, setpoint_enu=(0.0, 0.0, 0.0))
+        p0 = local_position(h).copy()
+        for _ in range(30):
+            h.step(setpoint_enu=(1.0, 0.0, 0.0))
+        assert local_position(h)[0] - p0[0] > 0.3
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize("same_key", [True, False])
+def test_signed_link(same_key):
+    """With a key on both sides the bridge flies; with another key on the bridge it hears nothing it may
+    trust, never commands the vehicle, and says so."""
+    import hashlib
+
+    h = Harness(PX4, heartbeat_timeout_s=3.0)
+    try:
+        key = hashlib.sha256(b"swarm").digest()
+        for v in h.fleet.vehicles:
+            v.mav.signing.secret_key, v.mav.signing.sign_outgoing = key, True
+            v.mav.signing.timestamp = 1
+        h.conn.setup_signing(key if same_key else hashlib.sha256(b"other").digest(), sign_outgoing=True)
+        if same_key:
+            fly(h)
+            assert h.ap.armed
+        else:
+            with pytest.raises(BridgeError, match="no heartbeat"):
+                h.run_until(lambda: False, max_s=5.0)
+            assert h.bridge.counters.malformed > 0 and h.conn.mav.signing.badsig_count > 0
+            # only the bridge's heartbeats went out, and the vehicle refused them: wrongly signed
+            assert not h.ap.armed and h.ap.counters.rx == h.ap.counters.malformed > 0
+    finally:
+        h.close()
+
+
+def test_simulated_autopilot_counts_garbage_and_other_systems():
+    h = Harness(PX4)
+    try:
+        h.step()
+        ap_addr = h.fleet.socks[0].getsockname()
+        h.conn.port.sendto(b"\xfe\x05garbage" + bytes(range(30)), ap_addr)
+        enc = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+        arm_for_5 = enc.command_long_encode(5, 1, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        h.conn.port.sendto(arm_for_5.pack(enc), ap_addr)
+        h.step()
+        c = h.ap.counters
+        assert c.malformed >= 1 and c.foreign == 1 and not h.ap.armed
+        h.run_until(lambda: h.bridge.phase == "flying", max_s=20.0, setpoint_enu=(0.0, 0.0, 0.0))  # none of it fatal
+    finally:
+        h.close()

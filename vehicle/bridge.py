@@ -349,6 +349,8 @@ class Bridge:
         """A camera frame: it becomes a SensorFrame (in ``frames_out``) with the autopilot's state of the same
         instant, at once when that telemetry is here, else when it comes (at most one frame waits: a newer
         camera frame sends the waiting one with the nearest state there is)."""
+        if not self.link_ok or not self.tm.att_hist or not self.tm.pos_hist:
+            return  # no state to pair it with (not connected yet, or the link is down)
         if self.pending_det is not None:
             self.emit_frame(self.pending_det, now)
             self.counters.unpaired += 1

@@ -208,8 +208,9 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
         st = node.close()
         if node.error is not None:
             extra = ""
-            rejected = conn.mav.signing.reject_count if conn.mav.signing.secret_key is not None else 0
-            if rejected and st.phase in ("connecting", "stopped") and not st.system_id:
+            # with a key, pymavlink turns every unsigned or wrongly signed message into BAD_DATA
+            rejected = node.bridge.counters.malformed if conn.mav.signing.secret_key is not None else 0
+            if rejected and not st.system_id:
                 extra = f"; {rejected} unsigned or wrongly signed messages refused: the autopilot must sign with the same key"
             print(f"mavswarm vehicle: error: {node.error}{extra}", file=sys.stderr)
             code = 2
