@@ -559,6 +559,23 @@ class Bridge:
                 self._set_phase("flying", now, "the pilot handed over")
         self._check_pilot(now)
 
+    def next_deadline(self, now: float) -> float:
+        """The latest time ``poll`` must run again (sooner is harmless): the process sleeps until then
+        instead of waking at a fixed rate, ≈ 4 wake-ups a second in flight instead of 50."""
+        cfg = self.cfg
+        t = [self.last_hb_sent + 1.0, now + 0.25]
+        if self.phase == "connecting":
+            t.append(self.t_start + cfg.heartbeat_timeout_s)
+        elif self.phase in ("configuring", "set_mode", "arming", "takeoff_cmd", "prestream", "taking_off", "waiting_pilot"):
+            t.append(now + 0.02)  # the start-up steps follow telemetry and stream position setpoints
+        elif self.phase == "flying":
+            t += [self.last_stream + cfg.stream_period_s, self.sp_rx + cfg.setpoint_timeout_s]
+        if self.link_ok:
+            t.append(self.tm.any_rx + cfg.link_timeout_s)
+        if self.pending is not None:
+            t.append(self.pending.sent_at + COMMAND_RETRY_S)
+        return min(t)
+
     def _hold(self, now: float) -> None:
         self._set_phase("holding", now, f"no agent setpoint for {self.cfg.setpoint_timeout_s:g} s: holding position")
         self._set_mode(self.fl.hold_mode, "mode change to " + mode_name(self.fl.name, self.fl.hold_mode), now)

@@ -25,7 +25,7 @@ from wire.channel import Pump, ring
 
 log = logging.getLogger("mavswarm.vehicle")
 STATUS_PERIOD_S = 0.5  # [s] VehicleStatus
-TICK_S = 0.02  # [s] the timers' period (streaming at >= 20 Hz needs < 50 ms)
+TICK_S_MAX = 0.25  # [s] the timers sleep until the bridge's next deadline, at most this long
 
 
 def open_link(url: str, signing_key: Path | None):
@@ -167,12 +167,16 @@ class BridgeNode:
     def run(self) -> None:
         last_status = -math.inf
         guarded_tick = self._guard(self.tick)
-        while not self.stop.wait(TICK_S):
+        wait = 0.0
+        while not self.stop.wait(wait):
             now = time.monotonic()
             guarded_tick(now)
             if now - last_status >= STATUS_PERIOD_S:
                 self.pub_status.put(self.status(now))
                 last_status = now
+            with self.lock:
+                due = min(self.bridge.next_deadline(now), last_status + STATUS_PERIOD_S)
+            wait = min(max(due - time.monotonic(), 0.001), TICK_S_MAX)
 
     def close(self) -> pb.VehicleStatus:
         """Stop every thread's work, tell a vehicle being flown to hold, publish the final status."""
