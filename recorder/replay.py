@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,6 +52,9 @@ class Replayer:
     clock_ns: str = keys.DEFAULT_NAMESPACE
     stop: threading.Event = field(default_factory=threading.Event)
     sent: int = 0
+    # the player's time, injectable so a test checks the schedule itself and not the machine's load
+    now: Callable[[], float] = time.perf_counter
+    sleep: Callable[[float], None] = time.sleep
 
     def __post_init__(self) -> None:
         if not self.rate > 0:
@@ -114,7 +118,7 @@ class Replayer:
             raise ReplayError(f"--start-offset {self.start_offset_s}: the recording lasts only "
                               f"{(rec.end_ns - rec.start_ns) * 1e-9:.3f} s")
         while not self.stop.is_set():
-            t0 = time.perf_counter()
+            t0 = self.now()
             self._next_clock = t0
             for schema, channel, message in rec.messages(start_ns=begin):
                 if self.stop.is_set():
@@ -123,13 +127,13 @@ class Replayer:
                     continue
                 target = t0 + (message.log_time - begin) * 1e-9 / self.rate
                 while True:
-                    now = time.perf_counter()
+                    now = self.now()
                     self._tick_clock(begin + int((now - t0) * self.rate * 1e9), now)
                     wait = target - now
                     if wait <= 0 or self.stop.is_set():
                         break
                     nxt = wait if self._clock is None else min(wait, max(self._next_clock - now, 0.0))
-                    time.sleep(min(nxt, 0.1))
+                    self.sleep(min(nxt, 0.1))
                 self._send(schema, channel, message)
             if not self.loop:
                 break

@@ -81,8 +81,14 @@ def test_replay_rate_offset_filters_and_clock(procs, namespace, tmp_path):
         assert [g[3] for g in got] == [q for *_, q in rec]  # recorded sequence numbers travel on
         assert [g[4] for g in got] == [1000 * k for k in range(len(rec))]  # and the stamps
         assert got[0][5] == "application/protobuf;mavswarm.v1.AgentStatus"
+        # the schedule itself is tested exactly on an injected clock (test_replay_schedule_*); over real
+        # processes on a shared machine any one gap can be stretched by a stall, so only the typical gap
+        # (the median) is held to the recording here, and the whole span may only run late, boundedly
         err = [abs((got[k][2] - got[k - 1][2]) - (rec[k][2] - rec[k - 1][2])) * 1e-6 for k in range(1, len(rec))]
-        assert max(err) <= 5.0, f"spacing off by up to {max(err):.2f} ms (median {sorted(err)[len(err) // 2]:.2f})"
+        assert sorted(err)[len(err) // 2] <= 2.0, f"median spacing error {sorted(err)[len(err) // 2]:.2f} ms"
+        span_rec = (rec[-1][2] - rec[0][2]) * 1e-9
+        span = (got[-1][2] - got[0][2]) * 1e-9
+        assert span_rec - 0.01 <= span <= span_rec + 1.0, (span, span_rec)
         world = [alive for k, alive in box.alive if k == f"{namespace}/alive/world"]
         assert world == [True, False]  # the recorded token, declared and undeclared again
         for sub in box.subs:
@@ -94,9 +100,8 @@ def test_replay_rate_offset_filters_and_clock(procs, namespace, tmp_path):
         assert r.returncode == 0, r.stderr
         got = box.data(f"{namespace}/key")
         assert len(got) == len(rec)
-        span_rec = (rec[-1][2] - rec[0][2]) * 1e-9
         span = (got[-1][2] - got[0][2]) * 1e-9
-        assert abs(span - span_rec / 10) < 0.05, (span, span_rec)
+        assert span_rec / 10 - 0.01 <= span <= span_rec / 10 + 1.0, (span, span_rec)  # never early; late boundedly
         clocks = [pb.Clock.FromString(d) for k, d, *_ in box.items if k == keys.replay_clock(namespace)]
         assert len(clocks) >= 10 and all(c.mode == pb.CLOCK_MODE_REPLAY and c.rtf == 10 for c in clocks)
         assert clocks[0].header.stamp_ns < clocks[-1].header.stamp_ns <= rec[-1][2] + 10_000_000
@@ -186,3 +191,93 @@ def test_replayed_sensor_frames_rerun_an_agent_open_loop(exp4_run, procs):
     assert len(recorded_sp) > 80 and set(sps) == set(recorded_sp)
     assert sps == recorded_sp  # bit for bit: the same frames give the same localization and rules
     assert sts == recorded_st and sum(len(v) for v in sts.values()) > 0
+
+
+class FakeSession:
+    """What Replayer needs of a Zenoh session, recording every put with the injected clock's time."""
+
+    def __init__(self, clock):
+        self.clock = clock
+        self.puts: list[tuple[str, bytes, float]] = []
+        self.tokens: list[tuple[str, bool]] = []
+
+    def declare_publisher(self, topic, **_):
+        session = self
+
+        class Pub:
+            def put(self, data, attachment=None):
+                session.puts.append((topic, bytes(data), session.clock.t))
+
+            def undeclare(self):
+                pass
+        return Pub()
+
+    def liveliness(self):
+        session = self
+
+        class Token:
+            def __init__(self, topic):
+                self.topic = topic
+                session.tokens.append((topic, True))
+
+            def undeclare(self):
+                session.tokens.append((self.topic, False))
+
+        class Liveliness:
+            def declare_token(self, topic):
+                return Token(topic)
+        return Liveliness()
+
+
+class FakeClock:
+    """Time that moves only when the player sleeps; ``stall`` makes a sleep overshoot (a loaded machine)."""
+
+    def __init__(self, stall=None):
+        self.t = 100.0
+        self.stall = stall
+
+    def now(self):
+        return self.t
+
+    def sleep(self, d):
+        self.t += d + (self.stall() if self.stall else 0.0)
+
+
+@pytest.mark.parametrize("rate", [1.0, 4.0])
+def test_replay_schedule_is_the_recorded_spacing_over_rate(tmp_path, rate):
+    from recorder.reading import Recording
+    from recorder.replay import Replayer
+
+    path = tmp_path / "rec.mcap"
+    rec = make_recording(path, "ns")
+    clock = FakeClock()
+    session = FakeSession(clock)
+    player = Replayer(session, Recording.open([path]), rate=rate, clock_hz=50.0, clock_ns="ns", now=clock.now, sleep=clock.sleep)
+    assert player.run() == len(rec)
+    player.close()
+    data = [p for p in session.puts if p[0] != keys.replay_clock("ns")]
+    assert [(k, d) for k, d, _ in data] == [(k, d) for k, d, _, _ in rec]
+    t0 = 100.0
+    for (_, _, t_sent), (_, _, log, _) in zip(data, rec):
+        assert t_sent == pytest.approx(t0 + (log - T0) * 1e-9 / rate, abs=1e-9)  # exactly when scheduled
+    ticks = [t for k, _, t in session.puts if k == keys.replay_clock("ns")]
+    gaps = [b - a for a, b in zip(ticks, ticks[1:])]
+    assert min(gaps) >= 1 / 50 - 1e-9 and max(gaps) <= 1 / 50 + 0.021  # the clock at 50 Hz, between messages
+    assert session.tokens == [("ns/alive/world", True), ("ns/alive/world", False)]
+
+
+def test_replay_schedule_catches_up_after_stalls_without_drifting(tmp_path):
+    """A machine that oversleeps by up to 30 ms: no message goes early, none later than the worst stall,
+    and the order holds (lateness never accumulates)."""
+    from recorder.reading import Recording
+    from recorder.replay import Replayer
+
+    path = tmp_path / "rec.mcap"
+    rec = make_recording(path, "ns")
+    rng = random.Random(7)
+    clock = FakeClock(stall=lambda: rng.uniform(0.0, 0.03))
+    session = FakeSession(clock)
+    Replayer(session, Recording.open([path]), now=clock.now, sleep=clock.sleep).run()
+    assert [(k, d) for k, d, _ in session.puts] == [(k, d) for k, d, _, _ in rec]
+    late = [t_sent - (100.0 + (log - T0) * 1e-9) for (_, _, t_sent), (_, _, log, _) in zip(session.puts, rec)]
+    assert min(late) >= -1e-9 and max(late) <= 0.03 + 1e-9
