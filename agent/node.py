@@ -23,7 +23,7 @@ from agent import kernel
 from agent.core import AgentOutput, CameraNoise, SensorInput, SwarmAgent
 from mavswarm.scenario import Scenario
 from wire import codec, keys, pb
-from wire.channel import drain, ring
+from wire.channel import drain, fifo, ring
 
 log = logging.getLogger("mavswarm.agent")
 
@@ -82,8 +82,10 @@ class Counters:
 
 
 class AgentNode:
-    def __init__(self, session: zenoh.Session, agent_id: int, scenario: Scenario, ns: str, status_every: int = 3):
+    def __init__(self, session: zenoh.Session, agent_id: int, scenario: Scenario, ns: str, status_every: int = 3,
+                 every_frame: bool = False):
         self.session = session
+        self.every_frame = every_frame
         self.status_every = status_every
         self.id = agent_id
         self.sc = scenario
@@ -95,7 +97,8 @@ class AgentNode:
         self.cached: pb.Setpoint | None = None
         self.pub_sp = codec.declare(session, keys.setpoint(ns, agent_id), pb.Setpoint, realtime=True)
         self.pub_status = codec.declare(session, keys.status(ns, agent_id), pb.AgentStatus)
-        self.sub = session.declare_subscriber(keys.sensors(ns, agent_id), ring(16))
+        # newest-wins for flight; every frame (a deep FIFO) for re-running a recording
+        self.sub = session.declare_subscriber(keys.sensors(ns, agent_id), fifo(65536) if every_frame else ring(16))
         # declared last: whoever sees the token can rely on the subscriber being there
         self.token = session.liveliness().declare_token(keys.alive_agent(ns, agent_id))
 
@@ -113,18 +116,23 @@ class AgentNode:
             return None
 
     def handle(self, samples: list[zenoh.Sample]) -> None:
-        """Answer the newest valid frame among ``samples`` (everything that arrived since the last step)."""
+        """Answer the newest valid frame among ``samples`` (everything that arrived since the last step), or
+        with ``every_frame`` each of them in order (re-running localization on a replayed recording)."""
         newest = None
         for sample in samples:
             got = self.decode(sample)
             if got is None:
                 continue
+            if self.every_frame:
+                self.answer(*got)
+                continue
             if newest is not None:
                 self.counters.skipped += 1
             newest = got
-        if newest is None:
-            return
-        msg, frame = newest
+        if newest is not None:
+            self.answer(*newest)
+
+    def answer(self, msg: pb.SensorFrame, frame: SensorInput) -> None:
         if self.last_tick is not None and frame.tick == self.last_tick and self.cached is not None:
             self.counters.duplicates += 1
             self.pub_sp.put(self.cached)
@@ -181,9 +189,9 @@ class AgentNode:
 
 
 def main(conf: zenoh.Config, agent_id: int, scenario: Scenario, ns: str, exit_with_world: bool = False,
-         status_every: int = 3) -> int:
+         status_every: int = 3, every_frame: bool = False) -> int:
     with zenoh.open(conf) as session:
-        node = AgentNode(session, agent_id, scenario, ns, status_every)
+        node = AgentNode(session, agent_id, scenario, ns, status_every, every_frame)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, _raise_shutdown)
         watcher = None

@@ -156,6 +156,9 @@ def build_parser() -> Parser:
     agent.add_argument("--exit-with-world", action="store_true", help="exit when the world's liveliness token goes")
     agent.add_argument("--status-every", type=positive_int, default=3, metavar="K",
                        help="publish AgentStatus every K-th frame (default 3: 10 Hz at a 30 Hz camera)")
+    agent.add_argument("--every-frame", action="store_true",
+                       help="answer every frame in order, none skipped (re-running a replayed recording); "
+                            "by default a late agent answers only the newest, as on a vehicle")
     _zenoh_args(agent, "client")
 
     vehicle = sub.add_parser("vehicle", help="a vehicle bridge: one MAV's MAVLink autopilot <-> its agent's keys")
@@ -268,7 +271,8 @@ def main(argv: list[str] | None = None) -> int:
             sc = _scenario(args)
             if args.id >= sc.swarm.agents:
                 raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
-            return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every)
+            return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every,
+                             args.every_frame)
         if args.command == "vehicle":
             from vehicle import node as vnode
             from vehicle.bridge import BridgeConfig

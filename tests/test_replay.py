@@ -179,11 +179,12 @@ def test_replayed_sensor_frames_rerun_an_agent_open_loop(exp4_run, procs):
             [(t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z) for t in m.tracks]))
         seen = threading.Event()
         s.liveliness().declare_subscriber(keys.alive_agent(ns, 0), lambda smp: seen.set(), history=True)
-        procs.start(["agent", "--id", "0", "--scenario", "exp4", "--agents", "3", "--connect", endpoint, "--namespace", ns])
+        # --every-frame: frames that queue up (a lockstep run recorded them faster than real time, and a
+        # loaded machine delivers several at once) are all answered, in order, so the re-run is exact
+        procs.start(["agent", "--id", "0", "--scenario", "exp4", "--agents", "3", "--every-frame", "--connect", endpoint,
+                     "--namespace", ns])
         assert seen.wait(60), "the agent did not come up"
-        # real time: at a higher rate a loaded machine can deliver two frames at once, and an agent answers
-        # only the newer of frames that queued up (as on a vehicle), which would end the open-loop equality
-        r = replay(endpoint, path, "--topics", keys.sensors(ns, 0), "--rate", "1", timeout=120)
+        r = replay(endpoint, path, "--topics", keys.sensors(ns, 0), "--rate", "2", timeout=120)
         assert r.returncode == 0, r.stderr
         deadline = time.monotonic() + 10
         while len(sps) < len(recorded_sp) and time.monotonic() < deadline:

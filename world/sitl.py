@@ -396,9 +396,13 @@ class SimAutopilot:
             ptype, value = mav2.MAV_PARAM_TYPE_REAL32, float(prm.value)
         self._send(self.mav.param_value_encode(name.encode(), value, ptype, len(self.param_names), k))
 
-    def _param_read(self, msg) -> None:
+    @staticmethod
+    def _param_name(msg) -> str:
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
-        name = name.rstrip("\x00")
+        return name.rstrip("\x00")
+
+    def _param_read(self, msg) -> None:
+        name = self._param_name(msg)
         if msg.param_index >= 0:
             if msg.param_index < len(self.param_names):
                 self._param_value(msg.param_index)
@@ -407,7 +411,7 @@ class SimAutopilot:
             self._param_value(self.param_names.index(name))
 
     def _param_set(self, msg) -> None:
-        name = (msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")).rstrip("\x00")
+        name = self._param_name(msg)
         if name not in self.params or not math.isfinite(msg.param_value):
             return
         prm = self.params[name]
