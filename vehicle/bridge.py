@@ -130,7 +130,6 @@ class Bridge:
         self.climb_z: float | None = None  # PX4 take-off: the position setpoint's altitude, climbing [m up]
         self.hold_xy: np.ndarray | None = None
         self.link_ok = False
-        self.intervals_acked = 0
         self.ages_ms: deque[float] = deque(maxlen=4096)
         self.last_frame_pos_rx = -math.inf
         self._phase_before_loss = "configuring"
@@ -311,9 +310,7 @@ class Bridge:
 
     def _ack(self, msg, now: float) -> None:
         if msg.command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
-            if msg.result == mav2.MAV_RESULT_ACCEPTED:
-                self.intervals_acked += 1
-            elif self.telemetry_source == "odometry?":
+            if msg.result != mav2.MAV_RESULT_ACCEPTED and self.telemetry_source == "odometry?":
                 self._fall_back_to_attitude_and_position(now, "ODOMETRY refused")
             return
         p = self.pending
