@@ -296,7 +296,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         conf = zconf.make_config("client", [listen])
         with zenoh.open(conf) as session:
             result = _follow(args, sc, session, ns, group, world, agents, kill, vehicles)
-        metrics, wall_ok, obs = result
+        metrics, wall_ok, obs, died = result
     except KeyboardInterrupt:
         interrupted = True
         metrics = obs = None
@@ -312,7 +312,9 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     print(f"\nmavswarm run: {sc.name}, {n} agents, {args.mode}, seed {sc.run.seed} -> {out}")
     print(summary_table(metrics))
     print(f"  report: {report}")
-    if args.record:
+    for line in died_lines(died, out, logs):
+        print(line)
+    if args.record and "recorder" not in died:
         lines = (logs / "recorder.log").read_text().strip().splitlines() if (logs / "recorder.log").exists() else []
         try:
             rec = json.loads(lines[-1])
@@ -322,7 +324,31 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                 print(f"    {key}: {c['dropped']} dropped, {c['gaps']} gaps")
         except (IndexError, ValueError, KeyError):
             print("  recording: the recorder did not report (see logs/recorder.err.log)")
-    return 0 if wall_ok else 1
+    return 0 if wall_ok and not died else 1
+
+
+def died_lines(died: dict[str, tuple[float | None, int]], out: Path, logs: Path) -> list[str]:
+    """What to tell the user of each process that died during the run, and what to do about it."""
+    lines = []
+    for name, (t, code) in died.items():
+        when = "before the first tick" if t is None else f"at t = {t:.1f} s"
+        where = logs / f"{name}.err.log"
+        if name == "recorder":
+            active = out / "run.mcap.active"
+            if active.exists():
+                lines.append(f"  recording: the recorder exited with status {code} {when}: {active} stops there; "
+                             f"make it a valid recording with: mavswarm recover {active}   (its log: {where})")
+            else:
+                lines.append(f"  recording: the recorder exited with status {code} {when} and left no file (see {where})")
+        elif name.startswith("agent"):
+            lines.append(f"  {name} exited with status {code} {when}: its vehicle held position from then on "
+                         f"(failsafe); see {where}")
+        elif name.startswith("vehicle"):
+            lines.append(f"  {name} (its vehicle bridge) exited with status {code} {when}: the autopilot's own "
+                         f"offboard-loss failsafe took over; see {where}")
+        else:
+            lines.append(f"  {name} exited with status {code} {when}; see {where}")
+    return lines
 
 
 def warm_up_kernels() -> None:
@@ -353,6 +379,7 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     deadline = time.monotonic() + args.ready_timeout
     t_start = t_end = None
     killed = False
+    died: dict[str, tuple[float | None, int]] = {}  # name -> (sim time [s] when seen dead, exit status)
     deferred: list[tuple[str, bytes, str]] = []
     live_keys = {keys.events(ns), keys.clock(ns)}  # what progress and the run's start and end need now
 
@@ -392,16 +419,20 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                 missing = sorted(want - alive)
                 raise LaunchError(f"{len(missing)} processes did not come up within {args.ready_timeout:.0f} s: {', '.join(missing[:5])}")
             pump(0.1)
-        # 2. the run, until the world is done
+        # 2. the run, until the world is done; a process that dies meanwhile is noted with the sim time
         while world.proc.poll() is None or not obs.finished:
             pump(0.05)
             c = obs.clock
+            t = None if c is None else c.header.stamp_ns * 1e-9
             if c is not None:
-                t = c.header.stamp_ns * 1e-9
                 progress.show(t, c.rtf, c.collisions, c.agents_alive, n)
                 if kill and not killed and t >= kill[1]:
                     agents[kill[0]].proc.kill()
                     killed = True
+            for child in group.children:
+                if child is not world and child.name not in died and child.proc.poll() is not None \
+                        and not (killed and child is agents[kill[0]]) and not obs.finished and world.proc.poll() is None:
+                    died[child.name] = (t, child.proc.returncode)
             if world.proc.poll() is not None and not obs.finished:
                 pump(0.5)
                 if not obs.finished:
@@ -428,4 +459,4 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     for item in deferred:  # in arrival order, as a recording is read back
         obs.feed(*item)
     metrics = obs.report(wall)
-    return metrics, world.proc.wait() == 0, obs
+    return metrics, world.proc.wait() == 0, obs, died

@@ -5,6 +5,7 @@ import os
 import queue
 import signal
 import socket
+import time
 
 import zenoh
 
@@ -200,3 +201,45 @@ def test_vehicle_bridge_with_a_key_refuses_an_unsigned_autopilot(procs, namespac
     assert p.wait(timeout=60) == 2
     err = p.stderr.read().decode()
     assert "no heartbeat from an autopilot within 5 s" in err and "unsigned or wrongly signed messages refused" in err
+
+
+def test_run_names_a_recorder_that_died_and_how_to_recover(tmp_path, namespace):
+    """The recorder killed mid-run: the run finishes, and its summary says when the recording stops and
+    gives the `mavswarm recover` command (exit status 1: the run is not whole)."""
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT, free_port
+
+    out = tmp_path / "run"
+    port = free_port()
+    run = subprocess.Popen([sys.executable, "-m", "mavswarm", "run", "--scenario", "exp4", "--agents", "3", "--duration", "8",
+                            "--out", str(out), "--namespace", namespace, "--quiet", "--listen", f"tcp/127.0.0.1:{port}"],
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        clocks: queue.Queue = queue.Queue()
+        deadline = time.monotonic() + 120
+        while True:  # until the launcher's router listens
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1):
+                    break
+            except OSError:
+                assert time.monotonic() < deadline and run.poll() is None, "the launcher's router did not come up"
+                time.sleep(0.1)
+        with zenoh.open(zconf.make_config("client", [f"tcp/127.0.0.1:{port}"])) as s:
+            sub = s.declare_subscriber(keys.clock(namespace), lambda smp: clocks.put(pb.Clock.FromString(smp.payload.to_bytes())))
+            while clocks.get(timeout=180).header.stamp_ns < 2_000_000_000:
+                pass
+            sub.undeclare()
+        recorder = [p for p in leftover(namespace) if " record " in p]
+        assert len(recorder) == 1
+        os.kill(int(recorder[0].split()[0]), signal.SIGKILL)
+        stdout, stderr = run.communicate(timeout=240)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+    assert run.returncode == 1, stderr[-2000:]
+    assert "recording: the recorder exited with status -9 at t = " in stdout
+    assert f"mavswarm recover {out / 'run.mcap.active'}" in stdout
+    assert (out / "metrics.json").exists() and leftover(namespace) == []
