@@ -21,6 +21,7 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
 from vehicle import frames
@@ -588,8 +589,6 @@ class SimAutopilot:
 
 
 def _quat(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
     return Rotation.from_matrix(R).as_quat()
 
 
