@@ -84,21 +84,40 @@ class _Pending:
 
 @dataclass
 class Telemetry:
-    q_wxyz: np.ndarray | None = None  # body FRD -> local NED
-    rates_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    p_ned: np.ndarray | None = None
-    v_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    att_ms: float = 0.0  # [ms] autopilot clock of the newest attitude
-    att_rx: float = -math.inf
-    pos_rx: float = -math.inf
     armed: bool = False
     custom_mode: int | None = None
     landed_state: int = mav2.MAV_LANDED_STATE_UNDEFINED
     heartbeat_rx: float = -math.inf
     any_rx: float = -math.inf  # newest message of any kind from the autopilot
-    # the last samples (time_boot_ms, ..., rx time), to pair a camera frame with the state of its instant
+    # the last samples, to pair a camera frame with the state of its instant:
+    # attitude (time_boot_ms, q_wxyz body FRD -> local NED, rates FRD, rx time), position (ms, p_ned, v_ned, rx)
     att_hist: deque = field(default_factory=lambda: deque(maxlen=16))
     pos_hist: deque = field(default_factory=lambda: deque(maxlen=16))
+
+    @property
+    def known(self) -> bool:
+        """Attitude and position have both arrived."""
+        return bool(self.att_hist) and bool(self.pos_hist)
+
+    @property
+    def att_ms(self) -> float:
+        return self.att_hist[-1][0] if self.att_hist else 0.0
+
+    @property
+    def att_rx(self) -> float:
+        return self.att_hist[-1][3] if self.att_hist else -math.inf
+
+    @property
+    def pos_rx(self) -> float:
+        return self.pos_hist[-1][3] if self.pos_hist else -math.inf
+
+    @property
+    def p_ned(self) -> np.ndarray:
+        return self.pos_hist[-1][1]
+
+    @property
+    def v_ned(self) -> np.ndarray:
+        return self.pos_hist[-1][2]
 
 
 def _nearest(hist: deque, ms: float):
@@ -211,17 +230,13 @@ class Bridge:
             if not np.isfinite(q).all() or abs(n - 1.0) > 1e-2:
                 self.counters.malformed += 1
                 return
-            tm.q_wxyz = q / n
-            tm.rates_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
-            tm.att_ms, tm.att_rx = msg.time_boot_ms, now
-            tm.att_hist.append((msg.time_boot_ms, tm.q_wxyz, tm.rates_frd, now))
+            tm.att_hist.append((msg.time_boot_ms, q / n, np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]), now))
             self._try_pending(now)
         elif mtype == "LOCAL_POSITION_NED" and self.telemetry_source != "odometry":
             p, v = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
             if not (np.isfinite(p).all() and np.isfinite(v).all()):
                 self.counters.malformed += 1
                 return
-            tm.p_ned, tm.v_ned, tm.pos_rx = p, v, now
             tm.pos_hist.append((msg.time_boot_ms, p, v, now))
             self._try_pending(now)
         elif mtype == "ODOMETRY":
@@ -258,8 +273,6 @@ class Bridge:
             # the companion link does not need the pair any more (PX4 streams both by default)
             for mid in (mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
                 self._interval(mid, -1)
-        tm.q_wxyz, tm.rates_frd, tm.att_ms, tm.att_rx = q, w, ms, now
-        tm.p_ned, tm.v_ned, tm.pos_rx = p, v, now
         tm.att_hist.append((ms, q, w, now))
         tm.pos_hist.append((ms, p, v, now))
         self._try_pending(now)
@@ -346,7 +359,7 @@ class Bridge:
         """A camera frame: it becomes a SensorFrame (in ``frames_out``) with the autopilot's state of the same
         instant, at once when that telemetry is here, else when it comes (at most one frame waits: a newer
         camera frame sends the waiting one with the nearest state there is)."""
-        if not self.link_ok or not self.tm.att_hist or not self.tm.pos_hist:
+        if not self.link_ok or not self.tm.known:
             return  # no state to pair it with (not connected yet, or the link is down)
         if self.pending_det is not None:
             self.emit_frame(self.pending_det, now)
@@ -356,7 +369,7 @@ class Bridge:
 
     def _try_pending(self, now: float) -> None:
         det, tm = self.pending_det, self.tm
-        if det is None or not tm.att_hist or not tm.pos_hist:
+        if det is None or not tm.known:
             return
         ms = det.header.stamp_ns * 1e-6
         if tm.att_hist[-1][0] >= ms - PAIR_MS and tm.pos_hist[-1][0] >= ms - PAIR_MS:
@@ -376,7 +389,7 @@ class Bridge:
         """The SensorFrame for the agent from the telemetry nearest ``det``'s instant (None: no camera, the
         newest); None while the link is down or the state is not known yet."""
         tm = self.tm
-        if not self.link_ok or not tm.att_hist or not tm.pos_hist or self.phase == "connecting":
+        if not self.link_ok or not tm.known or self.phase == "connecting":
             return None
         if det is not None:
             # the state at the camera's instant (the same clock in simulation), not merely the newest
@@ -411,7 +424,7 @@ class Bridge:
 
     def frame_due(self) -> bool:
         """camera = none: a frame for every new position sample."""
-        return self.tm.pos_rx > self.last_frame_pos_rx and self.tm.att_rx > -math.inf
+        return self.tm.known and self.tm.pos_rx > self.last_frame_pos_rx
 
     # ---- outputs -----------------------------------------------------------------------------------
 
@@ -440,7 +453,7 @@ class Bridge:
     def _advance_startup(self, now: float, acked: int | None = None) -> None:
         fl, tm = self.fl, self.tm
         if self.phase == "configuring":
-            if tm.q_wxyz is None or tm.p_ned is None:
+            if not tm.known:
                 return
             if not self.cfg.arm:
                 self._set_phase("waiting_pilot", now, "waiting for a pilot to arm, take off and switch to "
@@ -520,7 +533,7 @@ class Bridge:
         if self.phase == "configuring":
             if self.telemetry_source == "odometry?" and now - self.t_intervals > 1.0:
                 self._fall_back_to_attitude_and_position(now, "no ODOMETRY within 1 s")
-            elif now - self.t_intervals > 5.0 and (tm.q_wxyz is None or tm.p_ned is None):
+            elif now - self.t_intervals > 5.0 and not tm.known:
                 self._fail(f"no attitude and position telemetry ({self.telemetry_source}) 5 s after asking for it")
             self._advance_startup(now)
         elif self.phase == "prestream":
