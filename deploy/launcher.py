@@ -89,8 +89,8 @@ class ProcessGroup:
 
     children: list[Child] = field(default_factory=list)
 
-    def start(self, name: str, argv: list[str], log: Path | None, *, pipe_stdout: bool = False, boost: bool = False) -> Child:
-        out = subprocess.PIPE if pipe_stdout else (open(log, "wb") if log else subprocess.DEVNULL)
+    def start(self, name: str, argv: list[str], log: Path | None, *, boost: bool = False) -> Child:
+        out = open(log, "wb") if log else subprocess.DEVNULL
         err = open(log.with_suffix(".err.log"), "wb") if log else subprocess.DEVNULL
         # a process group of its own (Ctrl-C reaches the launcher, which stops the children in order) but the
         # launcher's session: with autogroup scheduling (most desktop kernels) every new session is a CPU
@@ -134,25 +134,17 @@ def _python_cmd() -> list[str]:
     return [sys.executable, "-m", "mavswarm"]
 
 
-def _wait_router(child: Child, timeout: float) -> None:
-    assert child.proc.stdout is not None
+def wait_router(child: Child, timeout: float) -> None:
+    """Wait for the router's ready line in its log (its stdout goes to the log file, never to a pipe that
+    nobody drains: Zenoh logs there for as long as it runs)."""
+    assert child.log is not None
     deadline = time.monotonic() + timeout
-    os.set_blocking(child.proc.stdout.fileno(), False)
-    buf = b""
     while time.monotonic() < deadline:
+        if child.log.exists() and b"mavswarm router ready" in child.log.read_bytes():
+            return
         if child.proc.poll() is not None:
-            err = child.log.with_suffix(".err.log").read_text().strip() if child.log else ""
+            err = child.log.with_suffix(".err.log").read_text().strip()
             raise LaunchError(err.splitlines()[-1] if err else "the router exited at start")
-        try:
-            chunk = child.proc.stdout.read()
-        except BlockingIOError:
-            chunk = None
-        if chunk:
-            buf += chunk
-            if b"ready" in buf:
-                if child.log:
-                    child.log.write_bytes(buf)
-                return
         time.sleep(0.02)
     raise LaunchError(f"the router did not come up within {timeout:.0f} s")
 
@@ -249,9 +241,9 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     common = ["--connect", listen, "--namespace", ns]
     try:
         warm_up_kernels()
-        router = group.start("router", _python_cmd() + ["router", "--listen", listen], logs / "router.log", pipe_stdout=True,
+        router = group.start("router", _python_cmd() + ["router", "--listen", listen], logs / "router.log",
                              boost=True)
-        _wait_router(router, 30.0)
+        wait_router(router, 30.0)
         awaited = ["--await", "launcher"]
         if args.record:
             facts = {"scenario": sc.name, "seed": sc.run.seed, "agents": n, "mode": args.mode, "vehicles": args.vehicles,

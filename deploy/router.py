@@ -9,7 +9,13 @@ import threading
 import zenoh
 
 
-def main(conf: zenoh.Config, listen: list[str]) -> int:
+ACL_LOG = "zenoh::net::routing::interceptor::access_control=trace"
+
+
+def main(conf: zenoh.Config, listen: list[str], log_denied: bool = False) -> int:
+    # Zenoh's warnings (a session refused for its credentials: the peer's address and the reason) go to
+    # stdout, the router's log; RUST_LOG overrides; --log-denied adds every access-control decision
+    zenoh.init_log_from_env_or("warn" + ("," + ACL_LOG if log_denied else ""))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -24,3 +30,10 @@ def main(conf: zenoh.Config, listen: list[str]) -> int:
         while not stop.wait(0.5):
             pass
     return 0
+
+
+def listen_endpoints(conf: zenoh.Config) -> list[str]:
+    import json
+
+    got = json.loads(conf.get_json("listen/endpoints"))
+    return got.get("router", []) if isinstance(got, dict) else got

@@ -224,6 +224,31 @@ def build_parser() -> Parser:
 
     router = sub.add_parser("router", help="a Zenoh router for agents, world and tools")
     _zenoh_args(router, "router")
+    router.add_argument("--log-denied", action="store_true",
+                        help="log every access-control decision (Zenoh's 'is unauthorized to Put ...' lines)")
+
+    deploy = sub.add_parser("deploy", help="several machines: an inventory -> router configs, certificates, "
+                                           "access control, systemd units, docker compose")
+    dsub = deploy.add_subparsers(dest="deploy_command", required=True, parser_class=Parser)
+    init = dsub.add_parser("init", help="write an example inventory")
+    init.add_argument("file", type=Path, nargs="?", default=Path("inventory.toml"))
+    init.add_argument("--force", action="store_true", help="overwrite an existing file")
+    rend = dsub.add_parser("render", help="write each host's generated files")
+    rend.add_argument("inventory", type=Path)
+    rend.add_argument("--out", type=Path, default=None, help="output folder (default: <inventory>.deploy beside it)")
+    rend.add_argument("--install-dir", type=Path, default=None, metavar="DIR",
+                      help="where each host's folder will be on that host (DIR/<host>); the configs name files "
+                           "there (default: where they are rendered)")
+    rend.add_argument("--mavswarm", default="/usr/local/bin/mavswarm", metavar="PATH",
+                      help="the mavswarm executable on the hosts, for the systemd units (default /usr/local/bin/mavswarm)")
+
+    host = sub.add_parser("host", help="start and supervise one host's share of an inventory (its router and processes)")
+    host.add_argument("--inventory", type=Path, required=True)
+    host.add_argument("--name", required=True, help="the host's name in the inventory")
+    host.add_argument("--dir", type=Path, default=None, help="what deploy render wrote (default: <inventory>.deploy)")
+    host.add_argument("--runs", type=Path, default=Path("runs"), help="where the recorder writes (default runs/)")
+    host.add_argument("--no-restart", dest="restart", action="store_false",
+                      help="do not restart a process that crashed")
     return p
 
 
@@ -239,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from zenoh import ZError
+
     from mavswarm.scenario import ScenarioError
 
     try:
@@ -347,13 +374,52 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "router":
             from deploy import router
 
-            listen = args.listen or [zconf.DEFAULT_ROUTER]
-            return router.main(zconf.make_config("router", args.connect, listen, args.config), listen)
-    except (ScenarioError, CliError) as exc:
+            if args.config is not None and not args.listen:
+                conf = zconf.make_config("router", args.connect, None, args.config)
+                listen = router.listen_endpoints(conf)
+            else:
+                listen = args.listen or [zconf.DEFAULT_ROUTER]
+                conf = zconf.make_config("router", args.connect, listen, args.config)
+            return router.main(conf, listen, args.log_denied)
+        if args.command == "deploy":
+            from deploy import inventory, pki, render
+
+            if args.deploy_command == "init":
+                if args.file.exists() and not args.force:
+                    raise CliError(f"{args.file}: exists; choose another name or pass --force")
+                args.file.write_text(inventory.EXAMPLE)
+                print(f"wrote {args.file}: edit the hosts, then: mavswarm deploy render {args.file} --out DIR")
+                return 0
+            try:
+                inv = inventory.load_inventory(args.inventory)
+                out = args.out or render.default_out(args.inventory)
+                folders = render.render(inv, out, args.install_dir, args.mavswarm)
+            except (inventory.InventoryError, pki.CredentialError) as exc:
+                raise CliError(str(exc)) from None
+            print(f"rendered {len(folders)} hosts to {out}:")
+            for h, f in zip(inv.hosts, folders):
+                print(f"  {h.name} ({h.endpoint}): {', '.join(['router', *h.identities()])} -> {f}")
+            print(f"  operator -> {out / 'operator'}\n  keep {out / 'authority' / 'ca.key'} off the vehicles")
+            return 0
+        if args.command == "host":
+            from deploy import host, inventory, pki, render
+
+            try:
+                inv = inventory.load_inventory(args.inventory)
+                h = inv.host(args.name)
+                folder = (args.dir or render.default_out(args.inventory)) / "hosts" / h.name
+                host.check_host(inv, h, folder)
+            except (inventory.InventoryError, pki.CredentialError) as exc:
+                raise CliError(str(exc)) from None
+            return host.main(inv, h, folder, args.runs, restart=args.restart)
+    except (ScenarioError, CliError, zconf.ConfigError) as exc:
         print(f"mavswarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except ZError as exc:
+        print(f"mavswarm {args.command}: error: {zconf.session_error(args, exc)}", file=sys.stderr)
+        return 2
     raise AssertionError(args.command)  # pragma: no cover
 
 

@@ -74,13 +74,31 @@ def namespace():
     return f"t{uuid.uuid4().hex[:10]}"
 
 
-def start_router(procs: Procs) -> str:
-    """Start a router on a free loopback port and wait for its ready line; returns the endpoint."""
+def wait_ready_line(p: subprocess.Popen, log: Path, timeout: float = 30.0) -> str:
+    """Wait for a router's "ready" line in the file its stdout goes to (Zenoh logs there as long as it runs,
+    so never to a pipe nobody drains); returns the file's text."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        text = log.read_text() if log.exists() else ""
+        if "mavswarm router ready" in text:
+            return text
+        if p.poll() is not None:
+            raise AssertionError(f"router exited {p.returncode}: {text} {p.stderr.read().decode() if p.stderr else ''}")
+        time.sleep(0.02)
+    raise AssertionError(f"router not ready within {timeout} s")
+
+
+def start_router(procs: Procs, args: list[str] | None = None, log: Path | None = None) -> str:
+    """Start a router (on a free loopback port unless ``args`` say otherwise) and wait for its ready line;
+    returns the endpoint it listens on."""
+    import tempfile
+
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    p = procs.start(["router", "--listen", endpoint], stdout=subprocess.PIPE)
-    line = p.stdout.readline().decode()
-    assert "ready" in line, f"router did not start: {line!r} {p.stderr.read().decode() if p.poll() is not None else ''}"
-    return endpoint
+    log = log or Path(tempfile.mkdtemp(prefix="router")) / "router.log"
+    with open(log, "wb") as out:
+        p = procs.start(["router", *(args or ["--listen", endpoint])], stdout=out)
+    text = wait_ready_line(p, log)
+    return text.split("listening on ", 1)[1].split(";", 1)[0] if args else endpoint
 
 
 def leftover(tag: str) -> list[str]:

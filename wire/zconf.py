@@ -36,10 +36,12 @@ def make_config(
     Clients connect to ``connect`` (default the local router); nothing is discovered implicitly, so
     which process talks to which is exactly what the flags say.
     """
-    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
+    conf = load_file(config_file) if config_file else zenoh.Config()
+    if config_file is None or mode != "client":
+        # a config file chooses its own mode (a generated client config stays a client)
+        conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    if mode == "client" and not connect:
+    if mode == "client" and not connect and not (config_file and json.loads(conf.get_json("connect/endpoints"))):
         connect = [DEFAULT_ROUTER]
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
@@ -48,5 +50,42 @@ def make_config(
     return conf
 
 
+class ConfigError(ValueError):
+    """A Zenoh config file that cannot be used; the message names the file."""
+
+
+def load_file(path: Path) -> zenoh.Config:
+    if not Path(path).is_file():
+        raise ConfigError(f"--config {path}: no such file")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"--config {path}: not a Zenoh config Zenoh accepts: {exc}") from None
+
+
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return make_config(args.zenoh_mode, args.connect, args.listen, args.config)
+
+
+def session_error(args: argparse.Namespace, exc: Exception) -> str:
+    """What to tell a user whose Zenoh session could not open: where to, as whom, and why it may be."""
+    text = str(exc).split(" at /")[0].strip()
+    if "Unable to connect" not in text:
+        return f"Zenoh: {text}"
+    where, who = ", ".join(getattr(args, "connect", None) or []), ""
+    if getattr(args, "config", None):
+        try:
+            conf = load_file(args.config)
+            where = where or ", ".join(json.loads(conf.get_json("connect/endpoints")) or [])
+            cert = json.loads(conf.get_json("transport/link/tls/connect_certificate"))
+            if cert:
+                from cryptography import x509
+                from cryptography.x509.oid import NameOID
+
+                c = x509.load_pem_x509_certificate(Path(cert).read_bytes())
+                cn = c.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+                who = f" as {cn[0].value if cn else '?'} ({cert})"
+        except (ConfigError, OSError, ValueError):
+            pass
+    return (f"cannot open a Zenoh session to {where or DEFAULT_ROUTER}{who}: the router is not reachable or refused "
+            f"the credentials (its log names the reason: expired, unknown issuer, no certificate)")

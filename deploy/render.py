@@ -1,0 +1,286 @@
+"""``mavswarm deploy render``: an inventory -> what Zenoh, systemd and docker compose take, for each host.
+
+Written under ``OUT``::
+
+    inventory.toml                 the inventory rendered (a copy)
+    authority/ca.pem, ca.key       the deployment's certificate authority: keep ca.key off the vehicles
+    operator/                      the operator's key, certificate and client config (a ground station)
+    hosts/<host>/
+        ca.pem                     the authority's certificate (what every session trusts)
+        router.json5               the host's Zenoh router: mutual TLS, its links, the access control
+        certs/<identity>.pem/.key  one key pair per identity on the host (router-<host>, world, agent-<i>, ...)
+        zenoh/<identity>.json5     each process's client config (mutual TLS to the host's router)
+        scenario.toml              the scenario, when it is a file
+        systemd/*.service          mavswarm-router, -world, -recorder, the template mavswarm-agent@.service
+        compose.yaml               the same processes for docker compose (host networking)
+
+Paths inside the configs are absolute: those of ``OUT/hosts/<host>`` or, with ``install_dir``, of
+``install_dir/<host>`` where the folder will be copied on that host. Rendering again keeps the authority
+(deployed hosts keep trusting it) and issues new certificates.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from deploy import pki
+from deploy.inventory import OPERATOR, Host, Inventory, agent_identity, router_identity
+from mavswarm.scenario import BUILTIN
+
+ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+LEASE_MS = 3000  # a silent link is declared dead after this (Zenoh's default is 10 s)
+
+
+@dataclass(frozen=True)
+class Role:
+    """What one identity may do, as key expressions: the access-control policy is derived from this."""
+
+    publish: tuple[str, ...] = ()  # may put
+    subscribe: tuple[str, ...] = ()  # may receive
+    tokens: tuple[str, ...] = ()  # may declare these liveliness tokens
+    watch: tuple[str, ...] = ()  # may see these liveliness tokens
+
+
+def roles(inv: Inventory) -> dict[str, Role]:
+    ns = inv.namespace
+    out = {
+        "world": Role(publish=(f"{ns}/world/**", f"{ns}/agent/*/sensors", f"{ns}/agent/*/camera/**"),
+                      subscribe=(f"{ns}/agent/*/setpoint",), tokens=(f"{ns}/alive/world",), watch=(f"{ns}/alive/**",)),
+        "recorder": Role(subscribe=(f"{ns}/**",), tokens=(f"{ns}/alive/recorder",), watch=(f"{ns}/alive/**",)),
+        # the operator is the ground station: it follows the run (mavswarm run's follower) and replays
+        # recordings into the namespace, so it may publish and read everything
+        OPERATOR: Role(publish=(f"{ns}/**",), subscribe=(f"{ns}/**",),
+                       tokens=(f"{ns}/alive/launcher", f"{ns}/alive/replay", f"{ns}/alive/replay/**"),
+                       watch=(f"{ns}/alive/**",)),
+    }
+    for i in range(inv.agents):
+        out[agent_identity(i)] = Role(publish=(f"{ns}/agent/{i}/setpoint", f"{ns}/agent/{i}/status"),
+                                      subscribe=(f"{ns}/agent/{i}/sensors", f"{ns}/agent/{i}/camera/**"),
+                                      tokens=(f"{ns}/alive/agent/{i}",), watch=(f"{ns}/alive/world",))
+    return out
+
+
+def access_control(inv: Inventory) -> dict:
+    """Zenoh's ``access_control`` section: deny by default; each identity's role allowed, by certificate
+    common name. Ingress rules (what a process sends the router) and egress rules (what the router sends it)
+    are separate, so a process may only send what it may publish and only receive what it may read."""
+    ns = inv.namespace
+    rules: list[dict] = [{"id": "routers", "permission": "allow", "flows": ["ingress", "egress"],
+                          "messages": ALL_MESSAGES, "key_exprs": ["**"]}]
+    subjects: list[dict] = [{"id": "routers", "cert_common_names": [router_identity(h.name) for h in inv.hosts]}]
+    policies: list[dict] = [{"id": "routers", "rules": ["routers"], "subjects": ["routers"]}]
+    for ident, role in roles(inv).items():
+        ids = []
+
+        def rule(suffix: str, flow: str, messages: list[str], key_exprs: tuple[str, ...]) -> None:
+            if key_exprs:
+                rules.append({"id": f"{ident}-{suffix}", "permission": "allow", "flows": [flow], "messages": messages,
+                              "key_exprs": list(key_exprs)})
+                ids.append(f"{ident}-{suffix}")
+
+        # from the process
+        rule("publish", "ingress", ["put", "delete"], role.publish)
+        rule("subscribe", "ingress", ["declare_subscriber"], role.subscribe)
+        rule("token", "ingress", ["liveliness_token"], role.tokens)
+        rule("watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], role.watch)
+        # to the process: the data it reads, the tokens it watches, and who subscribes in the namespace (a
+        # publisher needs to hear of its subscribers)
+        rule("receive", "egress", ["put", "delete"], role.subscribe)
+        rule("see", "egress", ["liveliness_token", "reply"], role.watch)
+        rule("interest", "egress", ["declare_subscriber"], (f"{ns}/**",))
+        subjects.append({"id": ident, "cert_common_names": [ident]})
+        policies.append({"id": ident, "rules": ids, "subjects": [ident]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def _tls(root: Path, ident: str, *, listen: bool) -> dict:
+    t = {"root_ca_certificate": str(root / "ca.pem"), "enable_mtls": True,
+         "connect_private_key": str(root / "certs" / f"{ident}.key"),
+         "connect_certificate": str(root / "certs" / f"{ident}.pem"), "verify_name_on_connect": True,
+         "close_link_on_expiration": True}
+    if listen:
+        t["listen_private_key"] = t["connect_private_key"]
+        t["listen_certificate"] = t["connect_certificate"]
+    return t
+
+
+def _transport(tls: dict) -> dict:
+    return {"link": {"tls": tls, "tx": {"lease": LEASE_MS, "keep_alive": 4}}}
+
+
+def router_config(inv: Inventory, host: Host, root: Path) -> dict:
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [host.endpoint]},
+        "connect": {"endpoints": [p.endpoint for p in inv.peers_of(host.name)]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": _transport(_tls(root, router_identity(host.name), listen=True)),
+        "access_control": access_control(inv),
+    }
+
+
+def client_config(host: Host, root: Path, ident: str) -> dict:
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [host.endpoint]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": _transport(_tls(root, ident, listen=False)),
+    }
+
+
+def scenario_arg(inv: Inventory, root: Path) -> str:
+    return inv.scenario if inv.scenario in BUILTIN else str(root / "scenario.toml")
+
+
+def commands(inv: Inventory, host: Host, root: Path, mavswarm: list[str], record_out: str | None = None) -> dict[str, list[str]]:
+    """Each process of ``host``: its name -> argv (``mavswarm`` is how to run the CLI)."""
+    sc = scenario_arg(inv, root)
+    common = ["--namespace", inv.namespace]
+
+    def conf(ident: str) -> list[str]:
+        return ["--config", str(root / "zenoh" / f"{ident}.json5")]
+
+    out = {"router": mavswarm + ["router", "--config", str(root / "router.json5")]}
+    if host.recorder:
+        scen = inv.load_scenario()
+        facts = {"scenario": scen.name, "seed": scen.run.seed, "agents": inv.agents, "mode": inv.mode, "vehicles": "sim",
+                 "duration_s": scen.run.duration_s, "inventory": inv.path.name}
+        rec = mavswarm + ["record", "--attach", str(root / "scenario.toml")]
+        rec += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
+        rec += ["--out", record_out] if record_out else []
+        out["recorder"] = rec + common + conf("recorder")
+    if host.world:
+        world = mavswarm + ["world", "--scenario", sc, "--agents", str(inv.agents), "--mode", inv.mode]
+        world += ["--await", "recorder"] if any(h.recorder for h in inv.hosts) else []
+        out["world"] = world + common + conf("world")
+    for i in host.agents:
+        out[agent_identity(i)] = mavswarm + ["agent", "--id", str(i), "--scenario", sc, "--agents", str(inv.agents),
+                                             "--exit-with-world"] + common + conf(agent_identity(i))
+    return out
+
+
+def _dump(path: Path, obj: dict, header: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"// {header}\n// Generated by mavswarm deploy render; JSON is valid JSON5.\n" + json.dumps(obj, indent=2) + "\n")
+
+
+def render(inv: Inventory, out: Path, install_dir: Path | None = None, exe: str = "/usr/local/bin/mavswarm") -> list[Path]:
+    """Write everything the deployment needs under ``out``; returns the host folders."""
+    out = out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "inventory.toml").write_text(inv.source)
+    ca_cert, ca_key = out / "authority" / "ca.pem", out / "authority" / "ca.key"
+    if ca_cert.exists() and ca_key.exists():
+        ca = pki.load_authority(ca_cert, ca_key)
+    else:
+        ca = pki.new_authority(f"mavswarm {inv.namespace} authority")
+        pki.save_authority(ca, ca_cert, ca_key)
+    folders = []
+    for host in inv.hosts:
+        folder = out / "hosts" / host.name
+        root = (install_dir / host.name) if install_dir else folder
+        if (folder / "certs").exists():
+            shutil.rmtree(folder / "certs")  # identities moved elsewhere must not linger here
+        folder.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(ca_cert, folder / "ca.pem")
+        # what the processes fly (a scenario file) or what the recorder attaches (always)
+        (folder / "scenario.toml").write_text(inv.load_scenario().source)
+        rid = router_identity(host.name)
+        pki.issue(ca, rid, folder / "certs" / f"{rid}.pem", folder / "certs" / f"{rid}.key", days=inv.cert_days,
+                  addresses=(host.address,), dns=(host.name,))
+        _dump(folder / "router.json5", router_config(inv, host, root), f"Zenoh router of host {host.name} ({rid})")
+        for ident in host.identities():
+            pki.issue(ca, ident, folder / "certs" / f"{ident}.pem", folder / "certs" / f"{ident}.key", days=inv.cert_days)
+            _dump(folder / "zenoh" / f"{ident}.json5", client_config(host, root, ident),
+                  f"Zenoh client config of {ident} on host {host.name}")
+        _systemd(inv, host, root, folder / "systemd", exe)
+        _compose(inv, host, root, folder / "compose.yaml")
+        folders.append(folder)
+    # the operator's credentials: a client of the world's host router, from wherever the operator sits
+    op = out / "operator"
+    op_root = (install_dir / "operator") if install_dir else op
+    op.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(ca_cert, op / "ca.pem")
+    pki.issue(ca, OPERATOR, op / "certs" / f"{OPERATOR}.pem", op / "certs" / f"{OPERATOR}.key", days=inv.cert_days)
+    _dump(op / "zenoh" / f"{OPERATOR}.json5", client_config(inv.world_host, op_root, OPERATOR),
+          f"Zenoh client config of the operator (connects to host {inv.world_host.name})")
+    return folders
+
+
+def _systemd(inv: Inventory, host: Host, root: Path, folder: Path, exe: str) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("*.service"):
+        old.unlink()
+    cmds = commands(inv, host, root, [exe])
+    unit = """\
+[Unit]
+Description={desc}
+{deps}
+[Service]
+Type=simple
+WorkingDirectory={root}
+ExecStart={cmd}
+Restart={restart}
+RestartSec=1
+KillSignal=SIGINT
+TimeoutStopSec=10
+StandardOutput=journal
+StandardError=journal
+
+[Install]
+WantedBy=multi-user.target
+"""
+    after = "After=network-online.target\nWants=network-online.target\n"
+    dep = "After=network-online.target mavswarm-router.service\nWants=network-online.target\nRequires=mavswarm-router.service\n"
+    (folder / "mavswarm-router.service").write_text(unit.format(
+        desc=f"mavswarm Zenoh router of host {host.name}", deps=after, root=root, cmd=" ".join(cmds["router"]),
+        restart="always"))
+    if host.world:
+        (folder / "mavswarm-world.service").write_text(unit.format(
+            desc="mavswarm world", deps=dep, root=root, cmd=" ".join(cmds["world"]), restart="on-failure"))
+    if host.recorder:
+        (folder / "mavswarm-recorder.service").write_text(unit.format(
+            desc="mavswarm recorder (MCAP in its working directory's runs/)", deps=dep, root=root,
+            cmd=" ".join(cmds["recorder"]), restart="on-failure"))
+    if host.agents:
+        i0 = host.agents[0]
+        template = " ".join(cmds[agent_identity(i0)])
+        template = template.replace(f"--id {i0} ", "--id %i ").replace(f"{agent_identity(i0)}.json5", "agent-%i.json5")
+        (folder / "mavswarm-agent@.service").write_text(unit.format(
+            desc="mavswarm agent %i", deps=dep, root=root, cmd=template, restart="on-failure"))
+
+
+def _yaml_list(items: list[str]) -> str:
+    return "[" + ", ".join(json.dumps(s) for s in items) + "]"
+
+
+def _compose(inv: Inventory, host: Host, root: Path, path: Path) -> None:
+    from mavswarm import __version__
+
+    cmds = commands(inv, host, root, [])
+    lines = [f"# docker compose for host {host.name}: its Zenoh router and its mavswarm processes.",
+             "# Build the image once from the repository: docker build -t mavswarm:" + __version__ + " .",
+             f"name: mavswarm-{host.name}",
+             "services:"]
+    for name, argv in cmds.items():
+        lines += [f"  {name}:",
+                  f"    image: mavswarm:{__version__}",
+                  "    network_mode: host",
+                  f"    restart: {'unless-stopped' if name == 'router' else 'on-failure'}",
+                  f"    working_dir: {json.dumps(str(root))}",
+                  f"    command: {_yaml_list(argv)}",
+                  "    volumes:",
+                  f"      - {json.dumps(f'{root}:{root}:ro')}"]
+        if name == "recorder":
+            lines.append(f"      - {json.dumps(f'{root}/runs:{root}/runs')}")
+        if name != "router":
+            lines += ["    depends_on:", "      - router"]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def default_out(inventory: Path) -> Path:
+    return inventory.with_name(inventory.stem + ".deploy")

@@ -1,0 +1,223 @@
+"""Inventory -> generated files: Zenoh configs Zenoh itself accepts, certificates, access control, systemd
+units systemd accepts, a compose file a YAML parser reads; bad inventories and credentials refused."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+import zenoh
+from cryptography import x509
+
+from conftest import leftover, run_cli
+from deploy import pki
+from deploy.inventory import load_inventory
+from deploy.render import access_control, roles
+
+INV = """\
+version = 1
+namespace = "{ns}"
+scenario = "exp4"
+port = 7447
+
+[[host]]
+name = "ground"
+address = "192.0.2.10"
+world = true
+recorder = true
+
+[[host]]
+name = "mav-a"
+address = "192.0.2.11"
+agents = [0, 1, 2, 3, 4]
+
+[[host]]
+name = "mav-b"
+address = "192.0.2.12"
+port = 7448
+agents = [5, 6, 7, 8, 9]
+"""
+
+
+def json5(path: Path) -> dict:
+    return json.loads("\n".join(line for line in path.read_text().splitlines() if not line.startswith("//")))
+
+
+@pytest.fixture
+def rendered(tmp_path, namespace):
+    inv = tmp_path / "swarm.toml"
+    inv.write_text(INV.format(ns=namespace))
+    r = run_cli("deploy", "render", str(inv), "--out", str(tmp_path / "out"), "--mavswarm", shutil.which("true") or "/bin/true")
+    assert r.returncode == 0, r.stderr
+    return inv, tmp_path / "out"
+
+
+def test_init_writes_an_inventory_that_renders(tmp_path):
+    inv = tmp_path / "inventory.toml"
+    r = run_cli("deploy", "init", str(inv))
+    assert r.returncode == 0, r.stderr
+    assert load_inventory(inv).agents == 10
+    assert run_cli("deploy", "init", str(inv)).returncode == 2  # never overwrites silently
+    r = run_cli("deploy", "render", str(inv))
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "inventory.deploy" / "hosts" / "mav-b" / "router.json5").is_file()
+
+
+def test_render_writes_configs_zenoh_accepts_with_mutual_tls_and_links(rendered):
+    inv, out = rendered
+    hosts = out / "hosts"
+    assert sorted(p.name for p in hosts.iterdir()) == ["ground", "mav-a", "mav-b"]
+    for h in ("ground", "mav-a", "mav-b"):
+        zenoh.Config.from_file(str(hosts / h / "router.json5"))  # Zenoh's own parser and validation
+        for f in (hosts / h / "zenoh").iterdir():
+            zenoh.Config.from_file(str(f))
+    # a mesh: each router connects to those listed before it, over mutual TLS on its address
+    assert json5(hosts / "ground" / "router.json5")["connect"]["endpoints"] == []
+    assert json5(hosts / "mav-a" / "router.json5")["connect"]["endpoints"] == ["tls/192.0.2.10:7447"]
+    b = json5(hosts / "mav-b" / "router.json5")
+    assert b["connect"]["endpoints"] == ["tls/192.0.2.10:7447", "tls/192.0.2.11:7447"]
+    assert b["listen"]["endpoints"] == ["tls/192.0.2.12:7448"]
+    tls = b["transport"]["link"]["tls"]
+    assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True
+    assert b["access_control"]["enabled"] and b["access_control"]["default_permission"] == "deny"
+    # each process on a host is a client of that host's router, under its own identity
+    a3 = json5(hosts / "mav-a" / "zenoh" / "agent-3.json5")
+    assert a3["mode"] == "client" and a3["connect"]["endpoints"] == ["tls/192.0.2.11:7447"]
+    assert a3["transport"]["link"]["tls"]["connect_certificate"].endswith("mav-a/certs/agent-3.pem")
+    assert not (hosts / "mav-a" / "zenoh" / "agent-5.json5").exists()
+    assert not (hosts / "mav-a" / "certs" / "world.key").exists()
+    # the operator connects to the world's host
+    op = json5(out / "operator" / "zenoh" / "operator.json5")
+    assert op["connect"]["endpoints"] == ["tls/192.0.2.10:7447"]
+
+
+def test_certificates_name_their_identity_and_routers_their_address(rendered):
+    inv, out = rendered
+    ca = out / "authority" / "ca.pem"
+    certs = out / "hosts" / "mav-a" / "certs"
+    for ident in ("router-mav-a", "agent-0", "agent-4"):
+        pki.check_identity(certs / f"{ident}.pem", certs / f"{ident}.key", ca, ident)
+    router = x509.load_pem_x509_certificate((certs / "router-mav-a.pem").read_bytes())
+    san = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["192.0.2.11"]
+    assert "mav-a" in san.get_values_for_type(x509.DNSName)
+    with pytest.raises(pki.CredentialError, match="is for 'agent-0', not 'agent-1'"):
+        pki.check_identity(certs / "agent-0.pem", certs / "agent-0.key", ca, "agent-1")
+    with pytest.raises(pki.CredentialError, match="does not belong"):
+        pki.check_identity(certs / "agent-0.pem", certs / "agent-1.key", ca, "agent-0")
+    # rendering again keeps the authority that deployed hosts trust
+    before = ca.read_bytes()
+    assert run_cli("deploy", "render", str(inv), "--out", str(out)).returncode == 0
+    assert ca.read_bytes() == before
+    pki.check_identity(certs / "agent-0.pem", certs / "agent-0.key", ca, "agent-0")
+
+
+def test_access_control_gives_each_agent_only_its_own_keys(tmp_path, namespace):
+    inv_path = tmp_path / "i.toml"
+    inv_path.write_text(INV.format(ns=namespace))
+    inv = load_inventory(inv_path)
+    r = roles(inv)
+    a3 = r["agent-3"]
+    assert a3.publish == (f"{namespace}/agent/3/setpoint", f"{namespace}/agent/3/status")
+    assert a3.subscribe == (f"{namespace}/agent/3/sensors", f"{namespace}/agent/3/camera/**")
+    assert a3.tokens == (f"{namespace}/alive/agent/3",)
+    assert r["recorder"].publish == () and r["recorder"].subscribe == (f"{namespace}/**",)
+    assert f"{namespace}/agent/*/sensors" in r["world"].publish and r["world"].subscribe == (f"{namespace}/agent/*/setpoint",)
+    acl = access_control(inv)
+    by_id = {rule["id"]: rule for rule in acl["rules"]}
+    pol = {p["id"]: p for p in acl["policies"]}
+    assert {s["id"]: s["cert_common_names"] for s in acl["subjects"]}["agent-3"] == ["agent-3"]
+    # what agent 3 may send the router: its setpoint and status, nothing of agent 4's
+    ingress_puts = [by_id[i] for i in pol["agent-3"]["rules"] if "put" in by_id[i]["messages"] and by_id[i]["flows"] == ["ingress"]]
+    assert [k for rule in ingress_puts for k in rule["key_exprs"]] == list(a3.publish)
+    assert all(rule["permission"] == "allow" for rule in acl["rules"])
+
+
+def test_systemd_units_verify_and_compose_parses(rendered):
+    inv, out = rendered
+    sysd = out / "hosts" / "mav-a" / "systemd"
+    assert sorted(p.name for p in sysd.iterdir()) == ["mavswarm-agent@.service", "mavswarm-router.service"]
+    unit = (sysd / "mavswarm-agent@.service").read_text()
+    assert "--id %i " in unit and "agent-%i.json5" in unit and "Restart=on-failure" in unit
+    if shutil.which("systemd-analyze"):
+        inst = sysd.parent / "verify"
+        inst.mkdir()
+        shutil.copyfile(sysd / "mavswarm-agent@.service", inst / "mavswarm-agent@3.service")
+        shutil.copyfile(sysd / "mavswarm-router.service", inst / "mavswarm-router.service")
+        ground = out / "hosts" / "ground" / "systemd"
+        units = [inst / "mavswarm-agent@3.service", inst / "mavswarm-router.service",
+                 ground / "mavswarm-world.service", ground / "mavswarm-recorder.service"]
+        r = subprocess.run(["systemd-analyze", "verify", *map(str, units)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    compose = yaml.safe_load((out / "hosts" / "ground" / "compose.yaml").read_text())
+    services = compose["services"]
+    assert set(services) == {"router", "world", "recorder"}
+    assert services["router"]["restart"] == "unless-stopped" and services["world"]["restart"] == "on-failure"
+    assert services["world"]["network_mode"] == "host" and services["world"]["depends_on"] == ["router"]
+    assert services["world"]["command"][0] == "world" and "--config" in services["world"]["command"]
+    b = yaml.safe_load((out / "hosts" / "mav-b" / "compose.yaml").read_text())["services"]
+    assert set(b) == {"router"} | {f"agent-{i}" for i in range(5, 10)}
+
+
+BAD = [
+    ('core = "nowhere"\n', "core 'nowhere' is not a host"),
+    ("agents = 11\n", "agents 10 are placed on no host"),
+    ("colour = 1\n", "unknown field 'colour'"),
+    ("version = 2\n", "version 2 is not supported"),
+    ('mode = "warp"\n', "mode 'warp': allowed: lockstep, realtime"),
+]
+
+
+@pytest.mark.parametrize("prefix, message", BAD)
+def test_render_refuses_a_bad_inventory_naming_the_field(tmp_path, prefix, message):
+    text = INV.format(ns="t").replace("version = 1\n", "") if prefix.startswith("version") else INV.format(ns="t")
+    inv = tmp_path / "bad.toml"
+    inv.write_text(prefix + text)
+    r = run_cli("deploy", "render", str(inv), "--out", str(tmp_path / "out"))
+    assert r.returncode == 2 and message in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("agents = [5, 6, 7, 8, 9]", "agents = [4, 5, 6, 7, 8, 9]", "agent 4 is placed twice (also on host 'mav-a')"),
+    ("agents = [5, 6, 7, 8, 9]", "agents = [5, 6, 7, 8]", "agents 9 are placed on no host"),
+    ("agents = [5, 6, 7, 8, 9]", "agents = [5, 6, 7, 8, 9, 10]", "agent 10 does not exist"),
+    ('address = "192.0.2.12"\nport = 7448', 'address = "192.0.2.11"\nport = 7447', "address 192.0.2.11 port 7447 is already host 'mav-a'"),
+    ('address = "192.0.2.12"', 'address = "mav-b.local"', "expected an IPv4 or IPv6 address"),
+    ('name = "mav-b"', 'name = "mav-a"', "another host has this name"),
+    ("world = true\n", "", "no host runs the world"),
+])
+def test_render_refuses_bad_hosts(tmp_path, old, new, message):
+    inv = tmp_path / "bad.toml"
+    text = INV.format(ns="t")
+    assert old in text
+    inv.write_text(text.replace(old, new))
+    r = run_cli("deploy", "render", str(inv), "--out", str(tmp_path / "out"))
+    assert r.returncode == 2 and message in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_host_refuses_missing_or_mismatched_credentials_and_starts_nothing(rendered, namespace):
+    inv, out = rendered
+    certs = out / "hosts" / "mav-a" / "certs"
+
+    def host(name: str = "mav-a"):
+        return run_cli("host", "--inventory", str(inv), "--name", name, "--dir", str(out), timeout=60)
+
+    r = host("mav-z")
+    assert r.returncode == 2 and "no host named 'mav-z'" in r.stderr, r.stderr
+    shutil.copyfile(certs / "agent-1.pem", certs / "agent-2.pem")
+    r = host()
+    assert r.returncode == 2 and "agent-2.pem: the certificate is for 'agent-1', not 'agent-2'" in r.stderr, r.stderr
+    (certs / "agent-2.pem").unlink()
+    r = host()
+    assert r.returncode == 2 and "agent-2.pem: missing certificate file" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1
+    inv.write_text(inv.read_text().replace("agents = [5, 6, 7, 8, 9]", "agents = [5, 6, 7, 8, 9]\nrecorder = false"))
+    r = host()
+    assert r.returncode == 2 and "rendered from another version" in r.stderr, r.stderr
+    assert leftover(str(out)) == []

@@ -1,0 +1,217 @@
+"""The generated security, enforced by a real Zenoh router: mutual TLS refuses whoever has no valid
+certificate from the deployment's authority, and access control keeps each identity to its role (an agent
+reads only its own sensors and commands only its own vehicle; the recorder publishes nothing).
+
+Every session here is opened with the configs `mavswarm deploy render` wrote, not hand-written ones."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import queue
+import re
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from deploy import pki
+from tests.conftest import free_port, run_cli, start_router
+
+WAIT_S = 20.0  # the longest a message that must arrive may take (a loaded 2-core machine)
+
+
+def json5(path: Path) -> dict:
+    return json.loads("\n".join(line for line in path.read_text().splitlines() if not line.startswith("//")))
+
+
+class Deployment:
+    def __init__(self, out: Path, ns: str, router_log: Path):
+        self.out, self.ns, self.router_log = out, ns, router_log
+        self.host = out / "hosts" / "solo"
+
+    def config(self, ident: str, cert: Path | None = None, key: Path | None = None, *, no_cert: bool = False) -> zenoh.Config:
+        folder = self.out / "operator" if ident == "operator" else self.host
+        d = json5(folder / "zenoh" / f"{ident}.json5")
+        tls = d["transport"]["link"]["tls"]
+        if cert is not None:
+            tls["connect_certificate"], tls["connect_private_key"] = str(cert), str(key)
+        if no_cert:  # a plain TLS client: it checks the router, but has nothing to show
+            del tls["connect_certificate"], tls["connect_private_key"]
+            tls["enable_mtls"] = False
+        d["connect"]["timeout_ms"] = 5000
+        return zenoh.Config.from_json5(json.dumps(d))
+
+    def authority(self) -> pki.Authority:
+        return pki.load_authority(self.out / "authority" / "ca.pem", self.out / "authority" / "ca.key")
+
+
+@pytest.fixture
+def deployment(tmp_path, namespace, procs):
+    port = free_port()
+    inv = tmp_path / "solo.toml"
+    inv.write_text(f'version = 1\nnamespace = "{namespace}"\nscenario = "exp4"\nagents = 3\n'
+                   f'[[host]]\nname = "solo"\naddress = "127.0.0.1"\nport = {port}\nworld = true\nrecorder = true\n'
+                   f'agents = [0, 1, 2]\n')
+    out = tmp_path / "out"
+    r = run_cli("deploy", "render", str(inv), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    log = tmp_path / "router.log"
+    start_router(procs, ["--config", str(out / "hosts" / "solo" / "router.json5"), "--log-denied"], log)
+    return Deployment(out, namespace, log)
+
+
+def subscribe(session: zenoh.Session, key: str) -> queue.Queue:
+    q: queue.Queue = queue.Queue()
+    session.declare_subscriber(key, lambda s: q.put((str(s.key_expr), s.payload.to_bytes())))
+    return q
+
+
+def put_until_received(pub: zenoh.Session, key: str, got: queue.Queue) -> None:
+    """Put on ``key`` until it arrives at ``got`` (subscriptions take a moment to reach the router)."""
+    deadline = time.monotonic() + WAIT_S
+    while time.monotonic() < deadline:
+        pub.put(key, b"probe")
+        try:
+            k, _ = got.get(timeout=0.2)
+            if k == key:
+                return
+        except queue.Empty:
+            pass
+    raise AssertionError(f"{key} never arrived: the allowed path is broken")
+
+
+def drain(q: queue.Queue, payloads: bool = False) -> list:
+    out = []
+    while True:
+        try:
+            item = q.get_nowait()
+        except queue.Empty:
+            return out
+        out.append(item if payloads else item[0])
+
+
+def denied(d: Deployment, ident: str, what: str, key: str) -> bool:
+    """Whether Zenoh's router logged that ``ident`` is unauthorized to ``what`` (a regex: Zenoh names the
+    decision per message or per cached resource) on ``key``."""
+    pattern = re.compile(rf"CertCommonName\({re.escape(ident)}\).* is unauthorized to {what} on {re.escape(key)}$")
+    return any(pattern.search(line) for line in d.router_log.read_text().splitlines())
+
+
+SUBSCRIBE = r"Declare(/Undeclare)? Subscriber \(ingress\)"
+PUT = r"Put \(ingress\)"
+
+
+def test_an_agent_reads_only_its_own_sensors(deployment):
+    d, ns = deployment, deployment.ns
+    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("agent-1")) as a1:
+        own = subscribe(a1, f"{ns}/agent/1/sensors")
+        other = subscribe(a1, f"{ns}/agent/2/**")
+        truth = subscribe(a1, f"{ns}/world/truth")
+        put_until_received(world, f"{ns}/agent/1/sensors", own)
+        for _ in range(20):
+            world.put(f"{ns}/agent/2/sensors", b"not yours")
+            world.put(f"{ns}/agent/2/camera/0", b"not yours")
+            world.put(f"{ns}/world/truth", b"not yours")
+        put_until_received(world, f"{ns}/agent/1/sensors", own)  # sent after the others on the same link
+        assert drain(other) == [] and drain(truth) == []
+    # Zenoh's router refused the subscriptions themselves
+    assert denied(d, "agent-1", SUBSCRIBE, f"{ns}/agent/2/**")
+    assert denied(d, "agent-1", SUBSCRIBE, f"{ns}/world/truth")
+
+
+def test_an_agent_cannot_command_another_vehicle(deployment):
+    d, ns = deployment, deployment.ns
+    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("recorder")) as rec, \
+            zenoh.open(d.config("agent-1")) as a1:
+        at_world = subscribe(world, f"{ns}/agent/*/setpoint")
+        at_recorder = subscribe(rec, f"{ns}/**")
+        put_until_received(a1, f"{ns}/agent/1/setpoint", at_world)
+        for _ in range(10):
+            a1.put(f"{ns}/agent/2/setpoint", b"crash")
+            a1.put(f"{ns}/world/truth", b"forged")
+        put_until_received(a1, f"{ns}/agent/1/setpoint", at_world)
+        seen = drain(at_world)
+        assert f"{ns}/agent/2/setpoint" not in seen
+        deadline = time.monotonic() + WAIT_S
+        while f"{ns}/agent/1/setpoint" not in drain(at_recorder) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        a1.put(f"{ns}/agent/1/setpoint", b"last")
+        put_until_received(a1, f"{ns}/agent/1/setpoint", at_recorder)
+        assert not {f"{ns}/agent/2/setpoint", f"{ns}/world/truth"} & set(drain(at_recorder))
+    assert denied(d, "agent-1", PUT, f"{ns}/agent/2/setpoint")
+    assert denied(d, "agent-1", PUT, f"{ns}/world/truth")
+
+
+def test_the_recorder_cannot_publish(deployment):
+    d, ns = deployment, deployment.ns
+    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("operator")) as op, \
+            zenoh.open(d.config("recorder")) as rec, zenoh.open(d.config("agent-0")) as a0:
+        at_world = subscribe(world, f"{ns}/agent/*/setpoint")
+        at_agent = subscribe(a0, f"{ns}/agent/0/sensors")
+        put_until_received(op, f"{ns}/agent/0/setpoint", at_world)  # the operator may: the path works
+        put_until_received(op, f"{ns}/agent/0/sensors", at_agent)
+        for _ in range(10):
+            rec.put(f"{ns}/agent/0/setpoint", b"x")
+            rec.put(f"{ns}/agent/0/sensors", b"x")
+        put_until_received(op, f"{ns}/agent/0/sensors", at_agent)
+        put_until_received(op, f"{ns}/agent/0/setpoint", at_world)
+        assert b"x" not in [p for _, p in drain(at_world, payloads=True) + drain(at_agent, payloads=True)]
+    assert denied(d, "recorder", PUT, f"{ns}/agent/0/setpoint")
+
+
+def test_sessions_without_valid_credentials_are_refused_and_the_router_lives_on(deployment, tmp_path):
+    d, ns = deployment, deployment.ns
+    now = dt.datetime.now(dt.timezone.utc)
+    ca = d.authority()
+    pki.issue(ca, "agent-1", tmp_path / "old.pem", tmp_path / "old.key", not_before=now - dt.timedelta(days=30),
+              not_after=now - dt.timedelta(days=1))
+    other = pki.new_authority("somebody else's authority")
+    pki.issue(other, "agent-1", tmp_path / "rogue.pem", tmp_path / "rogue.key")
+    cases = {
+        "no certificate": d.config("agent-1", no_cert=True),
+        "expired": d.config("agent-1", tmp_path / "old.pem", tmp_path / "old.key"),
+        "another authority": d.config("agent-1", tmp_path / "rogue.pem", tmp_path / "rogue.key"),
+    }
+    for what, conf in cases.items():
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            zenoh.open(conf).close()
+    log = d.router_log.read_text()
+    assert "peer sent no certificates" in log
+    assert "certificate expired" in log
+    assert "UnknownIssuer" in log
+    # the router took no harm: a valid identity still flies
+    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("agent-1")) as a1:
+        put_until_received(world, f"{ns}/agent/1/sensors", subscribe(a1, f"{ns}/agent/1/sensors"))
+
+
+def test_an_identity_the_policy_does_not_name_gets_nothing(deployment, tmp_path):
+    """A certificate from the deployment's own authority with a name the inventory does not know (a spare
+    vehicle, a stolen signing step) may connect, and is denied everything."""
+    d, ns = deployment, deployment.ns
+    pki.issue(d.authority(), "mallory", tmp_path / "m.pem", tmp_path / "m.key")
+    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("agent-0", tmp_path / "m.pem", tmp_path / "m.key")) as m, \
+            zenoh.open(d.config("agent-0")) as a0:
+        stolen = subscribe(m, f"{ns}/**")
+        own = subscribe(a0, f"{ns}/agent/0/sensors")
+        at_world = subscribe(world, f"{ns}/agent/*/setpoint")
+        put_until_received(world, f"{ns}/agent/0/sensors", own)
+        for _ in range(5):
+            m.put(f"{ns}/agent/0/setpoint", b"x")
+        put_until_received(a0, f"{ns}/agent/0/setpoint", at_world)
+        put_until_received(world, f"{ns}/agent/0/sensors", own)
+        # only its own puts, delivered inside its own session, never anything through the router
+        assert {item for item in drain(stolen, payloads=True)} <= {(f"{ns}/agent/0/setpoint", b"x")}
+        assert (f"{ns}/agent/0/setpoint", b"x") not in drain(at_world, payloads=True)
+
+
+def test_a_refused_process_says_who_it_was_and_exits_2(deployment, tmp_path):
+    d = deployment
+    conf = json5(d.host / "zenoh" / "agent-1.json5")
+    conf["transport"]["link"]["tls"]["root_ca_certificate"] = str(tmp_path / "nothing.pem")
+    bad = tmp_path / "bad.json5"
+    bad.write_text(json.dumps(conf))
+    r = run_cli("agent", "--id", "1", "--scenario", "exp4", "--config", str(bad), "--namespace", d.ns, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "mavswarm agent: error:" in r.stderr and "as agent-1" in r.stderr, r.stderr
