@@ -189,20 +189,29 @@ class AgentNode:
 
 
 def main(conf: zenoh.Config, agent_id: int, scenario: Scenario, ns: str, exit_with_world: bool = False,
-         status_every: int = 3, every_frame: bool = False) -> int:
+         status_every: int = 3, every_frame: bool = False, world_grace_s: float = 0.0) -> int:
     with zenoh.open(conf) as session:
         node = AgentNode(session, agent_id, scenario, ns, status_every, every_frame)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, _raise_shutdown)
         watcher = None
         if exit_with_world:
-            seen = threading.Event()
+            seen, present = threading.Event(), threading.Event()
+
+            def leave_unless_back() -> None:
+                if not present.is_set():
+                    os.kill(os.getpid(), signal.SIGTERM)  # wakes the main thread out of its receive
 
             def on_world(sample: zenoh.Sample) -> None:
                 if sample.kind == zenoh.SampleKind.PUT:
                     seen.set()
+                    present.set()
                 elif seen.is_set():
-                    os.kill(os.getpid(), signal.SIGTERM)  # wakes the main thread out of its receive
+                    present.clear()
+                    # across machines the token also goes when a link does: wait that long for it to come back
+                    timer = threading.Timer(world_grace_s, leave_unless_back)
+                    timer.daemon = True
+                    timer.start()
 
             watcher = session.liveliness().declare_subscriber(keys.alive_world(ns), on_world, history=True)
         log.info("agent %d up on %s", agent_id, keys.sensors(ns, agent_id))

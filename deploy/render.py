@@ -32,7 +32,11 @@ from mavswarm.scenario import BUILTIN
 
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
-LEASE_MS = 3000  # a silent link is declared dead after this (Zenoh's default is 10 s)
+# A router declares its links dead after this much silence (Zenoh's default is 10 s): a host cut off is
+# noticed within 2 s, its agents' liveliness tokens go, and a lockstep world stops waiting for them. Keep-
+# alives go every lease / 4. Client sessions keep Zenoh's default lease, so a busy process is not dropped.
+LEASE_MS = 2000
+WORLD_GRACE_S = 10.0  # an agent leaves when the world's token stayed away this long (not at a link outage)
 
 
 @dataclass(frozen=True)
@@ -108,8 +112,11 @@ def _tls(root: Path, ident: str, *, listen: bool) -> dict:
     return t
 
 
-def _transport(tls: dict) -> dict:
-    return {"link": {"tls": tls, "tx": {"lease": LEASE_MS, "keep_alive": 4}}}
+def _transport(tls: dict, lease: bool) -> dict:
+    link: dict = {"tls": tls}
+    if lease:
+        link["tx"] = {"lease": LEASE_MS, "keep_alive": 4}
+    return {"link": link}
 
 
 def router_config(inv: Inventory, host: Host, root: Path) -> dict:
@@ -118,7 +125,7 @@ def router_config(inv: Inventory, host: Host, root: Path) -> dict:
         "listen": {"endpoints": [host.endpoint]},
         "connect": {"endpoints": [p.endpoint for p in inv.peers_of(host.name)]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": _transport(_tls(root, router_identity(host.name), listen=True)),
+        "transport": _transport(_tls(root, router_identity(host.name), listen=True), lease=True),
         "access_control": access_control(inv),
     }
 
@@ -128,7 +135,7 @@ def client_config(host: Host, root: Path, ident: str) -> dict:
         "mode": "client",
         "connect": {"endpoints": [host.endpoint]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": _transport(_tls(root, ident, listen=False)),
+        "transport": _transport(_tls(root, ident, listen=False), lease=False),
     }
 
 
@@ -159,7 +166,8 @@ def commands(inv: Inventory, host: Host, root: Path, mavswarm: list[str], record
         out["world"] = world + common + conf("world")
     for i in host.agents:
         out[agent_identity(i)] = mavswarm + ["agent", "--id", str(i), "--scenario", sc, "--agents", str(inv.agents),
-                                             "--exit-with-world"] + common + conf(agent_identity(i))
+                                             "--exit-with-world", "--world-grace", repr(WORLD_GRACE_S)]
+        out[agent_identity(i)] += common + conf(agent_identity(i))
     return out
 
 

@@ -53,6 +53,16 @@ def positive_float(text: str) -> float:
     return v
 
 
+def nonnegative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number >= 0") from None
+    if not (v >= 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"{text} is not a number >= 0")
+    return v
+
+
 def port_number(text: str) -> int:
     try:
         v = int(text)
@@ -154,6 +164,9 @@ def build_parser() -> Parser:
     agent.add_argument("--scenario", default="sim1", help="scenario whose rules/sensor parameters to use")
     agent.add_argument("--agents", type=positive_int, default=None, help="swarm size, when it differs from the scenario's")
     agent.add_argument("--exit-with-world", action="store_true", help="exit when the world's liveliness token goes")
+    agent.add_argument("--world-grace", type=nonnegative_float, default=0.0, metavar="S",
+                       help="with --exit-with-world: exit only when the token stayed away S seconds (a link that "
+                            "comes back within S is an outage, not the end of the run; default 0)")
     agent.add_argument("--status-every", type=positive_int, default=3, metavar="K",
                        help="publish AgentStatus every K-th frame (default 3: 10 Hz at a 30 Hz camera)")
     agent.add_argument("--every-frame", action="store_true",
@@ -299,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.id >= sc.swarm.agents:
                 raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
             return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every,
-                             args.every_frame)
+                             args.every_frame, args.world_grace)
         if args.command == "vehicle":
             from vehicle import node as vnode
             from vehicle.bridge import BridgeConfig

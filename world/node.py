@@ -112,12 +112,17 @@ class WorldNode:
         self.stop = threading.Event()
         self.alive: set[int] = set()
         self.others: set[str] = set()
+        # On the wall clock a camera frame is never waited for: a frame a link cannot take now is dropped (the
+        # next one replaces it 33 ms later), so one agent host cut off cannot stall the world and every other
+        # MAV behind Zenoh's blocked queue. In lockstep every frame must arrive (BLOCK) and the world waits anyway.
+        reliable = mode == "lockstep" and mavlink is None
         if mavlink is None:
-            self.pub_sensors = [codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True) for i in range(self.n)]
+            self.pub_sensors = [codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True, reliable=reliable)
+                                for i in range(self.n)]
         else:
             # the bridges take each MAV's own state from its autopilot: the world gives them what the cameras see
-            self.pub_sensors = [codec.declare(session, keys.camera_detections(ns, i), pb.CameraDetections, realtime=True)
-                                for i in range(self.n)]
+            self.pub_sensors = [codec.declare(session, keys.camera_detections(ns, i), pb.CameraDetections, realtime=True,
+                                              reliable=False) for i in range(self.n)]
         self.pub_truth = codec.declare(session, keys.truth(ns), PosesInFrame)
         self.pub_scene = codec.declare(session, keys.scene(ns), SceneUpdate)  # 10 Hz: BLOCK, so recordings are whole
         self.pub_tf = codec.declare(session, keys.tf(ns), FrameTransforms)

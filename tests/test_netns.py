@@ -1,0 +1,269 @@
+"""Several hosts on one machine: Linux network namespaces joined by veth pairs and a bridge, each running
+`mavswarm host` with its own router, secured by the configs `mavswarm deploy render` wrote.
+
+The world and the recorder run on host 1, agents 0-4 on host 2 and 5-9 on host 3. The addresses are the
+benchmarking range 198.18.0.0/24 on a bridge this test creates and deletes; nothing leaves the machine.
+Where namespaces cannot be made (not root, no CAP_NET_ADMIN) the tests skip and say why."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from tests.conftest import ROOT, run_cli
+from wire.gen.mavswarm.v1 import messages_pb2 as pb
+
+SUBNET = "198.18.0"
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+
+
+class Net:
+    """Namespaces ms<tag>1..N with eth0 = 198.18.0.k, bridged in the root namespace (198.18.0.254)."""
+
+    def __init__(self, hosts: int):
+        self.tag = uuid.uuid4().hex[:4]
+        self.names = [f"ms{self.tag}{k}" for k in range(1, hosts + 1)]
+        self.bridge = f"msb{self.tag}"
+        self.made: list[str] = []
+
+    def address(self, k: int) -> str:
+        return f"{SUBNET}.{k}"
+
+    def up(self) -> None:
+        steps = [("link", "add", self.bridge, "type", "bridge"), ("addr", "add", f"{SUBNET}.254/24", "dev", self.bridge),
+                 ("link", "set", self.bridge, "up")]
+        for args in steps:
+            self._do(*args)
+        for k, ns in enumerate(self.names, 1):
+            self._do("netns", "add", ns)
+            self.made.append(ns)
+            veth = f"msv{self.tag}{k}"
+            self._do("link", "add", veth, "type", "veth", "peer", "name", "eth0", "netns", ns)
+            self._do("link", "set", veth, "master", self.bridge)
+            self._do("link", "set", veth, "up")
+            self._do("-n", ns, "addr", "add", f"{self.address(k)}/24", "dev", "eth0")
+            self._do("-n", ns, "link", "set", "eth0", "up")
+            self._do("-n", ns, "link", "set", "lo", "up")
+
+    def _do(self, *args: str) -> None:
+        r = _ip(*args)
+        if r.returncode != 0:
+            raise RuntimeError(f"ip {' '.join(args)}: {r.stderr.strip()}")
+
+    def link(self, k: int, up: bool) -> None:
+        self._do("-n", self.names[k - 1], "link", "set", "eth0", "up" if up else "down")
+
+    def down(self) -> None:
+        for ns in self.made:
+            _ip("netns", "del", ns)  # its veth end goes with it, and the peer in the bridge too
+        _ip("link", "del", self.bridge)
+
+
+@pytest.fixture(scope="module")
+def net():
+    if os.geteuid() != 0:
+        pytest.skip("network namespaces need root (CAP_NET_ADMIN); run as root to test several hosts")
+    n = Net(3)
+    try:
+        n.up()
+    except (RuntimeError, FileNotFoundError, subprocess.TimeoutExpired) as exc:
+        n.down()
+        pytest.skip(f"network namespaces are not permitted here: {exc}")
+    yield n
+    n.down()
+
+
+class Hosts:
+    """`mavswarm host` processes, one per namespace; all are stopped at teardown."""
+
+    def __init__(self):
+        self.procs: list[tuple[str, subprocess.Popen, Path]] = []
+
+    def start(self, net: Net, k: int, name: str, inv: Path, out: Path, runs: Path) -> None:
+        err = runs / f"host-{name}.err"
+        runs.mkdir(parents=True, exist_ok=True)
+        with open(err, "wb") as f:
+            p = subprocess.Popen(["ip", "netns", "exec", net.names[k - 1], sys.executable, "-m", "mavswarm", "host",
+                                  "--inventory", str(inv), "--name", name, "--dir", str(out), "--runs", str(runs)],
+                                 cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=f,
+                                 start_new_session=True)
+        self.procs.append((name, p, err))
+
+    def wait(self, timeout: float) -> dict[str, int]:
+        deadline = time.monotonic() + timeout
+        codes = {}
+        for name, p, err in self.procs:
+            try:
+                codes[name] = p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                raise AssertionError(f"host {name} still running after {timeout} s: {err.read_text()[-2000:]}") from None
+        return codes
+
+    def stop(self) -> None:
+        for _, p, _ in self.procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        for _, p, _ in self.procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+@pytest.fixture
+def hosts():
+    h = Hosts()
+    yield h
+    h.stop()
+
+
+def inventory(tmp_path: Path, net: Net, ns: str, mode: str, port: int, extra: str = "") -> tuple[Path, Path]:
+    inv = tmp_path / "swarm.toml"
+    inv.write_text(f"""version = 1
+namespace = "{ns}"
+scenario = "exp4"
+mode = "{mode}"
+port = {port}
+{extra}
+
+[[host]]
+name = "ground"
+address = "{net.address(1)}"
+world = true
+recorder = true
+
+[[host]]
+name = "mav-a"
+address = "{net.address(2)}"
+agents = [0, 1, 2, 3, 4]
+
+[[host]]
+name = "mav-b"
+address = "{net.address(3)}"
+agents = [5, 6, 7, 8, 9]
+""")
+    out = tmp_path / "deploy"
+    r = run_cli("deploy", "render", str(inv), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return inv, out
+
+
+def start_all(hosts: Hosts, net: Net, inv: Path, out: Path, runs: Path) -> None:
+    for k, name in enumerate(("ground", "mav-a", "mav-b"), 1):
+        hosts.start(net, k, name, inv, out, runs)
+
+
+def analyze(runs: Path) -> tuple[Path, dict]:
+    files = sorted(runs.glob("*.mcap"))
+    assert len(files) == 1, list(runs.iterdir())
+    r = run_cli("analyze", str(files[0]), "--out", str(runs / "analysis"), timeout=300)
+    assert r.returncode == 0, r.stderr
+    return files[0], json.loads((runs / "analysis" / "metrics.json").read_text())
+
+
+def operator_session(out: Path, timeout: float = 60.0) -> zenoh.Session:
+    """A session with the operator's identity to host 1's router, once that router is up."""
+    deadline = time.monotonic() + timeout
+    while True:
+        conf = zenoh.Config.from_file(str(out / "operator" / "zenoh" / "operator.json5"))
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def test_three_hosts_fly_exp4_secured_and_the_first_records_every_agent(net, hosts, tmp_path, namespace):
+    inv, out = inventory(tmp_path, net, namespace, "lockstep", 7447)
+    runs = tmp_path / "runs"
+    start_all(hosts, net, inv, out, runs)
+    codes = hosts.wait(600)
+    assert codes == {"ground": 0, "mav-a": 0, "mav-b": 0}, {n: e.read_text()[-1500:] for n, _, e in hosts.procs}
+    mcap, m = analyze(runs)
+    assert m["agents"] == 10 and m["collisions"] == 0 and m["final_components"] == 1, m
+    with open(mcap, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    for i in range(10):  # every agent's keys, recorded on host 1 through the routers of hosts 2 and 3
+        assert {f"{namespace}/agent/{i}/{k}" for k in ("sensors", "setpoint", "status")} <= topics, sorted(topics)
+
+
+def test_a_host_cut_off_holds_and_rejoins_while_the_rest_flies_on(net, hosts, tmp_path, namespace):
+    """Host 2's link goes down for 3 s mid-flight (lockstep, the inventory's default). Its routers' links
+    expire after the 2 s lease, its agents' tokens go, and the world stops waiting for them: host 3's agents
+    fly on while host 2's vehicles hold position (failsafe). When the link returns, host 2's agents rejoin
+    and the swarm ends as one component, without a collision."""
+    inv, out = inventory(tmp_path, net, namespace, "lockstep", 7450)
+    runs = tmp_path / "runs"
+    start_all(hosts, net, inv, out, runs)
+    got: queue.Queue = queue.Queue()
+    with operator_session(out) as op:
+        subs = [op.declare_subscriber(k, lambda s: got.put((time.monotonic(), str(s.key_expr), s.payload.to_bytes())))
+                for k in (f"{namespace}/world/clock", f"{namespace}/agent/*/setpoint", f"{namespace}/world/events")]
+        log: list[tuple[float, str, bytes]] = []
+
+        def take(until: float, stop=lambda item: False) -> bool:
+            while time.monotonic() < until:
+                try:
+                    item = got.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                log.append(item)
+                if stop(item):
+                    return True
+            return False
+
+        def sim_time(item) -> float:
+            return pb.Clock.FromString(item[2]).header.stamp_ns * 1e-9 if item[1].endswith("/world/clock") else 0.0
+
+        assert take(time.monotonic() + 300, lambda it: sim_time(it) >= 8.0), "the run did not reach t = 8 s"
+        cut = time.monotonic()
+        net.link(2, up=False)
+        take(cut + 3.0)
+        net.link(2, up=True)
+        back = time.monotonic()
+        finished = take(back + 240, lambda it: it[1].endswith("/world/events")
+                        and pb.WorldEvent.FromString(it[2]).kind == pb.EVENT_KIND_RUN_FINISHED)
+        for s in subs:
+            s.undeclare()
+    assert finished, "the run did not finish"
+    codes = hosts.wait(120)
+    assert codes == {"ground": 0, "mav-a": 0, "mav-b": 0}, {n: e.read_text()[-1500:] for n, _, e in hosts.procs}
+
+    setpoints = [(it[0], int(it[1].split("/")[-2])) for it in log if it[1].endswith("/setpoint")]
+    clock = [(it[0], sim_time(it)) for it in log if it[1].endswith("/world/clock")]
+    gaps = [(b[0] - a[0], b[0]) for a, b in zip(clock, clock[1:]) if cut - 1 < a[0] < back + 1]
+    stall, resumed = max(gaps)
+    assert stall < STALL_BOUND_S, f"the world stalled {stall:.2f} s"
+    flown = [s for t, s in clock if resumed <= t < back]
+    assert flown and max(flown) - min(flown) > 0.5, f"the world did not fly on during the cut: {flown}"
+    # from when the world stopped waiting until the link came back: host 3's agents only
+    during = {i for t, i in setpoints if resumed <= t < back}
+    assert during == set(range(5, 10)), f"agents heard during the cut: {sorted(during)}"
+    after = {i for t, i in setpoints if t > back}
+    assert set(range(5)) <= after, f"host 2's agents did not rejoin: {sorted(after)}"
+    events = [pb.WorldEvent.FromString(it[2]) for it in log if it[1].endswith("/world/events")]
+    held = {i for e in events if e.kind == pb.EVENT_KIND_FAILSAFE_ENTERED for i in e.agents}
+    assert held == set(range(5)), f"failsafe: {sorted(held)}"
+    _, m = analyze(runs)
+    assert m["collisions"] == 0 and m["final_components"] == 1, m
+
+
+# the longest a lockstep world waits for a host that was cut off: the routers' 2 s lease (render.LEASE_MS),
+# then one re-send of the unanswered frames (1 s), with a margin for a loaded machine
+STALL_BOUND_S = 4.5
