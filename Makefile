@@ -30,6 +30,7 @@ test-slow: $(TEST_STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/lockstep_rtf.py
 	$(BIN)/python bench/vehicle_bridge.py
+	$(BIN)/python bench/security_cost.py
 
 bench-record: $(STAMP)
 	$(BIN)/python bench/recorder_throughput.py

@@ -238,11 +238,18 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_signal)
-    common = ["--connect", listen, "--namespace", ns]
+    secure = _secure(args, sc, listen, ns, out) if args.secure else None
+
+    def common(ident: str) -> list[str]:
+        """How process ``ident`` reaches the router: plain TCP, or mutual TLS as its own identity."""
+        if secure is None:
+            return ["--connect", listen, "--namespace", ns]
+        return ["--config", str(secure / "zenoh" / f"{ident}.json5"), "--namespace", ns]
+
     try:
         warm_up_kernels()
-        router = group.start("router", _python_cmd() + ["router", "--listen", listen], logs / "router.log",
-                             boost=True)
+        router_args = ["router", "--listen", listen] if secure is None else ["router", "--config", str(secure / "router.json5")]
+        router = group.start("router", _python_cmd() + router_args, logs / "router.log", boost=True)
         wait_router(router, 30.0)
         awaited = ["--await", "launcher"]
         if args.record:
@@ -250,11 +257,11 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                      "duration_s": sc.run.duration_s, "mavswarm_version": __version__, "host": socket.gethostname()}
             rec_cmd = _python_cmd() + ["record", "--out", str(out / "run.mcap"), "--attach", str(out / "scenario.toml")]
             rec_cmd += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
-            group.start("recorder", rec_cmd + common, logs / "recorder.log")
+            group.start("recorder", rec_cmd + common("recorder"), logs / "recorder.log")
             awaited += ["--await", "recorder"]
         world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
-                                     "--mode", args.mode] + awaited + common
+                                     "--mode", args.mode] + awaited + common("world")
         mavlink = args.vehicles == "mavlink"
         if mavlink:
             mav_port = free_udp_ports(n)
@@ -267,13 +274,13 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
             # one bridge per MAV, as on each MAV's companion computer: the world's autopilot i talks to UDP port + i
             vehicles = [group.start(f"vehicle{i}", _python_cmd() + [
                 "vehicle", "--id", str(i), "--mavlink", f"udpin:127.0.0.1:{mav_port + i}", "--flavour", args.flavour,
-                "--scenario", scenario_arg, "--agents", str(n), "--heartbeat-timeout", str(args.ready_timeout)] + common,
+                "--scenario", scenario_arg, "--agents", str(n), "--heartbeat-timeout", str(args.ready_timeout)] + common(f"vehicle-{i}"),
                 logs / f"vehicle{i}.log") for i in range(n)]
         # agents run at a lower CPU priority than the world and the router: on one machine they share the
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
         agents = [group.start(f"agent{i}", nice + _python_cmd() + ["agent", "--id", str(i), "--scenario", scenario_arg,
-                                                                   "--agents", str(n), "--exit-with-world"] + common,
+                                                                   "--agents", str(n), "--exit-with-world"] + common(f"agent-{i}"),
                               logs / f"agent{i}.log")
                   for i in range(n)]
         if args.pin and hasattr(os, "sched_setaffinity"):
@@ -285,7 +292,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                         os.sched_setaffinity(a.proc.pid, {cpus[i % len(cpus)]})
                     except OSError:
                         pass
-        conf = zconf.make_config("client", [listen])
+        conf = zconf.make_config("client", [listen]) if secure is None else \
+            zconf.make_config("client", None, None, secure.parent.parent / "operator" / "zenoh" / "operator.json5")
         with zenoh.open(conf) as session:
             result = _follow(args, sc, session, ns, group, world, agents, kill, vehicles)
         metrics, wall_ok, obs, died = result
@@ -317,6 +325,37 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         except (IndexError, ValueError, KeyError):
             print("  recording: the recorder did not report (see logs/recorder.err.log)")
     return 0 if wall_ok and not died else 1
+
+
+def _secure(args, sc: Scenario, listen: str, ns: str, out: Path) -> Path:
+    """``--secure``: the run as a one-host deployment (``OUT/secure``): mutual TLS on the router's port,
+    a certificate per process and the access control of ``mavswarm deploy render``. Returns the host's
+    folder of generated files."""
+    from deploy.inventory import InventoryError, load_inventory
+    from deploy.render import render
+
+    if args.vehicles == "mavlink":
+        raise LaunchError("--secure flies simulated vehicles only for now: vehicle bridges have no identities in "
+                          "the inventory yet; leave out --secure or --vehicles mavlink")
+    proto, _, addr = listen.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto != "tcp" or host.strip("[]") not in ("127.0.0.1", "localhost", "::1"):
+        raise LaunchError(f"--listen {listen}: with --secure give a loopback tcp/127.0.0.1:PORT (the router "
+                          f"listens with mutual TLS there)")
+    folder = out / "secure"
+    folder.mkdir(parents=True, exist_ok=True)
+    inv_path = folder / "inventory.toml"
+    agents = ", ".join(str(i) for i in range(sc.swarm.agents))
+    inv_path.write_text(
+        f"# mavswarm run --secure: this run as a one-host deployment\nversion = 1\nnamespace = \"{ns}\"\n"
+        f"scenario = \"{(out / 'scenario.toml').resolve()}\"\nagents = {sc.swarm.agents}\nmode = \"{args.mode}\"\n"
+        f"cert_days = 1\n\n[[host]]\nname = \"local\"\naddress = \"127.0.0.1\"\nport = {int(port)}\nworld = true\n"
+        f"recorder = {'true' if args.record else 'false'}\nagents = [{agents}]\n")
+    try:
+        render(load_inventory(inv_path), folder / "deploy")
+    except InventoryError as exc:
+        raise LaunchError(str(exc)) from None
+    return folder / "deploy" / "hosts" / "local"
 
 
 def died_lines(died: dict[str, tuple[float | None, int]], out: Path, logs: Path) -> list[str]:

@@ -33,9 +33,9 @@ from mavswarm.scenario import BUILTIN
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
 # A router declares its links dead after this much silence (Zenoh's default is 10 s): a host cut off is
-# noticed within 2 s, its agents' liveliness tokens go, and a lockstep world stops waiting for them. Keep-
+# noticed within 1.5 s, its agents' liveliness tokens go, and a lockstep world stops waiting for them. Keep-
 # alives go every lease / 4. Client sessions keep Zenoh's default lease, so a busy process is not dropped.
-LEASE_MS = 2000
+LEASE_MS = 1500
 WORLD_GRACE_S = 10.0  # an agent leaves when the world's token stayed away this long (not at a link outage)
 
 

@@ -137,6 +137,9 @@ def build_parser() -> Parser:
     run.add_argument("--agent-nice", type=nonnegative_int, default=None, metavar="N",
                      help="run agents at this nice level, below the world and router (default 10 in lockstep, "
                           "0 in realtime and with MAVLink vehicles, where nobody waits for a late agent)")
+    run.add_argument("--secure", action="store_true",
+                     help="mutual TLS and access control as on several machines: a certificate per process, "
+                          "each allowed only its own keys (files in OUT/secure)")
     run.add_argument("--no-pin", dest="pin", action="store_false",
                      help="do not pin each agent process to one core (pinning keeps caches warm)")
 

@@ -205,7 +205,7 @@ def test_three_hosts_fly_exp4_secured_and_the_first_records_every_agent(net, hos
 
 def test_a_host_cut_off_holds_and_rejoins_while_the_rest_flies_on(net, hosts, tmp_path, namespace):
     """Host 2's link goes down for 3 s mid-flight (lockstep, the inventory's default). Its routers' links
-    expire after the 2 s lease, its agents' tokens go, and the world stops waiting for them: host 3's agents
+    expire after the 1.5 s lease, its agents' tokens go, and the world stops waiting for them: host 3's agents
     fly on while host 2's vehicles hold position (failsafe). When the link returns, host 2's agents rejoin
     and the swarm ends as one component, without a collision."""
     inv, out = inventory(tmp_path, net, namespace, "lockstep", 7450)
@@ -257,6 +257,8 @@ def test_a_host_cut_off_holds_and_rejoins_while_the_rest_flies_on(net, hosts, tm
     assert during == set(range(5, 10)), f"agents heard during the cut: {sorted(during)}"
     after = {i for t, i in setpoints if t > back}
     assert set(range(5)) <= after, f"host 2's agents did not rejoin: {sorted(after)}"
+    rejoined = min(t for t, i in setpoints if t > back and i < 5) - back
+    print(f"world stalled {stall:.2f} s after the cut; host 2's agents back {rejoined:.2f} s after the link")
     events = [pb.WorldEvent.FromString(it[2]) for it in log if it[1].endswith("/world/events")]
     held = {i for e in events if e.kind == pb.EVENT_KIND_FAILSAFE_ENTERED for i in e.agents}
     assert held == set(range(5)), f"failsafe: {sorted(held)}"
@@ -264,6 +266,6 @@ def test_a_host_cut_off_holds_and_rejoins_while_the_rest_flies_on(net, hosts, tm
     assert m["collisions"] == 0 and m["final_components"] == 1, m
 
 
-# the longest a lockstep world waits for a host that was cut off: the routers' 2 s lease (render.LEASE_MS),
+# the longest a lockstep world waits for a host that was cut off: the routers' 1.5 s lease (render.LEASE_MS),
 # then one re-send of the unanswered frames (1 s), with a margin for a loaded machine
 STALL_BOUND_S = 4.5

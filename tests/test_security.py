@@ -215,3 +215,36 @@ def test_a_refused_process_says_who_it_was_and_exits_2(deployment, tmp_path):
     r = run_cli("agent", "--id", "1", "--scenario", "exp4", "--config", str(bad), "--namespace", d.ns, timeout=60)
     assert r.returncode == 2, r.stderr
     assert "mavswarm agent: error:" in r.stderr and "as agent-1" in r.stderr, r.stderr
+
+
+def test_run_secure_flies_with_a_certificate_per_process(tmp_path, namespace):
+    from tests.conftest import fly
+
+    out = tmp_path / "run"
+    r = fly(out, namespace, "--scenario", "exp4", "--agents", "3", "--duration", "3", "--secure")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["agents"] == 3 and m["collisions"] == 0 and m["localization_samples"] > 0, m
+    assert "0 dropped, 0 gaps" in r.stdout
+    host = out / "secure" / "deploy" / "hosts" / "local"
+    router = json5(host / "router.json5")
+    assert router["listen"]["endpoints"][0].startswith("tls/127.0.0.1:")
+    assert router["access_control"]["enabled"] is True
+    assert sorted(p.stem for p in (host / "zenoh").iterdir()) == ["agent-0", "agent-1", "agent-2", "recorder", "world"]
+    agent_log = (out / "logs" / "agent1.log").parent / "agent1.err.log"
+    assert "frames 90" in agent_log.read_text()  # 3 s at 30 Hz, every frame through mutual TLS
+
+
+def test_a_process_with_an_expired_certificate_says_so(deployment, tmp_path):
+    d = deployment
+    now = dt.datetime.now(dt.timezone.utc)
+    pki.issue(d.authority(), "agent-1", tmp_path / "old.pem", tmp_path / "old.key", not_before=now - dt.timedelta(days=30),
+              not_after=now - dt.timedelta(days=1))
+    conf = json5(d.host / "zenoh" / "agent-1.json5")
+    tls = conf["transport"]["link"]["tls"]
+    tls["connect_certificate"], tls["connect_private_key"] = str(tmp_path / "old.pem"), str(tmp_path / "old.key")
+    bad = tmp_path / "expired.json5"
+    bad.write_text(json.dumps(conf))
+    r = run_cli("agent", "--id", "1", "--scenario", "exp4", "--config", str(bad), "--namespace", d.ns, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "as agent-1" in r.stderr and "not now (expired" in r.stderr, r.stderr
+    assert "certificate expired" in d.router_log.read_text()  # and the router says why it refused

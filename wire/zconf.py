@@ -85,7 +85,31 @@ def session_error(args: argparse.Namespace, exc: Exception) -> str:
                 c = x509.load_pem_x509_certificate(Path(cert).read_bytes())
                 cn = c.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
                 who = f" as {cn[0].value if cn else '?'} ({cert})"
+                why = _credential_problem(c, json.loads(conf.get_json("transport/link/tls/root_ca_certificate")))
+                if why:
+                    return f"cannot open a Zenoh session to {where}{who}: {why}"
         except (ConfigError, OSError, ValueError):
             pass
     return (f"cannot open a Zenoh session to {where or DEFAULT_ROUTER}{who}: the router is not reachable or refused "
             f"the credentials (its log names the reason: expired, unknown issuer, no certificate)")
+
+
+def _credential_problem(cert, ca_path: str | None) -> str | None:
+    """What is wrong with a session's own certificate, when something visibly is (the router says no more
+    than that it refused): not valid now, or not issued by the authority the config trusts."""
+    import datetime as dt
+
+    from cryptography import x509
+
+    now = dt.datetime.now(dt.timezone.utc)
+    if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
+        return (f"the certificate is valid {cert.not_valid_before_utc:%Y-%m-%d %H:%M} to "
+                f"{cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC, not now (expired or not yet valid); render it again")
+    if ca_path:
+        try:
+            cert.verify_directly_issued_by(x509.load_pem_x509_certificate(Path(ca_path).read_bytes()))
+        except OSError:
+            return f"the authority's certificate {ca_path} cannot be read"
+        except Exception:  # noqa: BLE001 - cryptography raises several kinds for a wrong issuer
+            return f"the certificate is not issued by the authority {ca_path} the config trusts"
+    return None
