@@ -36,7 +36,7 @@ class RuleParams:
     goal_arrival_radius: float = 3.0  # [m] inside it the goal pull falls linearly to 0; 0 = eq. (5) literally
     saturation: str = "prioritized"  # "prioritized" (in the order of ``priority``) or "uniform" (scale F_swarm)
     # prioritized order (Reynolds 1987): close neighbours, obstacles, the other neighbours, the goal
-    n_ref: float = 6.0  # [-] F_ind beyond d_close is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally
+    n_ref: float = 3.0  # [-] F_ind beyond d_close is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally
     d_close: float = 0.7  # [m] neighbours nearer than this act at full strength and first (collision avoidance)
 
 
