@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/lockstep_rtf.py
 	$(BIN)/python bench/vehicle_bridge.py
 	$(BIN)/python bench/security_cost.py
+	$(BIN)/python bench/world_scaling.py
 
 bench-record: $(STAMP)
 	$(BIN)/python bench/recorder_throughput.py
