@@ -153,7 +153,7 @@ def main() -> None:
             for p in procs:
                 p.terminate()
                 p.wait()
-    print(f"\n| transport | frame -> setpoint round trip p50 [us] | p99 [us] | host steal [%] |")
+    print("\n| transport | frame -> setpoint round trip p50 [us] | p99 [us] | host steal [%] |")
     print("|---|---:|---:|---:|")
     for name, xs in results.items():
         print(f"| {name} | {statistics.median(xs):.0f} | {pct(xs, 0.99):.0f} | {steal:.1f} |")

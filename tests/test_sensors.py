@@ -140,3 +140,42 @@ def test_vectorised_model_matches_brute_force():
             got.add((i, j))
     assert got == brute_force_visible(NOISELESS, x, obst)
     assert len(got) > 50
+
+
+def _occluded_reference(L, r, mask, radius):
+    """The padded (N, M, M) test the compiled kernel replaced (what detect computed before)."""
+    r_safe = np.where(mask & (r > 1e-9), r, 1.0)
+    u = L / r_safe[:, :, None]
+    tt = u @ np.swapaxes(L, 1, 2)
+    perp2 = (r**2)[:, None, :] - tt**2
+    blocks = mask[:, None, :] & (tt > 0) & (tt < r[:, :, None] - 1e-6) & (perp2 < radius**2)
+    idx = np.arange(L.shape[1])
+    blocks[:, idx, idx] = False
+    return blocks.any(axis=2)
+
+
+@pytest.mark.parametrize("layout", ["block", "random", "line"])
+def test_compiled_occlusion_equals_the_tensor_test(layout):
+    from world import kernel
+
+    rng = np.random.default_rng(5)
+    if layout == "block":  # a dense crowd: most candidates hidden behind the first shell
+        g = np.arange(6) * 0.5
+        x = np.array([(a, b, c) for a in g for b in g for c in g]) + rng.normal(0, 0.02, (216, 3))
+    elif layout == "random":
+        x = rng.uniform(-3, 3, (80, 3))
+    else:  # collinear: every MAV hides the ones behind it
+        x = np.c_[np.arange(12) * 0.7, np.zeros(12), np.zeros(12)]
+    n = x.shape[0]
+    L = np.zeros((n, n - 1, 3))
+    for i in range(n):
+        L[i] = np.delete(x, i, axis=0) - x[i]
+    mask = rng.random((n, n - 1)) > 0.1
+    L[~mask] = 0.0
+    r = np.linalg.norm(L, axis=2)
+    want = _occluded_reference(L, r, mask, 0.15)
+    got = kernel.occluded(L, r, mask, 0.15, mask)
+    assert want.any() and (~want & mask).any()
+    assert np.array_equal(got, want)
+    some = mask & (rng.random(mask.shape) > 0.5)  # only where asked, the same answers
+    assert np.array_equal(kernel.occluded(L, r, mask, 0.15, some), want & some)

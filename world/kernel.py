@@ -176,6 +176,47 @@ def advance(x, v, R, W, rotor, x_d, v_d, yaw_d, failsafe, hold, a_cmd, A, A_inv,
                     R[i, r, c] = 1.5 * Rn[r, c] - 0.5 * (Rn[r, 0] * E[0, c] + Rn[r, 1] * E[1, c] + Rn[r, 2] * E[2, c])
 
 
+@njit(cache=True)
+def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want: np.ndarray) -> np.ndarray:
+    """(N, M) bool, computed where ``want`` (the candidates still visible otherwise; False elsewhere):
+    candidate j of observer i is hidden by another candidate k of i, i.e. k lies ahead on
+    the ray i -> j (0 < t < r_j - 1e-6, t = u_j . L_k) within ``radius`` of it (r_k^2 - t^2 < radius^2).
+
+    The same test as the padded (N, M, M) tensor of ``SensorModel.detect``, pair by pair with two exits: per
+    observer the candidates are visited nearest first and the first occluder found ends the search for j;
+    and no k with r_k^2 >= r_j^2 + radius^2 can block j (then t^2 > r_j^2), so the search stops there. In a
+    dense crowd a far MAV is hidden by one of the first shell and the cost per pair stays a few tests.
+    """
+    n, m = r.shape
+    out = np.zeros((n, m), np.bool_)
+    rad2 = radius * radius
+    for i in range(n):
+        order = np.argsort(np.where(mask[i], r[i], np.inf))
+        cnt = 0
+        for q in range(m):
+            if mask[i, order[q]]:
+                cnt += 1
+        for a in range(cnt):
+            j = order[a]
+            rj = r[i, j]
+            if rj <= 1e-9 or not want[i, j]:
+                continue
+            ux, uy, uz = L[i, j, 0] / rj, L[i, j, 1] / rj, L[i, j, 2] / rj
+            reach = rj * rj + rad2
+            for b in range(cnt):
+                k = order[b]
+                rk2 = r[i, k] * r[i, k]
+                if rk2 >= reach:
+                    break
+                if k == j:
+                    continue
+                t = ux * L[i, k, 0] + uy * L[i, k, 1] + uz * L[i, k, 2]
+                if t > 0.0 and t < rj - 1e-6 and rk2 - t * t < rad2:
+                    out[i, j] = True
+                    break
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) ``advance`` with the types the world uses, before the run starts."""
     from world.autopilot import AutopilotParams
@@ -188,3 +229,4 @@ def warm_up() -> None:
     rotor = np.full((1, 4), vp.mass * G / 4)
     advance(x, v, R, W, rotor, x_d, v_d, np.zeros(1), np.zeros(1, np.bool_), hold, a, mixer.A, mixer.A_inv,
             params_vector(vp, app, G, 0.002), 0.002, 1)
+    occluded(np.zeros((1, 1, 3)), np.zeros((1, 1)), np.zeros((1, 1), np.bool_), 0.1, np.zeros((1, 1), np.bool_))

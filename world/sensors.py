@@ -102,6 +102,8 @@ class SensorModel:
         """
         from scipy.spatial import cKDTree  # here: whoever reads a scenario (a vehicle bridge) needs no scipy
 
+        from world import kernel
+
         p = self.params
         n = x.shape[0]
         empty = [np.zeros((0, 3)) for _ in range(n)]
@@ -131,12 +133,8 @@ class SensorModel:
         L_body = L @ R  # R^T L per observer (row vectors)
         ok &= self.in_view((L_body / r_safe[:, :, None]).reshape(-1, 3)).reshape(n, m)
         # occlusion by other MAVs: k blocks j when it lies between i and j within occluder_radius of the ray
-        tt = u @ np.swapaxes(L, 1, 2)  # tt[n, j, k]: projection of L_k on the ray to j
-        perp2 = (r**2)[:, None, :] - tt**2
-        blocks = mask[:, None, :] & (tt > 0) & (tt < r[:, :, None] - 1e-6) & (perp2 < p.occluder_radius**2)
-        idx = np.arange(m)
-        blocks[:, idx, idx] = False
-        ok &= ~blocks.any(axis=2)
+        # (compiled, nearest first with early exits: the padded (N, M, M) test grew as N^3 in a crowd)
+        ok &= ~kernel.occluded(L, r, mask, p.occluder_radius, ok)
         if len(obstacles):
             # occlusion by obstacles: the segment i -> j meets a sphere before j
             oc = obstacles.centres(t)[None, :, :] - x[:, None, :]  # (N, K, 3)
