@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/vehicle_bridge.py
 	$(BIN)/python bench/security_cost.py
 	$(BIN)/python bench/world_scaling.py
+	$(BIN)/python bench/realtime_latency.py
 
 bench-record: $(STAMP)
 	$(BIN)/python bench/recorder_throughput.py

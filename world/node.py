@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
@@ -48,6 +48,19 @@ class WorldStats:
     publish_cpu_s: float = 0.0  # CPU time of the world's main thread in each phase
     wait_cpu_s: float = 0.0
     physics_cpu_s: float = 0.0
+    # realtime: each setpoint's latency from its frame's put to its arrival here [s], and frames answered
+    latency_s: list[float] = field(default_factory=list)
+    frames_sent: int = 0
+    frames_answered: int = 0  # setpoints answering a frame no earlier setpoint of that agent answered
+
+    def latency_line(self) -> str:
+        if not self.latency_s:
+            return ""
+        lat = np.sort(np.asarray(self.latency_s)) * 1e3
+        p50, p99 = lat[len(lat) // 2], lat[min(int(0.99 * len(lat)), len(lat) - 1)]
+        skipped = 100.0 * (1.0 - self.frames_answered / max(self.frames_sent, 1))
+        return (f"; realtime: frame -> setpoint p50 {p50:.2f} ms, p99 {p99:.2f} ms, frames answered "
+                f"{self.frames_answered} of {self.frames_sent} ({skipped:.2f} % unanswered)")
 
 
 def _vec(v: pb.Vector3, a: np.ndarray) -> None:
@@ -135,6 +148,8 @@ class WorldNode:
         self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
         self.token = session.liveliness().declare_token(keys.alive_world(ns))
         self.sent_frames: dict[int, pb.SensorFrame] = {}
+        # realtime: when each agent's frame of the last 64 ticks was put (a late answer is still matched)
+        self.put_at: list[tuple[int, np.ndarray]] = [(-1, np.zeros(0))] * 64
         self.running = False
         self.scene_every = max(1, int(round(scenario.run.sensor_rate_hz / scenario.run.scene_rate_hz)))
         self.trail: deque[np.ndarray] = deque(maxlen=max(2, int(round(viz.TRAIL_S * scenario.run.scene_rate_hz))))
@@ -204,6 +219,11 @@ class WorldNode:
         elif sp.tick < self.last_tick_applied.get(i, -1):
             self.stats.rx_stale += 1
             return
+        else:
+            tick, put_at = self.put_at[sp.tick % len(self.put_at)]
+            if tick == sp.tick and sp.tick > self.last_tick_applied.get(i, -1) and put_at[i] > 0:
+                self.stats.latency_s.append(time.monotonic() - put_at[i])
+                self.stats.frames_answered += 1
         self.last_tick_applied[i] = sp.tick
         self.sim.set_setpoint(i, a)
 
@@ -245,12 +265,16 @@ class WorldNode:
         active[list(self.alive if only is None else only)] = True
         self.sent_frames = {}
         build = sensor_message if self.mavlink is None else detections_message
+        put_at = np.zeros(self.n)
+        self.put_at[self.sim.tick % len(self.put_at)] = (self.sim.tick, put_at)
         for s in self.sim.sense(active):
             msg = build(s, f"{viz.mav_frame(s.agent_id)}/base_link")
             self.sent_frames[s.agent_id] = msg
             if self.fleet is not None:
                 self.fleet.telemetry_one(self.sim, s.agent_id, self.sim.t)
             self.pub_sensors[s.agent_id].put(msg)
+            put_at[s.agent_id] = time.monotonic()
+        self.stats.frames_sent += len(self.sent_frames)
 
     def _resend(self, agents: set[int]) -> None:
         """Put the same frames again (same bytes, same noise: a re-send never changes the run)."""
@@ -345,9 +369,16 @@ class WorldNode:
             self._publish_state()
             self._publish_sensors()
             self._after_advance(*self.sim.advance())
-            delay = start + self.sim.tick * dt - time.monotonic()
-            if delay > 0:
-                self.stop.wait(delay)
+            # until the next frame is due, take each setpoint as it arrives (it acts from the next
+            # integration on, as before): its arrival time is the latency an agent's answer took
+            deadline = start + self.sim.tick * dt
+            while not self.stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                sample = self.setpoints.get(min(left, WAKE_S))
+                if sample is not None:
+                    self._handle("sp", sample, None)
 
     def _mavlink_loop(self, n_ticks: int) -> None:
         """Realtime with the fleet's MAVLink: commands in, the firmwares' control, physics, telemetry out
@@ -411,7 +442,8 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
             f"per tick: publish {1e3 * stats.publish_s / max(stats.ticks, 1):.2f} ms, wait {1e3 * stats.wait_s / max(stats.ticks, 1):.2f} ms, "
             f"physics {1e3 * stats.physics_s / max(stats.ticks, 1):.2f} ms; "
             f"cpu per tick: publish {1e3 * stats.publish_cpu_s / max(stats.ticks, 1):.2f} ms, "
-            f"wait {1e3 * stats.wait_cpu_s / max(stats.ticks, 1):.2f} ms, physics {1e3 * stats.physics_cpu_s / max(stats.ticks, 1):.2f} ms",
+            f"wait {1e3 * stats.wait_cpu_s / max(stats.ticks, 1):.2f} ms, physics {1e3 * stats.physics_cpu_s / max(stats.ticks, 1):.2f} ms"
+            + (stats.latency_line() if node.mode == "realtime" else ""),
             file=sys.stderr,
         )
         return 130 if node.stop.is_set() else 0
