@@ -8,6 +8,7 @@ Realtime: advance with the wall clock and apply the newest setpoint each agent s
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import signal
@@ -416,8 +417,17 @@ class WorldNode:
         self.sub_alive.undeclare()  # sub_sp is pumped: the session's close undeclares it
 
 
+DROP_WAIT_US = 50_000  # realtime: how long a frame may wait for room in the world's own link before it is dropped
+
+
 def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: float | None, await_tokens: tuple[str, ...],
          mavlink: MavlinkOptions | None = None) -> int:
+    key = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+    if (mode == "realtime" or mavlink is not None) and json.loads(conf.get_json(key)) == 1000:
+        # Zenoh waits 1 ms by default: on a loaded machine the link to the local router is briefly full often
+        # enough to lose 5-6 % of sim1's frames (measured). Up to 1.5 frames of wait keeps them; a dead remote
+        # host is the routers' business (their queues drop at Zenoh's default), never this link's.
+        conf.insert_json5(key, str(DROP_WAIT_US))
     with zenoh.open(conf) as session:
         node = WorldNode(session, scenario, ns, mode, await_tokens, mavlink)
         for sig in (signal.SIGINT, signal.SIGTERM):
