@@ -26,6 +26,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -97,11 +98,6 @@ def round_trips(world_conf: zenoh.Config, agent_conf: zenoh.Config, pings: int) 
         return out
 
 
-def pct(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(int(q * len(xs)), len(xs) - 1)]
-
-
 def rtf(secure: bool, duration: float) -> tuple[float, float | None]:
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
@@ -156,7 +152,7 @@ def main() -> None:
     print("\n| transport | frame -> setpoint round trip p50 [us] | p99 [us] | host steal [%] |")
     print("|---|---:|---:|---:|")
     for name, xs in results.items():
-        print(f"| {name} | {statistics.median(xs):.0f} | {pct(xs, 0.99):.0f} | {steal:.1f} |")
+        print(f"| {name} | {statistics.median(xs):.0f} | {np.percentile(xs, 99):.0f} | {steal:.1f} |")
     ratio = statistics.median(results["mTLS + ACL"]) / statistics.median(results["plain TCP"])
     print(f"\nround-trip ratio mTLS+ACL / plain: {ratio:.2f}")
     runs: dict[str, list[tuple[float, float | None]]] = {"plain TCP": [], "mTLS + ACL": []}

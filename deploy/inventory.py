@@ -11,6 +11,7 @@ import ipaddress
 import re
 import tomllib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 from mavswarm.scenario import BUILTIN, Scenario, ScenarioError, load
@@ -48,7 +49,7 @@ class Host:
         return out + [agent_identity(i) for i in self.agents]
 
 
-def agent_identity(i: int) -> str:
+def agent_identity(i: int | str) -> str:
     return f"agent-{i}"
 
 
@@ -93,7 +94,9 @@ class Inventory:
         ids = [router_identity(h.name) for h in self.hosts] + [OPERATOR]
         return ids + [i for h in self.hosts for i in h.identities()]
 
-    def load_scenario(self) -> Scenario:
+    @cached_property
+    def flown(self) -> Scenario:
+        """The scenario the deployment flies (read once)."""
         return load(self.scenario).with_overrides(agents=self.agents)
 
 

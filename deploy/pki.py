@@ -117,21 +117,27 @@ def common_name(cert: x509.Certificate) -> str:
     return str(names[0].value) if names else ""
 
 
-def check_identity(cert_path: Path, key_path: Path, ca_path: Path, identity: str, now: dt.datetime | None = None) -> None:
-    """Raise ``CredentialError`` naming the file unless the pair is ``identity``'s, valid now and from the CA."""
+def check_issued_and_valid(cert: x509.Certificate, cert_path: Path, ca_path: Path, now: dt.datetime | None = None) -> None:
+    """Raise ``CredentialError`` naming the file unless ``cert`` comes from the authority and is valid now."""
     now = now or _now()
     ca = load_cert(ca_path)
-    cert = load_cert(cert_path)
-    cn = common_name(cert)
-    if cn != identity:
-        raise CredentialError(f"{cert_path}: the certificate is for {cn!r}, not {identity!r}")
     try:
         cert.verify_directly_issued_by(ca)
     except (ValueError, TypeError, InvalidSignature):
         raise CredentialError(f"{cert_path}: not issued by the deployment's authority {ca_path}") from None
     if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
         raise CredentialError(f"{cert_path}: valid {cert.not_valid_before_utc:%Y-%m-%d %H:%M} to "
-                              f"{cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC, not now; render the deployment again")
+                              f"{cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC, not now (expired or not yet valid); "
+                              f"render the deployment again")
+
+
+def check_identity(cert_path: Path, key_path: Path, ca_path: Path, identity: str, now: dt.datetime | None = None) -> None:
+    """Raise ``CredentialError`` naming the file unless the pair is ``identity``'s, valid now and from the CA."""
+    cert = load_cert(cert_path)
+    cn = common_name(cert)
+    if cn != identity:
+        raise CredentialError(f"{cert_path}: the certificate is for {cn!r}, not {identity!r}")
+    check_issued_and_valid(cert, cert_path, ca_path, now)
     if not key_path.exists():
         raise CredentialError(f"{key_path}: missing private key file (run mavswarm deploy render again)")
     try:

@@ -153,7 +153,7 @@ def commands(inv: Inventory, host: Host, root: Path, mavswarm: list[str], record
 
     out = {"router": mavswarm + ["router", "--config", str(root / "router.json5")]}
     if host.recorder:
-        scen = inv.load_scenario()
+        scen = inv.flown
         facts = {"scenario": scen.name, "seed": scen.run.seed, "agents": inv.agents, "mode": inv.mode, "vehicles": "sim",
                  "duration_s": scen.run.duration_s, "inventory": inv.path.name}
         rec = mavswarm + ["record", "--attach", str(root / "scenario.toml")]
@@ -165,10 +165,15 @@ def commands(inv: Inventory, host: Host, root: Path, mavswarm: list[str], record
         world += ["--await", "recorder"] if any(h.recorder for h in inv.hosts) else []
         out["world"] = world + common + conf("world")
     for i in host.agents:
-        out[agent_identity(i)] = mavswarm + ["agent", "--id", str(i), "--scenario", sc, "--agents", str(inv.agents),
-                                             "--exit-with-world", "--world-grace", repr(WORLD_GRACE_S)]
-        out[agent_identity(i)] += common + conf(agent_identity(i))
+        out[agent_identity(i)] = agent_command(inv, root, mavswarm, str(i))
     return out
+
+
+def agent_command(inv: Inventory, root: Path, mavswarm: list[str], i: str) -> list[str]:
+    """Agent ``i``'s argv (``i`` an index, or systemd's ``%i`` in the template unit)."""
+    return mavswarm + ["agent", "--id", i, "--scenario", scenario_arg(inv, root), "--agents", str(inv.agents),
+                       "--exit-with-world", "--world-grace", repr(WORLD_GRACE_S), "--namespace", inv.namespace,
+                       "--config", str(root / "zenoh" / f"{agent_identity(i)}.json5")]
 
 
 def _dump(path: Path, obj: dict, header: str) -> None:
@@ -196,7 +201,7 @@ def render(inv: Inventory, out: Path, install_dir: Path | None = None, exe: str 
         folder.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(ca_cert, folder / "ca.pem")
         # what the processes fly (a scenario file) or what the recorder attaches (always)
-        (folder / "scenario.toml").write_text(inv.load_scenario().source)
+        (folder / "scenario.toml").write_text(inv.flown.source)
         rid = router_identity(host.name)
         pki.issue(ca, rid, folder / "certs" / f"{rid}.pem", folder / "certs" / f"{rid}.key", days=inv.cert_days,
                   addresses=(host.address,), dns=(host.name,))
@@ -255,11 +260,9 @@ WantedBy=multi-user.target
             desc="mavswarm recorder (MCAP in its working directory's runs/)", deps=dep, root=root,
             cmd=" ".join(cmds["recorder"]), restart="on-failure"))
     if host.agents:
-        i0 = host.agents[0]
-        template = " ".join(cmds[agent_identity(i0)])
-        template = template.replace(f"--id {i0} ", "--id %i ").replace(f"{agent_identity(i0)}.json5", "agent-%i.json5")
         (folder / "mavswarm-agent@.service").write_text(unit.format(
-            desc="mavswarm agent %i", deps=dep, root=root, cmd=template, restart="on-failure"))
+            desc="mavswarm agent %i", deps=dep, root=root, cmd=" ".join(agent_command(inv, root, [exe], "%i")),
+            restart="on-failure"))
 
 
 def _yaml_list(items: list[str]) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import threading
@@ -33,7 +34,5 @@ def main(conf: zenoh.Config, listen: list[str], log_denied: bool = False) -> int
 
 
 def listen_endpoints(conf: zenoh.Config) -> list[str]:
-    import json
-
     got = json.loads(conf.get_json("listen/endpoints"))
     return got.get("router", []) if isinstance(got, dict) else got

@@ -276,6 +276,36 @@ def _scenario(args: argparse.Namespace):
                              seed=getattr(args, "seed", None))
 
 
+def _session_error(args: argparse.Namespace, exc: Exception) -> str:
+    """What to tell a user whose Zenoh session could not open: where to, as whom, and, when its own
+    certificate visibly is the cause (the router says no more than that it refused), why."""
+    import json
+
+    from deploy import pki
+
+    text = str(exc).split(" at /")[0].strip()
+    if "Unable to connect" not in text:
+        return f"Zenoh: {text}"
+    where, who = ", ".join(getattr(args, "connect", None) or []), ""
+    if getattr(args, "config", None):
+        try:
+            conf = zconf.load_file(args.config)
+            where = where or ", ".join(json.loads(conf.get_json("connect/endpoints")) or [])
+            cert_path = json.loads(conf.get_json("transport/link/tls/connect_certificate"))
+            ca_path = json.loads(conf.get_json("transport/link/tls/root_ca_certificate"))
+            if cert_path:
+                cert = pki.load_cert(Path(cert_path))
+                who = f" as {pki.common_name(cert) or '?'} ({cert_path})"
+                if ca_path:
+                    pki.check_issued_and_valid(cert, Path(cert_path), Path(ca_path))
+        except pki.CredentialError as problem:
+            return f"cannot open a Zenoh session to {where}{who}: {problem}"
+        except (zconf.ConfigError, ValueError):
+            pass
+    return (f"cannot open a Zenoh session to {where or zconf.DEFAULT_ROUTER}{who}: the router is not reachable or "
+            f"refused the credentials (its log names the reason: expired, unknown issuer, no certificate)")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -434,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except ZError as exc:
-        print(f"mavswarm {args.command}: error: {zconf.session_error(args, exc)}", file=sys.stderr)
+        print(f"mavswarm {args.command}: error: {_session_error(args, exc)}", file=sys.stderr)
         return 2
     raise AssertionError(args.command)  # pragma: no cover
 

@@ -39,18 +39,19 @@ class Procs:
     def __init__(self):
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, args, **kw) -> subprocess.Popen:
+    def start(self, args, *, wrap: list[str] | None = None, **kw) -> subprocess.Popen:
+        """`mavswarm ARGS` in a process group of its own (``wrap``: a command that runs it, e.g. ip netns exec)."""
         kw.setdefault("stdout", subprocess.DEVNULL)
         kw.setdefault("stderr", subprocess.PIPE)
-        p = subprocess.Popen(MAVSWARM + args, cwd=ROOT, start_new_session=True, stdin=subprocess.DEVNULL, **kw)
+        p = subprocess.Popen((wrap or []) + MAVSWARM + args, cwd=ROOT, start_new_session=True, stdin=subprocess.DEVNULL, **kw)
         self.procs.append(p)
         return p
 
-    def stop_all(self):
+    def stop_all(self, grace_s: float = 10.0):
         for p in self.procs:
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGINT)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + grace_s
         for p in self.procs:
             try:
                 p.wait(timeout=max(0.1, deadline - time.monotonic()))

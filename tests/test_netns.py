@@ -10,9 +10,7 @@ from __future__ import annotations
 import json
 import os
 import queue
-import signal
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -21,7 +19,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from tests.conftest import ROOT, run_cli
+from tests.conftest import Procs, run_cli
 from wire.gen.mavswarm.v1 import messages_pb2 as pb
 
 SUBNET = "198.18.0"
@@ -91,16 +89,15 @@ class Hosts:
     """`mavswarm host` processes, one per namespace; all are stopped at teardown."""
 
     def __init__(self):
+        self.group = Procs()
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
     def start(self, net: Net, k: int, name: str, inv: Path, out: Path, runs: Path) -> None:
         err = runs / f"host-{name}.err"
         runs.mkdir(parents=True, exist_ok=True)
         with open(err, "wb") as f:
-            p = subprocess.Popen(["ip", "netns", "exec", net.names[k - 1], sys.executable, "-m", "mavswarm", "host",
-                                  "--inventory", str(inv), "--name", name, "--dir", str(out), "--runs", str(runs)],
-                                 cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=f,
-                                 start_new_session=True)
+            p = self.group.start(["host", "--inventory", str(inv), "--name", name, "--dir", str(out), "--runs", str(runs)],
+                                 wrap=["ip", "netns", "exec", net.names[k - 1]], stderr=f)
         self.procs.append((name, p, err))
 
     def wait(self, timeout: float) -> dict[str, int]:
@@ -113,23 +110,12 @@ class Hosts:
                 raise AssertionError(f"host {name} still running after {timeout} s: {err.read_text()[-2000:]}") from None
         return codes
 
-    def stop(self) -> None:
-        for _, p, _ in self.procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGINT)
-        for _, p, _ in self.procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-
 
 @pytest.fixture
 def hosts():
     h = Hosts()
     yield h
-    h.stop()
+    h.group.stop_all(grace_s=20.0)
 
 
 def inventory(tmp_path: Path, net: Net, ns: str, mode: str, port: int, extra: str = "") -> tuple[Path, Path]:

@@ -57,8 +57,7 @@ class WorldStats:
     def latency_line(self) -> str:
         if not self.latency_s:
             return ""
-        lat = np.sort(np.asarray(self.latency_s)) * 1e3
-        p50, p99 = lat[len(lat) // 2], lat[min(int(0.99 * len(lat)), len(lat) - 1)]
+        p50, p99 = np.percentile(np.asarray(self.latency_s) * 1e3, [50, 99])
         skipped = 100.0 * (1.0 - self.frames_answered / max(self.frames_sent, 1))
         return (f"; realtime: frame -> setpoint p50 {p50:.2f} ms, p99 {p99:.2f} ms, frames answered "
                 f"{self.frames_answered} of {self.frames_sent} ({skipped:.2f} % unanswered)")
@@ -425,7 +424,7 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
     key = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
     if (mode == "realtime" or mavlink is not None) and json.loads(conf.get_json(key)) == 1000:
         # Zenoh waits 1 ms by default: on a loaded machine the link to the local router is briefly full often
-        # enough to lose 5-6 % of sim1's frames (measured). Up to 1.5 frames of wait keeps them; a dead remote
+        # enough to lose 6-7 % of sim1's frames (measured). Up to 1.5 frames of wait keeps them; a dead remote
         # host is the routers' business (their queues drop at Zenoh's default), never this link's.
         conf.insert_json5(key, str(DROP_WAIT_US))
     with zenoh.open(conf) as session:
