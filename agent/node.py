@@ -7,6 +7,7 @@ double-steps the filters. Malformed sensor messages are counted (in every AgentS
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -23,9 +24,10 @@ from agent import kernel
 from agent.core import AgentOutput, CameraNoise, SensorInput, SwarmAgent
 from mavswarm.scenario import Scenario
 from wire import codec, keys, pb
-from wire.channel import drain, fifo, ring
+from wire.channel import Pump, drain, fifo, ring
 
 log = logging.getLogger("mavswarm.agent")
+IMAGE_WAIT_S = 2.0  # [s] lockstep, image mode: longest wait for a frame's camera images
 
 
 def camera_noise(sc: Scenario) -> CameraNoise:
@@ -79,6 +81,8 @@ class Counters:
     malformed: int = 0
     duplicates: int = 0
     skipped: int = 0  # valid frames superseded by a newer one before they were processed (realtime)
+    bad_images: int = 0  # image mode: camera messages that did not decode as the rig's camera image
+    missing_images: int = 0  # image mode: cameras whose image had not come when the frame was answered
 
 
 class AgentNode:
@@ -97,6 +101,18 @@ class AgentNode:
         self.cached: pb.Setpoint | None = None
         self.pub_sp = codec.declare(session, keys.setpoint(ns, agent_id), pb.Setpoint, realtime=True)
         self.pub_status = codec.declare(session, keys.status(ns, agent_id), pb.AgentStatus)
+        self.rig = None
+        if scenario.sensors.mode == "images":
+            import cv2
+
+            from agent.vision import RigDetector
+
+            cv2.setNumThreads(1)  # one MAV per process, many processes per machine: no OpenCV thread pool
+            self.rig = RigDetector.for_sensors(scenario.sensors)
+            self.images: dict[int, dict[int, np.ndarray]] = {}  # stamp -> camera -> image
+            self.patterns = np.zeros((0, 3))
+            self.image_sub = session.declare_subscriber(keys.camera_any(ns, agent_id), fifo(1024))
+            self.image_pump = Pump(self.image_sub, "camera")
         # newest-wins for flight; every frame (a deep FIFO) for re-running a recording
         self.sub = session.declare_subscriber(keys.sensors(ns, agent_id), fifo(65536) if every_frame else ring(16))
         # declared last: whoever sees the token can rely on the subscriber being there
@@ -142,6 +158,11 @@ class AgentNode:
             self.agent = make_agent(self.sc)
         self.counters.frames += 1
         t0 = time.perf_counter()
+        if self.rig is not None:
+            imgs = self.collect_images(msg.header.stamp_ns, msg.clock != pb.CLOCK_MODE_REALTIME)
+            nb, seen = self.rig.neighbours(imgs)
+            self.patterns = np.array([p.p_body for p in seen]).reshape(-1, 3)
+            frame = dataclasses.replace(frame, neighbours_body=nb)
         out = self.agent.step(frame)
         step_us = (time.perf_counter() - t0) * 1e6
         sp = pb.Setpoint(agent_id=self.id, tick=frame.tick, frame=pb.SETPOINT_FRAME_LOCAL)
@@ -153,6 +174,48 @@ class AgentNode:
         self.last_tick = frame.tick
         if frame.tick % self.status_every == 0:
             self.pub_status.put(self.status(msg.header.stamp_ns, frame.tick, out, step_us))
+
+    def _stash(self, sample: zenoh.Sample) -> None:
+        """Keep one camera image by its stamp (or count it and drop it)."""
+        from wire import images
+
+        try:
+            c = keys.camera_index(str(sample.key_expr))
+            if c is None or c >= len(self.rig.detectors):
+                raise codec.Malformed(f"{sample.key_expr} is no camera of this rig")
+            schema = codec.schema_of(sample.encoding)
+            mtype = images.RawImage if schema == images.RawImage.DESCRIPTOR.full_name else images.CompressedImage
+            msg = codec.decode(mtype, sample.payload.to_bytes(), schema, check_finite=False)
+            img = images.decode(msg, self.rig.camera)
+            stamp = msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos
+        except codec.Malformed as exc:
+            self.counters.bad_images += 1
+            if self.counters.bad_images <= 3 or self.counters.bad_images % 100 == 0:
+                log.warning("agent %d dropped camera message #%d: %s", self.id, self.counters.bad_images, exc)
+            return
+        self.images.setdefault(stamp, {})[c] = img
+
+    def collect_images(self, stamp_ns: int, wait: bool) -> dict[int, np.ndarray]:
+        """The rig's images of the frame stamped ``stamp_ns``: with ``wait`` (lockstep) until every camera's
+        is in, else what came within a few ms (they were put before the frame); older ones are dropped."""
+        want = len(self.rig.detectors)
+        deadline = time.monotonic() + (IMAGE_WAIT_S if wait else 0.005)
+        while True:
+            for sample in self.image_pump.drain():
+                self._stash(sample)
+            if len(self.images.get(stamp_ns, {})) >= want:
+                break
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            sample = self.image_pump.get(left)
+            if sample is not None:
+                self._stash(sample)
+        got = self.images.pop(stamp_ns, {})
+        for s in [s for s in self.images if s < stamp_ns]:
+            del self.images[s]
+        self.counters.missing_images += want - len(got)
+        return got
 
     def status(self, stamp_ns: int, tick: int, out: AgentOutput, step_us: float) -> pb.AgentStatus:
         st = pb.AgentStatus(agent_id=self.id, tick=tick, step_time_us=step_us, tentative_tracks=out.tentative)
@@ -172,6 +235,10 @@ class AgentNode:
         st.rx_frames = self.counters.frames
         st.rx_malformed = self.counters.malformed
         st.rx_duplicates = self.counters.duplicates
+        if self.rig is not None:
+            st.rx_bad_images = self.counters.bad_images
+            st.missing_images = self.counters.missing_images
+            st.patterns_p_body.extend(self.patterns.ravel().tolist())
         return st
 
     def spin(self) -> None:

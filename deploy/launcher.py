@@ -199,7 +199,8 @@ def summary_table(metrics: dict) -> str:
 
 
 def main(args) -> int:
-    sc: Scenario = load(args.scenario).with_overrides(agents=args.agents, duration_s=args.duration, seed=args.seed)
+    sc: Scenario = load(args.scenario).with_overrides(agents=args.agents, duration_s=args.duration, seed=args.seed,
+                                                       sensors=args.sensors)
     n = sc.swarm.agents
     ns = args.namespace
     try:
@@ -261,7 +262,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
             awaited += ["--await", "recorder"]
         world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
-                                     "--mode", args.mode] + awaited + common("world")
+                                     "--mode", args.mode, "--sensors", sc.sensors.mode] + awaited + common("world")
         mavlink = args.vehicles == "mavlink"
         if mavlink:
             mav_port = free_udp_ports(n)
@@ -280,7 +281,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
         agents = [group.start(f"agent{i}", nice + _python_cmd() + ["agent", "--id", str(i), "--scenario", scenario_arg,
-                                                                   "--agents", str(n), "--exit-with-world"] + common(f"agent-{i}"),
+                                                                   "--agents", str(n), "--sensors", sc.sensors.mode,
+                                                                   "--exit-with-world"] + common(f"agent-{i}"),
                               logs / f"agent{i}.log")
                   for i in range(n)]
         if args.pin and hasattr(os, "sched_setaffinity"):

@@ -122,6 +122,9 @@ def build_parser() -> Parser:
     run.add_argument("--seed", type=nonnegative_int, default=None, help="random seed (overrides the scenario)")
     run.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                      help="lockstep (default) or realtime; MAVLink vehicles always fly in realtime")
+    run.add_argument("--sensors", choices=("detections", "images"), default=None,
+                     help="what the cameras give: noisy detections, or rendered images the agents detect patterns in "
+                          "(overrides the scenario's [sensors].mode)")
     run.add_argument("--vehicles", choices=("sim", "mavlink"), default="sim",
                      help="sim: the world flies the vehicles; mavlink: it is a fleet of MAVLink autopilots, "
                           "each flown by a vehicle bridge (mavswarm vehicle)")
@@ -149,6 +152,9 @@ def build_parser() -> Parser:
     world.add_argument("--duration", type=positive_float, default=None)
     world.add_argument("--seed", type=nonnegative_int, default=None)
     world.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    world.add_argument("--sensors", choices=("detections", "images"), default=None,
+                     help="what the cameras give: noisy detections, or rendered images the agents detect patterns in "
+                          "(overrides the scenario's [sensors].mode)")
     world.add_argument("--wait", type=positive_float, default=None, help="seconds to wait for the agents (default forever)")
     world.add_argument("--await", dest="await_tokens", action="append", default=[], metavar="NAME",
                        help="also wait for the liveliness token <ns>/alive/NAME (e.g. launcher, recorder)")
@@ -166,6 +172,9 @@ def build_parser() -> Parser:
     agent.add_argument("--id", type=nonnegative_int, required=True, help="the MAV's index")
     agent.add_argument("--scenario", default="sim1", help="scenario whose rules/sensor parameters to use")
     agent.add_argument("--agents", type=positive_int, default=None, help="swarm size, when it differs from the scenario's")
+    agent.add_argument("--sensors", choices=("detections", "images"), default=None,
+                     help="what the cameras give: noisy detections, or rendered images the agents detect patterns in "
+                          "(overrides the scenario's [sensors].mode)")
     agent.add_argument("--exit-with-world", action="store_true", help="exit when the world's liveliness token goes")
     agent.add_argument("--world-grace", type=nonnegative_float, default=0.0, metavar="S",
                        help="with --exit-with-world: exit only when the token stayed away S seconds (a link that "
@@ -273,7 +282,7 @@ def _scenario(args: argparse.Namespace):
 
     sc = load(args.scenario)
     return sc.with_overrides(agents=getattr(args, "agents", None), duration_s=getattr(args, "duration", None),
-                             seed=getattr(args, "seed", None))
+                             seed=getattr(args, "seed", None), sensors=getattr(args, "sensors", None))
 
 
 def _session_error(args: argparse.Namespace, exc: Exception) -> str:

@@ -145,8 +145,13 @@ class Scenario:
             radius=np.array([o.radius for o in self.obstacles], float),
         )
 
-    def with_overrides(self, *, agents: int | None = None, duration_s: float | None = None, seed: int | None = None) -> "Scenario":
-        run, swarm = self.run, self.swarm
+    def with_overrides(self, *, agents: int | None = None, duration_s: float | None = None, seed: int | None = None,
+                       sensors: str | None = None) -> "Scenario":
+        run, swarm, sens = self.run, self.swarm, self.sensors
+        if sensors is not None:
+            if sensors not in ("detections", "images"):
+                raise ScenarioError(f"--sensors {sensors}: must be one of detections, images")
+            sens = dataclasses.replace(sens, mode=sensors)
         if agents is not None:
             if agents < 1:
                 raise ScenarioError(f"--agents {agents}: must be an integer >= 1")
@@ -159,7 +164,7 @@ class Scenario:
             if seed < 0:
                 raise ScenarioError(f"--seed {seed}: must be an integer >= 0")
             run = dataclasses.replace(run, seed=seed)
-        return dataclasses.replace(self, run=run, swarm=swarm)
+        return dataclasses.replace(self, run=run, swarm=swarm, sensors=sens)
 
 
 # ---- loading and validation -------------------------------------------------------------------------
@@ -177,12 +182,12 @@ _POSITIVE = {
     "a", "c", "a_max", "mass", "arm", "thrust_to_weight", "collision_radius", "fov_deg", "image_px",
     "pattern_diameter", "min_pixels", "v_max", "tilt_max_deg", "setpoint_timeout", "reset_distance",
     "equilibrium_hold_s", "goal_radius_m", "equilibrium_band", "gate_chi2", "confirm_hits", "Lr",
-    "takeoff_altitude_m", "ground_spacing_m",
+    "takeoff_altitude_m", "ground_spacing_m", "body_side", "exposure",
 }
 _NONNEGATIVE = {"seed", "yaw_offset_deg", "dropout", "drag", "motor_tau", "sigma_a_px", "sigma_bearing_px",
                 "occluder_radius", "obstacle_range", "obstacle_sigma", "target_sigma", "Kd", "Dd", "Kg", "Dg",
                 "bo", "Ko", "Do", "min_speed", "k_x", "k_v", "k_R", "k_W", "accel_sigma", "tentative_misses",
-                "max_misses", "init_speed_sigma", "merge_distance"}
+                "max_misses", "init_speed_sigma", "merge_distance", "blur_px", "noise_px"}
 
 
 def _type_name(tp: Any) -> str:
@@ -282,7 +287,8 @@ def parse(text: str, origin: str) -> Scenario:
         raise ScenarioError(
             f"{origin}: [run]: physics at {physics_hz:g} Hz (sensor_rate_hz x physics_substeps); must be >= 500 Hz"
         )
-    choices = {("tracker", "backend"): ("batched", "filterpy"), ("rules", "saturation"): ("prioritized", "uniform")}
+    choices = {("tracker", "backend"): ("batched", "filterpy"), ("rules", "saturation"): ("prioritized", "uniform"),
+               ("sensors", "mode"): ("detections", "images"), ("sensors", "image_format"): ("jpeg", "png", "raw")}
     for (section, name), allowed in choices.items():
         value = getattr(getattr(sc, section), name)
         if value not in allowed:
@@ -290,6 +296,14 @@ def parse(text: str, origin: str) -> Scenario:
     w = sc.metrics.settled_window_s
     if not w[0] < w[1]:
         raise ScenarioError(f"{origin}: [metrics].settled_window_s: expected [start, end] with start < end, got {list(w)}")
+    se = sc.sensors
+    if not 0.0 < se.inner_ratio < 0.9:
+        raise ScenarioError(f"{origin}: [sensors].inner_ratio: must be in (0, 0.9), got {se.inner_ratio}")
+    if se.body_side <= se.pattern_diameter:
+        raise ScenarioError(f"{origin}: [sensors].body_side: must exceed pattern_diameter ({se.pattern_diameter} m) "
+                            f"so the panel leaves white around the ring, got {se.body_side}")
+    if not 1 <= se.jpeg_quality <= 100:
+        raise ScenarioError(f"{origin}: [sensors].jpeg_quality: must be in 1..100, got {se.jpeg_quality}")
     if sc.sensors.dropout >= 1.0:
         raise ScenarioError(f"{origin}: [sensors].dropout: must be in [0, 1), got {sc.sensors.dropout}")
     return sc

@@ -49,6 +49,21 @@ def camera(ns: str, i: int, c: int) -> str:
     return f"{ns}/agent/{i}/camera/{c}"
 
 
+def camera_any(ns: str, i: int) -> str:
+    """Every camera image of agent i (not the calibrations, one level below)."""
+    return f"{ns}/agent/{i}/camera/*"
+
+
+def camera_calibration(ns: str, i: int, c: int) -> str:
+    return f"{ns}/agent/{i}/camera/{c}/calibration"
+
+
+def camera_index(key: str) -> int | None:
+    """c in ``.../camera/<c>``, or None."""
+    head, _, tail = key.rpartition("/camera/")
+    return int(tail) if head and tail.isdigit() else None
+
+
 def camera_detections(ns: str, i: int) -> str:
     """MAVLink mode: what MAV i's cameras detect (world -> vehicle bridge i)."""
     return f"{ns}/agent/{i}/camera/detections"

@@ -136,6 +136,21 @@ class WorldNode:
             # the bridges take each MAV's own state from its autopilot: the world gives them what the cameras see
             self.pub_sensors = [codec.declare(session, keys.camera_detections(ns, i), pb.CameraDetections, realtime=True,
                                               reliable=False) for i in range(self.n)]
+        self.pub_images: list[list[codec.SeqPublisher]] = []
+        self.pub_calib: list[list[codec.SeqPublisher]] = []
+        self.sent_images: dict[int, list] = {}
+        self.camera_q = None
+        if self.sim.images_mode:
+            # each camera's optical frame in the body frame: columns = its axes, i.e. the rig basis transposed
+            self.camera_q = Rotation.from_matrix(np.swapaxes(self.sim.rig.bases, 1, 2)).as_quat()
+            from wire import images
+
+            se = scenario.sensors
+            ncam = len(se.camera_axes)
+            self.pub_images = [[codec.declare(session, keys.camera(ns, i, c), images.message_type(se.image_format),
+                                              realtime=True, reliable=reliable) for c in range(ncam)] for i in range(self.n)]
+            self.pub_calib = [[codec.declare(session, keys.camera_calibration(ns, i, c), images.CameraCalibration)
+                               for c in range(ncam)] for i in range(self.n)]
         self.pub_truth = codec.declare(session, keys.truth(ns), PosesInFrame)
         self.pub_scene = codec.declare(session, keys.scene(ns), SceneUpdate)  # 10 Hz: BLOCK, so recordings are whole
         self.pub_tf = codec.declare(session, keys.tf(ns), FrameTransforms)
@@ -252,7 +267,7 @@ class WorldNode:
         self.pub_clock.put(clock)
         if sim.tick % self.scene_every == 0:
             self.trail.append(sim.vs.x.copy())
-            self.pub_tf.put(viz.tf(sim.stamp_ns, sim.vs.x, q), sim.stamp_ns)
+            self.pub_tf.put(viz.tf(sim.stamp_ns, sim.vs.x, q, self.camera_q), sim.stamp_ns)
             self.pub_scene.put(viz.scene(
                 sim.stamp_ns, sim.vs.x, sim.vp.collision_radius, sim.ap.failsafe,
                 sim.obstacles.centres(sim.t), sim.obstacles.radius, sim.goal, np.stack(self.trail)), sim.stamp_ns)
@@ -267,8 +282,12 @@ class WorldNode:
         build = sensor_message if self.mavlink is None else detections_message
         put_at = np.zeros(self.n)
         self.put_at[self.sim.tick % len(self.put_at)] = (self.sim.tick, put_at)
+        if self.sim.images_mode:
+            self._publish_images(active)
         for s in self.sim.sense(active):
             msg = build(s, f"{viz.mav_frame(s.agent_id)}/base_link")
+            if self.mavlink is None:
+                msg.clock = pb.CLOCK_MODE_LOCKSTEP if self.mode == "lockstep" else pb.CLOCK_MODE_REALTIME
             self.sent_frames[s.agent_id] = msg
             if self.fleet is not None:
                 self.fleet.telemetry_one(self.sim, s.agent_id, self.sim.t)
@@ -276,9 +295,31 @@ class WorldNode:
             put_at[s.agent_id] = time.monotonic()
         self.stats.frames_sent += len(self.sent_frames)
 
+    def _publish_images(self, active: np.ndarray) -> dict[int, list]:
+        """Image mode: render, encode and put every camera image of the active agents (before their frames,
+        which they answer once the images of the same stamp are in); calibrations once a second."""
+        from wire import images
+
+        sim, se = self.sim, self.sc.sensors
+        stamp = sim.stamp_ns
+        if sim.tick % max(1, int(round(self.sc.run.sensor_rate_hz))) == 0:
+            cam = sim.rig.camera
+            for i in range(self.n):
+                for c, pub in enumerate(self.pub_calib[i]):
+                    pub.put(images.calibration(cam, stamp, viz.camera_frame(i, c)), stamp)
+        self.sent_images = {}
+        for i, imgs in sim.render(active).items():
+            msgs = [images.encode(img, se.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality) for c, img in enumerate(imgs)]
+            for pub, m in zip(self.pub_images[i], msgs):
+                pub.put(m, stamp)
+            self.sent_images[i] = msgs
+        return self.sent_images
+
     def _resend(self, agents: set[int]) -> None:
         """Put the same frames again (same bytes, same noise: a re-send never changes the run)."""
         for i in agents:
+            for pub, m in zip(self.pub_images[i] if self.pub_images else (), self.sent_images.get(i, ())):
+                pub.put(m, self.sim.stamp_ns)
             if i in self.sent_frames:
                 self.pub_sensors[i].put(self.sent_frames[i])
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mavswarm.camera import CameraModel, rig_bases
 from world.env import Obstacles
 
 
@@ -36,11 +37,25 @@ class SensorParams:
     obstacle_range: float = 6.0  # [m] obstacles sensed within this surface clearance
     obstacle_sigma: float = 0.02  # [m] noise on obstacle centres
     target_sigma: float = 0.02  # [m] noise on the target vector
+    # image mode (DESIGN.md section 6): the world renders each camera, the agent detects the patterns
+    mode: str = "detections"  # "detections": the world hands out noisy detections; "images": camera images
+    inner_ratio: float = 50.0 / 122.0  # [-] white disc diameter / outer diameter (WhyCon's printed pattern)
+    body_side: float = 0.3  # [m] each MAV is a cube this wide with one pattern panel on each face
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)  # OpenCV k1, k2, p1, p2, k3
+    blur_px: float = 0.6  # [px] Gaussian blur sigma
+    noise_px: float = 2.0  # [grey levels] pixel noise sigma
+    exposure: float = 1.0  # [-] gain on the scene's radiance
+    image_format: str = "jpeg"  # on the wire: "jpeg" or "png" (Foxglove CompressedImage), "raw" (RawImage mono8)
+    jpeg_quality: int = 75  # measured: q 90 keeps the pixel noise (26 kB a frame), q 75 smooths it (9 kB)
 
     @property
     def focal_px(self) -> float:
         """[px] focal length of a camera of ``image_px`` width and ``fov_deg`` field of view."""
         return 0.5 * self.image_px / np.tan(np.radians(self.fov_deg) / 2.0)
+
+    def camera_model(self) -> CameraModel:
+        """The intrinsics and distortion every camera of the rig shares."""
+        return CameraModel.from_fov(self.fov_deg, self.image_px, dist=self.distortion)
 
     @property
     def max_range(self) -> float:
@@ -57,20 +72,6 @@ class SensorParams:
         return self.sigma_bearing_px / self.focal_px
 
 
-def _camera_bases(axes: tuple[tuple[float, float, float], ...]) -> np.ndarray:
-    """(C, 3, 3): rows = camera x, y, z (optical axis) in body frame."""
-    out = []
-    for a in axes:
-        z = np.asarray(a, float)
-        z = z / np.linalg.norm(z)
-        helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        x = np.cross(helper, z)
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        out.append(np.stack([x, y, z]))
-    return np.asarray(out)
-
-
 @dataclass
 class SensorModel:
     params: SensorParams
@@ -78,7 +79,7 @@ class SensorModel:
     tan_half: float = field(init=False)
 
     def __post_init__(self) -> None:
-        self.bases = _camera_bases(self.params.camera_axes)
+        self.bases = rig_bases(self.params.camera_axes)
         self.tan_half = float(np.tan(np.radians(self.params.fov_deg) / 2.0))
 
     def in_view(self, b_body: np.ndarray) -> np.ndarray:

@@ -59,6 +59,13 @@ class WorldSim:
         self.app = sc.autopilot
         self.mixer = Mixer.for_params(self.vp)
         self.sensors = SensorModel(sc.sensors)
+        self.images_mode = sc.sensors.mode == "images"
+        self.rig = None
+        if self.images_mode:
+            from world.render import RigRenderer
+
+            self.rig = RigRenderer(sc.sensors, sc.run.seed)
+            self.image_rng = np.random.default_rng([sc.run.seed, 3])
         self.obstacles = sc.obstacle_set()
         self.goal = None if sc.target is None else np.asarray(sc.target.position, float)
         self.n = sc.swarm.agents
@@ -95,7 +102,10 @@ class WorldSim:
     def sense(self, active: np.ndarray | None = None) -> list[AgentSensors]:
         """Sensor data of every vehicle at the current tick (``active`` marks whose detections to compute)."""
         vs, t = self.vs, self.t
-        det = self.sensors.detect(vs.x, vs.R, self.obstacles, t, self.rng, active)
+        if self.images_mode:  # the agents find their neighbours in the images (render())
+            det = [np.zeros((0, 3))] * self.n
+        else:
+            det = self.sensors.detect(vs.x, vs.R, self.obstacles, t, self.rng, active)
         R_local_body = np.swapaxes(self.R_world_local, 1, 2) @ vs.R
         q = Rotation.from_matrix(R_local_body).as_quat()  # (N, 4) x, y, z, w
         v_local = np.einsum("nji,nj->ni", self.R_world_local, vs.v)
@@ -110,6 +120,19 @@ class WorldSim:
                 continue
             tb = None if target is None else target[i]
             out.append(AgentSensors(i, self.tick, self.stamp_ns, q[i], vs.W[i], v_local[i], det[i], obst[i][0], obst[i][1], tb))
+        return out
+
+    def render(self, active: np.ndarray | None = None) -> dict[int, list[np.ndarray]]:
+        """Image mode: every camera image (mono8) of each vehicle (``active`` marks whose), this tick."""
+        vs, rig = self.vs, self.rig
+        tree = cKDTree(vs.x)
+        spheres = (self.obstacles.centres(self.t), self.obstacles.radius) if len(self.obstacles) else (np.zeros((0, 3)), np.zeros(0))
+        out = {}
+        for i in range(self.n):
+            if active is not None and not active[i]:
+                continue
+            near = [j for j in tree.query_ball_point(vs.x[i], rig.draw_range) if j != i]
+            out[i] = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, self.image_rng)
         return out
 
     def set_setpoint(self, i: int, accel_local: np.ndarray) -> None:

@@ -21,6 +21,11 @@ def mav_frame(i: int) -> str:
     return f"mav{i}"
 
 
+def camera_frame(i: int, c: int) -> str:
+    """Camera c of MAV i (OpenCV's optical frame: x right, y down, z forward), a child of ``mav<i>``."""
+    return f"mav{i}/camera{c}"
+
+
 def _stamp(stamp_ns: int) -> Timestamp:
     ts = Timestamp()
     ts.FromNanoseconds(int(stamp_ns))
@@ -42,7 +47,9 @@ def truth_positions(msg: PosesInFrame) -> np.ndarray:
     return np.array([(p.position.x, p.position.y, p.position.z) for p in msg.poses], float).reshape(-1, 3)
 
 
-def tf(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray) -> FrameTransforms:
+def tf(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray, camera_q: np.ndarray | None = None) -> FrameTransforms:
+    """world -> mav<i> for every MAV; with ``camera_q`` (C, 4) (image mode) also mav<i> -> mav<i>/camera<c>,
+    each camera's optical frame in the body frame, so Foxglove can place the images in 3D."""
     msg = FrameTransforms()
     ts = _stamp(stamp_ns)
     for i, (p, q) in enumerate(zip(x.tolist(), q_xyzw.tolist())):
@@ -51,6 +58,11 @@ def tf(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray) -> FrameTransforms:
         t.parent_frame_id, t.child_frame_id = WORLD_FRAME, mav_frame(i)
         t.translation.x, t.translation.y, t.translation.z = p
         t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = q
+        for c, qc in enumerate(() if camera_q is None else camera_q.tolist()):
+            t = msg.transforms.add()
+            t.timestamp.CopyFrom(ts)
+            t.parent_frame_id, t.child_frame_id = mav_frame(i), camera_frame(i, c)
+            t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = qc
     return msg
 
 

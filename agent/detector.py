@@ -1,0 +1,406 @@
+"""WhyCon-style detector of circular patterns (Krajnik et al., "A practical multirobot localization system",
+J. Intell. Robot. Syst. 2014): a black ring with a concentric white disc, on white.
+
+For one mono8 image it returns each pattern's 3D position in the camera frame:
+
+1. Segment: the image thresholded (dark = below ``threshold``) and the boundaries of the dark regions and
+   of their holes traced (``cv2.findContours``, two-level hierarchy).
+2. Accept a dark region only with one concentric hole (the white disc) whose area ratio to the region
+   matches the pattern's, both round (region area against its moment ellipse), not cut by the image border.
+3. Ellipse: from the second moments of the pattern's outer disc measured on the grey levels (edge pixels
+   count by their darkness, so the fit is sub-pixel), with the ring's own black and white levels.
+4. Position: the ellipse's conic, in normalized coordinates with the lens distortion removed, defines the
+   cone through the pattern's rim; its circular sections of diameter D give the centre and the normal of
+   the pattern (the circle-pose solution, two-fold: both normals are returned).
+
+Like WhyCon the detector keeps the previous frame's patterns: it looks for each in a window around where it
+was (with the threshold that segmented it) and scans the whole image only every ``full_every`` frames,
+when a tracked pattern is lost, or when there is none.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from mavswarm.camera import CameraModel
+
+WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
+_THRESHOLDS = (128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208)  # tried in turn while nothing is found
+
+
+@dataclass(frozen=True)
+class DetectorParams:
+    diameter: float = 0.2  # [m] outer diameter D of the black ring
+    inner_ratio: float = WHYCON_INNER_RATIO  # inner white disc diameter / D
+    min_px: float = 10.0  # [px] smallest outer diameter looked for
+    area_tolerance: float = 0.35  # relative tolerance on the ring / disc area ratio
+    roundness_tolerance: float = 0.2  # relative tolerance on area against the moment ellipse's
+    centre_tolerance: float = 0.15  # concentricity, as a fraction of the outer diameter (+ 1 px)
+    full_every: int = 3  # frames between whole-image scans while every pattern is tracked
+    max_patterns: int = 64
+    blur_px: float = 0.0  # [px] sigma of the camera's blur: it adds sigma^2 to the moments, taken off again
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One pattern. Pixel quantities in the (distorted) image, 3D ones in the camera frame."""
+
+    u: float  # [px] ellipse centre
+    v: float
+    a: float  # [px] semi-major axis
+    b: float  # [px] semi-minor axis
+    angle_deg: float  # major axis direction from the image x axis
+    p_cam: np.ndarray  # (3,) [m] pattern centre
+    normals: tuple[np.ndarray, np.ndarray]  # the two circle-pose normals (unit, towards the camera side)
+    centres: tuple[np.ndarray, np.ndarray]  # the centre belonging to each normal
+    quality: float  # [0, 1]: 1 = the ellipse and the area ratio exactly as a pattern's
+    threshold: float  # grey level that separates this pattern's black from its white
+    box: tuple[int, int, int, int]  # x, y, w, h of the outer region [px]
+
+    @property
+    def range(self) -> float:
+        return float(np.linalg.norm(self.p_cam))
+
+
+def conic_from_ellipse(cx: float, cy: float, a: float, b: float, theta: float) -> np.ndarray:
+    """(3, 3) symmetric conic matrix Q with [u v 1] Q [u v 1]^T = 0 on the ellipse (theta in rad)."""
+    c, s = math.cos(theta), math.sin(theta)
+    R = np.array([[c, -s], [s, c]])
+    A = R @ np.diag([1.0 / a**2, 1.0 / b**2]) @ R.T
+    ctr = np.array([cx, cy])
+    Q = np.zeros((3, 3))
+    Q[:2, :2] = A
+    Q[:2, 2] = Q[2, :2] = -A @ ctr
+    Q[2, 2] = ctr @ A @ ctr - 1.0
+    return Q
+
+
+def fit_conic(xy: np.ndarray) -> np.ndarray:
+    """(3, 3) conic through points (M, 2), M >= 5, by least squares (smallest singular vector)."""
+    x, y = xy[:, 0], xy[:, 1]
+    s = max(np.abs(xy).max(), 1e-12)  # scale for conditioning
+    xs, ys = x / s, y / s
+    D = np.column_stack([xs * xs, xs * ys, ys * ys, xs, ys, np.ones_like(xs)])
+    A, B, C, Dd, E, F = np.linalg.svd(D)[2][-1]
+    Q = np.array([[A, B / 2, Dd / 2], [B / 2, C, E / 2], [Dd / 2, E / 2, F]])
+    S = np.diag([1.0 / s, 1.0 / s, 1.0])
+    return S @ Q @ S
+
+
+def circle_pose(Q: np.ndarray, radius: float) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Centres and normals of the circles of ``radius`` whose image is the conic ``Q`` (normalized coords).
+
+    The cone X^T Q X = 0 in Q's eigenbasis is l1 x^2 + l2 y^2 - l3 z^2 = 0 (l1 >= l2 > 0, l3 > 0); a plane
+    cuts it in a circle iff its normal is n = (+-sqrt((l1 - l2)/(l1 + l3)), 0, sqrt((l2 + l3)/(l1 + l3))).
+    On the plane n . X = d the section is a circle whose centre and radius grow with d; d is chosen to give
+    ``radius``. Returns ((c1, c2), (n1, n2)), normals pointing towards the camera."""
+    Q = Q / np.abs(Q).max()
+    w, V = np.linalg.eigh(Q)
+    if (w > 0).sum() == 1:  # two eigenvalues of one sign: make them the positive ones
+        w, V = -w[::-1], V[:, ::-1]
+    # now w ascending with w[0] < 0 < w[1] <= w[2]
+    l3, l2, l1 = -w[0], w[1], w[2]
+    e3, e2, e1 = V[:, 0], V[:, 1], V[:, 2]
+    sa = math.sqrt(max(l1 - l2, 0.0) / (l1 + l3))
+    sc = math.sqrt((l2 + l3) / (l1 + l3))
+    centres, normals = [], []
+    for sign in (1.0, -1.0):
+        n = sign * sa * e1 + sc * e3
+        n /= np.linalg.norm(n)
+        # basis of the plane
+        p = e2 - (e2 @ n) * n  # e2 is perpendicular to both e1 and e3, hence to n
+        p /= np.linalg.norm(p)
+        q = _cross(n, p)
+        alpha = 0.5 * (p @ Q @ p + q @ Q @ q)
+        # points d n + s p + t q on the cone: alpha (s^2 + t^2) + 2 d (s p.Qn + t q.Qn) + d^2 n.Qn = 0
+        s0, t0 = -(p @ Q @ n) / alpha, -(q @ Q @ n) / alpha  # centre at d = 1
+        rho2 = s0 * s0 + t0 * t0 - (n @ Q @ n) / alpha
+        rho = math.sqrt(max(rho2, 1e-300))
+        d = radius / rho
+        c = d * (n + s0 * p + t0 * q)
+        if c[2] < 0:
+            c = -c
+        nn = n if n @ c < 0 else -n  # towards the camera
+        centres.append(c)
+        normals.append(nn)
+    return (centres[0], centres[1]), (normals[0], normals[1])
+
+
+@dataclass
+class _Track:
+    box: tuple[int, int, int, int]
+    threshold: float
+
+
+@dataclass
+class PatternDetector:
+    """The detector of one camera (it keeps that camera's previous patterns)."""
+
+    camera: CameraModel
+    params: DetectorParams = field(default_factory=DetectorParams)
+    frames: int = 0
+    tracks: list[_Track] = field(default_factory=list)
+    _thr_index: int = 0
+    threshold: float = 128.0
+    full_scans: int = 0
+
+    def reset(self) -> None:
+        self.tracks = []
+        self.frames = 0
+
+    def detect(self, gray: np.ndarray) -> list[Detection]:
+        """Patterns in ``gray`` (H, W) uint8 (a BGR image is converted)."""
+        if gray.ndim == 3:
+            gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+        if gray.dtype != np.uint8:
+            raise ValueError(f"image dtype {gray.dtype}: expected uint8")
+        p = self.params
+        h, w = gray.shape
+        found: list[Detection] = []
+        lost = False
+        for tr in self.tracks:
+            x, y, bw, bh = tr.box
+            m = max(bw, bh) // 2 + 6  # the pattern may have moved by half its size
+            x0, y0 = max(x - m, 0), max(y - m, 0)
+            x1, y1 = min(x + bw + m, w), min(y + bh + m, h)
+            dets = self._scan(gray, tr.threshold, (x0, y0, x1, y1))
+            dets = [d for d in dets if not _duplicate(d, found)]
+            if dets:
+                found.append(min(dets, key=lambda d: abs(d.box[0] - x) + abs(d.box[1] - y)))
+            else:
+                lost = True
+        self.frames += 1
+        if not self.tracks or lost or self.frames % max(p.full_every, 1) == 0:
+            self.full_scans += 1
+            thr = self.threshold if found or self.tracks else float(_THRESHOLDS[self._thr_index % len(_THRESHOLDS)])
+            new = [d for d in self._scan(gray, thr, (0, 0, w, h), found) if not _duplicate(d, found)]
+            if not new and not found:
+                self._thr_index += 1  # WhyCon: nothing found, try another threshold next time
+            found.extend(new)
+        found = found[: p.max_patterns]
+        if found:
+            self.threshold = float(np.mean([d.threshold for d in found]))
+        self.tracks = [_Track(d.box, d.threshold) for d in found]
+        return found
+
+    # ---- one segmentation of a window ----------------------------------------------------------------
+
+    def _scan(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],
+              known: list[Detection] = ()) -> list[Detection]:
+        """Patterns in the window ``win`` (x0, y0, x1, y1) segmented at ``thr``; regions at the places of
+        ``known`` patterns are not measured again."""
+        x0, y0, x1, y1 = win
+        sub = gray[y0:y1, x0:x1]
+        _, dark = cv2.threshold(sub, thr, 255, cv2.THRESH_BINARY_INV)
+        contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        if hier is None:
+            return []
+        hier = hier[0]
+        p = self.params
+        min_area = 0.25 * math.pi * p.min_px**2 * (1.0 - p.inner_ratio**2) * 0.3
+        want = p.inner_ratio**2 / (1.0 - p.inner_ratio**2)  # disc area / ring area
+        h, w = gray.shape
+        out = []
+        for k in range(len(contours)):
+            nxt, _, child, parent = hier[k]
+            if parent != -1 or child == -1:
+                continue
+            outer = contours[k]
+            bx, by, bw, bh = cv2.boundingRect(outer)
+            gx, gy = bx + x0, by + y0
+            if gx <= 0 or gy <= 0 or gx + bw >= w or gy + bh >= h:
+                continue  # cut by the image border
+            if bx <= 0 or by <= 0 or bx + bw >= x1 - x0 or by + bh >= y1 - y0:
+                continue  # cut by the window: the whole-image scan finds it
+            if max(bw, bh) < p.min_px * 0.8:
+                continue
+            if known and any(abs(gx + 0.5 * bw - f.u) < max(2.0, 0.3 * f.a) and abs(gy + 0.5 * bh - f.v) < max(2.0, 0.3 * f.a)
+                             for f in known):
+                continue
+            a_out = cv2.contourArea(outer)
+            if a_out < min_area:
+                continue
+            # the biggest hole is the white disc; any other hole must be small
+            holes, c = [], child
+            while c != -1:
+                holes.append(c)
+                c = hier[c][0]
+            areas = [cv2.contourArea(contours[c]) for c in holes]
+            j = int(np.argmax(areas))
+            a_in = areas[j]
+            if a_in <= 0 or sum(areas) - a_in > 0.1 * a_in:
+                continue
+            # contour polygons run through boundary pixel centres: half a pixel inside the outer edge, half
+            # outside the hole's edge; correct both by the perimeter / 2 before comparing areas
+            perim_o, perim_i = cv2.arcLength(outer, True), cv2.arcLength(contours[holes[j]], True)
+            a_o = a_out + 0.5 * perim_o
+            a_i = max(a_in - 0.5 * perim_i, 0.5)
+            ratio = a_i / max(a_o - a_i, 1e-9)
+            if abs(ratio / want - 1.0) > p.area_tolerance:
+                continue
+            mo, mi = cv2.moments(outer), cv2.moments(contours[holes[j]])
+            if mo["m00"] <= 0 or mi["m00"] <= 0:
+                continue
+            co = np.array([mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]])
+            ci = np.array([mi["m10"] / mi["m00"], mi["m01"] / mi["m00"]])
+            if np.linalg.norm(co - ci) > p.centre_tolerance * max(bw, bh) + 1.0:
+                continue
+            if not (_round(mo, p.roundness_tolerance) and _round(mi, p.roundness_tolerance + 0.1)):
+                continue
+            det = self._refine(gray, outer, contours[holes[j]], (x0, y0), (gx, gy, bw, bh), ratio / want)
+            if det is not None:
+                out.append(det)
+        return out
+
+    def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],
+                box: tuple[int, int, int, int], ratio_fit: float) -> Detection | None:
+        """Sub-pixel ellipse of the outer disc from grey-level moments, then the 3D position."""
+        p = self.params
+        gx, gy, bw, bh = box
+        h, w = gray.shape
+        pad = 3
+        rx0, ry0 = max(gx - pad, 0), max(gy - pad, 0)
+        rx1, ry1 = min(gx + bw + pad, w), min(gy + bh + pad, h)
+        roi = gray[ry0:ry1, rx0:rx1].astype(np.float32)
+        shift = (off[0] - rx0, off[1] - ry0)
+        filled = np.zeros(roi.shape, np.uint8)
+        cv2.drawContours(filled, [outer], 0, 1, -1, offset=shift)
+        disc = np.zeros(roi.shape, np.uint8)
+        cv2.drawContours(disc, [hole], 0, 1, -1, offset=shift)
+        cv2.drawContours(disc, [hole], 0, 0, 1, offset=shift)  # the hole's contour runs on ring pixels
+        k3, k5 = _K3, _K5
+        near = cv2.dilate(filled, k5)  # the pattern and 2 px around it
+        disc_core = cv2.erode(disc, k3)
+        inside = cv2.erode(filled, k3)
+        disc_near = cv2.dilate(disc, k5) & inside  # the disc and up to 2 px of ring around it, short of the rim
+        ring_core = inside & (1 - disc_near)
+        if not ring_core.any() or not disc_core.any():
+            return None
+        black = cv2.mean(roi, ring_core)[0]
+        paper = cv2.mean(roi, disc_core)[0]  # the paper's white: around the ring it may be narrow, and show background
+        if paper - black < 20.0:
+            return None  # too little contrast to be a printed pattern
+        # darkness fraction, linear and unclipped (the noise of the white averages out); the outer disc is
+        # the ring's darkness plus the disc's brightness: both measured on the grey levels across their edges
+        dark = (paper - roi) * (1.0 / (paper - black))
+        ring_w = dark * near
+        disc_w = (1.0 - dark) * disc_near
+        outer_m = _sum_moments(cv2.moments(ring_w), cv2.moments(disc_w))
+        inner_m = cv2.moments(disc_w)
+        el = _ellipse(outer_m, p.blur_px)
+        el_in = _ellipse(inner_m, p.blur_px)
+        if el is None or el_in is None:
+            return None
+        cx, cy, a, b, theta, roundness = el
+        if 2 * a < p.min_px or abs(roundness - 1.0) > 0.5 * p.roundness_tolerance:
+            return None
+        cx, cy = cx + rx0, cy + ry0
+        cam = self.camera
+        if cam.distorted:
+            Q = fit_conic(cam.normalize(_ellipse_points(cx, cy, a, b, theta, 24)))
+        else:
+            Q = cam.K.T @ conic_from_ellipse(cx, cy, a, b, theta) @ cam.K
+        try:
+            centres, normals = circle_pose(Q, 0.5 * p.diameter)
+        except (np.linalg.LinAlgError, ValueError, ZeroDivisionError):
+            return None
+        # the two-fold solution: the one whose concentric inner circle projects where the disc is
+        shift_meas = np.array([el_in[0] + rx0 - cx, el_in[1] + ry0 - cy])
+        errs = [np.linalg.norm(_inner_shift(cam, c, n, 0.5 * p.diameter, p.inner_ratio) - shift_meas)
+                for c, n in zip(centres, normals)]
+        if errs[1] < errs[0]:
+            centres, normals = (centres[1], centres[0]), (normals[1], normals[0])
+        pos = centres[0]
+        if not np.isfinite(pos).all() or pos[2] <= 0:
+            return None
+        quality = max(0.0, 1.0 - abs(roundness - 1.0) / p.roundness_tolerance - abs(ratio_fit - 1.0) / p.area_tolerance * 0.5)
+        thr = 0.5 * (black + paper)
+        return Detection(cx, cy, a, b, math.degrees(theta), pos, normals, centres, quality, thr, (gx, gy, bw, bh))
+
+
+def _ellipse(m: dict, blur_px: float = 0.0) -> tuple[float, float, float, float, float, float] | None:
+    """(cx, cy, a, b, theta, roundness) of a weight image's moments: the uniform ellipse with those moments
+    (semi-axes a >= b [px], theta [rad]) and the weight's area over that ellipse's. A Gaussian blur of
+    sigma ``blur_px`` adds sigma^2 to the covariance: it is subtracted."""
+    if m["m00"] <= 0:
+        return None
+    m00 = m["m00"]
+    sxx, syy, sxy = m["mu20"] / m00 - blur_px**2, m["mu02"] / m00 - blur_px**2, m["mu11"] / m00
+    # eigenvalues of [[sxx, sxy], [sxy, syy]]
+    mean, dev = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
+    lo, hi = mean - dev, mean + dev
+    if lo <= 0:
+        return None
+    a, b = 2.0 * math.sqrt(hi), 2.0 * math.sqrt(lo)
+    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of the major axis
+    return m["m10"] / m00, m["m01"] / m00, a, b, theta, m00 / (math.pi * a * b)
+
+
+def _ellipse_points(cx: float, cy: float, a: float, b: float, theta: float, n: int) -> np.ndarray:
+    t = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    ct, st = math.cos(theta), math.sin(theta)
+    return np.column_stack([cx + a * np.cos(t) * ct - b * np.sin(t) * st, cy + a * np.cos(t) * st + b * np.sin(t) * ct])
+
+
+def _centre_px(cam: CameraModel, c: np.ndarray, n: np.ndarray, r: float) -> tuple[float, float]:
+    """Pixel position of the centre of the ellipse that a circle (centre ``c``, unit normal ``n``, radius
+    ``r``, camera frame) projects to. On the plane n.X = d the circle is |X - c|^2 = r^2; with X = d x / n.x
+    the rays x through it form the cone x^T (d^2 I - d (c n^T + n c^T) + (|c|^2 - r^2) n n^T) x = 0, whose
+    conic [[A, b], [b^T, e]] in normalized coordinates has its centre at -A^-1 b."""
+    c0, c1, c2 = float(c[0]), float(c[1]), float(c[2])
+    n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
+    d = c0 * n0 + c1 * n1 + c2 * n2
+    k = c0 * c0 + c1 * c1 + c2 * c2 - r * r
+    a00 = d * d - 2 * d * c0 * n0 + k * n0 * n0
+    a11 = d * d - 2 * d * c1 * n1 + k * n1 * n1
+    a01 = -d * (c0 * n1 + n0 * c1) + k * n0 * n1
+    b0 = -d * (c0 * n2 + n0 * c2) + k * n0 * n2
+    b1 = -d * (c1 * n2 + n1 * c2) + k * n1 * n2
+    det = a00 * a11 - a01 * a01
+    x = -(a11 * b0 - a01 * b1) / det
+    y = -(a00 * b1 - a01 * b0) / det
+    if cam.distorted:
+        u, v = cam.project(np.array([[x, y, 1.0]]))[0]
+        return float(u), float(v)
+    K = cam.K
+    return K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]
+
+
+def _inner_shift(cam: CameraModel, c: np.ndarray, n: np.ndarray, radius: float, ratio: float) -> np.ndarray:
+    """Image offset [px] of the inner circle's ellipse centre from the outer's, for a pattern at ``c`` with
+    normal ``n`` (perspective moves the two apart in the direction of the tilt)."""
+    ui, vi = _centre_px(cam, c, n, radius * ratio)
+    uo, vo = _centre_px(cam, c, n, radius)
+    return np.array([ui - uo, vi - vo])
+
+
+_K3 = np.ones((3, 3), np.uint8)
+_K5 = np.ones((5, 5), np.uint8)
+
+
+def _sum_moments(a: dict, b: dict) -> dict:
+    """Raw and central moments of the sum of two weight images (cv2.moments of each)."""
+    m00 = a["m00"] + b["m00"]
+    if m00 <= 0:
+        return {"m00": 0.0}
+    m10, m01 = a["m10"] + b["m10"], a["m01"] + b["m01"]
+    m20, m02, m11 = a["m20"] + b["m20"], a["m02"] + b["m02"], a["m11"] + b["m11"]
+    cx, cy = m10 / m00, m01 / m00
+    return {"m00": m00, "m10": m10, "m01": m01, "mu20": m20 - cx * m10, "mu02": m02 - cy * m01, "mu11": m11 - cx * m01}
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _round(m: dict, tol: float) -> bool:
+    el = _ellipse(m)
+    return el is not None and abs(el[5] - 1.0) <= tol
+
+
+def _duplicate(d: Detection, found: list[Detection]) -> bool:
+    return any(abs(d.u - f.u) < max(2.0, 0.3 * f.a) and abs(d.v - f.v) < max(2.0, 0.3 * f.a) for f in found)

@@ -1,0 +1,76 @@
+"""Camera images on the wire as Foxglove messages (DESIGN.md section 3, image mode).
+
+``<ns>/agent/<i>/camera/<c>`` carries ``foxglove.CompressedImage`` (format "jpeg" or "png") or
+``foxglove.RawImage`` (encoding "mono8"); ``<ns>/agent/<i>/camera/<c>/calibration`` a
+``foxglove.CameraCalibration`` (plumb_bob). A receiver checks what it decodes against the camera it
+expects (size, encoding, depth) and raises :class:`wire.codec.Malformed` otherwise.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+from mavswarm.camera import CameraModel
+from wire.codec import Malformed
+
+FORMATS = ("jpeg", "png", "raw")
+
+
+def message_type(fmt: str) -> type:
+    return RawImage if fmt == "raw" else CompressedImage
+
+
+def encode(img: np.ndarray, fmt: str, stamp_ns: int, frame_id: str, jpeg_quality: int = 90) -> CompressedImage | RawImage:
+    """A mono8 image (H, W) as the Foxglove message of ``fmt``."""
+    if fmt == "raw":
+        msg = RawImage(frame_id=frame_id, width=img.shape[1], height=img.shape[0], encoding="mono8", step=img.shape[1],
+                       data=img.tobytes())
+    else:
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if fmt == "jpeg" else [cv2.IMWRITE_PNG_COMPRESSION, 1]
+        ok, buf = cv2.imencode(".jpg" if fmt == "jpeg" else ".png", img, params)
+        if not ok:
+            raise ValueError(f"cannot encode a {img.shape} image as {fmt}")
+        msg = CompressedImage(frame_id=frame_id, data=buf.tobytes(), format=fmt)
+    msg.timestamp.FromNanoseconds(int(stamp_ns))
+    return msg
+
+
+def decode(msg: CompressedImage | RawImage, camera: CameraModel) -> np.ndarray:
+    """The mono8 image (H, W) in ``msg``; raises Malformed unless it is ``camera``'s size in mono8 (a BGR/RGB
+    compressed image is converted to grey)."""
+    if isinstance(msg, RawImage):
+        if msg.encoding != "mono8":
+            raise Malformed(f"raw image encoding {msg.encoding!r}: expected mono8")
+        if (msg.width, msg.height) != (camera.width, camera.height) or msg.step != msg.width:
+            raise Malformed(f"raw image {msg.width} x {msg.height} (step {msg.step}): expected {camera.width} x {camera.height}")
+        if len(msg.data) != msg.width * msg.height:
+            raise Malformed(f"raw image holds {len(msg.data)} bytes for {msg.width} x {msg.height} mono8")
+        return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width)
+    if msg.format not in ("jpeg", "png"):
+        raise Malformed(f"compressed image format {msg.format!r}: expected jpeg or png")
+    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise Malformed(f"{msg.format} data ({len(msg.data)} bytes) does not decode")
+    if img.dtype != np.uint8:
+        raise Malformed(f"{msg.format} image of depth {img.dtype}: expected 8 bits")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.shape != (camera.height, camera.width):
+        raise Malformed(f"image {img.shape[1]} x {img.shape[0]}: expected {camera.width} x {camera.height}")
+    return img
+
+
+def calibration(camera: CameraModel, stamp_ns: int, frame_id: str) -> CameraCalibration:
+    """``camera`` as a Foxglove CameraCalibration (plumb_bob: k1, k2, p1, p2, k3)."""
+    K = camera.K
+    d = np.zeros(5)
+    d[: min(5, camera.dist.size)] = camera.dist[:5]
+    P = np.hstack([K, np.zeros((3, 1))])
+    msg = CameraCalibration(frame_id=frame_id, width=camera.width, height=camera.height, distortion_model="plumb_bob",
+                            D=d.tolist(), K=K.ravel().tolist(), R=np.eye(3).ravel().tolist(), P=P.ravel().tolist())
+    msg.timestamp.FromNanoseconds(int(stamp_ns))
+    return msg

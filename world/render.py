@@ -1,0 +1,295 @@
+"""The simulated cameras of image mode: what one camera of the rig sees, as a mono8 image.
+
+A MAV is a cube of side ``body_side`` with one pattern panel on each face: a white square with the black
+ring and white disc (outer diameter D, inner ratio) at its centre, oriented as the MAV is. An obstacle is a
+grey sphere. Everything is projected with the camera model (pinhole, OpenCV's distortion), drawn far to
+near (painter's algorithm: nearer bodies and obstacles occlude farther ones), each object anti-aliased by
+rendering it 1-4 times larger and averaging the pixels down (``cv2.INTER_AREA``), so edges land with
+sub-pixel accuracy. Then the image's look: Gaussian blur, exposure, and pixel noise drawn from a bank
+made once from the seed (so lockstep runs stay deterministic and noise costs an addition, not a draw).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mavswarm.camera import CameraModel
+
+NEAR = 0.05  # [m] nothing nearer to the camera than this is drawn
+_SUB = 8  # fillPoly's fractional bits
+
+
+@dataclass(frozen=True)
+class Look:
+    """Image formation: radiances in [0, 1] times ``exposure``, then 8 bits."""
+
+    background: float = 0.62
+    white: float = 0.92
+    black: float = 0.06
+    obstacle: float = 0.35
+    exposure: float = 1.0
+    blur_px: float = 0.6  # [px] sigma of the Gaussian blur (optics, motion); 0: none
+    noise_px: float = 2.0  # [grey levels] sigma of the pixel noise; 0: none
+
+
+@dataclass(frozen=True)
+class Panels:
+    """Square white panels with a pattern at each centre (one object: a MAV, or one printed sheet), world
+    frame. Panel k's printed side faces ``normal[k]`` = e1[k] x e2[k]."""
+
+    centre: np.ndarray  # (P, 3) [m]
+    e1: np.ndarray  # (P, 3) unit, in the panel's plane
+    e2: np.ndarray  # (P, 3) unit, in the plane
+    normal: np.ndarray  # (P, 3) unit
+    half: float  # [m] half the panel's side
+    radius: float  # [m] outer radius of the ring
+    inner_ratio: float  # white disc diameter / ring diameter
+
+    @classmethod
+    def sheet(cls, centre, e1, e2, half: float, radius: float, inner_ratio: float) -> Panels:
+        e1, e2 = np.asarray(e1, float), np.asarray(e2, float)
+        return cls(np.asarray(centre, float)[None], e1[None], e2[None], np.cross(e1, e2)[None], half, radius, inner_ratio)
+
+
+def body_panels(x: np.ndarray, R: np.ndarray, side: float, diameter: float, inner_ratio: float) -> Panels:
+    """The six panels of a MAV at ``x`` with attitude ``R`` (body -> world): one on each face of its cube.
+    Face (k, s) has normal s R[:, k], e1 = R[:, k+1], e2 = normal x e1 = s R[:, k+2] (indices mod 3)."""
+    k = np.array([0, 0, 1, 1, 2, 2])
+    sg = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])[:, None]
+    n = sg * R[:, k].T
+    return Panels(x + 0.5 * side * n, R[:, (k + 1) % 3].T, sg * R[:, (k + 2) % 3].T, n, 0.5 * side, 0.5 * diameter, inner_ratio)
+
+
+def _circle(n: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    return np.cos(t), np.sin(t)
+
+
+_C96 = _circle(96)
+_C64 = _circle(64)
+_SQ = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], float)
+_SQ_EDGES = np.concatenate([_SQ[k] + np.linspace(0, 1, 8, endpoint=False)[:, None] * (_SQ[(k + 1) % 4] - _SQ[k])
+                            for k in range(4)])  # 32 points on the square's outline (edges curve with distortion)
+# a panel's outlines in its plane, unit size: the square (half side 1), the ring's rim, the disc's rim; a
+# square's corners move inwards by sqrt(2) times an edge's shift: close enough for half a canvas pixel
+_UNIT = np.concatenate([_SQ_EDGES, np.column_stack(_C96), np.column_stack(_C64)])
+_SIZES = (_SQ_EDGES.shape[0], _C96[0].size, _C64[0].size)
+
+
+def _shrink(pts: np.ndarray, d: float) -> np.ndarray:
+    """Move a convex polygon's vertices ``d`` px inwards: cv2.fillPoly fills every pixel whose centre is on
+    or within half a pixel of the outline, i.e. the polygon grown by half a pixel."""
+    t = np.roll(pts, -1, 0) - np.roll(pts, 1, 0)
+    nrm = np.column_stack([t[:, 1], -t[:, 0]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    inward = np.sign(((pts.mean(axis=0) - pts) * nrm).sum(axis=1, keepdims=True))
+    return pts + d * inward * nrm
+
+
+def _fill(img: np.ndarray, pts: np.ndarray, value: float) -> None:
+    p = np.clip(_shrink(pts, 0.5), -1e5, 1e5)
+    cv2.fillPoly(img, [np.round(p * (1 << _SUB)).astype(np.int32)], value, cv2.LINE_8, _SUB)
+
+
+class CameraRenderer:
+    """Renders one camera model's images (one per camera of a rig shares it: same intrinsics)."""
+
+    def __init__(self, camera: CameraModel, look: Look = Look(), seed: int = 0):
+        self.camera = camera
+        self.look = look
+        h, w = camera.height, camera.width
+        self.bank_pad = 64
+        rng = np.random.default_rng([seed, 77])
+        if look.noise_px > 0:
+            noise = rng.normal(0.0, look.noise_px, (h + self.bank_pad, w + self.bank_pad))
+            q = np.round(noise)
+            self.noise_pos = np.clip(q, 0, 255).astype(np.uint8)
+            self.noise_neg = np.clip(-q, 0, 255).astype(np.uint8)
+        else:
+            self.noise_pos = self.noise_neg = None
+        self.level = lambda r: float(np.clip(255.0 * r * look.exposure, 0.0, 255.0))
+
+    def render(self, R_cam_world: np.ndarray, x_cam: np.ndarray, objects: list[Panels],
+               spheres: tuple[np.ndarray, np.ndarray] | None = None, rng: np.random.Generator | None = None,
+               background: np.ndarray | None = None) -> np.ndarray:
+        """A mono8 image (H, W) of ``objects`` (each a set of panels: a MAV, or a single sheet) and
+        ``spheres`` ((K, 3) centres, (K,) radii) seen by a camera at ``x_cam`` whose frame is ``R_cam_world``
+        (rows: camera axes in the world). ``background``: an (H, W) radiance image instead of the flat one;
+        ``rng`` picks the noise (None: no noise)."""
+        cam, look = self.camera, self.look
+        h, w = cam.height, cam.width
+        if background is None:
+            img = np.full((h, w), int(round(self.level(look.background))), np.uint8)
+        else:
+            img = np.clip(background.astype(np.float32) * 255.0 * look.exposure + 0.5, 0, 255).astype(np.uint8)
+        items = []  # (distance, kind, payload)
+        for obj in objects:
+            d = float(np.linalg.norm(obj.centre.mean(axis=0) - x_cam))
+            items.append((d, 0, obj))
+        if spheres is not None:
+            for c, r in zip(*spheres):
+                cc = R_cam_world @ (c - x_cam)
+                items.append((float(np.linalg.norm(cc)) - float(r), 1, (cc, float(r))))
+        items.sort(key=lambda it: -it[0])
+        drawn = None
+        for _, kind, payload in items:
+            box = self._sphere(img, *payload) if kind else self._object(img, payload, R_cam_world, x_cam)
+            if box is not None:
+                drawn = box if drawn is None else (min(drawn[0], box[0]), min(drawn[1], box[1]),
+                                                   max(drawn[2], box[2]), max(drawn[3], box[3]))
+        if look.blur_px > 0 and drawn is not None:
+            m = int(math.ceil(3 * look.blur_px)) + 1
+            x0, y0 = max(drawn[0] - m, 0), max(drawn[1] - m, 0)
+            x1, y1 = min(drawn[2] + m, w), min(drawn[3] + m, h)
+            if x1 > x0 and y1 > y0:
+                img[y0:y1, x0:x1] = cv2.GaussianBlur(img[y0:y1, x0:x1], (0, 0), look.blur_px, borderType=cv2.BORDER_REPLICATE)
+        if self.noise_pos is not None and rng is not None:
+            dx, dy = (int(v) for v in rng.integers(0, self.bank_pad, 2))
+            cv2.add(img, self.noise_pos[dy:dy + h, dx:dx + w], dst=img)
+            cv2.subtract(img, self.noise_neg[dy:dy + h, dx:dx + w], dst=img)
+        return img
+
+    # ---- objects -------------------------------------------------------------------------------------
+
+    def _object(self, img: np.ndarray, obj: Panels, R: np.ndarray, x_cam: np.ndarray):
+        cam = self.camera
+        h, w = img.shape
+        C = (obj.centre - x_cam) @ R.T  # (P, 3) panel centres in the camera frame
+        vis = np.einsum("ij,ij->i", obj.normal @ R.T, C) < 0  # the printed side faces the camera
+        if not vis.any():
+            return None
+        C = C[vis]
+        A1, A2 = obj.e1[vis] @ R.T, obj.e2[vis] @ R.T
+        f = cam.focal_px
+        # the object's size in pixels picks the supersampling S; fillPoly fills every pixel whose centre is
+        # within half a pixel of the outline, so every outline is drawn half a canvas pixel (in metres at
+        # the panel's depth) smaller
+        zmin = float(C[:, 2].min())
+        if zmin < NEAR + obj.half:
+            return None
+        side = 2.0 * obj.half * f / zmin
+        S = 4 if side <= 48 else 2 if side <= 144 else 1  # sub-pixel edges where a pixel is a large part of the pattern
+        shrink = 0.5 / S * C[:, 2] / f  # (V,) [m]
+        base = np.repeat([obj.half, obj.radius, obj.radius * obj.inner_ratio], _SIZES)
+        Sz = base[None, :] - shrink[:, None]  # (V, M)
+        P = C[:, None, :] + (Sz * _UNIT[:, 0])[..., None] * A1[:, None, :] + (Sz * _UNIT[:, 1])[..., None] * A2[:, None, :]
+        uv = cam.project(P.reshape(-1, 3)).reshape(P.shape[0], -1, 2)
+        nsq = _SIZES[0]
+        sq = uv[:, :nsq].reshape(-1, 2)
+        lo, hi = sq.min(axis=0), sq.max(axis=0)
+        x0, y0 = max(int(math.floor(lo[0])) - 1, 0), max(int(math.floor(lo[1])) - 1, 0)
+        x1, y1 = min(int(math.ceil(hi[0])) + 2, w), min(int(math.ceil(hi[1])) + 2, h)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        cov = np.zeros(((y1 - y0) * S, (x1 - x0) * S), np.float32)
+        val = np.zeros_like(cov)
+        white, black = self.level(self.look.white), self.level(self.look.black)
+        fix = np.round(np.clip((uv - (x0, y0) + 0.5) * S - 0.5, -1e5, 1e5) * (1 << _SUB)).astype(np.int32)
+        n_out = nsq + _SIZES[1]
+        squares = list(fix[:, :nsq])
+        cv2.fillPoly(cov, squares, 1.0, cv2.LINE_8, _SUB)
+        cv2.fillPoly(val, squares, white, cv2.LINE_8, _SUB)
+        cv2.fillPoly(val, list(fix[:, nsq:n_out]), black, cv2.LINE_8, _SUB)
+        cv2.fillPoly(val, list(fix[:, n_out:]), white, cv2.LINE_8, _SUB)
+        if S > 1:
+            cov = cv2.resize(cov, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+            val = cv2.resize(val, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        sub = img[y0:y1, x0:x1].astype(np.float32)
+        sub *= 1.0 - cov
+        sub += val + 0.5
+        img[y0:y1, x0:x1] = np.clip(sub, 0, 255).astype(np.uint8)
+        return (x0, y0, x1, y1)
+
+    def _sphere(self, img: np.ndarray, c: np.ndarray, r: float):
+        """A sphere's silhouette (the cone of its tangents), clipped to the near plane."""
+        h, w = img.shape
+        d = float(np.linalg.norm(c))
+        level = self.level(self.look.obstacle)
+        if d <= r + NEAR:
+            img[:] = int(round(level))  # inside or touching: all the camera sees
+            return (0, 0, w, h)
+        u = c / d
+        e1 = np.cross(u, [0.0, 0.0, 1.0] if abs(u[2]) < 0.9 else [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(u, e1)
+        k = r / d
+        ctr, rad = c * (1.0 - k * k), r * math.sqrt(1.0 - k * k)
+        co, so = _C96
+        ring = ctr + rad * (co[:, None] * e1 + so[:, None] * e2)
+        ring = _clip_near(ring)
+        if ring.shape[0] < 3:
+            return None
+        pts = self.camera.project(ring)
+        if pts[:, 0].max() < 0 or pts[:, 1].max() < 0 or pts[:, 0].min() > w or pts[:, 1].min() > h:
+            return None
+        _fill(img, pts, int(round(level)))
+        x0, y0 = (max(int(math.floor(v)), 0) for v in pts.min(axis=0))
+        x1, y1 = min(int(math.ceil(pts[:, 0].max())) + 1, w), min(int(math.ceil(pts[:, 1].max())) + 1, h)
+        return (x0, y0, x1, y1)
+
+
+def _clip_near(poly: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman: the part of a closed 3D polygon with z >= NEAR."""
+    inside = poly[:, 2] >= NEAR
+    if inside.all():
+        return poly
+    out = []
+    n = poly.shape[0]
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ia, ib = a[2] >= NEAR, b[2] >= NEAR
+        if ia:
+            out.append(a)
+        if ia != ib:
+            t = (NEAR - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.asarray(out).reshape(-1, 3)
+
+
+class RigRenderer:
+    """Every camera of every MAV's rig (``[sensors]`` of the scenario): MAV i's images for one tick."""
+
+    def __init__(self, params, seed: int = 0):
+        from mavswarm.camera import rig_bases
+
+        self.params = params
+        self.camera = params.camera_model()
+        self.look = Look(blur_px=params.blur_px, noise_px=params.noise_px, exposure=params.exposure)
+        self.renderer = CameraRenderer(self.camera, self.look, seed)
+        self.bases = rig_bases(params.camera_axes)  # (C, 3, 3) rows: camera axes in the body frame
+        self.tan_half = math.tan(math.radians(params.fov_deg) / 2.0)
+        # a pattern smaller than a few pixels is not worth drawing (nor is what it hides)
+        self.draw_range = params.focal_px * params.pattern_diameter / 4.0
+        self.body_radius = 0.5 * math.sqrt(3.0) * params.body_side
+
+    def images(self, i: int, x: np.ndarray, R: np.ndarray, near: np.ndarray, spheres: tuple[np.ndarray, np.ndarray],
+               rng: np.random.Generator) -> list[np.ndarray]:
+        """MAV ``i``'s camera images; ``x`` (N, 3), ``R`` (N, 3, 3) every MAV's pose, ``near`` the indices of
+        the MAVs within ``draw_range`` of it (i excluded), ``spheres`` the obstacles (centres, radii)."""
+        p = self.params
+        bodies = {int(j): None for j in near}
+        out = []
+        for B in self.bases:
+            R_cw = B @ R[i].T  # world -> camera
+            objs = []
+            for j in bodies:
+                c = R_cw @ (x[j] - x[i])
+                lim = self.tan_half * c[2] + self.body_radius * 1.5
+                if c[2] < -self.body_radius or abs(c[0]) > lim or abs(c[1]) > lim:
+                    continue
+                if bodies[j] is None:
+                    bodies[j] = body_panels(x[j], R[j], p.body_side, p.pattern_diameter, p.inner_ratio)
+                objs.append(bodies[j])
+            sph = None
+            if len(spheres[1]):
+                cc = (spheres[0] - x[i]) @ R_cw.T
+                lim = self.tan_half * cc[:, 2] + spheres[1] * 1.5
+                keep = (cc[:, 2] > -spheres[1]) & (np.abs(cc[:, 0]) <= lim) & (np.abs(cc[:, 1]) <= lim)
+                if keep.any():
+                    sph = (spheres[0][keep], spheres[1][keep])
+            out.append(self.renderer.render(R_cw, x[i], objs, sph, rng))
+        return out
