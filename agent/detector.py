@@ -40,6 +40,7 @@ class DetectorParams:
     area_tolerance: float = 0.35  # relative tolerance on the ring / disc area ratio
     roundness_tolerance: float = 0.2  # relative tolerance on area against the moment ellipse's
     centre_tolerance: float = 0.15  # concentricity, as a fraction of the outer diameter (+ 1 px)
+    axis_tolerance: float = 0.12  # relative tolerance on each inner / outer axis ratio (+ 2 px / axis for the minor)
     full_every: int = 3  # frames between whole-image scans while every pattern is tracked
     max_patterns: int = 64
     blur_px: float = 0.0  # [px] sigma of the camera's blur: it adds sigma^2 to the moments, taken off again
@@ -282,7 +283,7 @@ class PatternDetector:
             return None
         black = cv2.mean(roi, ring_core)[0]
         paper = cv2.mean(roi, disc_core)[0]  # the paper's white: around the ring it may be narrow, and show background
-        if paper - black < 20.0:
+        if paper - black < 30.0:
             return None  # too little contrast to be a printed pattern
         # darkness fraction, linear and unclipped (the noise of the white averages out); the outer disc is
         # the ring's darkness plus the disc's brightness: both measured on the grey levels across their edges
@@ -297,6 +298,14 @@ class PatternDetector:
             return None
         cx, cy, a, b, theta, roundness = el
         if 2 * a < p.min_px or abs(roundness - 1.0) > 0.5 * p.roundness_tolerance:
+            return None
+        # WhyCon: the disc is the ring's inner rim, concentric, so both axes shrink by the pattern's ratio
+        ra, rb = el_in[2] / a, el_in[3] / b
+        if abs(ra / p.inner_ratio - 1.0) > p.axis_tolerance or abs(rb / p.inner_ratio - 1.0) > p.axis_tolerance + 2.0 / b:
+            return None
+        # printed on white: the paper just around the ring is bright (a glyph or a hole in clutter is not)
+        rim = cv2.dilate(filled, k5) & (1 - cv2.dilate(filled, k3))
+        if rim.any() and cv2.mean(roi, rim)[0] < black + 0.5 * (paper - black):
             return None
         cx, cy = cx + rx0, cy + ry0
         cam = self.camera

@@ -49,23 +49,31 @@ class CameraModel:
         try:
             fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
         except cv2.error as exc:
-            raise CalibrationError(f"{path}: not a calibration file OpenCV can read ({exc.msg.strip() if hasattr(exc, 'msg') else exc})") from None
+            raise CalibrationError(f"{path}: not a calibration file OpenCV can read (YAML, JSON or XML): "
+                                   f"{str(exc).strip().splitlines()[-1]}") from None
         try:
-            if not fs.isOpened():
-                raise CalibrationError(f"{path}: not a calibration file OpenCV can read (YAML, JSON or XML)")
-            K = fs.getNode("camera_matrix").mat()
-            if K is None or K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-                raise CalibrationError(f"{path}: camera_matrix: expected a 3 x 3 matrix with positive focal lengths")
-            d = fs.getNode("distortion_coefficients").mat()
-            d = np.zeros(5) if d is None else d.ravel().astype(float)
-            if d.size not in (4, 5, 8, 12, 14) or not np.isfinite(d).all():
-                raise CalibrationError(f"{path}: distortion_coefficients: expected 4, 5, 8, 12 or 14 finite numbers, got {d.size}")
-            w, h = fs.getNode("image_width").real(), fs.getNode("image_height").real()
-            if not (w >= 1 and h >= 1 and w == int(w) and h == int(h)):
-                raise CalibrationError(f"{path}: image_width, image_height: expected positive integers")
-            return cls(K.astype(float), d, int(w), int(h))
+            return cls._read(fs, path)
+        except cv2.error as exc:
+            raise CalibrationError(f"{path}: camera_matrix, distortion_coefficients, image_width, image_height: "
+                                   f"not as OpenCV writes them ({str(exc).strip().splitlines()[-1]})") from None
         finally:
             fs.release()
+
+    @classmethod
+    def _read(cls, fs, path: str) -> CameraModel:
+        if not fs.isOpened():
+            raise CalibrationError(f"{path}: not a calibration file OpenCV can read (YAML, JSON or XML)")
+        K = fs.getNode("camera_matrix").mat()
+        if K is None or K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise CalibrationError(f"{path}: camera_matrix: expected a 3 x 3 matrix with positive focal lengths")
+        d = fs.getNode("distortion_coefficients").mat()
+        d = np.zeros(5) if d is None else d.ravel().astype(float)
+        if d.size not in (4, 5, 8, 12, 14) or not np.isfinite(d).all():
+            raise CalibrationError(f"{path}: distortion_coefficients: expected 4, 5, 8, 12 or 14 finite numbers, got {d.size}")
+        w, h = fs.getNode("image_width").real(), fs.getNode("image_height").real()
+        if not (w >= 1 and h >= 1 and w == int(w) and h == int(h)):
+            raise CalibrationError(f"{path}: image_width, image_height: expected positive integers")
+        return cls(K.astype(float), d, int(w), int(h))
 
     def write(self, path: str | Path) -> None:
         """Write this camera as an OpenCV calibration file (the format of ``from_file``)."""
@@ -111,8 +119,8 @@ class CameraModel:
             K = self.K
             y = (uv[:, 1] - K[1, 2]) / K[1, 1]
             return np.column_stack([(uv[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0], y])
-        pts = cv2.undistortPointsIter(uv.reshape(-1, 1, 2).astype(np.float64), self.K, self.dist, None, None,
-                                      (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
+        pts = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), self.K, self.dist, None, None, None,
+                                  (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
         return pts.reshape(-1, 2)
 
 

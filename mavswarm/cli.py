@@ -223,6 +223,7 @@ def build_parser() -> Parser:
                         help="the writer's queue; what does not fit is dropped and counted (default 256)")
     _zenoh_args(record, "client")
 
+    _detect_parser(sub)
     analyze = sub.add_parser("analyze", help="metrics, figures and report of a run from its MCAP recording alone")
     analyze.add_argument("file", type=Path, nargs="+", help="the recording (the parts of a split one in order)")
     analyze.add_argument("--out", type=Path, default=None, help="folder for metrics.json, figures and report.md (default: the file's)")
@@ -275,6 +276,23 @@ def build_parser() -> Parser:
     host.add_argument("--no-restart", dest="restart", action="store_false",
                       help="do not restart a process that crashed")
     return p
+
+
+def _detect_parser(sub) -> None:
+    det = sub.add_parser("detect", help="find the patterns in images, a folder, a video or a camera (check a camera before flying)")
+    det.add_argument("inputs", nargs="+", metavar="INPUT", help="image files, folders of images, video files, or a camera (0, /dev/video0)")
+    cam = det.add_mutually_exclusive_group()
+    cam.add_argument("--calibration", type=Path, default=None, metavar="FILE",
+                     help="OpenCV calibration file (camera_matrix, distortion_coefficients, image_width, image_height)")
+    cam.add_argument("--fov", type=positive_float, default=None, metavar="DEG",
+                     help="horizontal field of view of an ideal pinhole camera (default 90) when there is no calibration")
+    det.add_argument("--pattern-diameter", type=positive_float, default=0.2, metavar="M", help="outer diameter of the ring [m]")
+    det.add_argument("--inner-ratio", type=positive_float, default=None, metavar="R",
+                     help="white disc diameter / ring diameter (default WhyCon's 50/122)")
+    det.add_argument("--out", type=Path, default=None, help="output folder (default detect-<UTC time>/)")
+    det.add_argument("--format", choices=("csv", "json"), default="csv", help="detections file format")
+    det.add_argument("--frames", type=positive_int, default=None, metavar="N", help="at most N frames of each video or camera")
+    det.add_argument("--no-annotate", dest="annotate", action="store_false", help="write no annotated images or video")
 
 
 def _scenario(args: argparse.Namespace):
@@ -395,6 +413,24 @@ def main(argv: list[str] | None = None) -> int:
             return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
                              split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
                              split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)))
+        if args.command == "detect":
+            import datetime as dt
+
+            from agent import camera_check
+
+            if args.inner_ratio is not None and not args.inner_ratio < 0.9:
+                raise CliError(f"--inner-ratio {args.inner_ratio}: must be in (0, 0.9)")
+            out = args.out or Path(f"detect-{dt.datetime.now(dt.timezone.utc):%Y%m%dT%H%M%SZ}")
+            try:
+                summary = camera_check.run(args.inputs, out, calibration=args.calibration, fov_deg=args.fov,
+                                           diameter=args.pattern_diameter, inner_ratio=args.inner_ratio, fmt=args.format,
+                                           max_frames=args.frames, annotated=args.annotate)
+            except camera_check.InputError as exc:
+                raise CliError(str(exc)) from None
+            print(f"frames {summary['frames']}, detections {summary['detections']} ({summary['per_frame_mean']:.2f} per frame, "
+                  f"{summary['frames_with_none']} frames with none), {summary['ms_per_frame_p50']:.2f} ms per frame "
+                  f"(p99 {summary['ms_per_frame_p99']:.2f}); wrote {summary['out']}")
+            return 0
         if args.command == "analyze":
             from recorder.analyze import AnalyzeError
             from recorder.analyze import main as analyze_main

@@ -1,0 +1,245 @@
+"""The pattern detector against rendered images of known truth (DESIGN.md section 6, camera issue)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from agent.detector import DetectorParams, PatternDetector, circle_pose, conic_from_ellipse
+from mavswarm.camera import CalibrationError, CameraModel
+from world.render import CameraRenderer, Look, Panels, body_panels
+
+CAM = CameraModel.from_fov(90.0, 480)
+D = 0.2
+RATIO = 50.0 / 122.0
+LOOK = Look()  # blur 0.6 px, noise 2 grey levels: the simulation's defaults
+PARAMS = DetectorParams(diameter=D, blur_px=LOOK.blur_px)
+
+
+def sheet(c: np.ndarray, tilt_deg: float, az: float, spin: float = 0.3) -> Panels:
+    """A printed pattern centred at ``c`` (camera frame), its normal ``tilt_deg`` away from facing the camera."""
+    d = c / np.linalg.norm(c)
+    a = np.cross(d, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(d, a)
+    t = math.radians(tilt_deg)
+    n = -(math.cos(t) * d + math.sin(t) * (math.cos(az) * a + math.sin(az) * b))
+    e1 = np.cross(n, [math.cos(spin), math.sin(spin), 0.7])
+    e1 /= np.linalg.norm(e1)
+    return Panels.sheet(c, e1, np.cross(n, e1), 0.15, D / 2, RATIO)
+
+
+def rim_inside(cam: CameraModel, p: Panels, margin: float = 2.0) -> bool:
+    t = np.linspace(0, 2 * math.pi, 64, endpoint=False)
+    rim = p.centre[0] + p.radius * (np.cos(t)[:, None] * p.e1[0] + np.sin(t)[:, None] * p.e2[0])
+    uv = cam.project(rim)
+    return bool((uv >= margin).all() and (uv[:, 0] <= cam.width - 1 - margin).all() and (uv[:, 1] <= cam.height - 1 - margin).all())
+
+
+def random_cases(n: int, seed: int, cam: CameraModel = CAM):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        z = rng.uniform(0.5, cam.focal_px * D / 20.0)  # patterns of >= 20 px
+        c = np.array([rng.uniform(-0.8, 0.8), rng.uniform(-0.8, 0.8), 1.0])
+        c = c / np.linalg.norm(c) * z
+        yield sheet(c, rng.uniform(0.0, 60.0), rng.uniform(0, 2 * math.pi), rng.uniform(0, 6)), rng
+
+
+def test_circle_pose_recovers_centre_and_normal_from_the_exact_conic():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        c = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1, 4)])
+        p = sheet(c, rng.uniform(0, 70), rng.uniform(0, 6))
+        t = np.linspace(0, 2 * math.pi, 200, endpoint=False)
+        rim = c + 0.1 * (np.cos(t)[:, None] * p.e1[0] + np.sin(t)[:, None] * p.e2[0])
+        (u, v), (w, h), ang = cv2.fitEllipse(CAM.project(rim).astype(np.float32))
+        Q = CAM.K.T @ conic_from_ellipse(u, v, w / 2, h / 2, math.radians(ang)) @ CAM.K
+        centres, normals = circle_pose(Q, 0.1)
+        err = min(np.linalg.norm(cc - c) for cc in centres)
+        nerr = min(math.degrees(math.acos(min(1.0, abs(nn @ p.normal[0])))) for nn in normals)
+        assert err < 2e-3 * np.linalg.norm(c) and nerr < 1.0
+        assert all(nn @ cc < 0 for nn, cc in zip(normals, centres))  # the normals face the camera
+
+
+def test_range_and_bearing_accuracy_and_recall_on_tilted_patterns():
+    """>= 20 px, tilt up to 60 deg, blur and noise: range error <= 1 %, bearing <= 0.2 deg, recall >= 99 %."""
+    r = CameraRenderer(CAM, LOOK, seed=3)
+    range_err, bearing_err, visible, found = [], [], 0, 0
+    for p, rng in random_cases(300, seed=4):
+        if not rim_inside(CAM, p):
+            continue
+        visible += 1
+        dets = PatternDetector(CAM, PARAMS).detect(r.render(np.eye(3), np.zeros(3), [p], rng=rng))
+        assert len(dets) <= 1
+        if dets:
+            found += 1
+            c, e = p.centre[0], dets[0].p_cam
+            range_err.append(abs(np.linalg.norm(e) / np.linalg.norm(c) - 1.0))
+            bearing_err.append(math.degrees(math.acos(min(1.0, e @ c / np.linalg.norm(e) / np.linalg.norm(c)))))
+    assert visible > 200
+    assert found / visible >= 0.99
+    assert np.percentile(range_err, 99) <= 0.01 and np.median(range_err) < 0.003
+    assert np.percentile(bearing_err, 99) <= 0.2
+
+
+def test_lens_distortion_is_undone_with_the_calibration():
+    cam = CameraModel(CAM.K, np.array([-0.28, 0.09, 0.001, -0.0005, -0.012]), 480, 480)
+    r = CameraRenderer(cam, LOOK, seed=5)
+    errs, naive = [], []
+    for p, rng in random_cases(80, seed=6, cam=cam):
+        if not rim_inside(cam, p, 4.0):
+            continue
+        img = r.render(np.eye(3), np.zeros(3), [p], rng=rng)
+        dets = PatternDetector(cam, PARAMS).detect(img)
+        assert len(dets) == 1
+        c = p.centre[0]
+        errs.append(np.linalg.norm(dets[0].p_cam - c) / np.linalg.norm(c))
+        wrong = PatternDetector(CAM, PARAMS).detect(img)  # ignoring the distortion
+        if wrong:
+            naive.append(np.linalg.norm(wrong[0].p_cam - c) / np.linalg.norm(c))
+    assert len(errs) > 40
+    assert np.percentile(errs, 95) < 0.012
+    assert np.median(naive) > 3 * np.median(errs)
+
+
+def test_several_patterns_a_mav_body_and_occlusion():
+    r = CameraRenderer(CAM, LOOK, seed=7)
+    rng = np.random.default_rng(8)
+    # three MAV cubes side by side: each shows one to three faces
+    yaw = [0.0, 0.6, -0.4]
+    xs = [np.array([-0.9, 0.1, 2.4]), np.array([0.0, -0.2, 2.0]), np.array([0.8, 0.3, 1.6])]
+    objs = []
+    for x, ps in zip(xs, yaw):
+        R = np.array([[math.cos(ps), 0, math.sin(ps)], [0, 1, 0], [-math.sin(ps), 0, math.cos(ps)]])
+        objs.append(body_panels(x, R, 0.3, D, RATIO))
+    img = r.render(np.eye(3), np.zeros(3), objs, rng=rng)
+    dets = PatternDetector(CAM, PARAMS).detect(img)
+    faces = np.concatenate([o.centre[np.einsum("ij,ij->i", o.normal, o.centre) < -0.5 * np.linalg.norm(o.centre, axis=1)] for o in objs])
+    assert len(dets) >= 3
+    for d in dets:  # every detection is a face centre (no phantom), within 1.5 %
+        err = np.min(np.linalg.norm(faces - d.p_cam, axis=1))
+        assert err < 0.015 * np.linalg.norm(d.p_cam)
+    # a sphere in front of the middle MAV hides it: none of its faces is reported
+    hidden = r.render(np.eye(3), np.zeros(3), objs, (np.array([[0.0, -0.2, 1.2]]), np.array([0.3])), rng=rng)
+    for d in PatternDetector(CAM, PARAMS).detect(hidden):
+        assert np.linalg.norm(d.p_cam - xs[1]) > 0.3
+    # the nearest MAV in front of a farther one: the farther one's covered faces are not reported, nor half-faces
+    front = body_panels(np.array([0.0, -0.2, 1.2]), np.eye(3), 0.3, D, RATIO)
+    partly = r.render(np.eye(3), np.zeros(3), [objs[1], front], rng=rng)
+    for d in PatternDetector(CAM, PARAMS).detect(partly):
+        assert min(np.linalg.norm(front.centre - d.p_cam, axis=1).min(),
+                   np.linalg.norm(objs[1].centre - d.p_cam, axis=1).min()) < 0.03
+
+
+def test_pattern_cut_by_the_image_border_is_rejected():
+    r = CameraRenderer(CAM, LOOK, seed=9)
+    rng = np.random.default_rng(10)
+    for u_frac in (0.0, 1.0):
+        # the centre on the border column: half the ring outside
+        x = (u_frac * (CAM.width - 1) - CAM.K[0, 2]) / CAM.focal_px * 1.5
+        p = Panels.sheet([x, 0.0, 1.5], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)
+        assert PatternDetector(CAM, PARAMS).detect(r.render(np.eye(3), np.zeros(3), [p], rng=rng)) == []
+
+
+def textured_background(rng: np.random.Generator, h: int = 480, w: int = 480) -> np.ndarray:
+    """Clutter: smooth noise, blobs, discs, wrong rings, bars, checkerboards, lines and text."""
+    img = cv2.resize(rng.uniform(0, 1, (h // 16, w // 16)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    img = (0.2 + 0.6 * np.clip(img, 0, 1) + rng.normal(0, 0.03, (h, w))).astype(np.float32)
+    for _ in range(int(rng.integers(5, 25))):
+        kind = rng.integers(0, 6)
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+        s = int(rng.integers(4, 80))
+        g = float(rng.uniform(0, 1))
+        if kind == 0:
+            cv2.circle(img, (x, y), s, g, -1, cv2.LINE_AA)
+        elif kind == 1:  # a ring whose hole is far from the pattern's ratio
+            ratio = float(rng.choice([rng.uniform(0.05, 0.22), rng.uniform(0.7, 0.9)]))
+            cv2.circle(img, (x, y), s, 0.05, -1, cv2.LINE_AA)
+            cv2.circle(img, (x, y), max(1, int(s * ratio)), 0.9, -1, cv2.LINE_AA)
+        elif kind == 2:
+            cv2.rectangle(img, (x, y), (x + s, y + int(rng.integers(2, 60))), g, -1)
+        elif kind == 3:
+            sq = int(rng.integers(4, 20))
+            for i in range(4):
+                for j in range(4):
+                    cv2.rectangle(img, (x + i * sq, y + j * sq), (x + (i + 1) * sq, y + (j + 1) * sq), float((i + j) % 2), -1)
+        elif kind == 4:
+            cv2.line(img, (x, y), (int(rng.integers(0, w)), int(rng.integers(0, h))), g, int(rng.integers(1, 8)), cv2.LINE_AA)
+        else:
+            text = np.zeros((h, w), np.uint8)
+            cv2.putText(text, "WhyCon 0O8", (x, y), cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.4, 2.0)), 255, 2, cv2.LINE_AA)
+            a = text.astype(np.float32) / 255.0
+            img = img * (1 - a) + g * a
+    return np.clip(img * 255, 0, 255).astype(np.uint8)
+
+
+def test_no_false_positives_on_pattern_free_clutter():
+    rng = np.random.default_rng(11)
+    det = PatternDetector(CAM, PARAMS)
+    false = 0
+    for _ in range(1000):
+        det.reset()
+        false += len(det.detect(textured_background(rng)))
+    assert false == 0
+
+
+def test_found_in_clutter_and_uneven_light():
+    """A pattern on a cluttered background, lit unevenly (a gradient from 45 % to 120 % across the image)."""
+    rng = np.random.default_rng(12)
+    r = CameraRenderer(CAM, Look(), seed=13)
+    gain = np.linspace(0.45, 1.2, CAM.width, dtype=np.float32)[None, :]
+    ok = 0
+    for k in range(40):
+        bg = textured_background(rng).astype(np.float32) / 255.0
+        c = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(1.0, 2.2)])
+        p = sheet(c, rng.uniform(0, 50), rng.uniform(0, 6))
+        img = r.render(np.eye(3), np.zeros(3), [p], rng=rng, background=bg)
+        img = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+        dets = PatternDetector(CAM, PARAMS).detect(img)
+        near = [d for d in dets if np.linalg.norm(d.p_cam - c) < 0.02 * np.linalg.norm(c)]
+        ok += len(near) == 1
+        assert len(dets) == len(near)  # nothing else
+    assert ok >= 38
+
+
+def test_tracking_searches_near_the_last_patterns_and_scans_the_image_now_and_then():
+    r = CameraRenderer(CAM, LOOK, seed=14)
+    rng = np.random.default_rng(15)
+    det = PatternDetector(CAM, DetectorParams(diameter=D, blur_px=LOOK.blur_px, full_every=5))
+    for k in range(30):
+        p = Panels.sheet([0.4 - 0.02 * k, 0.1, 1.5 + 0.02 * k], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)
+        dets = det.detect(r.render(np.eye(3), np.zeros(3), [p], rng=rng))
+        assert len(dets) == 1 and np.linalg.norm(dets[0].p_cam - p.centre[0]) < 0.01 * np.linalg.norm(p.centre[0])
+    assert det.full_scans == 1 + 30 // 5  # the first frame, then every fifth
+    # a second pattern appears: found at the next whole-image scan at the latest
+    q = Panels.sheet([-0.5, -0.2, 2.0], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)
+    seen = [len(det.detect(r.render(np.eye(3), np.zeros(3), [p, q], rng=rng))) for _ in range(5)]
+    assert seen[-1] == 2
+
+
+def test_bgr_input_and_bad_dtype():
+    r = CameraRenderer(CAM, LOOK, seed=16)
+    p = Panels.sheet([0.1, 0.0, 1.5], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)
+    img = r.render(np.eye(3), np.zeros(3), [p], rng=np.random.default_rng(0))
+    assert len(PatternDetector(CAM, PARAMS).detect(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))) == 1
+    with pytest.raises(ValueError, match="uint8"):
+        PatternDetector(CAM, PARAMS).detect(img.astype(np.float32))
+
+
+def test_calibration_file_round_trip_and_errors(tmp_path):
+    cam = CameraModel(np.array([[250.0, 0, 240.5], [0, 251.0, 238.0], [0, 0, 1]]), np.array([-0.2, 0.05, 0.0, 0.001, 0.0]), 480, 480)
+    for name in ("cam.yaml", "cam.json", "cam.xml"):
+        cam.write(tmp_path / name)
+        back = CameraModel.from_file(tmp_path / name)
+        assert np.allclose(back.K, cam.K) and np.allclose(back.dist, cam.dist) and (back.width, back.height) == (480, 480)
+    (tmp_path / "bad.yaml").write_text("%YAML:1.0\ncamera_matrix: 3\n")
+    with pytest.raises(CalibrationError, match="camera_matrix"):
+        CameraModel.from_file(tmp_path / "bad.yaml")
+    (tmp_path / "nok.yaml").write_text("%YAML:1.0\nimage_width: 4\n")
+    with pytest.raises(CalibrationError, match="camera_matrix"):
+        CameraModel.from_file(tmp_path / "nok.yaml")
+    with pytest.raises(CalibrationError, match="no such"):
+        CameraModel.from_file(tmp_path / "missing.yaml")
