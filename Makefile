@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: run test test-slow bench bench-record proto clean
+.PHONY: run test test-slow bench bench-record bench-vision proto clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -33,6 +33,9 @@ bench: $(STAMP)
 	$(BIN)/python bench/security_cost.py
 	$(BIN)/python bench/world_scaling.py
 	$(BIN)/python bench/realtime_latency.py
+
+bench-vision: $(STAMP)
+	$(BIN)/python bench/vision.py
 
 bench-record: $(STAMP)
 	$(BIN)/python bench/recorder_throughput.py

@@ -40,6 +40,8 @@ class DetectorParams:
     area_tolerance: float = 0.35  # relative tolerance on the ring / disc area ratio
     roundness_tolerance: float = 0.2  # relative tolerance on area against the moment ellipse's
     centre_tolerance: float = 0.15  # concentricity, as a fraction of the outer diameter (+ 1 px)
+    min_axis_ratio: float = 0.4  # minor / major axis: patterns tilted beyond ~66 deg are not measured
+    outline_tolerance: float = 0.08  # the outline's largest relative departure from the fitted ellipse
     axis_tolerance: float = 0.12  # relative tolerance on each inner / outer axis ratio (+ 2 px / axis for the minor)
     full_every: int = 3  # frames between whole-image scans while every pattern is tracked
     max_patterns: int = 64
@@ -61,6 +63,7 @@ class Detection:
     quality: float  # [0, 1]: 1 = the ellipse and the area ratio exactly as a pattern's
     threshold: float  # grey level that separates this pattern's black from its white
     box: tuple[int, int, int, int]  # x, y, w, h of the outer region [px]
+    margin_px: float = 0.0  # how much better the first normal explains the disc's offset than the second [px]
 
     @property
     def range(self) -> float:
@@ -299,6 +302,15 @@ class PatternDetector:
         cx, cy, a, b, theta, roundness = el
         if 2 * a < p.min_px or abs(roundness - 1.0) > 0.5 * p.roundness_tolerance:
             return None
+        if b < p.min_axis_ratio * a:
+            return None  # seen nearly edge-on: too thin to measure (another face of a MAV shows better)
+        # the region's outline must be that ellipse all round: a ring partly hidden behind something is not
+        # measured (its moments would place it wrongly)
+        ct, st = math.cos(theta), math.sin(theta)
+        q = outer[::2, 0, :].astype(np.float64) + (off[0], off[1]) - (cx + rx0, cy + ry0)
+        rr = np.hypot((q[:, 0] * ct + q[:, 1] * st) / a, (-q[:, 0] * st + q[:, 1] * ct) / b)
+        if np.abs(rr - 1.0).max() > max(p.outline_tolerance, 1.6 / b):
+            return None
         # WhyCon: the disc is the ring's inner rim, concentric, so both axes shrink by the pattern's ratio
         ra, rb = el_in[2] / a, el_in[3] / b
         if abs(ra / p.inner_ratio - 1.0) > p.axis_tolerance or abs(rb / p.inner_ratio - 1.0) > p.axis_tolerance + 2.0 / b:
@@ -323,12 +335,14 @@ class PatternDetector:
                 for c, n in zip(centres, normals)]
         if errs[1] < errs[0]:
             centres, normals = (centres[1], centres[0]), (normals[1], normals[0])
+            errs = [errs[1], errs[0]]
         pos = centres[0]
         if not np.isfinite(pos).all() or pos[2] <= 0:
             return None
         quality = max(0.0, 1.0 - abs(roundness - 1.0) / p.roundness_tolerance - abs(ratio_fit - 1.0) / p.area_tolerance * 0.5)
         thr = 0.5 * (black + paper)
-        return Detection(cx, cy, a, b, math.degrees(theta), pos, normals, centres, quality, thr, (gx, gy, bw, bh))
+        return Detection(cx, cy, a, b, math.degrees(theta), pos, normals, centres, quality, thr, (gx, gy, bw, bh),
+                         float(errs[1] - errs[0]))
 
 
 def _ellipse(m: dict, blur_px: float = 0.0) -> tuple[float, float, float, float, float, float] | None:

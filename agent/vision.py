@@ -3,13 +3,20 @@ position per MAV.
 
 Each MAV carries a pattern on every face of its cube (side ``body_side``), so an observer sees one to three
 patterns of a neighbour. A pattern's centre lies half a side out from the MAV's centre along the face's
-normal, which the circle-pose solution gives (the one of its two normals that fits the inner disc): the
-MAV's centre is the pattern's centre minus ``body_side / 2`` times that normal. Patterns whose centres
-agree within ``link_m`` are one MAV, placed at the mean of their centres.
+normal: the MAV's centre is the pattern's centre minus ``body_side / 2`` times that normal. The circle-pose
+solution gives two normals; the detector ranks them by how well each explains where the inner disc lies,
+which is clear for near, tilted patterns and a coin toss for small ones. So:
+
+- patterns whose candidate centres (one per normal) come within ``link_m`` of each other are one MAV;
+- within a MAV, the choice of normal per pattern is the one that brings their centres closest together
+  (faces of one cube agree only with their true normals);
+- a MAV seen by one pattern whose ranking is not clear (``margin_px``) is placed between its two
+  candidates: the error is then at most half a side times sin(tilt) instead of up to a whole side.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +30,8 @@ class PatternSeen:
     camera: int
     detection: Detection
     p_body: np.ndarray  # (3,) pattern centre, body frame [m]
-    centre_body: np.ndarray  # (3,) the MAV's centre it implies, body frame [m]
+    centre_body: np.ndarray  # (3,) the MAV's centre it implies with the detector's preferred normal [m]
+    candidates: np.ndarray  # (2, 3) the MAV's centre for each of the two normals, preferred first [m]
 
 
 @dataclass
@@ -33,6 +41,7 @@ class RigDetector:
     params: DetectorParams
     body_side: float
     link_m: float = 0.15  # [m] patterns whose MAV centres are closer than this are one MAV
+    clear_margin_px: float = 0.3  # [px] a single pattern's normal is trusted when it wins by this much
     detectors: list[PatternDetector] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -58,8 +67,8 @@ class RigDetector:
             B = self.bases[c]
             for d in self.detectors[c].detect(img):
                 p = B.T @ d.p_cam
-                n = B.T @ d.normals[0]
-                out.append(PatternSeen(c, d, p, p - half * n))
+                cand = np.array([p - half * (B.T @ n) for n in d.normals])  # (2, 3) the MAV's centre per normal
+                out.append(PatternSeen(c, d, p, cand[0], cand))
         return out
 
     def neighbours(self, images: dict[int, np.ndarray]) -> tuple[np.ndarray, list[PatternSeen]]:
@@ -67,19 +76,35 @@ class RigDetector:
         seen = self.patterns(images)
         if not seen:
             return np.zeros((0, 3)), seen
-        C = np.array([s.centre_body for s in seen])
-        label = list(range(len(seen)))
+        cand = np.stack([s.candidates for s in seen])  # (K, 2, 3)
+        k = len(seen)
+        label = list(range(k))
 
-        def root(k: int) -> int:
-            while label[k] != k:
-                label[k] = label[label[k]]
-                k = label[k]
-            return k
+        def root(a: int) -> int:
+            while label[a] != a:
+                label[a] = label[label[a]]
+                a = label[a]
+            return a
 
-        d = np.linalg.norm(C[:, None, :] - C[None, :, :], axis=2)
+        # closest pair of candidates between every two patterns
+        d = np.linalg.norm(cand[:, None, :, None, :] - cand[None, :, None, :, :], axis=4).min(axis=(2, 3))
         for a, b in zip(*np.nonzero(np.triu(d < self.link_m, 1))):
             label[root(a)] = root(b)
         groups: dict[int, list[int]] = {}
-        for k in range(len(seen)):
-            groups.setdefault(root(k), []).append(k)
-        return np.array([C[g].mean(axis=0) for g in groups.values()]), seen
+        for a in range(k):
+            groups.setdefault(root(a), []).append(a)
+        centres = []
+        for g in groups.values():
+            if len(g) == 1:
+                s = seen[g[0]]
+                clear = s.detection.margin_px >= self.clear_margin_px
+                centres.append(s.candidates[0] if clear else s.candidates.mean(axis=0))
+                continue
+            best, best_spread = None, np.inf
+            for choice in itertools.product((0, 1), repeat=min(len(g), 6)):
+                pts = np.array([cand[a, choice[m] if m < 6 else 0] for m, a in enumerate(g)])
+                spread = float(((pts - pts.mean(axis=0)) ** 2).sum())
+                if spread < best_spread:
+                    best, best_spread = pts, spread
+            centres.append(best.mean(axis=0))
+        return np.array(centres), seen

@@ -29,7 +29,7 @@ def observe(paths: list[Path]) -> tuple[RunObserver, float | None]:
         sc = parse(rec.attachments["scenario.toml"].decode(), f"{paths[0]}:scenario.toml")
         run = rec.metadata["mavswarm.run"]
         sc = sc.with_overrides(agents=int(run.get("agents", sc.swarm.agents)), seed=int(run.get("seed", sc.run.seed)),
-                               duration_s=float(run.get("duration_s", sc.run.duration_s)))
+                               duration_s=float(run.get("duration_s", sc.run.duration_s)), sensors=run.get("sensors"))
         obs = RunObserver(sc, run.get("namespace", "mavswarm"), types=rec.schemas)
         t_start = t_end = None
         for schema, channel, message in rec.messages():

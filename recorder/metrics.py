@@ -13,7 +13,8 @@ Definitions:
 - ``polarization``: Vasarhelyi's phi_corr, the mean cosine between the velocities of neighbours (pairs within
   camera range, both faster than 0.05 m/s), averaged over the truth samples where there are such pairs.
 - ``localization_rmse_m``: every confirmed track an agent published against the nearest true neighbour
-  (truth rotated into the agent's local frame), root mean square.
+  (truth rotated into the agent's local frame), root mean square; ``localization_rmse_2m_m`` the same for
+  neighbours within 2 m (where the camera sees them with patterns of >= 24 px).
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ class MetricsAccumulator:
     band: float = 0.10
     hold_s: float = 2.0
     goal_radius_m: float = 1.5
+    body_side: float = 0.0  # image mode: the MAVs' cube, whose face centres are where the patterns are
+    _attitude: dict[int, np.ndarray] = field(default_factory=dict)
+    pattern_samples: list[np.ndarray] = field(default_factory=list)  # (M, 2) per status: true range, range error [m]
     t: list[float] = field(default_factory=list)
     mean_nn: list[float] = field(default_factory=list)
     local_yaw: dict[int, float] = field(default_factory=dict)
@@ -154,6 +158,44 @@ class MetricsAccumulator:
             return np.zeros(0), np.zeros((0, self.agents, 3))
         return np.asarray(self.t), np.stack(list(self._truth.values()))
 
+    def add_attitudes(self, stamp_ns: int, q_xyzw: np.ndarray) -> None:
+        """Image mode: truth attitudes (N, 4) at ``stamp_ns`` (to place every MAV's patterns)."""
+        from scipy.spatial.transform import Rotation
+
+        self._attitude[stamp_ns] = Rotation.from_quat(q_xyzw).as_matrix()
+
+    def add_patterns(self, agent: int, stamp_ns: int, p_body: np.ndarray) -> None:
+        """Image mode: the pattern centres (M, 3) agent ``agent``'s detector found, in its body frame, against
+        the nearest true face centre of another MAV: (true range, measured range - true range)."""
+        x, R = self._truth.get(stamp_ns), self._attitude.get(stamp_ns)
+        if x is None or R is None or not 0 <= agent < x.shape[0] or p_body.shape[0] == 0:
+            return
+        half = 0.5 * self.body_side
+        normals = np.concatenate([R, -R], axis=2)  # (N, 3, 6): columns are the faces' outward normals
+        faces = (x[:, :, None] + half * normals).transpose(0, 2, 1)  # (N, 6, 3)
+        faces = np.delete(faces, agent, axis=0).reshape(-1, 3)
+        rel = (faces - x[agent]) @ R[agent]  # body frame of the observer
+        d = np.linalg.norm(p_body[:, None, :] - rel[None, :, :], axis=2)
+        true = rel[d.argmin(axis=1)]
+        r_true = np.linalg.norm(true, axis=1)
+        self.pattern_samples.append(np.column_stack([r_true, np.linalg.norm(p_body, axis=1) - r_true]))
+
+    def detector_errors(self) -> np.ndarray:
+        """(K, 2): for every pattern the agents' detectors reported, its true range and range error [m]."""
+        return np.concatenate(self.pattern_samples) if self.pattern_samples else np.zeros((0, 2))
+
+    def detector_result(self) -> dict:
+        e = self.detector_errors()
+        rel = np.abs(e[:, 1]) / np.maximum(e[:, 0], 1e-9)
+        return {"detector_patterns": int(e.shape[0]),
+                "detector_range_error_p50_pct": None if not e.size else round(100 * float(np.median(rel)), 3),
+                "detector_range_error_p95_pct": None if not e.size else round(100 * float(np.percentile(rel, 95)), 3)}
+
+    def _rmse_within(self, r: float) -> float | None:
+        e = self.localization_errors()
+        e = e[e[:, 0] <= r]
+        return None if e.size == 0 else round(float(np.sqrt((e[:, 1] ** 2).mean())), 4)
+
     def localization_errors(self) -> np.ndarray:
         """(K, 2): for every confirmed track published, the true range to its neighbour and its error [m]."""
         return np.concatenate(self.loc_samples) if self.loc_samples else np.zeros((0, 2))
@@ -202,6 +244,7 @@ class MetricsAccumulator:
             "final_components": comps,
             "polarization": None if not self._pol_n else round(self._pol_sum / self._pol_n, 4),
             "localization_rmse_m": None if not self._err_n else round(math.sqrt(self._err2_sum / self._err_n), 4),
+            "localization_rmse_2m_m": self._rmse_within(2.0),
             "localization_samples": self._err_n,
             "truth_samples": len(self.t),
         }

@@ -12,7 +12,7 @@ from mavswarm.scenario import Scenario
 from recorder.mcap_writer import message_class
 from recorder.metrics import MetricsAccumulator
 from wire import codec, pb
-from world.viz import truth_positions
+from world.viz import truth_attitudes, truth_positions
 
 
 def accumulator_for(sc: Scenario) -> MetricsAccumulator:
@@ -27,6 +27,7 @@ def accumulator_for(sc: Scenario) -> MetricsAccumulator:
         band=m.equilibrium_band,
         hold_s=m.equilibrium_hold_s,
         goal_radius_m=m.goal_radius_m,
+        body_side=sc.sensors.body_side if sc.sensors.mode == "images" else 0.0,
     )
 
 
@@ -49,6 +50,8 @@ class RunObserver:
     malformed: int = 0
     step_us: list[float] = field(default_factory=list)
     agent_malformed: dict[int, int] = field(default_factory=dict)
+    agent_bad_images: dict[int, int] = field(default_factory=dict)
+    agent_missing_images: dict[int, int] = field(default_factory=dict)
     vehicles: dict[int, object] = field(default_factory=dict)  # newest VehicleStatus of each vehicle bridge
 
     def __post_init__(self) -> None:
@@ -70,6 +73,8 @@ class RunObserver:
                 if not np.isfinite(x).all():
                     raise codec.Malformed("truth with a non-finite position")
                 self.metrics.add_truth(stamp, x)
+                if self.metrics.body_side:
+                    self.metrics.add_attitudes(stamp, truth_attitudes(msg))
             elif key.startswith(f"{ns}/agent/") and key.endswith("/status"):
                 st = self._decode("mavswarm.v1.AgentStatus", payload, schema, check_finite=False)
                 rel = np.array([[t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z] for t in st.tracks], float).reshape(-1, 3)
@@ -78,6 +83,13 @@ class RunObserver:
                 self.metrics.add_status(st.agent_id, st.header.stamp_ns, rel)
                 self.step_us.append(st.step_time_us)
                 self.agent_malformed[st.agent_id] = st.rx_malformed
+                self.agent_bad_images[st.agent_id] = st.rx_bad_images
+                self.agent_missing_images[st.agent_id] = st.missing_images
+                if st.patterns_p_body:
+                    pts = np.asarray(st.patterns_p_body, float)
+                    if pts.size % 3 or not np.isfinite(pts).all():
+                        raise codec.Malformed("status patterns: not finite x, y, z triples")
+                    self.metrics.add_patterns(st.agent_id, st.header.stamp_ns, pts.reshape(-1, 3))
             elif key == f"{ns}/world/events":
                 ev = self._decode("mavswarm.v1.WorldEvent", payload, schema)
                 self.events.append(ev)
@@ -119,6 +131,9 @@ class RunObserver:
             "world_malformed_setpoints": None if self.clock is None else int(self.clock.rx_malformed),
             "agent_malformed_frames": int(sum(self.agent_malformed.values())),
         })
+        if self.scenario.sensors.mode == "images":
+            m.update({"sensors": "images", "agent_bad_images": int(sum(self.agent_bad_images.values())),
+                      "agent_missing_images": int(sum(self.agent_missing_images.values())), **self.metrics.detector_result()})
         if self.vehicles:
             m.update(self.vehicle_report())
         return m

@@ -127,6 +127,9 @@ def write_report(out: Path, metrics: dict, acc: MetricsAccumulator) -> Path:
         figs.append(("Snapshots from above and from the side (Fig. 5/8)", FIGURES[2]))
     _localization(out / FIGURES[3], acc.localization_errors(), acc.sensing_range)
     figs.append(("Localization error against range", FIGURES[3]))
+    if acc.body_side:
+        _detector(out / "detector_range_error.png", acc.detector_errors())
+        figs.append(("The image detector's range error against range", "detector_range_error.png"))
     rows = "\n".join(f"| `{k}` | {_fmt(v)} |" for k, v in metrics.items())
     body = [f"# {title}", "", "| metric | value |", "|---|---|", rows, ""]
     if not len(acc.obstacles):
@@ -136,6 +139,37 @@ def write_report(out: Path, metrics: dict, acc: MetricsAccumulator) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(body))
     return path
+
+
+def _detector(path: Path, E: np.ndarray) -> None:
+    """Image mode: each detected pattern's range error against its true range, with the median and the 5-95 %
+    band per range bin."""
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    if len(E):
+        ax.scatter(E[:, 0], 100 * E[:, 1] / np.maximum(E[:, 0], 1e-9), s=2, alpha=0.2, color="tab:blue", label="patterns")
+        edges = np.linspace(0.0, float(E[:, 0].max()) + 1e-9, 13)
+        mids, med, lo, hi = [], [], [], []
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (E[:, 0] >= a) & (E[:, 0] < b)
+            if sel.sum() >= 5:
+                rel = 100 * E[sel, 1] / E[sel, 0]
+                mids.append(0.5 * (a + b))
+                med.append(float(np.median(rel)))
+                lo.append(float(np.percentile(rel, 5)))
+                hi.append(float(np.percentile(rel, 95)))
+        ax.plot(mids, med, "o-", color="tab:red", label="median per range bin")
+        ax.fill_between(mids, lo, hi, color="tab:red", alpha=0.15, label="5-95 %")
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.legend(loc="upper left")
+    else:
+        ax.text(0.5, 0.5, "no pattern was reported", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("true range to the pattern [m]")
+    ax.set_ylabel("range error [% of range]")
+    ax.set_title("Image detector: range error against range")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def _fmt(v: object) -> str:

@@ -307,12 +307,13 @@ class WorldNode:
             for i in range(self.n):
                 for c, pub in enumerate(self.pub_calib[i]):
                     pub.put(images.calibration(cam, stamp, viz.camera_frame(i, c)), stamp)
-        self.sent_images = {}
-        for i, imgs in sim.render(active).items():
-            msgs = [images.encode(img, se.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality) for c, img in enumerate(imgs)]
+        def encode(i: int, imgs: list[np.ndarray]) -> list:
+            return [images.encode(img, se.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality) for c, img in enumerate(imgs)]
+
+        self.sent_images = sim.render(active, encode)
+        for i, msgs in self.sent_images.items():
             for pub, m in zip(self.pub_images[i], msgs):
                 pub.put(m, stamp)
-            self.sent_images[i] = msgs
         return self.sent_images
 
     def _resend(self, agents: set[int]) -> None:

@@ -65,7 +65,6 @@ class WorldSim:
             from world.render import RigRenderer
 
             self.rig = RigRenderer(sc.sensors, sc.run.seed)
-            self.image_rng = np.random.default_rng([sc.run.seed, 3])
         self.obstacles = sc.obstacle_set()
         self.goal = None if sc.target is None else np.asarray(sc.target.position, float)
         self.n = sc.swarm.agents
@@ -122,8 +121,11 @@ class WorldSim:
             out.append(AgentSensors(i, self.tick, self.stamp_ns, q[i], vs.W[i], v_local[i], det[i], obst[i][0], obst[i][1], tb))
         return out
 
-    def render(self, active: np.ndarray | None = None) -> dict[int, list[np.ndarray]]:
-        """Image mode: every camera image (mono8) of each vehicle (``active`` marks whose), this tick."""
+    def render(self, active: np.ndarray | None = None, then=None) -> dict[int, object]:
+        """Image mode: every camera image (mono8) of each vehicle (``active`` marks whose), this tick; with
+        ``then`` what ``then(i, images)`` returns instead (the encoded messages). The noise of vehicle i's
+        images comes from its own generator seeded by (seed, tick, i): who else is rendered changes nothing.
+        (Rendering vehicles in threads was measured 2x slower: the per-object numpy work holds the GIL.)"""
         vs, rig = self.vs, self.rig
         tree = cKDTree(vs.x)
         spheres = (self.obstacles.centres(self.t), self.obstacles.radius) if len(self.obstacles) else (np.zeros((0, 3)), np.zeros(0))
@@ -132,7 +134,8 @@ class WorldSim:
             if active is not None and not active[i]:
                 continue
             near = [j for j in tree.query_ball_point(vs.x[i], rig.draw_range) if j != i]
-            out[i] = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, self.image_rng)
+            imgs = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, np.random.default_rng([self.scenario.run.seed, 3, self.tick, i]))
+            out[i] = imgs if then is None else then(i, imgs)
         return out
 
     def set_setpoint(self, i: int, accel_local: np.ndarray) -> None:

@@ -47,6 +47,11 @@ def truth_positions(msg: PosesInFrame) -> np.ndarray:
     return np.array([(p.position.x, p.position.y, p.position.z) for p in msg.poses], float).reshape(-1, 3)
 
 
+def truth_attitudes(msg: PosesInFrame) -> np.ndarray:
+    """(N, 4) attitude quaternions (x, y, z, w) from a truth message."""
+    return np.array([(p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w) for p in msg.poses], float).reshape(-1, 4)
+
+
 def tf(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray, camera_q: np.ndarray | None = None) -> FrameTransforms:
     """world -> mav<i> for every MAV; with ``camera_q`` (C, 4) (image mode) also mav<i> -> mav<i>/camera<c>,
     each camera's optical frame in the body frame, so Foxglove can place the images in 3D."""

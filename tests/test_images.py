@@ -1,0 +1,140 @@
+"""Image mode end to end: the world renders every camera, the agents fly on the patterns they detect."""
+
+from __future__ import annotations
+
+import json
+import queue
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+import zenoh
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap.reader import make_reader
+
+from mavswarm.scenario import load
+from tests.conftest import fly, leftover, run_cli, start_router
+from wire import codec, images, keys, pb, zconf
+from world.sim import WorldSim
+
+
+def test_images_are_deterministic_and_independent_of_who_else_is_rendered():
+    sc = load("exp4").with_overrides(agents=4, sensors="images")
+    a, b = WorldSim(sc), WorldSim(sc)
+    for sim in (a, b):
+        for _ in range(10):
+            sim.advance()
+    ia = a.render()
+    only = np.zeros(4, bool)
+    only[2] = True
+    ib = b.render(only)
+    assert list(ib) == [2]
+    assert all(np.array_equal(x, y) for x, y in zip(ia[2], ib[2]))
+    assert len(ia[0]) == 6 and ia[0][0].shape == (480, 480) and ia[0][0].dtype == np.uint8
+    assert a.sense()[0].neighbours_body.shape == (0, 3)  # no detections from the world in image mode
+
+
+def test_image_messages_round_trip_and_bad_ones_are_malformed():
+    cam = load("exp4").sensors.camera_model()
+    img = (np.arange(480 * 480) % 251).astype(np.uint8).reshape(480, 480)
+    for fmt in ("png", "raw"):
+        msg = images.encode(img, fmt, 123, "mav0/camera0")
+        back = images.decode(type(msg).FromString(msg.SerializeToString()), cam)
+        assert np.array_equal(back, img) and msg.timestamp.ToNanoseconds() == 123
+    jpg = images.decode(images.encode(img, "jpeg", 5, "f", 95), cam)
+    assert jpg.shape == img.shape
+    bad = [
+        RawImage(width=480, height=480, encoding="rgb8", step=480, data=bytes(480 * 480)),
+        RawImage(width=320, height=240, encoding="mono8", step=320, data=bytes(320 * 240)),
+        RawImage(width=480, height=480, encoding="mono8", step=480, data=bytes(100)),
+        CompressedImage(format="jpeg", data=b"\xff\xd8 not a jpeg"),
+        CompressedImage(format="gif", data=b"GIF89a"),
+        images.encode(np.zeros((240, 320), np.uint8), "png", 0, "f"),
+        images.encode(np.zeros((480, 480), np.uint16).astype(np.uint8), "jpeg", 0, "f"),
+    ]
+    bad[-1] = CompressedImage(format="png", data=cv2.imencode(".png", np.zeros((480, 480), np.uint16))[1].tobytes())
+    for msg in bad:
+        with pytest.raises(codec.Malformed):
+            images.decode(msg, cam)
+    cal = images.calibration(cam, 7, "mav1/camera2")
+    assert cal.width == 480 and cal.distortion_model == "plumb_bob" and len(cal.K) == 9 and cal.K[0] == pytest.approx(240.0)
+
+
+def test_exp4_flies_on_its_cameras_and_the_recording_shows_them(tmp_path, namespace):
+    """`mavswarm run --scenario exp4 --sensors images`: 10 MAVs, 30 s on rendered images and the detector;
+    collision-free, one component, neighbours within 2 m localized to <= 5 cm; the recording holds every
+    camera as Foxglove images with calibrations, and analyze gives the same metrics from it."""
+    out = tmp_path / "run"
+    fly(out, namespace, "--scenario", "exp4", "--sensors", "images", timeout=1500)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["agents"] == 10 and m["sim_duration_s"] >= 29.9
+    assert m["collisions"] == 0 and m["min_pair_distance_m"] > 0.4 and m["final_components"] == 1
+    assert m["localization_rmse_2m_m"] is not None and m["localization_rmse_2m_m"] <= 0.05
+    assert m["agent_bad_images"] == 0 and m["agent_missing_images"] == 0
+    seen_topics, decoded = set(), 0
+    with open(out / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages(topics=[keys.camera(namespace, 3, c) for c in range(6)]
+                                                              + [keys.camera_calibration(namespace, 3, 0)]):
+            seen_topics.add(channel.topic)
+            if schema.name == "foxglove.CompressedImage" and decoded < 20:
+                img = cv2.imdecode(np.frombuffer(CompressedImage.FromString(message.data).data, np.uint8), cv2.IMREAD_GRAYSCALE)
+                assert img.shape == (480, 480)
+                decoded += 1
+    assert len(seen_topics) == 7 and decoded == 20
+    r = run_cli("analyze", str(out / "run.mcap"), "--out", str(tmp_path / "again"), timeout=600)
+    assert r.returncode == 0, r.stderr
+    again = json.loads((tmp_path / "again" / "metrics.json").read_text())
+    for k in ("collisions", "min_pair_distance_m", "localization_rmse_m", "localization_rmse_2m_m", "final_components"):
+        assert again[k] == m[k], k
+    assert (tmp_path / "again" / "detector_range_error.png").is_file()
+    assert leftover(namespace) == []
+
+
+def test_bad_camera_messages_are_counted_and_dropped(procs, namespace):
+    """Garbage, a wrong size, a wrong encoding and another depth on agent 0's camera keys: counted in its
+    status, dropped, and the agent keeps flying on the world's images."""
+    endpoint = start_router(procs)
+    common = ["--connect", endpoint, "--namespace", namespace]
+    world = procs.start(["world", "--scenario", "exp4", "--agents", "2", "--duration", "3", "--sensors", "images",
+                         "--await", "tester"] + common)
+    for i in range(2):
+        procs.start(["agent", "--id", str(i), "--scenario", "exp4", "--agents", "2", "--sensors", "images"] + common)
+    inbox: queue.Queue = queue.Queue()
+    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
+        subs = [s.declare_subscriber(keys.status(namespace, 0), lambda smp: inbox.put(("status", smp.payload.to_bytes()))),
+                s.declare_subscriber(keys.events(namespace), lambda smp: inbox.put(("event", smp.payload.to_bytes())))]
+        token = s.liveliness().declare_token(f"{namespace}/alive/tester")
+        injected, last = False, None
+        while True:
+            kind, payload = inbox.get(timeout=300)
+            if kind == "event":
+                if pb.WorldEvent.FromString(payload).kind == pb.EVENT_KIND_RUN_FINISHED:
+                    break
+                continue
+            last = pb.AgentStatus.FromString(payload)
+            if last.tick >= 15 and not injected:
+                injected = True
+                key = keys.camera(namespace, 0, 1)
+                raw = codec.encoding_for(RawImage)
+                comp = codec.encoding_for(CompressedImage)
+                s.put(key, b"\x00garbage\xff", encoding=comp)
+                s.put(key, RawImage(width=32, height=32, encoding="mono8", step=32, data=bytes(1024)).SerializeToString(), encoding=raw)
+                s.put(key, RawImage(width=480, height=480, encoding="bgr8", step=1440, data=bytes(480 * 1440)).SerializeToString(), encoding=raw)
+                s.put(key, images.encode(np.zeros((100, 100), np.uint8), "jpeg", 0, "x").SerializeToString(), encoding=comp)
+                s.put(keys.camera(namespace, 0, 9), images.encode(np.zeros((480, 480), np.uint8), "png", 0, "x").SerializeToString(),
+                      encoding=comp)  # no camera 9 on this rig
+        try:
+            while True:
+                kind, payload = inbox.get(timeout=1.0)
+                if kind == "status":
+                    last = pb.AgentStatus.FromString(payload)
+        except queue.Empty:
+            pass
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()
+    assert world.wait(timeout=60) == 0
+    assert injected and last.rx_bad_images == 5 and last.tick >= 80 and last.missing_images == 0
