@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from agent import kernel
 from mavswarm.camera import CameraModel
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
@@ -325,10 +326,10 @@ class PatternDetector:
             Q = fit_conic(cam.normalize(_ellipse_points(cx, cy, a, b, theta, 24)))
         else:
             Q = cam.K.T @ conic_from_ellipse(cx, cy, a, b, theta) @ cam.K
-        try:
-            centres, normals = circle_pose(Q, 0.5 * p.diameter)
-        except (np.linalg.LinAlgError, ValueError, ZeroDivisionError):
+        cs, ns = np.empty((2, 3)), np.empty((2, 3))
+        if not np.isfinite(Q).all() or not kernel.circle_pose(Q, 0.5 * p.diameter, cs, ns):
             return None
+        centres, normals = (cs[0], cs[1]), (ns[0], ns[1])
         # the two-fold solution: the one whose concentric inner circle projects where the disc is
         shift_meas = np.array([el_in[0] + rx0 - cx, el_in[1] + ry0 - cy])
         errs = [np.linalg.norm(_inner_shift(cam, c, n, 0.5 * p.diameter, p.inner_ratio) - shift_meas)

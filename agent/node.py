@@ -157,9 +157,11 @@ class AgentNode:
             log.info("agent %d: tick went back from %d to %d: the world restarted; resetting", self.id, self.last_tick, frame.tick)
             self.agent = make_agent(self.sc)
         self.counters.frames += 1
-        t0 = time.perf_counter()
+        imgs = None
         if self.rig is not None:
             imgs = self.collect_images(msg.header.stamp_ns, msg.clock != pb.CLOCK_MODE_REALTIME)
+        t0 = time.perf_counter()  # the step: detection (image mode), localization and rules
+        if imgs is not None:
             nb, seen = self.rig.neighbours(imgs)
             self.patterns = np.array([p.p_body for p in seen]).reshape(-1, 3)
             frame = dataclasses.replace(frame, neighbours_body=nb)

@@ -12,7 +12,7 @@ or XML): ``camera_matrix`` (3 x 3), ``distortion_coefficients`` (4, 5, 8, 12 or 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,7 @@ class CameraModel:
     dist: np.ndarray  # (k,) OpenCV distortion coefficients, k in (4, 5, 8, 12, 14); zeros: none
     width: int  # [px]
     height: int  # [px]
+    distorted: bool = field(init=False)  # any non-zero distortion coefficient
 
     @classmethod
     def from_fov(cls, fov_deg: float, width: int, height: int | None = None, dist: tuple[float, ...] = ()) -> CameraModel:
@@ -92,9 +93,8 @@ class CameraModel:
     def focal_px(self) -> float:
         return float(self.K[0, 0])
 
-    @property
-    def distorted(self) -> bool:
-        return bool(np.any(self.dist != 0.0))
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "distorted", bool(np.any(np.asarray(self.dist) != 0.0)))
 
     def project(self, p_cam: np.ndarray) -> np.ndarray:
         """(M, 2) pixel coordinates of camera-frame points (M, 3) with z > 0 (OpenCV's model: k1, k2, p1, p2, k3)."""

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from agent import kernel
 from agent.detector import DetectorParams, PatternDetector, circle_pose, conic_from_ellipse
 from mavswarm.camera import CalibrationError, CameraModel
 from world.render import CameraRenderer, Look, Panels, body_panels
@@ -62,6 +63,10 @@ def test_circle_pose_recovers_centre_and_normal_from_the_exact_conic():
         nerr = min(math.degrees(math.acos(min(1.0, abs(nn @ p.normal[0])))) for nn in normals)
         assert err < 2e-3 * np.linalg.norm(c) and nerr < 1.0
         assert all(nn @ cc < 0 for nn, cc in zip(normals, centres))  # the normals face the camera
+        cs, ns = np.empty((2, 3)), np.empty((2, 3))  # the compiled kernel the detector runs: the same numbers
+        assert kernel.circle_pose(Q, 0.1, cs, ns)
+        assert np.allclose(cs, np.array(centres), atol=1e-9) and np.allclose(ns, np.array(normals), atol=1e-9)
+    assert not kernel.circle_pose(np.diag([1.0, 1.0, 1.0]), 0.1, cs, ns)  # no real cone: refused
 
 
 def test_range_and_bearing_accuracy_and_recall_on_tilted_patterns():
