@@ -25,6 +25,9 @@ from agent.detector import Detection, DetectorParams, PatternDetector
 from mavswarm.camera import CameraModel, rig_bases
 
 
+PREFERENCE_M2 = 4e-4  # [m^2] the cost of overruling the detector's choice of normal for one face (2 cm squared)
+
+
 @dataclass(frozen=True)
 class PatternSeen:
     camera: int
@@ -86,25 +89,48 @@ class RigDetector:
                 a = label[a]
             return a
 
-        # closest pair of candidates between every two patterns
+        # two patterns are faces of one MAV when their centres are no farther apart than adjacent faces of a
+        # cube (side / sqrt(2), plus noise) and some choice of their normals puts the MAV's centre in one place
+        P = np.stack([s.p_body for s in seen])
+        near = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2) < self.body_side * 0.71 + self.link_m / 2
         d = np.linalg.norm(cand[:, None, :, None, :] - cand[None, :, None, :, :], axis=4).min(axis=(2, 3))
-        for a, b in zip(*np.nonzero(np.triu(d < self.link_m, 1))):
+        for a, b in zip(*np.nonzero(np.triu((d < self.link_m) & near, 1))):
             label[root(a)] = root(b)
         groups: dict[int, list[int]] = {}
         for a in range(k):
             groups.setdefault(root(a), []).append(a)
         centres = []
         for g in groups.values():
-            if len(g) == 1:
-                s = seen[g[0]]
-                clear = s.detection.margin_px >= self.clear_margin_px
-                centres.append(s.candidates[0] if clear else s.candidates.mean(axis=0))
+            faces = self._faces(g, seen, P)
+            if len(faces) == 1:
+                k = faces[0][0]
+                clear = max(seen[a].detection.margin_px for a in faces[0]) >= self.clear_margin_px
+                centres.append(cand[k, 0] if clear else cand[k].mean(axis=0))
                 continue
-            best, best_spread = None, np.inf
-            for choice in itertools.product((0, 1), repeat=min(len(g), 6)):
-                pts = np.array([cand[a, choice[m] if m < 6 else 0] for m, a in enumerate(g)])
-                spread = float(((pts - pts.mean(axis=0)) ** 2).sum())
-                if spread < best_spread:
-                    best, best_spread = pts, spread
+            # one normal per face: the choice that puts the faces' MAV centres together, each departure from
+            # the detector's preference costing a little (so that a tie never goes to the unlikely side)
+            reps = [f[0] for f in faces][:6]
+            margin = np.array([max(seen[a].detection.margin_px for a in f) for f in faces][:6])
+            best, best_cost = None, np.inf
+            for choice in itertools.product((0, 1), repeat=len(reps)):
+                pts = cand[reps, list(choice)]
+                cost = float(((pts - pts.mean(axis=0)) ** 2).sum()) + PREFERENCE_M2 * float(np.tanh(margin[np.array(choice) == 1]).sum())
+                if cost < best_cost:
+                    best, best_cost = pts, cost
             centres.append(best.mean(axis=0))
         return np.array(centres), seen
+
+    @staticmethod
+    def _faces(group: list[int], seen: list[PatternSeen], P: np.ndarray) -> list[list[int]]:
+        """The patterns of one MAV grouped by face: where cameras overlap one face is seen twice (centres a
+        couple of centimetres apart); such detections count as one face, the first standing for it."""
+        faces: list[list[int]] = []
+        for a in group:
+            tol = max(0.03, 0.02 * float(np.linalg.norm(P[a])))
+            for f in faces:
+                if np.linalg.norm(P[a] - P[f[0]]) < tol:
+                    f.append(a)
+                    break
+            else:
+                faces.append([a])
+        return faces

@@ -195,8 +195,15 @@ def build_parser() -> Parser:
                          help="autopilot family (default: what its heartbeat says)")
     vehicle.add_argument("--scenario", default="sim1", help="scenario whose a_max, camera rate and target to use")
     vehicle.add_argument("--agents", type=positive_int, default=None, help="swarm size, when it differs from the scenario's")
-    vehicle.add_argument("--camera", choices=("world", "none"), default="world",
-                         help="detections from the simulated world (<ns>/agent/<i>/camera/detections) or none")
+    vehicle.add_argument("--camera", default="world", metavar="world|none|SOURCE",
+                         help="where detections come from: the simulated world (<ns>/agent/<i>/camera/detections), "
+                              "none, or the MAV's own camera (a device index, /dev/videoN, a video file or a URL) run "
+                              "through the pattern detector")
+    vehicle.add_argument("--calibration", type=Path, default=None, metavar="FILE",
+                         help="with --camera SOURCE: the camera's OpenCV calibration file (default: the scenario's "
+                              "pinhole camera, [sensors] fov_deg and image_px)")
+    vehicle.add_argument("--camera-axis", type=vector3, default=(1.0, 0.0, 0.0), metavar="X,Y,Z",
+                         help="with --camera SOURCE: the optical axis in the body frame, FLU (default 1,0,0: forward)")
     vehicle.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                          help="MAVLink 2 signing key (64 hex digits or a passphrase); unsigned messages are refused")
     vehicle.add_argument("--takeoff-altitude", type=positive_float, default=None, metavar="M",
@@ -392,7 +399,23 @@ def main(argv: list[str] | None = None) -> int:
                 a_max=sc.rules.a_max, setpoint_timeout_s=sc.autopilot.setpoint_timeout,
                 heartbeat_timeout_s=args.heartbeat_timeout, camera_rate_hz=sc.run.sensor_rate_hz, camera=args.camera,
                 sysid=args.sysid, target_local=target)
-            return vnode.main(zconf.config_from_args(args), cfg, args.mavlink, args.namespace, args.signing_key)
+            cam = None
+            if args.camera not in ("world", "none"):
+                from mavswarm.camera import CalibrationError, CameraModel
+                from vehicle.camera import CameraConfig
+
+                if math.hypot(*args.camera_axis) == 0:
+                    raise CliError("--camera-axis 0,0,0: the optical axis must be a non-zero vector")
+                try:
+                    model = sc.sensors.camera_model() if args.calibration is None else CameraModel.from_file(args.calibration)
+                except CalibrationError as exc:
+                    raise CliError(str(exc)) from None
+                s = sc.sensors
+                cam = CameraConfig(args.camera, model, args.camera_axis, s.pattern_diameter, s.inner_ratio, s.body_side,
+                                   sc.run.sensor_rate_hz)
+            elif args.calibration is not None:
+                raise CliError("--calibration needs --camera SOURCE")
+            return vnode.main(zconf.config_from_args(args), cfg, args.mavlink, args.namespace, args.signing_key, cam)
         if args.command == "record":
             import datetime as dt
 

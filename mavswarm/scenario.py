@@ -98,6 +98,7 @@ class Scenario:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     source: str = ""  # the TOML text it was read from
+    sensors_given: frozenset[str] = frozenset()  # the [sensors] fields the file set (the rest are defaults)
 
     @property
     def dt(self) -> float:
@@ -152,6 +153,9 @@ class Scenario:
             if sensors not in ("detections", "images"):
                 raise ScenarioError(f"--sensors {sensors}: must be one of detections, images")
             sens = dataclasses.replace(sens, mode=sensors)
+            if sensors == "images" and self.sensors.mode != "images":
+                return _image_rig(dataclasses.replace(self, sensors=sens)).with_overrides(
+                    agents=agents, duration_s=duration_s, seed=seed)
         if agents is not None:
             if agents < 1:
                 raise ScenarioError(f"--agents {agents}: must be an integer >= 1")
@@ -165,6 +169,22 @@ class Scenario:
                 raise ScenarioError(f"--seed {seed}: must be an integer >= 0")
             run = dataclasses.replace(run, seed=seed)
         return dataclasses.replace(self, run=run, swarm=swarm, sensors=sens)
+
+
+# The rig image mode flies unless the scenario sets its own: six cameras of 120 deg (not 90) at 640 px. Six
+# 90 deg cameras meet edge to edge, so a neighbour nearer than ~1 m towards a corner of the cube is cut by
+# the border in every camera, and the detector rejects cut patterns: in exp4 two MAVs drifted together there
+# unseen and touched (measured). With 120 deg a pattern is whole in some camera down to ~0.45 m in any
+# direction; 640 px keeps f = 185 px (a 0.2 m pattern spans 14 px at 2.6 m).
+IMAGE_FOV_DEG = 120.0
+IMAGE_PX = 640
+
+
+def _image_rig(sc: Scenario) -> Scenario:
+    if sc.sensors.mode != "images":
+        return sc
+    changes = {k: v for k, v in (("fov_deg", IMAGE_FOV_DEG), ("image_px", IMAGE_PX)) if k not in sc.sensors_given}
+    return dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, **changes)) if changes else sc
 
 
 # ---- loading and validation -------------------------------------------------------------------------
@@ -281,7 +301,7 @@ def parse(text: str, origin: str) -> Scenario:
     if not isinstance(obstacles, list):
         raise ScenarioError(f"{origin}: [[obstacles]] must be an array of tables")
     kwargs["obstacles"] = tuple(_build(ObstacleConfig, o, f"{origin}: [[obstacles]][{k}]") for k, o in enumerate(obstacles))
-    sc = Scenario(**kwargs, source=text)
+    sc = _image_rig(Scenario(**kwargs, source=text, sensors_given=frozenset(data.get("sensors", {}))))
     physics_hz = sc.run.sensor_rate_hz * sc.run.physics_substeps
     if physics_hz < 500:
         raise ScenarioError(

@@ -24,7 +24,10 @@ from google.protobuf import descriptor_pool, message_factory
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-import foxglove_schemas_protobuf.FrameTransforms_pb2  # noqa: F401  (registers the Foxglove types we carry)
+import foxglove_schemas_protobuf.CameraCalibration_pb2  # noqa: F401  (registers the Foxglove types we carry)
+import foxglove_schemas_protobuf.CompressedImage_pb2  # noqa: F401
+import foxglove_schemas_protobuf.FrameTransforms_pb2  # noqa: F401
+import foxglove_schemas_protobuf.RawImage_pb2  # noqa: F401
 import foxglove_schemas_protobuf.PosesInFrame_pb2  # noqa: F401
 import foxglove_schemas_protobuf.SceneUpdate_pb2  # noqa: F401
 from mavswarm import __version__

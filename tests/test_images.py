@@ -32,7 +32,7 @@ def test_images_are_deterministic_and_independent_of_who_else_is_rendered():
     ib = b.render(only)
     assert list(ib) == [2]
     assert all(np.array_equal(x, y) for x, y in zip(ia[2], ib[2]))
-    assert len(ia[0]) == 6 and ia[0][0].shape == (480, 480) and ia[0][0].dtype == np.uint8
+    assert len(ia[0]) == 6 and ia[0][0].shape == (640, 640) and ia[0][0].dtype == np.uint8  # the image-mode rig
     assert a.sense()[0].neighbours_body.shape == (0, 3)  # no detections from the world in image mode
 
 
@@ -81,7 +81,7 @@ def test_exp4_flies_on_its_cameras_and_the_recording_shows_them(tmp_path, namesp
             seen_topics.add(channel.topic)
             if schema.name == "foxglove.CompressedImage" and decoded < 20:
                 img = cv2.imdecode(np.frombuffer(CompressedImage.FromString(message.data).data, np.uint8), cv2.IMREAD_GRAYSCALE)
-                assert img.shape == (480, 480)
+                assert img.shape == (640, 640)  # image mode's rig: 120 deg, 640 px
                 decoded += 1
     assert len(seen_topics) == 7 and decoded == 20
     r = run_cli("analyze", str(out / "run.mcap"), "--out", str(tmp_path / "again"), timeout=600)

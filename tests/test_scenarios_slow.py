@@ -92,3 +92,15 @@ def test_exp4_on_mavlink_vehicles(tmp_path, flavour):
         offline.pop(timing), m.pop(timing)
     assert offline == m
     print(flavour, "min pair", m["min_pair_distance_m"], "frame age p99", m["vehicle_frame_age_p99_ms"])
+
+
+def test_sim1_in_image_mode(tmp_path):
+    """sim1 flown on rendered camera images and the detector: 27 MAVs, 162 cameras, 60 s."""
+    out = tmp_path / "sim1img"
+    r = run_cli("run", "--scenario", "sim1", "--sensors", "images", "--out", str(out), "--quiet", timeout=7200)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["agents"] == 27 and m["collisions"] == 0 and m["min_obstacle_clearance_m"] > 0
+    assert m["goal_reached_time_s"] is not None and m["final_components"] == 1
+    assert m["localization_rmse_2m_m"] <= 0.05
+    assert m["agent_bad_images"] == 0 and m["agent_missing_images"] == 0

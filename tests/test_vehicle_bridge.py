@@ -366,3 +366,49 @@ def test_simulated_autopilot_counts_garbage_and_other_systems():
         h.run_until(lambda: h.bridge.phase == "flying", max_s=20.0, setpoint_enu=(0.0, 0.0, 0.0))  # none of it fatal
     finally:
         h.close()
+
+
+def test_own_camera_frames_carry_the_detectors_neighbours_at_the_autopilots_clock():
+    """--camera SOURCE: a rendered image of a neighbour's cube in front of the MAV goes through the detector;
+    the SensorFrame carries its centre in the body frame, stamped in the autopilot's clock at capture."""
+    from mavswarm.camera import CameraModel
+    from vehicle.camera import CameraConfig, CameraSource
+    from world.render import CameraRenderer, Look, body_panels
+
+    h = Harness(PX4, camera="/dev/video0")
+    try:
+        fly(h)
+        cam = CameraModel.from_fov(90.0, 480)
+        got = []
+        src = CameraSource(CameraConfig("/dev/video0", cam), lambda nb, t: got.append((nb, t)))
+        # the front camera (axis +x body): a neighbour 1.6 m ahead, 0.3 m left, 0.2 m up, yawed 0.4 rad
+        x_nb = np.array([1.6, 0.3, 0.2])
+        yaw = 0.4
+        R = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+        B = src.rig.bases[0]  # camera rows in the body frame
+        img = CameraRenderer(cam, Look(), 1).render(B, np.zeros(3), [body_panels(x_nb, R, 0.3, 0.2, 50 / 122)],
+                                                     rng=np.random.default_rng(0))
+        t_cap = h.sim.t
+        nb = src.run_once(img, t_cap)
+        assert nb.shape == (1, 3) and np.linalg.norm(nb[0] - x_nb) < 0.03
+        h.bridge.on_camera(got[0][0], got[0][1], t_cap)
+        frames = h.step(setpoint_enu=(0.0, 0.0, 0.0), detections=False)
+        mine = [f for f in frames if f.neighbours_p_body]
+        assert len(mine) == 1
+        assert np.allclose(np.reshape(mine[0].neighbours_p_body, (-1, 3)), nb)
+        att_ms = h.bridge.tm.att_hist[-1][0]
+        assert abs(mine[0].header.stamp_ns * 1e-6 - att_ms) < 1e3 / 30 + 5  # within a frame of the newest state
+        with pytest.raises(Exception, match="480 x 480"):
+            src.run_once(np.zeros((240, 320), np.uint8), t_cap)
+    finally:
+        h.close()
+
+
+def test_own_camera_that_cannot_be_opened_is_one_line(tmp_path):
+    from tests.conftest import run_cli
+
+    r = run_cli("vehicle", "--id", "0", "--mavlink", "udpin:127.0.0.1:1", "--camera", str(tmp_path / "none.avi"),
+                "--heartbeat-timeout", "1", "--connect", "tcp/127.0.0.1:1")
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "none.avi" in lines[0], r.stderr

@@ -53,7 +53,8 @@ class BridgeConfig:
     link_timeout_s: float = 1.0  # autopilot silent (heartbeat and telemetry) this long -> link lost
     stream_period_s: float = 0.05  # setpoints reach the autopilot at >= 20 Hz
     camera_rate_hz: float = 30.0
-    camera: str = "world"  # "world": detections from <ns>/agent/<i>/camera/detections; "none": own state only
+    camera: str = "world"  # "world": detections from <ns>/agent/<i>/camera/detections; "none": own state only;
+    # anything else: the MAV's own camera (vehicle.camera, --camera SOURCE), fed through on_camera()
     sysid: int | None = None  # insist on this autopilot system id
     target_local: tuple[float, float, float] | None = None  # [m] the goal in the vehicle's local ENU frame
 
@@ -153,6 +154,7 @@ class Bridge:
         self.last_frame_pos_rx = -math.inf
         self._phase_before_loss = "configuring"
         self.pending_det: pb.CameraDetections | None = None
+        self.camera_frames = 0  # frames of the MAV's own camera (on_camera)
         self._last_seq: dict[int, int] = {}
         self.frames_out: list[pb.SensorFrame] = []
         self.t_intervals = now
@@ -366,6 +368,21 @@ class Bridge:
             self.counters.unpaired += 1
         self.pending_det = det
         self._try_pending(now)
+
+    def on_camera(self, neighbours_body: np.ndarray, t_capture: float, now: float) -> None:
+        """A frame of the MAV's own camera: the neighbours its detector found (M, 3), body frame FLU [m],
+        captured at ``t_capture`` (this host's monotonic clock). Stamped in the autopilot's clock: the newest
+        attitude sample's time minus how long before the capture it arrived (the link's latency aside)."""
+        tm = self.tm
+        if not self.link_ok or not tm.known:
+            return
+        att_ms, _, _, att_rx = tm.att_hist[-1]
+        det = pb.CameraDetections(agent_id=self.cfg.agent_id, frame=self.camera_frames)
+        det.header.stamp_ns = int(round((att_ms + 1e3 * (t_capture - att_rx)) * 1e6))
+        det.header.frame_id = f"mav{self.cfg.agent_id}/base_link"
+        det.neighbours_p_body.extend(np.asarray(neighbours_body, float).ravel().tolist())
+        self.camera_frames += 1
+        self.on_detections(det, now)
 
     def _try_pending(self, now: float) -> None:
         det, tm = self.pending_det, self.tm

@@ -94,7 +94,8 @@ class BridgeNode:
     the timers (heartbeat, streaming, watchdogs, status) every 20 ms. A BridgeError in any thread ends
     the bridge with one line."""
 
-    def __init__(self, session: zenoh.Session, cfg: BridgeConfig, conn, url: str, ns: str):
+    def __init__(self, session: zenoh.Session, cfg: BridgeConfig, conn, url: str, ns: str, camera=None):
+        """``camera``: a vehicle.camera.CameraConfig for the MAV's own camera (``--camera SOURCE``)."""
         self.session, self.cfg, self.conn, self.url, self.ns = session, cfg, conn, url, ns
         i = cfg.agent_id
         self.lock = threading.Lock()
@@ -107,6 +108,12 @@ class BridgeNode:
         if cfg.camera == "world":
             Pump(session.declare_subscriber(keys.camera_detections(ns, i), ring(16)), "detections",
                  handler=self._guard(self.on_detections))
+        self.camera = None
+        if camera is not None:
+            from vehicle.camera import CameraSource
+
+            self.camera = CameraSource(camera, self._guard(lambda nb, t: self.bridge.on_camera(nb, t, time.monotonic())))
+            self.camera.start()  # a source that cannot be opened fails here, before the link is read
         self.token = None
         self.cpu0, self.wall0 = time.process_time(), time.monotonic()
         self.reader = LinkReader(conn, self._guard(self.on_mavlink))
@@ -182,6 +189,8 @@ class BridgeNode:
         """Stop every thread's work, tell a vehicle being flown to hold, publish the final status."""
         self.stop.set()
         self.reader.stop()
+        if self.camera is not None:
+            self.camera.stop()
         with self.lock:
             try:
                 self.bridge.stop(time.monotonic())
@@ -194,7 +203,15 @@ class BridgeNode:
         return st
 
 
-def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: Path | None) -> int:
+def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: Path | None, camera=None) -> int:
+    from vehicle.camera import CameraError, open_capture
+
+    if camera is not None:
+        try:  # before anything else is opened: a camera that cannot be read is the first thing to say
+            open_capture(camera.source).release()
+        except CameraError as exc:
+            print(f"mavswarm vehicle: error: vehicle {cfg.agent_id}: {exc}", file=sys.stderr)
+            return 2
     try:
         conn = open_link(url, signing_key)
     except BridgeError as exc:
@@ -202,7 +219,12 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
         return 2
     code = 0
     with zenoh.open(conf) as session:
-        node = BridgeNode(session, cfg, conn, url, ns)
+        try:
+            node = BridgeNode(session, cfg, conn, url, ns, camera)
+        except CameraError as exc:
+            print(f"mavswarm vehicle: error: vehicle {cfg.agent_id}: {exc}", file=sys.stderr)
+            conn.close()
+            return 2
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: node.stop.set())
         log.info("vehicle %d: waiting for a heartbeat on %s", cfg.agent_id, url)

@@ -139,6 +139,7 @@ class WorldNode:
         self.pub_images: list[list[codec.SeqPublisher]] = []
         self.pub_calib: list[list[codec.SeqPublisher]] = []
         self.sent_images: dict[int, list] = {}
+        self.empty_encoded: list = []
         self.camera_q = None
         if self.sim.images_mode:
             # each camera's optical frame in the body frame: columns = its axes, i.e. the rig basis transposed
@@ -307,8 +308,21 @@ class WorldNode:
             for i in range(self.n):
                 for c, pub in enumerate(self.pub_calib[i]):
                     pub.put(images.calibration(cam, stamp, viz.camera_frame(i, c)), stamp)
-        def encode(i: int, imgs: list[np.ndarray]) -> list:
-            return [images.encode(img, se.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality) for c, img in enumerate(imgs)]
+        if not self.empty_encoded:  # an empty camera's image is one of a few: encoded once
+            self.empty_encoded = [images.encode(img, se.image_format, 0, "", se.jpeg_quality) for img in sim.rig.empty]
+
+        def encode(i: int, shots: list) -> list:
+            out = []
+            for c, shot in enumerate(shots):
+                if isinstance(shot, int):
+                    msg = type(self.empty_encoded[shot])()
+                    msg.CopyFrom(self.empty_encoded[shot])
+                    msg.frame_id = viz.camera_frame(i, c)
+                    msg.timestamp.FromNanoseconds(stamp)
+                else:
+                    msg = images.encode(shot, se.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality)
+                out.append(msg)
+            return out
 
         self.sent_images = sim.render(active, encode)
         for i, msgs in self.sent_images.items():

@@ -20,6 +20,7 @@ import numpy as np
 from mavswarm.camera import CameraModel
 
 NEAR = 0.05  # [m] nothing nearer to the camera than this is drawn
+EMPTY_BANK = 8  # background-and-noise images an empty camera shows one of
 _SUB = 8  # fillPoly's fractional bits
 
 
@@ -265,11 +266,16 @@ class RigRenderer:
         # a pattern smaller than a few pixels is not worth drawing (nor is what it hides)
         self.draw_range = params.focal_px * params.pattern_diameter / 4.0
         self.body_radius = 0.5 * math.sqrt(3.0) * params.body_side
+        # a camera that sees nothing shows the background and noise: one of a few such images made once
+        # (an empty camera then costs no drawing, and its encoding can be cached by whoever sends it)
+        bank_rng = np.random.default_rng([seed, 78])
+        self.empty = [self.renderer.render(np.eye(3), np.zeros(3), [], None, bank_rng) for _ in range(EMPTY_BANK)]
 
     def images(self, i: int, x: np.ndarray, R: np.ndarray, near: np.ndarray, spheres: tuple[np.ndarray, np.ndarray],
-               rng: np.random.Generator) -> list[np.ndarray]:
+               rng: np.random.Generator) -> list[np.ndarray | int]:
         """MAV ``i``'s camera images; ``x`` (N, 3), ``R`` (N, 3, 3) every MAV's pose, ``near`` the indices of
-        the MAVs within ``draw_range`` of it (i excluded), ``spheres`` the obstacles (centres, radii)."""
+        the MAVs within ``draw_range`` of it (i excluded), ``spheres`` the obstacles (centres, radii). A camera
+        with nothing in view gets an index into ``self.empty`` instead of an image."""
         p = self.params
         bodies = {int(j): None for j in near}
         out = []
@@ -291,5 +297,12 @@ class RigRenderer:
                 keep = (cc[:, 2] > -spheres[1]) & (np.abs(cc[:, 0]) <= lim) & (np.abs(cc[:, 1]) <= lim)
                 if keep.any():
                     sph = (spheres[0][keep], spheres[1][keep])
+            if not objs and sph is None:
+                out.append(int(rng.integers(0, EMPTY_BANK)))
+                continue
             out.append(self.renderer.render(R_cw, x[i], objs, sph, rng))
         return out
+
+    def image(self, shot: np.ndarray | int) -> np.ndarray:
+        """What ``images`` gave for a camera, as an image."""
+        return self.empty[shot] if isinstance(shot, int) else shot

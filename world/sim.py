@@ -123,7 +123,8 @@ class WorldSim:
 
     def render(self, active: np.ndarray | None = None, then=None) -> dict[int, object]:
         """Image mode: every camera image (mono8) of each vehicle (``active`` marks whose), this tick; with
-        ``then`` what ``then(i, images)`` returns instead (the encoded messages). The noise of vehicle i's
+        ``then`` what ``then(i, shots)`` returns instead (the encoded messages), a shot being an image or, for a
+        camera with nothing in view, the index of the rig's background image it shows (``rig.empty``). The noise of vehicle i's
         images comes from its own generator seeded by (seed, tick, i): who else is rendered changes nothing.
         (Rendering vehicles in threads was measured 2x slower: the per-object numpy work holds the GIL.)"""
         vs, rig = self.vs, self.rig
@@ -134,8 +135,8 @@ class WorldSim:
             if active is not None and not active[i]:
                 continue
             near = [j for j in tree.query_ball_point(vs.x[i], rig.draw_range) if j != i]
-            imgs = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, np.random.default_rng([self.scenario.run.seed, 3, self.tick, i]))
-            out[i] = imgs if then is None else then(i, imgs)
+            shots = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, np.random.default_rng([self.scenario.run.seed, 3, self.tick, i]))
+            out[i] = [rig.image(s) for s in shots] if then is None else then(i, shots)
         return out
 
     def set_setpoint(self, i: int, accel_local: np.ndarray) -> None:
