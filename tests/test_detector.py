@@ -248,3 +248,89 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
         CameraModel.from_file(tmp_path / "nok.yaml")
     with pytest.raises(CalibrationError, match="no such"):
         CameraModel.from_file(tmp_path / "missing.yaml")
+
+
+def photographed(cam: CameraModel, c: np.ndarray, n: np.ndarray, rng: np.random.Generator, bg: np.ndarray) -> np.ndarray:
+    """A printed pattern 'photographed' without our renderer: a 1200 px bitmap of the sheet (ring, disc, white
+    margin) mapped into the image by the homography of its pose (cv2.warpPerspective), over clutter, then
+    vignetting, gamma, motion blur, sensor noise and JPEG."""
+    S = 1200
+    sheet_img = np.full((S, S), 235, np.uint8)
+    cv2.circle(sheet_img, (S // 2, S // 2), int(S * 0.5 * D / 0.3), 18, -1, cv2.LINE_AA)  # sheet 0.3 m wide
+    cv2.circle(sheet_img, (S // 2, S // 2), int(S * 0.5 * D * RATIO / 0.3), 235, -1, cv2.LINE_AA)
+    e1 = np.cross(n, [0.3, 0.5, 0.8])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    corners = np.array([c + 0.15 * (sx * e1 + sy * e2) for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    src = np.float32([[0, 0], [S - 1, 0], [S - 1, S - 1], [0, S - 1]])
+    Hm = cv2.getPerspectiveTransform(src, cam.project(corners).astype(np.float32))
+    warped = cv2.warpPerspective(sheet_img, Hm, (cam.width, cam.height), flags=cv2.INTER_AREA)
+    mask = cv2.warpPerspective(np.full((S, S), 255, np.uint8), Hm, (cam.width, cam.height), flags=cv2.INTER_AREA)
+    a = mask.astype(np.float32) / 255.0
+    img = bg.astype(np.float32) * (1 - a) + warped.astype(np.float32) * a
+    yy, xx = np.mgrid[0:cam.height, 0:cam.width]
+    r2 = ((xx - cam.width / 2) ** 2 + (yy - cam.height / 2) ** 2) / (cam.width / 2) ** 2
+    img = 255.0 * ((img / 255.0) * (1.0 - 0.25 * r2)) ** 1.1  # vignetting and a camera's gamma
+    k = np.zeros((5, 5), np.float32)
+    k[2, 1:4] = 1.0 / 3.0  # 3 px of horizontal motion
+    img = cv2.filter2D(img, -1, k) + rng.normal(0, 2.5, img.shape)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    return cv2.imdecode(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])[1], cv2.IMREAD_GRAYSCALE)
+
+
+def test_photographed_patterns_independent_of_our_renderer():
+    """The detector on images made another way (a warped bitmap, vignetting, gamma, motion blur, JPEG): range
+    within 1.5 %, bearing within 0.3 deg, found every time the ring is whole in the image."""
+    rng = np.random.default_rng(21)
+    det_params = DetectorParams(diameter=D, blur_px=0.8)
+    errs, found, whole = [], 0, 0
+    for k in range(60):
+        z = rng.uniform(0.6, 2.2)
+        c = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 1.0])
+        c = c / np.linalg.norm(c) * z
+        p = sheet(c, rng.uniform(0, 55), rng.uniform(0, 6))
+        if not rim_inside(CAM, p, 3.0):
+            continue
+        whole += 1
+        img = photographed(CAM, c, p.normal[0], rng, textured_background(rng))
+        dets = [d for d in PatternDetector(CAM, det_params).detect(img) if np.linalg.norm(d.p_cam - c) < 0.1 * z]
+        if dets:
+            found += 1
+            e = dets[0].p_cam
+            errs.append((abs(np.linalg.norm(e) / z - 1.0), math.degrees(math.acos(min(1.0, e @ c / np.linalg.norm(e) / z)))))
+    errs = np.array(errs)
+    assert whole >= 40 and found == whole
+    assert np.percentile(errs[:, 0], 95) <= 0.015 and np.percentile(errs[:, 1], 95) <= 0.3
+
+
+def test_rig_detector_places_every_mav_at_its_centre():
+    """Cubes around a MAV, seen by the six cameras of the image-mode rig (overlapping: a face may be seen
+    twice): one neighbour each, at its centre within 2 cm (0.5-2 m away)."""
+    from agent.vision import RigDetector
+    from mavswarm.scenario import load
+    from scipy.spatial.transform import Rotation
+    from world.render import RigRenderer
+
+    se = load("exp4").with_overrides(sensors="images").sensors
+    rig_r, rig_d = RigRenderer(se, 0), RigDetector.for_sensors(se)
+    rng = np.random.default_rng(22)
+    for trial in range(6):
+        rig_d.reset()
+        x = [np.zeros(3)]
+        while len(x) < 7:
+            d = rng.normal(size=3)
+            p = d / np.linalg.norm(d) * rng.uniform(0.5, 2.0)
+            if min(np.linalg.norm(p - q) for q in x) > 0.5:
+                x.append(p)
+        x = np.array(x)
+        R = Rotation.from_euler("xyz", np.column_stack([rng.normal(0, 0.1, 7), rng.normal(0, 0.1, 7), rng.uniform(0, 6, 7)])).as_matrix()
+        shots = rig_r.images(0, x, R, np.arange(1, 7), (np.zeros((0, 3)), np.zeros(0)), rng)
+        nb, _ = rig_d.neighbours({c: rig_r.image(s) for c, s in enumerate(shots)})
+        true = (x[1:] - x[0]) @ R[0]  # body frame of MAV 0
+        hidden = 0
+        for t in true:
+            d = np.linalg.norm(nb - t, axis=1) if len(nb) else np.array([np.inf])
+            hidden += d.min() > 0.02
+        assert len(nb) <= 6 and hidden <= 1  # a neighbour may hide behind another
+        for p in nb:
+            assert np.linalg.norm(true - p, axis=1).min() < 0.02

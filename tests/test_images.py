@@ -84,6 +84,15 @@ def test_exp4_flies_on_its_cameras_and_the_recording_shows_them(tmp_path, namesp
                 assert img.shape == (640, 640)  # image mode's rig: 120 deg, 640 px
                 decoded += 1
     assert len(seen_topics) == 7 and decoded == 20
+    # the shipped Foxglove layout's image panel shows a camera this recording holds
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).resolve().parents[1] / "docs" / "foxglove" / "mavswarm-layout.json").read_text())
+    image = next(v["imageMode"] for k, v in layout["configById"].items() if k.startswith("Image!"))
+    with open(out / "run.mcap", "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    for t in (image["imageTopic"], image["calibrationTopic"]):
+        assert t.replace("mavswarm/", f"{namespace}/", 1) in topics
     r = run_cli("analyze", str(out / "run.mcap"), "--out", str(tmp_path / "again"), timeout=600)
     assert r.returncode == 0, r.stderr
     again = json.loads((tmp_path / "again" / "metrics.json").read_text())
