@@ -159,7 +159,7 @@ class AgentNode:
         self.counters.frames += 1
         imgs = None
         if self.rig is not None:
-            imgs = self.collect_images(msg.header.stamp_ns, msg.clock != pb.CLOCK_MODE_REALTIME)
+            imgs = self.collect_images(msg.header.stamp_ns, msg.clock == pb.CLOCK_MODE_LOCKSTEP)
         t0 = time.perf_counter()  # the step: detection (image mode), localization and rules
         if imgs is not None:
             nb, seen = self.rig.neighbours(imgs)

@@ -205,6 +205,10 @@ def main(args) -> int:
     ns = args.namespace
     try:
         if args.vehicles == "mavlink":
+            if sc.sensors.mode == "images":
+                raise LaunchError("--sensors images with --vehicles mavlink: the bridges take their detections from the "
+                                  "world's camera keys (or a real camera: mavswarm vehicle --camera SOURCE); fly image "
+                                  "mode with --vehicles sim")
             if args.mode == "lockstep":
                 raise LaunchError("--mode lockstep: MAVLink vehicles fly on the wall clock; use --mode realtime or leave it out")
             args.mode = "realtime"

@@ -368,6 +368,9 @@ def main(argv: list[str] | None = None) -> int:
                 if args.mavlink_port + sc.swarm.agents - 1 > 65535:
                     raise CliError(f"--mavlink-port {args.mavlink_port}: {sc.swarm.agents} vehicles need ports up to "
                                    f"{args.mavlink_port + sc.swarm.agents - 1} (> 65535)")
+                if sc.sensors.mode == "images":
+                    raise CliError("--mavlink with image mode: the vehicle bridges take detections, not images "
+                                   "(use --sensors detections)")
                 mav = node.MavlinkOptions(args.flavour, args.mavlink_host, args.mavlink_port, key)
             elif args.signing_key is not None:
                 raise CliError("--signing-key needs --mavlink")

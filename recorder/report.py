@@ -82,28 +82,48 @@ def _snapshots(path: Path, acc: MetricsAccumulator, t: np.ndarray, X: np.ndarray
     plt.close(fig)
 
 
-def _localization(path: Path, E: np.ndarray, sensing_range: float) -> None:
+def _against_range(path: Path, r: np.ndarray, y: np.ndarray, x_max: float, what: str, none: str, xlabel: str,
+                   ylabel: str, title: str, band: bool = False) -> None:
+    """A scatter of ``y`` against true range ``r`` with the median per range bin (and, with ``band``, the
+    5-95 % band and the zero line)."""
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
-    if len(E):
-        ax.scatter(E[:, 0], E[:, 1], s=2, alpha=0.25, color="tab:blue", label="confirmed tracks")
-        edges = np.linspace(0.0, max(sensing_range, float(E[:, 0].max())), 13)
-        mids, med = [], []
+    if len(r):
+        ax.scatter(r, y, s=2, alpha=0.25 if not band else 0.2, color="tab:blue", label=what)
+        edges = np.linspace(0.0, max(x_max, float(r.max())) + 1e-9, 13)
+        mids, med, lo, hi = [], [], [], []
         for a, b in zip(edges[:-1], edges[1:]):
-            sel = (E[:, 0] >= a) & (E[:, 0] < b)
+            sel = (r >= a) & (r < b)
             if sel.sum() >= 5:
                 mids.append(0.5 * (a + b))
-                med.append(float(np.median(E[sel, 1])))
+                med.append(float(np.median(y[sel])))
+                lo.append(float(np.percentile(y[sel], 5)))
+                hi.append(float(np.percentile(y[sel], 95)))
         ax.plot(mids, med, "o-", color="tab:red", label="median per range bin")
+        if band:
+            ax.fill_between(mids, lo, hi, color="tab:red", alpha=0.15, label="5-95 %")
+            ax.axhline(0.0, color="k", lw=0.8)
         ax.legend(loc="upper left")
     else:
-        ax.text(0.5, 0.5, "no tracks were published", ha="center", va="center", transform=ax.transAxes)
-    ax.set_xlabel("true range to the neighbour [m]")
-    ax.set_ylabel("track position error [m]")
-    ax.set_title("Localization error against range")
+        ax.text(0.5, 0.5, none, ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _localization(path: Path, E: np.ndarray, sensing_range: float) -> None:
+    _against_range(path, E[:, 0], E[:, 1], sensing_range, "confirmed tracks", "no tracks were published",
+                   "true range to the neighbour [m]", "track position error [m]", "Localization error against range")
+
+
+def _detector(path: Path, E: np.ndarray) -> None:
+    """Image mode: each detected pattern's range error against its true range."""
+    _against_range(path, E[:, 0], 100 * E[:, 1] / np.maximum(E[:, 0], 1e-9), 0.0, "patterns", "no pattern was reported",
+                   "true range to the pattern [m]", "range error [% of range]", "Image detector: range error against range",
+                   band=True)
 
 
 def write_report(out: Path, metrics: dict, acc: MetricsAccumulator) -> Path:
@@ -139,37 +159,6 @@ def write_report(out: Path, metrics: dict, acc: MetricsAccumulator) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(body))
     return path
-
-
-def _detector(path: Path, E: np.ndarray) -> None:
-    """Image mode: each detected pattern's range error against its true range, with the median and the 5-95 %
-    band per range bin."""
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
-    if len(E):
-        ax.scatter(E[:, 0], 100 * E[:, 1] / np.maximum(E[:, 0], 1e-9), s=2, alpha=0.2, color="tab:blue", label="patterns")
-        edges = np.linspace(0.0, float(E[:, 0].max()) + 1e-9, 13)
-        mids, med, lo, hi = [], [], [], []
-        for a, b in zip(edges[:-1], edges[1:]):
-            sel = (E[:, 0] >= a) & (E[:, 0] < b)
-            if sel.sum() >= 5:
-                rel = 100 * E[sel, 1] / E[sel, 0]
-                mids.append(0.5 * (a + b))
-                med.append(float(np.median(rel)))
-                lo.append(float(np.percentile(rel, 5)))
-                hi.append(float(np.percentile(rel, 95)))
-        ax.plot(mids, med, "o-", color="tab:red", label="median per range bin")
-        ax.fill_between(mids, lo, hi, color="tab:red", alpha=0.15, label="5-95 %")
-        ax.axhline(0.0, color="k", lw=0.8)
-        ax.legend(loc="upper left")
-    else:
-        ax.text(0.5, 0.5, "no pattern was reported", ha="center", va="center", transform=ax.transAxes)
-    ax.set_xlabel("true range to the pattern [m]")
-    ax.set_ylabel("range error [% of range]")
-    ax.set_title("Image detector: range error against range")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
 
 
 def _fmt(v: object) -> str:
