@@ -22,7 +22,7 @@ from pathlib import Path
 import zenoh
 
 from mavswarm import __version__
-from mavswarm.scenario import BUILTIN, Scenario, load
+from mavswarm.scenario import BUILTIN, Scenario, load, parse_setting, with_settings
 from recorder.observer import RunObserver
 from recorder.report import write_report
 from wire import codec, keys, zconf
@@ -199,8 +199,9 @@ def summary_table(metrics: dict) -> str:
 
 
 def main(args) -> int:
-    sc: Scenario = load(args.scenario).with_overrides(agents=args.agents, duration_s=args.duration, seed=args.seed,
-                                                       sensors=args.sensors)
+    settings = [parse_setting(t) for t in getattr(args, "set", None) or []]
+    sc: Scenario = with_settings(load(args.scenario), settings).with_overrides(
+        agents=args.agents, duration_s=args.duration, seed=args.seed, sensors=args.sensors)
     n = sc.swarm.agents
     ns = args.namespace
     try:
@@ -227,6 +228,8 @@ def main(args) -> int:
         logs.mkdir(parents=True, exist_ok=True)
         (out / "scenario.toml").write_text(sc.source)
         scenario_arg = args.scenario if args.scenario in BUILTIN else str(Path(args.scenario).resolve())
+        if settings:  # world and agents fly the scenario as changed: the file written here
+            scenario_arg = str((out / "scenario.toml").resolve())
         return _run(args, sc, scenario_arg, listen, ns, out, logs, kill)
     except LaunchError as exc:
         print(f"mavswarm run: error: {exc}", file=sys.stderr)

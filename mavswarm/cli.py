@@ -125,6 +125,8 @@ def build_parser() -> Parser:
     run.add_argument("--sensors", choices=("detections", "images"), default=None,
                      help="what the cameras give: noisy detections, or rendered images the agents detect patterns in "
                           "(overrides the scenario's [sensors].mode)")
+    run.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                     help="change one scenario field, e.g. rules.Lr=2.0 (repeatable; VALUE as in TOML)")
     run.add_argument("--vehicles", choices=("sim", "mavlink"), default="sim",
                      help="sim: the world flies the vehicles; mavlink: it is a fleet of MAVLink autopilots, "
                           "each flown by a vehicle bridge (mavswarm vehicle)")
@@ -231,6 +233,17 @@ def build_parser() -> Parser:
     _zenoh_args(record, "client")
 
     _detect_parser(sub)
+    sw = sub.add_parser("sweep", help="one scenario over seeds and parameter values: a mavswarm run per point")
+    sw.add_argument("--scenario", default="sim1", help="built-in name or TOML path")
+    sw.add_argument("--seeds", default="0", help="seeds: 0-9, 3, 0,2,5 (default 0)")
+    sw.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
+                    help="values of one scenario field to sweep (repeatable: every combination is flown)")
+    sw.add_argument("--agents", type=positive_int, default=None)
+    sw.add_argument("--duration", type=positive_float, default=None)
+    sw.add_argument("--sensors", choices=("detections", "images"), default=None)
+    sw.add_argument("--jobs", type=positive_int, default=None, help="runs side by side (default: what the cores allow)")
+    sw.add_argument("--record", action="store_true", help="keep each run's recording (off by default)")
+    sw.add_argument("--out", type=Path, required=True, help="the sweep's folder (resumes a sweep already there)")
     analyze = sub.add_parser("analyze", help="metrics, figures and report of a run from its MCAP recording alone")
     analyze.add_argument("file", type=Path, nargs="+", help="the recording (the parts of a split one in order)")
     analyze.add_argument("--out", type=Path, default=None, help="folder for metrics.json, figures and report.md (default: the file's)")
@@ -439,6 +452,15 @@ def main(argv: list[str] | None = None) -> int:
             return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
                              split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
                              split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)))
+        if args.command == "sweep":
+            from deploy import sweep
+
+            try:
+                r = sweep.run(args.scenario, sweep.parse_seeds(args.seeds), args.set, args.out, agents=args.agents,
+                              duration=args.duration, sensors=args.sensors, jobs=args.jobs, record=args.record)
+            except sweep.SweepError as exc:
+                raise CliError(str(exc)) from None
+            return 0 if r["failed"] == 0 else 1
         if args.command == "detect":
             import datetime as dt
 

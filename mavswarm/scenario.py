@@ -8,6 +8,7 @@ sensor, vehicle and autopilot parameters, and how metrics are computed. Built-in
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 import typing
@@ -327,6 +328,64 @@ def parse(text: str, origin: str) -> Scenario:
     if sc.sensors.dropout >= 1.0:
         raise ScenarioError(f"{origin}: [sensors].dropout: must be in [0, 1), got {sc.sensors.dropout}")
     return sc
+
+
+def dumps(data: dict[str, Any]) -> str:
+    """TOML text for ``data`` as ``tomllib`` reads it back (scalars first, then tables, then arrays of tables)."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return json.dumps(v, ensure_ascii=False)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+        raise TypeError(f"cannot write {v!r} as TOML")
+
+    lines = [f"{k} = {value(v)}" for k, v in data.items() if not isinstance(v, dict)
+             and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{k}]"] + [f"{kk} = {value(vv)}" for kk, vv in v.items()]
+    for k, v in data.items():
+        if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            for item in v:
+                lines += ["", f"[[{k}]]"] + [f"{kk} = {value(vv)}" for kk, vv in item.items()]
+    return "\n".join(lines) + "\n"
+
+
+def parse_setting(text: str) -> tuple[str, str, Any]:
+    """``section.field=VALUE`` (VALUE a TOML value, or a bare word taken as a string) -> (section, field, value);
+    raises ScenarioError naming what is wrong."""
+    key, sep, raw = text.partition("=")
+    section, dot, name = key.strip().partition(".")
+    if not sep or not dot or not section or not name or not raw.strip():
+        raise ScenarioError(f"--set {text!r}: expected SECTION.FIELD=VALUE, e.g. rules.Lr=2.0")
+    if section not in _SECTIONS:
+        raise ScenarioError(f"--set {text!r}: unknown section {section!r}; allowed: {', '.join(_SECTIONS)}")
+    try:
+        v = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        v = raw.strip()  # a bare word: images, filterpy, ...
+    return section, name, v
+
+
+def with_settings(sc: Scenario, settings: list[tuple[str, str, Any]], origin: str = "--set") -> Scenario:
+    """``sc`` with ``[section].field = value`` for each setting, validated as a scenario file would be (the
+    text it was read from is rewritten, so the result's ``source`` is a file that flies the same)."""
+    if not settings:
+        return sc
+    data = tomllib.loads(sc.source) if sc.source else {"version": SCENARIO_VERSION, "name": sc.name}
+    for section, name, v in settings:
+        table = data.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ScenarioError(f"{origin}: [{section}] is not a table in {sc.name}")
+        table[name] = v
+    return parse(dumps(data), f"{sc.name} with {origin}")
 
 
 def load(name_or_path: str) -> Scenario:
