@@ -200,6 +200,8 @@ def summary_table(metrics: dict) -> str:
 
 def main(args) -> int:
     settings = [parse_setting(t) for t in getattr(args, "set", None) or []]
+    if getattr(args, "sensors", None):  # into the scenario file itself: every process (and a recording) flies it
+        settings.append(("sensors", "mode", args.sensors))
     sc: Scenario = with_settings(load(args.scenario), settings).with_overrides(
         agents=args.agents, duration_s=args.duration, seed=args.seed, sensors=args.sensors)
     n = sc.swarm.agents
