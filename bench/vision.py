@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
 from agent.detector import DetectorParams, PatternDetector  # noqa: E402
-from mavswarm.scenario import load  # noqa: E402
+from mavswarm.scenario import load, with_settings  # noqa: E402
 from wire import images  # noqa: E402
 from world.render import CameraRenderer, Look, Panels  # noqa: E402
 from world.sim import WorldSim  # noqa: E402
@@ -45,7 +45,8 @@ def median_ms(f, n: int) -> float:
 
 
 def detector_rows(n: int) -> list[tuple[str, float, float, int]]:
-    sc = load("exp4").with_overrides(sensors="images")
+    """480 x 480 frames (90 deg, f = 240 px), the size the camera issue's goals are stated for."""
+    sc = with_settings(load("exp4"), [("sensors", "mode", "images"), ("sensors", "fov_deg", 90.0), ("sensors", "image_px", 480)])
     cam = sc.sensors.camera_model()
     params = DetectorParams(diameter=0.2, blur_px=sc.sensors.blur_px)
     one = CameraRenderer(cam, Look(), 1).render(np.eye(3), np.zeros(3), [Panels.sheet([0.2, 0.1, 1.8], [1, 0, 0], [0, -1, 0], 0.15, 0.1, 50 / 122)],
@@ -74,6 +75,7 @@ def detector_rows(n: int) -> list[tuple[str, float, float, int]]:
 
 
 def codec_rows(n: int) -> tuple[float, list[tuple[str, float, float, float]]]:
+    """The rig image mode flies (120 deg, 640 x 640)."""
     sc = load("exp4").with_overrides(sensors="images")
     sim = WorldSim(sc)
     for _ in range(60):
@@ -124,13 +126,14 @@ def main() -> None:
     ap.add_argument("--no-runs", action="store_true")
     a = ap.parse_args()
     cv2.setNumThreads(1)
-    print(f"# image mode, 480 x 480 mono8, {cpu_model()}")
+    print(f"# image mode, {cpu_model()}; detector on 480 x 480 mono8 frames (90 deg)")
     print("| detector frame | patterns | full search [ms] | tracked frame [ms] |")
     print("|---|---:|---:|---:|")
     for name, full, tracked, k in detector_rows(a.repeat):
         print(f"| {name} | {k} | {full:.3f} | {tracked:.3f} |", flush=True)
     render_ms, rows = codec_rows(a.repeat)
-    print(f"\nrender: {render_ms:.2f} ms per camera image (exp4 at 2 s, all 60 cameras, incl. empty ones)")
+    print(f"\nrender (image mode's rig, 640 x 640, 120 deg): {render_ms:.2f} ms per camera image (exp4 at 2 s, all 60 "
+          f"cameras, empty ones included)")
     print("| wire format | encode [ms] | decode [ms] | mean size [kB] |")
     print("|---|---:|---:|---:|")
     for fmt, enc, dec, kb in rows:

@@ -34,7 +34,7 @@ from tests.conftest import run_cli
         (["vehicle", "--id", "0", "--mavlink", "udpin:127.0.0.1:9", "--signing-key", "/nonexistent.key"],
          "--signing-key /nonexistent.key: cannot read"),
         (["vehicle", "--id", "40", "--mavlink", "udpin:127.0.0.1:9"], "scenario sim1 has agents 0..26"),
-        (["vehicle", "--id", "0", "--mavlink", "udpin:127.0.0.1:9", "--camera", "usb"], "invalid choice: 'usb'"),
+        (["vehicle", "--id", "0", "--mavlink", "udpin:127.0.0.1:9", "--camera", "usb"], "--camera usb: cannot open it"),
         (["vehicle", "--id", "0"], "--mavlink"),
         (["run", "--vehicles", "mavlink", "--mode", "lockstep"], "--mode lockstep: MAVLink vehicles fly on the wall clock"),
         (["run", "--vehicles", "px4"], "invalid choice: 'px4'"),
