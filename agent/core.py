@@ -30,7 +30,8 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 def kernel_params(p: RuleParams) -> np.ndarray:
     """RuleParams as the parameter vector of ``agent.kernel.swarm_force``."""
     return np.array([p.a, p.b, p.c, p.Kd, p.Dd, p.Lr, p.Kg, p.Dg, p.ao, p.bo, p.Ko, p.Do, p.a_max,
-                     p.goal_arrival_radius, p.n_ref, p.d_close], dtype=np.float64)
+                     p.goal_arrival_radius, p.n_ref, p.d_close, 1.0 if p.obstacle_rule == "relative" else 0.0,
+                     p.obstacle_radial, p.min_speed], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,7 @@ class SwarmAgent:
         none = np.zeros(3)
         f = kernel.swarm_force(L, dL, L_ig is not None, none if L_ig is None else L_ig, none if dL_ig is None else dL_ig,
                                L_oi, dL_oi, ob_view.extra, H is not None, none if H is None else H, self._rule_prm,
-                               self.rules.saturation == "prioritized")
+                               self.rules.saturation == "prioritized", np.ascontiguousarray(v, dtype=np.float64))
         forces = Forces(f[0], f[1], f[2], f[3], f[4])
         tentative = len(self.neighbours) - len(nb_view.ids)
         return AgentOutput(forces.accel, forces, nb_view, tentative)

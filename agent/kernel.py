@@ -197,9 +197,10 @@ def _norm(a0, a1, a2):
 
 
 @njit(cache=True)
-def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, prm, prioritized):
+def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, prm, prioritized, v):
     """Eqs. (2)-(11), as ``agent.rules.swarm_force``: returns (5, 3) rows f_ind, f_goal, f_obs, f_swarm,
-    accel. ``prm`` = (a, b, c, Kd, Dd, Lr, Kg, Dg, ao, bo, Ko, Do, a_max, goal_arrival_radius, n_ref, d_close)."""
+    accel. ``prm`` = (a, b, c, Kd, Dd, Lr, Kg, Dg, ao, bo, Ko, Do, a_max, goal_arrival_radius, n_ref, d_close,
+    relative rule 0/1, obstacle_radial, min_speed); ``v`` (3,) the MAV's velocity."""
     a, b, c, Kd, Dd, Lr = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     Kg, Dg, ao, bo, Ko, Do = prm[6], prm[7], prm[8], prm[9], prm[10], prm[11]
     a_max, arrival, n_ref, d_close = prm[12], prm[13], prm[14], prm[15]
@@ -226,7 +227,42 @@ def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, prm
         for k in range(3):
             goal[k] = Kg * (L_ig[k] / scale if scale > 1e-9 else 0.0) + Dg * dL_ig[k]
     obs = np.zeros(3)
-    for o in range(L_oi.shape[0]):
+    relative, radial, min_speed = prm[16] > 0.5, prm[17], prm[18]
+    for o in range(L_oi.shape[0] if relative else 0):  # agent.rules.f_obstacles_relative
+        Lx, Ly, Lz = L_oi[o, 0], L_oi[o, 1], L_oi[o, 2]
+        dx, dy, dz = dL_oi[o, 0], dL_oi[o, 1], dL_oi[o, 2]
+        nL = max(_norm(Lx, Ly, Lz), 1e-12)
+        e = bo * math.exp(ao * (nL - radius[o]))  # eq. (7)
+        F0, F1, F2 = Ko * Lx + Do * dx, Ko * Ly + Do * dy, Ko * Lz + Do * dz  # eq. (10)
+        nF = _norm(F0, F1, F2)
+        kappa = radial * min(1.0, _norm(v[0] - dx, v[1] - dy, v[2] - dz))
+        s_rel = _norm(dx, dy, dz)
+        if s_rel >= min_speed:
+            h0, h1, h2 = dx / s_rel, dy / s_rel, dz / s_rel
+            delta = 1.0 - (Lx * h0 + Ly * h1 + Lz * h2) / nL  # eq. (8) with the relative course
+            c0, c1, c2 = h1 * F2 - h2 * F1, h2 * F0 - h0 * F2, h0 * F1 - h1 * F0
+            l0, l1, l2 = c1 * h2 - c2 * h1, c2 * h0 - c0 * h2, c0 * h1 - c1 * h0  # eq. (9)
+            n_lat = _norm(l0, l1, l2)
+            if n_lat <= 1e-6 * max(nF, 1e-12):
+                if kappa == 0.0:
+                    l0, l1, l2, n_lat = F0, F1, F2, nF
+                else:  # head-on: step aside, horizontally where possible
+                    s0, s1, s2 = h1, -h0, 0.0  # H x z
+                    if _norm(s0, s1, s2) < 1e-6:
+                        s0, s1, s2 = 0.0, h2, -h1  # H x x
+                    n_s = _norm(s0, s1, s2)
+                    l0, l1, l2, n_lat = s0 / n_s, s1 / n_s, s2 / n_s, 1.0
+        else:
+            delta, l0, l1, l2, n_lat = 1.0, F0, F1, F2, nF
+        if n_lat <= 1e-12:
+            l0, l1, l2, n_lat = Lx, Ly, Lz, nL
+        u0, u1, u2 = l0 / n_lat + kappa * Lx / nL, l1 / n_lat + kappa * Ly / nL, l2 / n_lat + kappa * Lz / nL
+        nu = _norm(u0, u1, u2)
+        if nu > 1e-12:
+            obs[0] += delta * e * u0 / nu
+            obs[1] += delta * e * u1 / nu
+            obs[2] += delta * e * u2 / nu
+    for o in range(0 if relative else L_oi.shape[0]):
         d = _norm(L_oi[o, 0], L_oi[o, 1], L_oi[o, 2]) - radius[o]
         e = bo * math.exp(ao * d)  # eq. (7)
         F0 = Ko * L_oi[o, 0] + Do * dL_oi[o, 0]  # eq. (10)
@@ -338,5 +374,6 @@ def warm_up() -> None:
     lifecycle(x, ids, hits, misses, np.zeros(2, np.bool_), np.ones(2, np.bool_), 3, 2, 8, 0.01)
     los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))
-    prm = np.ones(16)
-    swarm_force(x[:, :3].copy(), x[:, 3:].copy(), True, own, own, z, z, np.ones(1), True, np.array([1.0, 0, 0]), prm, True)
+    prm = np.ones(19)
+    swarm_force(x[:, :3].copy(), x[:, 3:].copy(), True, own, own, z, z, np.ones(1), True, np.array([1.0, 0, 0]), prm, True,
+                np.zeros(3))

@@ -38,6 +38,10 @@ class RuleParams:
     # prioritized order (Reynolds 1987): close neighbours, obstacles, the other neighbours, the goal
     n_ref: float = 3.0  # [-] F_ind beyond d_close is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally
     d_close: float = 0.7  # [m] neighbours nearer than this act at full strength and first (collision avoidance)
+    # "paper": eqs. (6)-(10) with the MAV's own flight direction H_i; "relative": the same equations with the
+    # MAV's motion relative to the obstacle, and away from a moving obstacle even when hovering (docs/rules.md)
+    obstacle_rule: str = "relative"
+    obstacle_radial: float = 1.0  # [-] relative rule: weight of "straight away" for an obstacle at >= 1 m/s
 
 
 @dataclass(frozen=True)
@@ -141,6 +145,51 @@ def f_obstacles(
     return ((delta * e)[:, None] * lateral_push(H_i, F_io)).sum(axis=0)  # eq. (6), (9)
 
 
+def _side(H: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to H (3,), horizontal where it can be: the step aside from a head-on course."""
+    s = np.cross(H, [0.0, 0.0, 1.0])
+    if np.linalg.norm(s) < 1e-6:
+        s = np.cross(H, [1.0, 0.0, 0.0])
+    return s / np.linalg.norm(s)
+
+
+def f_obstacles_relative(L_oi: np.ndarray, dL_oi: np.ndarray, radius: np.ndarray, v_i: np.ndarray, p: RuleParams) -> np.ndarray:
+    """Eqs. (6)-(10) measured against the MAV's motion relative to each obstacle (obstacle_rule = "relative").
+
+    dL_oi is the MAV's velocity relative to obstacle o, so with H_io = dL_oi / |dL_oi| in place of H_i:
+    delta (eq. 8) grows as the two close in, whichever of them moves, and H_oi (eq. 9) pushes across the
+    relative course. For a static obstacle that is the paper's rule. A moving obstacle adds a push straight
+    away from it, weighted by its speed (``obstacle_radial`` at >= 1 m/s): a hovering MAV it comes at is
+    pushed aside and back instead of not at all, and a head-on course (H_io parallel to F_io) steps aside.
+    A MAV not moving relative to the obstacle gets delta = 1 along F_io."""
+    out = np.zeros(3)
+    for o in range(L_oi.shape[0]):
+        L, dL = L_oi[o], dL_oi[o]
+        nL = max(float(np.linalg.norm(L)), 1e-12)
+        e = p.bo * np.exp(p.ao * (nL - radius[o]))  # eq. (7)
+        F = p.Ko * L + p.Do * dL  # eq. (10)
+        nF = float(np.linalg.norm(F))
+        v_o = v_i - dL
+        kappa = p.obstacle_radial * min(1.0, float(np.linalg.norm(v_o)))
+        s_rel = float(np.linalg.norm(dL))
+        if s_rel >= p.min_speed:
+            H = dL / s_rel
+            delta = 1.0 - float(L @ H) / nL  # eq. (8) with the relative course
+            lat = np.cross(np.cross(H, F), H)  # eq. (9)
+            n_lat = float(np.linalg.norm(lat))
+            if n_lat <= 1e-6 * max(nF, 1e-12):
+                lat, n_lat = (F, nF) if kappa == 0.0 else (_side(H), 1.0)
+        else:
+            delta, lat, n_lat = 1.0, F, nF
+        if n_lat <= 1e-12:
+            lat, n_lat = L, nL
+        u = lat / n_lat + kappa * L / nL
+        nu = float(np.linalg.norm(u))
+        if nu > 1e-12:
+            out += delta * e * u / nu
+    return out
+
+
 def saturate(a: np.ndarray, a_max: float) -> np.ndarray:
     n = np.linalg.norm(a)
     return a * (a_max / n) if n > a_max else a
@@ -176,16 +225,19 @@ def swarm_force(
     L: np.ndarray, dL: np.ndarray,
     L_ig: np.ndarray | None, dL_ig: np.ndarray | None,
     L_oi: np.ndarray, dL_oi: np.ndarray, radius: np.ndarray,
-    H_i: np.ndarray | None, p: RuleParams,
+    H_i: np.ndarray | None, p: RuleParams, v_i: np.ndarray | None = None,
 ) -> Forces:
     """Eq. (11): F_swarm = F_ind + F_goal + F_obs, and the setpoint saturated to ``a_max``.
 
-    Without a flight direction (hovering from the start) delta = 1 and the push is along F_io.
+    Without a flight direction (hovering from the start) delta = 1 and the push is along F_io. ``v_i`` (3,),
+    the MAV's velocity, is what the relative obstacle rule needs.
     """
     f_close, f_rest = individual_parts(L, dL, p)
     fi = f_close + f_rest
     fg = f_goal(L_ig, dL_ig, p)
-    if H_i is None and L_oi.shape[0]:
+    if p.obstacle_rule == "relative":
+        fo = f_obstacles_relative(L_oi, dL_oi, radius, np.zeros(3) if v_i is None else v_i, p)
+    elif H_i is None and L_oi.shape[0]:
         d = np.linalg.norm(L_oi, axis=1) - radius
         F_io = p.Ko * L_oi + p.Do * dL_oi
         nF = np.maximum(np.linalg.norm(F_io, axis=1), 1e-12)

@@ -27,7 +27,7 @@ from world.sensors import SensorParams
 from world.vehicle import VehicleParams
 
 SCENARIO_VERSION = 1
-BUILTIN = ("sim1", "sim2", "exp3", "exp4")
+BUILTIN = ("sim1", "sim2", "exp3", "exp4", "exp3-fast", "crossing")
 
 
 class ScenarioError(ValueError):
@@ -309,6 +309,7 @@ def parse(text: str, origin: str) -> Scenario:
             f"{origin}: [run]: physics at {physics_hz:g} Hz (sensor_rate_hz x physics_substeps); must be >= 500 Hz"
         )
     choices = {("tracker", "backend"): ("batched", "filterpy"), ("rules", "saturation"): ("prioritized", "uniform"),
+               ("rules", "obstacle_rule"): ("paper", "relative"),
                ("sensors", "mode"): ("detections", "images"), ("sensors", "image_format"): ("jpeg", "png", "raw")}
     for (section, name), allowed in choices.items():
         value = getattr(getattr(sc, section), name)

@@ -133,7 +133,8 @@ def test_pairwise_forces_are_symmetric():
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("saturation", ["prioritized", "uniform"])
-def test_compiled_swarm_force_matches_the_numpy_rules(seed, saturation):
+@pytest.mark.parametrize("obstacle_rule", ["paper", "relative"])
+def test_compiled_swarm_force_matches_the_numpy_rules(seed, saturation, obstacle_rule):
     """agent.kernel.swarm_force (what the agent runs) equals rules.swarm_force, with and without a
     target, a flight direction and obstacles, and with H parallel to F_io."""
     import dataclasses
@@ -142,8 +143,9 @@ def test_compiled_swarm_force_matches_the_numpy_rules(seed, saturation):
     from agent.core import kernel_params
 
     rng = np.random.default_rng(seed)
-    p = dataclasses.replace(RuleParams(), saturation=saturation)
+    p = dataclasses.replace(RuleParams(), saturation=saturation, obstacle_rule=obstacle_rule)
     m, k = int(rng.integers(0, 12)), int(rng.integers(0, 3))
+    v = rng.normal(size=3) if seed % 2 else np.zeros(3)
     L, dL = rng.normal(scale=1.5, size=(m, 3)), rng.normal(size=(m, 3))
     L_oi, dL_oi = rng.normal(scale=3.0, size=(k, 3)), rng.normal(size=(k, 3))
     radius = rng.uniform(0.3, 1.0, k)
@@ -153,9 +155,52 @@ def test_compiled_swarm_force_matches_the_numpy_rules(seed, saturation):
     if seed == 5 and k:
         dL_oi[0] = 0.0
         H = L_oi[0] / np.linalg.norm(L_oi[0])  # H parallel to F_io
-    ref = rules.swarm_force(L, dL, L_ig, dL_ig, L_oi, dL_oi, radius, H, p)
+    if seed == 4 and k:  # head-on: the relative course parallel to F_io, a moving obstacle
+        dL_oi[0] = -0.8 * L_oi[0] / np.linalg.norm(L_oi[0])
+    ref = rules.swarm_force(L, dL, L_ig, dL_ig, L_oi, dL_oi, radius, H, p, v)
     z = np.zeros(3)
     out = kernel.swarm_force(L, dL, goal, z if L_ig is None else L_ig, z if dL_ig is None else dL_ig, L_oi, dL_oi,
-                             radius, H is not None, z if H is None else H, kernel_params(p), saturation == "prioritized")
+                             radius, H is not None, z if H is None else H, kernel_params(p), saturation == "prioritized", v)
     for row, want in zip(out, (ref.f_ind, ref.f_goal, ref.f_obs, ref.f_swarm, ref.accel)):
         assert np.allclose(row, want, rtol=1e-12, atol=1e-12)
+
+
+def _one_obstacle(L_oi, dL_oi, v_i, rule, radius=0.5):
+    import dataclasses
+
+    p = dataclasses.replace(RuleParams(), obstacle_rule=rule)
+    H = rules.flight_direction(v_i, None, p)
+    return rules.swarm_force(np.zeros((0, 3)), np.zeros((0, 3)), None, None, np.array([L_oi], float),
+                             np.array([dL_oi], float), np.array([radius]), H, p, np.asarray(v_i, float)).f_obs
+
+
+def test_relative_obstacle_rule_is_the_papers_for_a_static_obstacle():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        v = rng.normal(size=3)
+        L = rng.normal(scale=2.0, size=3)
+        # static obstacle: the MAV's velocity relative to it is its own
+        assert np.allclose(_one_obstacle(L, v, v, "relative"), _one_obstacle(L, v, v, "paper"), atol=1e-12)
+
+
+def test_relative_obstacle_rule_hand_computed_cases():
+    p = RuleParams()
+    e = lambda clearance: p.bo * np.exp(p.ao * clearance)  # noqa: E731  eq. (7)
+    # a hovering MAV, an obstacle 1.5 m away (clearance 1 m) coming straight at it along +x at 1 m/s:
+    # the paper's rule has no flight direction and pushes along F_io only; the relative rule sees the MAV
+    # closing in (delta = 2), steps aside (H x z: -y for a course along -x... here the course is -x, so +y)
+    # and back (+x), at equal weight (kappa = 1 at 1 m/s): direction (1, 1, 0) / sqrt 2, magnitude 2 e(1)
+    f = _one_obstacle([1.5, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0], "relative")
+    assert np.allclose(f, 2 * e(1.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2), rtol=1e-9)
+    # the same MAV, the obstacle passing tangentially (relative course along -y, perpendicular to L):
+    # delta = 1, the lateral part of F_io = Ko L + Do dL across the course is L's direction (+x), plus
+    # kappa = 1 straight away (+x): along +x with magnitude e(1)
+    f = _one_obstacle([1.5, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 0.0], "relative")
+    assert np.allclose(f, e(1.0) * np.array([1.0, 0.0, 0.0]), rtol=1e-9)
+    # moving away from each other (obstacle receding at 1 m/s): delta = 0, no push
+    f = _one_obstacle([1.5, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0], "relative")
+    assert np.allclose(f, 0.0, atol=1e-12)
+    # the paper's rule for the hovering MAV and the approaching obstacle: along F_io = Ko L + Do dL = (0.25, 0, 0),
+    # delta = 1: straight back, e(1), with nothing aside
+    f = _one_obstacle([1.5, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0], "paper")
+    assert np.allclose(f, e(1.0) * np.array([1.0, 0.0, 0.0]), rtol=1e-9)
