@@ -116,7 +116,7 @@ def build_parser() -> Parser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     run = sub.add_parser("run", help="fly a scenario: router, world and one process per MAV")
-    run.add_argument("--scenario", default="sim1", help="built-in name (sim1, sim2, exp3, exp4) or TOML path")
+    run.add_argument("--scenario", default="sim1", help="built-in name (sim1, sim2, exp3, exp4, exp3-fast, crossing) or TOML path")
     run.add_argument("--agents", type=positive_int, default=None, help="number of MAVs (overrides the scenario)")
     run.add_argument("--duration", type=positive_float, default=None, help="sim seconds (overrides the scenario)")
     run.add_argument("--seed", type=nonnegative_int, default=None, help="random seed (overrides the scenario)")

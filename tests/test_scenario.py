@@ -17,12 +17,16 @@ def test_builtins_load(name):
 
 
 def test_sim_scenarios_match_the_paper():
-    s1, s2, e3, e4 = (load(n) for n in BUILTIN)
+    s1, s2, e3, e4 = (load(n) for n in ("sim1", "sim2", "exp3", "exp4"))
     assert s1.swarm.agents == 27 and len(s1.obstacles) == 1 and s1.target is not None
     assert np.linalg.norm(np.subtract(s1.target.position, s1.swarm.center)) == pytest.approx(20.0)
     assert len(s2.obstacles) == 3
     assert e3.swarm.agents == 10 and np.linalg.norm(e3.obstacles[0].velocity) > 0
     assert e4.target is None and e4.swarm.agents == 10
+    fast, cross = load("exp3-fast"), load("crossing")  # obstacles faster than the swarm
+    assert np.linalg.norm(fast.obstacles[0].velocity) == pytest.approx(1.5) and fast.target is not None
+    assert cross.target is None and np.linalg.norm(cross.obstacles[0].velocity) == pytest.approx(1.0)
+    assert set(BUILTIN) == {"sim1", "sim2", "exp3", "exp4", "exp3-fast", "crossing"}
 
 
 @pytest.mark.parametrize(
