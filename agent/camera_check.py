@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from agent.detector import Detection, DetectorParams, PatternDetector
-from mavswarm.camera import CalibrationError, CameraModel
+from mavswarm.camera import CalibrationError, CameraModel, open_video, quiet_opencv
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg"}
@@ -46,17 +46,9 @@ def _device(text: str) -> int | str | None:
     return None
 
 
-def _quiet_opencv() -> None:
-    """OpenCV logs its own warnings for what cannot be opened; ours say it in one line."""
-    try:
-        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
-    except AttributeError:  # pragma: no cover - older builds
-        pass
-
-
 def frames(inputs: list[str], max_frames: int | None = None) -> Iterator[Frame]:
     """Every frame of ``inputs`` in order; raises :class:`InputError` naming what cannot be read."""
-    _quiet_opencv()
+    quiet_opencv()
     for item in inputs:
         dev = _device(item)
         path = Path(item)
@@ -75,10 +67,10 @@ def frames(inputs: list[str], max_frames: int | None = None) -> Iterator[Frame]:
         if dev is None and path.suffix.lower() not in VIDEO_SUFFIXES:
             raise InputError(f"{item}: not an image ({', '.join(sorted(IMAGE_SUFFIXES))}) or video "
                              f"({', '.join(sorted(VIDEO_SUFFIXES))}) file")
-        cap = cv2.VideoCapture(dev if dev is not None else str(path))
+        cap = open_video(item)
+        if cap is None:
+            raise InputError(f"{item}: cannot open {'camera device' if dev is not None else 'video file'}")
         try:
-            if not cap.isOpened():
-                raise InputError(f"{item}: cannot open {'camera device' if dev is not None else 'video file'}")
             k = 0
             while max_frames is None or k < max_frames:
                 ok, img = cap.read()
@@ -143,9 +135,8 @@ def run(inputs: list[str], out: Path, *, calibration: Path | None = None, fov_de
             if detector is None or fr.stream != current or not fr.sequence:
                 detector = PatternDetector(camera, params)  # tracking only within one video, camera or folder
                 current = fr.stream
-            gray = cv2.cvtColor(fr.image, cv2.COLOR_BGR2GRAY) if fr.image.ndim == 3 else fr.image
             t0 = time.perf_counter()
-            dets = detector.detect(gray)
+            dets = detector.detect(fr.image)  # a BGR frame is converted there
             times.append(time.perf_counter() - t0)
             per_frame.append(len(dets))
             for d in dets:

@@ -317,7 +317,7 @@ class PatternDetector:
         if abs(ra / p.inner_ratio - 1.0) > p.axis_tolerance or abs(rb / p.inner_ratio - 1.0) > p.axis_tolerance + 2.0 / b:
             return None
         # printed on white: the paper just around the ring is bright (a glyph or a hole in clutter is not)
-        rim = cv2.dilate(filled, k5) & (1 - cv2.dilate(filled, k3))
+        rim = near & (1 - cv2.dilate(filled, k3))
         if rim.any() and cv2.mean(roi, rim)[0] < black + 0.5 * (paper - black):
             return None
         cx, cy = cx + rx0, cy + ry0

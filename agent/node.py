@@ -189,7 +189,7 @@ class AgentNode:
             mtype = images.RawImage if schema == images.RawImage.DESCRIPTOR.full_name else images.CompressedImage
             msg = codec.decode(mtype, sample.payload.to_bytes(), schema, check_finite=False)
             img = images.decode(msg, self.rig.camera)
-            stamp = msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos
+            stamp = msg.timestamp.ToNanoseconds()
         except codec.Malformed as exc:
             self.counters.bad_images += 1
             if self.counters.bad_images <= 3 or self.counters.bad_images % 100 == 0:

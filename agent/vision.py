@@ -33,7 +33,6 @@ class PatternSeen:
     camera: int
     detection: Detection
     p_body: np.ndarray  # (3,) pattern centre, body frame [m]
-    centre_body: np.ndarray  # (3,) the MAV's centre it implies with the detector's preferred normal [m]
     candidates: np.ndarray  # (2, 3) the MAV's centre for each of the two normals, preferred first [m]
 
 
@@ -71,7 +70,7 @@ class RigDetector:
             for d in self.detectors[c].detect(img):
                 p = B.T @ d.p_cam
                 cand = np.array([p - half * (B.T @ n) for n in d.normals])  # (2, 3) the MAV's centre per normal
-                out.append(PatternSeen(c, d, p, cand[0], cand))
+                out.append(PatternSeen(c, d, p, cand))
         return out
 
     def neighbours(self, images: dict[int, np.ndarray]) -> tuple[np.ndarray, list[PatternSeen]]:
@@ -103,9 +102,9 @@ class RigDetector:
         for g in groups.values():
             faces = self._faces(g, seen, P)
             if len(faces) == 1:
-                k = faces[0][0]
+                rep = faces[0][0]
                 clear = max(seen[a].detection.margin_px for a in faces[0]) >= self.clear_margin_px
-                centres.append(cand[k, 0] if clear else cand[k].mean(axis=0))
+                centres.append(cand[rep, 0] if clear else cand[rep].mean(axis=0))
                 continue
             # one normal per face: the choice that puts the faces' MAV centres together, each departure from
             # the detector's preference costing a little (so that a tie never goes to the unlikely side)

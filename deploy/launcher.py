@@ -203,7 +203,7 @@ def main(args) -> int:
     if getattr(args, "sensors", None):  # into the scenario file itself: every process (and a recording) flies it
         settings.append(("sensors", "mode", args.sensors))
     sc: Scenario = with_settings(load(args.scenario), settings).with_overrides(
-        agents=args.agents, duration_s=args.duration, seed=args.seed, sensors=args.sensors)
+        agents=args.agents, duration_s=args.duration, seed=args.seed)
     n = sc.swarm.agents
     ns = args.namespace
     try:
@@ -272,7 +272,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
             awaited += ["--await", "recorder"]
         world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
-                                     "--mode", args.mode, "--sensors", sc.sensors.mode] + awaited + common("world")
+                                     "--mode", args.mode] + awaited + common("world")
         mavlink = args.vehicles == "mavlink"
         if mavlink:
             mav_port = free_udp_ports(n)
@@ -291,8 +291,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
         agents = [group.start(f"agent{i}", nice + _python_cmd() + ["agent", "--id", str(i), "--scenario", scenario_arg,
-                                                                   "--agents", str(n), "--sensors", sc.sensors.mode,
-                                                                   "--exit-with-world"] + common(f"agent-{i}"),
+                                                                   "--agents", str(n), "--exit-with-world"] + common(f"agent-{i}"),
                               logs / f"agent{i}.log")
                   for i in range(n)]
         if args.pin and hasattr(os, "sched_setaffinity"):

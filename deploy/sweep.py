@@ -172,7 +172,7 @@ def run(scenario: str, seeds: list[int], set_flags: list[str], out: Path, *, age
 def _start(base: Scenario, p: Point, out: Path, cmd: list[str], record: bool):
     folder = out / "points" / p.name
     folder.mkdir(parents=True, exist_ok=True)
-    sc = with_settings(base, [parse_setting(f"{k}={json.dumps(_jsonable(v))}") for k, v in p.params], "--set")
+    sc = with_settings(base, [(*k.split(".", 1), v) for k, v in p.params], "--set")
     path = folder / "scenario.toml"
     path.write_text(sc.source)
     args = cmd + ["run", "--scenario", str(path.resolve()), "--seed", str(p.seed), "--agents", str(base.swarm.agents),

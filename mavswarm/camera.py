@@ -124,6 +124,29 @@ class CameraModel:
         return pts.reshape(-1, 2)
 
 
+def quiet_opencv() -> None:
+    """OpenCV logs its own warnings for what it cannot open or read; our callers say it in one line."""
+    import cv2
+
+    try:
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    except AttributeError:  # pragma: no cover - older builds
+        pass
+
+
+def open_video(source: str):
+    """A ``cv2.VideoCapture`` of a device index ("0"), /dev/videoN, a video file or a URL; None when OpenCV
+    cannot open it (the caller names it)."""
+    import cv2
+
+    quiet_opencv()
+    cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
+    if cap.isOpened():
+        return cap
+    cap.release()
+    return None
+
+
 def rig_bases(axes: tuple[tuple[float, float, float], ...]) -> np.ndarray:
     """(C, 3, 3): each camera's frame as rows (x right, y down, z optical axis) in the body frame (FLU).
 

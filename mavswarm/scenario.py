@@ -154,9 +154,6 @@ class Scenario:
             if sensors not in ("detections", "images"):
                 raise ScenarioError(f"--sensors {sensors}: must be one of detections, images")
             sens = dataclasses.replace(sens, mode=sensors)
-            if sensors == "images" and self.sensors.mode != "images":
-                return _image_rig(dataclasses.replace(self, sensors=sens)).with_overrides(
-                    agents=agents, duration_s=duration_s, seed=seed)
         if agents is not None:
             if agents < 1:
                 raise ScenarioError(f"--agents {agents}: must be an integer >= 1")
@@ -169,7 +166,7 @@ class Scenario:
             if seed < 0:
                 raise ScenarioError(f"--seed {seed}: must be an integer >= 0")
             run = dataclasses.replace(run, seed=seed)
-        return dataclasses.replace(self, run=run, swarm=swarm, sensors=sens)
+        return _image_rig(dataclasses.replace(self, run=run, swarm=swarm, sensors=sens))  # a no-op unless images
 
 
 # The rig image mode flies unless the scenario sets its own: six cameras of 120 deg (not 90) at 640 px. Six

@@ -102,6 +102,20 @@ def start_router(procs: Procs, args: list[str] | None = None, log: Path | None =
     return text.split("listening on ", 1)[1].split(";", 1)[0] if args else endpoint
 
 
+def newest(inbox, kind: str, parse, last=None, quiet_s: float = 1.0):
+    """Drain ``inbox`` (a queue of (kind, payload)) until it stays empty for ``quiet_s``; the newest payload
+    of ``kind`` parsed with ``parse``, or ``last`` when none came."""
+    import queue
+
+    try:
+        while True:
+            k, payload = inbox.get(timeout=quiet_s)
+            if k == kind:
+                last = parse(payload)
+    except queue.Empty:
+        return last
+
+
 def leftover(tag: str) -> list[str]:
     out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout.splitlines()
     return [line for line in out if "pgrep" not in line]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import queue
-import subprocess
 
 import cv2
 import numpy as np
@@ -15,7 +14,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
 
 from mavswarm.scenario import load
-from tests.conftest import fly, leftover, run_cli, start_router
+from tests.conftest import fly, leftover, newest, run_cli, start_router
 from wire import codec, images, keys, pb, zconf
 from world.sim import WorldSim
 
@@ -135,13 +134,7 @@ def test_bad_camera_messages_are_counted_and_dropped(procs, namespace):
                 s.put(key, images.encode(np.zeros((100, 100), np.uint8), "jpeg", 0, "x").SerializeToString(), encoding=comp)
                 s.put(keys.camera(namespace, 0, 9), images.encode(np.zeros((480, 480), np.uint8), "png", 0, "x").SerializeToString(),
                       encoding=comp)  # no camera 9 on this rig
-        try:
-            while True:
-                kind, payload = inbox.get(timeout=1.0)
-                if kind == "status":
-                    last = pb.AgentStatus.FromString(payload)
-        except queue.Empty:
-            pass
+        last = newest(inbox, "status", pb.AgentStatus.FromString, last)
         token.undeclare()
         for sub in subs:
             sub.undeclare()

@@ -9,7 +9,7 @@ import time
 
 import zenoh
 
-from tests.conftest import fly, leftover, start_router
+from tests.conftest import fly, leftover, newest, start_router
 from wire import codec, keys, pb, zconf
 
 
@@ -76,14 +76,7 @@ def test_by_hand_processes_survive_malformed_input_and_a_killed_agent(procs, nam
                 if t >= 2.0 and not killed:
                     killed = True
                     os.killpg(agents[2].pid, signal.SIGKILL)
-        # drain the last status of agent 0
-        try:
-            while True:
-                kind, payload = inbox.get(timeout=1.0)
-                if kind == "status0":
-                    last_status = pb.AgentStatus.FromString(payload)
-        except queue.Empty:
-            pass
+        last_status = newest(inbox, "status0", pb.AgentStatus.FromString, last_status)
         token.undeclare()
         for sub in subs:
             sub.undeclare()

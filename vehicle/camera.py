@@ -18,7 +18,7 @@ import numpy as np
 
 from agent.detector import DetectorParams
 from agent.vision import RigDetector
-from mavswarm.camera import CameraModel, rig_bases
+from mavswarm.camera import CameraModel, open_video, rig_bases
 
 
 class CameraError(ValueError):
@@ -37,10 +37,8 @@ class CameraConfig:
 
 
 def open_capture(source: str) -> cv2.VideoCapture:
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
-    cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
-    if not cap.isOpened():
-        cap.release()
+    cap = open_video(source)
+    if cap is None:
         raise CameraError(f"--camera {source}: cannot open it (a device index, /dev/videoN, a video file or a URL)")
     return cap
 
