@@ -87,8 +87,11 @@ class Counters:
 
 class AgentNode:
     def __init__(self, session: zenoh.Session, agent_id: int, scenario: Scenario, ns: str, status_every: int = 3,
-                 every_frame: bool = False):
+                 every_frame: bool = False, null: bool = False):
+        """``null``: a benchmark's null agent — every frame answered at once with a zero acceleration (hover),
+        no localization and no rules: what is left of a lockstep tick is the transport (the floor)."""
         self.session = session
+        self.null = null
         self.every_frame = every_frame
         self.status_every = status_every
         self.id = agent_id
@@ -124,7 +127,7 @@ class AgentNode:
             msg = codec.decode(pb.SensorFrame, sample.payload.to_bytes(), codec.schema_of(sample.encoding), check_finite=False)
             if msg.agent_id != self.id:
                 raise codec.Malformed(f"frame for agent {msg.agent_id} on agent {self.id}'s key")
-            return msg, sensor_input(msg)
+            return msg, (None if self.null else sensor_input(msg))
         except codec.Malformed as exc:
             self.counters.malformed += 1
             if self.counters.malformed <= 3 or self.counters.malformed % 100 == 0:
@@ -133,13 +136,14 @@ class AgentNode:
 
     def handle(self, samples: list[zenoh.Sample]) -> None:
         """Answer the newest valid frame among ``samples`` (everything that arrived since the last step), or
-        with ``every_frame`` each of them in order (re-running localization on a replayed recording)."""
+        each of them in order with ``every_frame`` (re-running localization on a replayed recording) and for
+        lockstep frames (the world waits for each answer; pipelined, two frames may be waiting)."""
         newest = None
         for sample in samples:
             got = self.decode(sample)
             if got is None:
                 continue
-            if self.every_frame:
+            if self.every_frame or got[0].clock == pb.CLOCK_MODE_LOCKSTEP:
                 self.answer(*got)
                 continue
             if newest is not None:
@@ -148,7 +152,14 @@ class AgentNode:
         if newest is not None:
             self.answer(*newest)
 
-    def answer(self, msg: pb.SensorFrame, frame: SensorInput) -> None:
+    def answer(self, msg: pb.SensorFrame, frame: SensorInput | None) -> None:
+        if self.null:
+            self.counters.frames += 1
+            sp = pb.Setpoint(agent_id=self.id, tick=msg.tick, frame=pb.SETPOINT_FRAME_LOCAL)
+            sp.header.stamp_ns = msg.header.stamp_ns
+            sp.accel.SetInParent()
+            self.pub_sp.put(sp)
+            return
         if self.last_tick is not None and frame.tick == self.last_tick and self.cached is not None:
             self.counters.duplicates += 1
             self.pub_sp.put(self.cached)
@@ -258,9 +269,9 @@ class AgentNode:
 
 
 def main(conf: zenoh.Config, agent_id: int, scenario: Scenario, ns: str, exit_with_world: bool = False,
-         status_every: int = 3, every_frame: bool = False, world_grace_s: float = 0.0) -> int:
+         status_every: int = 3, every_frame: bool = False, world_grace_s: float = 0.0, null: bool = False) -> int:
     with zenoh.open(conf) as session:
-        node = AgentNode(session, agent_id, scenario, ns, status_every, every_frame)
+        node = AgentNode(session, agent_id, scenario, ns, status_every, every_frame, null)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, _raise_shutdown)
         watcher = None

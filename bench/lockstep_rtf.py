@@ -1,11 +1,16 @@
-"""Benchmark: lockstep real-time factor of `mavswarm run` for N agent processes, and the agent step time.
+"""Benchmark: lockstep real-time factor of `mavswarm run` for N agent processes, the agent step time, and
+the agents' memory; then the transport floor and the ratio to it.
 
 Each configuration is run ``--repeat`` times (recording on, as `mavswarm run` does by default); medians
 are printed, with the share of time the hypervisor gave to other guests meanwhile (steal, from
-/proc/stat): on a shared virtual machine that, more than anything in mavswarm, moves the figures. Not a
-test: figures go in the README.
+/proc/stat): on a shared virtual machine that, more than anything in mavswarm, moves the figures. Memory
+is each agent's PSS as `mavswarm run` measures it (metrics.json ``agent_pss_mb_mean``, all processes'
+``processes_pss_mb_total``). The floor: the same lockstep loop flown by null agents (`mavswarm agent
+--null`: every frame answered at once, no localization or rules), interleaved run by run with the real
+agents at ``--floor-agents``; rtf(swarm) / rtf(floor) hardly depends on the host. Not a test: figures go
+in the README.
 
-    .venv/bin/python bench/lockstep_rtf.py [--agents 10 27 50] [--duration 20] [--repeat 3]
+    .venv/bin/python bench/lockstep_rtf.py [--agents 10 27 50 100] [--duration 20] [--repeat 3] [--floor-agents 27]
 """
 
 from __future__ import annotations
@@ -49,13 +54,13 @@ def steal_percent(before: list[int] | None, after: list[int] | None) -> float | 
     return 100.0 * d[7] / max(sum(d), 1)
 
 
-def one(n: int, duration: float, scenario: str) -> dict:
+def one(n: int, duration: float, scenario: str, null: bool = False) -> dict:
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         r = subprocess.run(
             [sys.executable, "-m", "mavswarm", "run", "--scenario", scenario, "--agents", str(n),
-             "--duration", str(duration), "--out", str(out), "--quiet"],
+             "--duration", str(duration), "--out", str(out), "--quiet", *(["--null-agents"] if null else [])],
             cwd=ROOT, capture_output=True, text=True,
         )
         if r.returncode != 0:
@@ -67,26 +72,52 @@ def one(n: int, duration: float, scenario: str) -> dict:
         return m
 
 
+def _steal(runs: list[dict]) -> str:
+    steal = [r["steal"] for r in runs if r["steal"] is not None]
+    return f"{min(steal):.0f}..{max(steal):.0f}" if steal else "n/a"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--agents", type=int, nargs="+", default=[10, 27, 50])
+    ap.add_argument("--agents", type=int, nargs="+", default=[10, 27, 50, 100])
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--scenario", default="sim1")
+    ap.add_argument("--floor-agents", type=int, default=27, help="0: no floor runs")
     a = ap.parse_args()
     print(f"# lockstep, scenario {a.scenario}, {a.duration:g} s sim, {a.repeat} runs each, "
           f"{cpu_model()}, {platform.python_version()}")
-    print("| agents | rtf (median) | rtf (min..max) | agent step p50 [us] | agent step p99 [us] | host steal [%] |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print("| agents | rtf (median) | rtf (min..max) | agent step p50 [us] | agent step p99 [us] | agent PSS [MB] "
+          "| all processes PSS [MB] | collisions | agents lost | host steal [%] |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    done: dict[int, list[dict]] = {}
+    floor: list[dict] = []
     for n in a.agents:
-        runs = [one(n, a.duration, a.scenario) for _ in range(a.repeat)]
+        runs = []
+        for _ in range(a.repeat):
+            runs.append(one(n, a.duration, a.scenario))
+            if n == a.floor_agents:  # interleaved: the floor sees the same host as the swarm
+                floor.append(one(n, a.duration, a.scenario, null=True))
+        done[n] = runs
         rtf = [r["rtf"] for r in runs]
-        p50 = statistics.median(r["agent_step_us_p50"] for r in runs)
-        p99 = statistics.median(r["agent_step_us_p99"] for r in runs)
-        steal = [r["steal"] for r in runs if r["steal"] is not None]
-        st = f"{min(steal):.0f}..{max(steal):.0f}" if steal else "n/a"
-        print(f"| {n} | {statistics.median(rtf):.2f} | {min(rtf):.2f}..{max(rtf):.2f} | {p50:.0f} | {p99:.0f} | {st} |", flush=True)
+        med = {k: statistics.median(r.get(k) or 0.0 for r in runs)
+               for k in ("agent_step_us_p50", "agent_step_us_p99", "agent_pss_mb_mean", "processes_pss_mb_total")}
+        lost = max(r["agent_left_events"] for r in runs)
+        print(f"| {n} | {statistics.median(rtf):.2f} | {min(rtf):.2f}..{max(rtf):.2f} | {med['agent_step_us_p50']:.0f} "
+              f"| {med['agent_step_us_p99']:.0f} | {med['agent_pss_mb_mean']:.1f} | {med['processes_pss_mb_total']:.0f} "
+              f"| {max(r['collisions'] for r in runs)} | {lost} | {_steal(runs)} |", flush=True)
         print(f"<!-- N={n}: {runs[-1]['world_line']} -->", flush=True)
+    if floor:
+        n = a.floor_agents
+        f_rtf = [r["rtf"] for r in floor]
+        ratio = statistics.median(r["rtf"] / f["rtf"] for r, f in zip(done[n], floor))
+        print()
+        print(f"| floor: {n} null agents | rtf (median) | rtf (min..max) | agent PSS [MB] | rtf({a.scenario}) / rtf(floor), "
+              "median of the run pairs | host steal [%] |")
+        print("|---|---:|---:|---:|---:|---:|")
+        print(f"| {a.scenario} layout | {statistics.median(f_rtf):.2f} | {min(f_rtf):.2f}..{max(f_rtf):.2f} "
+              f"| {statistics.median(r['agent_pss_mb_mean'] for r in floor):.1f} | {ratio:.2f} | {_steal(floor)} |", flush=True)
+        print(f"<!-- floor: {floor[-1]['world_line']} -->", flush=True)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from mavswarm import __version__
 from mavswarm.scenario import BUILTIN, Scenario, load, parse_setting, with_settings
 from recorder.observer import RunObserver
 from recorder.report import write_report
+from deploy import spawn
 from wire import codec, keys, zconf
 from wire.channel import drain, fifo
 
@@ -107,6 +108,12 @@ class ProcessGroup:
             if hasattr(f, "close") and f not in (subprocess.PIPE, subprocess.DEVNULL):
                 f.close()
         child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def fork(self, spawner, name: str, argv: list[str], log: Path | None, nice: int) -> Child:
+        """An agent forked from the preloaded server (deploy.spawn): ``argv`` as for ``mavswarm``."""
+        child = Child(name, spawner.start(argv, log, nice, name), log)
         self.children.append(child)
         return child
 
@@ -289,11 +296,19 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                 logs / f"vehicle{i}.log") for i in range(n)]
         # agents run at a lower CPU priority than the world and the router: on one machine they share the
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
-        nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
-        agents = [group.start(f"agent{i}", nice + _python_cmd() + ["agent", "--id", str(i), "--scenario", scenario_arg,
-                                                                   "--agents", str(n), "--exit-with-world"] + common(f"agent-{i}"),
-                              logs / f"agent{i}.log")
-                  for i in range(n)]
+        def agent_argv(i: int) -> list[str]:
+            null = ["--null"] if args.null_agents else []
+            return ["agent", "--id", str(i), "--scenario", scenario_arg, "--agents", str(n), "--exit-with-world", *null] + common(f"agent-{i}")
+
+        if args.agent_start == "preloaded" and spawn.supported():
+            # forked from one server that imported everything once: the agents share those pages
+            spawner = spawn.Spawner()
+            agents = [group.fork(spawner, f"agent{i}", agent_argv(i), logs / f"agent{i}.log", args.agent_nice) for i in range(n)]
+            server = spawner.server_pid()
+        else:
+            nice = ["nice", "-n", str(args.agent_nice)] if args.agent_nice else []
+            agents = [group.start(f"agent{i}", nice + _python_cmd() + agent_argv(i), logs / f"agent{i}.log") for i in range(n)]
+            server = None
         if args.pin and hasattr(os, "sched_setaffinity"):
             cpus = sorted(os.sched_getaffinity(0))
             if len(cpus) > 1:
@@ -306,7 +321,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         conf = zconf.make_config("client", [listen]) if secure is None else \
             zconf.make_config("client", None, None, secure.parent.parent / "operator" / "zenoh" / "operator.json5")
         with zenoh.open(conf) as session:
-            result = _follow(args, sc, session, ns, group, world, agents, kill, vehicles)
+            result = _follow(args, sc, session, ns, group, world, agents, kill, vehicles, server)
         metrics, wall_ok, obs, died = result
     except KeyboardInterrupt:
         interrupted = True
@@ -393,6 +408,52 @@ def died_lines(died: dict[str, tuple[float | None, int]], out: Path, logs: Path)
     return lines
 
 
+def pss_mb(pid: int) -> float | None:
+    """A process's proportional set size [MB] (its private pages plus its share of the pages it shares),
+    from /proc/PID/smaps_rollup; None where that cannot be read (not Linux, the process gone)."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+MEMORY_KEYS = ("agent_pss_mb_mean", "agent_pss_mb_max", "processes_pss_mb_total", "processes_measured")
+
+
+@dataclass
+class MemorySampler:
+    """Every process's PSS, sampled together every ``period_s`` while the run flies; the newest sample in
+    which every agent answered is the run's figure (PSS depends on who else maps the shared pages: a
+    sample taken while processes exit would say less than the flight held)."""
+
+    period_s: float = 5.0
+    last_at: float = -math.inf
+    agents: list[float] = field(default_factory=list)
+    others: dict[str, float] = field(default_factory=dict)
+
+    def maybe_sample(self, now: float, agents: list[Child], others: dict[str, int]) -> None:
+        if now - self.last_at < self.period_s:
+            return
+        self.last_at = now
+        got = [pss_mb(a.proc.pid) for a in agents]
+        if not got or any(v is None for v in got):
+            return
+        self.agents = got
+        self.others = {name: v for name, pid in others.items() if (v := pss_mb(pid)) is not None}
+
+    def metrics(self) -> dict[str, float]:
+        if not self.agents:
+            return {}
+        return {"agent_pss_mb_mean": round(sum(self.agents) / len(self.agents), 1),
+                "agent_pss_mb_max": round(max(self.agents), 1),
+                "processes_pss_mb_total": round(sum(self.agents) + sum(self.others.values()), 1),
+                "processes_measured": len(self.agents) + len(self.others)}
+
+
 def warm_up_kernels() -> None:
     """Compile the agent's and the world's Numba kernels once, here, before any process starts (and before
     this process opens Zenoh): with an empty cache 27 agents would otherwise each compile the same code at
@@ -405,8 +466,12 @@ def warm_up_kernels() -> None:
 
 
 def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill,
-            vehicles: list[Child]):
+            vehicles: list[Child], server: int | None = None):
     n = sc.swarm.agents
+    memory = MemorySampler()
+    others = {c.name: c.proc.pid for c in group.children if c not in agents}
+    if server is not None:
+        others["agent-server"] = server
     obs = RunObserver(sc, ns)
     alive: set[str] = set()
     data = [session.declare_subscriber(k, fifo(1 << 17)) for k in
@@ -464,6 +529,8 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         # 2. the run, until the world is done; a process that dies meanwhile is noted with the sim time
         while world.proc.poll() is None or not obs.finished:
             pump(0.05)
+            if obs.started and not obs.finished and not died:
+                memory.maybe_sample(time.monotonic(), agents, others)
             c = obs.clock
             t = None if c is None else c.header.stamp_ns * 1e-9
             if c is not None:
@@ -501,4 +568,5 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     for item in deferred:  # in arrival order, as a recording is read back
         obs.feed(*item)
     metrics = obs.report(wall)
+    metrics.update(memory.metrics())
     return metrics, world.proc.wait() == 0, obs, died

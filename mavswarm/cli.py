@@ -145,6 +145,13 @@ def build_parser() -> Parser:
     run.add_argument("--secure", action="store_true",
                      help="mutual TLS and access control as on several machines: a certificate per process, "
                           "each allowed only its own keys (files in OUT/secure)")
+    run.add_argument("--agent-start", choices=("preloaded", "exec"), default="preloaded",
+                     help="preloaded (default): agents are forked from one server process that imported and "
+                          "compiled everything once, so they share those pages; exec: each agent is a fresh "
+                          "`python -m mavswarm agent` (as on another machine)")
+    run.add_argument("--null-agents", action="store_true",
+                     help="benchmarks: fly null agents (mavswarm agent --null) to measure the transport's floor; "
+                          "the swarm only hovers")
     run.add_argument("--no-pin", dest="pin", action="store_false",
                      help="do not pin each agent process to one core (pinning keeps caches warm)")
 
@@ -186,6 +193,9 @@ def build_parser() -> Parser:
     agent.add_argument("--every-frame", action="store_true",
                        help="answer every frame in order, none skipped (re-running a replayed recording); "
                             "by default a late agent answers only the newest, as on a vehicle")
+    agent.add_argument("--null", action="store_true",
+                       help="benchmarks: answer every frame at once with zero acceleration (hover), no localization "
+                            "or rules; a run of null agents measures the transport's floor")
     _zenoh_args(agent, "client")
 
     vehicle = sub.add_parser("vehicle", help="a vehicle bridge: one MAV's MAVLink autopilot <-> its agent's keys")
@@ -395,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.id >= sc.swarm.agents:
                 raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
             return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every,
-                             args.every_frame, args.world_grace)
+                             args.every_frame, args.world_grace, args.null)
         if args.command == "vehicle":
             from vehicle import node as vnode
             from vehicle.bridge import BridgeConfig

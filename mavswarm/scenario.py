@@ -41,6 +41,10 @@ class RunConfig:
     sensor_rate_hz: float = 30.0  # camera frame rate = agent rate = lockstep tick rate
     physics_substeps: int = 17  # physics steps per sensor frame (510 Hz at 30 Hz)
     scene_rate_hz: float = 10.0  # scene and tf publication rate
+    # lockstep: the agents answer frame k while the world integrates with their answers to frame k-1 (one
+    # frame of camera-to-actuator latency, as a real camera pipeline and realtime mode have); overlaps the
+    # world's serial part of each tick with the agents' work, and stays deterministic
+    pipeline: bool = False
 
 
 @dataclass(frozen=True)

@@ -117,7 +117,11 @@ def newest(inbox, kind: str, parse, last=None, quiet_s: float = 1.0):
 
 
 def leftover(tag: str) -> list[str]:
-    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout.splitlines()
+    """Processes whose command line holds ``tag``, and any agent fork server or agent forked from one (a
+    forked agent keeps its server's command line, so it is found by that)."""
+    out = []
+    for pattern in (tag, "multiprocessing.forkserver"):
+        out += subprocess.run(["pgrep", "-af", pattern], capture_output=True, text=True).stdout.splitlines()
     return [line for line in out if "pgrep" not in line]
 
 

@@ -1,10 +1,12 @@
 """Lockstep is deterministic: the same scenario and seed give the same truth and metrics."""
 
+import dataclasses
 import json
 
 import numpy as np
 
 from agent.node import make_agent
+from deploy.launcher import MEMORY_KEYS
 from mavswarm.scenario import load
 from tests.conftest import fly
 from world.sim import WorldSim
@@ -39,8 +41,38 @@ def test_same_seed_same_metrics_over_zenoh(tmp_path):
         out = tmp_path / f"r{k}"
         fly(out, f"det{k}{tmp_path.name[-6:]}", "--scenario", "exp4", "--agents", "3", "--duration", "3", "--seed", "7")
         m = json.loads((out / "metrics.json").read_text())
-        for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99"):
+        for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEMORY_KEYS):
             m.pop(timing)
         runs.append(m)
     diff = {k: (runs[0][k], runs[1].get(k)) for k in runs[0] if runs[0][k] != runs[1].get(k)}
     assert not diff
+
+
+def test_pipelined_lockstep_is_deterministic_and_one_frame_late(tmp_path):
+    """[run] pipeline = true: the world integrates with the answers to the previous frame while the agents
+    work on the newest. Still deterministic over Zenoh (two runs, the same metrics), and a different flight
+    from plain lockstep (the answers act a frame later)."""
+    runs = []
+    for k, extra in enumerate((["--set", "run.pipeline=true"], ["--set", "run.pipeline=true"], [])):
+        out = tmp_path / f"r{k}"
+        fly(out, f"pipe{k}{tmp_path.name[-6:]}", "--scenario", "exp4", "--agents", "4", "--duration", "4", "--seed", "3",
+            "--no-record", *extra)
+        m = json.loads((out / "metrics.json").read_text())
+        for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEMORY_KEYS):
+            m.pop(timing)
+        runs.append(m)
+    assert runs[0] == runs[1]
+    assert runs[0]["collisions"] == 0 and runs[0]["localization_samples"] > 0
+    assert runs[0]["polarization"] != runs[2]["polarization"]
+
+
+def test_pipelined_harness_flies_the_same_rule():
+    """The in-process harness pipelines the same way: a sphere crossing a hovering swarm is avoided either
+    way, and the flights differ (each answer acts one frame later)."""
+    from world.harness import fly as fly_harness
+
+    base = load("crossing").with_overrides(duration_s=8.0, seed=3)
+    piped = dataclasses.replace(base, run=dataclasses.replace(base.run, pipeline=True))
+    a, b = fly_harness(base), fly_harness(piped)
+    assert a.pair_contacts == b.pair_contacts == a.obstacle_contacts == b.obstacle_contacts == 0
+    assert a.min_clearance_m != b.min_clearance_m

@@ -3,6 +3,7 @@
 import json
 import os
 import queue
+import re
 import signal
 import socket
 import time
@@ -25,6 +26,23 @@ def test_run_four_agents_lockstep(tmp_path, namespace):
     assert m["localization_samples"] > 0
     assert m["agent_malformed_frames"] == 0 and m["world_malformed_setpoints"] == 0
     assert "collisions" in r.stdout  # the summary table
+    # agents forked from the preloaded server (the default) share what they imported: the budget is 60 MB
+    assert 5 < m["agent_pss_mb_mean"] <= m["agent_pss_mb_max"] < 60
+    assert m["processes_measured"] == 4 + 4  # agents, world, router, recorder, the agents' server
+    assert leftover(namespace) == []
+
+
+def test_exec_started_agents_fly_the_same_and_hold_more_memory(tmp_path, namespace, exp4_run):
+    """--agent-start exec: each agent a fresh interpreter, as on another machine; the same flight as the
+    preloaded agents of the shared exp4 run (lockstep is deterministic), with several times their memory."""
+    out = tmp_path / "run"
+    fly(out, namespace, "--scenario", "exp4", "--agents", "3", "--duration", "3", "--agent-start", "exec")
+    m = json.loads((out / "metrics.json").read_text())
+    pre = json.loads((exp4_run[0] / "metrics.json").read_text())
+    for k in ("collisions", "min_pair_distance_m", "localization_rmse_m", "polarization", "final_components"):
+        assert m[k] == pre[k], k
+    assert m["processes_measured"] == 3 + 3  # no server
+    assert pre["agent_pss_mb_mean"] < 0.6 * m["agent_pss_mb_mean"]
     assert leftover(namespace) == []
 
 
@@ -236,3 +254,17 @@ def test_run_names_a_recorder_that_died_and_how_to_recover(tmp_path, namespace):
     assert "recording: the recorder exited with status -9 at t = " in stdout
     assert f"mavswarm recover {out / 'run.mcap.active'}" in stdout
     assert (out / "metrics.json").exists() and leftover(namespace) == []
+
+
+def test_null_agents_answer_every_frame_with_a_hover(tmp_path, namespace):
+    """--null-agents (the benchmark's transport floor): every frame answered, nothing localized, the swarm
+    keeps its start grid (zero acceleration is a hover)."""
+    out = tmp_path / "run"
+    fly(out, namespace, "--scenario", "exp4", "--agents", "3", "--duration", "2", "--null-agents", "--no-record")
+    m = json.loads((out / "metrics.json").read_text())
+    line = (out / "logs" / "world.err.log").read_text().strip().splitlines()[-1]
+    ticks = int(re.search(r"world: (\d+) ticks", line).group(1))
+    assert int(re.search(r"setpoints (\d+)", line).group(1)) == 3 * ticks > 0
+    assert m["collisions"] == 0 and abs(m["min_pair_distance_m"] - 0.5) < 0.01
+    assert m["localization_samples"] == 0
+    assert leftover(namespace) == []

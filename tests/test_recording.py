@@ -17,6 +17,7 @@ from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from deploy.launcher import MEMORY_KEYS
 from recorder.mcap_writer import RunWriter, parse_counts
 from recorder.reading import Recording, recording_paths
 from recorder.recover import RecoverError, recover
@@ -85,6 +86,8 @@ def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
     offline = json.loads((tmp_path / "an" / "metrics.json").read_text())
     for timing in ("wall_s", "rtf"):
         assert abs(offline.pop(timing) - live.pop(timing)) < 0.5 * live.get("sim_duration_s", 3)
+    for k in MEMORY_KEYS:  # the launcher's own measurement of its processes, not in the recording
+        live.pop(k)
     assert offline == live
     report = (tmp_path / "an" / "report.md").read_text()
     for fig in ("neighbour_distance.png", "snapshots.png", "localization_error.png"):

@@ -51,34 +51,42 @@ def open_link(url: str, signing_key: Path | None):
 
 
 class LinkReader:
-    """Drains the MAVLink link in its own thread and hands every message to ``handle(msgs, t_rx)``.
+    """Drains the MAVLink link in its own thread and hands every message to ``handle(msgs, t_rx)``; between
+    reads it runs ``timer(now)`` whenever that is due (``timer`` returns when it wants to run next), so the
+    bridge's timed work rides on the wake-ups the link makes anyway (30 Hz telemetry) instead of waking a
+    thread of its own.
 
     It parses with the link's ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
     per-message bookkeeping (mode strings, parameter tables, timestamps) cost the bridge more CPU than
     everything else it does; the bridge counts sequence gaps itself."""
 
-    def __init__(self, conn, handle):
+    def __init__(self, conn, handle, timer=None):
         self.conn = conn
         self.handle = handle
+        self.timer = timer
         self.stopped = threading.Event()
         self.thread = threading.Thread(target=self._run, name="mavlink-reader", daemon=True)
         self.thread.start()
 
     def _run(self) -> None:
         conn = self.conn
+        due = -math.inf
         while not self.stopped.is_set():
             try:
                 data = conn.recv(4096)  # a datagram (UDP), or what a serial port or TCP stream has
                 msgs = conn.mav.parse_buffer(data) if data else None
             except Exception as exc:  # noqa: BLE001 - a serial unplugged, a socket error: the watchdog reports it
                 log.debug("link read: %s", exc)
+                data = msgs = None
                 self.stopped.wait(0.05)
-                continue
+            now = time.monotonic()
             if msgs:
-                self.handle(msgs, time.monotonic())
-            elif not data:
+                self.handle(msgs, now)
+            if self.timer is not None and now >= due:
+                due = self.timer(now)
+            if not data:
                 try:
-                    conn.select(0.2)
+                    conn.select(min(max(due - time.monotonic(), 0.001), TICK_S_MAX))
                 except (OSError, ValueError):
                     self.stopped.wait(0.05)
 
@@ -90,9 +98,9 @@ class LinkReader:
 class BridgeNode:
     """The bridge on Zenoh. Each source is handled in the thread that receives it — the link reader, one
     pump thread per subscription — under one lock, so a sample costs one thread wake-up and not two (a
-    shared queue and a main loop that took every item measured twice the CPU); the main thread only runs
-    the timers (heartbeat, streaming, watchdogs, status) every 20 ms. A BridgeError in any thread ends
-    the bridge with one line."""
+    shared queue and a main loop that took every item measured twice the CPU); the timers (heartbeat,
+    streaming, watchdogs, status) run in the link reader's thread when due. The main thread waits for
+    the end. A BridgeError in any thread ends the bridge with one line."""
 
     def __init__(self, session: zenoh.Session, cfg: BridgeConfig, conn, url: str, ns: str, camera=None):
         """``camera``: a vehicle.camera.CameraConfig for the MAV's own camera (``--camera SOURCE``)."""
@@ -116,7 +124,8 @@ class BridgeNode:
             self.camera.start()  # a source that cannot be opened fails here, before the link is read
         self.token = None
         self.cpu0, self.wall0 = time.process_time(), time.monotonic()
-        self.reader = LinkReader(conn, self._guard(self.on_mavlink))
+        self.last_status = -math.inf
+        self.reader = LinkReader(conn, self._guard(self.on_mavlink), self._timers)
 
     def _guard(self, fn):
         def run(*args):
@@ -171,19 +180,29 @@ class BridgeNode:
         st.cpu_s, st.connected_s = time.process_time() - self.cpu0, now - self.wall0
         return st
 
-    def run(self) -> None:
-        last_status = -math.inf
-        guarded_tick = self._guard(self.tick)
-        wait = 0.0
-        while not self.stop.wait(wait):
-            now = time.monotonic()
-            guarded_tick(now)
-            if now - last_status >= STATUS_PERIOD_S:
-                self.pub_status.put(self.status(now))
-                last_status = now
+    def _timers(self, now: float) -> float:
+        """The timed work (in the link reader's thread); returns when it is due next."""
+        if self.stop.is_set():
+            return now + TICK_S_MAX
+        try:
             with self.lock:
-                due = min(self.bridge.next_deadline(now), last_status + STATUS_PERIOD_S)
-            wait = min(max(due - time.monotonic(), 0.001), TICK_S_MAX)
+                self.tick(now)
+                for frame in self.bridge.take_frames():
+                    self.pub_frames.put(frame)
+                if now - self.last_status >= STATUS_PERIOD_S:
+                    self.pub_status.put(self.status(now))
+                    self.last_status = now
+                due = min(self.bridge.next_deadline(now), self.last_status + STATUS_PERIOD_S)
+        except BridgeError as exc:
+            self.error = self.error or exc
+            self.stop.set()
+            return now + TICK_S_MAX
+        return min(due, now + TICK_S_MAX)
+
+    def run(self) -> None:
+        """Until a signal, an error or the end: the work happens in the reader's and the pumps' threads."""
+        while not self.stop.wait(0.5):
+            pass
 
     def close(self) -> pb.VehicleStatus:
         """Stop every thread's work, tell a vehicle being flown to hold, publish the final status."""

@@ -164,6 +164,8 @@ class WorldNode:
         self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
         self.token = session.liveliness().declare_token(keys.alive_world(ns))
         self.sent_frames: dict[int, pb.SensorFrame] = {}
+        self.awaited_tick = -1  # lockstep: the frame whose answers the next integration waits for
+        self.early: dict[int, np.ndarray] = {}  # pipelined lockstep: answers to the newest frame, for the next tick
         # realtime: when each agent's frame of the last 64 ticks was put (a late answer is still matched)
         self.put_at: list[tuple[int, np.ndarray]] = [(-1, np.zeros(0))] * 64
         self.running = False
@@ -228,10 +230,14 @@ class WorldNode:
             return
         a = np.array([acc.x, acc.y, acc.z])
         if self.mode == "lockstep":
-            if sp.tick != self.sim.tick or pending is None or i not in pending:
+            if pending is not None and sp.tick == self.awaited_tick and i in pending:
+                pending.discard(i)
+            elif self.sc.run.pipeline and sp.tick == self.sim.tick and i in self.alive and i not in self.early:
+                self.early[i] = a  # an answer to the frame just published: the next integration's
+                return
+            else:
                 self.stats.rx_stale += 1
                 return
-            pending.discard(i)
         elif sp.tick < self.last_tick_applied.get(i, -1):
             self.stats.rx_stale += 1
             return
@@ -275,8 +281,9 @@ class WorldNode:
 
     def _publish_sensors(self, only: set[int] | None = None) -> None:
         """Sense and publish this tick's frames (for ``only`` those agents); keeps them for re-sending.
-        MAVLink mode: each vehicle's telemetry goes out just before its camera detections, so its bridge
-        has the state they belong to and waits for nothing else."""
+        MAVLink mode: every vehicle's camera detections first, then every vehicle's telemetry of the same
+        instant: the detections take the longer way (through the router), and a bridge that has them when
+        the telemetry lands publishes its frame at once instead of holding fresh telemetry for them."""
         active = np.zeros(self.n, bool)
         active[list(self.alive if only is None else only)] = True
         self.sent_frames = {}
@@ -290,10 +297,11 @@ class WorldNode:
             if self.mavlink is None:
                 msg.clock = pb.CLOCK_MODE_LOCKSTEP if self.mode == "lockstep" else pb.CLOCK_MODE_REALTIME
             self.sent_frames[s.agent_id] = msg
-            if self.fleet is not None:
-                self.fleet.telemetry_one(self.sim, s.agent_id, self.sim.t)
             self.pub_sensors[s.agent_id].put(msg)
             put_at[s.agent_id] = time.monotonic()
+        if self.fleet is not None:
+            for i in self.sent_frames:
+                self.fleet.telemetry_one(self.sim, i, self.sim.t)
         self.stats.frames_sent += len(self.sent_frames)
 
     def _publish_images(self, active: np.ndarray) -> dict[int, list]:
@@ -330,13 +338,13 @@ class WorldNode:
                 pub.put(m, stamp)
         return self.sent_images
 
-    def _resend(self, agents: set[int]) -> None:
+    def _resend(self, agents: set[int], frames: dict[int, pb.SensorFrame], images: dict[int, list], stamp_ns: int) -> None:
         """Put the same frames again (same bytes, same noise: a re-send never changes the run)."""
         for i in agents:
-            for pub, m in zip(self.pub_images[i] if self.pub_images else (), self.sent_images.get(i, ())):
-                pub.put(m, self.sim.stamp_ns)
-            if i in self.sent_frames:
-                self.pub_sensors[i].put(self.sent_frames[i])
+            for pub, m in zip(self.pub_images[i] if self.pub_images else (), images.get(i, ())):
+                pub.put(m, stamp_ns)
+            if i in frames:
+                self.pub_sensors[i].put(frames[i])
 
     def _after_advance(self, entered: list[int], exited: list[int], contacts: list[Contact]) -> None:
         for i in entered:
@@ -388,12 +396,36 @@ class WorldNode:
         return self.stats
 
     def _lockstep(self, n_ticks: int, resend_s: float) -> None:
+        """Each tick: publish the frames of the state x_k, wait for the answers the next integration uses,
+        integrate. Plain: the answers to frame k (the world waits while the agents work). Pipelined
+        (``[run] pipeline``): the answers to frame k-1, which the agents computed while the world
+        integrated and published — answers to frame k that come meanwhile are kept for the next tick."""
         st = self.stats
+        pipelined = self.sc.run.pipeline
+        self.early: dict[int, np.ndarray] = {}
+        prev: tuple[dict, dict, int] | None = None  # the previous tick's frames, images and stamp (pipelined)
         while self.sim.tick < n_ticks and not self.stop.is_set():
             t0, c0 = time.monotonic(), time.thread_time()
             self._publish_state()
-            pending = set(self.alive)
-            self._publish_sensors(pending)
+            published = set(self.alive)
+            if pipelined:
+                # what the previous tick published is what is waited on now (nothing before the first frame)
+                pending = set(prev[0]) & self.alive if prev is not None else set()
+                self.awaited_tick = self.sim.tick - 1
+                early, self.early = self.early, {}
+                for i, a in early.items():
+                    if i in pending:
+                        pending.discard(i)
+                        self.last_tick_applied[i] = self.awaited_tick
+                        self.sim.set_setpoint(i, a)
+            else:
+                pending = published
+                self.awaited_tick = self.sim.tick
+            self._publish_sensors(published)
+            if pipelined:
+                waited, now_frames = prev, (self.sent_frames, self.sent_images, self.sim.stamp_ns)
+            else:
+                waited = now_frames = (self.sent_frames, self.sent_images, self.sim.stamp_ns)
             sent = t1 = time.monotonic()
             c1 = time.thread_time()
             while pending and not self.stop.is_set():
@@ -406,8 +438,9 @@ class WorldNode:
                 if time.monotonic() - sent > resend_s:
                     # an agent has not answered: send its frame again (it answers a repeat from its cache)
                     self.stats.resends += len(pending)
-                    self._resend(pending)
+                    self._resend(pending, *waited)
                     sent = time.monotonic()
+            prev = now_frames
             t2, c2 = time.monotonic(), time.thread_time()
             self._after_advance(*self.sim.advance())
             st.publish_s += t1 - t0
