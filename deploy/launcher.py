@@ -421,7 +421,7 @@ def pss_mb(pid: int) -> float | None:
     return None
 
 
-MEMORY_KEYS = ("agent_pss_mb_mean", "agent_pss_mb_max", "processes_pss_mb_total", "processes_measured")
+MEMORY_KEYS = ("agent_pss_mb_mean", "agent_pss_mb_max", "processes_pss_mb_total", "processes_measured", "processes_pss_mb")
 
 
 @dataclass
@@ -451,7 +451,8 @@ class MemorySampler:
         return {"agent_pss_mb_mean": round(sum(self.agents) / len(self.agents), 1),
                 "agent_pss_mb_max": round(max(self.agents), 1),
                 "processes_pss_mb_total": round(sum(self.agents) + sum(self.others.values()), 1),
-                "processes_measured": len(self.agents) + len(self.others)}
+                "processes_measured": len(self.agents) + len(self.others),
+                "processes_pss_mb": {k: round(v, 1) for k, v in self.others.items()}}  # all but the agents
 
 
 def warm_up_kernels() -> None:

@@ -29,6 +29,7 @@ from pathlib import Path
 from deploy import pki
 from deploy.inventory import OPERATOR, Host, Inventory, agent_identity, router_identity
 from mavswarm.scenario import BUILTIN
+from wire import zconf
 
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
@@ -116,7 +117,7 @@ def _transport(tls: dict, lease: bool) -> dict:
     link: dict = {"tls": tls}
     if lease:
         link["tx"] = {"lease": LEASE_MS, "keep_alive": 4}
-    return {"link": link}
+    return {"link": link, "shared_memory": {"enabled": zconf.SHARED_MEMORY}}  # why: wire.zconf.SHARED_MEMORY
 
 
 def router_config(inv: Inventory, host: Host, root: Path) -> dict:

@@ -74,7 +74,9 @@ def test_render_writes_configs_zenoh_accepts_with_mutual_tls_and_links(rendered)
     for h in ("ground", "mav-a", "mav-b"):
         zenoh.Config.from_file(str(hosts / h / "router.json5"))  # Zenoh's own parser and validation
         for f in (hosts / h / "zenoh").iterdir():
-            zenoh.Config.from_file(str(f))
+            conf = zenoh.Config.from_file(str(f))
+            # shared memory off, as in every config mavswarm makes (wire.zconf.SHARED_MEMORY)
+            assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
     # a mesh: each router connects to those listed before it, over mutual TLS on its address
     assert json5(hosts / "ground" / "router.json5")["connect"]["endpoints"] == []
     assert json5(hosts / "mav-a" / "router.json5")["connect"]["endpoints"] == ["tls/192.0.2.10:7447"]
@@ -221,3 +223,15 @@ def test_host_refuses_missing_or_mismatched_credentials_and_starts_nothing(rende
     r = host()
     assert r.returncode == 2 and "rendered from another version" in r.stderr, r.stderr
     assert leftover(str(out)) == []
+
+
+def test_made_configs_turn_zenoh_shared_memory_off_and_a_file_decides_for_itself(tmp_path):
+    from wire import zconf
+
+    for mode in ("client", "router"):
+        conf = zconf.make_config(mode, ["tcp/127.0.0.1:7447"])
+        assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+    own = tmp_path / "own.json5"
+    own.write_text('{ mode: "client", transport: { shared_memory: { enabled: true } } }')
+    conf = zconf.make_config("client", None, None, own)
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is True

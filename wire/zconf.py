@@ -10,6 +10,14 @@ import zenoh
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
+# Zenoh's shared memory is off in every config mavswarm makes (the generated files say so too; a config
+# file of your own decides for itself). With it on (Zenoh 1.x's default), every session that sends a
+# message over 3 kB keeps a 16 MB pool in /dev/shm, and the router and the recorder map the pool of each:
+# a 100-agent sim1 held 4.1 GB PSS in all, router 765 MB and recorder 829 MB; off, 1.2 GB (30 and 35 MB),
+# agents 24 -> 10 MB each, and no run got slower (27-agent sim1, 10-agent image mode), since mavswarm's
+# messages are small and Python, not copying, is what each one costs.
+SHARED_MEMORY = False
+
 
 def add_args(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
     parser.add_argument(
@@ -41,6 +49,8 @@ def make_config(
         # a config file chooses its own mode (a generated client config stays a client)
         conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if config_file is None:
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(SHARED_MEMORY))
     if mode == "client" and not connect and not (config_file and json.loads(conf.get_json("connect/endpoints"))):
         connect = [DEFAULT_ROUTER]
     if connect:
