@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from deploy import pki
+from deploy import pki, spawn
 from deploy.inventory import Host, Inventory, InventoryError, router_identity
 from deploy.launcher import Child, LaunchError, ProcessGroup, _python_cmd, wait_router
 from deploy.render import commands
@@ -74,6 +74,15 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
     prev = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     procs = [Supervised(name, argv) for name, argv in cmds.items() if name != "router"]
     router = Supervised("router", cmds["router"])
+    # a host's agents are forked from one preloaded server, as `mavswarm run` does: they share its pages
+    spawner = spawn.Spawner() if spawn.supported() else None
+    head = len(_python_cmd())
+
+    def start(p: Supervised) -> Child:
+        if spawner is not None and p.argv[head:head + 1] == ["agent"]:
+            return group.fork(spawner, p.name, p.argv[head:], logs / f"{p.name}.log", 0)
+        return group.start(p.name, p.argv, logs / f"{p.name}.log")
+
     code = 0
     try:
         def start_router() -> None:
@@ -87,7 +96,7 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
             return 2
         say(host, f"router up on {host.endpoint}; logs in {logs}")
         for p in procs:
-            p.child = group.start(p.name, p.argv, logs / f"{p.name}.log")
+            p.child = start(p)
         say(host, "started " + ", ".join(p.name for p in procs) if procs else "relaying only (no processes here)")
         while not stop:
             time.sleep(0.2)
@@ -105,7 +114,7 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
                     continue
                 if p.child is None:
                     if p.restart_at is not None and now >= p.restart_at:
-                        p.child = group.start(p.name, p.argv, logs / f"{p.name}.log")
+                        p.child = start(p)
                         p.restart_at = None
                     continue
                 rc = p.child.proc.poll()
