@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: run test test-slow bench bench-record bench-vision proto clean
+.PHONY: run test test-slow bench bench-record bench-vision claims proto clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -39,6 +39,9 @@ bench-vision: $(STAMP)
 
 bench-record: $(STAMP)
 	$(BIN)/python bench/recorder_throughput.py
+
+claims: $(STAMP)
+	$(BIN)/python bench/claims.py $(ARGS)
 
 proto: $(TEST_STAMP)
 	$(BIN)/python -m grpc_tools.protoc -I wire/proto --python_out=wire/gen --pyi_out=wire/gen wire/proto/mavswarm/v1/messages.proto

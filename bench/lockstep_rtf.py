@@ -54,13 +54,13 @@ def steal_percent(before: list[int] | None, after: list[int] | None) -> float | 
     return 100.0 * d[7] / max(sum(d), 1)
 
 
-def one(n: int, duration: float, scenario: str, null: bool = False) -> dict:
+def one(n: int, duration: float, scenario: str, null: bool = False, extra: tuple[str, ...] = ()) -> dict:
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         r = subprocess.run(
             [sys.executable, "-m", "mavswarm", "run", "--scenario", scenario, "--agents", str(n),
-             "--duration", str(duration), "--out", str(out), "--quiet", *(["--null-agents"] if null else [])],
+             "--duration", str(duration), "--out", str(out), "--quiet", *(["--null-agents"] if null else []), *extra],
             cwd=ROOT, capture_output=True, text=True,
         )
         if r.returncode != 0:
@@ -92,12 +92,14 @@ def main() -> None:
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     done: dict[int, list[dict]] = {}
     floor: list[dict] = []
+    piped: list[dict] = []
     for n in a.agents:
         runs = []
         for _ in range(a.repeat):
             runs.append(one(n, a.duration, a.scenario))
-            if n == a.floor_agents:  # interleaved: the floor sees the same host as the swarm
+            if n == a.floor_agents:  # interleaved: the floor and the pipelined loop see the same host as the swarm
                 floor.append(one(n, a.duration, a.scenario, null=True))
+                piped.append(one(n, a.duration, a.scenario, extra=("--set", "run.pipeline=true")))
         done[n] = runs
         rtf = [r["rtf"] for r in runs]
         med = {k: statistics.median(r.get(k) or 0.0 for r in runs)
@@ -118,6 +120,17 @@ def main() -> None:
         print(f"| {a.scenario} layout | {statistics.median(f_rtf):.2f} | {min(f_rtf):.2f}..{max(f_rtf):.2f} "
               f"| {statistics.median(r['agent_pss_mb_mean'] for r in floor):.1f} | {ratio:.2f} | {_steal(floor)} |", flush=True)
         print(f"<!-- floor: {floor[-1]['world_line']} -->", flush=True)
+        p_rtf = [r["rtf"] for r in piped]
+        p_ratio = statistics.median(p["rtf"] / f["rtf"] for p, f in zip(piped, floor))
+        gain = statistics.median(p["rtf"] / r["rtf"] for p, r in zip(piped, done[n]))
+        print()
+        print(f"| {n} agents, `[run] pipeline = true` | rtf (median) | rtf (min..max) | rtf / rtf(floor) | rtf / rtf(plain), "
+              "median of the run pairs | min pair [m] | collisions | host steal [%] |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+        print(f"| {a.scenario} layout | {statistics.median(p_rtf):.2f} | {min(p_rtf):.2f}..{max(p_rtf):.2f} | {p_ratio:.2f} "
+              f"| {gain:.2f} | {min(r['min_pair_distance_m'] for r in piped):.3f} | {max(r['collisions'] for r in piped)} "
+              f"| {_steal(piped)} |", flush=True)
+        print(f"<!-- pipelined: {piped[-1]['world_line']} -->", flush=True)
 
 
 if __name__ == "__main__":

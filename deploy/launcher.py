@@ -21,11 +21,11 @@ from pathlib import Path
 
 import zenoh
 
+from deploy import spawn
 from mavswarm import __version__
 from mavswarm.scenario import BUILTIN, Scenario, load, parse_setting, with_settings
 from recorder.observer import RunObserver
 from recorder.report import write_report
-from deploy import spawn
 from wire import codec, keys, zconf
 from wire.channel import drain, fifo
 
@@ -289,11 +289,14 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         world = group.start("world", world_cmd, logs / "world.log", boost=True)
         vehicles = []
         if mavlink:
-            # one bridge per MAV, as on each MAV's companion computer: the world's autopilot i talks to UDP port + i
+            # one bridge per MAV, as on each MAV's companion computer: the world's autopilot i talks to UDP port + i.
+            # Raised like the world and router (nice -5 where permitted): a bridge is the I/O between autopilot and
+            # agent, its work per frame is small and its delay is every frame's age (10 bridges at nice 0 beside 10
+            # agents: frame age p99 35 ms)
             vehicles = [group.start(f"vehicle{i}", _python_cmd() + [
                 "vehicle", "--id", str(i), "--mavlink", f"udpin:127.0.0.1:{mav_port + i}", "--flavour", args.flavour,
                 "--scenario", scenario_arg, "--agents", str(n), "--heartbeat-timeout", str(args.ready_timeout)] + common(f"vehicle-{i}"),
-                logs / f"vehicle{i}.log") for i in range(n)]
+                logs / f"vehicle{i}.log", boost=True) for i in range(n)]
         # agents run at a lower CPU priority than the world and the router: on one machine they share the
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         def agent_argv(i: int) -> list[str]:
@@ -426,17 +429,17 @@ MEMORY_KEYS = ("agent_pss_mb_mean", "agent_pss_mb_max", "processes_pss_mb_total"
 
 @dataclass
 class MemorySampler:
-    """Every process's PSS, sampled together every ``period_s`` while the run flies; the newest sample in
-    which every agent answered is the run's figure (PSS depends on who else maps the shared pages: a
-    sample taken while processes exit would say less than the flight held)."""
+    """Every process's PSS, sampled together while the run flies; the newest sample in which every agent
+    answered is the run's figure (PSS depends on who else maps the shared pages: a sample taken while
+    processes exit would say less than the flight held). Reading smaps_rollup costs ≈ 1.5 ms a process,
+    so the period grows with the swarm to keep the launcher under 1 % of a core (5 s up to 33 agents)."""
 
-    period_s: float = 5.0
     last_at: float = -math.inf
     agents: list[float] = field(default_factory=list)
     others: dict[str, float] = field(default_factory=dict)
 
     def maybe_sample(self, now: float, agents: list[Child], others: dict[str, int]) -> None:
-        if now - self.last_at < self.period_s:
+        if now - self.last_at < max(5.0, 0.15 * (len(agents) + len(others))):
             return
         self.last_at = now
         got = [pss_mb(a.proc.pid) for a in agents]
