@@ -75,7 +75,7 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
     procs = [Supervised(name, argv) for name, argv in cmds.items() if name != "router"]
     router = Supervised("router", cmds["router"])
     # a host's agents are forked from one preloaded server, as `mavswarm run` does: they share its pages
-    spawner = spawn.Spawner() if spawn.supported() else None
+    spawner = spawn.Spawner(f"{inv.namespace} {folder.resolve()}") if spawn.supported() else None
     head = len(_python_cmd())
 
     def start(p: Supervised) -> Child:
@@ -153,6 +153,8 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
         while any(c.proc.poll() is None for c in others) and time.monotonic() < deadline:
             time.sleep(0.05)
         group.stop_all(grace_s=5.0)
+        if spawner is not None:
+            spawner.close()
         for s, h in prev.items():
             signal.signal(s, h)
     if host.recorder:

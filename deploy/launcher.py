@@ -256,6 +256,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
 
     signal.signal(signal.SIGTERM, on_signal)
     secure = _secure(args, sc, listen, ns, out) if args.secure else None
+    spawner: spawn.Spawner | None = None
 
     def common(ident: str) -> list[str]:
         """How process ``ident`` reaches the router: plain TCP, or mutual TLS as its own identity."""
@@ -305,7 +306,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
 
         if args.agent_start == "preloaded" and spawn.supported():
             # forked from one server that imported everything once: the agents share those pages
-            spawner = spawn.Spawner()
+            spawner = spawn.Spawner(f"{ns} {out.resolve()}")
             agents = [group.fork(spawner, f"agent{i}", agent_argv(i), logs / f"agent{i}.log", args.agent_nice) for i in range(n)]
             server = spawner.server_pid()
         else:
@@ -331,6 +332,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         metrics = obs = None
     finally:
         group.stop_all()
+        if spawner is not None:
+            spawner.close()
         for s, h in prev_handlers.items():
             signal.signal(s, h)
     if interrupted:

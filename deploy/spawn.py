@@ -85,9 +85,14 @@ class Forked:
 
 
 class Spawner:
-    """Starts the preloaded server on first use; ``start`` forks one agent from it."""
+    """Starts the preloaded server on first use; ``start`` forks one agent from it.
 
-    def __init__(self) -> None:
+    ``tag`` (the run's namespace and folder) goes into the server's environment as ``MAVSWARM_RUN``: the
+    server and every agent forked from it carry it in /proc/PID/environ, so ``pgrep`` and tests can tell
+    whose they are (their command line is the server's, the same for every run)."""
+
+    def __init__(self, tag: str = "") -> None:
+        os.environ["MAVSWARM_RUN"] = tag  # read when the server starts, on the first start()
         self.ctx = multiprocessing.get_context("forkserver")
         self.ctx.set_forkserver_preload(PRELOAD)
 
@@ -95,6 +100,19 @@ class Spawner:
         p = self.ctx.Process(target=_child, args=(argv, None if log is None else str(log), nice, name), name=name, daemon=False)
         p.start()
         return Forked(p)
+
+    @staticmethod
+    def close() -> None:
+        """Stop the server (after its agents) and wait for it: it would go by itself when this process
+        exits, a moment later, and a caller that checks for leftovers must not see it."""
+        from multiprocessing import forkserver
+
+        stop = getattr(forkserver._forkserver, "_stop", None)
+        if stop is not None:
+            try:
+                stop()
+            except OSError:
+                pass
 
     @staticmethod
     def server_pid() -> int | None:

@@ -117,12 +117,21 @@ def newest(inbox, kind: str, parse, last=None, quiet_s: float = 1.0):
 
 
 def leftover(tag: str) -> list[str]:
-    """Processes whose command line holds ``tag``, and any agent fork server or agent forked from one (a
-    forked agent keeps its server's command line, so it is found by that)."""
-    out = []
-    for pattern in (tag, "multiprocessing.forkserver"):
-        out += subprocess.run(["pgrep", "-af", pattern], capture_output=True, text=True).stdout.splitlines()
-    return [line for line in out if "pgrep" not in line]
+    """Processes whose command line holds ``tag``, and agents' fork servers and forked agents whose
+    environment does (deploy.spawn puts the run's namespace and folder in ``MAVSWARM_RUN``: their command
+    line is the server's, the same for every run)."""
+    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout.splitlines()
+    out = [line for line in out if "pgrep" not in line]
+    pids = subprocess.run(["pgrep", "-f", "multiprocessing.forkserver"], capture_output=True, text=True).stdout.split()
+    for pid in pids:
+        try:
+            env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        run = next((e[len(b"MAVSWARM_RUN="):].decode() for e in env if e.startswith(b"MAVSWARM_RUN=")), "")
+        if tag in run:
+            out.append(f"{pid} forked: MAVSWARM_RUN={run}")
+    return out
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

@@ -6,8 +6,11 @@ import queue
 import re
 import signal
 import socket
+import subprocess
 import time
+from pathlib import Path
 
+import pytest
 import zenoh
 
 from tests.conftest import fly, leftover, newest, start_router
@@ -125,12 +128,18 @@ def test_realtime_mode_and_killed_agent_via_launcher(tmp_path, namespace):
     assert leftover(namespace) == []
 
 
-def test_world_resends_an_unanswered_frame_unchanged(procs, namespace):
-    """A frame an agent does not answer is sent again after 1 s with the same content; answering it goes on."""
+@pytest.mark.parametrize("pipeline", [True, False], ids=["pipelined", "plain"])
+def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path, pipeline):
+    """A frame an agent does not answer is sent again after 1 s with the same content; answering it goes on.
+    Pipelined, the world has published the next frame meanwhile (answered early, kept for its tick)."""
+    from mavswarm.scenario import load, with_settings
+
+    scenario = tmp_path / "exp4.toml"
+    scenario.write_text(with_settings(load("exp4"), [("run", "pipeline", pipeline)]).source)
     endpoint = start_router(procs)
     common = ["--connect", endpoint, "--namespace", namespace]
-    world = procs.start(["world", "--scenario", "exp4", "--agents", "2", "--duration", "0.5"] + common)
-    procs.start(["agent", "--id", "0", "--scenario", "exp4", "--agents", "2"] + common)
+    world = procs.start(["world", "--scenario", str(scenario), "--agents", "2", "--duration", "0.5"] + common)
+    procs.start(["agent", "--id", "0", "--scenario", str(scenario), "--agents", "2"] + common)
     conf = zconf.make_config("client", [endpoint])
     frames = []
     with zenoh.open(conf) as s:
@@ -154,11 +163,13 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace):
         token.undeclare()
         sub.undeclare()
     assert world.wait(timeout=60) == 0
-    first, again = frames[0], frames[1]
-    assert first.tick == again.tick == 0
-    assert list(first.neighbours_p_body) == list(again.neighbours_p_body) and first.q_local_body == again.q_local_body
-    assert again.header.seq > first.header.seq
-    assert [f.tick for f in frames[1:]] == list(range(15))
+    first = frames[0]
+    again = [f for f in frames[1:] if f.tick == 0]
+    assert first.tick == 0 and len(again) == 1
+    assert list(first.neighbours_p_body) == list(again[0].neighbours_p_body) and first.q_local_body == again[0].q_local_body
+    assert again[0].header.seq > first.header.seq
+    # plain: the world waited for tick 0 before anything else; pipelined: tick 1 was out before the re-send
+    assert [f.tick for f in frames[1:]] == ([1, 0] + list(range(2, 15)) if pipeline else list(range(15)))
 
 
 def test_mavlink_vehicles_fly_with_bridges(tmp_path, namespace):
@@ -264,7 +275,39 @@ def test_null_agents_answer_every_frame_with_a_hover(tmp_path, namespace):
     m = json.loads((out / "metrics.json").read_text())
     line = (out / "logs" / "world.err.log").read_text().strip().splitlines()[-1]
     ticks = int(re.search(r"world: (\d+) ticks", line).group(1))
-    assert int(re.search(r"setpoints (\d+)", line).group(1)) == 3 * ticks > 0
+    # every frame answered (pipelined, the answers to the last one may come after the world stopped counting)
+    assert 3 * (ticks - 1) <= int(re.search(r"setpoints (\d+)", line).group(1)) <= 3 * ticks and ticks == 60
     assert m["collisions"] == 0 and abs(m["min_pair_distance_m"] - 0.5) < 0.01
     assert m["localization_samples"] == 0
+    assert leftover(namespace) == []
+
+
+def test_forked_agents_are_found_by_their_run_and_none_outlives_it(tmp_path, namespace):
+    """Agents forked from the preloaded server carry the run in their environment (their command line is
+    the server's): while the run flies, the server and each agent are found by the run's namespace and
+    named agentI; after Ctrl-C none is left."""
+    from tests.conftest import MAVSWARM, ROOT, free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.Popen(MAVSWARM + ["run", "--scenario", "exp4", "--agents", "2", "--duration", "600", "--no-record",
+                                     "--quiet", "--listen", endpoint, "--namespace", namespace, "--out", str(tmp_path / "run")],
+                         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        up: queue.Queue = queue.Queue()
+        conf = zconf.make_config("client", [endpoint])
+        conf.insert_json5("connect/timeout_ms", "120000")  # the launcher's router may not listen yet: wait for it
+        with zenoh.open(conf) as s:
+            sub = s.liveliness().declare_subscriber(keys.alive_any(namespace), lambda smp: up.put(str(smp.key_expr)), history=True)
+            want = {keys.alive_agent(namespace, 0), keys.alive_agent(namespace, 1)}
+            seen: set[str] = set()
+            while not want <= seen:
+                seen.add(up.get(timeout=120))
+            sub.undeclare()
+        forked = [line for line in leftover(namespace) if " forked: MAVSWARM_RUN=" in line]
+        assert len(forked) == 3, forked  # the server and two agents
+        names = {Path(f"/proc/{line.split()[0]}/comm").read_text().strip() for line in forked}
+        assert {"agent0", "agent1"} <= names
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=60)
     assert leftover(namespace) == []
