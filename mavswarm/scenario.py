@@ -43,10 +43,9 @@ class RunConfig:
     scene_rate_hz: float = 10.0  # scene and tf publication rate
     # lockstep: the agents answer frame k while the world integrates with their answers to frame k-1 (one
     # frame of camera-to-actuator latency, as a real camera pipeline and realtime mode have); overlaps the
-    # world's serial part of each tick with the agents' work, and stays deterministic. The default by
-    # measurement (sim1 rtf 1.43x plain lockstep's, every built-in scenario's bars kept over 10 seeds);
-    # false: each answer acts in the integration right after its own frame (the paper's idealisation)
-    pipeline: bool = True
+    # world's serial part of each tick with the agents' work, and stays deterministic. Off by measurement:
+    # sim1 flies 1.43x as fast, but sim2 had a collision in 1 of 10 seeds (plain lockstep: 0 of 10)
+    pipeline: bool = False
 
 
 @dataclass(frozen=True)
