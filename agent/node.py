@@ -152,13 +152,18 @@ class AgentNode:
         if newest is not None:
             self.answer(*newest)
 
+    def setpoint(self, msg: pb.SensorFrame, accel: np.ndarray) -> pb.Setpoint:
+        """The answer to frame ``msg``: acceleration ``accel`` in the local frame, stamped as the frame."""
+        sp = pb.Setpoint(agent_id=self.id, tick=msg.tick, frame=pb.SETPOINT_FRAME_LOCAL)
+        sp.header.stamp_ns = msg.header.stamp_ns
+        sp.header.frame_id = f"mav{self.id}/local"
+        _vec(sp.accel, accel)
+        return sp
+
     def answer(self, msg: pb.SensorFrame, frame: SensorInput | None) -> None:
         if self.null:
             self.counters.frames += 1
-            sp = pb.Setpoint(agent_id=self.id, tick=msg.tick, frame=pb.SETPOINT_FRAME_LOCAL)
-            sp.header.stamp_ns = msg.header.stamp_ns
-            sp.accel.SetInParent()
-            self.pub_sp.put(sp)
+            self.pub_sp.put(self.setpoint(msg, np.zeros(3)))
             return
         if self.last_tick is not None and frame.tick == self.last_tick and self.cached is not None:
             self.counters.duplicates += 1
@@ -178,10 +183,7 @@ class AgentNode:
             frame = dataclasses.replace(frame, neighbours_body=nb)
         out = self.agent.step(frame)
         step_us = (time.perf_counter() - t0) * 1e6
-        sp = pb.Setpoint(agent_id=self.id, tick=frame.tick, frame=pb.SETPOINT_FRAME_LOCAL)
-        sp.header.stamp_ns = msg.header.stamp_ns
-        sp.header.frame_id = f"mav{self.id}/local"
-        _vec(sp.accel, out.accel)
+        sp = self.setpoint(msg, out.accel)
         self.pub_sp.put(sp)
         self.cached = sp
         self.last_tick = frame.tick

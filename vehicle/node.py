@@ -52,9 +52,9 @@ def open_link(url: str, signing_key: Path | None):
 
 class LinkReader:
     """Drains the MAVLink link in its own thread and hands every message to ``handle(msgs, t_rx)``; between
-    reads it runs ``timer(now)`` whenever that is due (``timer`` returns when it wants to run next), so the
-    bridge's timed work rides on the wake-ups the link makes anyway (30 Hz telemetry) instead of waking a
-    thread of its own.
+    reads it runs ``timer(now)`` whenever that is due (``timer`` returns when it wants to run next, or None),
+    so the bridge's timed work rides on the wake-ups the link makes anyway (30 Hz telemetry) instead of
+    waking a thread of its own.
 
     It parses with the link's ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
     per-message bookkeeping (mode strings, parameter tables, timestamps) cost the bridge more CPU than
@@ -83,7 +83,7 @@ class LinkReader:
             if msgs:
                 self.handle(msgs, now)
             if self.timer is not None and now >= due:
-                due = self.timer(now)
+                due = self.timer(now) or now + TICK_S_MAX  # None: the timer is stopping
             if not data:
                 try:
                     conn.select(min(max(due - time.monotonic(), 0.001), TICK_S_MAX))
@@ -125,20 +125,24 @@ class BridgeNode:
         self.token = None
         self.cpu0, self.wall0 = time.process_time(), time.monotonic()
         self.last_status = -math.inf
-        self.reader = LinkReader(conn, self._guard(self.on_mavlink), self._timers)
+        self.reader = LinkReader(conn, self._guard(self.on_mavlink), self._guard(self._timers))
 
     def _guard(self, fn):
+        """``fn`` under the lock, then the frames it made published; its result, or None when the bridge
+        is stopping or ``fn`` raised a BridgeError (which stops it)."""
         def run(*args):
             if self.stop.is_set():
-                return
+                return None
             try:
                 with self.lock:
-                    fn(*args)
+                    result = fn(*args)
                     for frame in self.bridge.take_frames():
                         self.pub_frames.put(frame)
+                    return result
             except BridgeError as exc:
                 self.error = self.error or exc
                 self.stop.set()
+                return None
         return run
 
     def on_mavlink(self, msgs: list, t_rx: float) -> None:
@@ -181,23 +185,12 @@ class BridgeNode:
         return st
 
     def _timers(self, now: float) -> float:
-        """The timed work (in the link reader's thread); returns when it is due next."""
-        if self.stop.is_set():
-            return now + TICK_S_MAX
-        try:
-            with self.lock:
-                self.tick(now)
-                for frame in self.bridge.take_frames():
-                    self.pub_frames.put(frame)
-                if now - self.last_status >= STATUS_PERIOD_S:
-                    self.pub_status.put(self.status(now))
-                    self.last_status = now
-                due = min(self.bridge.next_deadline(now), self.last_status + STATUS_PERIOD_S)
-        except BridgeError as exc:
-            self.error = self.error or exc
-            self.stop.set()
-            return now + TICK_S_MAX
-        return min(due, now + TICK_S_MAX)
+        """The timed work (in the link reader's thread, guarded); returns when it is due next."""
+        self.tick(now)
+        if now - self.last_status >= STATUS_PERIOD_S:
+            self.pub_status.put(self.status(now))
+            self.last_status = now
+        return min(self.bridge.next_deadline(now), self.last_status + STATUS_PERIOD_S, now + TICK_S_MAX)
 
     def run(self) -> None:
         """Until a signal, an error or the end: the work happens in the reader's and the pumps' threads."""

@@ -32,19 +32,17 @@ def fly(sc: Scenario) -> Flight:
     min_pair, min_clear = np.inf, np.inf
     pair_contacts = obstacle_contacts = 0
     r = w.vp.collision_radius
-    answers: dict[int, np.ndarray] = {}  # pipelined: the answers to the previous frame
+    previous: dict[int, np.ndarray] = {}  # the answers to the previous frame
     for _ in range(sc.n_ticks):
-        for i, a in answers.items():
-            w.set_setpoint(i, a)
         answers = {}
         for s in w.sense():
             out = agents[s.agent_id].step(SensorInput(s.stamp_ns * 1e-9, s.tick, s.q_local_body, s.v_local, s.neighbours_body,
                                                       s.obstacles_body, s.obstacle_radius, s.target_body))
             answers[s.agent_id] = out.accel
-        if not sc.run.pipeline:  # the answers act in the integration that follows their own frame
-            for i, a in answers.items():
-                w.set_setpoint(i, a)
-            answers = {}
+        # plain: the answers act in the integration that follows their own frame; pipelined: a frame later
+        for i, a in (previous if sc.run.pipeline else answers).items():
+            w.set_setpoint(i, a)
+        previous = answers
         _, _, contacts = w.advance()
         pair_contacts += sum(1 for c in contacts if c.kind == "pair")
         obstacle_contacts += sum(1 for c in contacts if c.kind == "obstacle")

@@ -402,8 +402,8 @@ class WorldNode:
         integrated and published — answers to frame k that come meanwhile are kept for the next tick."""
         st = self.stats
         pipelined = self.sc.run.pipeline
-        self.early: dict[int, np.ndarray] = {}
-        prev: tuple[dict, dict, int] | None = None  # the previous tick's frames, images and stamp (pipelined)
+        self.early = {}
+        prev: tuple[dict, dict, int] | None = None  # the previous tick's frames, images and stamp
         while self.sim.tick < n_ticks and not self.stop.is_set():
             t0, c0 = time.monotonic(), time.thread_time()
             self._publish_state()
@@ -422,10 +422,8 @@ class WorldNode:
                 pending = published
                 self.awaited_tick = self.sim.tick
             self._publish_sensors(published)
-            if pipelined:
-                waited, now_frames = prev, (self.sent_frames, self.sent_images, self.sim.stamp_ns)
-            else:
-                waited = now_frames = (self.sent_frames, self.sent_images, self.sim.stamp_ns)
+            current = (self.sent_frames, self.sent_images, self.sim.stamp_ns)
+            waited = prev if pipelined else current  # what a late agent is sent again
             sent = t1 = time.monotonic()
             c1 = time.thread_time()
             while pending and not self.stop.is_set():
@@ -440,7 +438,7 @@ class WorldNode:
                     self.stats.resends += len(pending)
                     self._resend(pending, *waited)
                     sent = time.monotonic()
-            prev = now_frames
+            prev = current
             t2, c2 = time.monotonic(), time.thread_time()
             self._after_advance(*self.sim.advance())
             st.publish_s += t1 - t0
