@@ -9,8 +9,10 @@ Python.
 
 from __future__ import annotations
 
+import atexit
 import queue
 import threading
+import time
 from collections.abc import Callable
 
 import zenoh
@@ -37,6 +39,22 @@ def drain(sub: zenoh.Subscriber, limit: int = 1_000_000) -> list[zenoh.Sample]:
     return out
 
 
+_PUMPS: list[threading.Thread] = []
+PUMP_EXIT_S = 2.0  # [s] at interpreter exit, how long the pumps get to end
+
+
+@atexit.register
+def _join_pumps() -> None:
+    """Let every pump end before the interpreter does. Its session closed (``with``), so its ``recv()``
+    raises and the thread returns; but a pump that was handed a sample just then is still on its way back
+    into Python, and a daemon thread that takes the GIL during finalization is ended by pthread_exit, which
+    unwinds through Zenoh's Rust frames and aborts the process ("FATAL: exception not rethrown", seen in a
+    world whose agents still answered after its last tick)."""
+    deadline = time.monotonic() + PUMP_EXIT_S
+    for t in _PUMPS:
+        t.join(max(deadline - time.monotonic(), 0.0))
+
+
 class Pump:
     """A subscriber's channel emptied by a thread into a queue that the caller waits on with a timeout.
 
@@ -51,7 +69,9 @@ class Pump:
         block for long: the subscriber's channel fills meanwhile)."""
         self._q: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
         self._handler = handler
-        threading.Thread(target=self._run, args=(sub,), name=name, daemon=True).start()
+        thread = threading.Thread(target=self._run, args=(sub,), name=name, daemon=True)
+        _PUMPS.append(thread)
+        thread.start()
 
     def _run(self, sub: zenoh.Subscriber) -> None:
         while True:
