@@ -18,6 +18,22 @@ def test_vectors_enu_ned_flu_frd_by_hand():
     assert f.frd_to_flu([1.0, -2.0, -3.0]).tolist() == [1.0, 2.0, 3.0]
     batch = np.arange(12.0).reshape(4, 3)
     assert np.array_equal(f.ned_to_enu(f.enu_to_ned(batch)), batch)
+    # the bridge's per-message forms: plain floats, the same conventions
+    assert f.enu_ned3((1, 2, 3)) == (2.0, 1.0, -3.0)
+    assert f.enu_ned3(f.enu_ned3((1.5, -2.0, 0.25))) == (1.5, -2.0, 0.25)
+    assert f.flu_frd3((1, 2, 3)) == (1.0, -2.0, -3.0)
+    assert all(type(c) is float for c in f.enu_ned3(np.array([1, 2, 3])))
+
+
+def test_quaternion_rotation_by_hand():
+    # 90 deg about z (x, y, z, w) = (0, 0, sin 45, cos 45): x -> y, y -> -x, z stays
+    q = (0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5))
+    assert f.quat_rotate(q, (1.0, 0.0, 0.0)) == pytest.approx((0.0, 1.0, 0.0), abs=1e-15)
+    assert f.quat_rotate(q, (0.0, 1.0, 0.0)) == pytest.approx((-1.0, 0.0, 0.0), abs=1e-15)
+    assert f.quat_rotate(q, (0.0, 0.0, 2.0)) == pytest.approx((0.0, 0.0, 2.0), abs=1e-15)
+    assert f.quat_rotate(q, (0.0, 1.0, 0.0), inverse=True) == pytest.approx((1.0, 0.0, 0.0), abs=1e-15)
+    # 180 deg about x: y -> -y, z -> -z
+    assert f.quat_rotate((1.0, 0.0, 0.0, 0.0), (1.0, 2.0, 3.0)) == pytest.approx((1.0, -2.0, -3.0))
 
 
 def test_yaw_conventions_by_hand():
@@ -63,6 +79,10 @@ def test_quaternion_arithmetic_matches_the_matrix_form(seed):
     # a body vector seen either way is the same physical vector
     b_flu = np.array([0.3, -0.2, 0.9])
     assert np.allclose(f.ned_to_enu(R_ned_frd @ f.flu_to_frd(b_flu)), R @ b_flu, atol=1e-12)
+    # and the quaternion rotation the bridge uses is the matrix's
+    q_xyzw = Rotation.from_matrix(R).as_quat()
+    assert np.allclose(f.quat_rotate(q_xyzw, b_flu), R @ b_flu, atol=1e-12)
+    assert np.allclose(f.quat_rotate(q_xyzw, b_flu, inverse=True), R.T @ b_flu, atol=1e-12)
 
 
 def test_local_frame_with_yaw_offset_by_hand():

@@ -152,3 +152,49 @@ def test_seq_publisher_numbers_every_put():
         assert done.wait(10)
         sub.undeclare()
     assert got == [(1, "mavswarm.v1.Clock"), (2, "mavswarm.v1.Clock"), (3, "mavswarm.v1.Clock")]
+
+
+def test_inbox_serves_several_subscriptions_in_the_polling_thread():
+    """wire.channel.Inbox: samples of two subscribers wake one poll and are handled in the polling thread,
+    in arrival order; a full inbox drops its oldest and counts it."""
+    import select
+
+    from wire.channel import Inbox
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    inbox = Inbox(depth=4)
+    got, threads = [], set()
+
+    def handler(name):
+        def on(sample):
+            got.append((name, sample.payload.to_bytes()))
+            threads.add(threading.get_ident())
+        return on
+
+    poller = select.poll()
+    poller.register(inbox.fd, select.POLLIN)
+    with zenoh.open(conf) as s:
+        subs = [s.declare_subscriber("test/inbox/a", inbox.callback(handler("a"))),
+                s.declare_subscriber("test/inbox/b", inbox.callback(handler("b")))]
+        assert poller.poll(0) == []  # nothing yet: the descriptor is not readable
+        s.put("test/inbox/a", b"1")
+        s.put("test/inbox/b", b"2")
+        while len(got) < 2:
+            assert poller.poll(10_000), "the inbox never woke the poll"
+            inbox.drain()
+        assert got == [("a", b"1"), ("b", b"2")] and threads == {threading.get_ident()}
+        assert poller.poll(0) == []  # drained: quiet again
+        for k in range(6):  # nobody drains: the two oldest go
+            s.put("test/inbox/a", str(k).encode())
+        deadline = 200
+        while inbox.dropped < 2 and deadline:
+            poller.poll(50)
+            deadline -= 1
+        assert inbox.drain() == 4 and inbox.dropped == 2
+        assert [p for _, p in got[2:]] == [b"2", b"3", b"4", b"5"]
+        for sub in subs:
+            sub.undeclare()
+    inbox.close()

@@ -114,11 +114,11 @@ class Telemetry:
 
     @property
     def p_ned(self) -> np.ndarray:
-        return self.pos_hist[-1][1]
+        return np.array(self.pos_hist[-1][1])
 
     @property
     def v_ned(self) -> np.ndarray:
-        return self.pos_hist[-1][2]
+        return np.array(self.pos_hist[-1][2])
 
 
 def _nearest(hist: deque, ms: float):
@@ -144,7 +144,7 @@ class Bridge:
         self.mode_cmd_at = -math.inf
         self.last_hb_sent = -math.inf
         self.last_stream = -math.inf
-        self.sp_ned: np.ndarray | None = None  # newest agent acceleration, NED [m/s^2]
+        self.sp_ned: tuple[float, float, float] | None = None  # newest agent acceleration, NED [m/s^2]
         self.sp_rx = -math.inf
         self.sp_tick = -1
         self.climb_z: float | None = None  # PX4 take-off: the position setpoint's altitude, climbing [m up]
@@ -227,16 +227,16 @@ class Bridge:
                 return
             self._heartbeat(msg, now)
         elif mtype == "ATTITUDE_QUATERNION" and self.telemetry_source != "odometry":
-            q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
-            n = float(np.linalg.norm(q))
-            if not np.isfinite(q).all() or abs(n - 1.0) > 1e-2:
+            q = (msg.q1, msg.q2, msg.q3, msg.q4)
+            n = math.sqrt(sum(c * c for c in q))
+            if not math.isfinite(n) or abs(n - 1.0) > 1e-2:
                 self.counters.malformed += 1
                 return
-            tm.att_hist.append((msg.time_boot_ms, q / n, np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]), now))
+            tm.att_hist.append((msg.time_boot_ms, tuple(c / n for c in q), (msg.rollspeed, msg.pitchspeed, msg.yawspeed), now))
             self._try_pending(now)
         elif mtype == "LOCAL_POSITION_NED" and self.telemetry_source != "odometry":
-            p, v = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
-            if not (np.isfinite(p).all() and np.isfinite(v).all()):
+            p, v = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
+            if not all(map(math.isfinite, p + v)):
                 self.counters.malformed += 1
                 return
             tm.pos_hist.append((msg.time_boot_ms, p, v, now))
@@ -257,17 +257,17 @@ class Bridge:
         if msg.frame_id not in (mav2.MAV_FRAME_LOCAL_NED, mav2.MAV_FRAME_LOCAL_FRD) or msg.child_frame_id != mav2.MAV_FRAME_BODY_FRD:
             self.counters.malformed += 1
             return
-        q = np.array(msg.q, float)
-        p = np.array([msg.x, msg.y, msg.z])
-        v_body = np.array([msg.vx, msg.vy, msg.vz])
-        w = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
-        n = float(np.linalg.norm(q))
-        if not (np.isfinite(q).all() and np.isfinite(p).all() and np.isfinite(v_body).all() and abs(n - 1.0) < 1e-2):
+        q = tuple(msg.q)
+        p = (msg.x, msg.y, msg.z)
+        v_body = (msg.vx, msg.vy, msg.vz)
+        w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        n = math.sqrt(sum(c * c for c in q))
+        if not (all(map(math.isfinite, p + v_body)) and math.isfinite(n) and abs(n - 1.0) < 1e-2):
             self.counters.malformed += 1
             return
-        q = q / n
+        q = tuple(c / n for c in q)
         # v_ned = R_ned_frd v_frd, R from the quaternion (w, x, y, z)
-        v = frames.quat_to_matrix(frames.quat_wxyz_to_xyzw(q)) @ v_body
+        v = frames.quat_rotate((q[1], q[2], q[3], q[0]), v_body)
         ms = msg.time_usec * 1e-3
         if self.telemetry_source != "odometry":
             self.telemetry_source = "odometry"
@@ -342,14 +342,14 @@ class Bridge:
 
     def on_setpoint(self, sp: pb.Setpoint, now: float) -> None:
         """The agent's newest acceleration setpoint (local ENU); not finite -> dropped and counted."""
-        a = np.array([sp.accel.x, sp.accel.y, sp.accel.z])
-        if not np.isfinite(a).all() or sp.frame not in (pb.SETPOINT_FRAME_LOCAL, pb.SETPOINT_FRAME_UNSPECIFIED):
+        a = (sp.accel.x, sp.accel.y, sp.accel.z)
+        n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        if not math.isfinite(n) or sp.frame not in (pb.SETPOINT_FRAME_LOCAL, pb.SETPOINT_FRAME_UNSPECIFIED):
             self.counters.setpoints_rejected += 1
             return
-        n = float(np.linalg.norm(a))
         if n > self.cfg.a_max:
-            a *= self.cfg.a_max / n
-        self.sp_ned, self.sp_rx, self.sp_tick = frames.enu_to_ned(a), now, sp.tick
+            a = tuple(c * self.cfg.a_max / n for c in a)
+        self.sp_ned, self.sp_rx, self.sp_tick = frames.enu_ned3(a), now, sp.tick
         if self.phase == "flying":
             self._stream_accel(now)
         elif self.phase == "holding":
@@ -420,20 +420,18 @@ class Bridge:
         msg.header.stamp_ns = int(round(att_ms * 1e6))  # the autopilot's clock (ms or, from ODOMETRY, us)
         msg.header.frame_id = f"mav{self.cfg.agent_id}/base_link"
         q = frames.q_enu_flu_from_mavlink(q_wxyz)
-        msg.q_local_body.x, msg.q_local_body.y, msg.q_local_body.z, msg.q_local_body.w = (float(c) for c in q)
-        w = frames.frd_to_flu(rates)
-        msg.omega_body.x, msg.omega_body.y, msg.omega_body.z = (float(c) for c in w)
-        v = frames.ned_to_enu(v_ned)
-        msg.v_local.x, msg.v_local.y, msg.v_local.z = (float(c) for c in v)
+        msg.q_local_body.x, msg.q_local_body.y, msg.q_local_body.z, msg.q_local_body.w = q
+        msg.omega_body.x, msg.omega_body.y, msg.omega_body.z = frames.flu_frd3(rates)
+        msg.v_local.x, msg.v_local.y, msg.v_local.z = frames.enu_ned3(v_ned)
         if det is not None:
             msg.neighbours_p_body.extend(det.neighbours_p_body)
             msg.obstacles_center_body.extend(det.obstacles_center_body)
             msg.obstacles_radius.extend(det.obstacles_radius)
         if self.cfg.target_local is not None:
-            R_local_body = frames.quat_to_matrix(q)
-            tb = R_local_body.T @ (np.asarray(self.cfg.target_local, float) - frames.ned_to_enu(p_ned))
+            p = frames.enu_ned3(p_ned)
+            tb = frames.quat_rotate(q, [t - c for t, c in zip(self.cfg.target_local, p)], inverse=True)
             msg.has_target = True
-            msg.target.p_body.x, msg.target.p_body.y, msg.target.p_body.z = (float(c) for c in tb)
+            msg.target.p_body.x, msg.target.p_body.y, msg.target.p_body.z = tb
         self.counters.frames += 1
         self.ages_ms.append(1e3 * (now - min(att_rx, pos_rx)))
         self.last_frame_pos_rx = tm.pos_rx
@@ -594,7 +592,7 @@ class Bridge:
         if self.phase == "connecting":
             t.append(self.t_start + cfg.heartbeat_timeout_s)
         elif self.phase in ("configuring", "set_mode", "arming", "takeoff_cmd", "prestream", "taking_off", "waiting_pilot"):
-            t.append(now + 0.02)  # the start-up steps follow telemetry and stream position setpoints
+            t.append(now + cfg.stream_period_s)  # the start-up steps follow telemetry and stream position setpoints
         elif self.phase == "flying":
             t += [self.last_stream + cfg.stream_period_s, self.sp_rx + cfg.setpoint_timeout_s]
         if self.link_ok:

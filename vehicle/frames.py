@@ -59,26 +59,52 @@ def quat_xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
     return np.array([q[3], q[0], q[1], q[2]])
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def quat_mul(a, b) -> tuple[float, float, float, float]:
     """Hamilton product of (x, y, z, w) quaternions: R(a b) = R(a) R(b)."""
     ax, ay, az, aw = a
     bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
+
+
+def quat_rotate(q, v, inverse: bool = False) -> tuple[float, float, float]:
+    """R(q) v for an (x, y, z, w) unit quaternion and a 3-vector (R(q)^T v with ``inverse``):
+    v + 2 w (u x v) + 2 u x (u x v), u the vector part."""
+    x, y, z, w = q
+    if inverse:
+        x, y, z = -x, -y, -z
+    vx, vy, vz = v
+    cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx  # u x v
+    return (vx + 2.0 * (w * cx + y * cz - z * cy),
+            vy + 2.0 * (w * cy + z * cx - x * cz),
+            vz + 2.0 * (w * cz + x * cy - y * cx))
+
+
+# The bridge converts one message at a time: these per-vector forms are plain float arithmetic (a numpy
+# call per component costs more than the arithmetic, ~40 of them a frame).
+def enu_ned3(v) -> tuple[float, float, float]:
+    """One vector ENU -> NED (or back: the swap is its own inverse)."""
+    return (float(v[1]), float(v[0]), -float(v[2]))
+
+
+def flu_frd3(v) -> tuple[float, float, float]:
+    """One body vector FLU -> FRD (or back)."""
+    return (float(v[0]), -float(v[1]), -float(v[2]))
 
 
 # M and F as rotations: M is 180 deg about (1, 1, 0)/sqrt(2), F is 180 deg about x
-Q_M = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])
-Q_F = np.array([1.0, 0.0, 0.0, 0.0])
+Q_M = (math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0)
+Q_F = (1.0, 0.0, 0.0, 0.0)
 
 
-def q_enu_flu_from_mavlink(q_wxyz: np.ndarray) -> np.ndarray:
+def q_enu_flu_from_mavlink(q_wxyz) -> tuple[float, float, float, float]:
     """MAVLink attitude (w, x, y, z; body FRD -> local NED) as (x, y, z, w) body FLU -> local ENU:
     R_enu_flu = M R_ned_frd F, i.e. q_M q q_F (quaternion arithmetic: this runs for every frame)."""
-    q = quat_mul(quat_mul(Q_M, quat_wxyz_to_xyzw(q_wxyz)), Q_F)
-    return q if q[3] >= 0 else -q
+    w, x, y, z = (float(c) for c in q_wxyz)
+    q = quat_mul(quat_mul(Q_M, (x, y, z, w)), Q_F)
+    return q if q[3] >= 0 else (-q[0], -q[1], -q[2], -q[3])
 
 
 def mavlink_q_from_enu_flu(q_xyzw: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import signal
 import sys
 import threading
@@ -21,7 +22,7 @@ import zenoh
 from vehicle.bridge import Bridge, BridgeConfig, BridgeError
 from vehicle.mavlink import SigningKeyError, load_signing_key, mav2, mavutil, pymavlink_device
 from wire import codec, keys, pb
-from wire.channel import Pump, ring
+from wire.channel import Inbox
 
 log = logging.getLogger("mavswarm.vehicle")
 STATUS_PERIOD_S = 0.5  # [s] VehicleStatus
@@ -51,44 +52,80 @@ def open_link(url: str, signing_key: Path | None):
 
 
 class LinkReader:
-    """Drains the MAVLink link in its own thread and hands every message to ``handle(msgs, t_rx)``; between
-    reads it runs ``timer(now)`` whenever that is due (``timer`` returns when it wants to run next, or None),
-    so the bridge's timed work rides on the wake-ups the link makes anyway (30 Hz telemetry) instead of
-    waking a thread of its own.
+    """Drains the MAVLink link in its own thread and hands every message to ``handle(msgs, t_rx)``; the
+    Zenoh samples of ``inbox`` (a wire.channel.Inbox) are handled in the same thread, woken by the same
+    poll; between reads it runs ``timer(now)`` whenever that is due (``timer`` returns when it wants to run
+    next, or None), so the bridge's timed work rides on the wake-ups the link makes anyway (30 Hz
+    telemetry) instead of waking a thread of its own.
 
     It parses with the link's ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
     per-message bookkeeping (mode strings, parameter tables, timestamps) cost the bridge more CPU than
-    everything else it does; the bridge counts sequence gaps itself."""
+    everything else it does; the bridge counts sequence gaps itself. A link without a file descriptor
+    (none of pymavlink's serial, UDP or TCP links) is polled through ``mavfile.select``."""
 
-    def __init__(self, conn, handle, timer=None):
+    def __init__(self, conn, handle, timer=None, inbox=None, deadline=None):
+        """``deadline(now)``: when the timer is due now that messages were handled (they move its
+        deadlines: a setpoint streamed puts the next forced stream 50 ms later), or None."""
         self.conn = conn
         self.handle = handle
         self.timer = timer
+        self.deadline = deadline
+        self.inbox = inbox
         self.stopped = threading.Event()
         self.thread = threading.Thread(target=self._run, name="mavlink-reader", daemon=True)
         self.thread.start()
 
-    def _run(self) -> None:
-        conn = self.conn
-        due = -math.inf
-        while not self.stopped.is_set():
+    def _read(self, now: float) -> bool:
+        """Everything the link has now; False when it had nothing (or failed)."""
+        conn, got = self.conn, False
+        while True:
             try:
                 data = conn.recv(4096)  # a datagram (UDP), or what a serial port or TCP stream has
                 msgs = conn.mav.parse_buffer(data) if data else None
             except Exception as exc:  # noqa: BLE001 - a serial unplugged, a socket error: the watchdog reports it
                 log.debug("link read: %s", exc)
-                data = msgs = None
                 self.stopped.wait(0.05)
-            now = time.monotonic()
+                return got
+            if not data:
+                return got
+            got = True
             if msgs:
                 self.handle(msgs, now)
+
+    def _run(self) -> None:
+        conn, inbox = self.conn, self.inbox
+        poller = None
+        if conn.fd is not None:
+            poller = select.poll()
+            poller.register(conn.fd, select.POLLIN | select.POLLERR | select.POLLHUP)
+        if inbox is not None:
+            poller.register(inbox.fd, select.POLLIN)
+        due = -math.inf
+        while not self.stopped.is_set():
+            now = time.monotonic()
             if self.timer is not None and now >= due:
                 due = self.timer(now) or now + TICK_S_MAX  # None: the timer is stopping
-            if not data:
+            wait = min(max(due - time.monotonic(), 0.001), TICK_S_MAX)
+            if poller is None:
                 try:
-                    conn.select(min(max(due - time.monotonic(), 0.001), TICK_S_MAX))
+                    conn.select(wait)
                 except (OSError, ValueError):
                     self.stopped.wait(0.05)
+                self._read(time.monotonic())
+                continue
+            try:
+                ready = poller.poll(1e3 * wait)
+            except OSError:
+                self.stopped.wait(0.05)
+                continue
+            now = time.monotonic()
+            for fd, _ in ready:
+                if inbox is not None and fd == inbox.fd:
+                    inbox.drain()
+                else:
+                    self._read(now)
+            if ready and self.deadline is not None:
+                due = self.deadline(now) or due
 
     def stop(self) -> None:
         self.stopped.set()
@@ -96,11 +133,12 @@ class LinkReader:
 
 
 class BridgeNode:
-    """The bridge on Zenoh. Each source is handled in the thread that receives it — the link reader, one
-    pump thread per subscription — under one lock, so a sample costs one thread wake-up and not two (a
-    shared queue and a main loop that took every item measured twice the CPU); the timers (heartbeat,
-    streaming, watchdogs, status) run in the link reader's thread when due. The main thread waits for
-    the end. A BridgeError in any thread ends the bridge with one line."""
+    """The bridge on Zenoh. The link, the agent's setpoints and the world's detections are all handled in
+    the link reader's thread, woken by one poll (a thread per subscription measured twice the CPU, a
+    shared queue and a main loop that took every item twice that again); the timers (heartbeat,
+    streaming, watchdogs, status) run there too when due. A camera source (``--camera``) has its own
+    thread; everything runs under one lock. The main thread waits for the end. A BridgeError in any
+    thread ends the bridge with one line."""
 
     def __init__(self, session: zenoh.Session, cfg: BridgeConfig, conn, url: str, ns: str, camera=None):
         """``camera``: a vehicle.camera.CameraConfig for the MAV's own camera (``--camera SOURCE``)."""
@@ -112,10 +150,14 @@ class BridgeNode:
         self.bridge = Bridge(cfg, conn, time.monotonic())
         self.pub_frames = codec.declare(session, keys.sensors(ns, i), pb.SensorFrame, realtime=True)
         self.pub_status = codec.declare(session, keys.vehicle_status(ns, i), pb.VehicleStatus)
-        Pump(session.declare_subscriber(keys.setpoint(ns, i), ring(16)), "setpoints", handler=self._guard(self.on_setpoint))
+        if conn.fd is None:
+            raise BridgeError(f"--mavlink {url}: this kind of link has no file descriptor to wait on")
+        # the setpoints and the world's detections are handled in the link reader's thread (see Inbox)
+        self.inbox = Inbox(depth=16)
+        self.subs = [session.declare_subscriber(keys.setpoint(ns, i), self.inbox.callback(self._guard(self.on_setpoint)))]
         if cfg.camera == "world":
-            Pump(session.declare_subscriber(keys.camera_detections(ns, i), ring(16)), "detections",
-                 handler=self._guard(self.on_detections))
+            self.subs.append(session.declare_subscriber(keys.camera_detections(ns, i),
+                                                        self.inbox.callback(self._guard(self.on_detections))))
         self.camera = None
         if camera is not None:
             from vehicle.camera import CameraSource
@@ -125,7 +167,7 @@ class BridgeNode:
         self.token = None
         self.cpu0, self.wall0 = time.process_time(), time.monotonic()
         self.last_status = -math.inf
-        self.reader = LinkReader(conn, self._guard(self.on_mavlink), self._guard(self._timers))
+        self.reader = LinkReader(conn, self._guard(self.on_mavlink), self._guard(self._timers), self.inbox, self._guard(self._deadline))
 
     def _guard(self, fn):
         """``fn`` under the lock, then the frames it made published; its result, or None when the bridge
@@ -190,6 +232,9 @@ class BridgeNode:
         if now - self.last_status >= STATUS_PERIOD_S:
             self.pub_status.put(self.status(now))
             self.last_status = now
+        return self._deadline(now)
+
+    def _deadline(self, now: float) -> float:
         return min(self.bridge.next_deadline(now), self.last_status + STATUS_PERIOD_S, now + TICK_S_MAX)
 
     def run(self) -> None:
@@ -201,6 +246,9 @@ class BridgeNode:
         """Stop every thread's work, tell a vehicle being flown to hold, publish the final status."""
         self.stop.set()
         self.reader.stop()
+        for sub in self.subs:
+            sub.undeclare()
+        self.inbox.close()
         if self.camera is not None:
             self.camera.stop()
         with self.lock:
@@ -233,7 +281,7 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
     with zenoh.open(conf) as session:
         try:
             node = BridgeNode(session, cfg, conn, url, ns, camera)
-        except CameraError as exc:
+        except (CameraError, BridgeError) as exc:
             print(f"mavswarm vehicle: error: vehicle {cfg.agent_id}: {exc}", file=sys.stderr)
             conn.close()
             return 2

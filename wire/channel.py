@@ -10,6 +10,8 @@ Python.
 from __future__ import annotations
 
 import atexit
+import collections
+import os
 import queue
 import threading
 import time
@@ -99,3 +101,67 @@ class Pump:
                 out.append(self._q.get_nowait())
             except queue.Empty:
                 return out
+
+
+class Inbox:
+    """Samples of several subscribers for a thread that already waits on a file descriptor (the vehicle
+    bridge's link reader): each subscriber's callback appends to a bounded deque and, when the thread has not
+    been woken yet, writes one byte to a pipe the thread polls with its own descriptors. One Python thread
+    then serves the link and every subscription, instead of one thread per subscription (each wake-up of a
+    pump is a GIL hand-over: the bridge's CPU halved, bench/vehicle_bridge.py).
+
+    The callback runs on Zenoh's receive thread and so takes the GIL — the cost ``wire.channel``'s channels
+    avoid. It is for a process whose only Python work is this thread's short handlers: the callback then
+    waits for the GIL at most one handler's length and never for anything else (a full deque drops its
+    oldest sample, a full pipe means a wake-up is already due). A process with long Python work uses
+    channels.
+    """
+
+    def __init__(self, depth: int = 16):
+        self.fd, self._w = os.pipe()
+        os.set_blocking(self.fd, False)
+        os.set_blocking(self._w, False)
+        self.depth = depth
+        self._items: collections.deque = collections.deque()
+        self._signalled = False
+        self.dropped = 0
+
+    def callback(self, handler: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
+        """The Zenoh callback that queues a sample for ``handler`` (called later by ``drain``)."""
+        items, depth = self._items, self.depth
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if len(items) >= depth:
+                items.popleft()
+                self.dropped += 1
+            items.append((handler, sample))
+            if not self._signalled:
+                self._signalled = True
+                try:
+                    os.write(self._w, b"\0")
+                except (BlockingIOError, OSError):  # full: the reader is woken anyway; closed: stopping
+                    pass
+
+        return on_sample
+
+    def drain(self) -> int:
+        """Run the handler of every waiting sample, in arrival order, in the calling thread; how many ran."""
+        self._signalled = False
+        try:
+            os.read(self.fd, 4096)
+        except (BlockingIOError, OSError):
+            pass
+        n = 0
+        items = self._items
+        while items:
+            handler, sample = items.popleft()
+            handler(sample)
+            n += 1
+        return n
+
+    def close(self) -> None:
+        for fd in (self.fd, self._w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
