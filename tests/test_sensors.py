@@ -179,3 +179,6 @@ def test_compiled_occlusion_equals_the_tensor_test(layout):
     assert np.array_equal(got, want)
     some = mask & (rng.random(mask.shape) > 0.5)  # only where asked, the same answers
     assert np.array_equal(kernel.occluded(L, r, mask, 0.15, some), want & some)
+    # both searches, whatever the crowd's size: every candidate against every nearer one, and by direction bins
+    assert np.array_equal(kernel.occluded(L, r, mask, 0.15, mask, 1 << 30), want)
+    assert np.array_equal(kernel.occluded(L, r, mask, 0.15, mask, 0), want)

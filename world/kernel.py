@@ -176,26 +176,106 @@ def advance(x, v, R, W, rotor, x_d, v_d, yaw_d, failsafe, hold, a_cmd, A, A_inv,
                     R[i, r, c] = 1.5 * Rn[r, c] - 0.5 * (Rn[r, 0] * E[0, c] + Rn[r, 1] * E[1, c] + Rn[r, 2] * E[2, c])
 
 
+_NZ, _NP = 24, 48  # direction bins for the occlusion search: cos(polar angle) x azimuth, equal areas
+
+
 @njit(cache=True)
-def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want: np.ndarray) -> np.ndarray:
+def _dir_bin(ux, uy, uz):
+    zb = min(_NZ - 1, max(0, int((uz + 1.0) * 0.5 * _NZ)))
+    pb = min(_NP - 1, max(0, int((math.atan2(uy, ux) + math.pi) / (2.0 * math.pi) * _NP)))
+    return zb * _NP + pb
+
+
+@njit(cache=True)
+def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want: np.ndarray,
+             binned_from: int = 48) -> np.ndarray:
     """(N, M) bool, computed where ``want`` (the candidates still visible otherwise; False elsewhere):
     candidate j of observer i is hidden by another candidate k of i, i.e. k lies ahead on
     the ray i -> j (0 < t < r_j - 1e-6, t = u_j . L_k) within ``radius`` of it (r_k^2 - t^2 < radius^2).
 
     The same test as the padded (N, M, M) tensor of ``SensorModel.detect``, pair by pair with two exits: per
     observer the candidates are visited nearest first and the first occluder found ends the search for j;
-    and no k with r_k^2 >= r_j^2 + radius^2 can block j (then t^2 > r_j^2), so the search stops there. In a
-    dense crowd a far MAV is hidden by one of the first shell and the cost per pair stays a few tests.
+    and no k with r_k^2 >= r_j^2 + radius^2 can block j (then t^2 > r_j^2), so the search stops there.
+
+    A visible j still meets every nearer k, so in a crowd the cost grew as visible x candidates. From
+    ``binned_from`` candidates on, the k are first filed by direction: k can only block a ray within its
+    angular radius asin(radius / r_k) of u_k (then r_k^2 - t^2 < radius^2), so k goes into every bin that
+    cap overlaps (its bounding box in cos(polar angle) and azimuth, a hair wider) and j meets only the k
+    of its own bin, nearest first with the same exits: the same answers, a few tests per pair.
     """
     n, m = r.shape
     out = np.zeros((n, m), np.bool_)
     rad2 = radius * radius
+    nb = _NZ * _NP
+    start = np.zeros(nb + 1, np.int64)
+    fill = np.zeros(nb, np.int64)
+    z0 = np.zeros(m, np.int64)
+    z1 = np.zeros(m, np.int64)
+    p0 = np.zeros(m, np.int64)
+    pn = np.zeros(m, np.int64)
     for i in range(n):
         order = np.argsort(np.where(mask[i], r[i], np.inf))
         cnt = 0
         for q in range(m):
             if mask[i, order[q]]:
                 cnt += 1
+        if cnt < binned_from:
+            for a in range(cnt):
+                j = order[a]
+                rj = r[i, j]
+                if rj <= 1e-9 or not want[i, j]:
+                    continue
+                ux, uy, uz = L[i, j, 0] / rj, L[i, j, 1] / rj, L[i, j, 2] / rj
+                reach = rj * rj + rad2
+                for b in range(cnt):
+                    k = order[b]
+                    rk2 = r[i, k] * r[i, k]
+                    if rk2 >= reach:
+                        break
+                    if k == j:
+                        continue
+                    t = ux * L[i, k, 0] + uy * L[i, k, 1] + uz * L[i, k, 2]
+                    if t > 0.0 and t < rj - 1e-6 and rk2 - t * t < rad2:
+                        out[i, j] = True
+                        break
+            continue
+        # file every candidate k (nearest first) under the direction bins its blocking cap overlaps
+        start[:] = 0
+        for a in range(cnt):
+            k = order[a]
+            rk = r[i, k]
+            if rk <= 1e-9:
+                pn[a] = 0
+                continue
+            uz = min(1.0, max(-1.0, L[i, k, 2] / rk))
+            alpha = math.pi if rk <= radius else math.asin(radius / rk) * (1.0 + 1e-9) + 1e-9
+            theta = math.acos(uz)
+            lo, hi = theta - alpha, theta + alpha
+            zlo = -1.0 if hi >= math.pi else math.cos(hi)
+            zhi = 1.0 if lo <= 0.0 else math.cos(lo)
+            z0[a] = min(_NZ - 1, max(0, int((zlo + 1.0) * 0.5 * _NZ)))
+            z1[a] = min(_NZ - 1, max(0, int((zhi + 1.0) * 0.5 * _NZ)))
+            if lo <= 0.0 or hi >= math.pi:  # the cap holds a pole: every azimuth
+                p0[a], pn[a] = 0, _NP
+            else:
+                dphi = math.asin(min(1.0, math.sin(alpha) / math.sin(theta)))
+                phi = math.atan2(L[i, k, 1], L[i, k, 0])
+                first = int(math.floor((phi - dphi + math.pi) / (2.0 * math.pi) * _NP))
+                last = int(math.floor((phi + dphi + math.pi) / (2.0 * math.pi) * _NP))
+                p0[a], pn[a] = first, min(_NP, last - first + 1)
+            for zb in range(z0[a], z1[a] + 1):
+                for c in range(pn[a]):
+                    start[zb * _NP + (p0[a] + c) % _NP + 1] += 1
+        for b in range(nb):
+            start[b + 1] += start[b]
+        items = np.empty(start[nb], np.int64)
+        fill[:] = 0
+        for a in range(cnt):
+            for zb in range(z0[a], z1[a] + 1):
+                for c in range(pn[a]):
+                    b = zb * _NP + (p0[a] + c) % _NP
+                    items[start[b] + fill[b]] = order[a]
+                    fill[b] += 1
         for a in range(cnt):
             j = order[a]
             rj = r[i, j]
@@ -203,8 +283,9 @@ def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want
                 continue
             ux, uy, uz = L[i, j, 0] / rj, L[i, j, 1] / rj, L[i, j, 2] / rj
             reach = rj * rj + rad2
-            for b in range(cnt):
-                k = order[b]
+            b = _dir_bin(ux, uy, uz)
+            for q in range(start[b], start[b + 1]):
+                k = items[q]
                 rk2 = r[i, k] * r[i, k]
                 if rk2 >= reach:
                     break
@@ -214,6 +295,25 @@ def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want
                 if t > 0.0 and t < rj - 1e-6 and rk2 - t * t < rad2:
                     out[i, j] = True
                     break
+    return out
+
+
+@njit(cache=True)
+def in_view(b: np.ndarray, bases: np.ndarray, tan_half: float) -> np.ndarray:
+    """(K,) bool: which unit bearings ``b`` (K, 3), body frame, fall inside at least one camera's square
+    field of view; ``bases`` (C, 3, 3) the cameras' axes as rows (x, y, optical axis z) in the body frame."""
+    out = np.zeros(b.shape[0], np.bool_)
+    for q in range(b.shape[0]):
+        bx, by, bz = b[q, 0], b[q, 1], b[q, 2]
+        for c in range(bases.shape[0]):
+            z = bases[c, 2, 0] * bx + bases[c, 2, 1] * by + bases[c, 2, 2] * bz
+            if z <= 1e-9:
+                continue
+            lim = tan_half * z
+            if abs(bases[c, 0, 0] * bx + bases[c, 0, 1] * by + bases[c, 0, 2] * bz) <= lim and \
+                    abs(bases[c, 1, 0] * bx + bases[c, 1, 1] * by + bases[c, 1, 2] * bz) <= lim:
+                out[q] = True
+                break
     return out
 
 
@@ -230,3 +330,4 @@ def warm_up() -> None:
     advance(x, v, R, W, rotor, x_d, v_d, np.zeros(1), np.zeros(1, np.bool_), hold, a, mixer.A, mixer.A_inv,
             params_vector(vp, app, G, 0.002), 0.002, 1)
     occluded(np.zeros((1, 1, 3)), np.zeros((1, 1)), np.zeros((1, 1), np.bool_), 0.1, np.zeros((1, 1), np.bool_))
+    in_view(np.zeros((1, 3)), np.eye(3)[None].copy(), 1.0)

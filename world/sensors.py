@@ -84,12 +84,9 @@ class SensorModel:
 
     def in_view(self, b_body: np.ndarray) -> np.ndarray:
         """(M,) bool: which body-frame bearings (M, 3) fall inside at least one camera's field of view."""
-        nc = self.bases.shape[0]
-        c = (b_body @ self.bases.reshape(nc * 3, 3).T).reshape(-1, nc, 3)  # (M, C, 3) in camera frames
-        z = c[:, :, 2]
-        lim = self.tan_half * z
-        ok = (z > 1e-9) & (np.abs(c[:, :, 0]) <= lim) & (np.abs(c[:, :, 1]) <= lim)
-        return ok.any(axis=1)
+        from world import kernel
+
+        return kernel.in_view(np.ascontiguousarray(b_body, dtype=float).reshape(-1, 3), self.bases, self.tan_half)
 
     def detect(
         self, x: np.ndarray, R: np.ndarray, obstacles: Obstacles, t: float, rng: np.random.Generator,
@@ -132,7 +129,7 @@ class SensorModel:
         ok = mask & (r > 1e-6) & (p.focal_px * p.pattern_diameter / r_safe >= p.min_pixels)
         u = L / r_safe[:, :, None]
         L_body = L @ R  # R^T L per observer (row vectors)
-        ok &= self.in_view((L_body / r_safe[:, :, None]).reshape(-1, 3)).reshape(n, m)
+        ok[ok] = self.in_view(L_body[ok] / r_safe[ok][:, None])  # only the candidates still in question
         # occlusion by other MAVs: k blocks j when it lies between i and j within occluder_radius of the ray
         # (compiled, nearest first with early exits: the padded (N, M, M) test grew as N^3 in a crowd)
         ok &= ~kernel.occluded(L, r, mask, p.occluder_radius, ok)
