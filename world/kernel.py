@@ -213,69 +213,51 @@ def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want
     z1 = np.zeros(m, np.int64)
     p0 = np.zeros(m, np.int64)
     pn = np.zeros(m, np.int64)
+    items = np.zeros(0, np.int64)
     for i in range(n):
         order = np.argsort(np.where(mask[i], r[i], np.inf))
         cnt = 0
         for q in range(m):
             if mask[i, order[q]]:
                 cnt += 1
-        if cnt < binned_from:
+        binned = cnt >= binned_from
+        if binned:  # file every candidate k (nearest first) under the direction bins its blocking cap overlaps
+            start[:] = 0
             for a in range(cnt):
-                j = order[a]
-                rj = r[i, j]
-                if rj <= 1e-9 or not want[i, j]:
+                k = order[a]
+                rk = r[i, k]
+                if rk <= 1e-9:
+                    pn[a] = 0
                     continue
-                ux, uy, uz = L[i, j, 0] / rj, L[i, j, 1] / rj, L[i, j, 2] / rj
-                reach = rj * rj + rad2
-                for b in range(cnt):
-                    k = order[b]
-                    rk2 = r[i, k] * r[i, k]
-                    if rk2 >= reach:
-                        break
-                    if k == j:
-                        continue
-                    t = ux * L[i, k, 0] + uy * L[i, k, 1] + uz * L[i, k, 2]
-                    if t > 0.0 and t < rj - 1e-6 and rk2 - t * t < rad2:
-                        out[i, j] = True
-                        break
-            continue
-        # file every candidate k (nearest first) under the direction bins its blocking cap overlaps
-        start[:] = 0
-        for a in range(cnt):
-            k = order[a]
-            rk = r[i, k]
-            if rk <= 1e-9:
-                pn[a] = 0
-                continue
-            uz = min(1.0, max(-1.0, L[i, k, 2] / rk))
-            alpha = math.pi if rk <= radius else math.asin(radius / rk) * (1.0 + 1e-9) + 1e-9
-            theta = math.acos(uz)
-            lo, hi = theta - alpha, theta + alpha
-            zlo = -1.0 if hi >= math.pi else math.cos(hi)
-            zhi = 1.0 if lo <= 0.0 else math.cos(lo)
-            z0[a] = min(_NZ - 1, max(0, int((zlo + 1.0) * 0.5 * _NZ)))
-            z1[a] = min(_NZ - 1, max(0, int((zhi + 1.0) * 0.5 * _NZ)))
-            if lo <= 0.0 or hi >= math.pi:  # the cap holds a pole: every azimuth
-                p0[a], pn[a] = 0, _NP
-            else:
-                dphi = math.asin(min(1.0, math.sin(alpha) / math.sin(theta)))
-                phi = math.atan2(L[i, k, 1], L[i, k, 0])
-                first = int(math.floor((phi - dphi + math.pi) / (2.0 * math.pi) * _NP))
-                last = int(math.floor((phi + dphi + math.pi) / (2.0 * math.pi) * _NP))
-                p0[a], pn[a] = first, min(_NP, last - first + 1)
-            for zb in range(z0[a], z1[a] + 1):
-                for c in range(pn[a]):
-                    start[zb * _NP + (p0[a] + c) % _NP + 1] += 1
-        for b in range(nb):
-            start[b + 1] += start[b]
-        items = np.empty(start[nb], np.int64)
-        fill[:] = 0
-        for a in range(cnt):
-            for zb in range(z0[a], z1[a] + 1):
-                for c in range(pn[a]):
-                    b = zb * _NP + (p0[a] + c) % _NP
-                    items[start[b] + fill[b]] = order[a]
-                    fill[b] += 1
+                uz = min(1.0, max(-1.0, L[i, k, 2] / rk))
+                alpha = math.pi if rk <= radius else math.asin(radius / rk) * (1.0 + 1e-9) + 1e-9
+                theta = math.acos(uz)
+                lo, hi = theta - alpha, theta + alpha
+                zlo = -1.0 if hi >= math.pi else math.cos(hi)
+                zhi = 1.0 if lo <= 0.0 else math.cos(lo)
+                z0[a] = min(_NZ - 1, max(0, int((zlo + 1.0) * 0.5 * _NZ)))
+                z1[a] = min(_NZ - 1, max(0, int((zhi + 1.0) * 0.5 * _NZ)))
+                if lo <= 0.0 or hi >= math.pi:  # the cap holds a pole: every azimuth
+                    p0[a], pn[a] = 0, _NP
+                else:
+                    dphi = math.asin(min(1.0, math.sin(alpha) / math.sin(theta)))
+                    phi = math.atan2(L[i, k, 1], L[i, k, 0])
+                    first = int(math.floor((phi - dphi + math.pi) / (2.0 * math.pi) * _NP))
+                    last = int(math.floor((phi + dphi + math.pi) / (2.0 * math.pi) * _NP))
+                    p0[a], pn[a] = first, min(_NP, last - first + 1)
+                for zb in range(z0[a], z1[a] + 1):
+                    for c in range(pn[a]):
+                        start[zb * _NP + (p0[a] + c) % _NP + 1] += 1
+            for b in range(nb):
+                start[b + 1] += start[b]
+            items = np.empty(start[nb], np.int64)
+            fill[:] = 0
+            for a in range(cnt):
+                for zb in range(z0[a], z1[a] + 1):
+                    for c in range(pn[a]):
+                        b = zb * _NP + (p0[a] + c) % _NP
+                        items[start[b] + fill[b]] = order[a]
+                        fill[b] += 1
         for a in range(cnt):
             j = order[a]
             rj = r[i, j]
@@ -283,9 +265,13 @@ def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want
                 continue
             ux, uy, uz = L[i, j, 0] / rj, L[i, j, 1] / rj, L[i, j, 2] / rj
             reach = rj * rj + rad2
-            b = _dir_bin(ux, uy, uz)
-            for q in range(start[b], start[b + 1]):
-                k = items[q]
+            if binned:  # the k filed under j's direction, nearest first
+                b = _dir_bin(ux, uy, uz)
+                near, first, last = items, start[b], start[b + 1]
+            else:  # every candidate, nearest first
+                near, first, last = order, 0, cnt
+            for q in range(first, last):
+                k = near[q]
                 rk2 = r[i, k] * r[i, k]
                 if rk2 >= reach:
                     break
