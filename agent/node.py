@@ -36,7 +36,13 @@ def camera_noise(sc: Scenario) -> CameraNoise:
 
 
 def make_agent(sc: Scenario) -> SwarmAgent:
-    return SwarmAgent(rules=sc.rules, camera=camera_noise(sc), tracker_params=sc.tracker)
+    return SwarmAgent(rules=sc.rules, camera=camera_noise(sc), tracker_params=sc.tracker, lead_s=lead_s(sc))
+
+
+def lead_s(sc: Scenario) -> float:
+    """[s] how far ahead the agent evaluates its rules: ``[rules] lead_s`` (a delay of its own, e.g. a real
+    camera pipeline's) plus, in pipelined lockstep, the frame by which every setpoint acts late."""
+    return sc.rules.lead_s + (sc.dt if sc.run.pipeline else 0.0)
 
 
 def sensor_input(msg: pb.SensorFrame) -> SensorInput:

@@ -42,6 +42,9 @@ class RuleParams:
     # MAV's motion relative to the obstacle, and away from a moving obstacle even when hovering (docs/rules.md)
     obstacle_rule: str = "relative"
     obstacle_radial: float = 1.0  # [-] relative rule: weight of "straight away" for an obstacle at >= 1 m/s
+    # [s] the setpoint's delay to make up for: the rules act on the relative state predicted this far ahead
+    # (agent.core.SwarmAgent._ahead); pipelined lockstep adds its one frame by itself (agent.node.lead_s)
+    lead_s: float = 0.0
 
 
 @dataclass(frozen=True)

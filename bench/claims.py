@@ -65,8 +65,11 @@ def main() -> None:
     ap.add_argument("--scenarios", nargs="+", default=list(BUILTIN))
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "claims")
     ap.add_argument("--jobs", type=int, default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="fly every sweep with this scenario field set (e.g. run.pipeline=false)")
     a = ap.parse_args()
-    lines = [f"Seeds {a.seeds}, one `mavswarm sweep` per scenario ({cpu_model()}). Worst = the worst seed.", "",
+    settings = "".join(f", `--set {s}`" for s in a.set)
+    lines = [f"Seeds {a.seeds}{settings}, one `mavswarm sweep` per scenario ({cpu_model()}). Worst = the worst seed.", "",
              "| scenario | agents | collision-free runs | min pair [m] (worst) | obstacle clearance [m] (worst) "
              "| equilibrium [s] median (worst) | goal reached [s] median (worst) | final components (worst) "
              "| localization RMSE [m] median (worst) |",
@@ -76,6 +79,8 @@ def main() -> None:
         cmd = [sys.executable, "-m", "mavswarm", "sweep", "--scenario", name, "--seeds", a.seeds, "--out", str(out)]
         if a.jobs:
             cmd += ["--jobs", str(a.jobs)]
+        for setting in a.set:
+            cmd += ["--set", setting]
         r = subprocess.run(cmd, cwd=ROOT)
         if r.returncode not in (0, 1):  # 1: some runs failed, which the table says
             raise SystemExit(f"sweep of {name} could not run (exit {r.returncode})")

@@ -210,7 +210,7 @@ _POSITIVE = {
 _NONNEGATIVE = {"seed", "yaw_offset_deg", "dropout", "drag", "motor_tau", "sigma_a_px", "sigma_bearing_px",
                 "occluder_radius", "obstacle_range", "obstacle_sigma", "target_sigma", "Kd", "Dd", "Kg", "Dg",
                 "bo", "Ko", "Do", "min_speed", "k_x", "k_v", "k_R", "k_W", "accel_sigma", "tentative_misses",
-                "max_misses", "init_speed_sigma", "merge_distance", "blur_px", "noise_px"}
+                "max_misses", "init_speed_sigma", "merge_distance", "blur_px", "noise_px", "lead_s"}
 
 
 def _type_name(tp: Any) -> str:

@@ -54,3 +54,43 @@ def test_the_former_crowd_scaling_oscillates_with_one_frame_of_latency():
     """What the default guards against: n_ref = 6 saturates (the test above would fail with it)."""
     a, _ = settled_accel(1, n_ref=6.0)
     assert a > 3.0
+
+
+def test_the_lead_predicts_the_relative_state_by_hand():
+    """SwarmAgent._ahead: positions carried on by their relative velocity, the MAV's own motion by the
+    setpoint it flies meanwhile (L = p_j - p_i and L_ig lose a_i; L_oi = p_i - p_o gains it)."""
+    from agent.core import SwarmAgent
+
+    ag = SwarmAgent(lead_s=0.1)
+    ag.a_last = np.array([1.0, 0.0, 0.0])
+    L, dL = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]])
+    L_oi, dL_oi = np.array([[2.0, 0.0, 0.0]]), np.array([[-1.0, 0.0, 0.0]])
+    L_ig, dL_ig = np.array([5.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0])
+    L2, dL2, L_oi2, dL_oi2, L_ig2, dL_ig2, v2 = ag._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig, np.array([1.0, 0.0, 0.0]))
+    assert L2[0].tolist() == pytest.approx([1.0, 0.1, 0.0]) and dL2[0].tolist() == pytest.approx([-0.1, 1.0, 0.0])
+    assert L_oi2[0].tolist() == pytest.approx([1.9, 0.0, 0.0]) and dL_oi2[0].tolist() == pytest.approx([-0.9, 0.0, 0.0])
+    assert L_ig2.tolist() == pytest.approx([4.9, 0.0, 0.0]) and dL_ig2.tolist() == pytest.approx([-1.1, 0.0, 0.0])
+    assert v2.tolist() == pytest.approx([1.1, 0.0, 0.0])
+    _, _, _, _, none, none_v, _ = ag._ahead(L, dL, L_oi, dL_oi, None, None, np.zeros(3))
+    assert none is None and none_v is None
+
+
+def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
+    """Pipelined lockstep acts on every setpoint a frame late. Without the agents' lead, sim2 (seed 6) had a
+    collision (closest pair 0.341 m, the seed the pipelined sweep lost); leading by the frame, the agents
+    keep plain lockstep's margin (0.489 m in plain lockstep for this seed)."""
+    from agent.node import make_agent
+    from world.harness import fly
+
+    sc = load("sim2").with_overrides(seed=6)
+    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, pipeline=True))
+    led = fly(sc)
+    assert led.pair_contacts == 0 and led.obstacle_contacts == 0 and led.min_pair_m > 0.45 and led.components == 1
+
+    def without_lead(s):
+        agent = make_agent(s)
+        agent.lead_s = 0.0
+        return agent
+
+    late = fly(sc, without_lead)
+    assert late.pair_contacts > 0 and late.min_pair_m < 0.4

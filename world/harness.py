@@ -4,13 +4,14 @@ process per MAV). The agents see exactly what the world would publish (``WorldSi
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from agent.core import SensorInput
+from agent.core import SensorInput, SwarmAgent
 from agent.node import make_agent
 from mavswarm.scenario import Scenario
 from world.sim import WorldSim
@@ -25,10 +26,10 @@ class Flight:
     components: int  # of the sensing graph at the end
 
 
-def fly(sc: Scenario) -> Flight:
-    """Fly ``sc`` for its duration (detections mode)."""
+def fly(sc: Scenario, make: Callable[[Scenario], SwarmAgent] = make_agent) -> Flight:
+    """Fly ``sc`` for its duration (detections mode), each agent made by ``make``."""
     w = WorldSim(sc)
-    agents = [make_agent(sc) for _ in range(w.n)]
+    agents = [make(sc) for _ in range(w.n)]
     min_pair, min_clear = np.inf, np.inf
     pair_contacts = obstacle_contacts = 0
     r = w.vp.collision_radius
