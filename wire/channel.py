@@ -122,8 +122,10 @@ class Inbox:
         os.set_blocking(self.fd, False)
         os.set_blocking(self._w, False)
         self.depth = depth
-        self._items: collections.deque = collections.deque()
+        self._items: collections.deque = collections.deque(maxlen=depth)  # full: append drops the oldest
         self._signalled = False
+        self._closed = False
+        self._wake_lock = threading.Lock()  # a late callback never writes to a descriptor closed (and reused)
         self.dropped = 0
 
     def callback(self, handler: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
@@ -131,16 +133,17 @@ class Inbox:
         items, depth = self._items, self.depth
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if len(items) >= depth:
-                items.popleft()
+            if len(items) >= depth:  # (the count may miss one that a concurrent drain took meanwhile)
                 self.dropped += 1
             items.append((handler, sample))
             if not self._signalled:
                 self._signalled = True
-                try:
-                    os.write(self._w, b"\0")
-                except (BlockingIOError, OSError):  # full: the reader is woken anyway; closed: stopping
-                    pass
+                with self._wake_lock:
+                    if not self._closed:
+                        try:
+                            os.write(self._w, b"\0")
+                        except BlockingIOError:  # full: the reader is woken anyway
+                            pass
 
         return on_sample
 
@@ -149,7 +152,7 @@ class Inbox:
         self._signalled = False
         try:
             os.read(self.fd, 4096)
-        except (BlockingIOError, OSError):
+        except BlockingIOError:
             pass
         n = 0
         items = self._items
@@ -160,8 +163,9 @@ class Inbox:
         return n
 
     def close(self) -> None:
-        for fd in (self.fd, self._w):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        with self._wake_lock:
+            if self._closed:
+                return
+            self._closed = True
+            os.close(self.fd)
+            os.close(self._w)
