@@ -39,10 +39,11 @@ def make_agent(sc: Scenario) -> SwarmAgent:
     return SwarmAgent(rules=sc.rules, camera=camera_noise(sc), tracker_params=sc.tracker, lead_s=lead_s(sc))
 
 
-def lead_s(sc: Scenario) -> float:
+def lead_s(sc: Scenario, lockstep: bool = True) -> float:
     """[s] how far ahead the agent evaluates its rules: ``[rules] lead_s`` (a delay of its own, e.g. a real
-    camera pipeline's) plus, in pipelined lockstep, the frame by which every setpoint acts late."""
-    return sc.rules.lead_s + (sc.dt if sc.run.pipeline else 0.0)
+    camera pipeline's) plus, in pipelined lockstep, the frame by which every setpoint acts late (on the
+    wall clock a setpoint acts when it arrives: only ``lead_s``)."""
+    return sc.rules.lead_s + (sc.dt if lockstep and sc.run.pipeline else 0.0)
 
 
 def sensor_input(msg: pb.SensorFrame) -> SensorInput:
@@ -182,6 +183,7 @@ class AgentNode:
         imgs = None
         if self.rig is not None:
             imgs = self.collect_images(msg.header.stamp_ns, msg.clock == pb.CLOCK_MODE_LOCKSTEP)
+        self.agent.lead_s = lead_s(self.sc, msg.clock == pb.CLOCK_MODE_LOCKSTEP)  # the world's clock says
         t0 = time.perf_counter()  # the step: detection (image mode), localization and rules
         if imgs is not None:
             nb, seen = self.rig.neighbours(imgs)

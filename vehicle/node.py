@@ -60,8 +60,8 @@ class LinkReader:
 
     It parses with the link's ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
     per-message bookkeeping (mode strings, parameter tables, timestamps) cost the bridge more CPU than
-    everything else it does; the bridge counts sequence gaps itself. A link without a file descriptor
-    (none of pymavlink's serial, UDP or TCP links) is polled through ``mavfile.select``."""
+    everything else it does; the bridge counts sequence gaps itself. Without an inbox, a link without a
+    file descriptor (pymavlink's serial, UDP and TCP links all have one) is waited on with ``mavfile.select``."""
 
     def __init__(self, conn, handle, timer=None, inbox=None, deadline=None):
         """``deadline(now)``: when the timer is due now that messages were handled (they move its
@@ -75,9 +75,9 @@ class LinkReader:
         self.thread = threading.Thread(target=self._run, name="mavlink-reader", daemon=True)
         self.thread.start()
 
-    def _read(self, now: float) -> bool:
-        """Everything the link has now; False when it had nothing (or failed)."""
-        conn, got = self.conn, False
+    def _read(self, now: float) -> None:
+        """Everything the link has now."""
+        conn = self.conn
         while True:
             try:
                 data = conn.recv(4096)  # a datagram (UDP), or what a serial port or TCP stream has
@@ -85,10 +85,9 @@ class LinkReader:
             except Exception as exc:  # noqa: BLE001 - a serial unplugged, a socket error: the watchdog reports it
                 log.debug("link read: %s", exc)
                 self.stopped.wait(0.05)
-                return got
+                return
             if not data:
-                return got
-            got = True
+                return
             if msgs:
                 self.handle(msgs, now)
 
