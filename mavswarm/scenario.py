@@ -42,10 +42,11 @@ class RunConfig:
     physics_substeps: int = 17  # physics steps per sensor frame (510 Hz at 30 Hz)
     scene_rate_hz: float = 10.0  # scene and tf publication rate
     # lockstep: the agents answer frame k while the world integrates with their answers to frame k-1 (one
-    # frame of camera-to-actuator latency, as a real camera pipeline and realtime mode have); overlaps the
-    # world's serial part of each tick with the agents' work, and stays deterministic. Off by measurement:
-    # sim1 flies 1.43x as fast, but sim2 had a collision in 1 of 10 seeds (plain lockstep: 0 of 10)
-    pipeline: bool = False
+    # frame of camera-to-actuator latency, as a real camera pipeline and realtime mode have, which the agents
+    # lead their rules by); overlaps the world's serial part of each tick with the agents' work, and stays
+    # deterministic. On by measurement: sim1 flies ~1.4x as fast, and every built-in scenario keeps its bars
+    # over 10 seeds (README, "Pipelined lockstep"); false: each answer acts in the integration after its frame
+    pipeline: bool = True
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,8 @@ def settled_accel(delay_frames: int, n_ref: float | None = None, seconds: float 
     """Median |setpoint| after 6 s and the closest pair distance, exp4 in-process, setpoints applied
     ``delay_frames`` frames late."""
     sc = load("exp4")
+    # the agents do not know of this delay (no lead): plain lockstep's timing, delayed here
+    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, pipeline=False))
     if n_ref is not None:
         sc = dataclasses.replace(sc, rules=dataclasses.replace(sc.rules, n_ref=n_ref))
     w = WorldSim(sc)
@@ -56,29 +58,28 @@ def test_the_former_crowd_scaling_oscillates_with_one_frame_of_latency():
     assert a > 3.0
 
 
-def test_the_lead_predicts_the_relative_state_by_hand():
-    """SwarmAgent._ahead: positions carried on by their relative velocity, the MAV's own motion by the
-    setpoint it flies meanwhile (L = p_j - p_i and L_ig lose a_i; L_oi = p_i - p_o gains it)."""
+def test_the_lead_predicts_the_relative_positions_by_hand():
+    """SwarmAgent._ahead: every relative position carried on by its relative velocity for lead_s; the
+    velocities as measured."""
     from agent.core import SwarmAgent
 
     ag = SwarmAgent(lead_s=0.1)
-    ag.a_last = np.array([1.0, 0.0, 0.0])
     L, dL = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]])
     L_oi, dL_oi = np.array([[2.0, 0.0, 0.0]]), np.array([[-1.0, 0.0, 0.0]])
     L_ig, dL_ig = np.array([5.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0])
-    L2, dL2, L_oi2, dL_oi2, L_ig2, dL_ig2, v2 = ag._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig, np.array([1.0, 0.0, 0.0]))
-    assert L2[0].tolist() == pytest.approx([1.0, 0.1, 0.0]) and dL2[0].tolist() == pytest.approx([-0.1, 1.0, 0.0])
-    assert L_oi2[0].tolist() == pytest.approx([1.9, 0.0, 0.0]) and dL_oi2[0].tolist() == pytest.approx([-0.9, 0.0, 0.0])
-    assert L_ig2.tolist() == pytest.approx([4.9, 0.0, 0.0]) and dL_ig2.tolist() == pytest.approx([-1.1, 0.0, 0.0])
-    assert v2.tolist() == pytest.approx([1.1, 0.0, 0.0])
-    _, _, _, _, none, none_v, _ = ag._ahead(L, dL, L_oi, dL_oi, None, None, np.zeros(3))
+    v = np.array([1.0, 0.0, 0.0])
+    L2, dL2, L_oi2, dL_oi2, L_ig2, dL_ig2, v2 = ag._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig, v)
+    assert L2[0].tolist() == pytest.approx([1.0, 0.1, 0.0]) and dL2 is dL
+    assert L_oi2[0].tolist() == pytest.approx([1.9, 0.0, 0.0]) and dL_oi2 is dL_oi
+    assert L_ig2.tolist() == pytest.approx([4.9, 0.0, 0.0]) and dL_ig2 is dL_ig and v2 is v
+    _, _, _, _, none, none_v, _ = ag._ahead(L, dL, L_oi, dL_oi, None, None, v)
     assert none is None and none_v is None
 
 
 def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
     """Pipelined lockstep acts on every setpoint a frame late. Without the agents' lead, sim2 (seed 6) had a
     collision (closest pair 0.341 m, the seed the pipelined sweep lost); leading by the frame, the agents
-    keep plain lockstep's margin (0.489 m in plain lockstep for this seed)."""
+    keep plain lockstep's margin (0.490 m; 0.489 m in plain lockstep for this seed)."""
     from agent.node import make_agent
     from world.harness import fly
 

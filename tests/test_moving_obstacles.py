@@ -58,9 +58,10 @@ def test_the_built_in_fast_obstacles_are_avoided_and_the_papers_rule_is_not_enou
     assert sc.rules.obstacle_rule == "relative"
     f = fly(sc)
     assert f.obstacle_contacts == 0 and f.pair_contacts == 0 and f.components == 1 and f.min_clearance_m > 0.5
-    paper = fly(dataclasses.replace(sc, rules=dataclasses.replace(sc.rules, obstacle_rule="paper")))
+    plain = dataclasses.replace(sc, run=dataclasses.replace(sc.run, pipeline=False))
+    paper = fly(dataclasses.replace(plain, rules=dataclasses.replace(sc.rules, obstacle_rule="paper")))
     # what the relative rule is for: with the paper's, exp3-fast's sphere hits three MAVs, crossing's one
-    # (pipelined lockstep, crossing's passes 0.25 m from one: a quarter of the relative rule's margin)
+    # (pipelined lockstep, crossing's passes close to one: a fraction of the relative rule's margin)
     assert paper.obstacle_contacts > 0
     piped = dataclasses.replace(sc, run=dataclasses.replace(sc.run, pipeline=True))
     paper_piped = fly(dataclasses.replace(piped, rules=dataclasses.replace(sc.rules, obstacle_rule="paper")))
