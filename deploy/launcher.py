@@ -254,7 +254,10 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     def on_signal(signum, frame):  # noqa: ARG001
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, on_signal)
+    # both, explicitly (as every process of a run does): a launcher started where SIGINT is ignored (a
+    # background job of a script inherits SIG_IGN) is still stopped in order by ``kill -INT``
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
     secure = _secure(args, sc, listen, ns, out) if args.secure else None
     spawner: spawn.Spawner | None = None
 

@@ -189,9 +189,14 @@ def test_replayed_sensor_frames_rerun_an_agent_open_loop(exp4_run, procs):
         deadline = time.monotonic() + 10
         while len(sps) < len(recorded_sp) and time.monotonic() < deadline:
             time.sleep(0.05)
-    assert len(recorded_sp) > 80 and set(sps) == set(recorded_sp)
-    assert sps == recorded_sp  # bit for bit: the same frames give the same localization and rules
-    assert sts == recorded_st and sum(len(v) for v in sts.values()) > 0
+    # pipelined lockstep (the default): the world does not wait for the answers to its last frame (they
+    # would act after the flight's end), so the recording may lack those; the re-run answers every frame
+    last = max(recorded_sp)
+    assert len(recorded_sp) > 80 and set(recorded_sp) <= set(sps) and all(t > last for t in set(sps) - set(recorded_sp))
+    # bit for bit: the same frames give the same localization and rules
+    assert {t: sps[t] for t in recorded_sp} == recorded_sp
+    assert set(recorded_st) <= set(sts) and all(t > last for t in set(sts) - set(recorded_st))
+    assert {t: sts[t] for t in recorded_st} == recorded_st and sum(len(v) for v in recorded_st.values()) > 0
 
 
 class FakeSession:

@@ -185,8 +185,10 @@ def test_inbox_serves_several_subscriptions_in_the_polling_thread():
         while len(got) < 2:
             assert poller.poll(10_000), "the inbox never woke the poll"
             inbox.drain()
-        assert got == [("a", b"1"), ("b", b"2")] and threads == {threading.get_ident()}
-        assert poller.poll(0) == []  # drained: quiet again
+        # each subscription in its own order; between two of them, whichever Zenoh delivered first
+        assert sorted(got) == [("a", b"1"), ("b", b"2")] and threads == {threading.get_ident()}
+        # drained (a wake-up may still be due: a sample that came while the last drain ran — harmless)
+        assert inbox.drain() == 0
         for k in range(6):  # nobody drains: the two oldest go
             s.put("test/inbox/a", str(k).encode())
         deadline = 200
