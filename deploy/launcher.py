@@ -464,6 +464,9 @@ class MemorySampler:
                 "processes_pss_mb": {k: round(v, 1) for k, v in self.others.items()}}  # all but the agents
 
 
+FINISH_WAIT_S = 5.0  # [s] how long the world's last messages may take after it exited
+
+
 def warm_up_kernels() -> None:
     """Compile the agent's and the world's Numba kernels once, here, before any process starts (and before
     this process opens Zenoh): with an empty cache 27 agents would otherwise each compile the same code at
@@ -553,7 +556,10 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                         and not (killed and child is agents[kill[0]]) and not obs.finished and world.proc.poll() is None:
                     died[child.name] = (t, child.proc.returncode)
             if world.proc.poll() is not None and not obs.finished:
-                pump(0.5)
+                # its last messages may still be on their way (a loaded machine: 0.5 s was once not enough)
+                until = time.monotonic() + FINISH_WAIT_S
+                while not obs.finished and time.monotonic() < until:
+                    pump(0.1)
                 if not obs.finished:
                     raise LaunchError(f"the world exited with status {world.proc.returncode} before the run finished "
                                       f"(see {world.log.with_suffix('.err.log') if world.log else 'its log'})")
