@@ -7,9 +7,9 @@ are printed, with the share of time the hypervisor gave to other guests meanwhil
 is each agent's PSS as `mavswarm run` measures it (metrics.json ``agent_pss_mb_mean``, all processes'
 ``processes_pss_mb_total``). The floor: the same lockstep loop flown by null agents (`mavswarm agent
 --null`: every frame answered at once, no localization or rules), interleaved run by run with the real
-agents at ``--floor-agents``; rtf(swarm) / rtf(floor) hardly depends on the host. With them, plain
-lockstep (``[run] pipeline = false``) for the pipelined default's gain over it. Not a test: figures go in
-the README.
+agents at ``--floor-agents``; rtf(swarm) / rtf(floor) hardly depends on the host. With them, pipelined
+lockstep (``[run] pipeline = true``) for its gain over the plain default. Not a test: figures go in the
+README.
 
     .venv/bin/python bench/lockstep_rtf.py [--agents 10 27 50 100] [--duration 20] [--repeat 3] [--floor-agents 27]
 """
@@ -93,14 +93,14 @@ def main() -> None:
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     done: dict[int, list[dict]] = {}
     floor: list[dict] = []
-    plain: list[dict] = []
+    piped: list[dict] = []
     for n in a.agents:
         runs = []
         for _ in range(a.repeat):
             runs.append(one(n, a.duration, a.scenario))
-            if n == a.floor_agents:  # interleaved: the floor and the plain loop see the same host as the swarm
+            if n == a.floor_agents:  # interleaved: the floor and the pipelined loop see the same host as the swarm
                 floor.append(one(n, a.duration, a.scenario, null=True))
-                plain.append(one(n, a.duration, a.scenario, extra=("--set", "run.pipeline=false")))
+                piped.append(one(n, a.duration, a.scenario, extra=("--set", "run.pipeline=true")))
         done[n] = runs
         rtf = [r["rtf"] for r in runs]
         med = {k: statistics.median(r.get(k) or 0.0 for r in runs)
@@ -121,17 +121,17 @@ def main() -> None:
         print(f"| {a.scenario} layout | {statistics.median(f_rtf):.2f} | {min(f_rtf):.2f}..{max(f_rtf):.2f} "
               f"| {statistics.median(r['agent_pss_mb_mean'] for r in floor):.1f} | {ratio:.2f} | {_steal(floor)} |", flush=True)
         print(f"<!-- floor: {floor[-1]['world_line']} -->", flush=True)
-        p_rtf = [r["rtf"] for r in plain]
-        p_ratio = statistics.median(p["rtf"] / f["rtf"] for p, f in zip(plain, floor))
-        gain = statistics.median(r["rtf"] / p["rtf"] for p, r in zip(plain, done[n]))
+        p_rtf = [r["rtf"] for r in piped]
+        p_ratio = statistics.median(p["rtf"] / f["rtf"] for p, f in zip(piped, floor))
+        gain = statistics.median(p["rtf"] / r["rtf"] for p, r in zip(piped, done[n]))
         print()
-        print(f"| {n} agents, `[run] pipeline = false` (plain) | rtf (median) | rtf (min..max) | rtf / rtf(floor) "
-              "| rtf(default) / rtf(plain), median of the run pairs | min pair [m] | collisions | host steal [%] |")
+        print(f"| {n} agents, `[run] pipeline = true` | rtf (median) | rtf (min..max) | rtf / rtf(floor) "
+              "| rtf / rtf(plain), median of the run pairs | min pair [m] | collisions | host steal [%] |")
         print("|---|---:|---:|---:|---:|---:|---:|---:|")
         print(f"| {a.scenario} layout | {statistics.median(p_rtf):.2f} | {min(p_rtf):.2f}..{max(p_rtf):.2f} | {p_ratio:.2f} "
-              f"| {gain:.2f} | {min(r['min_pair_distance_m'] for r in plain):.3f} | {max(r['collisions'] for r in plain)} "
-              f"| {_steal(plain)} |", flush=True)
-        print(f"<!-- plain: {plain[-1]['world_line']} -->", flush=True)
+              f"| {gain:.2f} | {min(r['min_pair_distance_m'] for r in piped):.3f} | {max(r['collisions'] for r in piped)} "
+              f"| {_steal(piped)} |", flush=True)
+        print(f"<!-- pipelined: {piped[-1]['world_line']} -->", flush=True)
 
 
 if __name__ == "__main__":

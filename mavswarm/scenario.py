@@ -44,9 +44,9 @@ class RunConfig:
     # lockstep: the agents answer frame k while the world integrates with their answers to frame k-1 (one
     # frame of camera-to-actuator latency, as a real camera pipeline and realtime mode have, which the agents
     # lead their rules by); overlaps the world's serial part of each tick with the agents' work, and stays
-    # deterministic. On by measurement: sim1 flies ~1.4x as fast, and every built-in scenario keeps its bars
-    # over 10 seeds (README, "Pipelined lockstep"); false: each answer acts in the integration after its frame
-    pipeline: bool = True
+    # deterministic. Off by measurement (README, "Pipelined lockstep"): every built-in scenario keeps its
+    # bars over 10 seeds, but sim1's layout scaled to 50 MAVs touches (0.399 m; plain lockstep 0.487)
+    pipeline: bool = False
 
 
 @dataclass(frozen=True)

@@ -49,11 +49,11 @@ def test_same_seed_same_metrics_over_zenoh(tmp_path):
 
 
 def test_pipelined_lockstep_is_deterministic_and_one_frame_late(tmp_path):
-    """[run] pipeline = true (the default): the world integrates with the answers to the previous frame while
-    the agents work on the newest. Still deterministic over Zenoh (two runs, the same metrics), and a
-    different flight from plain lockstep (each answer acts a frame sooner)."""
+    """[run] pipeline = true: the world integrates with the answers to the previous frame while the agents
+    work on the newest. Still deterministic over Zenoh (two runs, the same metrics), and a different flight
+    from plain lockstep (each answer acts a frame sooner)."""
     runs = []
-    for k, extra in enumerate(([], ["--set", "run.pipeline=true"], ["--set", "run.pipeline=false"])):
+    for k, extra in enumerate((["--set", "run.pipeline=true"], ["--set", "run.pipeline=true"], ["--set", "run.pipeline=false"])):
         out = tmp_path / f"r{k}"
         fly(out, f"pipe{k}{tmp_path.name[-6:]}", "--scenario", "exp4", "--agents", "4", "--duration", "4", "--seed", "3",
             "--no-record", *extra)
@@ -71,9 +71,9 @@ def test_pipelined_harness_flies_the_same_rule():
     way, and the flights differ (each answer acts one frame later)."""
     from world.harness import fly as fly_harness
 
-    piped = load("crossing").with_overrides(duration_s=8.0, seed=3)
-    assert piped.run.pipeline
-    base = dataclasses.replace(piped, run=dataclasses.replace(piped.run, pipeline=False))
+    base = load("crossing").with_overrides(duration_s=8.0, seed=3)
+    base = dataclasses.replace(base, run=dataclasses.replace(base.run, pipeline=False))
+    piped = dataclasses.replace(base, run=dataclasses.replace(base.run, pipeline=True))
     a, b = fly_harness(base), fly_harness(piped)
     assert a.pair_contacts == b.pair_contacts == a.obstacle_contacts == b.obstacle_contacts == 0
     assert a.min_clearance_m != b.min_clearance_m
