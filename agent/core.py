@@ -89,7 +89,7 @@ class SwarmAgent:
     t_last: float | None = None
     v_last: np.ndarray | None = None
     H_prev: np.ndarray | None = None
-    lead_s: float = 0.0  # [s] the rules act on the state this far ahead (the setpoint's delay, see step)
+    lead_s: float = 0.0  # [s] the rules act on the relative positions this far ahead (the setpoint's delay, see _ahead)
 
     def __post_init__(self) -> None:
         self.neighbours = Tracker(self.tracker_params, self.camera.range_coeff, self.camera.sigma_bearing)
@@ -129,7 +129,7 @@ class SwarmAgent:
         L_oi, dL_oi = -ob_view.rel, -ob_view.vrel  # obstacle -> MAV
         L_ig, dL_ig = self.target.relative(self.p_odom, v)
         if self.lead_s > 0.0:
-            L, dL, L_oi, dL_oi, L_ig, dL_ig, v = self._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig, v)
+            L, L_oi, L_ig = self._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig)
 
         # 4. eqs. (2)-(11)
         H = flight_direction(v, self.H_prev, self.rules)
@@ -142,7 +142,7 @@ class SwarmAgent:
         tentative = len(self.neighbours) - len(nb_view.ids)
         return AgentOutput(forces.accel, forces, nb_view, tentative)
 
-    def _ahead(self, L, dL, L_oi, dL_oi, L_ig, dL_ig, v):
+    def _ahead(self, L, dL, L_oi, dL_oi, L_ig, dL_ig):
         """The relative positions ``lead_s`` ahead, when this step's setpoint starts to act (pipelined
         lockstep: one frame), each carried on by its relative velocity; the velocities stay as measured.
         Measured over 10 seeds of sim1 and sim2 pipelined: also carrying the MAV's own velocity (and every
@@ -150,4 +150,4 @@ class SwarmAgent:
         as zero — cost sim1 a collision (seed 8, 0.328 m) for the one it saved in sim2; this form keeps both
         (worst 0.485 / 0.435 m)."""
         tau = self.lead_s
-        return (L + tau * dL, dL, L_oi + tau * dL_oi, dL_oi, None if L_ig is None else L_ig + tau * dL_ig, dL_ig, v)
+        return L + tau * dL, L_oi + tau * dL_oi, None if L_ig is None else L_ig + tau * dL_ig

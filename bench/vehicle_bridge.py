@@ -104,10 +104,10 @@ def floor(duration: float) -> dict:
     import zenoh
 
     sys.path.insert(0, str(ROOT))
-    from tests.conftest import free_port, free_udp_port
+    from deploy.launcher import free_port, free_udp_ports
     from wire import pb, zconf
 
-    port, udp = free_port(), free_udp_port()
+    port, udp = free_port(), free_udp_ports(1)
     before = cpu_times()
     with zenoh.open(zconf.make_config("router", listen=[f"tcp/127.0.0.1:{port}"])), \
             zenoh.open(zconf.make_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as ses, \

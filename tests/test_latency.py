@@ -67,13 +67,15 @@ def test_the_lead_predicts_the_relative_positions_by_hand():
     L, dL = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]])
     L_oi, dL_oi = np.array([[2.0, 0.0, 0.0]]), np.array([[-1.0, 0.0, 0.0]])
     L_ig, dL_ig = np.array([5.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0])
-    v = np.array([1.0, 0.0, 0.0])
-    L2, dL2, L_oi2, dL_oi2, L_ig2, dL_ig2, v2 = ag._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig, v)
-    assert L2[0].tolist() == pytest.approx([1.0, 0.1, 0.0]) and dL2 is dL
-    assert L_oi2[0].tolist() == pytest.approx([1.9, 0.0, 0.0]) and dL_oi2 is dL_oi
-    assert L_ig2.tolist() == pytest.approx([4.9, 0.0, 0.0]) and dL_ig2 is dL_ig and v2 is v
-    _, _, _, _, none, none_v, _ = ag._ahead(L, dL, L_oi, dL_oi, None, None, v)
-    assert none is None and none_v is None
+    before = [a.copy() for a in (L, dL, L_oi, dL_oi, L_ig, dL_ig)]
+    L2, L_oi2, L_ig2 = ag._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig)
+    assert L2[0].tolist() == pytest.approx([1.0, 0.1, 0.0])
+    assert L_oi2[0].tolist() == pytest.approx([1.9, 0.0, 0.0])
+    assert L_ig2.tolist() == pytest.approx([4.9, 0.0, 0.0])
+    # the velocities stay as measured (nothing it was given is changed)
+    assert all(np.array_equal(a, b) for a, b in zip((L, dL, L_oi, dL_oi, L_ig, dL_ig), before))
+    _, _, none = ag._ahead(L, dL, L_oi, dL_oi, None, None)
+    assert none is None
 
 
 def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():

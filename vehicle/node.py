@@ -56,16 +56,15 @@ class LinkReader:
     Zenoh samples of ``inbox`` (a wire.channel.Inbox) are handled in the same thread, woken by the same
     poll; between reads it runs ``timer(now)`` whenever that is due (``timer`` returns when it wants to run
     next, or None), so the bridge's timed work rides on the wake-ups the link makes anyway (30 Hz
-    telemetry) instead of waking a thread of its own.
+    telemetry) instead of waking a thread of its own. ``deadline(now)`` says when the timer is due once
+    messages were handled (they move its deadlines: a setpoint streamed puts the next forced stream 50 ms
+    later), or None. The link must have a file descriptor (pymavlink's serial, UDP and TCP links do).
 
     It parses with the link's ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
     per-message bookkeeping (mode strings, parameter tables, timestamps) cost the bridge more CPU than
-    everything else it does; the bridge counts sequence gaps itself. Without an inbox, a link without a
-    file descriptor (pymavlink's serial, UDP and TCP links all have one) is waited on with ``mavfile.select``."""
+    everything else it does; the bridge counts sequence gaps itself."""
 
-    def __init__(self, conn, handle, timer=None, inbox=None, deadline=None):
-        """``deadline(now)``: when the timer is due now that messages were handled (they move its
-        deadlines: a setpoint streamed puts the next forced stream 50 ms later), or None."""
+    def __init__(self, conn, handle, timer, inbox, deadline):
         self.conn = conn
         self.handle = handle
         self.timer = timer
@@ -92,26 +91,16 @@ class LinkReader:
                 self.handle(msgs, now)
 
     def _run(self) -> None:
-        conn, inbox = self.conn, self.inbox
-        poller = None
-        if conn.fd is not None:
-            poller = select.poll()
-            poller.register(conn.fd, select.POLLIN | select.POLLERR | select.POLLHUP)
-        if inbox is not None:
-            poller.register(inbox.fd, select.POLLIN)
+        inbox = self.inbox
+        poller = select.poll()
+        poller.register(self.conn.fd, select.POLLIN | select.POLLERR | select.POLLHUP)
+        poller.register(inbox.fd, select.POLLIN)
         due = -math.inf
         while not self.stopped.is_set():
             now = time.monotonic()
-            if self.timer is not None and now >= due:
+            if now >= due:
                 due = self.timer(now) or now + TICK_S_MAX  # None: the timer is stopping
             wait = min(max(due - time.monotonic(), 0.001), TICK_S_MAX)
-            if poller is None:
-                try:
-                    conn.select(wait)
-                except (OSError, ValueError):
-                    self.stopped.wait(0.05)
-                self._read(time.monotonic())
-                continue
             try:
                 ready = poller.poll(1e3 * wait)
             except OSError:
@@ -119,11 +108,11 @@ class LinkReader:
                 continue
             now = time.monotonic()
             for fd, _ in ready:
-                if inbox is not None and fd == inbox.fd:
+                if fd == inbox.fd:
                     inbox.drain()
                 else:
                     self._read(now)
-            if ready and self.deadline is not None:
+            if ready:
                 due = self.deadline(now) or due
 
     def stop(self) -> None:
@@ -237,7 +226,7 @@ class BridgeNode:
         return min(self.bridge.next_deadline(now), self.last_status + STATUS_PERIOD_S, now + TICK_S_MAX)
 
     def run(self) -> None:
-        """Until a signal, an error or the end: the work happens in the reader's and the pumps' threads."""
+        """Until a signal, an error or the end: the work happens in the link reader's thread (and a camera's)."""
         while not self.stop.wait(0.5):
             pass
 

@@ -107,14 +107,14 @@ class Inbox:
     """Samples of several subscribers for a thread that already waits on a file descriptor (the vehicle
     bridge's link reader): each subscriber's callback appends to a bounded deque and, when the thread has not
     been woken yet, writes one byte to a pipe the thread polls with its own descriptors. One Python thread
-    then serves the link and every subscription, instead of one thread per subscription (each wake-up of a
-    pump is a GIL hand-over: the bridge's CPU halved, bench/vehicle_bridge.py).
+    then serves the link and every subscription, instead of a pump thread per subscription handing each
+    sample on (one vehicle's bridge: 10.1 -> 9.6 % of a core by this alone, bench/vehicle_bridge.py).
 
-    The callback runs on Zenoh's receive thread and so takes the GIL — the cost ``wire.channel``'s channels
-    avoid. It is for a process whose only Python work is this thread's short handlers: the callback then
-    waits for the GIL at most one handler's length and never for anything else (a full deque drops its
-    oldest sample, a full pipe means a wake-up is already due). A process with long Python work uses
-    channels.
+    The callback is a Python callable, which zenoh-python runs in a Python thread of its own per
+    subscriber (the default "indirect" callback), so Zenoh's network threads never wait for the GIL; the
+    callback itself never blocks (a full deque drops its oldest sample, a full pipe means a wake-up is
+    already due). What it costs is a thread hand-over per sample, as a pump does: the gain is the handlers
+    running in the one thread that polls.
     """
 
     def __init__(self, depth: int = 16):
