@@ -3,6 +3,7 @@
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +153,47 @@ def test_seq_publisher_numbers_every_put():
         assert done.wait(10)
         sub.undeclare()
     assert got == [(1, "mavswarm.v1.Clock"), (2, "mavswarm.v1.Clock"), (3, "mavswarm.v1.Clock")]
+
+
+def _call_yielding(callback, n):
+    for k in range(n):
+        callback(k)
+        if k % 7 == 0:
+            time.sleep(0)  # let the other threads run here too
+
+
+def test_inbox_never_loses_a_wake_up():
+    """Two threads call the Inbox's callbacks as fast as they can while this one polls and drains: once they
+    are done, every sample not yet handled still has the descriptor readable. (An Inbox that skipped the
+    byte while a wake-up seemed due lost one in about one round of six here, and the bridge then never
+    saw its agent's setpoints again.)"""
+    import select
+
+    from wire.channel import Inbox
+
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # hand the GIL over as often as possible, to interleave the threads finely
+    try:
+        for _ in range(40):
+            inbox = Inbox(depth=10_000)
+            got = []
+            callbacks = [inbox.callback(got.append), inbox.callback(got.append)]
+            producers = [threading.Thread(target=_call_yielding, args=(cb, 300)) for cb in callbacks]
+            poller = select.poll()
+            poller.register(inbox.fd, select.POLLIN)
+            for t in producers:
+                t.start()
+            while any(t.is_alive() for t in producers):
+                if poller.poll(1):
+                    inbox.drain()
+            for t in producers:
+                t.join()
+            while len(got) < 600:
+                assert poller.poll(0), f"{600 - len(got)} samples waiting and no wake-up due"
+                inbox.drain()
+            inbox.close()
+    finally:
+        sys.setswitchinterval(switch)
 
 
 def test_inbox_serves_several_subscriptions_in_the_polling_thread():

@@ -105,9 +105,8 @@ class Pump:
 
 class Inbox:
     """Samples of several subscribers for a thread that already waits on a file descriptor (the vehicle
-    bridge's link reader): each subscriber's callback appends to a bounded deque and, when the thread has not
-    been woken yet, writes one byte to a pipe the thread polls with its own descriptors. One Python thread
-    then serves the link and every subscription, instead of a pump thread per subscription handing each
+    bridge's link reader): each subscriber's callback appends to a bounded deque and writes one byte to a
+    pipe the thread polls with its own descriptors. One Python thread then serves the link and every subscription, instead of a pump thread per subscription handing each
     sample on (one vehicle's bridge: 10.1 -> 9.6 % of a core by this alone, bench/vehicle_bridge.py).
 
     The callback is a Python callable, which zenoh-python runs in a Python thread of its own per
@@ -123,7 +122,6 @@ class Inbox:
         os.set_blocking(self._w, False)
         self.depth = depth
         self._items: collections.deque = collections.deque(maxlen=depth)  # full: append drops the oldest
-        self._signalled = False
         self._closed = False
         self._wake_lock = threading.Lock()  # a late callback never writes to a descriptor closed (and reused)
         self.dropped = 0
@@ -136,22 +134,24 @@ class Inbox:
             if len(items) >= depth:  # (the count may miss one that a concurrent drain took meanwhile)
                 self.dropped += 1
             items.append((handler, sample))
-            if not self._signalled:
-                self._signalled = True
-                with self._wake_lock:
-                    if not self._closed:
-                        try:
-                            os.write(self._w, b"\0")
-                        except BlockingIOError:  # full: the reader is woken anyway
-                            pass
+            # a byte for every sample, written after the append: whichever drain reads it either finds the
+            # sample or is followed by a wake-up for it. (Skipping the write while a wake-up "is due" lost
+            # wake-ups: a drain could clear that flag, read the byte of a sample it then handled, and leave
+            # a later sample's callback believing the byte it needed was still in the pipe.)
+            with self._wake_lock:
+                if not self._closed:
+                    try:
+                        os.write(self._w, b"\0")
+                    except BlockingIOError:  # full: the reader is woken anyway
+                        pass
 
         return on_sample
 
     def drain(self) -> int:
         """Run the handler of every waiting sample, in arrival order, in the calling thread; how many ran."""
-        self._signalled = False
         try:
-            os.read(self.fd, 4096)
+            while len(os.read(self.fd, 4096)) == 4096:  # every byte written before now: one read or a few
+                pass
         except BlockingIOError:
             pass
         n = 0
