@@ -22,7 +22,7 @@ run: $(STAMP)
 	$(BIN)/mavswarm run $(ARGS)
 
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -m "not slow" --durations=15 $(PYTEST_ARGS)
 
 test-slow: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q -m slow $(PYTEST_ARGS)
