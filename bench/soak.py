@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lockstep_rtf import ROOT, cpu_model, cpu_times, steal_percent  # noqa: E402
 
 SUMMARY = re.compile(r"^=*\s*(\d+ (passed|failed).*?)\s*=*$")
+RUNNING: set[subprocess.Popen] = set()  # the suites running now (stopped, with all they started, on Ctrl-C)
 
 
 def one(k: int, rev: str, keep: Path) -> tuple[int, bool, str, float, float]:
@@ -40,15 +41,18 @@ def one(k: int, rev: str, keep: Path) -> tuple[int, bool, str, float, float]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
     with open(log, "w") as f:
         # a session of its own: the suite and everything it started go when this script is stopped
-        r = subprocess.run(["make", "test"], cwd=work / "repo", stdout=f, stderr=subprocess.STDOUT, env=env,
-                           start_new_session=True)
+        p = subprocess.Popen(["make", "test"], cwd=work / "repo", stdout=f, stderr=subprocess.STDOUT, env=env,
+                             start_new_session=True)
+        RUNNING.add(p)
+        p.wait()
+        RUNNING.discard(p)
     wall, steal = time.monotonic() - t0, steal_percent(before, cpu_times())
     summary = ""
     for line in log.read_text(errors="replace").splitlines():
         m = SUMMARY.match(line.strip())
         if m:
             summary = m.group(1)
-    passed = r.returncode == 0
+    passed = p.returncode == 0
     shutil.rmtree(work, ignore_errors=True)
     if passed:
         log.unlink()
@@ -71,11 +75,25 @@ def main() -> None:
     print(f"# make test x{args.runs} ({args.parallel} at a time), fresh clones of {rev[:10]}; {cpu_model()}, "
           f"{os.cpu_count()} CPUs; failing logs in {keep}", flush=True)
     results = []
-    with ThreadPoolExecutor(args.parallel) as pool:
+    pool = ThreadPoolExecutor(args.parallel)
+    try:
         for k, passed, summary, wall, steal in pool.map(lambda k: one(k, rev, keep), range(1, args.runs + 1)):
             results.append(passed)
             print(f"run {k}: {'passed' if passed else 'FAILED'} — {summary or 'no pytest summary'} — "
                   f"{wall / 60:.1f} min, steal {steal:.1f} %" + ("" if passed else f" — log {keep}/run{k}.log"), flush=True)
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in list(RUNNING):  # each suite's session: make, pytest and every process a test started
+            try:
+                os.killpg(p.pid, signal.SIGINT)  # pytest tears its fixtures down (namespaces, processes)
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        print(f"# stopped: {sum(results)} of {len(results)} finished runs passed", flush=True)
+        os._exit(130)
+    pool.shutdown()
     print(f"# {sum(results)} of {len(results)} passed")
     sys.exit(0 if all(results) else 1)
 

@@ -129,6 +129,8 @@ class RunObserver:
             "agent_step_us_p99": None if not step.size else round(float(np.percentile(step, 99)), 1),
             "mavswarm_version": __version__,
             "world_malformed_setpoints": None if self.clock is None else int(self.clock.rx_malformed),
+            # realtime: how much wall time the world fell behind and gave up (0 on a host that kept up)
+            "realtime_slipped_s": None if mode != "realtime" else round(self.clock.slipped_s, 3),
             "agent_malformed_frames": int(sum(self.agent_malformed.values())),
         })
         if self.scenario.sensors.mode == "images":
@@ -142,7 +144,7 @@ class RunObserver:
         """MAVLink mode: the bridges' counters, summed, and each bridge's own (from its last VehicleStatus)."""
         vs = [self.vehicles[i] for i in sorted(self.vehicles)]
         fields = ("mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign",
-                  "frames_published", "frames_unpaired", "setpoints_sent", "setpoints_rejected")
+                  "frames_published", "frames_unpaired", "setpoints_sent", "setpoints_rejected", "holds")
         out: dict = {f"vehicle_{f}" if not f.startswith("mavlink") else f: int(sum(getattr(v, f) for v in vs)) for f in fields}
         out["vehicle_frame_age_p99_ms"] = round(max(v.frame_age_p99_ms for v in vs), 2)
         out["vehicles"] = {str(v.agent_id): {"system_id": v.system_id, "flavour": v.flavour, "phase": v.phase,

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from tests.conftest import fly, leftover, newest, start_router
+from tests.conftest import MAVSWARM, ROOT, fly, free_port, leftover, newest, start_router
 from wire import codec, keys, pb, zconf
 
 
@@ -172,23 +172,74 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path,
     assert [f.tick for f in frames[1:]] == ([1, 0] + list(range(2, 15)) if pipeline else list(range(15)))
 
 
-def test_mavlink_vehicles_fly_with_bridges(tmp_path, namespace):
+def _statuses(mcap_path: Path) -> list[pb.VehicleStatus]:
+    from mcap.reader import make_reader
+
+    out = []
+    with open(mcap_path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic.endswith("/status") and "/vehicle/" in channel.topic:
+                out.append(pb.VehicleStatus.FromString(message.data))
+    return out
+
+
+def test_mavlink_vehicles_fly_with_bridges_through_a_stalled_world(tmp_path, namespace):
     """`mavswarm run --vehicles mavlink`: the world as 3 PX4-like autopilots, a vehicle bridge and an agent
     per MAV: they take off, the agents fly them, nothing collides, and the bridges' MAVLink counters reach
-    metrics.json and the recording."""
+    metrics.json and the recording. During the take-off the world is stopped for 0.8 s (SIGSTOP, as a
+    starved host would): the bridges stream their take-off setpoints on, and the world does not run the
+    lost time in a burst that its own autopilots would take for an offboard loss — a vehicle taken from
+    its bridge for good, as CI once saw on a loaded machine — but gives it up and reports it as slipped."""
     from mcap.reader import make_reader
 
     out = tmp_path / "mav"
-    fly(out, namespace, "--scenario", "exp4", "--agents", "3", "--duration", "15", "--vehicles", "mavlink")
+    port = free_port()
+    run = subprocess.Popen(MAVSWARM + ["run", "--scenario", "exp4", "--agents", "3", "--duration", "15", "--vehicles",
+                                       "mavlink", "--out", str(out), "--namespace", namespace, "--quiet",
+                                       "--listen", f"tcp/127.0.0.1:{port}"],
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        statuses: queue.Queue = queue.Queue()
+        conf = zconf.make_config("client", connect=[f"tcp/127.0.0.1:{port}"])
+        conf.insert_json5("connect/timeout_ms", "120000")  # the launcher's router may not listen yet: wait for it
+        climbing: set[int] = set()
+        with zenoh.open(conf) as s:
+            sub = s.declare_subscriber(f"{namespace}/vehicle/*/status", lambda sample: statuses.put(sample.payload.to_bytes()))
+            while len(climbing) < 3:  # every bridge says it takes off (its status, twice a second)
+                st = pb.VehicleStatus.FromString(statuses.get(timeout=120))
+                assert st.phase != "pilot", f"vehicle {st.agent_id} taken from its bridge: {st.detail}"
+                if st.phase in ("taking_off", "flying"):
+                    climbing.add(st.agent_id)
+            sub.undeclare()
+        world = [int(line.split()[0]) for line in subprocess.run(["pgrep", "-af", namespace], capture_output=True,
+                                                                   text=True).stdout.splitlines()
+                 if " world " in f" {line} " and "pgrep" not in line]
+        assert len(world) == 1, world
+        os.kill(world[0], signal.SIGSTOP)
+        try:
+            time.sleep(0.8)  # the stall itself (nothing is waited for here)
+        finally:
+            os.kill(world[0], signal.SIGCONT)
+        _, err = run.communicate(timeout=240)
+        assert run.returncode == 0, err[-2000:]
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
     m = json.loads((out / "metrics.json").read_text())
     assert m["mode"] == "realtime" and m["collisions"] == 0 and m["final_components"] == 1
     assert m["min_pair_distance_m"] > 0.5
     assert m["localization_rmse_m"] is not None and m["localization_rmse_m"] < 0.1
+    assert m["realtime_slipped_s"] >= 0.5  # the stall, given up rather than caught up
     assert set(m["vehicles"]) == {"0", "1", "2"}
-    for v in m["vehicles"].values():
-        assert v["flavour"] == "px4" and v["mavlink_rx"] > 300 and v["mavlink_malformed"] == 0
-        assert v["frames_published"] > 300 and v["setpoints_sent"] > 100 and v["setpoints_rejected"] == 0
+    for v in m["vehicles"].values():  # (the message: each bridge's last status, what it did and why)
+        assert v["flavour"] == "px4" and v["mavlink_rx"] > 300 and v["mavlink_malformed"] == 0, v
+        assert v["frames_published"] > 300 and v["setpoints_sent"] > 100 and v["setpoints_rejected"] == 0, v
     assert m["mavlink_rx"] == sum(v["mavlink_rx"] for v in m["vehicles"].values())
+    # no bridge ever found its vehicle taken from it (an offboard-loss failsafe reads as a pilot's mode change)
+    phases = {(st.agent_id, st.phase) for st in _statuses(out / "run.mcap")}
+    assert not {p for _, p in phases} & {"pilot", "waiting_pilot"}, phases
+    assert {i for i, p in phases if p == "flying"} == {0, 1, 2}
     with open(out / "run.mcap", "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     for i in range(3):

@@ -2,7 +2,7 @@
 `mavswarm host` with its own router, secured by the configs `mavswarm deploy render` wrote.
 
 The world and the recorder run on host 1, agents 0-4 on host 2 and 5-9 on host 3. The addresses are the
-benchmarking range 198.18.0.0/24 on a bridge this test creates and deletes; nothing leaves the machine.
+benchmarking range 198.18.0.0/15 (a /24 of it no interface here uses) on a bridge this test creates and deletes; nothing leaves the machine.
 Where namespaces cannot be made (not root, no CAP_NET_ADMIN) the tests skip and say why."""
 
 from __future__ import annotations
@@ -22,7 +22,17 @@ from mcap.reader import make_reader
 from tests.conftest import Procs, run_cli
 from wire.gen.mavswarm.v1 import messages_pb2 as pb
 
-SUBNET = "198.18.0"
+def _subnet(tag: str) -> str:
+    """A /24 of 198.18.0.0/15 that no interface here has an address in (two suites side by side, or what a
+    killed run left, would otherwise share the bridge's address and route)."""
+    used = _ip("-o", "-4", "addr", "show").stdout
+    start = int(tag, 16) % 512
+    for k in range(512):
+        n = (start + k) % 512
+        prefix = f"198.{18 + n // 256}.{n % 256}"
+        if f" {prefix}." not in used:
+            return prefix
+    raise RuntimeError("no free /24 in 198.18.0.0/15")
 
 
 def _ip(*args: str) -> subprocess.CompletedProcess:
@@ -30,19 +40,21 @@ def _ip(*args: str) -> subprocess.CompletedProcess:
 
 
 class Net:
-    """Namespaces ms<tag>1..N with eth0 = 198.18.0.k, bridged in the root namespace (198.18.0.254)."""
+    """Namespaces ms<tag>1..N with eth0 = <subnet>.k, bridged in the root namespace (<subnet>.254), the
+    subnet a free /24 of the benchmarking range 198.18.0.0/15."""
 
     def __init__(self, hosts: int):
         self.tag = uuid.uuid4().hex[:4]
+        self.subnet = _subnet(self.tag)
         self.names = [f"ms{self.tag}{k}" for k in range(1, hosts + 1)]
         self.bridge = f"msb{self.tag}"
         self.made: list[str] = []
 
     def address(self, k: int) -> str:
-        return f"{SUBNET}.{k}"
+        return f"{self.subnet}.{k}"
 
     def up(self) -> None:
-        steps = [("link", "add", self.bridge, "type", "bridge"), ("addr", "add", f"{SUBNET}.254/24", "dev", self.bridge),
+        steps = [("link", "add", self.bridge, "type", "bridge"), ("addr", "add", f"{self.subnet}.254/24", "dev", self.bridge),
                  ("link", "set", self.bridge, "up")]
         for args in steps:
             self._do(*args)

@@ -31,13 +31,14 @@ class Harness:
         self.bridge = Bridge(BridgeConfig(0, **cfg), self.conn, 0.0)
         self.sent: list = []  # what the bridge sent, decoded again
         self.silent = False  # the autopilot stops talking (a cut link)
+        self.lag = 0.0  # how far the bridge's clock is ahead of the simulation's (the world stalled this long)
 
     def step(self, setpoint_enu=None, detections=True) -> list[pb.SensorFrame]:
         sim, fleet, b = self.sim, self.fleet, self.bridge
         fleet.receive(sim.t)
         fleet.control(sim, sim.t)
         sim.advance()
-        t = sim.t
+        t = sim.t + self.lag
         if not self.silent:
             fleet.telemetry(sim, t)
         while True:  # as vehicle.node.LinkReader reads the link
@@ -56,6 +57,14 @@ class Harness:
             b.on_detections(det, t)
         b.poll(t)
         return b.take_frames()
+
+    def stall_world(self, seconds: float) -> None:
+        """The world stops (a starved or stopped process) while the bridge's clock runs on: the bridge polls,
+        streams and retries into a link nobody reads, for ``seconds``."""
+        dt = 1.0 / self.sc.run.sensor_rate_hz
+        for _ in range(round(seconds / dt)):
+            self.lag += dt
+            self.bridge.poll(self.sim.t + self.lag)
 
     def run_until(self, cond, max_s=30.0, **kw):
         for _ in range(int(max_s * self.sc.run.sensor_rate_hz)):
@@ -164,7 +173,9 @@ def test_target_vector_in_the_body_frame():
 def test_agent_silence_commands_hold_and_setpoints_resume_flight(px4):
     h = px4
     fly(h)
+    assert h.bridge.counters.holds == 0
     h.run_until(lambda: h.bridge.phase == "holding", max_s=2.0)  # no setpoint for 0.5 s
+    assert h.bridge.counters.holds == 1 and h.bridge.status(h.sim.t).holds == 1
     h.run_until(lambda: h.ap.custom_mode == PX4.hold_mode, max_s=1.0)
     h.run_until(lambda: h.bridge.mode_name() == "AUTO_LOITER", max_s=1.5)  # its next heartbeat says so
     held = local_position(h).copy()
@@ -172,7 +183,25 @@ def test_agent_silence_commands_hold_and_setpoints_resume_flight(px4):
         h.step()
     assert np.linalg.norm(local_position(h) - held) < 0.2  # it holds instead of repeating an acceleration
     h.run_until(lambda: h.ap.custom_mode == PX4.offboard_mode, max_s=2.0, setpoint_enu=(0.0, 0.0, 0.0))
-    assert h.bridge.phase == "flying"
+    assert h.bridge.phase == "flying" and h.bridge.counters.holds == 1
+
+
+@pytest.mark.parametrize("phase", ["set_mode", "arming", "taking_off"])
+@pytest.mark.parametrize("stall_s", [0.5, 0.95, 1.2, 1.7])
+def test_a_stalled_autopilot_is_not_taken_for_a_pilot(px4, phase, stall_s):
+    """The autopilot's process stalls (its link unread, its heartbeat late) while the bridge starts it up:
+    the commands it then answers all at once, and the heartbeats sent before them, must not read as a
+    pilot's mode change or disarm (0.95 s in set_mode did, when the settling counted from the mode command
+    alone and on the wall clock: the last heartbeat predated the arm just acknowledged); and a stall long
+    enough to count as a lost link (1 s) must not strand the start-up step whose ACK came meanwhile (1.2
+    and 1.7 s did: the bridge waited in 'arming' for ever)."""
+    h = px4
+    h.run_until(lambda: h.bridge.phase == phase, max_s=20.0, setpoint_enu=(0.0, 0.0, 0.0))
+    h.stall_world(stall_s)
+    h.run_until(lambda: h.bridge.phase == "flying", max_s=20.0, setpoint_enu=(0.0, 0.0, 0.0))
+    for _ in range(60):
+        h.step(setpoint_enu=(0.0, 0.0, 0.0))
+    assert h.bridge.phase == "flying", h.bridge.detail
 
 
 def test_a_pilots_mode_change_stops_the_bridge_commanding(px4):

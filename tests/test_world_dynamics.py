@@ -141,3 +141,29 @@ def test_compiled_physics_matches_the_numpy_reference(motor_tau):
         assert np.allclose(getattr(fast.vs, name), getattr(ref.vs, name), rtol=0, atol=1e-7), name
     for name in ("x_d", "v_d", "hold"):
         assert np.allclose(getattr(fast.ap, name), getattr(ref.ap, name), rtol=0, atol=1e-7), name
+
+
+class _FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_realtime_schedule_catches_up_jitter_and_slips_past_a_stall():
+    """world.node.FrameSchedule on an injected clock: frames are due every dt from the start; a lag up to
+    max_lag is caught up (frames due at once until the world is on time again), a longer one is not — the
+    schedule slips by it and says so, so no burst of simulated time follows a stall."""
+    from world.node import FrameSchedule
+
+    clock = _FakeClock()
+    s = FrameSchedule(0.1, max_lag=0.25, clock=clock)
+    assert s.due(1) == pytest.approx(100.1) and s.due(5) == pytest.approx(100.5)
+    clock.t = 100.52  # frame 3 is 0.22 s late: caught up, not slipped
+    assert s.due(3) == pytest.approx(100.3) and s.due(4) == pytest.approx(100.4) and s.slips == 0
+    clock.t = 101.5  # frame 6 (due 100.6) is 0.9 s late: a stall
+    assert s.due(6) == pytest.approx(101.5) and s.slips == 1 and s.slipped_s == pytest.approx(0.9)
+    assert s.due(7) == pytest.approx(101.6)  # the schedule goes on from the slip: no burst of frames
+    clock.t = 101.6
+    assert s.due(7) == pytest.approx(101.6) and s.slips == 1

@@ -70,6 +70,7 @@ class Counters:
     setpoints_rejected: int = 0
     unpaired: int = 0  # camera frames sent without telemetry of their instant (it came too late)
     dropped: int = 0  # messages from the autopilot lost on the link (sequence gaps)
+    holds: int = 0  # times the agent fell silent in flight and the vehicle was told to hold
 
 
 @dataclass
@@ -89,6 +90,7 @@ class Telemetry:
     custom_mode: int | None = None
     landed_state: int = mav2.MAV_LANDED_STATE_UNDEFINED
     heartbeat_rx: float = -math.inf
+    heartbeats: int = 0  # received so far
     any_rx: float = -math.inf  # newest message of any kind from the autopilot
     # the last samples, to pair a camera frame with the state of its instant:
     # attitude (time_boot_ms, q_wxyz body FRD -> local NED, rates FRD, rx time), position (ms, p_ned, v_ned, rx)
@@ -142,6 +144,7 @@ class Bridge:
         self.pending: _Pending | None = None
         self.expected_mode: int | None = None
         self.mode_cmd_at = -math.inf
+        self.mode_cmd_hb = 0  # heartbeats received when the last mode or arm command went out
         self.last_hb_sent = -math.inf
         self.last_stream = -math.inf
         self.sp_ned: tuple[float, float, float] | None = None  # newest agent acceleration, NED [m/s^2]
@@ -182,10 +185,16 @@ class Bridge:
         p = tuple(params) + (0.0,) * (7 - len(params))
         self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, command, 0, *p))
         self.pending = _Pending(command, p, what, now)
+        self._changes_state(command, now)
+
+    def _changes_state(self, command: int, now: float) -> None:
+        """A command that changes what the heartbeat reports went out (or out again): until it settled, a
+        heartbeat that disagrees may predate it (see _check_pilot)."""
+        if command in (mav2.MAV_CMD_DO_SET_MODE, mav2.MAV_CMD_COMPONENT_ARM_DISARM):
+            self.mode_cmd_at, self.mode_cmd_hb = now, self.tm.heartbeats
 
     def _set_mode(self, mode: int, what: str, now: float) -> None:
         self.expected_mode = mode
-        self.mode_cmd_at = now
         self._command(mav2.MAV_CMD_DO_SET_MODE, self.fl.set_mode_params(mode), what, now)
 
     def mode_name(self) -> str:
@@ -293,10 +302,12 @@ class Bridge:
         tm.armed = bool(msg.base_mode & mav2.MAV_MODE_FLAG_SAFETY_ARMED)
         tm.custom_mode = msg.custom_mode
         tm.heartbeat_rx = now
+        tm.heartbeats += 1
         if not self.link_ok:
             self.link_ok = True
             if self.phase == "link_lost":
                 self._set_phase(self._phase_before_loss, now, "link back")
+                self._redo_startup_step(now)
         if self.phase == "connecting":
             self.conn.mav.srcSystem = self.sysid
             self._set_phase("configuring", now, f"{self.fl.name} autopilot, system {self.sysid}")
@@ -498,6 +509,18 @@ class Bridge:
         elif self.phase == "takeoff_cmd" and acked == mav2.MAV_CMD_NAV_TAKEOFF:
             self._set_phase("taking_off", now, f"climbing to {self.cfg.takeoff_altitude_m:g} m")
 
+    def _redo_startup_step(self, now: float) -> None:
+        """The link came back in a start-up step that waits for a COMMAND_ACK: the command may have been
+        lost, or answered while the link was down (an ACK then has no step to advance), so it goes again —
+        each is harmless to repeat (a mode already set, a vehicle already armed or climbing)."""
+        fl = self.fl
+        if self.phase == "set_mode":
+            self._set_mode(fl.offboard_mode, "mode change to " + mode_name(fl.name, fl.offboard_mode), now)
+        elif self.phase == "arming":
+            self._command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "arming", now)
+        elif self.phase == "takeoff_cmd":
+            self._command(mav2.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, self.cfg.takeoff_altitude_m), "take-off", now)
+
     def _resume(self, now: float) -> None:
         """Agent setpoints came back while holding: fly again (PX4 needs them streaming before OFFBOARD)."""
         if self.fl.name == "px4":
@@ -510,7 +533,10 @@ class Bridge:
         """Someone else changed the mode or disarmed the vehicle: stop commanding it."""
         if self.phase not in ("taking_off", "flying", "holding") or self.expected_mode is None:
             return
-        if now - self.mode_cmd_at < MODE_SETTLE_S:
+        # after our own mode or arm command, the heartbeat may still show the state before it: judge only once
+        # it had time to settle and two heartbeats came since (wall time alone is not enough: an autopilot
+        # that stalled answers late, and its heartbeats of before the command keep arriving after it)
+        if now - self.mode_cmd_at < MODE_SETTLE_S or self.tm.heartbeats - self.mode_cmd_hb < 2:
             return
         tm = self.tm
         if tm.custom_mode != self.expected_mode or not tm.armed:
@@ -545,6 +571,7 @@ class Bridge:
                 self._fail(f"{p.what}: no COMMAND_ACK after {COMMAND_TRIES} tries")
             self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, p.command, p.tries, *p.params))
             p.sent_at, p.tries = now, p.tries + 1
+            self._changes_state(p.command, now)
         if self.phase == "configuring":
             if self.telemetry_source == "odometry?" and now - self.t_intervals > 1.0:
                 self._fall_back_to_attitude_and_position(now, "no ODOMETRY within 1 s")
@@ -603,6 +630,7 @@ class Bridge:
 
     def _hold(self, now: float) -> None:
         self._set_phase("holding", now, f"no agent setpoint for {self.cfg.setpoint_timeout_s:g} s: holding position")
+        self.counters.holds += 1
         self._set_mode(self.fl.hold_mode, "mode change to " + mode_name(self.fl.name, self.fl.hold_mode), now)
         self.pending = None  # best effort: a vehicle that refuses holds by its own offboard-loss failsafe
 
@@ -620,7 +648,7 @@ class Bridge:
                               mavlink_rx=c.rx, mavlink_tx=c.tx, mavlink_malformed=c.malformed, mavlink_foreign=c.foreign,
                               frames_published=c.frames, setpoints_sent=c.setpoints_sent,
                               setpoints_rejected=c.setpoints_rejected, detail=self.detail,
-                              frames_unpaired=c.unpaired)
+                              frames_unpaired=c.unpaired, holds=c.holds)
         st.mavlink_dropped = c.dropped
         st.header.stamp_ns = int(round(self.tm.att_ms * 1e6))
         st.header.frame_id = f"mav{self.cfg.agent_id}/base_link"

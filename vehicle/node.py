@@ -291,7 +291,7 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
         c = node.bridge.counters
         print(f"vehicle {cfg.agent_id}: phase {st.phase}, mode {st.autopilot_mode or '-'}; MAVLink in {c.rx}, out {c.tx}, "
               f"malformed {c.malformed}, other systems {c.foreign}, lost {st.mavlink_dropped}; frames {c.frames}, "
-              f"setpoints sent {c.setpoints_sent}, rejected {c.setpoints_rejected}; frame age p50 "
+              f"setpoints sent {c.setpoints_sent}, rejected {c.setpoints_rejected}, holds {c.holds}; frame age p50 "
               f"{st.frame_age_p50_ms:.2f} ms, p99 {st.frame_age_p99_ms:.2f} ms, unpaired {c.unpaired}; "
               f"cpu {st.cpu_s:.2f} s in {st.connected_s:.1f} s", file=sys.stderr)
     conn.close()

@@ -33,6 +33,7 @@ from world.sim import AgentSensors, Contact, WorldSim
 
 log = logging.getLogger("mavswarm.world")
 WAKE_S = 0.05  # [s] lockstep: longest wait for a setpoint before liveliness and re-sends are looked at
+MAX_LAG_S = 0.1  # [s] realtime: how far behind the wall clock the world catches up; beyond, the schedule slips
 
 
 @dataclass
@@ -53,6 +54,8 @@ class WorldStats:
     latency_s: list[float] = field(default_factory=list)
     frames_sent: int = 0
     frames_answered: int = 0  # setpoints answering a frame no earlier setpoint of that agent answered
+    slips: int = 0  # realtime: times the world fell more than MAX_LAG_S behind and its schedule slipped
+    slipped_s: float = 0.0  # the wall time given up so [s]
 
     def latency_line(self) -> str:
         if not self.latency_s:
@@ -61,6 +64,32 @@ class WorldStats:
         skipped = 100.0 * (1.0 - self.frames_answered / max(self.frames_sent, 1))
         return (f"; realtime: frame -> setpoint p50 {p50:.2f} ms, p99 {p99:.2f} ms, frames answered "
                 f"{self.frames_answered} of {self.frames_sent} ({skipped:.2f} % unanswered)")
+
+
+class FrameSchedule:
+    """Realtime: when frame ``tick`` is due on the wall clock — ``start + tick * dt`` — where the world
+    catches up a lag of at most ``max_lag`` by running frames back to back. A world that fell further
+    behind (a stalled or starved process) does not: the schedule slips, the frame is due now, and the
+    slip is counted. Catching up a long stall would run seconds of simulated time in a burst that the
+    processes outside — agents, vehicle bridges, on the wall clock — cannot follow: an autopilot would see
+    no setpoint for the length of the burst and trip its offboard-loss failsafe, a world-side hiccup
+    passed on as a vehicle's. ``clock`` is injected for tests."""
+
+    def __init__(self, dt: float, max_lag: float = MAX_LAG_S, clock=time.monotonic):
+        self.dt, self.max_lag, self.clock = dt, max_lag, clock
+        self.start = clock()
+        self.slips, self.slipped_s = 0, 0.0
+
+    def due(self, tick: int) -> float:
+        """The wall time frame ``tick`` is due (now or later when the world is on time or catching up)."""
+        due, now = self.start + tick * self.dt, self.clock()
+        lag = now - due
+        if lag > self.max_lag:
+            self.start += lag
+            self.slips += 1
+            self.slipped_s += lag
+            return now
+        return due
 
 
 def _vec(v: pb.Vector3, a: np.ndarray) -> None:
@@ -271,6 +300,7 @@ class WorldNode:
         clock.collisions = sim.collisions
         clock.rx_malformed = self.stats.rx_malformed
         clock.agents_alive = len(self.alive)
+        clock.slipped_s = self.stats.slipped_s
         self.pub_clock.put(clock)
         if sim.tick % self.scene_every == 0:
             self.trail.append(sim.vs.x.copy())
@@ -449,8 +479,7 @@ class WorldNode:
             st.physics_cpu_s += time.thread_time() - c2
 
     def _realtime(self, n_ticks: int) -> None:
-        dt = self.sim.dt_frame
-        start = time.monotonic()
+        schedule = FrameSchedule(self.sim.dt_frame)
         while self.sim.tick < n_ticks and not self.stop.is_set():
             self._poll(None)
             self._publish_state()
@@ -458,7 +487,8 @@ class WorldNode:
             self._after_advance(*self.sim.advance())
             # until the next frame is due, take each setpoint as it arrives (it acts from the next
             # integration on, as before): its arrival time is the latency an agent's answer took
-            deadline = start + self.sim.tick * dt
+            deadline = schedule.due(self.sim.tick)
+            self.stats.slips, self.stats.slipped_s = schedule.slips, schedule.slipped_s
             while not self.stop.is_set():
                 left = deadline - time.monotonic()
                 if left <= 0:
@@ -476,8 +506,7 @@ class WorldNode:
         opt = self.mavlink
         fleet = self.fleet = MavlinkFleet(self.sc, flavour(opt.flavour), opt.host, opt.remote_base, opt.signing_key)
         log.info("MAVLink fleet (%s): vehicle i sends to %s:%d + i", opt.flavour, opt.host, opt.remote_base)
-        dt = self.sim.dt_frame
-        start = time.monotonic()
+        schedule = FrameSchedule(self.sim.dt_frame)
         all_agents = set(range(self.n))
         try:
             fleet.telemetry(self.sim, self.sim.t)
@@ -492,7 +521,8 @@ class WorldNode:
                     for text in v.events:
                         self._event(pb.EVENT_KIND_AUTOPILOT, [v.index], detail=text)
                     v.events.clear()
-                delay = start + self.sim.tick * dt - time.monotonic()
+                delay = schedule.due(self.sim.tick) - time.monotonic()
+                self.stats.slips, self.stats.slipped_s = schedule.slips, schedule.slipped_s
                 if delay > 0:
                     self.stop.wait(delay)
         finally:
@@ -539,7 +569,8 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
             f"physics {1e3 * stats.physics_s / max(stats.ticks, 1):.2f} ms; "
             f"cpu per tick: publish {1e3 * stats.publish_cpu_s / max(stats.ticks, 1):.2f} ms, "
             f"wait {1e3 * stats.wait_cpu_s / max(stats.ticks, 1):.2f} ms, physics {1e3 * stats.physics_cpu_s / max(stats.ticks, 1):.2f} ms"
-            + (stats.latency_line() if node.mode == "realtime" else ""),
+            + (stats.latency_line() if node.mode == "realtime" else "")
+            + (f"; behind the wall clock: slipped {stats.slipped_s:.2f} s in {stats.slips} slips" if node.mode == "realtime" else ""),
             file=sys.stderr,
         )
         return 130 if node.stop.is_set() else 0

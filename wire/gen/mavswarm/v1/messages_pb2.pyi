@@ -83,7 +83,7 @@ class Quaternion(_message.Message):
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., w: _Optional[float] = ...) -> None: ...
 
 class Clock(_message.Message):
-    __slots__ = ("header", "tick", "mode", "rtf", "duration_s", "collisions", "rx_malformed", "agents_alive")
+    __slots__ = ("header", "tick", "mode", "rtf", "duration_s", "collisions", "rx_malformed", "agents_alive", "slipped_s")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
@@ -92,6 +92,7 @@ class Clock(_message.Message):
     COLLISIONS_FIELD_NUMBER: _ClassVar[int]
     RX_MALFORMED_FIELD_NUMBER: _ClassVar[int]
     AGENTS_ALIVE_FIELD_NUMBER: _ClassVar[int]
+    SLIPPED_S_FIELD_NUMBER: _ClassVar[int]
     header: Header
     tick: int
     mode: ClockMode
@@ -100,7 +101,8 @@ class Clock(_message.Message):
     collisions: int
     rx_malformed: int
     agents_alive: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., tick: _Optional[int] = ..., mode: _Optional[_Union[ClockMode, str]] = ..., rtf: _Optional[float] = ..., duration_s: _Optional[float] = ..., collisions: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., agents_alive: _Optional[int] = ...) -> None: ...
+    slipped_s: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., tick: _Optional[int] = ..., mode: _Optional[_Union[ClockMode, str]] = ..., rtf: _Optional[float] = ..., duration_s: _Optional[float] = ..., collisions: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., agents_alive: _Optional[int] = ..., slipped_s: _Optional[float] = ...) -> None: ...
 
 class TargetDetection(_message.Message):
     __slots__ = ("p_body",)
@@ -241,7 +243,7 @@ class CameraDetections(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., frame: _Optional[int] = ..., neighbours_p_body: _Optional[_Iterable[float]] = ..., obstacles_center_body: _Optional[_Iterable[float]] = ..., obstacles_radius: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class VehicleStatus(_message.Message):
-    __slots__ = ("header", "agent_id", "system_id", "flavour", "phase", "autopilot_mode", "armed", "link_ok", "mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign", "frames_published", "setpoints_sent", "setpoints_rejected", "frame_age_p50_ms", "frame_age_p99_ms", "detail", "frames_unpaired", "cpu_s", "connected_s")
+    __slots__ = ("header", "agent_id", "system_id", "flavour", "phase", "autopilot_mode", "armed", "link_ok", "mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign", "frames_published", "setpoints_sent", "setpoints_rejected", "frame_age_p50_ms", "frame_age_p99_ms", "detail", "frames_unpaired", "cpu_s", "connected_s", "holds")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     SYSTEM_ID_FIELD_NUMBER: _ClassVar[int]
@@ -264,6 +266,7 @@ class VehicleStatus(_message.Message):
     FRAMES_UNPAIRED_FIELD_NUMBER: _ClassVar[int]
     CPU_S_FIELD_NUMBER: _ClassVar[int]
     CONNECTED_S_FIELD_NUMBER: _ClassVar[int]
+    HOLDS_FIELD_NUMBER: _ClassVar[int]
     header: Header
     agent_id: int
     system_id: int
@@ -286,4 +289,5 @@ class VehicleStatus(_message.Message):
     frames_unpaired: int
     cpu_s: float
     connected_s: float
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., system_id: _Optional[int] = ..., flavour: _Optional[str] = ..., phase: _Optional[str] = ..., autopilot_mode: _Optional[str] = ..., armed: _Optional[bool] = ..., link_ok: _Optional[bool] = ..., mavlink_rx: _Optional[int] = ..., mavlink_tx: _Optional[int] = ..., mavlink_dropped: _Optional[int] = ..., mavlink_malformed: _Optional[int] = ..., mavlink_foreign: _Optional[int] = ..., frames_published: _Optional[int] = ..., setpoints_sent: _Optional[int] = ..., setpoints_rejected: _Optional[int] = ..., frame_age_p50_ms: _Optional[float] = ..., frame_age_p99_ms: _Optional[float] = ..., detail: _Optional[str] = ..., frames_unpaired: _Optional[int] = ..., cpu_s: _Optional[float] = ..., connected_s: _Optional[float] = ...) -> None: ...
+    holds: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., system_id: _Optional[int] = ..., flavour: _Optional[str] = ..., phase: _Optional[str] = ..., autopilot_mode: _Optional[str] = ..., armed: _Optional[bool] = ..., link_ok: _Optional[bool] = ..., mavlink_rx: _Optional[int] = ..., mavlink_tx: _Optional[int] = ..., mavlink_dropped: _Optional[int] = ..., mavlink_malformed: _Optional[int] = ..., mavlink_foreign: _Optional[int] = ..., frames_published: _Optional[int] = ..., setpoints_sent: _Optional[int] = ..., setpoints_rejected: _Optional[int] = ..., frame_age_p50_ms: _Optional[float] = ..., frame_age_p99_ms: _Optional[float] = ..., detail: _Optional[str] = ..., frames_unpaired: _Optional[int] = ..., cpu_s: _Optional[float] = ..., connected_s: _Optional[float] = ..., holds: _Optional[int] = ...) -> None: ...
