@@ -84,8 +84,11 @@ def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
     a = run_cli("analyze", str(path), "--out", str(tmp_path / "an"))
     assert a.returncode == 0, a.stderr
     offline = json.loads((tmp_path / "an" / "metrics.json").read_text())
-    for timing in ("wall_s", "rtf"):
-        assert abs(offline.pop(timing) - live.pop(timing)) < 0.5 * live.get("sim_duration_s", 3)
+    # wall_s: two clocks timing the same run agree to a margin any loaded machine meets; rtf is the sim
+    # duration over it in both (a 3 s run at rtf 12 moves by 3 when the two wall times differ by 0.07 s)
+    for m in (offline, live):
+        assert m.pop("rtf") == pytest.approx(m["sim_duration_s"] / m["wall_s"], rel=0.01)
+    assert abs(offline.pop("wall_s") - live.pop("wall_s")) < 0.5 * live.get("sim_duration_s", 3)
     for k in MEMORY_KEYS:  # the launcher's own measurement of its processes, not in the recording
         live.pop(k)
     assert offline == live

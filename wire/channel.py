@@ -106,8 +106,9 @@ class Pump:
 class Inbox:
     """Samples of several subscribers for a thread that already waits on a file descriptor (the vehicle
     bridge's link reader): each subscriber's callback appends to a bounded deque and writes one byte to a
-    pipe the thread polls with its own descriptors. One Python thread then serves the link and every subscription, instead of a pump thread per subscription handing each
-    sample on (one vehicle's bridge: 10.1 -> 9.6 % of a core by this alone, bench/vehicle_bridge.py).
+    pipe the thread polls with its own descriptors. One Python thread then serves the link and every
+    subscription, instead of a pump thread per subscription handing each sample on (one vehicle's bridge:
+    10.1 -> 9.6 % of a core by this alone, bench/vehicle_bridge.py).
 
     The callback is a Python callable, which zenoh-python runs in a Python thread of its own per
     subscriber (the default "indirect" callback), so Zenoh's network threads never wait for the GIL; the
