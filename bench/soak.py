@@ -29,11 +29,13 @@ from lockstep_rtf import ROOT, cpu_model, cpu_times, steal_percent  # noqa: E402
 
 SUMMARY = re.compile(r"^=*\s*(\d+ (passed|failed).*?)\s*=*$")
 RUNNING: set[subprocess.Popen] = set()  # the suites running now (stopped, with all they started, on Ctrl-C)
+CLONES: set[Path] = set()  # their clones (removed on Ctrl-C too)
 
 
 def one(k: int, rev: str, keep: Path) -> tuple[int, bool, str, float, float]:
     """Run k in a fresh clone; (k, passed, the pytest summary line, wall seconds, steal %)."""
     work = Path(tempfile.mkdtemp(prefix=f"soak{k}-"))
+    CLONES.add(work)
     log = keep / f"run{k}.log"
     before, t0 = cpu_times(), time.monotonic()
     subprocess.run(["git", "clone", "-q", str(ROOT), str(work / "repo")], check=True)
@@ -54,6 +56,7 @@ def one(k: int, rev: str, keep: Path) -> tuple[int, bool, str, float, float]:
             summary = m.group(1)
     passed = p.returncode == 0
     shutil.rmtree(work, ignore_errors=True)
+    CLONES.discard(work)
     if passed:
         log.unlink()
     return k, passed, summary, wall, steal
@@ -91,6 +94,8 @@ def main() -> None:
                 os.killpg(p.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+        for work in list(CLONES):
+            shutil.rmtree(work, ignore_errors=True)
         print(f"# stopped: {sum(results)} of {len(results)} finished runs passed", flush=True)
         os._exit(130)
     pool.shutdown()
