@@ -20,8 +20,11 @@ from world.sitl import MavlinkFleet
 class Harness:
     """One simulated vehicle (WorldSim on the ground + its SimAutopilot) and one Bridge, stepped together."""
 
-    def __init__(self, flavour, agents=1, **cfg):
+    def __init__(self, flavour, agents=1, reader_schedule=False, **cfg):
         self.sc = load("exp4").with_overrides(agents=agents, duration_s=60)
+        # reader_schedule: poll only when next_deadline says, asked again after the messages of each step —
+        # as vehicle.node.LinkReader does — instead of every step
+        self.reader_schedule, self.due = reader_schedule, -math.inf
         port = free_udp_port()
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1,
                                                source_component=mav2.MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -55,7 +58,13 @@ class Harness:
             det = pb.CameraDetections(agent_id=0, frame=sim.tick)
             det.header.stamp_ns = sim.stamp_ns
             b.on_detections(det, t)
-        b.poll(t)
+        if not self.reader_schedule:
+            b.poll(t)
+        elif t >= self.due:
+            b.poll(t)
+            self.due = b.next_deadline(t)
+        else:
+            self.due = b.next_deadline(t)  # the messages just handled may move it (never later than due work)
         return b.take_frames()
 
     def stall_world(self, seconds: float) -> None:
@@ -202,6 +211,41 @@ def test_a_stalled_autopilot_is_not_taken_for_a_pilot(px4, phase, stall_s):
     for _ in range(60):
         h.step(setpoint_enu=(0.0, 0.0, 0.0))
     assert h.bridge.phase == "flying", h.bridge.detail
+
+
+@pytest.mark.parametrize("flavour", [PX4, ARDUPILOT], ids=["px4", "ardupilot"])
+def test_polled_when_due_the_bridge_takes_off_and_flies(flavour):
+    """The bridge polled only when its own deadline says (as the link reader does, asking again after every
+    message), with 30 Hz telemetry: it takes off and flies. A deadline of 'now + the stream period' that each
+    message moved on starved poll in the start-up steps — PX4's take-off setpoints went out only on the
+    other deadlines (the heartbeat's here; in a run the status's, 2 Hz), and the simulated PX4 failed over
+    to AUTO_LOITER."""
+    h = Harness(flavour, reader_schedule=True)
+    try:
+        h.run_until(lambda: h.bridge.phase == "flying", max_s=20.0, setpoint_enu=(0.0, 0.0, 0.0))
+        for _ in range(60):
+            h.step(setpoint_enu=(0.0, 0.0, 0.0))
+        assert h.bridge.phase == "flying", h.bridge.detail
+    finally:
+        h.close()
+
+
+def test_the_deadline_never_moves_later_until_poll_runs(px4):
+    """In every phase from connecting to flying, asking next_deadline again a little later (messages handled,
+    poll not run) never answers a later time: what is due stays due."""
+    h = px4
+    seen = set()
+    for _ in range(int(20 * h.sc.run.sensor_rate_hz)):
+        h.step(setpoint_enu=(0.0, 0.0, 0.0))
+        t = h.sim.t + h.lag
+        d = h.bridge.next_deadline(t)
+        for dt in (0.01, 0.02, 0.04):
+            if t + dt < d:
+                assert h.bridge.next_deadline(t + dt) <= d, (h.bridge.phase, dt)
+        seen.add(h.bridge.phase)
+        if h.bridge.phase == "flying" and len(seen) > 4:
+            break
+    assert {"prestream", "taking_off", "flying"} <= seen, seen
 
 
 def test_a_pilots_mode_change_stops_the_bridge_commanding(px4):

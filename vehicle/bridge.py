@@ -147,6 +147,7 @@ class Bridge:
         self.mode_cmd_hb = 0  # heartbeats received when the last mode or arm command went out
         self.last_hb_sent = -math.inf
         self.last_stream = -math.inf
+        self.last_poll = -math.inf
         self.sp_ned: tuple[float, float, float] | None = None  # newest agent acceleration, NED [m/s^2]
         self.sp_rx = -math.inf
         self.sp_tick = -1
@@ -547,6 +548,7 @@ class Bridge:
     def poll(self, now: float) -> None:
         """Timed work: heartbeat out, link watchdog, command retries, setpoint streaming, phase timeouts."""
         cfg, tm = self.cfg, self.tm
+        self.last_poll = now
         if now - self.last_hb_sent >= 1.0:
             self._send(self.conn.mav.heartbeat_encode(mav2.MAV_TYPE_ONBOARD_CONTROLLER, mav2.MAV_AUTOPILOT_INVALID, 0, 0,
                                                       mav2.MAV_STATE_ACTIVE))
@@ -613,13 +615,19 @@ class Bridge:
 
     def next_deadline(self, now: float) -> float:
         """The latest time ``poll`` must run again (sooner is harmless): the process sleeps until then
-        instead of waking at a fixed rate, ≈ 4 wake-ups a second in flight instead of 50."""
+        instead of waking at a fixed rate, ≈ 4 wake-ups a second in flight instead of 50. Every time in it
+        is absolute: asked again later without poll having run, it never answers later (the link reader
+        asks after every message it handled, and a message never postpones work that is due)."""
         cfg = self.cfg
-        t = [self.last_hb_sent + 1.0, now + 0.25]
+        t = [self.last_hb_sent + 1.0, self.last_poll + 0.25]
         if self.phase == "connecting":
             t.append(self.t_start + cfg.heartbeat_timeout_s)
         elif self.phase in ("configuring", "set_mode", "arming", "takeoff_cmd", "prestream", "taking_off", "waiting_pilot"):
-            t.append(now + cfg.stream_period_s)  # the start-up steps follow telemetry and stream position setpoints
+            # the start-up steps follow telemetry and stream position setpoints: every stream period from the
+            # last poll — a time fixed until poll runs, never "now + period", which every message handled
+            # moved on (at 30 Hz telemetry, poll then ran only on the status deadline: PX4's take-off
+            # setpoints went out at 2 Hz, and a simulated PX4 with COM_OF_LOSS_T 0.5 s failed over)
+            t.append(self.last_poll + cfg.stream_period_s)
         elif self.phase == "flying":
             t += [self.last_stream + cfg.stream_period_s, self.sp_rx + cfg.setpoint_timeout_s]
         if self.link_ok:
