@@ -486,7 +486,7 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
     if server is not None:
         others["agent-server"] = server
     obs = RunObserver(sc, ns)
-    alive: set[str] = set()
+    alive: set[str] = set()  # every process whose liveliness token was ever seen (a short run's may be gone again)
     data = [session.declare_subscriber(k, fifo(1 << 17)) for k in
             (keys.truth(ns), keys.status_any(ns), keys.events(ns), keys.clock(ns), keys.vehicle_status_any(ns))]
     lively = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
@@ -510,7 +510,8 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         n = 0
         for sample in drain(lively):
             key = str(sample.key_expr)
-            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(key)
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(key)
         for sub in data:
             for sample in drain(sub):
                 n += 1
@@ -529,12 +530,16 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
 
     try:
         # 1. everyone up
-        while not want <= alive:
-            for c in [world, *agents, *vehicles]:
-                if c.proc.poll() is not None:
-                    err = c.log.with_suffix(".err.log").read_text().strip().splitlines() if c.log else []
-                    raise LaunchError(f"{c.name} exited with status {c.proc.returncode} before the run started"
-                                      + (f": {err[-1]}" if err else ""))
+        while not (want <= alive or obs.started):
+            gone = [c for c in [world, *agents, *vehicles] if c.proc.poll() is not None]
+            if gone:
+                pump(0.0)  # what already arrived: a short run on a loaded machine may have started and ended
+                if want <= alive or obs.started:
+                    break
+                c = gone[0]
+                err = c.log.with_suffix(".err.log").read_text().strip().splitlines() if c.log else []
+                raise LaunchError(f"{c.name} exited with status {c.proc.returncode} before the run started"
+                                  + (f": {err[-1]}" if err else ""))
             if time.monotonic() > deadline:
                 missing = sorted(want - alive)
                 raise LaunchError(f"{len(missing)} processes did not come up within {args.ready_timeout:.0f} s: {', '.join(missing[:5])}")

@@ -128,7 +128,9 @@ class Replayer:
                 target = t0 + (message.log_time - begin) * 1e-9 / self.rate
                 while True:
                     now = self.now()
-                    self._tick_clock(begin + int((now - t0) * self.rate * 1e9), now)
+                    # the clock says where the playback is: running late it holds at this message's time,
+                    # never ahead of what was played (nor past the recording's end)
+                    self._tick_clock(min(begin + int((now - t0) * self.rate * 1e9), message.log_time), now)
                     wait = target - now
                     if wait <= 0 or self.stop.is_set():
                         break

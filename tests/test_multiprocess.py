@@ -116,6 +116,17 @@ def test_by_hand_processes_survive_malformed_input_and_a_killed_agent(procs, nam
         assert a.poll() is None  # still running until we stop them
 
 
+def test_a_run_over_before_the_launcher_looks_completes(tmp_path, namespace):
+    """exp4, 2 agents, 0.1 s (3 lockstep frames): the agents may have flown and left before the launcher
+    handled their liveliness — that is a run that started and finished, not one whose agents 'exited before
+    the run started' (sweep points on a loaded machine failed so; 4 of 5 such runs did under load)."""
+    out = tmp_path / "short"
+    fly(out, namespace, "--scenario", "exp4", "--agents", "2", "--duration", "0.1")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["agents"] == 2 and m["collisions"] == 0 and m["sim_duration_s"] > 0
+    assert leftover(namespace) == []
+
+
 def test_realtime_mode_and_killed_agent_via_launcher(tmp_path, namespace):
     """Realtime mode follows the wall clock; `--kill-agent` kills a process mid-run and the run finishes."""
     out = tmp_path / "rt"

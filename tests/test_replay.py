@@ -287,3 +287,27 @@ def test_replay_schedule_catches_up_after_stalls_without_drifting(tmp_path):
     assert [(k, d) for k, d, _ in session.puts] == [(k, d) for k, d, _, _ in rec]
     late = [t_sent - (100.0 + (log - T0) * 1e-9) for (_, _, t_sent), (_, _, log, _) in zip(session.puts, rec)]
     assert min(late) >= -1e-9 and max(late) <= 0.03 + 1e-9
+
+
+def test_replay_clock_never_runs_ahead_of_the_playback(tmp_path):
+    """At rate 10 with a 200 Hz clock on a machine that oversleeps by up to 30 ms (300 ms of recording):
+    every clock tick says at most the time of the next message still to be played — the player never
+    claims to be further than it is (CI once saw a tick 135 ms past the recording's last message)."""
+    from recorder.reading import Recording
+    from recorder.replay import Replayer
+
+    path = tmp_path / "rec.mcap"
+    rec = make_recording(path, "ns")
+    rng = random.Random(11)
+    clock = FakeClock(stall=lambda: rng.uniform(0.0, 0.03))
+    session = FakeSession(clock)
+    Replayer(session, Recording.open([path]), rate=10.0, clock_hz=200.0, clock_ns="ns", now=clock.now, sleep=clock.sleep).run()
+    pending = iter(log for _, _, log, _ in rec)
+    nxt, ticks = next(pending), 0
+    for k, d, _ in session.puts:
+        if k == keys.replay_clock("ns"):
+            assert pb.Clock.FromString(d).header.stamp_ns <= nxt
+            ticks += 1
+        else:
+            nxt = next(pending, rec[-1][2])
+    assert ticks >= 10
