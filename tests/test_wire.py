@@ -233,10 +233,14 @@ def test_inbox_serves_several_subscriptions_in_the_polling_thread():
         assert inbox.drain() == 0
         for k in range(6):  # nobody drains: the two oldest go
             s.put("test/inbox/a", str(k).encode())
-        deadline = 200
-        while inbox.dropped < 2 and deadline:
-            poller.poll(50)
-            deadline -= 1
+        # wait for the sixth sample by the count itself (the pipe is readable from the first one on, so a
+        # poll returns at once: 200 polls were no wait at all, and a loaded machine outran them)
+        def sixth_in():  # counted as dropping one and appended (two steps of the callback)
+            return inbox.dropped >= 2 and inbox._items and inbox._items[-1][1].payload.to_bytes() == b"5"
+
+        deadline = time.monotonic() + 30.0
+        while not sixth_in() and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert inbox.drain() == 4 and inbox.dropped == 2
         assert [p for _, p in got[2:]] == [b"2", b"3", b"4", b"5"]
         for sub in subs:
