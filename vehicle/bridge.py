@@ -308,7 +308,7 @@ class Bridge:
             self.link_ok = True
             if self.phase == "link_lost":
                 self._set_phase(self._phase_before_loss, now, "link back")
-                self._redo_startup_step(now)
+                self._send_step_command(now)
         if self.phase == "connecting":
             self.conn.mav.srcSystem = self.sysid
             self._set_phase("configuring", now, f"{self.fl.name} autopilot, system {self.sysid}")
@@ -494,26 +494,27 @@ class Bridge:
                 self._set_phase("prestream", now, "streaming setpoints before OFFBOARD")
             else:
                 self._set_phase("set_mode", now)
-                self._set_mode(fl.offboard_mode, "mode change to GUIDED", now)
+                self._send_step_command(now)
         elif self.phase == "prestream" and now - self.t_phase >= PRESTREAM_S:
             self._set_phase("set_mode", now)
-            self._set_mode(fl.offboard_mode, "mode change to OFFBOARD", now)
+            self._send_step_command(now)
         elif self.phase == "set_mode" and acked == mav2.MAV_CMD_DO_SET_MODE:
             self._set_phase("arming", now)
-            self._command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "arming", now)
+            self._send_step_command(now)
         elif self.phase == "arming" and acked == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
             if fl.name == "px4":
                 self._set_phase("taking_off", now, f"climbing to {self.cfg.takeoff_altitude_m:g} m by setpoints")
             else:
                 self._set_phase("takeoff_cmd", now)
-                self._command(mav2.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, self.cfg.takeoff_altitude_m), "take-off", now)
+                self._send_step_command(now)
         elif self.phase == "takeoff_cmd" and acked == mav2.MAV_CMD_NAV_TAKEOFF:
             self._set_phase("taking_off", now, f"climbing to {self.cfg.takeoff_altitude_m:g} m")
 
-    def _redo_startup_step(self, now: float) -> None:
-        """The link came back in a start-up step that waits for a COMMAND_ACK: the command may have been
-        lost, or answered while the link was down (an ACK then has no step to advance), so it goes again —
-        each is harmless to repeat (a mode already set, a vehicle already armed or climbing)."""
+    def _send_step_command(self, now: float) -> None:
+        """The command of the start-up step the bridge is in (none for the steps that wait on telemetry).
+        Sent on entering the step, and again when the link comes back in it: the command may have been
+        lost, or answered while the link was down (an ACK then has no step to advance) — each is harmless
+        to repeat (a mode already set, a vehicle already armed or climbing)."""
         fl = self.fl
         if self.phase == "set_mode":
             self._set_mode(fl.offboard_mode, "mode change to " + mode_name(fl.name, fl.offboard_mode), now)
