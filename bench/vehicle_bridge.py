@@ -3,7 +3,8 @@
 `mavswarm run --scenario exp4 --vehicles mavlink --agents N` (the world as N PX4-like autopilots, N
 bridges, N agents, router, recorder) for each N. From each bridge's final VehicleStatus: its CPU time over
 the wall time since the autopilot's first heartbeat (a 30 Hz camera, two telemetry messages per frame,
-setpoints at >= 20 Hz), and the age of each SensorFrame when published (newest telemetry received ->
+setpoints at >= 20 Hz) and, "in flight", since the agent took over (the steady 30 Hz work without the
+connection and the take-off), and the age of each SensorFrame when published (newest telemetry received ->
 frame out). Medians over the bridges, then over the runs; host steal from /proc/stat. Not a test.
 
 The floor row: what the same traffic costs a process that does nothing with it — one thread polling a UDP
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -44,6 +46,10 @@ def one(n: int, duration: float, flavour: str) -> dict:
     vs = m["vehicles"].values()
     return {
         "cpu_pct": statistics.median(100.0 * v["cpu_s"] / max(v["connected_s"], 1e-9) for v in vs),
+        # from the hand-over on (phase flying): the 30 Hz work alone, without the connection and the take-off
+        "flight_pct": statistics.median(100.0 * v["flight_cpu_s"] / v["flight_s"] if v["flight_s"] > 0 else math.nan
+                                        for v in vs),
+        "flight_s": statistics.median(v["flight_s"] for v in vs),
         "age_p50": statistics.median(v["frame_age_p50_ms"] for v in vs),
         "age_p99": statistics.median(v["frame_age_p99_ms"] for v in vs),
         "age_p99_max": max(v["frame_age_p99_ms"] for v in vs),
@@ -151,22 +157,24 @@ def main() -> None:
     a = ap.parse_args()
     print(f"# vehicle bridges flying the MAVLink fleet ({a.flavour}), exp4 layout, {a.duration:g} s, "
           f"{a.repeat} runs each, {cpu_model()}")
-    print("| vehicles | bridge CPU [% of a core] | frame age p50 [ms] | frame age p99 [ms] (worst bridge) "
-          "| collisions | host steal [%] |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print("| vehicles | bridge CPU [% of a core] | in flight [% of a core] (flight [s]) | frame age p50 [ms] "
+          "| frame age p99 [ms] (worst bridge) | collisions | host steal [%] |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for n in a.agents:
         runs = [one(n, a.duration, a.flavour) for _ in range(a.repeat)]
-        med = {k: statistics.median(r[k] for r in runs) for k in ("cpu_pct", "age_p50", "age_p99", "age_p99_max")}
+        med = {k: statistics.median(r[k] for r in runs)
+               for k in ("cpu_pct", "flight_pct", "flight_s", "age_p50", "age_p99", "age_p99_max")}
         steal = [r["steal"] for r in runs if r["steal"] is not None]
         st = f"{min(steal):.0f}..{max(steal):.0f}" if steal else "n/a"
-        print(f"| {n} | {med['cpu_pct']:.1f} | {med['age_p50']:.2f} | {med['age_p99']:.2f} ({med['age_p99_max']:.2f}) "
+        print(f"| {n} | {med['cpu_pct']:.1f} | {med['flight_pct']:.1f} ({med['flight_s']:.1f}) | {med['age_p50']:.2f} "
+              f"| {med['age_p99']:.2f} ({med['age_p99_max']:.2f}) "
               f"| {max(r['collisions'] for r in runs)} | {st} |", flush=True)
     if not a.no_floor:
         runs = [floor(a.duration) for _ in range(a.repeat)]
         steal = [r["steal"] for r in runs if r["steal"] is not None]
         st = f"{min(steal):.0f}..{max(steal):.0f}" if steal else "n/a"
         print(f"| floor (bare process, same traffic, 1 vehicle) | {statistics.median(r['cpu_pct'] for r in runs):.1f} "
-              f"| | | | {st} |", flush=True)
+              f"| | | | | {st} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -152,5 +152,6 @@ class RunObserver:
                                              "frame_age_p50_ms": round(v.frame_age_p50_ms, 2),
                                              "frame_age_p99_ms": round(v.frame_age_p99_ms, 2),
                                              "cpu_s": round(v.cpu_s, 3), "connected_s": round(v.connected_s, 3),
+                                             "flight_cpu_s": round(v.flight_cpu_s, 3), "flight_s": round(v.flight_s, 3),
                                              **{f: int(getattr(v, f)) for f in fields}} for v in vs}
         return out

@@ -246,6 +246,8 @@ def test_mavlink_vehicles_fly_with_bridges_through_a_stalled_world(tmp_path, nam
     for v in m["vehicles"].values():  # (the message: each bridge's last status, what it did and why)
         assert v["flavour"] == "px4" and v["mavlink_rx"] > 300 and v["mavlink_malformed"] == 0, v
         assert v["frames_published"] > 300 and v["setpoints_sent"] > 100 and v["setpoints_rejected"] == 0, v
+        # its CPU counted from the first heartbeat and, a part of that, from the hand-over on
+        assert 0 < v["flight_s"] < v["connected_s"] and 0 < v["flight_cpu_s"] <= v["cpu_s"], v
     assert m["mavlink_rx"] == sum(v["mavlink_rx"] for v in m["vehicles"].values())
     # no bridge ever found its vehicle taken from it (an offboard-loss failsafe reads as a pilot's mode change)
     phases = {(st.agent_id, st.phase) for st in _statuses(out / "run.mcap")}

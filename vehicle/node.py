@@ -154,6 +154,7 @@ class BridgeNode:
             self.camera.start()  # a source that cannot be opened fails here, before the link is read
         self.token = None
         self.cpu0, self.wall0 = time.process_time(), time.monotonic()
+        self.flight0: tuple[float, float] | None = None  # (CPU, wall) when the agent first flew
         self.last_status = -math.inf
         self.reader = LinkReader(conn, self._guard(self.on_mavlink), self._guard(self._timers), self.inbox, self._guard(self._deadline))
 
@@ -208,10 +209,15 @@ class BridgeNode:
         if self.token is None and b.phase != "connecting":
             self.token = self.session.liveliness().declare_token(keys.alive_vehicle(self.ns, self.cfg.agent_id))
             self.cpu0, self.wall0 = time.process_time(), now  # the bridge's CPU is counted from the first heartbeat on
+        if self.flight0 is None and b.phase == "flying":
+            self.flight0 = (time.process_time(), now)  # and from the hand-over on: the steady 30 Hz work alone
 
     def status(self, now: float) -> pb.VehicleStatus:
         st = self.bridge.status(now)
-        st.cpu_s, st.connected_s = time.process_time() - self.cpu0, now - self.wall0
+        cpu = time.process_time()
+        st.cpu_s, st.connected_s = cpu - self.cpu0, now - self.wall0
+        if self.flight0 is not None:
+            st.flight_cpu_s, st.flight_s = cpu - self.flight0[0], now - self.flight0[1]
         return st
 
     def _timers(self, now: float) -> float:
@@ -293,6 +299,7 @@ def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: 
               f"malformed {c.malformed}, other systems {c.foreign}, lost {st.mavlink_dropped}; frames {c.frames}, "
               f"setpoints sent {c.setpoints_sent}, rejected {c.setpoints_rejected}, holds {c.holds}; frame age p50 "
               f"{st.frame_age_p50_ms:.2f} ms, p99 {st.frame_age_p99_ms:.2f} ms, unpaired {c.unpaired}; "
-              f"cpu {st.cpu_s:.2f} s in {st.connected_s:.1f} s", file=sys.stderr)
+              f"cpu {st.cpu_s:.2f} s in {st.connected_s:.1f} s (in flight {st.flight_cpu_s:.2f} s in {st.flight_s:.1f} s)",
+              file=sys.stderr)
     conn.close()
     return code
