@@ -529,12 +529,15 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         return n
 
     try:
-        # 1. everyone up
-        while not (want <= alive or obs.started):
+        # 1. everyone up (or the run already started: its processes were up)
+        def up() -> bool:
+            return want <= alive or obs.started
+
+        while not up():
             gone = [c for c in [world, *agents, *vehicles] if c.proc.poll() is not None]
             if gone:
                 pump(0.0)  # what already arrived: a short run on a loaded machine may have started and ended
-                if want <= alive or obs.started:
+                if up():
                     break
                 c = gone[0]
                 err = c.log.with_suffix(".err.log").read_text().strip().splitlines() if c.log else []

@@ -58,13 +58,10 @@ class Harness:
             det = pb.CameraDetections(agent_id=0, frame=sim.tick)
             det.header.stamp_ns = sim.stamp_ns
             b.on_detections(det, t)
-        if not self.reader_schedule:
+        if not self.reader_schedule or t >= self.due:
             b.poll(t)
-        elif t >= self.due:
-            b.poll(t)
-            self.due = b.next_deadline(t)
-        else:
-            self.due = b.next_deadline(t)  # the messages just handled may move it (never later than due work)
+        if self.reader_schedule:
+            self.due = b.next_deadline(t)  # after the poll, or the messages just handled may move it sooner
         return b.take_frames()
 
     def stall_world(self, seconds: float) -> None:
