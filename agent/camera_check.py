@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,8 @@ from mavswarm.camera import CalibrationError, CameraModel, open_video, quiet_ope
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg"}
-FIELDS = ("source", "frame", "u_px", "v_px", "a_px", "b_px", "angle_deg", "x_m", "y_m", "z_m", "range_m", "quality")
+FIELDS = ("source", "frame", "u_px", "v_px", "a_px", "b_px", "angle_deg", "x_m", "y_m", "z_m", "range_m", "inner_ratio",
+          "quality")
 
 
 class InputError(ValueError):
@@ -34,7 +36,7 @@ class Frame:
     source: str  # file name, or the video / device
     index: int  # frame number within the source
     image: np.ndarray  # BGR or mono8
-    sequence: bool  # part of a folder, video or camera stream (the detector tracks across its frames)
+    sequence: bool  # part of a video or camera stream (the detector tracks across its frames); photographs are not
     stream: str = ""  # the input it belongs to
 
 
@@ -57,7 +59,7 @@ def frames(inputs: list[str], max_frames: int | None = None) -> Iterator[Frame]:
             if not files:
                 raise InputError(f"{item}: folder holds no image ({', '.join(sorted(IMAGE_SUFFIXES))})")
             for k, f in enumerate(files):
-                yield Frame(f.name, k, _read_image(f), True, item)
+                yield Frame(f.name, k, _read_image(f), False, item)  # photographs: each searched on its own
             continue
         if dev is None and path.suffix.lower() in IMAGE_SUFFIXES:
             yield Frame(path.name, 0, _read_image(path), False, item)
@@ -95,6 +97,21 @@ def _read_image(path: Path) -> np.ndarray:
     return img
 
 
+def _rejections(fr: Frame, why: list, dets: list[Detection]) -> list[dict]:
+    """One row per region and reason (a region is met at several thresholds), none where a pattern was taken."""
+    merged: dict[tuple, dict] = {}
+    for x, y, w, h, text in why:
+        if any(abs(x + 0.5 * w - d.u) < 0.3 * d.a + 2 and abs(y + 0.5 * h - d.v) < 0.3 * d.a + 2 for d in dets):
+            continue
+        reason, _, thr = text.rpartition(" (threshold ")
+        kind = re.split(r"[\d(]", reason, maxsplit=1)[0]  # the reason without its measured figures
+        key = (round((x + 0.5 * w) / 4), round((y + 0.5 * h) / 4), round(max(w, h) / 8), kind)
+        row = merged.setdefault(key, {"source": fr.source, "frame": fr.index, "x_px": x, "y_px": y, "w_px": w, "h_px": h,
+                                      "reason": reason, "thresholds": []})
+        row["thresholds"].append(thr.rstrip(")"))
+    return [{**r, "thresholds": " ".join(r["thresholds"])} for r in merged.values()]
+
+
 def annotate(img: np.ndarray, dets: list[Detection]) -> np.ndarray:
     """A BGR copy of ``img`` with each detection's ellipse, centre and range drawn on it."""
     out = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
@@ -109,9 +126,11 @@ def annotate(img: np.ndarray, dets: list[Detection]) -> np.ndarray:
 
 
 def run(inputs: list[str], out: Path, *, calibration: Path | None = None, fov_deg: float | None = None,
-        diameter: float = 0.2, inner_ratio: float | None = None, fmt: str = "csv", max_frames: int | None = None,
-        annotated: bool = True) -> dict:
-    """Detect in every frame, write ``out``/detections.<fmt> and the annotated frames; returns the summary."""
+        diameter: float = 0.2, inner_ratio: float | None = None, ratio_tolerance: float | None = None, fmt: str = "csv",
+        max_frames: int | None = None, annotated: bool = True, explain: bool = False) -> dict:
+    """Detect in every frame, write ``out``/detections.<fmt> and the annotated frames; returns the summary.
+    ``explain``: also ``out``/rejected.csv, every ring-like region of a photograph that was not taken for a
+    pattern, with the reasons and the thresholds at which each was given."""
     camera = None
     if calibration is not None:
         try:
@@ -119,30 +138,36 @@ def run(inputs: list[str], out: Path, *, calibration: Path | None = None, fov_de
         except CalibrationError as exc:
             raise InputError(str(exc)) from None
     kw = {} if inner_ratio is None else {"inner_ratio": inner_ratio}
+    if ratio_tolerance is not None:
+        kw["ratio_tolerance"] = ratio_tolerance
     params = DetectorParams(diameter=diameter, **kw)
     out.mkdir(parents=True, exist_ok=True)
-    rows, times, per_frame = [], [], []
+    rows, times, per_frame, rejected = [], [], [], []
     detector: PatternDetector | None = None
     writer = None
     current = None
     try:
         for fr in frames(inputs, max_frames):
             h, w = fr.image.shape[:2]
-            if camera is None:
-                camera = CameraModel.from_fov(fov_deg or 90.0, w, h)
+            if calibration is None and (camera is None or (w, h) != (camera.width, camera.height)):
+                camera = CameraModel.from_fov(fov_deg or 90.0, w, h)  # an ideal pinhole of each photograph's size
+                detector = None
             if (w, h) != (camera.width, camera.height):
                 raise InputError(f"{fr.source}: frame is {w} x {h}, the calibration is for {camera.width} x {camera.height}")
             if detector is None or fr.stream != current or not fr.sequence:
                 detector = PatternDetector(camera, params)  # tracking only within one video, camera or folder
                 current = fr.stream
             t0 = time.perf_counter()
-            dets = detector.detect(fr.image)  # a BGR frame is converted there
+            why = [] if explain and not fr.sequence else None
+            dets = detector.detect(fr.image) if fr.sequence else detector.detect_still(fr.image, why)  # BGR converted there
             times.append(time.perf_counter() - t0)
+            if why:
+                rejected.extend(_rejections(fr, why, dets))
             per_frame.append(len(dets))
             for d in dets:
                 rows.append({"source": fr.source, "frame": fr.index, "u_px": d.u, "v_px": d.v, "a_px": d.a, "b_px": d.b,
                              "angle_deg": d.angle_deg, "x_m": float(d.p_cam[0]), "y_m": float(d.p_cam[1]),
-                             "z_m": float(d.p_cam[2]), "range_m": d.range, "quality": d.quality})
+                             "z_m": float(d.p_cam[2]), "range_m": d.range, "inner_ratio": d.inner_ratio, "quality": d.quality})
             if annotated:
                 pic = annotate(fr.image, dets)
                 if fr.sequence and Path(fr.source).suffix.lower() not in IMAGE_SUFFIXES:
@@ -164,6 +189,11 @@ def run(inputs: list[str], out: Path, *, calibration: Path | None = None, fov_de
             wr = csv.DictWriter(f, fieldnames=FIELDS)
             wr.writeheader()
             wr.writerows(rows)
+    if explain:
+        with (out / "rejected.csv").open("w", newline="") as f:
+            wr = csv.DictWriter(f, fieldnames=("source", "frame", "x_px", "y_px", "w_px", "h_px", "reason", "thresholds"))
+            wr.writeheader()
+            wr.writerows(rejected)
     ms = np.asarray(times) * 1e3
     return {"frames": len(per_frame), "detections": len(rows), "per_frame_mean": float(np.mean(per_frame)),
             "frames_with_none": int(sum(1 for n in per_frame if n == 0)), "ms_per_frame_p50": float(np.median(ms)),

@@ -4,14 +4,25 @@ J. Intell. Robot. Syst. 2014): a black ring with a concentric white disc, on whi
 For one mono8 image it returns each pattern's 3D position in the camera frame:
 
 1. Segment: the image thresholded (dark = below ``threshold``) and the boundaries of the dark regions and
-   of their holes traced (``cv2.findContours``, two-level hierarchy).
-2. Accept a dark region only with one concentric hole (the white disc) whose area ratio to the region
-   matches the pattern's, both round (region area against its moment ellipse), not cut by the image border.
+   of their holes traced (``cv2.findContours``, two-level hierarchy). A photograph with nothing known of it
+   (``detect_still``) is segmented at a ladder of thresholds, each pattern measured from the segmentation
+   nearest its own black and white.
+2. Accept a dark region only with one concentric hole (the white disc; other holes small), round (area
+   against its moment ellipse), not cut by the image border, and with a disc / ring diameter within
+   ``ratio_tolerance`` of ``inner_ratio`` (prints differ: WhyCon 50/122, CosPhi 5/14, whycon-ros 33/70).
 3. Ellipse: from the second moments of the pattern's outer disc measured on the grey levels (edge pixels
-   count by their darkness, so the fit is sub-pixel), with the ring's own black and white levels.
+   count by their darkness, so the fit is sub-pixel), with the ring's own black and white levels. Then the
+   tests that real prints, lenses and light pass and clutter does not: the outline is one ellipse all round
+   (its shape, not its size, which follows the threshold on a blurred edge); the disc is the ring's outline
+   scaled down (never longer than it along its axis: blur only makes the disc rounder; a letter "o" is
+   longer); the paper around the ring is as white as the disc.
 4. Position: the ellipse's conic, in normalized coordinates with the lens distortion removed, defines the
    cone through the pattern's rim; its circular sections of diameter D give the centre and the normal of
    the pattern (the circle-pose solution, two-fold: both normals are returned).
+
+The tolerances were set on real photographs (``tests/test_real_images.py``: printed patterns photographed
+by others, under their light and through their lenses, and those photographs scaled, tilted and blurred)
+and on rendered clutter, not on our renderer alone.
 
 Like WhyCon the detector keeps the previous frame's patterns: it looks for each in a window around where it
 was (with the threshold that segmented it) and scans the whole image only every ``full_every`` frames,
@@ -30,6 +41,7 @@ from agent import kernel
 from mavswarm.camera import CameraModel
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
+STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels
 _THRESHOLDS = (128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208)  # tried in turn while nothing is found
 
 
@@ -38,8 +50,14 @@ class DetectorParams:
     diameter: float = 0.2  # [m] outer diameter D of the black ring
     inner_ratio: float = WHYCON_INNER_RATIO  # inner white disc diameter / D
     min_px: float = 10.0  # [px] smallest outer diameter looked for
-    area_tolerance: float = 0.35  # relative tolerance on the ring / disc area ratio
+    ratio_tolerance: float = 0.12  # the measured inner / outer diameter may differ from inner_ratio by this
     roundness_tolerance: float = 0.2  # relative tolerance on area against the moment ellipse's
+    disc_roundness_tolerance: float = 0.4  # the same for the white disc (a WhyCode disc is notched)
+    disc_shape_tolerance: float = 0.035  # how much longer than the ring's outline the disc may look (+ 0.3 px / b)
+    disc_turn_tolerance: float = 0.12  # how much of the disc's elongation may lie off the ring's (a blurred WhyCode)
+    margin_dark_fraction: float = 0.1  # the part of the white margin around the ring that may be dark
+    margin_tolerance: float = 0.35  # the margin's median may be this part of the contrast below the disc's white
+    min_contrast: float = 30.0  # [grey levels] the disc's white above the ring's black
     centre_tolerance: float = 0.15  # concentricity, as a fraction of the outer diameter (+ 1 px)
     min_axis_ratio: float = 0.4  # minor / major axis: patterns tilted beyond ~66 deg are not measured
     outline_tolerance: float = 0.08  # the outline's largest relative departure from the fitted ellipse
@@ -65,6 +83,7 @@ class Detection:
     threshold: float  # grey level that separates this pattern's black from its white
     box: tuple[int, int, int, int]  # x, y, w, h of the outer region [px]
     margin_px: float = 0.0  # how much better the first normal explains the disc's offset than the second [px]
+    inner_ratio: float = WHYCON_INNER_RATIO  # the disc's diameter over the ring's, as measured
 
     @property
     def range(self) -> float:
@@ -192,12 +211,35 @@ class PatternDetector:
         self.tracks = [_Track(d.box, d.threshold) for d in found]
         return found
 
+    def detect_still(self, gray: np.ndarray, why: list | None = None) -> list[Detection]:
+        """Patterns in one photograph, with nothing known of earlier frames: the whole image is segmented at
+        every threshold of the ladder (patterns under uneven light, or printed on different paper, are
+        separated at different grey levels) and each pattern is measured from the segmentation whose
+        threshold lies nearest its own black and white's midpoint. The tracking state is not touched.
+        ``why`` receives the regions not taken (see ``_scan``)."""
+        if gray.ndim == 3:
+            gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+        if gray.dtype != np.uint8:
+            raise ValueError(f"image dtype {gray.dtype}: expected uint8")
+        h, w = gray.shape
+        best: list[tuple[Detection, float]] = []  # (detection, |segmentation threshold - its midpoint|)
+        for thr in STILL_THRESHOLDS:
+            for d in self._scan(gray, float(thr), (0, 0, w, h), (), why):
+                off = abs(thr - d.threshold)
+                k = next((i for i, (f, _) in enumerate(best) if _duplicate(d, [f])), None)
+                if k is None:
+                    best.append((d, off))
+                elif off < best[k][1]:
+                    best[k] = (d, off)
+        return [d for d, _ in best][: self.params.max_patterns]
+
     # ---- one segmentation of a window ----------------------------------------------------------------
 
     def _scan(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],
-              known: list[Detection] = ()) -> list[Detection]:
+              known: list[Detection] = (), why: list | None = None) -> list[Detection]:
         """Patterns in the window ``win`` (x0, y0, x1, y1) segmented at ``thr``; regions at the places of
-        ``known`` patterns are not measured again."""
+        ``known`` patterns are not measured again. ``why``, when given, receives ``(x, y, w, h, reason)`` for
+        every ring-like region (a dark region with a hole) that was not taken for a pattern."""
         x0, y0, x1, y1 = win
         sub = gray[y0:y1, x0:x1]
         _, dark = cv2.threshold(sub, thr, 255, cv2.THRESH_BINARY_INV)
@@ -207,29 +249,34 @@ class PatternDetector:
         hier = hier[0]
         p = self.params
         min_area = 0.25 * math.pi * p.min_px**2 * (1.0 - p.inner_ratio**2) * 0.3
-        want = p.inner_ratio**2 / (1.0 - p.inner_ratio**2)  # disc area / ring area
         h, w = gray.shape
         out = []
+
+        def reject(box, reason: str) -> None:
+            if why is not None:
+                why.append((*box, f"{reason} (threshold {thr:.0f})"))
+
         for k in range(len(contours)):
-            nxt, _, child, parent = hier[k]
+            _, _, child, parent = hier[k]
             if parent != -1 or child == -1:
                 continue
             outer = contours[k]
             bx, by, bw, bh = cv2.boundingRect(outer)
             gx, gy = bx + x0, by + y0
-            if gx <= 0 or gy <= 0 or gx + bw >= w or gy + bh >= h:
-                continue  # cut by the image border
-            if bx <= 0 or by <= 0 or bx + bw >= x1 - x0 or by + bh >= y1 - y0:
-                continue  # cut by the window: the whole-image scan finds it
+            box = (gx, gy, bw, bh)
             if max(bw, bh) < p.min_px * 0.8:
                 continue
+            if bx <= 0 or by <= 0 or bx + bw >= x1 - x0 or by + bh >= y1 - y0:
+                if gx <= 0 or gy <= 0 or gx + bw >= w or gy + bh >= h:
+                    reject(box, "cut by the image border")
+                continue  # cut by the window: the whole-image scan finds it
             if known and any(abs(gx + 0.5 * bw - f.u) < max(2.0, 0.3 * f.a) and abs(gy + 0.5 * bh - f.v) < max(2.0, 0.3 * f.a)
                              for f in known):
                 continue
             a_out = cv2.contourArea(outer)
             if a_out < min_area:
                 continue
-            # the biggest hole is the white disc; any other hole must be small
+            # the biggest hole is the white disc; the others (print flaws, glare, a WhyCode ring's bits) small
             holes, c = [], child
             while c != -1:
                 holes.append(c)
@@ -237,15 +284,19 @@ class PatternDetector:
             areas = [cv2.contourArea(contours[c]) for c in holes]
             j = int(np.argmax(areas))
             a_in = areas[j]
-            if a_in <= 0 or sum(areas) - a_in > 0.1 * a_in:
+            if a_in <= 0:
+                continue
+            if sum(areas) - a_in > 0.5 * a_in:
+                reject(box, "the ring has holes beside the disc")
                 continue
             # contour polygons run through boundary pixel centres: half a pixel inside the outer edge, half
             # outside the hole's edge; correct both by the perimeter / 2 before comparing areas
             perim_o, perim_i = cv2.arcLength(outer, True), cv2.arcLength(contours[holes[j]], True)
             a_o = a_out + 0.5 * perim_o
             a_i = max(a_in - 0.5 * perim_i, 0.5)
-            ratio = a_i / max(a_o - a_i, 1e-9)
-            if abs(ratio / want - 1.0) > p.area_tolerance:
+            ratio = math.sqrt(a_i / a_o)  # the disc's diameter over the ring's, as segmented
+            if abs(ratio - p.inner_ratio) > p.ratio_tolerance + 0.1:  # segmentation moves it: refined below
+                reject(box, f"disc / ring diameter {ratio:.2f}, not {p.inner_ratio:.2f} +- {p.ratio_tolerance:.2f}")
                 continue
             mo, mi = cv2.moments(outer), cv2.moments(contours[holes[j]])
             if mo["m00"] <= 0 or mi["m00"] <= 0:
@@ -253,21 +304,33 @@ class PatternDetector:
             co = np.array([mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]])
             ci = np.array([mi["m10"] / mi["m00"], mi["m01"] / mi["m00"]])
             if np.linalg.norm(co - ci) > p.centre_tolerance * max(bw, bh) + 1.0:
+                reject(box, "the disc is off the ring's centre")
                 continue
-            if not (_round(mo, p.roundness_tolerance) and _round(mi, p.roundness_tolerance + 0.1)):
+            if not _round(mo, p.roundness_tolerance):
+                reject(box, "the outline is not an ellipse (area)")
                 continue
-            det = self._refine(gray, outer, contours[holes[j]], (x0, y0), (gx, gy, bw, bh), ratio / want)
+            if not _round(mi, p.disc_roundness_tolerance):
+                reject(box, "the disc is not round (area)")
+                continue
+            det = self._refine(gray, outer, contours[holes[j]], (x0, y0), box,
+                               (lambda reason, box=box: reject(box, reason)) if why is not None else None)
             if det is not None:
                 out.append(det)
         return out
 
     def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],
-                box: tuple[int, int, int, int], ratio_fit: float) -> Detection | None:
+                box: tuple[int, int, int, int], reject=None) -> Detection | None:
         """Sub-pixel ellipse of the outer disc from grey-level moments, then the 3D position."""
         p = self.params
         gx, gy, bw, bh = box
         h, w = gray.shape
-        pad = 3
+
+        def fail(reason: str) -> None:
+            if reject is not None:
+                reject(reason)
+
+        m = max(2, int(0.08 * max(bw, bh)))  # [px] the white margin looked at around the ring
+        pad = m + 2
         rx0, ry0 = max(gx - pad, 0), max(gy - pad, 0)
         rx1, ry1 = min(gx + bw + pad, w), min(gy + bh + pad, h)
         roi = gray[ry0:ry1, rx0:rx1].astype(np.float32)
@@ -284,11 +347,11 @@ class PatternDetector:
         disc_near = cv2.dilate(disc, k5) & inside  # the disc and up to 2 px of ring around it, short of the rim
         ring_core = inside & (1 - disc_near)
         if not ring_core.any() or not disc_core.any():
-            return None
+            return fail("too thin to measure")
         black = cv2.mean(roi, ring_core)[0]
         paper = cv2.mean(roi, disc_core)[0]  # the paper's white: around the ring it may be narrow, and show background
-        if paper - black < 30.0:
-            return None  # too little contrast to be a printed pattern
+        if paper - black < p.min_contrast:
+            return fail(f"contrast {paper - black:.0f} grey levels, below {p.min_contrast:.0f}")
         # darkness fraction, linear and unclipped (the noise of the white averages out); the outer disc is
         # the ring's darkness plus the disc's brightness: both measured on the grey levels across their edges
         dark = (paper - roi) * (1.0 / (paper - black))
@@ -299,27 +362,53 @@ class PatternDetector:
         el = _ellipse(outer_m, p.blur_px)
         el_in = _ellipse(inner_m, p.blur_px)
         if el is None or el_in is None:
-            return None
+            return fail("no ellipse in the grey levels")
         cx, cy, a, b, theta, roundness = el
-        if 2 * a < p.min_px or abs(roundness - 1.0) > 0.5 * p.roundness_tolerance:
-            return None
+        if 2 * a < p.min_px:
+            return fail(f"{2 * a:.0f} px across, below min_px {p.min_px:.0f}")
+        if abs(roundness - 1.0) > 0.5 * p.roundness_tolerance:
+            return fail(f"the grey levels fill {roundness:.2f} of their ellipse")
         if b < p.min_axis_ratio * a:
-            return None  # seen nearly edge-on: too thin to measure (another face of a MAV shows better)
-        # the region's outline must be that ellipse all round: a ring partly hidden behind something is not
-        # measured (its moments would place it wrongly)
+            return fail(f"seen edge-on (axes {b / a:.2f}, below min_axis_ratio {p.min_axis_ratio:.2f})")
+        # the region's outline must be one ellipse all round: a ring partly hidden behind something is not
+        # measured (its moments would place it wrongly). Its scale follows the threshold (a blurred edge
+        # segments wider or narrower), so the outline's shape is compared, not its size.
         ct, st = math.cos(theta), math.sin(theta)
         q = outer[::2, 0, :].astype(np.float64) + (off[0], off[1]) - (cx + rx0, cy + ry0)
         rr = np.hypot((q[:, 0] * ct + q[:, 1] * st) / a, (-q[:, 0] * st + q[:, 1] * ct) / b)
-        if np.abs(rr - 1.0).max() > max(p.outline_tolerance, 1.6 / b):
-            return None
-        # WhyCon: the disc is the ring's inner rim, concentric, so both axes shrink by the pattern's ratio
+        dev = float(np.abs(rr / np.median(rr) - 1.0).max())
+        if dev > max(p.outline_tolerance, 1.6 / b):
+            return fail(f"the outline departs {100 * dev:.0f} % from the ellipse")
+        # WhyCon: the disc is the ring's inner rim, concentric, so both axes shrink by one ratio
         ra, rb = el_in[2] / a, el_in[3] / b
-        if abs(ra / p.inner_ratio - 1.0) > p.axis_tolerance or abs(rb / p.inner_ratio - 1.0) > p.axis_tolerance + 2.0 / b:
-            return None
+        if abs(ra / rb - 1.0) > p.axis_tolerance + 2.0 / b:
+            return fail(f"the disc's axes shrink by {ra:.2f} and {rb:.2f}: not the ring's inner ellipse")
+        # a pattern's disc is its ring's outline scaled down: the anisotropic part of the disc's second moments
+        # is ratio^2 times the ring's, and blur (adding the same variance along every axis) leaves it alone
+        # while making the disc look rounder. So the disc may be rounder than the scaled outline along the
+        # outline's own axes, never longer and never turned: a letter "o" or "0" (one stroke width, its hole
+        # longer than its outline) or a hole elongated across the ring is not a pattern.
+        longer, across = _disc_shape(a, b, theta, el_in[2], el_in[3], el_in[4])
+        if longer > p.disc_shape_tolerance + 0.3 / b:
+            return fail(f"the disc is longer than the ring's outline ({longer:.3f})")
+        if across > p.disc_turn_tolerance + 0.3 / b:
+            return fail(f"the disc is turned against the ring's outline ({across:.3f})")
+        ratio = 0.5 * (ra + rb)
+        if abs(ratio - p.inner_ratio) > p.ratio_tolerance:
+            return fail(f"disc / ring diameter {ratio:.2f}, not {p.inner_ratio:.2f} +- {p.ratio_tolerance:.2f}")
         # printed on white: the paper just around the ring is bright (a glyph or a hole in clutter is not)
-        rim = near & (1 - cv2.dilate(filled, k3))
-        if rim.any() and cv2.mean(roi, rim)[0] < black + 0.5 * (paper - black):
-            return None
+        # printed on white: the paper around the ring is bright all round (a glyph or a hole in clutter is not,
+        # nor a letter "o" between its neighbours); where the image ends, nothing is asked of it
+        out_dist = cv2.distanceTransform(1 - filled, cv2.DIST_L2, 3)
+        rim = ((out_dist > 1.5) & (out_dist <= m)).astype(np.uint8)
+        n_rim = int(rim.sum())
+        if n_rim:
+            dark_rim = int(((roi < 0.5 * (black + paper)) & (rim > 0)).sum())
+            if dark_rim > p.margin_dark_fraction * n_rim:
+                return fail(f"no white margin around the ring ({100 * dark_rim / n_rim:.0f} % of it dark)")
+            margin = float(np.median(roi[rim > 0]))
+            if margin < paper - p.margin_tolerance * (paper - black):
+                return fail(f"the margin ({margin:.0f}) is not the disc's white ({paper:.0f})")
         cx, cy = cx + rx0, cy + ry0
         cam = self.camera
         if cam.distorted:
@@ -328,22 +417,23 @@ class PatternDetector:
             Q = cam.K.T @ conic_from_ellipse(cx, cy, a, b, theta) @ cam.K
         cs, ns = np.empty((2, 3)), np.empty((2, 3))
         if not np.isfinite(Q).all() or not kernel.circle_pose(Q, 0.5 * p.diameter, cs, ns):
-            return None
+            return fail("no circle pose")
         centres, normals = (cs[0], cs[1]), (ns[0], ns[1])
         # the two-fold solution: the one whose concentric inner circle projects where the disc is
         shift_meas = np.array([el_in[0] + rx0 - cx, el_in[1] + ry0 - cy])
-        errs = [np.linalg.norm(_inner_shift(cam, c, n, 0.5 * p.diameter, p.inner_ratio) - shift_meas)
+        errs = [np.linalg.norm(_inner_shift(cam, c, n, 0.5 * p.diameter, ratio) - shift_meas)
                 for c, n in zip(centres, normals)]
         if errs[1] < errs[0]:
             centres, normals = (centres[1], centres[0]), (normals[1], normals[0])
             errs = [errs[1], errs[0]]
         pos = centres[0]
         if not np.isfinite(pos).all() or pos[2] <= 0:
-            return None
-        quality = max(0.0, 1.0 - abs(roundness - 1.0) / p.roundness_tolerance - abs(ratio_fit - 1.0) / p.area_tolerance * 0.5)
+            return fail("no circle pose in front of the camera")
+        quality = max(0.0, 1.0 - abs(roundness - 1.0) / p.roundness_tolerance
+                      - abs(ratio - p.inner_ratio) / max(p.ratio_tolerance, 1e-9) * 0.5)
         thr = 0.5 * (black + paper)
         return Detection(cx, cy, a, b, math.degrees(theta), pos, normals, centres, quality, thr, (gx, gy, bw, bh),
-                         float(errs[1] - errs[0]))
+                         float(errs[1] - errs[0]), ratio)
 
 
 def _ellipse(m: dict, blur_px: float = 0.0) -> tuple[float, float, float, float, float, float] | None:
@@ -362,6 +452,24 @@ def _ellipse(m: dict, blur_px: float = 0.0) -> tuple[float, float, float, float,
     a, b = 2.0 * math.sqrt(hi), 2.0 * math.sqrt(lo)
     theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of the major axis
     return m["m10"] / m00, m["m01"] / m00, a, b, theta, m00 / (math.pi * a * b)
+
+
+def _disc_shape(a: float, b: float, theta: float, ai: float, bi: float, thi: float) -> tuple[float, float]:
+    """How the inner ellipse (``ai``, ``bi``, ``thi``) departs from the outer one (``a``, ``b``, ``theta``) scaled
+    by their area ratio r2, compared in the anisotropic part of their moments (the vector (a^2 - b^2) / 2 at
+    angle 2 theta) over a^2 / 2: (how much longer along the outer's elongation than r2 times it; how much
+    of the inner's elongation lies elsewhere: across it, or against it). Blur only lowers the first."""
+    r2 = ai * bi / (a * b)
+    do = 0.5 * (a * a - b * b)
+    di = 0.5 * (ai * ai - bi * bi)
+    dix, diy = di * math.cos(2 * thi), di * math.sin(2 * thi)
+    s = 2.0 / (a * a)
+    if do < 1e-9 * a * a:  # a round outline: any elongation of the disc is off
+        return 0.0, s * di
+    ux, uy = math.cos(2 * theta), math.sin(2 * theta)
+    along = dix * ux + diy * uy  # the inner's elongation along the outer's
+    across = abs(-dix * uy + diy * ux)
+    return s * (along - r2 * do), s * math.hypot(across, min(along, 0.0))
 
 
 def _ellipse_points(cx: float, cy: float, a: float, b: float, theta: float, n: int) -> np.ndarray:

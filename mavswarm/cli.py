@@ -319,10 +319,15 @@ def _detect_parser(sub) -> None:
     det.add_argument("--pattern-diameter", type=positive_float, default=0.2, metavar="M", help="outer diameter of the ring [m]")
     det.add_argument("--inner-ratio", type=positive_float, default=None, metavar="R",
                      help="white disc diameter / ring diameter (default WhyCon's 50/122)")
+    det.add_argument("--ratio-tolerance", type=positive_float, default=None, metavar="T",
+                     help="how far the measured disc / ring diameter may lie from --inner-ratio (default 0.12: WhyCon's "
+                          "50/122, CosPhi's 5/14 and whycon-ros' 33/70 prints are all found); the measured ratio is reported")
     det.add_argument("--out", type=Path, default=None, help="output folder (default detect-<UTC time>/)")
     det.add_argument("--format", choices=("csv", "json"), default="csv", help="detections file format")
     det.add_argument("--frames", type=positive_int, default=None, metavar="N", help="at most N frames of each video or camera")
     det.add_argument("--no-annotate", dest="annotate", action="store_false", help="write no annotated images or video")
+    det.add_argument("--explain", action="store_true",
+                     help="also write rejected.csv: each ring-like region of a photograph not taken for a pattern, and why")
 
 
 def _scenario(args: argparse.Namespace):
@@ -478,11 +483,14 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.inner_ratio is not None and not args.inner_ratio < 0.9:
                 raise CliError(f"--inner-ratio {args.inner_ratio}: must be in (0, 0.9)")
+            if args.ratio_tolerance is not None and not args.ratio_tolerance < 0.5:
+                raise CliError(f"--ratio-tolerance {args.ratio_tolerance}: must be in (0, 0.5)")
             out = args.out or Path(f"detect-{dt.datetime.now(dt.timezone.utc):%Y%m%dT%H%M%SZ}")
             try:
                 summary = camera_check.run(args.inputs, out, calibration=args.calibration, fov_deg=args.fov,
-                                           diameter=args.pattern_diameter, inner_ratio=args.inner_ratio, fmt=args.format,
-                                           max_frames=args.frames, annotated=args.annotate)
+                                           diameter=args.pattern_diameter, inner_ratio=args.inner_ratio,
+                                           ratio_tolerance=args.ratio_tolerance, fmt=args.format,
+                                           max_frames=args.frames, annotated=args.annotate, explain=args.explain)
             except camera_check.InputError as exc:
                 raise CliError(str(exc)) from None
             print(f"frames {summary['frames']}, detections {summary['detections']} ({summary['per_frame_mean']:.2f} per frame, "

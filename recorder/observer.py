@@ -144,7 +144,8 @@ class RunObserver:
         """MAVLink mode: the bridges' counters, summed, and each bridge's own (from its last VehicleStatus)."""
         vs = [self.vehicles[i] for i in sorted(self.vehicles)]
         fields = ("mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign",
-                  "frames_published", "frames_unpaired", "setpoints_sent", "setpoints_rejected", "holds")
+                  "frames_published", "frames_unpaired", "setpoints_sent", "setpoints_rejected", "holds",
+                  "failsafes")
         out: dict = {f"vehicle_{f}" if not f.startswith("mavlink") else f: int(sum(getattr(v, f) for v in vs)) for f in fields}
         out["vehicle_frame_age_p99_ms"] = round(max(v.frame_age_p99_ms for v in vs), 2)
         out["vehicles"] = {str(v.agent_id): {"system_id": v.system_id, "flavour": v.flavour, "phase": v.phase,
@@ -152,6 +153,6 @@ class RunObserver:
                                              "frame_age_p50_ms": round(v.frame_age_p50_ms, 2),
                                              "frame_age_p99_ms": round(v.frame_age_p99_ms, 2),
                                              "cpu_s": round(v.cpu_s, 3), "connected_s": round(v.connected_s, 3),
-                                             "flight_cpu_s": round(v.flight_cpu_s, 3), "flight_s": round(v.flight_s, 3),
+                                             "flight_cpu_s": round(v.flight_cpu_s, 3), "flight_s": round(v.flight_s, 3), "peer": v.peer,
                                              **{f: int(getattr(v, f)) for f in fields}} for v in vs}
         return out

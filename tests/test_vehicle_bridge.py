@@ -3,6 +3,7 @@ pair: the world's simulated autopilot on one socket, the bridge's pymavlink conn
 driven by the simulation's clock (no Zenoh, no wall time)."""
 
 import math
+import socket
 
 import numpy as np
 import pytest
@@ -11,7 +12,8 @@ from mavswarm.scenario import load
 from tests.conftest import free_udp_port
 from vehicle import frames
 from vehicle.bridge import Bridge, BridgeConfig, BridgeError
-from vehicle.mavlink import ARDUPILOT, PX4, PX4_POSCTL, mav2, mavutil
+from vehicle.link import LinkInput, drain
+from vehicle.mavlink import ARDUPILOT, PX4, PX4_HOLD, PX4_OFFBOARD, PX4_POSCTL, mav2, mavutil
 from wire import pb
 from world.sim import WorldSim
 from world.sitl import MavlinkFleet
@@ -32,24 +34,29 @@ class Harness:
         self.fleet = MavlinkFleet(self.sc, flavour, "127.0.0.1", port)
         self.ap = self.fleet.vehicles[0]
         self.bridge = Bridge(BridgeConfig(0, **cfg), self.conn, 0.0)
+        self.link = LinkInput(self.conn)
         self.sent: list = []  # what the bridge sent, decoded again
         self.silent = False  # the autopilot stops talking (a cut link)
+        self.deaf = False  # the autopilot stops hearing the bridge (the other half of a cut link)
         self.lag = 0.0  # how far the bridge's clock is ahead of the simulation's (the world stalled this long)
 
     def step(self, setpoint_enu=None, detections=True) -> list[pb.SensorFrame]:
         sim, fleet, b = self.sim, self.fleet, self.bridge
-        fleet.receive(sim.t)
+        if self.deaf:
+            for sock in fleet.socks:  # what the bridge sends is lost on the way
+                while True:
+                    try:
+                        sock.recvfrom(65535)
+                    except (BlockingIOError, InterruptedError):
+                        break
+        else:
+            fleet.receive(sim.t)
         fleet.control(sim, sim.t)
         sim.advance()
         t = sim.t + self.lag
         if not self.silent:
             fleet.telemetry(sim, t)
-        while True:  # as vehicle.node.LinkReader reads the link
-            data = self.conn.recv(4096)
-            if not data:
-                break
-            for m in self.conn.mav.parse_buffer(data) or []:
-                b.on_mavlink(m, t)
+        drain(self.link, b, t)  # as vehicle.node.LinkReader reads the link
         if setpoint_enu is not None:
             sp = pb.Setpoint(agent_id=0, tick=sim.tick, frame=pb.SETPOINT_FRAME_LOCAL)
             sp.accel.x, sp.accel.y, sp.accel.z = setpoint_enu
@@ -272,6 +279,114 @@ def test_link_loss_stops_sensor_frames_and_is_reported(px4):
     h.silent = False
     h.run_until(lambda: h.bridge.link_ok, max_s=2.0, setpoint_enu=(0.0, 0.0, 0.0))
     assert h.step(setpoint_enu=(0.0, 0.0, 0.0))  # frames again
+
+
+def test_the_bridge_streams_through_a_heartbeat_gap_and_the_vehicle_never_fails_over(px4):
+    """The autopilot's messages stop for 3 s (a one-way loss, or drowned in hostile traffic) while it still
+    hears the bridge: the bridge keeps streaming, PX4's offboard-loss failsafe (0.5 s) never fires, and the
+    flight goes on when the link is back."""
+    h = px4
+    fly(h)
+    h.silent = True
+    for _ in range(36):  # 1.2 s: the link is declared lost
+        h.step(setpoint_enu=(0.0, 0.0, 0.0))
+    assert h.bridge.phase == "link_lost"
+    sent = h.bridge.counters.setpoints_sent
+    for _ in range(60):
+        h.step(setpoint_enu=(0.0, 0.0, 0.0))
+        assert h.ap.custom_mode == PX4_OFFBOARD
+    assert h.bridge.phase == "link_lost"
+    assert h.bridge.counters.setpoints_sent - sent >= 28  # every stream period the 30 Hz steps allow
+    h.silent = False
+    h.run_until(lambda: h.bridge.phase == "flying" and h.bridge.link_ok, max_s=2.0, setpoint_enu=(0.0, 0.0, 0.0))
+    for _ in range(90):
+        h.step(setpoint_enu=(0.0, 0.0, 0.0))
+    assert h.bridge.phase == "flying" and h.bridge.counters.failsafes == 0
+
+
+def test_after_its_own_failsafe_the_vehicle_is_flown_again_not_given_up(px4):
+    """A link cut both ways: PX4 holds by its offboard-loss failsafe. That is the bridge's own silence, not a
+    pilot: when the link is back the bridge switches to OFFBOARD again and the agent flies on. A pilot's mode
+    change (another test) still hands the vehicle over."""
+    h = px4
+    fly(h)
+    h.silent = h.deaf = True
+    for _ in range(45):
+        h.step(setpoint_enu=(0.0, 0.0, 0.0))
+    assert h.ap.custom_mode == PX4_HOLD  # the failsafe fired
+    h.silent = h.deaf = False
+    h.run_until(lambda: h.ap.custom_mode == PX4_OFFBOARD, max_s=3.0, setpoint_enu=(0.0, 0.0, 0.0))
+    for _ in range(90):  # past the mode's settling time: it is not taken for a pilot
+        h.step(setpoint_enu=(0.0, 0.0, 0.0))
+    assert h.bridge.phase == "flying" and h.ap.custom_mode == PX4_OFFBOARD
+    assert h.bridge.counters.failsafes == 1 and h.bridge.status(h.sim.t).failsafes == 1
+
+
+def hostile_datagrams(rng: np.random.Generator, sysid: int, genuine: bytes) -> list[bytes]:
+    """What an attacker on the companion computer's network sends, signing off: random bytes, a genuine
+    frame cut short, a foreign system's valid frames, and heartbeats spoofing the vehicle's own system id
+    and autopilot component with another mode, disarmed."""
+    foreign = mav2.MAVLink(None, srcSystem=200, srcComponent=1)
+    spoof = mav2.MAVLink(None, srcSystem=sysid, srcComponent=mav2.MAV_COMP_ID_AUTOPILOT1)
+    hb_foreign = foreign.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4, 0, PX4_POSCTL, 0).pack(foreign)
+    hb_spoof = spoof.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4,
+                                      mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_POSCTL, mav2.MAV_STATE_ACTIVE).pack(spoof)
+    return [rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes(),
+            genuine[: int(rng.integers(2, len(genuine) - 1))], b"\xfd" + bytes(rng.integers(0, 256, 9, dtype=np.uint8)),
+            hb_foreign, hb_spoof]
+
+
+@pytest.mark.parametrize("flavour", [PX4, ARDUPILOT], ids=["px4", "ardupilot"])
+def test_hostile_traffic_on_the_link_is_counted_and_never_heard(flavour):
+    """Five hostile datagrams per frame (30 Hz) for 5 s from another address, unsigned: the bridge stays
+    flying, keeps its link, hears every heartbeat of its autopilot, counts the traffic as foreign, and never
+    sends the attacker anything (it answers only the autopilot it locked onto)."""
+    h = Harness(flavour)
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    attacker.bind(("127.0.0.1", 0))
+    attacker.setblocking(False)
+    try:
+        fly(h)
+        assert h.bridge.peer == "%s:%d" % h.fleet.socks[0].getsockname()
+        rng = np.random.default_rng(7)
+        enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+        genuine = enc.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4, 0, 0, 0).pack(enc)
+        target = h.conn.port.getsockname()
+        foreign0, hb0, sent = h.bridge.counters.foreign, h.bridge.tm.heartbeats, 0
+        for _ in range(150):
+            for d in hostile_datagrams(rng, 1, genuine):
+                attacker.sendto(d, target)
+                sent += 1
+            h.step(setpoint_enu=(0.2, 0.0, 0.0))
+            assert h.bridge.phase == "flying" and h.bridge.link_ok
+        assert h.bridge.counters.foreign - foreign0 == sent
+        assert h.bridge.tm.heartbeats - hb0 >= 4  # 1 Hz, none lost
+        assert h.ap.custom_mode == flavour.offboard_mode
+        with pytest.raises(BlockingIOError):
+            attacker.recvfrom(65535)  # not one datagram came back
+    finally:
+        attacker.close()
+        h.close()
+
+
+def test_a_datagram_cut_short_costs_nothing_of_the_next_one(px4):
+    """pymavlink's parser keeps a partial frame across reads; the link parses each datagram on its own, so a
+    fragment (even from the autopilot's own address) never swallows the genuine message after it."""
+    h = px4
+    fly(h)
+    ap = h.fleet.socks[0]
+    target = h.conn.port.getsockname()
+    enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    hb0, malformed0 = h.bridge.tm.heartbeats, h.bridge.counters.malformed
+    for k in range(20):
+        hb = enc.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4,
+                                  mav2.MAV_MODE_FLAG_SAFETY_ARMED | mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                  PX4_OFFBOARD, mav2.MAV_STATE_ACTIVE).pack(enc)
+        ap.sendto(hb[:10], target)  # the first 10 bytes of a frame, then a whole one
+        ap.sendto(hb, target)
+        drain(h.link, h.bridge, h.sim.t)
+    assert h.bridge.tm.heartbeats - hb0 == 20
+    assert h.bridge.counters.malformed - malformed0 == 20 and h.link.fragments == 20
 
 
 def test_non_finite_or_huge_setpoints_never_reach_the_autopilot(px4):

@@ -71,6 +71,7 @@ class Counters:
     unpaired: int = 0  # camera frames sent without telemetry of their instant (it came too late)
     dropped: int = 0  # messages from the autopilot lost on the link (sequence gaps)
     holds: int = 0  # times the agent fell silent in flight and the vehicle was told to hold
+    failsafes: int = 0  # times the autopilot held by its own failsafe while the link was down, and flew on
 
 
 @dataclass
@@ -157,12 +158,15 @@ class Bridge:
         self.ages_ms: deque[float] = deque(maxlen=4096)
         self.last_frame_pos_rx = -math.inf
         self._phase_before_loss = "configuring"
+        self._mode_at_loss: int | None = None
+        self._gap_point: np.ndarray | None = None  # [m] NED: where the vehicle is held while the link is down
         self.pending_det: pb.CameraDetections | None = None
         self.camera_frames = 0  # frames of the MAV's own camera (on_camera)
         self._last_seq: dict[int, int] = {}
         self.frames_out: list[pb.SensorFrame] = []
         self.t_intervals = now
         self.telemetry_source = ""  # "odometry?" (asked), "odometry" or "attitude+position"
+        self.peer = ""  # the autopilot's address the link is locked to (UDP), once heard
 
     # ---- small helpers -----------------------------------------------------------------------------
 
@@ -207,6 +211,12 @@ class Bridge:
         raise BridgeError(f"vehicle {self.cfg.agent_id}{'' if self.sysid is None else f' (system {self.sysid})'}: {why}")
 
     # ---- inputs ------------------------------------------------------------------------------------
+
+    def heard_from(self, peer: str) -> None:
+        """The link now hears and answers only the autopilot at ``peer`` (vehicle.link)."""
+        self.peer = peer
+        log.info("vehicle %d: autopilot system %s at %s; anything else on the link is ignored", self.cfg.agent_id,
+                 self.sysid, peer)
 
     def on_mavlink(self, msg, now: float) -> None:
         self.counters.rx += 1
@@ -309,11 +319,42 @@ class Bridge:
             if self.phase == "link_lost":
                 self._set_phase(self._phase_before_loss, now, "link back")
                 self._send_step_command(now)
+                self._recover_from_failsafe(now)
         if self.phase == "connecting":
             self.conn.mav.srcSystem = self.sysid
             self._set_phase("configuring", now, f"{self.fl.name} autopilot, system {self.sysid}")
             self._request_intervals(now)
         self._check_pilot(now)
+
+    def _recover_from_failsafe(self, now: float) -> None:
+        """The link came back and the vehicle is in the flavour's hold mode, which it was not in when the link
+        was lost: that is the autopilot's own failsafe for a silent link (PX4 holds after COM_OF_LOSS_T
+        without setpoints), not a pilot — fly on in the offboard mode instead of giving the vehicle up. A
+        pilot's other modes, or a disarm, still hand the vehicle over (_check_pilot)."""
+        fl, tm = self.fl, self.tm
+        if (self.phase in ("flying", "taking_off") and self.expected_mode == fl.offboard_mode and tm.armed
+                and tm.custom_mode == fl.hold_mode and self._mode_at_loss != fl.hold_mode):
+            self.counters.failsafes += 1
+            log.warning("vehicle %d: the autopilot held while the link was down (its failsafe): back to %s",
+                        self.cfg.agent_id, mode_name(fl.name, fl.offboard_mode))
+            if fl.name == "px4" and self.sp_ned is not None and now - self.sp_rx < self.cfg.setpoint_timeout_s:
+                self._stream_accel(now)
+            self._set_mode(fl.offboard_mode, "mode change back to " + mode_name(fl.name, fl.offboard_mode), now)
+            self.pending = None  # a refusal is not fatal: the vehicle holds, and the next link-back tries again
+
+    def _stream_through_gap(self, now: float) -> None:
+        """The autopilot fell silent, but it may still hear us (a one-way loss, or its messages drowned in
+        hostile traffic): keep streaming what the phase before the loss streamed, so that PX4's offboard-loss
+        failsafe does not fire because of the bridge's own silence — the agent's accelerations while they are
+        fresh, else the position where the vehicle was when the link went."""
+        before = self._phase_before_loss
+        if before not in ("flying", "taking_off", "prestream", "set_mode", "arming") or self._gap_point is None \
+                or now - self.last_stream < self.cfg.stream_period_s:
+            return
+        if before == "flying" and self.sp_ned is not None and now - self.sp_rx < self.cfg.setpoint_timeout_s:
+            self._stream_accel(now)
+        elif self.fl.name == "px4" or before == "flying":
+            self._stream_position(self._gap_point, now)
 
     def _interval(self, mid: int, interval_us: float) -> None:
         self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1,
@@ -563,10 +604,14 @@ class Bridge:
         if self.link_ok and (silent or now - tm.heartbeat_rx > 1.0 + cfg.link_timeout_s):
             self.link_ok = False
             self._phase_before_loss = self.phase
+            self._mode_at_loss = tm.custom_mode
+            if tm.known:
+                self._gap_point = tm.p_ned.copy() if self.phase == "flying" else self._hold_point()
             what = "no message" if silent else "no heartbeat"
             self._set_phase("link_lost", now, f"{what} from the autopilot for {cfg.link_timeout_s:g} s: sensor frames stopped")
             log.warning("vehicle %d: MAVLink link lost", cfg.agent_id)
         if self.phase == "link_lost":
+            self._stream_through_gap(now)
             return
         p = self.pending
         if p is not None and now - p.sent_at > COMMAND_RETRY_S:
@@ -631,6 +676,8 @@ class Bridge:
             t.append(self.last_poll + cfg.stream_period_s)
         elif self.phase == "flying":
             t += [self.last_stream + cfg.stream_period_s, self.sp_rx + cfg.setpoint_timeout_s]
+        elif self.phase == "link_lost" and self._gap_point is not None:
+            t.append(self.last_stream + cfg.stream_period_s)
         if self.link_ok:
             t.append(self.tm.any_rx + cfg.link_timeout_s)
         if self.pending is not None:
@@ -657,7 +704,7 @@ class Bridge:
                               mavlink_rx=c.rx, mavlink_tx=c.tx, mavlink_malformed=c.malformed, mavlink_foreign=c.foreign,
                               frames_published=c.frames, setpoints_sent=c.setpoints_sent,
                               setpoints_rejected=c.setpoints_rejected, detail=self.detail,
-                              frames_unpaired=c.unpaired, holds=c.holds)
+                              frames_unpaired=c.unpaired, holds=c.holds, failsafes=c.failsafes, peer=self.peer)
         st.mavlink_dropped = c.dropped
         st.header.stamp_ns = int(round(self.tm.att_ms * 1e6))
         st.header.frame_id = f"mav{self.cfg.agent_id}/base_link"

@@ -20,6 +20,7 @@ from pathlib import Path
 import zenoh
 
 from vehicle.bridge import Bridge, BridgeConfig, BridgeError
+from vehicle.link import LinkInput, drain
 from vehicle.mavlink import SigningKeyError, load_signing_key, mav2, mavutil, pymavlink_device
 from wire import codec, keys, pb
 from wire.channel import Inbox
@@ -52,21 +53,22 @@ def open_link(url: str, signing_key: Path | None):
 
 
 class LinkReader:
-    """Drains the MAVLink link in its own thread and hands every message to ``handle(msgs, t_rx)``; the
-    Zenoh samples of ``inbox`` (a wire.channel.Inbox) are handled in the same thread, woken by the same
-    poll; between reads it runs ``timer(now)`` whenever that is due (``timer`` returns when it wants to run
-    next, or None), so the bridge's timed work rides on the wake-ups the link makes anyway (30 Hz
-    telemetry) instead of waking a thread of its own. ``deadline(now)`` says when the timer is due once
-    messages were handled (they move its deadlines: a setpoint streamed puts the next forced stream 50 ms
-    later), or None. The link must have a file descriptor (pymavlink's serial, UDP and TCP links do).
+    """Drains the MAVLink link in its own thread through ``read(now)`` (vehicle.link.drain, under the bridge's
+    lock) whenever the link is readable; the Zenoh samples of ``inbox`` (a wire.channel.Inbox) are handled in
+    the same thread, woken by the same poll; between reads it runs ``timer(now)`` whenever that is due
+    (``timer`` returns when it wants to run next, or None), so the bridge's timed work rides on the wake-ups
+    the link makes anyway (30 Hz telemetry) instead of waking a thread of its own. ``deadline(now)`` says
+    when the timer is due once messages were handled (they move its deadlines: a setpoint streamed puts the
+    next forced stream 50 ms later), or None. The link must have a file descriptor (pymavlink's serial, UDP
+    and TCP links do).
 
-    It parses with the link's ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
+    The link is parsed with its ``MAVLink`` object directly rather than through ``mavfile.recv_msg``, whose
     per-message bookkeeping (mode strings, parameter tables, timestamps) cost the bridge more CPU than
     everything else it does; the bridge counts sequence gaps itself."""
 
-    def __init__(self, conn, handle, timer, inbox, deadline):
+    def __init__(self, conn, read, timer, inbox, deadline):
         self.conn = conn
-        self.handle = handle
+        self.read = read
         self.timer = timer
         self.deadline = deadline
         self.inbox = inbox
@@ -76,19 +78,11 @@ class LinkReader:
 
     def _read(self, now: float) -> None:
         """Everything the link has now."""
-        conn = self.conn
-        while True:
-            try:
-                data = conn.recv(4096)  # a datagram (UDP), or what a serial port or TCP stream has
-                msgs = conn.mav.parse_buffer(data) if data else None
-            except Exception as exc:  # noqa: BLE001 - a serial unplugged, a socket error: the watchdog reports it
-                log.debug("link read: %s", exc)
-                self.stopped.wait(0.05)
-                return
-            if not data:
-                return
-            if msgs:
-                self.handle(msgs, now)
+        try:
+            self.read(now)
+        except Exception as exc:  # noqa: BLE001 - a serial unplugged, a socket error: the watchdog reports it
+            log.debug("link read: %s", exc)
+            self.stopped.wait(0.05)
 
     def _run(self) -> None:
         inbox = self.inbox
@@ -156,7 +150,8 @@ class BridgeNode:
         self.cpu0, self.wall0 = time.process_time(), time.monotonic()
         self.flight0: tuple[float, float] | None = None  # (CPU, wall) when the agent first flew
         self.last_status = -math.inf
-        self.reader = LinkReader(conn, self._guard(self.on_mavlink), self._guard(self._timers), self.inbox, self._guard(self._deadline))
+        self.link = LinkInput(conn)
+        self.reader = LinkReader(conn, self._guard(self.on_link), self._guard(self._timers), self.inbox, self._guard(self._deadline))
 
     def _guard(self, fn):
         """``fn`` under the lock, then the frames it made published; its result, or None when the bridge
@@ -176,9 +171,8 @@ class BridgeNode:
                 return None
         return run
 
-    def on_mavlink(self, msgs: list, t_rx: float) -> None:
-        for msg in msgs:
-            self.bridge.on_mavlink(msg, t_rx)
+    def on_link(self, t_rx: float) -> None:
+        drain(self.link, self.bridge, t_rx)
 
     def on_setpoint(self, sample: zenoh.Sample) -> None:
         i = self.cfg.agent_id

@@ -243,7 +243,7 @@ class CameraDetections(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., frame: _Optional[int] = ..., neighbours_p_body: _Optional[_Iterable[float]] = ..., obstacles_center_body: _Optional[_Iterable[float]] = ..., obstacles_radius: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class VehicleStatus(_message.Message):
-    __slots__ = ("header", "agent_id", "system_id", "flavour", "phase", "autopilot_mode", "armed", "link_ok", "mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign", "frames_published", "setpoints_sent", "setpoints_rejected", "frame_age_p50_ms", "frame_age_p99_ms", "detail", "frames_unpaired", "cpu_s", "connected_s", "holds", "flight_cpu_s", "flight_s")
+    __slots__ = ("header", "agent_id", "system_id", "flavour", "phase", "autopilot_mode", "armed", "link_ok", "mavlink_rx", "mavlink_tx", "mavlink_dropped", "mavlink_malformed", "mavlink_foreign", "frames_published", "setpoints_sent", "setpoints_rejected", "frame_age_p50_ms", "frame_age_p99_ms", "detail", "frames_unpaired", "cpu_s", "connected_s", "holds", "flight_cpu_s", "flight_s", "failsafes", "peer")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     SYSTEM_ID_FIELD_NUMBER: _ClassVar[int]
@@ -269,6 +269,8 @@ class VehicleStatus(_message.Message):
     HOLDS_FIELD_NUMBER: _ClassVar[int]
     FLIGHT_CPU_S_FIELD_NUMBER: _ClassVar[int]
     FLIGHT_S_FIELD_NUMBER: _ClassVar[int]
+    FAILSAFES_FIELD_NUMBER: _ClassVar[int]
+    PEER_FIELD_NUMBER: _ClassVar[int]
     header: Header
     agent_id: int
     system_id: int
@@ -294,4 +296,6 @@ class VehicleStatus(_message.Message):
     holds: int
     flight_cpu_s: float
     flight_s: float
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., system_id: _Optional[int] = ..., flavour: _Optional[str] = ..., phase: _Optional[str] = ..., autopilot_mode: _Optional[str] = ..., armed: _Optional[bool] = ..., link_ok: _Optional[bool] = ..., mavlink_rx: _Optional[int] = ..., mavlink_tx: _Optional[int] = ..., mavlink_dropped: _Optional[int] = ..., mavlink_malformed: _Optional[int] = ..., mavlink_foreign: _Optional[int] = ..., frames_published: _Optional[int] = ..., setpoints_sent: _Optional[int] = ..., setpoints_rejected: _Optional[int] = ..., frame_age_p50_ms: _Optional[float] = ..., frame_age_p99_ms: _Optional[float] = ..., detail: _Optional[str] = ..., frames_unpaired: _Optional[int] = ..., cpu_s: _Optional[float] = ..., connected_s: _Optional[float] = ..., holds: _Optional[int] = ..., flight_cpu_s: _Optional[float] = ..., flight_s: _Optional[float] = ...) -> None: ...
+    failsafes: int
+    peer: str
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., system_id: _Optional[int] = ..., flavour: _Optional[str] = ..., phase: _Optional[str] = ..., autopilot_mode: _Optional[str] = ..., armed: _Optional[bool] = ..., link_ok: _Optional[bool] = ..., mavlink_rx: _Optional[int] = ..., mavlink_tx: _Optional[int] = ..., mavlink_dropped: _Optional[int] = ..., mavlink_malformed: _Optional[int] = ..., mavlink_foreign: _Optional[int] = ..., frames_published: _Optional[int] = ..., setpoints_sent: _Optional[int] = ..., setpoints_rejected: _Optional[int] = ..., frame_age_p50_ms: _Optional[float] = ..., frame_age_p99_ms: _Optional[float] = ..., detail: _Optional[str] = ..., frames_unpaired: _Optional[int] = ..., cpu_s: _Optional[float] = ..., connected_s: _Optional[float] = ..., holds: _Optional[int] = ..., flight_cpu_s: _Optional[float] = ..., flight_s: _Optional[float] = ..., failsafes: _Optional[int] = ..., peer: _Optional[str] = ...) -> None: ...
