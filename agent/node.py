@@ -90,6 +90,7 @@ class Counters:
     skipped: int = 0  # valid frames superseded by a newer one before they were processed (realtime)
     bad_images: int = 0  # image mode: camera messages that did not decode as the rig's camera image
     missing_images: int = 0  # image mode: cameras whose image had not come when the frame was answered
+    stale: int = 0  # frames of another world session than the agent's, or older than its newest: not answered
 
 
 class AgentNode:
@@ -108,6 +109,11 @@ class AgentNode:
         kernel.warm_up()  # compiled code loaded before the token is declared, not on the first frame
         self.counters = Counters()
         self.last_tick: int | None = None
+        # the world session followed (pb.SensorFrame.epoch): the first one heard, then one announced by its
+        # liveliness token; the callback only adds and removes (set operations hold under the GIL)
+        self.epoch: int | None = None
+        self.announced: set[int] = set()
+        self.epoch_watch = session.liveliness().declare_subscriber(keys.alive_epochs(ns), self._on_epoch, history=True)
         self.cached: pb.Setpoint | None = None
         self.pub_sp = codec.declare(session, keys.setpoint(ns, agent_id), pb.Setpoint, realtime=True)
         self.pub_status = codec.declare(session, keys.status(ns, agent_id), pb.AgentStatus)
@@ -159,6 +165,34 @@ class AgentNode:
         if newest is not None:
             self.answer(*newest)
 
+    def _on_epoch(self, sample: zenoh.Sample) -> None:
+        e = keys.epoch_of(self.ns, str(sample.key_expr))
+        if e is not None:
+            (self.announced.add if sample.kind == zenoh.SampleKind.PUT else self.announced.discard)(e)
+
+    def current(self, msg: pb.SensorFrame) -> bool:
+        """Whether ``msg`` is to be answered: a frame of the followed world session not older than its newest
+        (a repeat of the newest is answered from the cache), or the first frame of a session announced by its
+        token (a restarted world: the agent starts afresh). Anything else — a frame recorded earlier and sent
+        again, an old session's late frames — is counted as stale and not answered."""
+        e = msg.epoch
+        if e == self.epoch:
+            if self.last_tick is not None and msg.tick < self.last_tick:
+                self.counters.stale += 1
+                return False
+            return True
+        if self.epoch is not None and e not in self.announced:
+            self.counters.stale += 1
+            if self.counters.stale <= 3 or self.counters.stale % 100 == 0:
+                log.warning("agent %d: frame of world session %016x, not the one followed (%016x) nor announced: "
+                            "not answered (#%d)", self.id, e, self.epoch, self.counters.stale)
+            return False
+        if self.epoch is not None:
+            log.info("agent %d: world session %016x follows %016x (a restarted world): starting afresh", self.id, e, self.epoch)
+            self.agent = make_agent(self.sc)
+        self.epoch, self.last_tick, self.cached = e, None, None
+        return True
+
     def setpoint(self, msg: pb.SensorFrame, accel: np.ndarray) -> pb.Setpoint:
         """The answer to frame ``msg``: acceleration ``accel`` in the local frame, stamped as the frame."""
         sp = pb.Setpoint(agent_id=self.id, tick=msg.tick, frame=pb.SETPOINT_FRAME_LOCAL)
@@ -168,6 +202,8 @@ class AgentNode:
         return sp
 
     def answer(self, msg: pb.SensorFrame, frame: SensorInput | None) -> None:
+        if not self.current(msg):
+            return
         if self.null:
             self.counters.frames += 1
             self.pub_sp.put(self.setpoint(msg, np.zeros(3)))
@@ -176,9 +212,6 @@ class AgentNode:
             self.counters.duplicates += 1
             self.pub_sp.put(self.cached)
             return
-        if self.last_tick is not None and frame.tick < self.last_tick:
-            log.info("agent %d: tick went back from %d to %d: the world restarted; resetting", self.id, self.last_tick, frame.tick)
-            self.agent = make_agent(self.sc)
         self.counters.frames += 1
         imgs = None
         if self.rig is not None:
@@ -258,6 +291,7 @@ class AgentNode:
         st.rx_frames = self.counters.frames
         st.rx_malformed = self.counters.malformed
         st.rx_duplicates = self.counters.duplicates
+        st.rx_stale = self.counters.stale
         if self.rig is not None:
             st.rx_bad_images = self.counters.bad_images
             st.missing_images = self.counters.missing_images
@@ -275,6 +309,7 @@ class AgentNode:
 
     def close(self) -> None:
         self.token.undeclare()
+        self.epoch_watch.undeclare()
         self.sub.undeclare()
 
 

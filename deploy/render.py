@@ -21,6 +21,7 @@ Paths inside the configs are absolute: those of ``OUT/hosts/<host>`` or, with ``
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from dataclasses import dataclass
@@ -54,7 +55,8 @@ def roles(inv: Inventory) -> dict[str, Role]:
     ns = inv.namespace
     out = {
         "world": Role(publish=(f"{ns}/world/**", f"{ns}/agent/*/sensors", f"{ns}/agent/*/camera/**"),
-                      subscribe=(f"{ns}/agent/*/setpoint",), tokens=(f"{ns}/alive/world",), watch=(f"{ns}/alive/**",)),
+                      subscribe=(f"{ns}/agent/*/setpoint",), tokens=(f"{ns}/alive/world", f"{ns}/alive/epoch/*"),
+                      watch=(f"{ns}/alive/**",)),
         "recorder": Role(subscribe=(f"{ns}/**",), tokens=(f"{ns}/alive/recorder",), watch=(f"{ns}/alive/**",)),
         # the operator is the ground station: it follows the run (mavswarm run's follower) and replays
         # recordings into the namespace, so it may publish and read everything
@@ -65,19 +67,33 @@ def roles(inv: Inventory) -> dict[str, Role]:
     for i in range(inv.agents):
         out[agent_identity(i)] = Role(publish=(f"{ns}/agent/{i}/setpoint", f"{ns}/agent/{i}/status"),
                                       subscribe=(f"{ns}/agent/{i}/sensors", f"{ns}/agent/{i}/camera/**"),
-                                      tokens=(f"{ns}/alive/agent/{i}",), watch=(f"{ns}/alive/world",))
+                                      tokens=(f"{ns}/alive/agent/{i}",), watch=(f"{ns}/alive/world", f"{ns}/alive/epoch/*"))
     return out
 
 
-def access_control(inv: Inventory) -> dict:
+def router_zid(ca_pem: bytes, host: str) -> str:
+    """The Zenoh ID a host's router runs with (fixed in its rendered config): 16 bytes derived from the
+    deployment's authority and the host's name, so that rendering again keeps it. Never starting with 0
+    (Zenoh reads the ID as a hexadecimal number)."""
+    h = hashlib.sha256(ca_pem + b"\0router\0" + host.encode()).hexdigest()[:32]
+    return ("1" + h[1:]) if h[0] == "0" else h
+
+
+def access_control(inv: Inventory, zids: dict[str, str]) -> dict:
     """Zenoh's ``access_control`` section: deny by default; each identity's role allowed, by certificate
     common name. Ingress rules (what a process sends the router) and egress rules (what the router sends it)
-    are separate, so a process may only send what it may publish and only receive what it may read."""
+    are separate, so a process may only send what it may publish and only receive what it may read.
+
+    A router may route everything, so its subject is its certificate's name AND its Zenoh ID (``zids``: host
+    -> the ID fixed in that router's config): a client session opened with a router's certificate and key
+    but its own ID matches no subject and is denied everything. (A Zenoh ID is not a secret: whoever reads
+    the router's config as well as its key can present both. Only the router's own user reads either.)"""
     ns = inv.namespace
     rules: list[dict] = [{"id": "routers", "permission": "allow", "flows": ["ingress", "egress"],
                           "messages": ALL_MESSAGES, "key_exprs": ["**"]}]
-    subjects: list[dict] = [{"id": "routers", "cert_common_names": [router_identity(h.name) for h in inv.hosts]}]
-    policies: list[dict] = [{"id": "routers", "rules": ["routers"], "subjects": ["routers"]}]
+    subjects: list[dict] = [{"id": router_identity(h.name), "cert_common_names": [router_identity(h.name)],
+                             "zids": [zids[h.name]]} for h in inv.hosts]
+    policies: list[dict] = [{"id": "routers", "rules": ["routers"], "subjects": [router_identity(h.name) for h in inv.hosts]}]
     for ident, role in roles(inv).items():
         ids = []
 
@@ -97,7 +113,7 @@ def access_control(inv: Inventory) -> dict:
         rule("receive", "egress", ["put", "delete"], role.subscribe)
         rule("see", "egress", ["liveliness_token", "reply"], role.watch)
         rule("interest", "egress", ["declare_subscriber"], (f"{ns}/**",))
-        subjects.append({"id": ident, "cert_common_names": [ident]})
+        subjects.append({"id": ident, "cert_common_names": [ident]})  # a client's ID is its own: not pinned
         policies.append({"id": ident, "rules": ids, "subjects": [ident]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
@@ -120,14 +136,15 @@ def _transport(tls: dict, lease: bool) -> dict:
     return {"link": link, "shared_memory": {"enabled": zconf.SHARED_MEMORY}}  # why: wire.zconf.SHARED_MEMORY
 
 
-def router_config(inv: Inventory, host: Host, root: Path) -> dict:
+def router_config(inv: Inventory, host: Host, root: Path, zids: dict[str, str]) -> dict:
     return {
+        "id": zids[host.name],
         "mode": "router",
         "listen": {"endpoints": [host.endpoint]},
         "connect": {"endpoints": [p.endpoint for p in inv.peers_of(host.name)]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": _transport(_tls(root, router_identity(host.name), listen=True), lease=True),
-        "access_control": access_control(inv),
+        "access_control": access_control(inv, zids),
     }
 
 
@@ -194,6 +211,7 @@ def render(inv: Inventory, out: Path, install_dir: Path | None = None, exe: str 
         ca = pki.new_authority(f"mavswarm {inv.namespace} authority")
         pki.save_authority(ca, ca_cert, ca_key)
     folders = []
+    zids = {h.name: router_zid(ca_cert.read_bytes(), h.name) for h in inv.hosts}
     for host in inv.hosts:
         folder = out / "hosts" / host.name
         root = (install_dir / host.name) if install_dir else folder
@@ -206,7 +224,7 @@ def render(inv: Inventory, out: Path, install_dir: Path | None = None, exe: str 
         rid = router_identity(host.name)
         pki.issue(ca, rid, folder / "certs" / f"{rid}.pem", folder / "certs" / f"{rid}.key", days=inv.cert_days,
                   addresses=(host.address,), dns=(host.name,))
-        _dump(folder / "router.json5", router_config(inv, host, root), f"Zenoh router of host {host.name} ({rid})")
+        _dump(folder / "router.json5", router_config(inv, host, root, zids), f"Zenoh router of host {host.name} ({rid})")
         for ident in host.identities():
             pki.issue(ca, ident, folder / "certs" / f"{ident}.pem", folder / "certs" / f"{ident}.key", days=inv.cert_days)
             _dump(folder / "zenoh" / f"{ident}.json5", client_config(host, root, ident),

@@ -16,7 +16,7 @@ from cryptography import x509
 from conftest import leftover, run_cli
 from deploy import pki
 from deploy.inventory import load_inventory
-from deploy.render import access_control, roles
+from deploy.render import access_control, roles, router_zid
 
 INV = """\
 version = 1
@@ -129,7 +129,11 @@ def test_access_control_gives_each_agent_only_its_own_keys(tmp_path, namespace):
     assert a3.tokens == (f"{namespace}/alive/agent/3",)
     assert r["recorder"].publish == () and r["recorder"].subscribe == (f"{namespace}/**",)
     assert f"{namespace}/agent/*/sensors" in r["world"].publish and r["world"].subscribe == (f"{namespace}/agent/*/setpoint",)
-    acl = access_control(inv)
+    zids = {h.name: router_zid(b"ca", h.name) for h in inv.hosts}
+    acl = access_control(inv, zids)
+    # a router is its certificate's name and its pinned Zenoh ID together
+    routers = [s for s in acl["subjects"] if s["id"].startswith("router-")]
+    assert routers and all(s["zids"] == [zids[s["id"][len("router-"):]]] for s in routers)
     by_id = {rule["id"]: rule for rule in acl["rules"]}
     pol = {p["id"]: p for p in acl["policies"]}
     assert {s["id"]: s["cert_common_names"] for s in acl["subjects"]}["agent-3"] == ["agent-3"]

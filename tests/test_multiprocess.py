@@ -375,3 +375,59 @@ def test_forked_agents_are_found_by_their_run_and_none_outlives_it(tmp_path, nam
         p.send_signal(signal.SIGINT)
         p.wait(timeout=60)
     assert leftover(namespace) == []
+
+
+def test_a_recorded_frame_sent_again_is_not_believed_and_a_restarted_world_is_followed(procs, namespace):
+    """Frames are tied to their world session (SensorFrame.epoch, announced by a liveliness token): agent 0's
+    frame of t = 1 s, put again at t = 2.5 s by someone allowed to publish it, is counted as stale and not
+    answered (before, the agent took its older tick for a world restart and dropped its tracks). A world
+    started again afterwards (a new epoch) is followed by the same agent processes: it flies to its end."""
+    endpoint = start_router(procs)
+    common = ["--connect", endpoint, "--namespace", namespace]
+    world = procs.start(["world", "--scenario", "exp4", "--agents", "2", "--duration", "4", "--await", "tester"] + common)
+    for i in range(2):
+        procs.start(["agent", "--id", str(i), "--scenario", "exp4", "--agents", "2"] + common)
+    inbox: queue.Queue = queue.Queue()
+    conf = zconf.make_config("client", [endpoint])
+    with zenoh.open(conf) as s:
+        subs = [s.declare_subscriber(keys.clock(namespace), lambda smp: inbox.put(("clock", smp.payload.to_bytes()))),
+                s.declare_subscriber(keys.status(namespace, 0), lambda smp: inbox.put(("status0", smp.payload.to_bytes()))),
+                s.declare_subscriber(keys.sensors(namespace, 0), lambda smp: inbox.put(("frame0", smp.payload.to_bytes())))]
+        token = s.liveliness().declare_token(f"{namespace}/alive/tester")
+        recorded = None
+        replayed = 0
+        hits_before = hits_after = 0
+        epochs = set()
+        while True:
+            kind, payload = inbox.get(timeout=120)
+            if kind == "frame0":
+                f = pb.SensorFrame.FromString(payload)
+                epochs.add(f.epoch)
+                if recorded is None and f.tick >= 30:
+                    recorded = payload
+            elif kind == "status0":
+                st = pb.AgentStatus.FromString(payload)
+                hits = max((t.hits for t in st.tracks), default=0)
+                if replayed:
+                    hits_after = max(hits_after, hits)
+                else:
+                    hits_before = max(hits_before, hits)
+            else:
+                t = pb.Clock.FromString(payload).header.stamp_ns * 1e-9
+                if t >= 2.5 and recorded is not None and not replayed:
+                    for _ in range(5):
+                        s.put(keys.sensors(namespace, 0), recorded, encoding=codec.encoding_for(pb.SensorFrame))
+                    replayed = 5
+                if t >= 3.9:
+                    break
+        assert world.wait(timeout=30) == 0
+        last = newest(inbox, "status0", pb.AgentStatus.FromString)
+        assert len(epochs) == 1 and 0 not in epochs
+        assert last.rx_stale == replayed == 5
+        assert hits_after > hits_before > 10  # the tracks went on, not started again
+        # a new world in the same namespace: the agents follow its session (new epoch) from its first frame
+        again = procs.start(["world", "--scenario", "exp4", "--agents", "2", "--duration", "2"] + common)
+        assert again.wait(timeout=60) == 0
+        token.undeclare()
+        for sub in subs:
+            sub.undeclare()

@@ -248,3 +248,29 @@ def test_a_process_with_an_expired_certificate_says_so(deployment, tmp_path):
     assert r.returncode == 2, r.stderr
     assert "as agent-1" in r.stderr and "not now (expired" in r.stderr, r.stderr
     assert "certificate expired" in d.router_log.read_text()  # and the router says why it refused
+
+
+def test_a_routers_key_in_a_client_session_opens_nothing(deployment):
+    """A router's rule allows everything, so it is bound to what a client session does not present: the
+    router's certificate name together with the Zenoh ID pinned in the router's config. A client session with
+    router-solo's certificate and key (stolen from the host folder) receives nothing and its puts reach
+    nobody, while the world and the agents go on."""
+    d, ns = deployment, deployment.ns
+    rid = "router-solo"
+    cert, key = d.host / "certs" / f"{rid}.pem", d.host / "certs" / f"{rid}.key"
+    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("agent-0", cert, key)) as thief, \
+            zenoh.open(d.config("agent-0")) as a0:
+        everything = subscribe(thief, f"{ns}/**")
+        own = subscribe(a0, f"{ns}/agent/0/sensors")
+        at_world = subscribe(world, f"{ns}/agent/*/setpoint")
+        put_until_received(world, f"{ns}/agent/0/sensors", own)
+        for _ in range(5):
+            thief.put(f"{ns}/agent/3/setpoint", b"climb")
+            thief.put(f"{ns}/agent/0/setpoint", b"climb")
+        put_until_received(a0, f"{ns}/agent/0/setpoint", at_world)
+        put_until_received(world, f"{ns}/agent/0/sensors", own)
+        got = drain(everything, payloads=True)
+        assert {k for k, _ in got} <= {f"{ns}/agent/3/setpoint", f"{ns}/agent/0/setpoint"}  # its own puts only
+        assert not any(p == b"climb" for _, p in drain(at_world, payloads=True))
+    log = d.router_log.read_text()
+    assert re.search(r"CertCommonName\(router-solo\).* is unauthorized to", log) or "did not match any configured ACL subject" in log

@@ -57,6 +57,7 @@ class BridgeConfig:
     # anything else: the MAV's own camera (vehicle.camera, --camera SOURCE), fed through on_camera()
     sysid: int | None = None  # insist on this autopilot system id
     target_local: tuple[float, float, float] | None = None  # [m] the goal in the vehicle's local ENU frame
+    epoch: int = 0  # stamped on every SensorFrame: the bridge's session (pb.SensorFrame.epoch), announced by its node
 
 
 @dataclass
@@ -469,7 +470,7 @@ class Bridge:
         else:
             att_ms, q_wxyz, rates, att_rx = tm.att_hist[-1]
             _, p_ned, v_ned, pos_rx = tm.pos_hist[-1]
-        msg = pb.SensorFrame(agent_id=self.cfg.agent_id, tick=self.counters.frames)
+        msg = pb.SensorFrame(agent_id=self.cfg.agent_id, tick=self.counters.frames, epoch=self.cfg.epoch)
         msg.header.stamp_ns = int(round(att_ms * 1e6))  # the autopilot's clock (ms or, from ODOMETRY, us)
         msg.header.frame_id = f"mav{self.cfg.agent_id}/base_link"
         q = frames.q_enu_flu_from_mavlink(q_wxyz)

@@ -8,6 +8,7 @@ works through, so nothing blocks in a callback and the loop wakes at once for wh
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import select
@@ -124,7 +125,10 @@ class BridgeNode:
 
     def __init__(self, session: zenoh.Session, cfg: BridgeConfig, conn, url: str, ns: str, camera=None):
         """``camera``: a vehicle.camera.CameraConfig for the MAV's own camera (``--camera SOURCE``)."""
+        if not cfg.epoch:
+            cfg = dataclasses.replace(cfg, epoch=keys.new_epoch())
         self.session, self.cfg, self.conn, self.url, self.ns = session, cfg, conn, url, ns
+        self.epoch_token = session.liveliness().declare_token(keys.alive_epoch(ns, cfg.epoch))
         i = cfg.agent_id
         self.lock = threading.Lock()
         self.stop = threading.Event()
@@ -248,6 +252,7 @@ class BridgeNode:
             self.pub_status.put(st)
         if self.token is not None:
             self.token.undeclare()
+        self.epoch_token.undeclare()
         return st
 
 

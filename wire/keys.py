@@ -109,6 +109,33 @@ def alive_any(ns: str) -> str:
     return f"{ns}/alive/**"
 
 
+def alive_epoch(ns: str, epoch: int) -> str:
+    """The token that announces a world session's (or bridge's) epoch (pb.SensorFrame.epoch)."""
+    return f"{ns}/alive/epoch/{epoch:016x}"
+
+
+def alive_epochs(ns: str) -> str:
+    return f"{ns}/alive/epoch/*"
+
+
+def epoch_of(ns: str, key: str) -> int | None:
+    """The epoch a ``<ns>/alive/epoch/<hex>`` token announces; None when the key is not one."""
+    prefix = f"{ns}/alive/epoch/"
+    if not key.startswith(prefix):
+        return None
+    try:
+        return int(key[len(prefix):], 16)
+    except ValueError:
+        return None
+
+
+def new_epoch() -> int:
+    """A session's epoch: 64 random bits, never 0."""
+    import secrets
+
+    return secrets.randbits(64) or 1
+
+
 def everything(ns: str) -> str:
     return f"{ns}/**"
 

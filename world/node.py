@@ -191,6 +191,9 @@ class WorldNode:
             self.sub_sp = session.declare_subscriber(keys.setpoint_any(ns), fifo(65536))
             self.setpoints = Pump(self.sub_sp, "setpoints")  # waited on, not polled
         self.sub_alive = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
+        # this session's epoch, announced before any frame carries it (see pb.SensorFrame.epoch)
+        self.epoch = keys.new_epoch()
+        self.epoch_token = session.liveliness().declare_token(keys.alive_epoch(ns, self.epoch))
         self.token = session.liveliness().declare_token(keys.alive_world(ns))
         self.sent_frames: dict[int, pb.SensorFrame] = {}
         self.awaited_tick = -1  # lockstep: the frame whose answers the next integration waits for
@@ -326,6 +329,7 @@ class WorldNode:
             msg = build(s, f"{viz.mav_frame(s.agent_id)}/base_link")
             if self.mavlink is None:
                 msg.clock = pb.CLOCK_MODE_LOCKSTEP if self.mode == "lockstep" else pb.CLOCK_MODE_REALTIME
+                msg.epoch = self.epoch
             self.sent_frames[s.agent_id] = msg
             self.pub_sensors[s.agent_id].put(msg)
             put_at[s.agent_id] = time.monotonic()
@@ -530,6 +534,7 @@ class WorldNode:
 
     def close(self) -> None:
         self.token.undeclare()
+        self.epoch_token.undeclare()
         self.sub_alive.undeclare()  # sub_sp is pumped: the session's close undeclares it
 
 

@@ -111,7 +111,7 @@ class TargetDetection(_message.Message):
     def __init__(self, p_body: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
 
 class SensorFrame(_message.Message):
-    __slots__ = ("header", "agent_id", "tick", "q_local_body", "omega_body", "v_local", "has_target", "target", "neighbours_p_body", "obstacles_center_body", "obstacles_radius", "clock")
+    __slots__ = ("header", "agent_id", "tick", "q_local_body", "omega_body", "v_local", "has_target", "target", "neighbours_p_body", "obstacles_center_body", "obstacles_radius", "clock", "epoch")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
@@ -124,6 +124,7 @@ class SensorFrame(_message.Message):
     OBSTACLES_CENTER_BODY_FIELD_NUMBER: _ClassVar[int]
     OBSTACLES_RADIUS_FIELD_NUMBER: _ClassVar[int]
     CLOCK_FIELD_NUMBER: _ClassVar[int]
+    EPOCH_FIELD_NUMBER: _ClassVar[int]
     header: Header
     agent_id: int
     tick: int
@@ -136,7 +137,8 @@ class SensorFrame(_message.Message):
     obstacles_center_body: _containers.RepeatedScalarFieldContainer[float]
     obstacles_radius: _containers.RepeatedScalarFieldContainer[float]
     clock: ClockMode
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., q_local_body: _Optional[_Union[Quaternion, _Mapping]] = ..., omega_body: _Optional[_Union[Vector3, _Mapping]] = ..., v_local: _Optional[_Union[Vector3, _Mapping]] = ..., has_target: _Optional[bool] = ..., target: _Optional[_Union[TargetDetection, _Mapping]] = ..., neighbours_p_body: _Optional[_Iterable[float]] = ..., obstacles_center_body: _Optional[_Iterable[float]] = ..., obstacles_radius: _Optional[_Iterable[float]] = ..., clock: _Optional[_Union[ClockMode, str]] = ...) -> None: ...
+    epoch: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., q_local_body: _Optional[_Union[Quaternion, _Mapping]] = ..., omega_body: _Optional[_Union[Vector3, _Mapping]] = ..., v_local: _Optional[_Union[Vector3, _Mapping]] = ..., has_target: _Optional[bool] = ..., target: _Optional[_Union[TargetDetection, _Mapping]] = ..., neighbours_p_body: _Optional[_Iterable[float]] = ..., obstacles_center_body: _Optional[_Iterable[float]] = ..., obstacles_radius: _Optional[_Iterable[float]] = ..., clock: _Optional[_Union[ClockMode, str]] = ..., epoch: _Optional[int] = ...) -> None: ...
 
 class Setpoint(_message.Message):
     __slots__ = ("header", "agent_id", "tick", "frame", "accel", "has_yaw", "yaw")
@@ -169,7 +171,7 @@ class Track(_message.Message):
     def __init__(self, id: _Optional[int] = ..., p_rel_local: _Optional[_Union[Vector3, _Mapping]] = ..., v_rel_local: _Optional[_Union[Vector3, _Mapping]] = ..., hits: _Optional[int] = ...) -> None: ...
 
 class AgentStatus(_message.Message):
-    __slots__ = ("header", "agent_id", "tick", "tracks", "f_ind", "f_goal", "f_obs", "f_swarm", "accel_cmd", "step_time_us", "rx_frames", "rx_malformed", "rx_duplicates", "tentative_tracks", "rx_bad_images", "patterns_p_body", "missing_images")
+    __slots__ = ("header", "agent_id", "tick", "tracks", "f_ind", "f_goal", "f_obs", "f_swarm", "accel_cmd", "step_time_us", "rx_frames", "rx_malformed", "rx_duplicates", "tentative_tracks", "rx_bad_images", "patterns_p_body", "missing_images", "rx_stale")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
@@ -187,6 +189,7 @@ class AgentStatus(_message.Message):
     RX_BAD_IMAGES_FIELD_NUMBER: _ClassVar[int]
     PATTERNS_P_BODY_FIELD_NUMBER: _ClassVar[int]
     MISSING_IMAGES_FIELD_NUMBER: _ClassVar[int]
+    RX_STALE_FIELD_NUMBER: _ClassVar[int]
     header: Header
     agent_id: int
     tick: int
@@ -204,7 +207,8 @@ class AgentStatus(_message.Message):
     rx_bad_images: int
     patterns_p_body: _containers.RepeatedScalarFieldContainer[float]
     missing_images: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., tracks: _Optional[_Iterable[_Union[Track, _Mapping]]] = ..., f_ind: _Optional[_Union[Vector3, _Mapping]] = ..., f_goal: _Optional[_Union[Vector3, _Mapping]] = ..., f_obs: _Optional[_Union[Vector3, _Mapping]] = ..., f_swarm: _Optional[_Union[Vector3, _Mapping]] = ..., accel_cmd: _Optional[_Union[Vector3, _Mapping]] = ..., step_time_us: _Optional[float] = ..., rx_frames: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., rx_duplicates: _Optional[int] = ..., tentative_tracks: _Optional[int] = ..., rx_bad_images: _Optional[int] = ..., patterns_p_body: _Optional[_Iterable[float]] = ..., missing_images: _Optional[int] = ...) -> None: ...
+    rx_stale: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., tracks: _Optional[_Iterable[_Union[Track, _Mapping]]] = ..., f_ind: _Optional[_Union[Vector3, _Mapping]] = ..., f_goal: _Optional[_Union[Vector3, _Mapping]] = ..., f_obs: _Optional[_Union[Vector3, _Mapping]] = ..., f_swarm: _Optional[_Union[Vector3, _Mapping]] = ..., accel_cmd: _Optional[_Union[Vector3, _Mapping]] = ..., step_time_us: _Optional[float] = ..., rx_frames: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., rx_duplicates: _Optional[int] = ..., tentative_tracks: _Optional[int] = ..., rx_bad_images: _Optional[int] = ..., patterns_p_body: _Optional[_Iterable[float]] = ..., missing_images: _Optional[int] = ..., rx_stale: _Optional[int] = ...) -> None: ...
 
 class WorldEvent(_message.Message):
     __slots__ = ("header", "kind", "agents", "obstacle", "distance_m", "detail", "local_origin_world", "local_yaw_world")
