@@ -243,6 +243,51 @@ def render(inv: Inventory, out: Path, install_dir: Path | None = None, exe: str 
     return folders
 
 
+# What every rendered unit runs with (systemd.exec(5)): a user of its own that exists only while it runs
+# (DynamicUser: it owns no file, so it reads none of the host folder's 0600 keys), its own key, certificate
+# and the CA handed in by systemd (LoadCredential: copies in /run/credentials/<unit>/ that only it reads;
+# wire.zconf picks them up), a read-only system without homes, devices, kernel knobs, capabilities or
+# privileged system calls, and sockets for the network only. No MemoryDenyWriteExecute: Numba (agents,
+# world) compiles to executable memory. `systemd-analyze security --offline=true` rates each unit <= 3.0
+# (tests/test_deploy.py).
+HARDENING = """\
+DynamicUser=yes
+NoNewPrivileges=yes
+ProtectSystem=strict
+ProtectHome=yes
+PrivateTmp=yes
+PrivateDevices=yes
+PrivateUsers=yes
+ProtectKernelTunables=yes
+ProtectKernelModules=yes
+ProtectKernelLogs=yes
+ProtectControlGroups=yes
+ProtectClock=yes
+ProtectHostname=yes
+ProtectProc=invisible
+RestrictAddressFamilies=AF_INET AF_INET6 AF_UNIX AF_NETLINK
+RestrictNamespaces=yes
+RestrictRealtime=yes
+RestrictSUIDSGID=yes
+LockPersonality=yes
+CapabilityBoundingSet=
+AmbientCapabilities=
+SystemCallArchitectures=native
+SystemCallFilter=@system-service
+SystemCallFilter=~@privileged
+UMask=0077
+DevicePolicy=closed
+KeyringMode=private
+"""
+
+
+def _credentials(root: Path, ident: str) -> str:
+    """LoadCredential lines: the unit's own key and certificate and the CA, by their file names."""
+    return "".join(f"LoadCredential={name}:{path}\n" for name, path in (
+        ("ca.pem", root / "ca.pem"), (f"{ident}.pem", root / "certs" / f"{ident}.pem"),
+        (f"{ident}.key", root / "certs" / f"{ident}.key")))
+
+
 def _systemd(inv: Inventory, host: Host, root: Path, folder: Path, exe: str) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     for old in folder.glob("*.service"):
@@ -254,7 +299,7 @@ Description={desc}
 {deps}
 [Service]
 Type=simple
-WorkingDirectory={root}
+WorkingDirectory={workdir}
 ExecStart={cmd}
 Restart={restart}
 RestartSec=1
@@ -262,54 +307,86 @@ KillSignal=SIGINT
 TimeoutStopSec=10
 StandardOutput=journal
 StandardError=journal
-
+{own}{hardening}
 [Install]
 WantedBy=multi-user.target
 """
     after = "After=network-online.target\nWants=network-online.target\n"
     dep = "After=network-online.target mavswarm-router.service\nWants=network-online.target\nRequires=mavswarm-router.service\n"
-    (folder / "mavswarm-router.service").write_text(unit.format(
-        desc=f"mavswarm Zenoh router of host {host.name}", deps=after, root=root, cmd=" ".join(cmds["router"]),
-        restart="always"))
+    numba = "CacheDirectory={d}\nEnvironment=NUMBA_CACHE_DIR=/var/cache/{d}\n"  # compiled once per unit, not per start
+
+    def write(name: str, desc: str, deps: str, cmd: str, restart: str, own: str, workdir: Path | str = root) -> None:
+        (folder / name).write_text(unit.format(desc=desc, deps=deps, workdir=workdir, cmd=cmd, restart=restart, own=own,
+                                               hardening=HARDENING))
+
+    write("mavswarm-router.service", f"mavswarm Zenoh router of host {host.name}", after, " ".join(cmds["router"]),
+          "always", _credentials(root, router_identity(host.name)))
     if host.world:
-        (folder / "mavswarm-world.service").write_text(unit.format(
-            desc="mavswarm world", deps=dep, root=root, cmd=" ".join(cmds["world"]), restart="on-failure"))
+        write("mavswarm-world.service", "mavswarm world", dep, " ".join(cmds["world"]), "on-failure",
+              _credentials(root, "world") + numba.format(d="mavswarm-world"))
     if host.recorder:
-        (folder / "mavswarm-recorder.service").write_text(unit.format(
-            desc="mavswarm recorder (MCAP in its working directory's runs/)", deps=dep, root=root,
-            cmd=" ".join(cmds["recorder"]), restart="on-failure"))
+        # the recording goes to the unit's own state folder (/var/lib/mavswarm-recorder/runs/)
+        write("mavswarm-recorder.service", "mavswarm recorder (MCAP in /var/lib/mavswarm-recorder/runs/)", dep,
+              " ".join(cmds["recorder"]), "on-failure", _credentials(root, "recorder") + "StateDirectory=mavswarm-recorder\n",
+              workdir="/var/lib/mavswarm-recorder")
     if host.agents:
-        (folder / "mavswarm-agent@.service").write_text(unit.format(
-            desc="mavswarm agent %i", deps=dep, root=root, cmd=" ".join(agent_command(inv, root, [exe], "%i")),
-            restart="on-failure"))
+        write("mavswarm-agent@.service", "mavswarm agent %i", dep, " ".join(agent_command(inv, root, [exe], "%i")),
+              "on-failure", _credentials(root, "agent-%i") + numba.format(d="mavswarm-agent-%i"))
 
 
 def _yaml_list(items: list[str]) -> str:
     return "[" + ", ".join(json.dumps(s) for s in items) + "]"
 
 
+COMPOSE_UID = {"router": 61000, "world": 61001, "recorder": 61002}  # agent i: 61100 + i
+
+
+def _compose_uid(name: str) -> int:
+    return COMPOSE_UID[name] if name in COMPOSE_UID else 61100 + int(name.split("-", 1)[1])
+
+
 def _compose(inv: Inventory, host: Host, root: Path, path: Path) -> None:
+    """Each service runs as a user of its own (``user:``) and mounts only its own files, read-only: its Zenoh
+    config, key and certificate, the CA, the scenario (the recorder also its runs/ folder). The keys are
+    the host's 0600 files: ``compose-owners.sh`` (rendered beside) gives each to its service's user."""
     from mavswarm import __version__
 
     cmds = commands(inv, host, root, [])
     lines = [f"# docker compose for host {host.name}: its Zenoh router and its mavswarm processes.",
              "# Build the image once from the repository: docker build -t mavswarm:" + __version__ + " .",
+             "# Once, as root, in this folder: sh compose-owners.sh (each key readable by its service's user only).",
              f"name: mavswarm-{host.name}",
              "services:"]
+    owners = ["#!/bin/sh", f"# host {host.name}: each docker compose service's key, readable by that service's user only",
+              "set -eu", 'cd "$(dirname "$0")"']
     for name, argv in cmds.items():
+        ident = router_identity(host.name) if name == "router" else name
+        uid = _compose_uid(name)
+        conf = root / ("router.json5" if name == "router" else f"zenoh/{ident}.json5")
+        files = [conf, root / "ca.pem", root / "certs" / f"{ident}.pem", root / "certs" / f"{ident}.key", root / "scenario.toml"]
         lines += [f"  {name}:",
                   f"    image: mavswarm:{__version__}",
+                  f'    user: "{uid}:{uid}"',
                   "    network_mode: host",
+                  "    read_only: true",
+                  "    cap_drop: [ALL]",
+                  "    security_opt: [no-new-privileges:true]",
+                  "    tmpfs: [/tmp]",
                   f"    restart: {'unless-stopped' if name == 'router' else 'on-failure'}",
                   f"    working_dir: {json.dumps(str(root))}",
                   f"    command: {_yaml_list(argv)}",
-                  "    volumes:",
-                  f"      - {json.dumps(f'{root}:{root}:ro')}"]
+                  "    volumes:"]
+        lines += [f"      - {json.dumps(f'{f}:{f}:ro')}" for f in files]
+        owners.append(f"chown {uid}:{uid} certs/{ident}.key && chmod 0400 certs/{ident}.key")
         if name == "recorder":
             lines.append(f"      - {json.dumps(f'{root}/runs:{root}/runs')}")
+            owners.append(f"mkdir -p runs && chown {uid}:{uid} runs && chmod 0700 runs")
+        if name.startswith("agent-") or name == "world":
+            lines += ["    environment:", "      NUMBA_CACHE_DIR: /tmp/numba"]
         if name != "router":
             lines += ["    depends_on:", "      - router"]
     path.write_text("\n".join(lines) + "\n")
+    (path.parent / "compose-owners.sh").write_text("\n".join(owners) + "\n")
 
 
 def default_out(inventory: Path) -> Path:

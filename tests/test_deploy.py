@@ -4,6 +4,7 @@ units systemd accepts, a compose file a YAML parser reads; bad inventories and c
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -167,6 +168,54 @@ def test_systemd_units_verify_and_compose_parses(rendered):
     assert services["world"]["command"][0] == "world" and "--config" in services["world"]["command"]
     b = yaml.safe_load((out / "hosts" / "mav-b" / "compose.yaml").read_text())["services"]
     assert set(b) == {"router"} | {f"agent-{i}" for i in range(5, 10)}
+
+
+def test_every_rendered_unit_runs_as_its_own_user_with_only_its_own_key(rendered):
+    """Least privilege on each host: each unit a user of its own (DynamicUser) handed only its own key,
+    certificate and the CA (LoadCredential), with systemd's hardening: systemd-analyze rates it <= 3.0."""
+    inv, out = rendered
+    units = sorted((out / "hosts").glob("*/systemd/*.service"))
+    assert len(units) == 7  # 3 routers, world, recorder, 2 agent templates
+    for unit in units:
+        text = unit.read_text()
+        ident = {"mavswarm-router.service": f"router-{unit.parent.parent.name}", "mavswarm-world.service": "world",
+                 "mavswarm-recorder.service": "recorder", "mavswarm-agent@.service": "agent-%i"}[unit.name]
+        creds = re.findall(r"^LoadCredential=([^:]+):(.+)$", text, re.M)
+        assert sorted(name for name, _ in creds) == sorted(["ca.pem", f"{ident}.pem", f"{ident}.key"]), unit
+        assert all(Path(path).name == name for name, path in creds)
+        for line in ("DynamicUser=yes", "NoNewPrivileges=yes", "ProtectSystem=strict", "PrivateTmp=yes", "ProtectHome=yes",
+                     "CapabilityBoundingSet=\n", "RestrictAddressFamilies="):
+            assert line in text, (unit, line)
+        assert "User=root" not in text
+    if not shutil.which("systemd-analyze"):
+        pytest.skip("systemd-analyze is not installed: the exposure scores were not checked")
+    for unit in units:
+        r = subprocess.run(["systemd-analyze", "security", "--offline=true", unit.name], cwd=unit.parent,
+                           capture_output=True, text=True)
+        m = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", r.stdout)
+        assert m, r.stdout + r.stderr
+        assert float(m.group(1)) <= 3.0, (unit, m.group(1))
+
+
+def test_compose_services_mount_only_their_own_files_read_only(rendered):
+    inv, out = rendered
+    for host in ("ground", "mav-a", "mav-b"):
+        folder = out / "hosts" / host
+        services = yaml.safe_load((folder / "compose.yaml").read_text())["services"]
+        owners = (folder / "compose-owners.sh").read_text()
+        uids = set()
+        for name, svc in services.items():
+            ident = f"router-{host}" if name == "router" else name
+            mounts = [v.split(":") for v in svc["volumes"]]
+            keys = [src for src, _, *_ in mounts if src.endswith(".key")]
+            assert keys == [str(folder.resolve() / "certs" / f"{ident}.key")], (host, name, keys)
+            assert all(Path(src).is_file() for src, *_ in mounts if not src.endswith("/runs")), (host, name)
+            assert all(m[2:] == ["ro"] for m in mounts if not m[0].endswith("/runs")), (host, name)
+            assert svc["read_only"] is True and svc["cap_drop"] == ["ALL"]
+            uid = svc["user"].split(":")[0]
+            uids.add(uid)
+            assert f"chown {uid}:{uid} certs/{ident}.key && chmod 0400 certs/{ident}.key" in owners
+        assert len(uids) == len(services)  # a user each
 
 
 BAD = [

@@ -93,10 +93,16 @@ def drain(q: queue.Queue, payloads: bool = False) -> list:
 
 
 def denied(d: Deployment, ident: str, what: str, key: str) -> bool:
-    """Whether Zenoh's router logged that ``ident`` is unauthorized to ``what`` (a regex: Zenoh names the
-    decision per message or per cached resource) on ``key``."""
-    pattern = re.compile(rf"CertCommonName\({re.escape(ident)}\).* is unauthorized to {what} on {re.escape(key)}$")
-    return any(pattern.search(line) for line in d.router_log.read_text().splitlines())
+    """Whether the router logged that ``ident`` was denied ``what`` (a regex: Zenoh names the decision per
+    message or per cached resource) on ``key``: the condensed line, naming the peer's address, and a count."""
+    pattern = re.compile(rf"^mavswarm router: denied {re.escape(ident)} \(tls/127\.0\.0\.1:\d+, zid [0-9a-f]+\) "
+                         rf"{what} on {re.escape(key)}: \d+ times? in [\d.]+ s$", re.M)
+    deadline = time.monotonic() + WAIT_S  # the router writes its denials once a second
+    while time.monotonic() < deadline:
+        if pattern.search(d.router_log.read_text()):
+            return True
+        time.sleep(0.1)
+    return False
 
 
 SUBSCRIBE = r"Declare(/Undeclare)? Subscriber \(ingress\)"
@@ -272,5 +278,66 @@ def test_a_routers_key_in_a_client_session_opens_nothing(deployment):
         got = drain(everything, payloads=True)
         assert {k for k, _ in got} <= {f"{ns}/agent/3/setpoint", f"{ns}/agent/0/setpoint"}  # its own puts only
         assert not any(p == b"climb" for _, p in drain(at_world, payloads=True))
-    log = d.router_log.read_text()
-    assert re.search(r"CertCommonName\(router-solo\).* is unauthorized to", log) or "did not match any configured ACL subject" in log
+    pattern = re.compile(r"^mavswarm router: refused router-solo \(tls/127\.0\.0\.1:\d+, zid [0-9a-f]+\): it matches no "
+                         r"identity of the access-control policy", re.M)
+    deadline = time.monotonic() + WAIT_S
+    while not pattern.search(d.router_log.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert pattern.search(d.router_log.read_text())  # the refusal names who and from where
+
+
+def test_a_unit_reads_its_key_from_systemds_credentials_not_the_host_folder(deployment, tmp_path, monkeypatch):
+    """The rendered units hand each process its own key through LoadCredential (a copy in
+    $CREDENTIALS_DIRECTORY only its user reads): with the key gone from the host folder, agent 0's own
+    config still connects, with the copies, and receives its sensors."""
+    from wire import zconf
+
+    d, ns = deployment, deployment.ns
+    creds = tmp_path / "credentials"
+    creds.mkdir()
+    for src in (d.host / "ca.pem", d.host / "certs" / "agent-0.pem", d.host / "certs" / "agent-0.key"):
+        (creds / src.name).write_bytes(src.read_bytes())
+    (d.host / "certs" / "agent-0.key").rename(tmp_path / "moved.key")  # not readable where the config says
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
+    conf = zconf.load_file(d.host / "zenoh" / "agent-0.json5")
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["connect_private_key"] == str(creds / "agent-0.key") and tls["root_ca_certificate"] == str(creds / "ca.pem")
+    with zenoh.open(d.config("world")) as world, zenoh.open(conf) as a0:
+        own = subscribe(a0, f"{ns}/agent/0/sensors")
+        put_until_received(world, f"{ns}/agent/0/sensors", own)
+
+
+def test_the_routers_log_condenses_decisions_and_names_who_was_denied():
+    """--log-denied: Zenoh traces every decision (~118 MB a minute of flight); the router writes each distinct
+    denial once per period with its count, naming the identity and its address, drops the allowed ones,
+    and passes Zenoh's warnings through. Driven with lines as Zenoh 1.10 writes them, on an injected clock."""
+    import io
+
+    from deploy.router import LogCondenser
+
+    t = [0.0]
+    out = io.StringIO()
+    log = LogCondenser(out, clock=lambda: t[0])
+    zid = "1227202015eb5edf4e7e7b4a28016573"
+    pre = "\x1b[2m2026-12-17T18:11:43.623305Z\x1b[0m \x1b[35mTRACE\x1b[0m rx-1 ThreadId(10) \x1b[2mzenoh::net::routing::interceptor::access_control\x1b[0m\x1b[2m:\x1b[0m "
+    log.feed("2026-12-17T18:18:14.635745Z DEBUG acc-0 ThreadId(06) zenoh_link_tls::unicast: Accepted TLS connection on "
+             "127.0.0.1:49217: 127.0.0.1:33090. Common Name: agent-1.")
+    log.feed("2026-12-17T18:18:14.636631Z DEBUG acc-0 ThreadId(06) zenoh_transport::unicast::establishment::accept: New transport "
+             f"link accepted from {zid} to 8e80dbb8bfaedfc1f28b9962dfced7fc: TransportLinkUnicast {{ link: Link {{ src: "
+             "tls/127.0.0.1:49217, dst: tls/127.0.0.1:33090, mtu: 49152 }} }}")
+    for k in range(500):
+        log.feed(pre + f"{zid} on Interface(lo)+CertCommonName(agent-1)+Transport(Tls)+{zid} is unauthorized to Put (ingress) on ns/agent/2/setpoint")
+        log.feed(pre + f"Using cached result: {zid} is authorized to Put (ingress) on ns/agent/1/setpoint")
+        t[0] += 0.004  # 2 s in all: two periods
+    log.feed("2026-12-17T18:11:44.690846Z  WARN acc-0 ThreadId(05) zenoh_link_tls::unicast: invalid peer certificate: UnknownIssuer.")
+    log.flush()
+    lines = out.getvalue().splitlines()
+    assert lines[0] == f"mavswarm router: session from tls/127.0.0.1:33090 as agent-1 (zid {zid})"
+    denials = [ln for ln in lines if ln.startswith("mavswarm router: denied")]
+    assert len(denials) == 2 and all(
+        ln.startswith(f"mavswarm router: denied agent-1 (tls/127.0.0.1:33090, zid {zid}) Put (ingress) on ns/agent/2/setpoint: ")
+        for ln in denials)
+    assert sum(int(re.search(r": (\d+) times", ln).group(1)) for ln in denials) == 500
+    assert not any("is authorized" in ln for ln in lines)
+    assert lines[-2].endswith("invalid peer certificate: UnknownIssuer.")  # a refusal's reason, as Zenoh gives it
+    assert len(lines) == 4  # the session, two periods of denials, the warning

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import zenoh
@@ -64,13 +65,31 @@ class ConfigError(ValueError):
     """A Zenoh config file that cannot be used; the message names the file."""
 
 
+TLS_FILES = ("root_ca_certificate", "connect_private_key", "connect_certificate", "listen_private_key",
+             "listen_certificate")
+
+
 def load_file(path: Path) -> zenoh.Config:
     if not Path(path).is_file():
         raise ConfigError(f"--config {path}: no such file")
     try:
-        return zenoh.Config.from_file(str(path))
+        conf = zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
         raise ConfigError(f"--config {path}: not a Zenoh config Zenoh accepts: {exc}") from None
+    credentials = os.environ.get("CREDENTIALS_DIRECTORY")
+    if credentials:
+        use_credentials(conf, Path(credentials))
+    return conf
+
+
+def use_credentials(conf: zenoh.Config, folder: Path) -> None:
+    """Under systemd (``LoadCredential=``, the rendered units): each TLS file the config names is read from the
+    unit's credentials folder instead when a file of the same name is there — a copy only this unit's user
+    may read, so the process needs no access to the host folder's keys."""
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    for k in TLS_FILES:
+        if tls.get(k) and (folder / Path(tls[k]).name).is_file():
+            conf.insert_json5(f"transport/link/tls/{k}", json.dumps(str(folder / Path(tls[k]).name)))
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
