@@ -286,7 +286,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                                      "--mode", args.mode] + awaited + common("world")
         mavlink = args.vehicles == "mavlink"
         if mavlink:
-            mav_port = free_udp_ports(n)
+            mav_port = getattr(args, "mavlink_port", None) or free_udp_ports(n)
             world_cmd += ["--mavlink", "--flavour", args.flavour, "--mavlink-port", str(mav_port)]
             # MAVLink vehicles do not wait for agents by themselves; the run starts when every agent is up
             world_cmd += [a for i in range(n) for a in ("--await", f"agent/{i}")]

@@ -131,6 +131,8 @@ def build_parser() -> Parser:
                      help="sim: the world flies the vehicles; mavlink: it is a fleet of MAVLink autopilots, "
                           "each flown by a vehicle bridge (mavswarm vehicle)")
     run.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4", help="with --vehicles mavlink")
+    run.add_argument("--mavlink-port", type=positive_int, default=None, metavar="P",
+                     help="with --vehicles mavlink: vehicle i's bridge listens on UDP 127.0.0.1:P+i (default free ports)")
     run.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-<UTC time>/)")
     run.add_argument("--listen", type=endpoint, default=None, help="router endpoint (default a free 127.0.0.1 port)")
     run.add_argument("--namespace", type=namespace, default="mavswarm")

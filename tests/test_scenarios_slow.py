@@ -109,3 +109,88 @@ def test_sim1_in_image_mode(tmp_path):
     assert m["goal_reached_time_s"] is not None and m["final_components"] == 1
     assert m["localization_rmse_2m_m"] <= 0.05
     assert m["agent_bad_images"] == 0 and m["agent_missing_images"] == 0
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_exp4_on_mavlink_vehicles_through_hostile_traffic(tmp_path, flavour):
+    """The attack of the security issue, during the flight: random bytes, frames cut short, a foreign system's
+    valid frames and heartbeats spoofing each vehicle's own system id with another mode, unsigned, ~1 700
+    datagrams a second for 17 s to the ten bridges' UDP ports from another address. Collision-free, one
+    component, every bridge still flying at the end, the traffic counted as foreign in metrics.json."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    import numpy as np
+
+    import zenoh
+
+    from deploy.launcher import free_udp_ports
+    from tests.conftest import ROOT, free_port
+    from tests.test_vehicle_bridge import hostile_datagrams
+    from vehicle.mavlink import mav2
+    from wire import keys, pb, zconf
+
+    port = free_udp_ports(10)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / flavour
+    run = subprocess.Popen([sys.executable, "-m", "mavswarm", "run", "--scenario", "exp4", "--vehicles", "mavlink",
+                            "--flavour", flavour, "--mavlink-port", str(port), "--listen", endpoint, "--duration", "40",
+                            "--out", str(out), "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           start_new_session=True)
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    attacker.bind(("127.0.0.1", 0))
+    sent = 0
+    try:
+        flying: set[int] = set()
+        deadline = time.monotonic() + 600
+        while True:  # the router comes up with the run: connect once it listens
+            try:
+                session = zenoh.open(zconf.make_config("client", [endpoint]))
+                break
+            except zenoh.ZError:
+                assert run.poll() is None and time.monotonic() < deadline, "the run never came up"
+                time.sleep(0.2)
+        with session:
+            sub = session.declare_subscriber(f"mavswarm/vehicle/*/status", zenoh.handlers.FifoChannel(4096))
+            while len(flying) < 10:  # every bridge handed over to its agent
+                assert run.poll() is None and time.monotonic() < deadline, f"only {sorted(flying)} flew"
+                sample = sub.try_recv()
+                if sample is None:
+                    time.sleep(0.05)
+                    continue
+                st = pb.VehicleStatus.FromString(sample.payload.to_bytes())
+                if st.phase == "flying":
+                    flying.add(st.agent_id)
+            sub.undeclare()
+        rng = np.random.default_rng(3)
+        enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+        genuine = enc.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4, 0, 0, 0).pack(enc)
+        t_end = time.monotonic() + 17.0
+        while time.monotonic() < t_end:
+            for i in range(10):
+                for d in hostile_datagrams(rng, i + 1, genuine):
+                    attacker.sendto(d, ("127.0.0.1", port + i))
+                    sent += 1
+            time.sleep(0.03)
+        stdout, stderr = run.communicate(timeout=900)
+    finally:
+        attacker.close()
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    assert run.returncode == 0, stderr.decode()[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["collisions"] == 0 and m["final_components"] == 1
+    assert sent > 15000 and m["mavlink_foreign"] >= sent
+    for v in m["vehicles"].values():
+        assert v["peer"].startswith("127.0.0.1:") and v["failsafes"] == 0, v
+    from tests.test_multiprocess import _statuses
+
+    phases: dict[int, list[str]] = {}
+    for st in _statuses(out / "run.mcap"):
+        phases.setdefault(st.agent_id, []).append(st.phase)
+    for i, seq in phases.items():  # once flying, never anything but flying until the bridge stopped at the end
+        after = seq[seq.index("flying"):]
+        assert set(after) <= {"flying", "stopped"}, (i, sorted(set(after)))
