@@ -31,7 +31,7 @@ def kernel_params(p: RuleParams) -> np.ndarray:
     """RuleParams as the parameter vector of ``agent.kernel.swarm_force``."""
     return np.array([p.a, p.b, p.c, p.Kd, p.Dd, p.Lr, p.Kg, p.Dg, p.ao, p.bo, p.Ko, p.Do, p.a_max,
                      p.goal_arrival_radius, p.n_ref, p.d_close, 1.0 if p.obstacle_rule == "relative" else 0.0,
-                     p.obstacle_radial, p.min_speed], dtype=np.float64)
+                     p.obstacle_radial, p.min_speed, 1.0 if p.keep_clear else 0.0], dtype=np.float64)
 
 
 @dataclass(frozen=True)

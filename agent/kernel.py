@@ -197,10 +197,28 @@ def _norm(a0, a1, a2):
 
 
 @njit(cache=True)
+def _keep_clear(f, L, d_close):
+    """``agent.rules.keep_clear`` in place on ``f`` (3,): its components towards the neighbours nearer than
+    ``d_close`` taken out, nearest first."""
+    m = L.shape[0]
+    dist = np.empty(m)
+    for j in range(m):
+        dist[j] = _norm(L[j, 0], L[j, 1], L[j, 2])
+    for j in np.argsort(dist, kind="mergesort"):
+        d = dist[j]
+        if d >= d_close or d <= 1e-9:
+            continue
+        t = (f[0] * L[j, 0] + f[1] * L[j, 1] + f[2] * L[j, 2]) / d
+        if t > 0.0:
+            for k in range(3):
+                f[k] -= t * L[j, k] / d
+
+
+@njit(cache=True)
 def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, prm, prioritized, v):
     """Eqs. (2)-(11), as ``agent.rules.swarm_force``: returns (5, 3) rows f_ind, f_goal, f_obs, f_swarm,
     accel. ``prm`` = (a, b, c, Kd, Dd, Lr, Kg, Dg, ao, bo, Ko, Do, a_max, goal_arrival_radius, n_ref, d_close,
-    relative rule 0/1, obstacle_radial, min_speed); ``v`` (3,) the MAV's velocity."""
+    relative rule 0/1, obstacle_radial, min_speed, keep_clear 0/1); ``v`` (3,) the MAV's velocity."""
     a, b, c, Kd, Dd, Lr = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     Kg, Dg, ao, bo, Ko, Do = prm[6], prm[7], prm[8], prm[9], prm[10], prm[11]
     a_max, arrival, n_ref, d_close = prm[12], prm[13], prm[14], prm[15]
@@ -295,6 +313,9 @@ def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, prm
         out[2, k] = obs[k]
         out[3, k] = out[0, k] + goal[k] + obs[k]
     if prioritized:  # close neighbours, obstacles, the other neighbours, the goal
+        if prm[19] > 0.5:  # agent.rules.keep_clear on the other neighbours and the goal
+            _keep_clear(rest, L, d_close)
+            _keep_clear(goal, L, d_close)
         left = a_max
         for part in (close, obs, rest, goal):
             n = _norm(part[0], part[1], part[2])
@@ -374,6 +395,6 @@ def warm_up() -> None:
     lifecycle(x, ids, hits, misses, np.zeros(2, np.bool_), np.ones(2, np.bool_), 3, 2, 8, 0.01)
     los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))
-    prm = np.ones(19)
+    prm = np.ones(20)
     swarm_force(x[:, :3].copy(), x[:, 3:].copy(), True, own, own, z, z, np.ones(1), True, np.array([1.0, 0, 0]), prm, True,
                 np.zeros(3))

@@ -38,6 +38,9 @@ class RuleParams:
     # prioritized order (Reynolds 1987): close neighbours, obstacles, the other neighbours, the goal
     n_ref: float = 3.0  # [-] F_ind beyond d_close is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally
     d_close: float = 0.7  # [m] neighbours nearer than this act at full strength and first (collision avoidance)
+    # the lower priorities (the other neighbours, the goal) never pull towards a neighbour nearer than d_close:
+    # their component towards it is taken out (docs/rules.md: a neighbour that holds position is otherwise hit)
+    keep_clear: bool = True
     # "paper": eqs. (6)-(10) with the MAV's own flight direction H_i; "relative": the same equations with the
     # MAV's motion relative to the obstacle, and away from a moving obstacle even when hovering (docs/rules.md)
     obstacle_rule: str = "relative"
@@ -198,6 +201,30 @@ def saturate(a: np.ndarray, a_max: float) -> np.ndarray:
     return a * (a_max / n) if n > a_max else a
 
 
+def keep_clear(f: np.ndarray, L: np.ndarray, d_close: float) -> np.ndarray:
+    """``f`` (3,) without its components towards the neighbours nearer than ``d_close`` (L (M, 3), each
+    neighbour relative to the MAV), taken out one neighbour after the other, nearest first.
+
+    Eq. (3)'s spring is Kd (|L| - Lr) L: its push is largest at |L| = Lr / 2 and falls to zero at contact. A
+    neighbour that answers it (every MAV of a flying swarm) pushes back as hard, so the pair keeps apart; one
+    that does not (a MAV holding position after its agent died or lost its link) leaves the whole avoidance to
+    the other — whose goal pull and the cohesion of the swarm flying on beyond it then press it on into that
+    MAV, past the spring's peak, where the push only weakens (measured in one process: sim1 with the front
+    MAV's agent killed at 8 s, closest pair 0.047 m). Pulled no longer towards a close neighbour, the MAV is
+    stopped by eq. (3)'s damper and held off by its spring, whatever the neighbour does."""
+    if L.shape[0] == 0:
+        return f
+    dist = np.linalg.norm(L, axis=1)
+    for j in np.argsort(dist, kind="stable"):
+        if dist[j] >= d_close or dist[j] <= 1e-9:
+            continue
+        u = L[j] / dist[j]
+        towards = float(f @ u)
+        if towards > 0.0:
+            f = f - towards * u
+    return f
+
+
 def allocate(parts: tuple[np.ndarray, ...], a_max: float) -> np.ndarray:
     """Reynolds' prioritized acceleration allocation: take the requests in order, each truncated to what is
     left of the magnitude budget ``a_max``, so a lower-priority request never dilutes a higher one."""
@@ -249,6 +276,8 @@ def swarm_force(
         fo = f_obstacles(L_oi, dL_oi, radius, H_i, p) if H_i is not None else np.zeros(3)
     fs = fi + fg + fo
     if p.saturation == "prioritized":
+        if p.keep_clear:
+            f_rest, fg = keep_clear(f_rest, L, p.d_close), keep_clear(fg, L, p.d_close)
         accel = allocate((f_close, fo, f_rest, fg), p.a_max)
     else:
         accel = saturate(fs, p.a_max)

@@ -81,7 +81,9 @@ def test_the_lead_predicts_the_relative_positions_by_hand():
 def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
     """Pipelined lockstep acts on every setpoint a frame late. Without the agents' lead, sim2 (seed 6) had a
     collision (closest pair 0.341 m, the seed the pipelined sweep lost); leading by the frame, the agents
-    keep plain lockstep's margin (0.490 m; 0.489 m in plain lockstep for this seed)."""
+    keep plain lockstep's margin (0.490 m; 0.489 m in plain lockstep for this seed). Keeping clear of close
+    neighbours ([rules] keep_clear, the default since) saves it by itself too (0.488 m without the lead):
+    the collision is shown with it off."""
     from agent.node import make_agent
     from world.harness import fly
 
@@ -95,5 +97,8 @@ def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
         agent.lead_s = 0.0
         return agent
 
-    late = fly(sc, without_lead)
+    unguarded = dataclasses.replace(sc, rules=dataclasses.replace(sc.rules, keep_clear=False))
+    late = fly(unguarded, without_lead)
     assert late.pair_contacts > 0 and late.min_pair_m < 0.4
+    guarded = fly(sc, without_lead)
+    assert guarded.pair_contacts == 0 and guarded.min_pair_m > 0.45

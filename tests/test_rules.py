@@ -204,3 +204,22 @@ def test_relative_obstacle_rule_hand_computed_cases():
     # delta = 1: straight back, e(1), with nothing aside
     f = _one_obstacle([1.5, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0], "paper")
     assert np.allclose(f, e(1.0) * np.array([1.0, 0.0, 0.0]), rtol=1e-9)
+
+
+def test_keep_clear_hand_computed():
+    """The goal's (and the far neighbours') pull loses its component towards a neighbour nearer than d_close,
+    and only that: a neighbour 0.4 m ahead, a goal 10 m ahead and 10 m aside."""
+    p = RuleParams()
+    e = 1 / (np.exp(5 * 0.4 - 4) + 0.6) + 1 / (np.exp(2.5 * 0.4 - 4) + 0.6)  # eq. (4) at 0.4 m: 2.8990
+    push = e * 1.5 * (0.4 - 1.5) * 0.4  # eq. (3): -1.9133 along x
+    ahead = np.array([[0.4, 0.0, 0.0]])
+    out = rules.swarm_force(ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
+                            np.zeros((0, 3)), np.zeros(0), None, p)
+    assert np.allclose(out.accel, [push, 1.1 / np.sqrt(2), 0.0], atol=1e-12)  # the goal's x part gone, its y kept
+    off = rules.swarm_force(ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
+                            np.zeros((0, 3)), np.zeros(0), None, dataclasses.replace(p, keep_clear=False))
+    assert np.allclose(off.accel, [push + 1.1 / np.sqrt(2), 1.1 / np.sqrt(2), 0.0], atol=1e-12)
+    behind = rules.swarm_force(-ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
+                               np.zeros((0, 3)), np.zeros(0), None, p)
+    assert np.allclose(behind.accel, [-push + 1.1 / np.sqrt(2), 1.1 / np.sqrt(2), 0.0], atol=1e-12)  # pulls away: kept
+    assert np.allclose(rules.keep_clear(np.array([1.0, 0.0, 0.0]), np.array([[0.8, 0.0, 0.0]]), 0.7), [1.0, 0.0, 0.0])

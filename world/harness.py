@@ -26,8 +26,13 @@ class Flight:
     components: int  # of the sensing graph at the end
 
 
-def fly(sc: Scenario, make: Callable[[Scenario], SwarmAgent] = make_agent) -> Flight:
-    """Fly ``sc`` for its duration (detections mode), each agent made by ``make``."""
+def fly(sc: Scenario, make: Callable[[Scenario], SwarmAgent] = make_agent,
+        killed: dict[int, tuple[float, float | None]] | None = None) -> Flight:
+    """Fly ``sc`` for its duration (detections mode), each agent made by ``make``. ``killed``: agent -> (sim
+    time [s] from which it answers no more, as when its process dies — its vehicle holds position after the
+    autopilot's setpoint timeout —, and when a new agent takes its place with nothing of the old one's state,
+    or None)."""
+    killed = killed or {}
     w = WorldSim(sc)
     agents = [make(sc) for _ in range(w.n)]
     min_pair, min_clear = np.inf, np.inf
@@ -37,6 +42,13 @@ def fly(sc: Scenario, make: Callable[[Scenario], SwarmAgent] = make_agent) -> Fl
     for _ in range(sc.n_ticks):
         answers = {}
         for s in w.sense():
+            if s.agent_id in killed:
+                t_kill, t_back = killed[s.agent_id]
+                if w.t >= t_kill and (t_back is None or w.t < t_back):
+                    agents[s.agent_id] = None
+                    continue
+                if agents[s.agent_id] is None:
+                    agents[s.agent_id] = make(sc)  # restarted: a fresh process
             out = agents[s.agent_id].step(SensorInput(s.stamp_ns * 1e-9, s.tick, s.q_local_body, s.v_local, s.neighbours_body,
                                                       s.obstacles_body, s.obstacle_radius, s.target_body))
             answers[s.agent_id] = out.accel
