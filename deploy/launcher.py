@@ -24,7 +24,7 @@ import zenoh
 from deploy import spawn
 from mavswarm import __version__
 from mavswarm.scenario import BUILTIN, Scenario, load, parse_setting, with_settings
-from recorder.observer import RunObserver
+from recorder.observer import FLYING_PHASES, RunObserver
 from recorder.report import write_report
 from wire import codec, keys, zconf
 from wire.channel import drain, fifo
@@ -349,6 +349,9 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     print(f"  report: {report}")
     for line in died_lines(died, out, logs):
         print(line)
+    grounded = vehicle_lines(metrics) if args.vehicles == "mavlink" else []
+    for line in grounded:
+        print(line)
     if args.record and "recorder" not in died:
         lines = (logs / "recorder.log").read_text().strip().splitlines() if (logs / "recorder.log").exists() else []
         try:
@@ -359,7 +362,21 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                 print(f"    {key}: {c['dropped']} dropped, {c['gaps']} gaps")
         except (IndexError, ValueError, KeyError):
             print("  recording: the recorder did not report (see logs/recorder.err.log)")
-    return 0 if wall_ok and not died else 1
+    return 0 if wall_ok and not died and not grounded else 1
+
+
+def vehicle_lines(metrics: dict) -> list[str]:
+    """A line for each vehicle that never flew or was not flying when the run ended (given up by its bridge to
+    a pilot, the link lost, ...): such a run did not fly as asked, whatever its collisions say."""
+    lines = []
+    for i, v in sorted(metrics.get("vehicles", {}).items(), key=lambda kv: int(kv[0])):
+        if not v.get("flew"):
+            lines.append(f"  vehicle {i} never flew: its bridge ended in phase {v['phase_at_end']} ({v['detail']})")
+        elif v["phase_at_end"] not in FLYING_PHASES:
+            lines.append(f"  vehicle {i} was not flying when the run ended: phase {v['phase_at_end']} ({v['detail']})")
+    if metrics.get("vehicles") and len(metrics["vehicles"]) < metrics.get("agents", 0):
+        lines.append(f"  only {len(metrics['vehicles'])} of {metrics['agents']} vehicle bridges reported")
+    return lines
 
 
 def _secure(args, sc: Scenario, listen: str, ns: str, out: Path) -> Path:
@@ -593,4 +610,14 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         obs.feed(*item)
     metrics = obs.report(wall)
     metrics.update(memory.metrics())
-    return metrics, world.proc.wait() == 0, obs, died
+    return metrics, world.proc.wait() == 0, obs, real_deaths(died, obs.finished)
+
+
+def real_deaths(died: dict[str, tuple[float | None, int]], finished: bool) -> dict[str, tuple[float | None, int]]:
+    """The processes that failed the run, of those seen gone before the launcher saw it end: once the world
+    finished the run (its end-of-run event), a process that exited with status 0 had left with it (agents
+    leave when the world's token goes, which under load can come before its last events reach the launcher);
+    a non-zero status (a crash, a kill) is a failure whenever it came."""
+    if not finished:
+        return died
+    return {name: (t, code) for name, (t, code) in died.items() if code != 0}

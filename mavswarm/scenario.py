@@ -86,6 +86,8 @@ class MavlinkConfig:
     origin_lat_deg: float = 47.397742  # world origin on the globe (HOME_POSITION); PX4 SITL's default
     origin_lon_deg: float = 8.545594
     origin_alt_m: float = 488.0  # [m] AMSL of the ground
+    # fault injection: the simulated autopilots of these vehicles fail a pre-arm check (arming is refused)
+    prearm_failures: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

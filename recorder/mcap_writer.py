@@ -60,9 +60,14 @@ class KeyCounts:
     dropped: int = 0
     gaps: int = 0  # messages missing by the publisher's sequence numbers (lost before the recorder)
     last_seq: int | None = None
+    duplicates: int = 0  # samples whose sequence number had come already (a second route, a re-delivery): written
 
     def text(self) -> str:
-        return f"received={self.received} dropped={self.dropped} gaps={self.gaps} last_seq={self.last_seq}"
+        return (f"received={self.received} dropped={self.dropped} gaps={self.gaps} last_seq={self.last_seq} "
+                f"duplicates={self.duplicates}")
+
+
+REORDER_WINDOW = 4096  # a sample this far behind the newest is a publisher that started again, not a late one
 
 
 def missing(last_seq: int | None, seq: int) -> int:
@@ -191,8 +196,8 @@ class RunWriter:
         ch = self._channel(key, schema)
         for c in self._counts(key):
             c.received += 1
-            if seq is not None:
-                c.last_seq = seq
+            if seq is not None and (c.last_seq is None or seq > c.last_seq or seq <= c.last_seq - REORDER_WINDOW):
+                c.last_seq = seq  # the newest (a late or repeated sample does not move it; a restart does)
         self._w.add_message(ch, log_time=log_time_ns, data=payload,
                             publish_time=log_time_ns if stamp_ns is None or stamp_ns < 0 else stamp_ns,
                             sequence=(seq or 0) & 0xFFFFFFFF)
@@ -206,12 +211,14 @@ class RunWriter:
         self._w.add_message(ch, log_time=log_time_ns, data=b'{"alive": true}' if alive else b'{"alive": false}',
                             publish_time=log_time_ns, sequence=0)
 
-    def account(self, key: str, dropped: int = 0, gaps: int = 0) -> None:
-        """``dropped`` samples of ``key`` the recorder's own queue could not hold and ``gaps`` that never
-        reached it (by the sequence numbers), counted since the last call."""
+    def account(self, key: str, dropped: int = 0, gaps: int = 0, duplicates: int = 0) -> None:
+        """``dropped`` samples of ``key`` the recorder's own queue could not hold, ``gaps`` that never reached it
+        (by the sequence numbers; negative: a late sample filled a gap counted before) and ``duplicates``,
+        counted since the last call."""
         for c in self._counts(key):
             c.dropped += dropped
-            c.gaps += gaps
+            c.gaps = max(0, c.gaps + gaps)
+            c.duplicates += duplicates
 
     def flush(self) -> None:
         """Close the chunk in progress and push it to the disk: a killed writer loses at most what came since."""

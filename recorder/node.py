@@ -23,7 +23,7 @@ from pathlib import Path
 import zenoh
 
 from mavswarm import __version__
-from recorder.mcap_writer import RunWriter, missing
+from recorder.mcap_writer import REORDER_WINDOW, RunWriter, missing
 from wire import codec, keys
 from wire.channel import drain, fifo
 
@@ -40,21 +40,43 @@ class Ledger:
     """Per key, since the writer last looked: samples the queue dropped and sequence numbers never seen."""
 
     lock: threading.Lock = field(default_factory=threading.Lock)
-    last_seq: dict[str, int] = field(default_factory=dict)
-    pending: dict[str, list[int]] = field(default_factory=dict)  # key -> [dropped, gaps]
+    last_seq: dict[str, int] = field(default_factory=dict)  # the newest sequence number per key
+    holes: dict[str, set[int]] = field(default_factory=dict)  # numbers skipped, within REORDER_WINDOW of the newest
+    pending: dict[str, list[int]] = field(default_factory=dict)  # key -> [dropped, gaps, duplicates]
 
     def see(self, key: str, seq: int | None) -> None:
+        """A sample's sequence number: newer than the newest (any skipped are gaps), a late one filling a gap
+        (it was not lost: the gap is taken back), one that came already (a duplicate), or — far behind the
+        newest — a publisher that started again (counted afresh)."""
         if seq is None:
             return
-        gap = missing(self.last_seq.get(key), seq)
-        self.last_seq[key] = seq
-        if gap:
+        last = self.last_seq.get(key)
+        holes = self.holes.setdefault(key, set())
+        gaps = dups = 0
+        if last is None or seq > last or seq <= last - REORDER_WINDOW:
+            if last is not None and seq <= last - REORDER_WINDOW:
+                holes.clear()
+                last = None
+            gaps = missing(last, seq)
+            if gaps:
+                holes.update(range(max(last + 1, seq - REORDER_WINDOW), seq))
+            self.last_seq[key] = seq
+            if len(holes) > REORDER_WINDOW:
+                holes.difference_update([h for h in holes if h <= seq - REORDER_WINDOW])
+        elif seq in holes:
+            holes.discard(seq)
+            gaps = -1
+        else:
+            dups = 1
+        if gaps or dups:
             with self.lock:
-                self.pending.setdefault(key, [0, 0])[1] += gap
+                p = self.pending.setdefault(key, [0, 0, 0])
+                p[1] += gaps
+                p[2] += dups
 
     def drop(self, key: str) -> None:
         with self.lock:
-            self.pending.setdefault(key, [0, 0])[0] += 1
+            self.pending.setdefault(key, [0, 0, 0])[0] += 1
 
     def take(self) -> dict[str, list[int]]:
         with self.lock:
@@ -107,8 +129,8 @@ def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseExcept
                     w.write(key, payload, schema, t, seq, stamp)
                 else:
                     w.liveliness(key, kind == "alive", t)
-            for key, (dropped, gaps) in ledger.take().items():
-                w.account(key, dropped, gaps)
+            for key, (dropped, gaps, duplicates) in ledger.take().items():
+                w.account(key, dropped, gaps, duplicates)
             if time.monotonic() - last_flush >= FLUSH_S:
                 w.flush()
                 last_flush = time.monotonic()
@@ -187,7 +209,8 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     summary = {"files": [str(p) for p in w.files], "keys": len(w.totals),
                "messages": sum(c.received for c in w.totals.values()),
                "dropped": sum(c.dropped for c in w.totals.values()),
-               "gaps": sum(c.gaps for c in w.totals.values()), "lossy_keys": lossy,
+               "gaps": sum(c.gaps for c in w.totals.values()),
+               "duplicates": sum(c.duplicates for c in w.totals.values()), "lossy_keys": lossy,
                "received": {k: c.received for k, c in sorted(w.totals.items())}}
     print(json.dumps(summary), flush=True)
     return 0

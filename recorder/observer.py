@@ -31,6 +31,9 @@ def accumulator_for(sc: Scenario) -> MetricsAccumulator:
     )
 
 
+FLYING_PHASES = ("flying", "holding")  # a bridge still commanding its vehicle in the air
+
+
 @dataclass
 class RunObserver:
     """Feed it (key, payload, schema) of every message; it keeps metrics, progress and the world's events.
@@ -53,6 +56,8 @@ class RunObserver:
     agent_bad_images: dict[int, int] = field(default_factory=dict)
     agent_missing_images: dict[int, int] = field(default_factory=dict)
     vehicles: dict[int, object] = field(default_factory=dict)  # newest VehicleStatus of each vehicle bridge
+    vehicle_phase: dict[int, str] = field(default_factory=dict)  # each bridge's last phase before "stopped"
+    vehicles_flew: set = field(default_factory=set)  # bridges that handed their vehicle to the agent at some time
 
     def __post_init__(self) -> None:
         self.metrics = accumulator_for(self.scenario)
@@ -102,6 +107,10 @@ class RunObserver:
             elif key.startswith(f"{ns}/vehicle/") and key.endswith("/status"):
                 vs = self._decode("mavswarm.v1.VehicleStatus", payload, schema)
                 self.vehicles[vs.agent_id] = vs
+                if vs.phase != "stopped":  # how the flight stood before the bridge left at the end
+                    self.vehicle_phase[vs.agent_id] = vs.phase
+                if vs.phase == "flying":
+                    self.vehicles_flew.add(vs.agent_id)
             elif key == f"{ns}/world/clock":
                 self.clock = self._decode("mavswarm.v1.Clock", payload, schema)
         except codec.Malformed:
@@ -148,11 +157,16 @@ class RunObserver:
                   "failsafes")
         out: dict = {f"vehicle_{f}" if not f.startswith("mavlink") else f: int(sum(getattr(v, f) for v in vs)) for f in fields}
         out["vehicle_frame_age_p99_ms"] = round(max(v.frame_age_p99_ms for v in vs), 2)
+        # how each flight ended: flying (or holding for a silent agent) when the run ended, or not
+        end = {v.agent_id: self.vehicle_phase.get(v.agent_id, v.phase) for v in vs}
+        out["vehicles_flying_at_end"] = sum(1 for p in end.values() if p in FLYING_PHASES)
+        out["vehicles_never_flew"] = sorted(i for i in end if i not in self.vehicles_flew)
         out["vehicles"] = {str(v.agent_id): {"system_id": v.system_id, "flavour": v.flavour, "phase": v.phase,
                                              "mode": v.autopilot_mode, "detail": v.detail,
                                              "frame_age_p50_ms": round(v.frame_age_p50_ms, 2),
                                              "frame_age_p99_ms": round(v.frame_age_p99_ms, 2),
                                              "cpu_s": round(v.cpu_s, 3), "connected_s": round(v.connected_s, 3),
                                              "flight_cpu_s": round(v.flight_cpu_s, 3), "flight_s": round(v.flight_s, 3), "peer": v.peer,
+                                             "phase_at_end": end[v.agent_id], "flew": v.agent_id in self.vehicles_flew,
                                              **{f: int(getattr(v, f)) for f in fields}} for v in vs}
         return out

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from tests.conftest import MAVSWARM, ROOT, fly, free_port, leftover, newest, start_router
+from tests.conftest import MAVSWARM, ROOT, fly, free_port, leftover, newest, run_cli, start_router
 from wire import codec, keys, pb, zconf
 
 
@@ -431,3 +431,40 @@ def test_a_recorded_frame_sent_again_is_not_believed_and_a_restarted_world_is_fo
         token.undeclare()
         for sub in subs:
             sub.undeclare()
+
+
+def test_a_mavlink_run_whose_vehicle_never_flew_exits_non_zero_and_says_so(tmp_path):
+    """Vehicle 1's autopilot refuses to arm (an injected pre-arm failure): its bridge ends with one line and
+    exit 2, the others fly; the run's summary names it and the run exits 1 — not as if all had flown."""
+    from mavswarm.scenario import load, with_settings
+
+    scenario = tmp_path / "exp4.toml"
+    scenario.write_text(with_settings(load("exp4"), [("mavlink", "prearm_failures", [1]), ("swarm", "agents", 3),
+                                                     ("run", "duration_s", 8.0)]).source)
+    out = tmp_path / "run"
+    r = run_cli("run", "--scenario", str(scenario), "--vehicles", "mavlink", "--out", str(out), "--quiet", "--no-record",
+                timeout=300)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "vehicle1 (its vehicle bridge) exited with status 2" in r.stdout, r.stdout
+    assert "vehicle 1 never flew" in r.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["vehicles_never_flew"] == [1] and m["vehicles_flying_at_end"] == 2
+    assert m["vehicles"]["0"]["flew"] and m["vehicles"]["0"]["phase_at_end"] in ("flying", "holding")
+
+
+def test_the_end_of_a_run_is_the_worlds_not_who_exits_first():
+    """The order processes leave in at the end (injected): once the world finished the run, a process that
+    exited 0 left with it (agents follow the world's token, which can go before its last events arrive); a
+    crash or kill is a failure whenever it came; before the end every exit is."""
+    from deploy.launcher import real_deaths, vehicle_lines
+
+    died = {"agent3": (49.7, 0), "agent5": (12.0, -9), "recorder": (49.9, 0)}
+    assert real_deaths(died, finished=True) == {"agent5": (12.0, -9)}
+    assert real_deaths(died, finished=False) == died
+    flying = {"flew": True, "phase_at_end": "flying", "detail": ""}
+    m = {"agents": 3, "vehicles": {"0": flying, "1": {"flew": False, "phase_at_end": "pilot", "detail": "mode changed"},
+                                   "2": {"flew": True, "phase_at_end": "link_lost", "detail": "no heartbeat"}}}
+    lines = vehicle_lines(m)
+    assert lines == ["  vehicle 1 never flew: its bridge ended in phase pilot (mode changed)",
+                     "  vehicle 2 was not flying when the run ended: phase link_lost (no heartbeat)"]
+    assert vehicle_lines({"agents": 1, "vehicles": {"0": flying}}) == []

@@ -59,12 +59,13 @@ def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
     world = {f"{namespace}/world/{k}" for k in ("truth", "scene", "tf", "events", "clock")}
     agents = {f"{namespace}/agent/{i}/{k}" for i in range(3) for k in ("sensors", "setpoint", "status")}
     alive = {f"{namespace}/alive/{k}" for k in ("world", "launcher", "recorder", "agent/0", "agent/1", "agent/2")}
-    assert set(counts) == world | agents | alive
+    epochs = {k for k in counts if k.startswith(f"{namespace}/alive/epoch/")}  # the world session's token
+    assert set(counts) - epochs == world | agents | alive and len(epochs) == 1
     # every publisher numbers its puts 1, 2, 3, ...: the last sequence number equals the count (0 lost)
     for topic in world | agents:
         assert last_seq[topic] == counts[topic], topic
         c = parse_counts(meta["mavswarm.counts"][topic])
-        assert c == {"received": counts[topic], "dropped": 0, "gaps": 0, "last_seq": counts[topic]}
+        assert c == {"received": counts[topic], "dropped": 0, "gaps": 0, "last_seq": counts[topic], "duplicates": 0}
     # decoded with classes built from the file's own FileDescriptorSets, not mavswarm's
     assert types[f"{namespace}/agent/0/setpoint"] is not pb.Setpoint
     assert types[f"{namespace}/agent/0/setpoint"].DESCRIPTOR.full_name == "mavswarm.v1.Setpoint"
@@ -158,8 +159,9 @@ def test_sigterm_finalises_the_file_with_nothing_lost(procs, namespace, tmp_path
     with recorder_session(procs, namespace, out) as (s, rec):
         for i in range(4):
             _publish(s, f"{namespace}/pub/{i}", 500, msg_type=pb.AgentStatus)
-        # a publisher whose sequence numbers skip 3 and 4 (and 7..9): 5 messages lost upstream
-        for seq in (1, 2, 5, 6, 10):
+        # a publisher whose sequence numbers skip 3 and 4 (and 7..9), then 4 comes late (not lost after all) and
+        # 6 a second time (a duplicate: it must not reset the count, or 11 would look like 4 lost): 4 lost
+        for seq in (1, 2, 5, 6, 10, 4, 6, 11):
             s.put(f"{namespace}/holey", b"\x08\x01", encoding=codec.encoding_for(pb.AgentStatus),
                   attachment=codec.pack_seq(seq, seq))
         # SIGTERM right after the last put: what was sent before it is still recorded, then the file closes
@@ -173,9 +175,11 @@ def test_sigterm_finalises_the_file_with_nothing_lost(procs, namespace, tmp_path
         assert parse_counts(meta["mavswarm.counts"][f"{namespace}/pub/{i}"])["received"] == 500
     stamps = [p for t, _, p, _ in msgs if t == f"{namespace}/pub/0"]
     assert stamps == [k * 1_000_000 for k in range(1, 501)]  # publish_time = the message's sim stamp
-    assert parse_counts(meta["mavswarm.counts"][f"{namespace}/holey"]) == {"received": 5, "dropped": 0, "gaps": 5, "last_seq": 10}
-    assert summary["messages"] >= 2000 and summary["dropped"] == 0 and summary["gaps"] == 5
-    assert summary["lossy_keys"] == {f"{namespace}/holey": {"dropped": 0, "gaps": 5}}
+    assert parse_counts(meta["mavswarm.counts"][f"{namespace}/holey"]) == {
+        "received": 8, "dropped": 0, "gaps": 4, "last_seq": 11, "duplicates": 1}
+    assert summary["messages"] >= 2000 and summary["dropped"] == 0 and summary["gaps"] == 4
+    assert summary["duplicates"] == 1
+    assert summary["lossy_keys"] == {f"{namespace}/holey": {"dropped": 0, "gaps": 4}}
 
 
 def test_split_by_duration_and_a_full_queue_drops_and_counts(procs, namespace, tmp_path):
@@ -349,3 +353,24 @@ def test_split_by_size_gives_complete_parts(tmp_path):
             seqs += [m.sequence for _, _, m in r.iter_messages()]
             assert {m.name for m in r.iter_metadata()} == {"mavswarm.run", "mavswarm.counts"}
     assert seqs == list(range(1, 201))
+
+
+def test_the_ledger_tells_gaps_late_samples_duplicates_and_restarts_apart():
+    """Sequence numbers as a lossy mesh delivers them: a late duplicate never resets the count (it once made
+    the next sample look like thousands lost), a late sample takes its gap back, a restarted publisher
+    (numbers far behind the newest) is counted afresh."""
+    from recorder.node import Ledger
+
+    led = Ledger()
+    for seq in [*range(1, 101), 50, 50, *range(101, 201)]:  # two duplicates of 50
+        led.see("k", seq)
+    assert led.take() == {"k": [0, 0, 2]}
+    for seq in (205, 203, 206):  # 201, 202, 204 missing; 203 late
+        led.see("k", seq)
+    assert led.take() == {"k": [0, 4 - 1, 0]}
+    for seq in range(1, 4):  # the publisher started again from 1
+        led.see("k", 10_000 + seq)
+    led.take()
+    for seq in (1, 2, 3):
+        led.see("k", seq)
+    assert led.take() == {} and led.last_seq["k"] == 3

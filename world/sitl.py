@@ -641,6 +641,8 @@ class MavlinkFleet:
             self.socks.append(s)
             self.outs.append(out)
             self.vehicles.append(SimAutopilot(i, fl, sc, mav))
+            if i in sc.mavlink.prearm_failures:
+                self.vehicles[-1].prearm_failure = "Accel #0 inconsistent (injected: [mavlink] prearm_failures)"
 
     def receive(self, now: float) -> int:
         """Handle every datagram waiting on every vehicle's socket; returns how many messages."""
