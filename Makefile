@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: run test test-slow bench bench-record bench-vision claims proto clean
+.PHONY: run test test-slow lint bench bench-record bench-vision claims proto clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -23,6 +23,9 @@ run: $(STAMP)
 
 test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q -m "not slow" --durations=15 $(PYTEST_ARGS)
+
+lint: $(TEST_STAMP)
+	$(BIN)/ruff check .
 
 test-slow: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q -m slow $(PYTEST_ARGS)

@@ -235,7 +235,7 @@ class PatternDetector:
 
     # ---- one segmentation of a window ----------------------------------------------------------------
 
-    def _scan(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],
+    def _scan(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],  # noqa: C901 - the region tests in order, each a condition and its reason (--explain); compiled in the speed work
               known: list[Detection] = (), why: list | None = None) -> list[Detection]:
         """Patterns in the window ``win`` (x0, y0, x1, y1) segmented at ``thr``; regions at the places of
         ``known`` patterns are not measured again. ``why``, when given, receives ``(x, y, w, h, reason)`` for
@@ -318,7 +318,7 @@ class PatternDetector:
                 out.append(det)
         return out
 
-    def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],
+    def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],  # noqa: C901 - the measurement's tests in order, each a condition and its reason (--explain)
                 box: tuple[int, int, int, int], reject=None) -> Detection | None:
         """Sub-pixel ellipse of the outer disc from grey-level moments, then the 3D position."""
         p = self.params

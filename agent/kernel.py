@@ -157,7 +157,7 @@ def update(x, P, rows, z, R):
                 kr = 0.0
                 for k in range(3):
                     kk = 0.0
-                    for l in range(3):  # noqa: E741
+                    for l in range(3):
                         kk += R[j, k, l] * K[b, l]
                     kr += K[a, k] * kk
                 P[t, a, b] = out[a, b] + kr
@@ -215,7 +215,7 @@ def _keep_clear(f, L, d_close):
 
 
 @njit(cache=True)
-def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, prm, prioritized, v):
+def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, prm, prioritized, v):  # noqa: C901 - eqs. (2)-(11) in one compiled loop; one function per equation is issue 20's item 2
     """Eqs. (2)-(11), as ``agent.rules.swarm_force``: returns (5, 3) rows f_ind, f_goal, f_obs, f_swarm,
     accel. ``prm`` = (a, b, c, Kd, Dd, Lr, Kg, Dg, ao, bo, Ko, Do, a_max, goal_arrival_radius, n_ref, d_close,
     relative rule 0/1, obstacle_radial, min_speed, keep_clear 0/1); ``v`` (3,) the MAV's velocity."""

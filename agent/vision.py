@@ -24,7 +24,6 @@ import numpy as np
 from agent.detector import Detection, DetectorParams, PatternDetector
 from mavswarm.camera import CameraModel, rig_bases
 
-
 PREFERENCE_M2 = 4e-4  # [m^2] the cost of overruling the detector's choice of normal for one face (2 cm squared)
 
 

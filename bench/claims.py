@@ -20,10 +20,10 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lockstep_rtf import ROOT, cpu_model  # noqa: E402
+from lockstep_rtf import ROOT, cpu_model
 
 sys.path.insert(0, str(ROOT))
-from mavswarm.scenario import BUILTIN, load  # noqa: E402
+from mavswarm.scenario import BUILTIN, load
 
 
 def _num(v: str) -> float | None:

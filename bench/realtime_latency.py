@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
+from lockstep_rtf import cpu_model, cpu_times, steal_percent
 
 ROOT = Path(__file__).resolve().parents[1]
 LINE = re.compile(r"frame -> setpoint p50 ([\d.]+) ms, p99 ([\d.]+) ms, frames answered (\d+) of (\d+)")
@@ -52,12 +52,13 @@ def main() -> None:
     ap.add_argument("--agents", type=int, default=27)
     a = ap.parse_args()
     print(f"# realtime vs lockstep, sim1 with {a.agents} agents, {a.duration:g} s, median of {a.repeat}, {cpu_model()}")
-    print("| mode | frame -> setpoint p50 [ms] | p99 [ms] | frames unanswered [%] | min pair [m] | RMSE [m] | collisions | host steal [%] |")
+    print("| mode | frame -> setpoint p50 [ms] | p99 [ms] | frames unanswered [%] | min pair [m] | RMSE [m] | collisions "
+          "| host steal [%] |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for mode in ("lockstep", "realtime"):
         runs = [one(mode, a.agents, a.duration) for _ in range(a.repeat)]
 
-        def med(k: str, fmt: str) -> str:
+        def med(k: str, fmt: str, runs=runs) -> str:
             vals = [r[k] for r in runs if r.get(k) is not None]
             return format(statistics.median(vals), fmt) if vals else "—"
 

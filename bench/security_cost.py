@@ -30,7 +30,7 @@ import numpy as np
 import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
+from lockstep_rtf import cpu_model, cpu_times, steal_percent
 
 ROOT = Path(__file__).resolve().parents[1]
 NS = "bench"

@@ -25,7 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lockstep_rtf import ROOT, cpu_model, cpu_times, steal_percent  # noqa: E402
+from lockstep_rtf import ROOT, cpu_model, cpu_times, steal_percent
 
 SUMMARY = re.compile(r"^=*\s*(\d+ (passed|failed).*?)\s*=*$")
 RUNNING: set[subprocess.Popen] = set()  # the suites running now (stopped, with all they started, on Ctrl-C)

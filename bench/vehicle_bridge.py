@@ -28,7 +28,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lockstep_rtf import ROOT, cpu_model, cpu_times, steal_percent  # noqa: E402
+from lockstep_rtf import ROOT, cpu_model, cpu_times, steal_percent
 
 
 def one(n: int, duration: float, flavour: str) -> dict:

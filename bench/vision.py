@@ -28,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
+
 from agent.detector import DetectorParams, PatternDetector  # noqa: E402
 from mavswarm.scenario import load, with_settings  # noqa: E402
 from wire import images  # noqa: E402
@@ -49,7 +50,8 @@ def detector_rows(n: int) -> list[tuple[str, float, float, int]]:
     sc = with_settings(load("exp4"), [("sensors", "mode", "images"), ("sensors", "fov_deg", 90.0), ("sensors", "image_px", 480)])
     cam = sc.sensors.camera_model()
     params = DetectorParams(diameter=0.2, blur_px=sc.sensors.blur_px)
-    one = CameraRenderer(cam, Look(), 1).render(np.eye(3), np.zeros(3), [Panels.sheet([0.2, 0.1, 1.8], [1, 0, 0], [0, -1, 0], 0.15, 0.1, 50 / 122)],
+    sheet = Panels.sheet([0.2, 0.1, 1.8], [1, 0, 0], [0, -1, 0], 0.15, 0.1, 50 / 122)
+    one = CameraRenderer(cam, Look(), 1).render(np.eye(3), np.zeros(3), [sheet],
                                               rng=np.random.default_rng(0))
     empty = CameraRenderer(cam, Look(), 1).render(np.eye(3), np.zeros(3), [], rng=np.random.default_rng(0))
     sim = WorldSim(sc)
@@ -62,14 +64,14 @@ def detector_rows(n: int) -> list[tuple[str, float, float, int]]:
         det = PatternDetector(cam, params)
         k = len(det.detect(img))
 
-        def full() -> None:
+        def full(det=det, img=img) -> None:
             det.reset()
             det.detect(img)
 
         t_full = median_ms(full, n)
         det.reset()
         det.detect(img)
-        t_tracked = median_ms(lambda: det.detect(img), n)
+        t_tracked = median_ms(lambda det=det, img=img: det.detect(img), n)
         rows.append((name, t_full, t_tracked, k))
     return rows
 
@@ -88,8 +90,8 @@ def codec_rows(n: int) -> tuple[float, list[tuple[str, float, float, float]]]:
     rows = []
     for fmt in ("jpeg", "png", "raw"):
         msgs = [images.encode(im, fmt, 0, "f", sc.sensors.jpeg_quality) for im in imgs]
-        enc = median_ms(lambda: images.encode(imgs[7], fmt, 0, "f", sc.sensors.jpeg_quality), min(n, 100))
-        dec = median_ms(lambda: images.decode(msgs[7], cam), min(n, 100))
+        enc = median_ms(lambda fmt=fmt: images.encode(imgs[7], fmt, 0, "f", sc.sensors.jpeg_quality), min(n, 100))
+        dec = median_ms(lambda msgs=msgs: images.decode(msgs[7], cam), min(n, 100))
         rows.append((fmt, enc, dec, float(np.mean([m.ByteSize() for m in msgs])) / 1e3))
     return render_ms, rows
 

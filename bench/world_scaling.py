@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
+
 from mavswarm.scenario import load  # noqa: E402
 from world.autopilot import AutopilotState  # noqa: E402
 from world.sim import WorldSim  # noqa: E402

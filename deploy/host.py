@@ -58,7 +58,7 @@ def say(host: Host, text: str) -> None:
 
 
 def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool = True) -> int:  # noqa: C901
-    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     runs = runs.resolve()
     logs = runs / "logs" / f"{host.name}-{stamp}"
     logs.mkdir(parents=True, exist_ok=True)
@@ -67,7 +67,7 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
     group = ProcessGroup()
     stop = False
 
-    def on_signal(signum, frame):  # noqa: ARG001
+    def on_signal(signum, frame):
         nonlocal stop
         stop = True
 

@@ -106,7 +106,7 @@ def _type(where: str, value, tp, what: str):
     return value
 
 
-def load_inventory(path: Path) -> Inventory:
+def load_inventory(path: Path) -> Inventory:  # noqa: C901 - a validator of its own; one validator for both formats is issue 20's item 3
     path = Path(path)
     try:
         text = path.read_text()

@@ -231,7 +231,7 @@ def main(args) -> int:
         if args.listen:
             check_endpoint_free(args.listen)
         listen = args.listen or f"tcp/127.0.0.1:{free_port()}"
-        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
         out: Path = args.out or Path("runs") / f"{sc.name}-{stamp}"
         logs = out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
@@ -251,7 +251,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     interrupted = False
     prev_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def on_signal(signum, frame):  # noqa: ARG001
+    def on_signal(signum, frame):
         raise KeyboardInterrupt
 
     # both, explicitly (as every process of a run does): a launcher started where SIGINT is ignored (a
@@ -305,7 +305,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         def agent_argv(i: int) -> list[str]:
             null = ["--null"] if args.null_agents else []
-            return ["agent", "--id", str(i), "--scenario", scenario_arg, "--agents", str(n), "--exit-with-world", *null] + common(f"agent-{i}")
+            return (["agent", "--id", str(i), "--scenario", scenario_arg, "--agents", str(n), "--exit-with-world", *null]
+                    + common(f"agent-{i}"))
 
         if args.agent_start == "preloaded" and spawn.supported():
             # forked from one server that imported everything once: the agents share those pages
@@ -495,7 +496,7 @@ def warm_up_kernels() -> None:
     world_kernel.warm_up()
 
 
-def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill,
+def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill,  # noqa: C901 - the run's stages in one loop over one set of pumps; to split (issue 20)
             vehicles: list[Child], server: int | None = None):
     n = sc.swarm.agents
     memory = MemorySampler()

@@ -9,11 +9,11 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import gc  # noqa: E402
+import gc
 
-import agent.node  # noqa: E402, F401  (numpy, scipy, filterpy, protobuf, zenoh: imported, no session opened)
-import mavswarm.cli  # noqa: E402, F401
-from agent import kernel  # noqa: E402
+import agent.node  # noqa: F401 - imported for its modules (numpy, scipy, filterpy, protobuf, zenoh), no session opened
+import mavswarm.cli  # noqa: F401 - imported to load the CLI's modules before any fork
+from agent import kernel
 
 kernel.warm_up()
 gc.collect()

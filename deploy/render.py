@@ -97,7 +97,7 @@ def access_control(inv: Inventory, zids: dict[str, str]) -> dict:
     for ident, role in roles(inv).items():
         ids = []
 
-        def rule(suffix: str, flow: str, messages: list[str], key_exprs: tuple[str, ...]) -> None:
+        def rule(suffix: str, flow: str, messages: list[str], key_exprs: tuple[str, ...], ident=ident, ids=ids) -> None:
             if key_exprs:
                 rules.append({"id": f"{ident}-{suffix}", "permission": "allow", "flows": [flow], "messages": messages,
                               "key_exprs": list(key_exprs)})

@@ -155,7 +155,7 @@ def run(scenario: str, seeds: list[int], set_flags: list[str], out: Path, *, age
                 print(f"sweep: [{done}/{len(pts)}] {p.name} {dict(p.params) or ''} {status}; {el:.0f} s", flush=True)
                 write_tables(out, pts, sets)
     finally:
-        for p, proc, log in running:  # interrupted: stop what is flying (it is flown again next time)
+        for _p, proc, log in running:  # interrupted: stop what is flying (it is flown again next time)
             proc.terminate()
             try:
                 proc.wait(timeout=30)

@@ -370,7 +370,7 @@ def _session_error(args: argparse.Namespace, exc: Exception) -> str:
             f"refused the credentials (its log names the reason: expired, unknown issuer, no certificate)")
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per verb; one handler per verb is issue 20's item 1
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -463,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
             for f in args.attach:
                 if not f.is_file():
                     raise CliError(f"--attach {f}: no such file")
-            out = args.out or Path("runs") / f"record-{dt.datetime.now(dt.timezone.utc):%Y%m%dT%H%M%SZ}.mcap"
+            out = args.out or Path("runs") / f"record-{dt.datetime.now(dt.UTC):%Y%m%dT%H%M%SZ}.mcap"
             if out.suffix != ".mcap":
                 raise CliError(f"--out {out}: the file name must end in .mcap")
             return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
@@ -487,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise CliError(f"--inner-ratio {args.inner_ratio}: must be in (0, 0.9)")
             if args.ratio_tolerance is not None and not args.ratio_tolerance < 0.5:
                 raise CliError(f"--ratio-tolerance {args.ratio_tolerance}: must be in (0, 0.5)")
-            out = args.out or Path(f"detect-{dt.datetime.now(dt.timezone.utc):%Y%m%dT%H%M%SZ}")
+            out = args.out or Path(f"detect-{dt.datetime.now(dt.UTC):%Y%m%dT%H%M%SZ}")
             try:
                 summary = camera_check.run(args.inputs, out, calibration=args.calibration, fov_deg=args.fov,
                                            diameter=args.pattern_diameter, inner_ratio=args.inner_ratio,

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from agent.rules import RuleParams
 from agent.params import TrackerParams
+from agent.rules import RuleParams
 from world.autopilot import AutopilotParams
 from world.env import Obstacles
 from world.sensors import SensorParams
@@ -156,7 +156,7 @@ class Scenario:
         )
 
     def with_overrides(self, *, agents: int | None = None, duration_s: float | None = None, seed: int | None = None,
-                       sensors: str | None = None) -> "Scenario":
+                       sensors: str | None = None) -> Scenario:
         run, swarm, sens = self.run, self.swarm, self.sensors
         if sensors is not None:
             if sensors not in ("detections", "images"):
@@ -281,7 +281,7 @@ def _build(cls: type, table: Any, where: str) -> Any:
     return cls(**kwargs)
 
 
-def parse(text: str, origin: str) -> Scenario:
+def parse(text: str, origin: str) -> Scenario:  # noqa: C901 - a branch per table; validation on the fields is issue 20's item 3
     """Parse and validate TOML ``text``; ``origin`` names the file in errors."""
     try:
         data = tomllib.loads(text)

@@ -15,21 +15,21 @@ from __future__ import annotations
 
 import json
 import os
-from functools import lru_cache
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import foxglove_schemas_protobuf.CameraCalibration_pb2  # (registers the Foxglove types we carry)
+import foxglove_schemas_protobuf.CompressedImage_pb2
+import foxglove_schemas_protobuf.FrameTransforms_pb2
+import foxglove_schemas_protobuf.PosesInFrame_pb2
+import foxglove_schemas_protobuf.RawImage_pb2
+import foxglove_schemas_protobuf.SceneUpdate_pb2  # noqa: F401
 from google.protobuf import descriptor_pool, message_factory
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-import foxglove_schemas_protobuf.CameraCalibration_pb2  # noqa: F401  (registers the Foxglove types we carry)
-import foxglove_schemas_protobuf.CompressedImage_pb2  # noqa: F401
-import foxglove_schemas_protobuf.FrameTransforms_pb2  # noqa: F401
-import foxglove_schemas_protobuf.RawImage_pb2  # noqa: F401
-import foxglove_schemas_protobuf.PosesInFrame_pb2  # noqa: F401
-import foxglove_schemas_protobuf.SceneUpdate_pb2  # noqa: F401
 from mavswarm import __version__
 from wire import pb  # noqa: F401  (registers mavswarm.v1 types)
 
@@ -230,7 +230,7 @@ class RunWriter:
             return
         self._close_file()
 
-    def __enter__(self) -> "RunWriter":
+    def __enter__(self) -> RunWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -100,9 +100,8 @@ class MetricsAccumulator:
             touching = {(int(a), int(k)) for a, k in zip(*np.nonzero(clear < 0.0))}
             self.obstacle_collisions += len(touching - self._obst_contacts)
             self._obst_contacts = touching
-        if self.goal is not None and self.goal_time is None:
-            if np.linalg.norm(x.mean(axis=0) - self.goal) <= self.goal_radius_m:
-                self.goal_time = t
+        if self.goal is not None and self.goal_time is None and np.linalg.norm(x.mean(axis=0) - self.goal) <= self.goal_radius_m:
+            self.goal_time = t
         if self._last_x is not None and t > self._last_t:
             v = (x - self._last_x) / (t - self._last_t)
             speed = np.linalg.norm(v, axis=1)

@@ -68,7 +68,7 @@ class RunObserver:
             raise codec.Malformed(f"no schema {name}")
         return codec.decode(cls, payload, schema, check_finite=check_finite)
 
-    def feed(self, key: str, payload: bytes, schema: str | None) -> None:
+    def feed(self, key: str, payload: bytes, schema: str | None) -> None:  # noqa: C901 - a branch per kind of key, in one pass over the run's messages
         ns = self.ns
         try:
             if key == f"{ns}/world/truth":

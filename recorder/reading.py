@@ -89,7 +89,7 @@ class Recording:
     topics: dict[str, int] = field(default_factory=dict)  # topic -> messages
 
     @classmethod
-    def open(cls, paths: list[Path]) -> "Recording":
+    def open(cls, paths: list[Path]) -> Recording:
         rec = cls([Path(p) for p in paths])
         for p in rec.paths:
             with _reader(p) as (f, reader):

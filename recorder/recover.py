@@ -112,7 +112,7 @@ def recover(src: Path, out: Path | None = None) -> RecoverResult:
         records = StreamReader(_Bounded(f, end - len(MAGIC)), skip_magic=True, emit_chunks=True).records
         try:
             first = next(records)
-        except Exception:  # noqa: BLE001  (nothing complete, or not parseable)
+        except Exception:  # (nothing complete, or not parseable)
             first = None
         if not isinstance(first, Header):
             raise RecoverError(f"{src}: holds no complete MCAP header record; nothing to recover")
@@ -120,7 +120,7 @@ def recover(src: Path, out: Path | None = None) -> RecoverResult:
     return res
 
 
-def _copy(header: Header, records, out: Path, res: RecoverResult) -> None:
+def _copy(header: Header, records, out: Path, res: RecoverResult) -> None:  # noqa: C901 - a branch per MCAP record kind, in one pass over a damaged file
     """Stream every complete record after ``header`` into a new, indexed file ``out``."""
     tmp = out.with_name(out.name + ".recovering")
     schema_ids: dict[int, int] = {}
@@ -167,12 +167,12 @@ def _copy(header: Header, records, out: Path, res: RecoverResult) -> None:
                 rec = next(records)
             except StopIteration:
                 break
-            except Exception:  # noqa: BLE001  (a record whose fields do not parse: the rest cannot be trusted)
+            except Exception:  # (a record whose fields do not parse: the rest cannot be trusted)
                 break
             if isinstance(rec, Chunk):
                 try:
                     inner = breakup_chunk(rec, validate_crc=True)
-                except Exception:  # noqa: BLE001  (bad CRC or compression: this chunk's messages are lost)
+                except Exception:  # (bad CRC or compression: this chunk's messages are lost)
                     res.chunks_skipped += 1
                     continue
                 for r in inner:

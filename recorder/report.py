@@ -17,10 +17,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from recorder.metrics import MetricsAccumulator  # noqa: E402
+from recorder.metrics import MetricsAccumulator
 
 SNAPSHOTS = 4
 TRAIL_S = 3.0

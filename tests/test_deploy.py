@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
+from conftest import leftover, run_cli
 from cryptography import x509
 
-from conftest import leftover, run_cli
 from deploy import pki
 from deploy.inventory import load_inventory
 from deploy.render import access_control, roles, router_zid

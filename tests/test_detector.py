@@ -197,7 +197,7 @@ def test_found_in_clutter_and_uneven_light():
     r = CameraRenderer(CAM, Look(), seed=13)
     gain = np.linspace(0.45, 1.2, CAM.width, dtype=np.float32)[None, :]
     ok = 0
-    for k in range(40):
+    for _ in range(40):
         bg = textured_background(rng).astype(np.float32) / 255.0
         c = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(1.0, 2.2)])
         p = sheet(c, rng.uniform(0, 50), rng.uniform(0, 6))
@@ -284,7 +284,7 @@ def test_photographed_patterns_independent_of_our_renderer():
     rng = np.random.default_rng(21)
     det_params = DetectorParams(diameter=D, blur_px=0.8)
     errs, found, whole = [], 0, 0
-    for k in range(60):
+    for _ in range(60):
         z = rng.uniform(0.6, 2.2)
         c = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 1.0])
         c = c / np.linalg.norm(c) * z
@@ -306,15 +306,16 @@ def test_photographed_patterns_independent_of_our_renderer():
 def test_rig_detector_places_every_mav_at_its_centre():
     """Cubes around a MAV, seen by the six cameras of the image-mode rig (overlapping: a face may be seen
     twice): one neighbour each, at its centre within 2 cm (0.5-2 m away)."""
+    from scipy.spatial.transform import Rotation
+
     from agent.vision import RigDetector
     from mavswarm.scenario import load
-    from scipy.spatial.transform import Rotation
     from world.render import RigRenderer
 
     se = load("exp4").with_overrides(sensors="images").sensors
     rig_r, rig_d = RigRenderer(se, 0), RigDetector.for_sensors(se)
     rng = np.random.default_rng(22)
-    for trial in range(6):
+    for _ in range(6):
         rig_d.reset()
         x = [np.zeros(3)]
         while len(x) < 7:

@@ -130,7 +130,8 @@ def test_bad_camera_messages_are_counted_and_dropped(procs, namespace):
                 comp = codec.encoding_for(CompressedImage)
                 s.put(key, b"\x00garbage\xff", encoding=comp)
                 s.put(key, RawImage(width=32, height=32, encoding="mono8", step=32, data=bytes(1024)).SerializeToString(), encoding=raw)
-                s.put(key, RawImage(width=480, height=480, encoding="bgr8", step=1440, data=bytes(480 * 1440)).SerializeToString(), encoding=raw)
+                bgr = RawImage(width=480, height=480, encoding="bgr8", step=1440, data=bytes(480 * 1440))
+                s.put(key, bgr.SerializeToString(), encoding=raw)
                 s.put(key, images.encode(np.zeros((100, 100), np.uint8), "jpeg", 0, "x").SerializeToString(), encoding=comp)
                 s.put(keys.camera(namespace, 0, 9), images.encode(np.zeros((480, 480), np.uint8), "png", 0, "x").SerializeToString(),
                       encoding=comp)  # no camera 9 on this rig

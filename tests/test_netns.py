@@ -22,6 +22,7 @@ from mcap.reader import make_reader
 from tests.conftest import Procs, run_cli
 from wire.gen.mavswarm.v1 import messages_pb2 as pb
 
+
 def _subnet(tag: str) -> str:
     """A /24 of 198.18.0.0/15 that no interface here has an address in (two suites side by side, or what a
     killed run left, would otherwise share the bridge's address and route)."""

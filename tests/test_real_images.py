@@ -20,10 +20,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from agent.detector import DetectorParams, PatternDetector
 from mavswarm.camera import CameraModel
-from conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("MAVSWARM_WHYCON_REAL", ROOT.parent / "shared" / "data" / "whycon-real"))

@@ -3,8 +3,8 @@
 
 import contextlib
 import json
-import random
 import os
+import random
 import signal
 import subprocess
 import time
@@ -238,9 +238,8 @@ def test_kill9_then_recover_keeps_all_but_the_last_second(procs, namespace, tmp_
         pub.undeclare()
     active = out.with_name("run.mcap.active")
     assert active.exists() and not out.exists()
-    with open(active, "rb") as f:  # what a killed writer leaves cannot be opened as it is
-        with pytest.raises(Exception):
-            make_reader(f).get_summary().statistics
+    with open(active, "rb") as f, pytest.raises(Exception):  # noqa: B017 - the mcap reader raises several kinds here
+        _ = make_reader(f).get_summary().statistics  # what a killed writer leaves cannot be opened as it is
     r = run_cli("recover", str(active))
     assert r.returncode == 0, r.stderr
     assert "kept" in r.stdout and str(out) in r.stdout
@@ -318,7 +317,7 @@ def test_foxglove_layout_matches_what_a_recording_holds(exp4_run):
     msgs, _ = read_all(out / "run.mcap")
     topics = {t for t, *_ in msgs}
     named = set(three_d["topics"])
-    for k, v in panels.items():
+    for v in panels.values():
         for p in v.get("paths", []):
             named.add(p["value"].split('"')[1])
         if "topicPath" in v:

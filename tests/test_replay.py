@@ -57,7 +57,8 @@ class Inbox:
 
         self.subs = [session.declare_subscriber(f"{ns}/**", on_data),
                      session.liveliness().declare_subscriber(f"{ns}/alive/**",
-                                                             lambda s: self.alive.append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)))]
+                                                             lambda s: self.alive.append(
+                                                                 (str(s.key_expr), s.kind == zenoh.SampleKind.PUT)))]
 
     def data(self, prefix: str):
         return [i for i in self.items if i[0].startswith(prefix) and "/alive/" not in i[0] and "/replay/" not in i[0]]

@@ -123,14 +123,13 @@ def test_exp4_on_mavlink_vehicles_through_hostile_traffic(tmp_path, flavour):
     import time
 
     import numpy as np
-
     import zenoh
 
     from deploy.launcher import free_udp_ports
     from tests.conftest import ROOT, free_port
     from tests.test_vehicle_bridge import hostile_datagrams
     from vehicle.mavlink import mav2
-    from wire import keys, pb, zconf
+    from wire import pb, zconf
 
     port = free_udp_ports(10)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -153,7 +152,7 @@ def test_exp4_on_mavlink_vehicles_through_hostile_traffic(tmp_path, flavour):
                 assert run.poll() is None and time.monotonic() < deadline, "the run never came up"
                 time.sleep(0.2)
         with session:
-            sub = session.declare_subscriber(f"mavswarm/vehicle/*/status", zenoh.handlers.FifoChannel(4096))
+            sub = session.declare_subscriber("mavswarm/vehicle/*/status", zenoh.handlers.FifoChannel(4096))
             while len(flying) < 10:  # every bridge handed over to its agent
                 assert run.poll() is None and time.monotonic() < deadline, f"only {sorted(flying)} flew"
                 sample = sub.try_recv()

@@ -169,7 +169,7 @@ def test_the_recorder_cannot_publish(deployment):
 
 def test_sessions_without_valid_credentials_are_refused_and_the_router_lives_on(deployment, tmp_path):
     d, ns = deployment, deployment.ns
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     ca = d.authority()
     pki.issue(ca, "agent-1", tmp_path / "old.pem", tmp_path / "old.key", not_before=now - dt.timedelta(days=30),
               not_after=now - dt.timedelta(days=1))
@@ -180,7 +180,7 @@ def test_sessions_without_valid_credentials_are_refused_and_the_router_lives_on(
         "expired": d.config("agent-1", tmp_path / "old.pem", tmp_path / "old.key"),
         "another authority": d.config("agent-1", tmp_path / "rogue.pem", tmp_path / "rogue.key"),
     }
-    for what, conf in cases.items():
+    for conf in cases.values():
         with pytest.raises(zenoh.ZError, match="Unable to connect"):
             zenoh.open(conf).close()
     log = d.router_log.read_text()
@@ -242,7 +242,7 @@ def test_run_secure_flies_with_a_certificate_per_process(tmp_path, namespace):
 
 def test_a_process_with_an_expired_certificate_says_so(deployment, tmp_path):
     d = deployment
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     pki.issue(d.authority(), "agent-1", tmp_path / "old.pem", tmp_path / "old.key", not_before=now - dt.timedelta(days=30),
               not_after=now - dt.timedelta(days=1))
     conf = json5(d.host / "zenoh" / "agent-1.json5")
@@ -319,14 +319,16 @@ def test_the_routers_log_condenses_decisions_and_names_who_was_denied():
     out = io.StringIO()
     log = LogCondenser(out, clock=lambda: t[0])
     zid = "1227202015eb5edf4e7e7b4a28016573"
-    pre = "\x1b[2m2026-12-17T18:11:43.623305Z\x1b[0m \x1b[35mTRACE\x1b[0m rx-1 ThreadId(10) \x1b[2mzenoh::net::routing::interceptor::access_control\x1b[0m\x1b[2m:\x1b[0m "
+    pre = ("\x1b[2m2026-12-17T18:11:43.623305Z\x1b[0m \x1b[35mTRACE\x1b[0m rx-1 ThreadId(10) "
+           "\x1b[2mzenoh::net::routing::interceptor::access_control\x1b[0m\x1b[2m:\x1b[0m ")
     log.feed("2026-12-17T18:18:14.635745Z DEBUG acc-0 ThreadId(06) zenoh_link_tls::unicast: Accepted TLS connection on "
              "127.0.0.1:49217: 127.0.0.1:33090. Common Name: agent-1.")
     log.feed("2026-12-17T18:18:14.636631Z DEBUG acc-0 ThreadId(06) zenoh_transport::unicast::establishment::accept: New transport "
              f"link accepted from {zid} to 8e80dbb8bfaedfc1f28b9962dfced7fc: TransportLinkUnicast {{ link: Link {{ src: "
              "tls/127.0.0.1:49217, dst: tls/127.0.0.1:33090, mtu: 49152 }} }}")
-    for k in range(500):
-        log.feed(pre + f"{zid} on Interface(lo)+CertCommonName(agent-1)+Transport(Tls)+{zid} is unauthorized to Put (ingress) on ns/agent/2/setpoint")
+    for _ in range(500):
+        log.feed(pre + f"{zid} on Interface(lo)+CertCommonName(agent-1)+Transport(Tls)+{zid} is unauthorized to Put (ingress) "
+                 "on ns/agent/2/setpoint")
         log.feed(pre + f"Using cached result: {zid} is authorized to Put (ingress) on ns/agent/1/setpoint")
         t[0] += 0.004  # 2 s in all: two periods
     log.feed("2026-12-17T18:11:44.690846Z  WARN acc-0 ThreadId(05) zenoh_link_tls::unicast: invalid peer certificate: UnknownIssuer.")

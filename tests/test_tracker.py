@@ -162,7 +162,7 @@ def test_target_filter_gives_vector_and_rate():
         if k >= 90:
             rates.append(f.relative(own_p, own_v)[1])
     L, dL = f.relative(own_p, own_v)
-    assert L == pytest.approx(goal - own_p, abs=0.03)
+    assert pytest.approx(goal - own_p, abs=0.03) == L
     assert np.mean(rates, axis=0) == pytest.approx(-own_v, abs=0.03)  # static goal: dL_ig/dt = -v
     for _ in range(31):
         f.step(DT, own_p, own_v, None)

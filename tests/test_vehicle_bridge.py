@@ -347,7 +347,7 @@ def test_hostile_traffic_on_the_link_is_counted_and_never_heard(flavour):
     attacker.setblocking(False)
     try:
         fly(h)
-        assert h.bridge.peer == "%s:%d" % h.fleet.socks[0].getsockname()
+        assert h.bridge.peer == "{}:{}".format(*h.fleet.socks[0].getsockname())
         rng = np.random.default_rng(7)
         enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
         genuine = enc.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4, 0, 0, 0).pack(enc)
@@ -378,7 +378,7 @@ def test_a_datagram_cut_short_costs_nothing_of_the_next_one(px4):
     target = h.conn.port.getsockname()
     enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     hb0, malformed0 = h.bridge.tm.heartbeats, h.bridge.counters.malformed
-    for k in range(20):
+    for _ in range(20):
         hb = enc.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_PX4,
                                   mav2.MAV_MODE_FLAG_SAFETY_ARMED | mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                   PX4_OFFBOARD, mav2.MAV_STATE_ACTIVE).pack(enc)

@@ -219,7 +219,7 @@ class Bridge:
         log.info("vehicle %d: autopilot system %s at %s; anything else on the link is ignored", self.cfg.agent_id,
                  self.sysid, peer)
 
-    def on_mavlink(self, msg, now: float) -> None:
+    def on_mavlink(self, msg, now: float) -> None:  # noqa: C901 - a branch per MAVLink message; a handler per message and phase is issue 20's item 4
         self.counters.rx += 1
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
@@ -588,7 +588,7 @@ class Bridge:
             self._set_phase("pilot", now, f"{what} by a pilot or a failsafe: not commanding this vehicle any more")
             log.warning("vehicle %d: %s", self.cfg.agent_id, self.detail)
 
-    def poll(self, now: float) -> None:
+    def poll(self, now: float) -> None:  # noqa: C901 - a branch per flight phase; an Enum with one handler per phase is issue 20's item 4
         """Timed work: heartbeat out, link watchdog, command retries, setpoint streaming, phase timeouts."""
         cfg, tm = self.cfg, self.tm
         self.last_poll = now

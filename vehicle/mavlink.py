@@ -16,8 +16,8 @@ from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mav2  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 mavutil.set_dialect("ardupilotmega")
 

@@ -81,7 +81,7 @@ class LinkReader:
         """Everything the link has now."""
         try:
             self.read(now)
-        except Exception as exc:  # noqa: BLE001 - a serial unplugged, a socket error: the watchdog reports it
+        except Exception as exc:  # a serial unplugged, a socket error: the watchdog reports it
             log.debug("link read: %s", exc)
             self.stopped.wait(0.05)
 

@@ -43,7 +43,7 @@ class AutopilotState:
     hold: np.ndarray  # (N, 3) position held in failsafe
 
     @staticmethod
-    def at(vs: VehicleState, yaw: np.ndarray) -> "AutopilotState":
+    def at(vs: VehicleState, yaw: np.ndarray) -> AutopilotState:
         n = vs.x.shape[0]
         return AutopilotState(
             x_d=vs.x.copy(), v_d=vs.v.copy(), yaw_d=np.asarray(yaw, float).copy(),

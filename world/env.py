@@ -16,7 +16,7 @@ class Obstacles:
     radius: np.ndarray  # (K,) [m]
 
     @staticmethod
-    def none() -> "Obstacles":
+    def none() -> Obstacles:
         return Obstacles(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
 
     def __len__(self) -> int:

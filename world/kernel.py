@@ -44,7 +44,7 @@ def _wdot(w0, w1, w2, m0, m1, m2, jx, jy, jz):
 
 
 @njit(cache=True)
-def advance(x, v, R, W, rotor, x_d, v_d, yaw_d, failsafe, hold, a_cmd, A, A_inv, prm, dt, substeps):
+def advance(x, v, R, W, rotor, x_d, v_d, yaw_d, failsafe, hold, a_cmd, A, A_inv, prm, dt, substeps):  # noqa: C901 - the physics tick compiled in one kernel (Numba inlines little across calls); issue 20 item 2
     """Integrate every vehicle ``substeps`` steps of ``dt``, in place.
 
     x, v, W, x_d, v_d, hold, a_cmd (N, 3); R (N, 3, 3) body -> world; rotor (N, 4); yaw_d (N,);
@@ -187,7 +187,7 @@ def _dir_bin(ux, uy, uz):
 
 
 @njit(cache=True)
-def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want: np.ndarray,
+def occluded(L: np.ndarray, r: np.ndarray, mask: np.ndarray, radius: float, want: np.ndarray,  # noqa: C901 - the occlusion search compiled in one kernel
              binned_from: int = 48) -> np.ndarray:
     """(N, M) bool, computed where ``want`` (the candidates still visible otherwise; False elsewhere):
     candidate j of observer i is hidden by another candidate k of i, i.e. k lies ahead on

@@ -217,7 +217,7 @@ class WorldNode:
             self._handle("sp", sample, pending)
         return bool(alive or sps)
 
-    def _handle(self, tag: str, sample: zenoh.Sample, pending: set[int] | None) -> None:
+    def _handle(self, tag: str, sample: zenoh.Sample, pending: set[int] | None) -> None:  # noqa: C901 - a branch per lockstep/realtime/MAVLink case of one tick
         key = str(sample.key_expr)
         if tag == "alive":
             i = keys.agent_id_from_key(key, self.ns)
@@ -283,7 +283,8 @@ class WorldNode:
 
     # ---- outputs -----------------------------------------------------------------------------------
 
-    def _event(self, kind: int, agents: list[int], *, obstacle: int = -1, distance: float = 0.0, detail: str = "", frame_of: int | None = None) -> None:
+    def _event(self, kind: int, agents: list[int], *, obstacle: int = -1, distance: float = 0.0, detail: str = "",
+               frame_of: int | None = None) -> None:
         ev = pb.WorldEvent(kind=kind, agents=agents, obstacle=obstacle, distance_m=distance, detail=detail)
         ev.header.stamp_ns = self.sim.stamp_ns
         ev.header.frame_id = viz.WORLD_FRAME
@@ -570,7 +571,8 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
         print(
             f"world: {stats.ticks} ticks in {stats.wall_s:.2f} s, setpoints {stats.rx_setpoints}, "
             f"malformed {stats.rx_malformed}, stale {stats.rx_stale}, resends {stats.resends}, collisions {node.sim.collisions}; "
-            f"per tick: publish {1e3 * stats.publish_s / max(stats.ticks, 1):.2f} ms, wait {1e3 * stats.wait_s / max(stats.ticks, 1):.2f} ms, "
+            f"per tick: publish {1e3 * stats.publish_s / max(stats.ticks, 1):.2f} ms, "
+            f"wait {1e3 * stats.wait_s / max(stats.ticks, 1):.2f} ms, "
             f"physics {1e3 * stats.physics_s / max(stats.ticks, 1):.2f} ms; "
             f"cpu per tick: publish {1e3 * stats.publish_cpu_s / max(stats.ticks, 1):.2f} ms, "
             f"wait {1e3 * stats.wait_cpu_s / max(stats.ticks, 1):.2f} ms, physics {1e3 * stats.physics_cpu_s / max(stats.ticks, 1):.2f} ms"

@@ -135,7 +135,8 @@ class WorldSim:
             if active is not None and not active[i]:
                 continue
             near = [j for j in tree.query_ball_point(vs.x[i], rig.draw_range) if j != i]
-            shots = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, np.random.default_rng([self.scenario.run.seed, 3, self.tick, i]))
+            rng = np.random.default_rng([self.scenario.run.seed, 3, self.tick, i])
+            shots = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, rng)
             out[i] = [rig.image(s) for s in shots] if then is None else then(i, shots)
         return out
 

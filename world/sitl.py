@@ -26,9 +26,26 @@ from scipy.spatial.transform import Rotation
 from mavswarm.scenario import Scenario
 from vehicle import frames
 from vehicle.mavlink import (
-    AP_BRAKE, AP_GUIDED, AP_LAND, AP_MODES, AP_STABILIZE, ARDUPILOT, IGNORE_ACCEL, IGNORE_POSITION,
-    IGNORE_VELOCITY, IGNORE_YAW, PX4, PX4_HOLD, PX4_LAND, PX4_OFFBOARD, PX4_POSCTL, PX4_TAKEOFF, Flavour, mav2,
-    mode_from_set_mode, mode_name,
+    AP_BRAKE,
+    AP_GUIDED,
+    AP_LAND,
+    AP_MODES,
+    AP_STABILIZE,
+    ARDUPILOT,
+    IGNORE_ACCEL,
+    IGNORE_POSITION,
+    IGNORE_VELOCITY,
+    IGNORE_YAW,
+    PX4,
+    PX4_HOLD,
+    PX4_LAND,
+    PX4_OFFBOARD,
+    PX4_POSCTL,
+    PX4_TAKEOFF,
+    Flavour,
+    mav2,
+    mode_from_set_mode,
+    mode_name,
 )
 
 log = logging.getLogger("mavswarm.world.sitl")
@@ -123,7 +140,7 @@ def _params(fl: Flavour, sc: Scenario, sysid: int) -> dict[str, Param]:
 class SimAutopilot:
     """One simulated vehicle's autopilot firmware on MAVLink (PX4 or ArduPilot Copter flavour)."""
 
-    def __init__(self, index: int, fl: Flavour, sc: Scenario, mav: "mav2.MAVLink"):
+    def __init__(self, index: int, fl: Flavour, sc: Scenario, mav: mav2.MAVLink):
         self.index = index
         self.sysid = index + 1
         self.fl = fl
@@ -214,9 +231,8 @@ class SimAutopilot:
                 self._param_value(k)
         elif mtype == "PARAM_SET":
             self._param_set(msg)
-        elif mtype == "TIMESYNC":
-            if msg.tc1 == 0:
-                self._send(self.mav.timesync_encode(int(now * 1e9), msg.ts1))
+        elif mtype == "TIMESYNC" and msg.tc1 == 0:
+            self._send(self.mav.timesync_encode(int(now * 1e9), msg.ts1))
 
     def _command(self, cmd: int, p: list[float], msg, now: float) -> None:
         A = mav2
@@ -430,7 +446,8 @@ class SimAutopilot:
         landed detection, the offboard-loss failsafe."""
         self.truth, self.t = truth, now
         z, vz = truth.p_local[2], truth.v_local[2]
-        on_ground = z < LANDED_ALT and abs(vz) < 0.3 and (self.landing or not self.armed or self.takeoff_alt is None and self.target.kind == "idle")
+        idle = self.takeoff_alt is None and self.target.kind == "idle"
+        on_ground = z < LANDED_ALT and abs(vz) < 0.3 and (self.landing or not self.armed or idle)
         if self.armed and self.takeoff_alt is not None:
             self.landed = False
             tz = min(self.target.vec[2] + CLIMB_SPEED * self.sc.dt, self.takeoff_alt)
@@ -659,7 +676,7 @@ class MavlinkFleet:
                     out.peers.append(addr)
                 try:
                     msgs = v.mav.parse_buffer(data) or []
-                except Exception:  # noqa: BLE001 - pymavlink raises on some garbage even in robust mode
+                except Exception:  # pymavlink raises on some garbage even in robust mode
                     v.counters.rx += 1
                     v.counters.malformed += 1
                     continue

@@ -51,7 +51,7 @@ class Mixer:
     A_inv: np.ndarray
 
     @staticmethod
-    def for_params(p: VehicleParams) -> "Mixer":
+    def for_params(p: VehicleParams) -> Mixer:
         d = p.arm / np.sqrt(2.0)
         k = p.yaw_moment_coeff
         # Rotors at 45 deg: front-left, front-right, back-right, back-left (FLU body frame);
@@ -73,7 +73,7 @@ class VehicleState:
     rotor: np.ndarray = field(default=None)  # (N, 4) current rotor thrusts [N]
 
     @staticmethod
-    def hover(x: np.ndarray, yaw: np.ndarray, params: VehicleParams) -> "VehicleState":
+    def hover(x: np.ndarray, yaw: np.ndarray, params: VehicleParams) -> VehicleState:
         n = x.shape[0]
         rotor = np.full((n, 4), params.mass * G / 4.0)
         return VehicleState(x=x.astype(float).copy(), v=np.zeros((n, 3)), R=yaw_matrices(yaw), W=np.zeros((n, 3)), rotor=rotor)
