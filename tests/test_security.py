@@ -195,21 +195,29 @@ def test_sessions_without_valid_credentials_are_refused_and_the_router_lives_on(
 def test_an_identity_the_policy_does_not_name_gets_nothing(deployment, tmp_path):
     """A certificate from the deployment's own authority with a name the inventory does not know (a spare
     vehicle, a stolen signing step) may connect, and is denied everything."""
-    d, ns = deployment, deployment.ns
+    d = deployment
     pki.issue(d.authority(), "mallory", tmp_path / "m.pem", tmp_path / "m.key")
-    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("agent-0", tmp_path / "m.pem", tmp_path / "m.key")) as m, \
+    gets_nothing(d, tmp_path / "m.pem", tmp_path / "m.key", [f"{d.ns}/agent/0/setpoint"])
+
+
+def gets_nothing(d: Deployment, cert: Path, key: Path, forged: list[str]) -> None:
+    """A session with ``cert`` and ``key`` (agent 0's config otherwise), subscribed to everything and putting
+    on the ``forged`` keys while the world and agent 0 talk through the router: it receives only its own
+    puts (delivered inside its own session), and none of them reaches the world."""
+    ns = d.ns
+    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("agent-0", cert, key)) as s, \
             zenoh.open(d.config("agent-0")) as a0:
-        stolen = subscribe(m, f"{ns}/**")
+        everything = subscribe(s, f"{ns}/**")
         own = subscribe(a0, f"{ns}/agent/0/sensors")
         at_world = subscribe(world, f"{ns}/agent/*/setpoint")
         put_until_received(world, f"{ns}/agent/0/sensors", own)
         for _ in range(5):
-            m.put(f"{ns}/agent/0/setpoint", b"x")
+            for k in forged:
+                s.put(k, b"forged")
         put_until_received(a0, f"{ns}/agent/0/setpoint", at_world)
         put_until_received(world, f"{ns}/agent/0/sensors", own)
-        # only its own puts, delivered inside its own session, never anything through the router
-        assert {item for item in drain(stolen, payloads=True)} <= {(f"{ns}/agent/0/setpoint", b"x")}
-        assert (f"{ns}/agent/0/setpoint", b"x") not in drain(at_world, payloads=True)
+        assert set(drain(everything, payloads=True)) <= {(k, b"forged") for k in forged}
+        assert not any(p == b"forged" for _, p in drain(at_world, payloads=True))
 
 
 def test_a_refused_process_says_who_it_was_and_exits_2(deployment, tmp_path):
@@ -262,22 +270,8 @@ def test_a_routers_key_in_a_client_session_opens_nothing(deployment):
     router-solo's certificate and key (stolen from the host folder) receives nothing and its puts reach
     nobody, while the world and the agents go on."""
     d, ns = deployment, deployment.ns
-    rid = "router-solo"
-    cert, key = d.host / "certs" / f"{rid}.pem", d.host / "certs" / f"{rid}.key"
-    with zenoh.open(d.config("world")) as world, zenoh.open(d.config("agent-0", cert, key)) as thief, \
-            zenoh.open(d.config("agent-0")) as a0:
-        everything = subscribe(thief, f"{ns}/**")
-        own = subscribe(a0, f"{ns}/agent/0/sensors")
-        at_world = subscribe(world, f"{ns}/agent/*/setpoint")
-        put_until_received(world, f"{ns}/agent/0/sensors", own)
-        for _ in range(5):
-            thief.put(f"{ns}/agent/3/setpoint", b"climb")
-            thief.put(f"{ns}/agent/0/setpoint", b"climb")
-        put_until_received(a0, f"{ns}/agent/0/setpoint", at_world)
-        put_until_received(world, f"{ns}/agent/0/sensors", own)
-        got = drain(everything, payloads=True)
-        assert {k for k, _ in got} <= {f"{ns}/agent/3/setpoint", f"{ns}/agent/0/setpoint"}  # its own puts only
-        assert not any(p == b"climb" for _, p in drain(at_world, payloads=True))
+    gets_nothing(d, d.host / "certs" / "router-solo.pem", d.host / "certs" / "router-solo.key",
+                 [f"{ns}/agent/3/setpoint", f"{ns}/agent/0/setpoint"])
     pattern = re.compile(r"^mavswarm router: refused router-solo \(tls/127\.0\.0\.1:\d+, zid [0-9a-f]+\): it matches no "
                          r"identity of the access-control policy", re.M)
     deadline = time.monotonic() + WAIT_S
