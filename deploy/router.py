@@ -91,25 +91,27 @@ class LogCondenser:
         span = now - self.last_flush
         self.last_flush = now
         for zid in self.unmatched:
-            self.write(f"mavswarm router: refused {self.cn_of_zid.get(zid, 'an unknown identity')} "
-                       f"({self.addr_of_zid.get(zid, 'address unknown')}, zid {zid}): it matches no identity of the "
+            self.write(f"mavswarm router: refused {self._peer(zid)}: it matches no identity of the "
                        "access-control policy, everything it sends or asks for is denied")
         self.unmatched.clear()
         for (zid, what, flow, key), n in sorted(self.denied.items()):
-            who = self.cn_of_zid.get(zid, "an unknown identity")
-            where = self.addr_of_zid.get(zid, "address unknown")
-            self.write(f"mavswarm router: denied {who} ({where}, zid {zid}) {what} ({flow}) on {key}: "
+            self.write(f"mavswarm router: denied {self._peer(zid)} {what} ({flow}) on {key}: "
                        f"{n} time{'s' if n != 1 else ''} in {span:.1f} s")
         self.denied.clear()
+
+    def _peer(self, zid: str) -> str:
+        """'agent-1 (tls/127.0.0.1:33090, zid …)', with what is known of the session."""
+        return (f"{self.cn_of_zid.get(zid, 'an unknown identity')} "
+                f"({self.addr_of_zid.get(zid, 'address unknown')}, zid {zid})")
 
     def write(self, text: str) -> None:
         self.out.write(text + "\n")
         self.out.flush()
 
 
-def _condense_stdout() -> tuple[threading.Thread, int]:
-    """Points fd 1 (where Zenoh's Rust logger writes) at a pipe read by a thread that writes the condensed
-    log to the real standard output. Returns the thread and the write end (closed at exit to end it)."""
+def _condense_stdout() -> None:
+    """Points fd 1 (where Zenoh's Rust logger writes) at a pipe read by a daemon thread that writes the
+    condensed log to the real standard output, for as long as the process runs."""
     real = os.fdopen(os.dup(1), "w", buffering=1)
     r, w = os.pipe()
     os.dup2(w, 1)
@@ -132,10 +134,8 @@ def _condense_stdout() -> tuple[threading.Thread, int]:
             if cond.denied or cond.unmatched:
                 os.write(1, b"\n")  # an empty line wakes the pump, which flushes (and drops the line)
 
-    t = threading.Thread(target=pump, name="router-log", daemon=True)
-    t.start()
+    threading.Thread(target=pump, name="router-log", daemon=True).start()
     threading.Thread(target=tick, name="router-log-tick", daemon=True).start()
-    return t, 1
 
 
 def main(conf: zenoh.Config, listen: list[str], log_denied: bool = False) -> int:
