@@ -4,9 +4,11 @@
 import contextlib
 import json
 import os
+import queue
 import random
 import signal
 import subprocess
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -145,7 +147,35 @@ def recorder_session(procs, namespace, out, *extra):
     rec = _start_recorder(procs, endpoint, namespace, out, *extra)
     with zenoh.open(zconf.make_config("client", [endpoint])) as s:
         _wait_token(s, f"{namespace}/alive/recorder")
-        yield s, rec
+        yield s, rec, endpoint
+
+
+@contextlib.contextmanager
+def witness(session, endpoint: str, namespace: str):
+    """A second session counting what the router delivers to it under ``<namespace>/**``, known to the router
+    before ``session`` publishes (a probe from ``session`` outside the namespace reached it). Once it has
+    every message, so has the recorder's link: a loss after that is the recorder's own."""
+    seen: queue.SimpleQueue = queue.SimpleQueue()
+    probed = threading.Event()
+    with zenoh.open(zconf.make_config("client", [endpoint])) as w:
+        subs = [w.declare_subscriber(f"{namespace}/**", lambda _s: seen.put(1)),
+                w.declare_subscriber(f"{namespace}-probe", lambda _s: probed.set())]
+        deadline = time.monotonic() + 30
+        while not probed.wait(0.05):
+            assert time.monotonic() < deadline, "the witness's subscription never reached the router"
+            session.put(f"{namespace}-probe", b"")
+
+        def wait_for(n: int, timeout: float = 60.0) -> None:
+            deadline = time.monotonic() + timeout
+            got = 0
+            while got < n:
+                try:
+                    got += seen.get(timeout=max(deadline - time.monotonic(), 0.01))
+                except queue.Empty:
+                    raise AssertionError(f"the router delivered {got} of {n} messages in {timeout} s") from None
+        yield wait_for
+        for sub in subs:
+            sub.undeclare()
 
 
 def _summary(p: subprocess.Popen) -> dict:
@@ -156,15 +186,17 @@ def _summary(p: subprocess.Popen) -> dict:
 
 def test_sigterm_finalises_the_file_with_nothing_lost(procs, namespace, tmp_path):
     out = tmp_path / "rec.mcap"
-    with recorder_session(procs, namespace, out) as (s, rec):
+    with recorder_session(procs, namespace, out) as (s, rec, endpoint), witness(s, endpoint, namespace) as delivered:
         for i in range(4):
             _publish(s, f"{namespace}/pub/{i}", 500, msg_type=pb.AgentStatus)
         # a publisher whose sequence numbers skip 3 and 4 (and 7..9), then 4 comes late (not lost after all) and
         # 6 a second time (a duplicate: it must not reset the count, or 11 would look like 4 lost): 4 lost
         for seq in (1, 2, 5, 6, 10, 4, 6, 11):
             s.put(f"{namespace}/holey", b"\x08\x01", encoding=codec.encoding_for(pb.AgentStatus),
-                  attachment=codec.pack_seq(seq, seq))
-        # SIGTERM right after the last put: what was sent before it is still recorded, then the file closes
+                  attachment=codec.pack_seq(seq, seq), congestion_control=zenoh.CongestionControl.BLOCK)
+        # SIGTERM once the router has delivered all 2008 (to the witness, so on the recorder's link too): what
+        # has arrived but is still queued in the recorder is recorded, then the file closes
+        delivered(2008)
         rec.send_signal(signal.SIGTERM)
         summary = _summary(rec)
     assert out.exists() and not out.with_name("rec.mcap.active").exists()
@@ -222,7 +254,7 @@ def test_split_by_duration_and_a_full_queue_drops_and_counts(procs, namespace, t
 
 def test_kill9_then_recover_keeps_all_but_the_last_second(procs, namespace, tmp_path):
     out = tmp_path / "run.mcap"
-    with recorder_session(procs, namespace, out) as (s, rec):
+    with recorder_session(procs, namespace, out) as (s, rec, _):
         pub = codec.declare(s, f"{namespace}/steady", pb.AgentStatus)
         t0 = time.perf_counter()
         k = 0
