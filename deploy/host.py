@@ -11,15 +11,16 @@ from __future__ import annotations
 
 import datetime as dt
 import signal
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from deploy import pki, spawn
 from deploy.inventory import Host, Inventory, InventoryError, router_identity
-from deploy.launcher import Child, LaunchError, ProcessGroup, _python_cmd, wait_router
+from deploy.launcher import Child, LaunchError, ProcessGroup, _python_cmd, last_line, wait_router
 from deploy.render import commands
+from mavswarm import console
+from recorder.node import EXIT_CUT
 
 BACKOFF_S = (1.0, 2.0, 5.0, 10.0)
 
@@ -54,7 +55,7 @@ class Supervised:
 
 
 def say(host: Host, text: str) -> None:
-    print(f"mavswarm host {host.name}: {text}", file=sys.stderr, flush=True)
+    console.say(f"mavswarm host {host.name}: {text}")
 
 
 def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool = True) -> int:  # noqa: C901
@@ -63,6 +64,7 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
     logs = runs / "logs" / f"{host.name}-{stamp}"
     logs.mkdir(parents=True, exist_ok=True)
     record_out = str(runs / f"{inv.path.stem}-{stamp}.mcap")
+    recordings = [record_out]
     cmds = commands(inv, host, folder.resolve(), _python_cmd(), record_out=record_out)
     group = ProcessGroup()
     stop = False
@@ -79,6 +81,11 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
     head = len(_python_cmd())
 
     def start(p: Supervised) -> Child:
+        if p.name == "recorder" and p.restarts:
+            # a new file per start: what the one before wrote (finished, or .active for mavswarm recover) stays
+            i = p.argv.index("--out") + 1
+            p.argv[i] = str(Path(record_out).with_name(f"{Path(record_out).stem}-{p.restarts}.mcap"))
+            recordings.append(p.argv[i])
         if spawner is not None and p.argv[head:head + 1] == ["agent"]:
             return group.fork(spawner, p.name, p.argv[head:], logs / f"{p.name}.log", 0)
         return group.start(p.name, p.argv, logs / f"{p.name}.log")
@@ -123,6 +130,11 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
                 if rc == 0:
                     p.done = True
                     say(host, f"{p.name} finished")
+                elif p.name == "recorder" and rc == EXIT_CUT:
+                    # a full disk: restarting cannot help, and the flight goes on without it
+                    p.done = True
+                    code = 1
+                    say(host, f"the recorder stopped: {last_line(logs / 'recorder.err.log')}")
                 elif restart:
                     delay = BACKOFF_S[min(p.restarts, len(BACKOFF_S) - 1)]
                     p.restarts += 1
@@ -158,5 +170,6 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
         for s, h in prev.items():
             signal.signal(s, h)
     if host.recorder:
-        say(host, f"recording: {record_out}")
+        say(host, f"recording: {', '.join(recordings)}")
     return code
+

@@ -24,6 +24,7 @@ import zenoh
 from deploy import spawn
 from mavswarm import __version__
 from mavswarm.scenario import BUILTIN, Scenario, load, parse_setting, with_settings
+from recorder.node import EXIT_CUT
 from recorder.observer import FLYING_PHASES, RunObserver
 from recorder.report import write_report
 from wire import codec, keys, zconf
@@ -343,6 +344,10 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     if interrupted:
         print("\nmavswarm run: interrupted; all processes stopped", file=sys.stderr)
         return 130
+    rec = recorder_summary(logs / "recorder.log") if args.record else None
+    cut = (rec or {}).get("cut")
+    metrics["recording_cut"] = None if cut is None else {"at_s": None if cut["at_s"] is None else round(cut["at_s"], 3),
+                                                         "reason": cut["reason"]}  # as analyze reads it from the file
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     report = write_report(out, metrics, obs.metrics)
     print(f"\nmavswarm run: {sc.name}, {n} agents, {args.mode}, seed {sc.run.seed} -> {out}")
@@ -354,15 +359,13 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     for line in grounded:
         print(line)
     if args.record and "recorder" not in died:
-        lines = (logs / "recorder.log").read_text().strip().splitlines() if (logs / "recorder.log").exists() else []
-        try:
-            rec = json.loads(lines[-1])
+        if rec is None:
+            print("  recording: the recorder did not report (see logs/recorder.err.log)")
+        else:
             print(f"  recording: {', '.join(rec['files'])}: {rec['messages']} messages on {rec['keys']} keys, "
                   f"{rec['dropped']} dropped, {rec['gaps']} gaps")
             for key, c in rec["lossy_keys"].items():
                 print(f"    {key}: {c['dropped']} dropped, {c['gaps']} gaps")
-        except (IndexError, ValueError, KeyError):
-            print("  recording: the recorder did not report (see logs/recorder.err.log)")
     return 0 if wall_ok and not died and not grounded else 1
 
 
@@ -419,7 +422,9 @@ def died_lines(died: dict[str, tuple[float | None, int]], out: Path, logs: Path)
         where = logs / f"{name}.err.log"
         if name == "recorder":
             active = out / "run.mcap.active"
-            if active.exists():
+            if code == EXIT_CUT:  # it said where and why, and closed the file
+                lines.append(f"  recording: the recorder stopped {when}: {last_line(where)}")
+            elif active.exists():
                 lines.append(f"  recording: the recorder exited with status {code} {when}: {active} stops there; "
                              f"make it a valid recording with: mavswarm recover {active}   (its log: {where})")
             else:
@@ -433,6 +438,24 @@ def died_lines(died: dict[str, tuple[float | None, int]], out: Path, logs: Path)
         else:
             lines.append(f"  {name} exited with status {code} {when}; see {where}")
     return lines
+
+
+def recorder_summary(log: Path) -> dict | None:
+    """The recorder's summary (its last line on stdout), or None where it wrote none."""
+    try:
+        rec = json.loads(log.read_text().strip().splitlines()[-1])
+    except (OSError, IndexError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) and {"files", "messages", "keys", "dropped", "gaps", "lossy_keys"} <= rec.keys() else None
+
+
+def last_line(log: Path) -> str:
+    """The last line a process wrote to ``log`` (what it said before it stopped)."""
+    try:
+        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError as exc:
+        return f"(its log {log} cannot be read: {exc})"
+    return lines[-1] if lines else f"(nothing in {log})"
 
 
 def pss_mb(pid: int) -> float | None:

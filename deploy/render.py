@@ -30,6 +30,7 @@ from pathlib import Path
 from deploy import pki
 from deploy.inventory import OPERATOR, Host, Inventory, agent_identity, router_identity
 from mavswarm.scenario import BUILTIN
+from recorder.node import EXIT_CUT
 from wire import zconf
 
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
@@ -327,7 +328,9 @@ WantedBy=multi-user.target
     if host.recorder:
         # the recording goes to the unit's own state folder (/var/lib/mavswarm-recorder/runs/)
         write("mavswarm-recorder.service", "mavswarm recorder (MCAP in /var/lib/mavswarm-recorder/runs/)", dep,
-              " ".join(cmds["recorder"]), "on-failure", _credentials(root, "recorder") + "StateDirectory=mavswarm-recorder\n",
+              " ".join(cmds["recorder"]), "on-failure", _credentials(root, "recorder") + "StateDirectory=mavswarm-recorder\n"
+              # a recording cut by a full disk (recorder.node.EXIT_CUT) is not restarted: nothing would change
+              + f"RestartPreventExitStatus={EXIT_CUT}\n",
               workdir="/var/lib/mavswarm-recorder")
     if host.agents:
         write("mavswarm-agent@.service", "mavswarm agent %i", dep, " ".join(agent_command(inv, root, [exe], "%i")),

@@ -242,6 +242,9 @@ def build_parser() -> Parser:
                         help="start a new file <stem>_<k>.mcap after this many seconds")
     record.add_argument("--queue-mb", type=positive_float, default=256.0, metavar="MB",
                         help="the writer's queue; what does not fit is dropped and counted (default 256)")
+    record.add_argument("--min-free-mb", type=nonnegative_float, default=64.0, metavar="MB",
+                        help="stop recording (the file closes complete, marked as cut) while this much is still free on "
+                             "its disk (default 64)")
     _zenoh_args(record, "client")
 
     _detect_parser(sub)
@@ -468,7 +471,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
                 raise CliError(f"--out {out}: the file name must end in .mcap")
             return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
                              split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
-                             split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)))
+                             split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)),
+                             min_free_bytes=int(args.min_free_mb * (1 << 20)))
         if args.command == "sweep":
             from deploy import sweep
 

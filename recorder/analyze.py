@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 from mavswarm.scenario import ScenarioError, parse
+from recorder.mcap_writer import CUT_METADATA
 from recorder.observer import RunObserver
 from recorder.reading import Recording, RecordingError, recording_paths
 from recorder.report import write_report
@@ -19,8 +20,9 @@ class AnalyzeError(Exception):
     """A file that is not a complete mavswarm recording."""
 
 
-def observe(paths: list[Path]) -> tuple[RunObserver, float | None]:
-    """The run's observer fed with every recorded message, and the recorded wall time of the run."""
+def observe(paths: list[Path]) -> tuple[RunObserver, float | None, dict | None]:
+    """The run's observer fed with every recorded message, the recorded wall time of the run, and where and
+    why the recording was cut short (None for a whole one)."""
     try:
         rec = Recording.open(paths)
         name = ", ".join(map(str, paths))
@@ -46,13 +48,22 @@ def observe(paths: list[Path]) -> tuple[RunObserver, float | None]:
     except ScenarioError as exc:
         raise AnalyzeError(str(exc)) from None
     wall = (t_end - t_start) * 1e-9 if t_start is not None and t_end is not None else None
-    return obs, wall
+    return obs, wall, cut_of(rec.metadata.get(CUT_METADATA))
+
+
+def cut_of(meta: dict[str, str] | None) -> dict | None:
+    """metrics.json's ``recording_cut``: the sim time of the last message recorded and the recorder's reason."""
+    if meta is None:
+        return None
+    stamp = int(meta.get("stamp_ns", "-1"))
+    return {"at_s": round(stamp * 1e-9, 3) if stamp >= 0 else None, "reason": meta.get("reason", "")}
 
 
 def main(files: list[Path], out: Path | None) -> int:
     paths = [p for f in files for p in recording_paths(f)]
-    obs, wall = observe(paths)
+    obs, wall, cut = observe(paths)
     metrics = obs.report(wall)
+    metrics["recording_cut"] = cut  # what follows describes the run only up to there
     out = out or paths[0].parent
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")

@@ -34,6 +34,7 @@ from mavswarm import __version__
 from wire import pb  # noqa: F401  (registers mavswarm.v1 types)
 
 PROFILE = "mavswarm"
+CUT_METADATA = "mavswarm.cut"  # a recording stopped before the run ended (a full disk): why, and where
 LIVELINESS_SCHEMA = "mavswarm.Liveliness"
 _LIVELINESS_JSONSCHEMA = json.dumps({
     "title": LIVELINESS_SCHEMA, "type": "object",
@@ -101,6 +102,8 @@ class RunWriter:
     chunk_size: int = 1 << 20
     files: list[Path] = field(default_factory=list)
     totals: dict[str, KeyCounts] = field(default_factory=dict)
+    last_stamp_ns: int = -1  # the newest sim stamp written (where a cut recording ends, in sim time)
+    cut_reason: str | None = None
 
     def __post_init__(self) -> None:
         self.path = Path(self.path)
@@ -123,7 +126,9 @@ class RunWriter:
         return self.current.with_name(self.current.name + ".active")
 
     def _open(self) -> None:
-        self._f = open(self.active, "wb")
+        if self.current.exists():  # never truncate what an earlier writer finished
+            raise FileExistsError(f"{self.current} exists; choose another name")
+        self._f = open(self.active, "xb")  # ... nor what a killed one left (mavswarm recover reads it)
         self._w = Writer(self._f, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library=f"mavswarm {__version__}")
         self._schemas: dict[str, int] = {}
@@ -198,6 +203,8 @@ class RunWriter:
             c.received += 1
             if seq is not None and (c.last_seq is None or seq > c.last_seq or seq <= c.last_seq - REORDER_WINDOW):
                 c.last_seq = seq  # the newest (a late or repeated sample does not move it; a restart does)
+        if stamp_ns is not None and stamp_ns >= 0 and stamp_ns > self.last_stamp_ns:
+            self.last_stamp_ns = stamp_ns
         self._w.add_message(ch, log_time=log_time_ns, data=payload,
                             publish_time=log_time_ns if stamp_ns is None or stamp_ns < 0 else stamp_ns,
                             sequence=(seq or 0) & 0xFFFFFFFF)
@@ -229,6 +236,14 @@ class RunWriter:
         if self._f is None or self._f.closed:
             return
         self._close_file()
+
+    def cut(self, reason: str, log_time_ns: int) -> None:
+        """Stop here, for ``reason``: the file ends with a ``mavswarm.cut`` record saying why and where (sim
+        time of the newest message, arrival time), then closes complete and indexed."""
+        self.cut_reason = reason
+        self._w.add_metadata(CUT_METADATA, {"reason": reason, "stamp_ns": str(self.last_stamp_ns),
+                                            "log_time_ns": str(log_time_ns)})
+        self.close()
 
     def __enter__(self) -> RunWriter:
         return self

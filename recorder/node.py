@@ -10,7 +10,10 @@ SIGINT and SIGTERM finalise the file.
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import shutil
 import signal
 import socket
 import sys
@@ -23,6 +26,7 @@ from pathlib import Path
 import zenoh
 
 from mavswarm import __version__
+from mavswarm.console import say
 from recorder.mcap_writer import REORDER_WINDOW, RunWriter, missing
 from wire import codec, keys
 from wire.channel import drain, fifo
@@ -31,6 +35,8 @@ FLUSH_S = 0.5  # [s] between chunk flushes: at most this much (plus the queue) i
 IDLE_S = 0.001  # [s] the reader sleeps when Zenoh had nothing
 QUIET_S = 0.2  # [s] on SIGINT/SIGTERM, what is still arriving is recorded until this long passes without any
 LINGER_S = 3.0  # [s] ... but no longer than this
+MIN_FREE_MB = 64.0  # the recording stops while this much is still free on its disk (see DiskGuard)
+EXIT_CUT = 3  # the recording was cut short (a full disk): not a crash, so not restarted (nothing would change)
 WRITER_ROUND_S = 0.05  # [s] the writer takes what queued up this often: one wake-up per batch, not per message
 WAKE_BYTES = 4 << 20  # ... or as soon as this much is waiting
 
@@ -119,11 +125,36 @@ class Queue:
             self.cond.notify()
 
 
-def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseException]) -> None:
+@dataclass
+class DiskGuard:
+    """Stops the recording while ``min_free`` bytes are still free where it is written: room for the file's
+    index and summary, the recorder's last line and everyone else's logs (PX4's logger stops the same way)."""
+
+    folder: Path
+    min_free: int
+
+    def short(self, coming: int) -> str | None:
+        """Why writing ``coming`` more bytes must not start, or None."""
+        free = shutil.disk_usage(self.folder).free
+        if free - coming >= self.min_free:
+            return None
+        return (f"{self.folder} has {free / 2**20:.1f} MiB free, {coming / 2**20:.1f} MiB were waiting, and "
+                f"{self.min_free / 2**20:g} MiB are kept free (--min-free-mb)")
+
+
+def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseException], guard: DiskGuard | None = None,
+                 cut: threading.Event | None = None) -> None:
     last_flush = time.monotonic()
     try:
         while True:
             batch = q.take_all(timeout=WRITER_ROUND_S)
+            # what the batch adds, plus the chunk the writer holds in memory until it is full
+            reason = guard.short(sum(len(item[2]) + 64 for item in batch) + w.chunk_size) if guard and batch else None
+            if reason is not None:
+                w.cut(reason, time.time_ns())
+                if cut is not None:
+                    cut.set()
+                return
             for kind, key, payload, schema, t, seq, stamp in batch:
                 if kind == "data":
                     w.write(key, payload, schema, t, seq, stamp)
@@ -141,7 +172,8 @@ def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseExcept
 
 
 def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: list[Path], *,
-         split_bytes: int | None = None, split_s: float | None = None, queue_bytes: int = 256 << 20) -> int:
+         split_bytes: int | None = None, split_s: float | None = None, queue_bytes: int = 256 << 20,
+         min_free_bytes: int = int(MIN_FREE_MB * (1 << 20))) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -149,14 +181,22 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     now = time.time_ns()
     facts = {"mavswarm_version": __version__, "host": socket.gethostname(),
              "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now / 1e9)), **meta, "namespace": ns}
-    w = RunWriter(out, metadata={"mavswarm.run": facts},
-                  attachments=[(p.name, p.read_bytes(), "application/toml" if p.suffix == ".toml" else "application/octet-stream", now)
-                               for p in attach],
-                  split_bytes=split_bytes, split_s=split_s)
+    guard = DiskGuard(out.parent, min_free_bytes)
+    if (reason := guard.short(0)) is not None:
+        _say(f"error: not recording: {reason}")
+        return EXIT_CUT
+    try:
+        w = RunWriter(out, metadata={"mavswarm.run": facts},
+                      attachments=[(p.name, p.read_bytes(), _media(p), now) for p in attach],
+                      split_bytes=split_bytes, split_s=split_s)
+    except FileExistsError as exc:
+        _say(f"error: {exc} (an earlier recording; a killed one's .active is rebuilt by mavswarm recover)")
+        return 2
     q = Queue(queue_bytes)
     ledger = Ledger()
     errors: list[BaseException] = []
-    writer = threading.Thread(target=_writer_loop, args=(w, q, ledger, errors), name="mcap-writer", daemon=True)
+    cut = threading.Event()
+    writer = threading.Thread(target=_writer_loop, args=(w, q, ledger, errors, guard, cut), name="mcap-writer", daemon=True)
     writer.start()
     try:
         with zenoh.open(conf) as session:
@@ -165,23 +205,8 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
             token = session.liveliness().declare_token(f"{ns}/alive/recorder")
             print(f"mavswarm record: writing {w.active}", file=sys.stderr, flush=True)
             quiet_since = linger_until = None
-            while not errors:
-                got = False
-                for s in drain(live):
-                    got = True
-                    kind = "alive" if s.kind == zenoh.SampleKind.PUT else "gone"
-                    item = (kind, str(s.key_expr), b"", "", time.time_ns(), None, None)
-                    if not q.offer(item, 64):
-                        ledger.drop(item[1])
-                for s in drain(sub, 4096):
-                    got = True
-                    key = str(s.key_expr)
-                    payload = s.payload.to_bytes()
-                    seq, stamp = codec.unpack_attachment(s.attachment)
-                    ledger.see(key, seq)
-                    if not q.offer(("data", key, payload, codec.schema_of(s.encoding), time.time_ns(), seq, stamp),
-                                   len(payload) + 128):
-                        ledger.drop(key)
+            while not errors and not cut.is_set():
+                got = _take(live, sub, q, ledger)
                 now = time.monotonic()
                 if stop.is_set():
                     if linger_until is None:
@@ -202,8 +227,42 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
         writer.join()
         if not errors:
             w.close()
+    return _outcome(w, errors)
+
+
+def _take(live, sub, q: Queue, ledger: Ledger) -> bool:
+    """What Zenoh holds for the recorder (tokens, then samples) into the writer's queue; whether there was any."""
+    got = False
+    for s in drain(live):
+        got = True
+        kind = "alive" if s.kind == zenoh.SampleKind.PUT else "gone"
+        item = (kind, str(s.key_expr), b"", "", time.time_ns(), None, None)
+        if not q.offer(item, 64):
+            ledger.drop(item[1])
+    for s in drain(sub, 4096):
+        got = True
+        key = str(s.key_expr)
+        payload = s.payload.to_bytes()
+        seq, stamp = codec.unpack_attachment(s.attachment)
+        ledger.see(key, seq)
+        if not q.offer(("data", key, payload, codec.schema_of(s.encoding), time.time_ns(), seq, stamp), len(payload) + 128):
+            ledger.drop(key)
+    return got
+
+
+def _media(path: Path) -> str:
+    return "application/toml" if path.suffix == ".toml" else "application/octet-stream"
+
+
+def _outcome(w: RunWriter, errors: list[BaseException]) -> int:
+    """The recorder's last words (its summary on stdout, a line on stderr) and exit status."""
     if errors:
-        print(f"mavswarm record: error: writing {w.active} failed: {errors[0]}", file=sys.stderr)
+        exc = errors[0]
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:  # filled faster than the guard could see
+            _say(f"error: recording cut: the disk is full ({exc}); {w.active} holds what was flushed: "
+                 f"mavswarm recover {w.active}")
+            return EXIT_CUT
+        _say(f"error: writing {w.active} failed: {exc}")
         return 1
     lossy = {k: {"dropped": c.dropped, "gaps": c.gaps} for k, c in sorted(w.totals.items()) if c.dropped or c.gaps}
     summary = {"files": [str(p) for p in w.files], "keys": len(w.totals),
@@ -212,5 +271,17 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
                "gaps": sum(c.gaps for c in w.totals.values()),
                "duplicates": sum(c.duplicates for c in w.totals.values()), "lossy_keys": lossy,
                "received": {k: c.received for k, c in sorted(w.totals.items())}}
-    print(json.dumps(summary), flush=True)
-    return 0
+    if w.cut_reason is not None:
+        at = w.last_stamp_ns * 1e-9 if w.last_stamp_ns >= 0 else None
+        summary["cut"] = {"reason": w.cut_reason, "at_s": at}
+        _say(f"recording cut at t = {'?' if at is None else f'{at:.1f}'} s: {w.cut_reason}; "
+             f"{', '.join(str(f) for f in w.files)} complete up to there")
+    try:
+        print(json.dumps(summary), flush=True)
+    except OSError:  # stdout on the full disk: the line on stderr said it
+        sys.stdout = open(os.devnull, "w")
+    return EXIT_CUT if w.cut_reason is not None else 0
+
+
+def _say(text: str) -> None:
+    say(f"mavswarm record: {text}")

@@ -151,7 +151,13 @@ def write_report(out: Path, metrics: dict, acc: MetricsAccumulator) -> Path:
         _detector(out / "detector_range_error.png", acc.detector_errors())
         figs.append(("The image detector's range error against range", "detector_range_error.png"))
     rows = "\n".join(f"| `{k}` | {_fmt(v)} |" for k, v in metrics.items())
-    body = [f"# {title}", "", "| metric | value |", "|---|---|", rows, ""]
+    body = [f"# {title}", ""]
+    cut = metrics.get("recording_cut")
+    if cut:
+        at = "?" if cut.get("at_s") is None else f"{cut['at_s']:.1f}"
+        body += [f"**The recording was cut at t = {at} s** ({cut.get('reason')}): everything below describes the run "
+                 "only up to there.", ""]
+    body += ["| metric | value |", "|---|---|", rows, ""]
     if not len(acc.obstacles):
         body += ["This scenario has no obstacles: no obstacle-distance figure.", ""]
     for caption, name in figs:

@@ -153,3 +153,25 @@ def exp4_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp4") / "run"
     r = fly(out, ns, "--scenario", "exp4", "--agents", "3", "--duration", "3")
     return out, ns, r
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A function that mounts a tmpfs of ``size_mb`` (a disk that fills in seconds) and returns its folder;
+    all are unmounted at teardown. Skipped where mounting is not permitted (not root)."""
+    if os.geteuid() != 0:
+        pytest.skip("a small disk is a tmpfs mount: needs root")
+    mounted: list[Path] = []
+
+    def mount(size_mb: int) -> Path:
+        where = tmp_path / f"disk{len(mounted)}"
+        where.mkdir()
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(where)], capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+        mounted.append(where)
+        return where
+
+    yield mount
+    for where in mounted:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)

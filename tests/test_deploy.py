@@ -160,6 +160,8 @@ def test_systemd_units_verify_and_compose_parses(rendered):
                  ground / "mavswarm-world.service", ground / "mavswarm-recorder.service"]
         r = subprocess.run(["systemd-analyze", "verify", *map(str, units)], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
+    # a recording cut by a full disk (exit 3) is not restarted by systemd either: it would only refuse again
+    assert "RestartPreventExitStatus=3\n" in (out / "hosts" / "ground" / "systemd" / "mavswarm-recorder.service").read_text()
     compose = yaml.safe_load((out / "hosts" / "ground" / "compose.yaml").read_text())
     services = compose["services"]
     assert set(services) == {"router", "world", "recorder"}

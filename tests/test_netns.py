@@ -7,9 +7,11 @@ Where namespaces cannot be made (not root, no CAP_NET_ADMIN) the tests skip and 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
+import shutil
 import subprocess
 import time
 import uuid
@@ -105,8 +107,8 @@ class Hosts:
         self.group = Procs()
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
-    def start(self, net: Net, k: int, name: str, inv: Path, out: Path, runs: Path) -> None:
-        err = runs / f"host-{name}.err"
+    def start(self, net: Net, k: int, name: str, inv: Path, out: Path, runs: Path, err_dir: Path | None = None) -> None:
+        err = (err_dir or runs) / f"host-{name}.err"
         runs.mkdir(parents=True, exist_ok=True)
         with open(err, "wb") as f:
             p = self.group.start(["host", "--inventory", str(inv), "--name", name, "--dir", str(out), "--runs", str(runs)],
@@ -268,3 +270,55 @@ def test_a_host_cut_off_holds_and_rejoins_while_the_rest_flies_on(net, hosts, tm
 # the longest a lockstep world waits for a host that was cut off: the routers' 1.5 s lease (render.LEASE_MS),
 # then one re-send of the unanswered frames (1 s), with a margin for a loaded machine
 STALL_BOUND_S = 4.5
+
+
+def _wait_line(path: Path, text: str, timeout: float) -> str:
+    """The first line of ``path`` holding ``text``, once a process wrote it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for line in path.read_text(errors="replace").splitlines() if path.exists() else []:
+            if text in line:
+                return line
+        time.sleep(0.2)
+    raise AssertionError(f"{path}: no line with {text!r} in {timeout} s: {path.read_text()[-2000:] if path.exists() else ''}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode, port", [("lockstep", 7460), ("realtime", 7463)])
+def test_a_full_disk_cuts_the_recording_once_and_the_flight_goes_on_flown_once(net, hosts, tmp_path, namespace, mode, port,
+                                                                                small_disk):
+    """The recording host's runs folder on a disk with room for about half of exp4's recording above the
+    recorder's 64 MiB margin. The recorder stops writing with one line (in its log, on that disk, and the
+    host's) naming the sim time it was cut at; its file is complete; it is not restarted; the world flies
+    on. Then the disk is filled to the last byte: the world, whose log is there too, still ends as finished
+    (never flown twice). The ground host exits 1 (its recording is incomplete), the others 0."""
+    disk = small_disk(96)
+    filler = disk / "filler"
+    free = shutil.disk_usage(disk).free
+    filler.write_bytes(b"\0" * (free - (64 << 20) - (5 << 19)))  # 2.5 MiB above the margin: exp4 writes ~5.6 MB
+    inv, out = inventory(tmp_path, net, namespace, mode, port)
+    errs = tmp_path / "errs"
+    errs.mkdir()
+    hosts.start(net, 1, "ground", inv, out, disk / "runs", err_dir=errs)
+    hosts.start(net, 2, "mav-a", inv, out, tmp_path / "runs")
+    hosts.start(net, 3, "mav-b", inv, out, tmp_path / "runs")
+    line = _wait_line(errs / "host-ground.err", "the recorder stopped", 600)
+    with open(disk / "filler-2", "wb") as f, contextlib.suppress(OSError):  # now nothing is left for anybody's log
+        while True:
+            f.write(b"\0" * (1 << 16))
+            f.flush()
+    assert shutil.disk_usage(disk).free < 1 << 16
+    codes = hosts.wait(600)
+    err = (errs / "host-ground.err").read_text()
+    assert codes == {"ground": 1, "mav-a": 0, "mav-b": 0}, err[-2000:]
+    assert "recording cut at t = " in line and "--min-free-mb" in line, line
+    at = float(line.split("recording cut at t = ")[1].split(" s")[0])
+    assert 1.0 < at < 29.0, line
+    assert err.count("world finished") == 1 and "world exited" not in err and "recorder exited" not in err, err[-3000:]
+    files = sorted((disk / "runs").glob("*.mcap*"))
+    assert len(files) == 1 and files[0].suffix == ".mcap", files
+    a = run_cli("analyze", str(files[0]), "--out", str(tmp_path / "analysis"), timeout=300)
+    assert a.returncode == 0, a.stderr
+    m = json.loads((tmp_path / "analysis" / "metrics.json").read_text())
+    assert m["recording_cut"]["at_s"] == pytest.approx(at, abs=0.05) and m["collisions"] == 0, m
+    print(f"{mode}: recording cut at t = {at:.1f} s; the flight went on to the end, flown once")

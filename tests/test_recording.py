@@ -6,6 +6,7 @@ import json
 import os
 import queue
 import random
+import shutil
 import signal
 import subprocess
 import threading
@@ -21,6 +22,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from deploy.launcher import MEMORY_KEYS
 from recorder.mcap_writer import RunWriter, parse_counts
+from recorder.node import EXIT_CUT
 from recorder.reading import Recording, recording_paths
 from recorder.recover import RecoverError, recover
 from tests.conftest import ROOT, leftover, run_cli, start_router
@@ -212,6 +214,58 @@ def test_sigterm_finalises_the_file_with_nothing_lost(procs, namespace, tmp_path
     assert summary["messages"] >= 2000 and summary["dropped"] == 0 and summary["gaps"] == 4
     assert summary["duplicates"] == 1
     assert summary["lossy_keys"] == {f"{namespace}/holey": {"dropped": 0, "gaps": 4}}
+
+
+def test_a_full_disk_cuts_the_recording_cleanly_and_a_restart_never_truncates_it(procs, namespace, small_disk):
+    """On a 24 MiB disk with 8 MiB kept free, 40 MB of incompressible messages: the recorder stops writing
+    before the disk is full, closes a complete file that says where it was cut (sim time) and why, prints it
+    in a line its log (on that disk) still holds, and exits EXIT_CUT (not a crash: nothing to restart). A
+    second recorder told to write the same file refuses and leaves it as it is."""
+    disk = small_disk(24)
+    out = disk / "run.mcap"
+    rng = random.Random(7)
+    scenario = disk.parent / "scenario.toml"
+    scenario.write_text((ROOT / "mavswarm" / "scenarios" / "exp4.toml").read_text())
+    with recorder_session(procs, namespace, out, "--min-free-mb", "8", "--attach", str(scenario), "--meta", "agents=3") as (
+            s, rec, endpoint):
+        pub = codec.declare(s, f"{namespace}/big", pb.AgentStatus)
+        for k in range(1, 401):
+            msg = pb.AgentStatus(agent_id=1)
+            msg.header.stamp_ns = k * 10_000_000  # t = 0.01 k s
+            msg.header.frame_id = "".join(rng.choices("abcdefghijklmnopqrstuvwxyz0123456789", k=100_000))
+            pub.put(msg)
+            if rec.poll() is not None:
+                break
+        pub.undeclare()
+        stdout, stderr = rec.communicate(timeout=60)
+        assert rec.returncode == EXIT_CUT, stderr.decode()[-2000:]
+        again = _start_recorder(procs, endpoint, namespace, out, "--min-free-mb", "0")
+        _, err2 = again.communicate(timeout=60)
+    line = stderr.decode().strip().splitlines()[-1]
+    assert line.startswith("mavswarm record: recording cut at t = ") and "--min-free-mb" in line, line
+    summary = json.loads(stdout.decode().strip().splitlines()[-1])
+    assert summary["cut"]["at_s"] > 0.5 and "8 MiB are kept free" in summary["cut"]["reason"]
+    assert again.returncode == 2 and "exists" in err2.decode(), err2.decode()
+    assert shutil.disk_usage(disk).free >= 7 << 20  # the margin held
+    msgs, meta = read_all(out)  # complete and indexed: any MCAP reader opens it
+    seqs = [seq for t, seq, _, _ in msgs if t == f"{namespace}/big"]
+    assert seqs == list(range(1, len(seqs) + 1)) and 50 < len(seqs) < 400  # a prefix, nothing missing inside
+    cut = meta["mavswarm.cut"]
+    assert int(cut["stamp_ns"]) == seqs[-1] * 10_000_000 and "MiB free" in cut["reason"]
+    a = run_cli("analyze", str(out), "--out", str(disk.parent / "an"))
+    assert a.returncode == 0, a.stderr
+    m = json.loads((disk.parent / "an" / "metrics.json").read_text())
+    assert m["recording_cut"] == {"at_s": round(seqs[-1] * 0.01, 3), "reason": cut["reason"]}
+    assert "The recording was cut at t = " in (disk.parent / "an" / "report.md").read_text()
+
+
+def test_a_recorder_refuses_to_start_on_a_disk_without_room(procs, namespace, small_disk):
+    disk = small_disk(24)
+    (disk / "fill").write_bytes(os.urandom(20 << 20))
+    r = run_cli("record", "--out", str(disk / "run.mcap"), "--connect", "tcp/127.0.0.1:9", "--namespace", namespace,
+                "--min-free-mb", "8")
+    assert r.returncode == EXIT_CUT and "not recording" in r.stderr and "--min-free-mb" in r.stderr, r.stderr
+    assert list(disk.iterdir()) == [disk / "fill"]
 
 
 def test_split_by_duration_and_a_full_queue_drops_and_counts(procs, namespace, tmp_path):

@@ -25,6 +25,7 @@ from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from scipy.spatial.transform import Rotation
 
+from mavswarm.console import say
 from mavswarm.scenario import Scenario
 from wire import codec, keys, pb
 from wire.channel import Pump, drain, fifo
@@ -566,9 +567,10 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
         node.close()
         if node.fleet is not None:
             c = node.fleet.counters
-            print(f"world: MAVLink: {c.rx} messages in, {c.tx} out, malformed {c.malformed}, for other systems "
-                  f"{c.foreign}, unsupported commands {c.unsupported}", file=sys.stderr)
-        print(
+            say(f"world: MAVLink: {c.rx} messages in, {c.tx} out, malformed {c.malformed}, for other systems "
+                f"{c.foreign}, unsupported commands {c.unsupported}")
+        # the run is flown: a line that cannot be written (a full disk under the log) does not change that
+        say(
             f"world: {stats.ticks} ticks in {stats.wall_s:.2f} s, setpoints {stats.rx_setpoints}, "
             f"malformed {stats.rx_malformed}, stale {stats.rx_stale}, resends {stats.resends}, collisions {node.sim.collisions}; "
             f"per tick: publish {1e3 * stats.publish_s / max(stats.ticks, 1):.2f} ms, "
@@ -578,6 +580,5 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
             f"wait {1e3 * stats.wait_cpu_s / max(stats.ticks, 1):.2f} ms, physics {1e3 * stats.physics_cpu_s / max(stats.ticks, 1):.2f} ms"
             + (stats.latency_line() if node.mode == "realtime" else "")
             + (f"; behind the wall clock: slipped {stats.slipped_s:.2f} s in {stats.slips} slips" if node.mode == "realtime" else ""),
-            file=sys.stderr,
         )
         return 130 if node.stop.is_set() else 0
