@@ -288,6 +288,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         mavlink = args.vehicles == "mavlink"
         if mavlink:
             mav_port = getattr(args, "mavlink_port", None) or free_udp_ports(n)
+            bridge_port = getattr(args, "bridge_port", None) or mav_port
             world_cmd += ["--mavlink", "--flavour", args.flavour, "--mavlink-port", str(mav_port)]
             # MAVLink vehicles do not wait for agents by themselves; the run starts when every agent is up
             world_cmd += [a for i in range(n) for a in ("--await", f"agent/{i}")]
@@ -299,7 +300,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
             # agent, its work per frame is small and its delay is every frame's age (10 bridges at nice 0 beside 10
             # agents: frame age p99 35 ms)
             vehicles = [group.start(f"vehicle{i}", _python_cmd() + [
-                "vehicle", "--id", str(i), "--mavlink", f"udpin:127.0.0.1:{mav_port + i}", "--flavour", args.flavour,
+                "vehicle", "--id", str(i), "--mavlink", f"udpin:127.0.0.1:{bridge_port + i}", "--flavour", args.flavour,
                 "--scenario", scenario_arg, "--agents", str(n), "--heartbeat-timeout", str(args.ready_timeout)] + common(f"vehicle-{i}"),
                 logs / f"vehicle{i}.log", boost=True) for i in range(n)]
         # agents run at a lower CPU priority than the world and the router: on one machine they share the

@@ -132,7 +132,11 @@ def build_parser() -> Parser:
                           "each flown by a vehicle bridge (mavswarm vehicle)")
     run.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4", help="with --vehicles mavlink")
     run.add_argument("--mavlink-port", type=positive_int, default=None, metavar="P",
-                     help="with --vehicles mavlink: vehicle i's bridge listens on UDP 127.0.0.1:P+i (default free ports)")
+                     help="with --vehicles mavlink: vehicle i's simulated autopilot sends to UDP 127.0.0.1:P+i, where its "
+                          "bridge listens (default free ports)")
+    run.add_argument("--bridge-port", type=positive_int, default=None, metavar="B",
+                     help="with --vehicles mavlink: the bridges listen on B+i instead of P+i (a MAVLink router, or a "
+                          "lossy link, forwarding P+i to B+i between them)")
     run.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-<UTC time>/)")
     run.add_argument("--listen", type=endpoint, default=None, help="router endpoint (default a free 127.0.0.1 port)")
     run.add_argument("--namespace", type=namespace, default="mavswarm")

@@ -206,11 +206,11 @@ _TOP = {"version", "name", "description", "obstacles", *_SECTIONS}
 _POSITIVE = {
     "duration_s", "sensor_rate_hz", "physics_substeps", "scene_rate_hz", "agents", "spacing_m", "radius",
     "a", "c", "a_max", "mass", "arm", "thrust_to_weight", "collision_radius", "fov_deg", "image_px",
-    "pattern_diameter", "min_pixels", "v_max", "tilt_max_deg", "setpoint_timeout", "reset_distance",
+    "pattern_diameter", "min_pixels", "v_max", "tilt_max_deg", "setpoint_timeout", "setpoint_max_age", "reset_distance",
     "equilibrium_hold_s", "goal_radius_m", "equilibrium_band", "gate_chi2", "confirm_hits", "Lr",
     "takeoff_altitude_m", "ground_spacing_m", "body_side", "exposure",
 }
-_NONNEGATIVE = {"seed", "yaw_offset_deg", "dropout", "drag", "motor_tau", "sigma_a_px", "sigma_bearing_px",
+_NONNEGATIVE = {"seed", "setpoint_resume_s", "yaw_offset_deg", "dropout", "drag", "motor_tau", "sigma_a_px", "sigma_bearing_px",
                 "occluder_radius", "obstacle_range", "obstacle_sigma", "target_sigma", "Kd", "Dd", "Kg", "Dg",
                 "bo", "Ko", "Do", "min_speed", "k_x", "k_v", "k_R", "k_W", "accel_sigma", "tentative_misses",
                 "max_misses", "init_speed_sigma", "merge_distance", "blur_px", "noise_px", "lead_s"}

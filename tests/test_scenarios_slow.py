@@ -193,3 +193,47 @@ def test_exp4_on_mavlink_vehicles_through_hostile_traffic(tmp_path, flavour):
     for i, seq in phases.items():  # once flying, never anything but flying until the bridge stopped at the end
         after = seq[seq.index("flying"):]
         assert set(after) <= {"flying", "stopped"}, (i, sorted(set(after)))
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_exp4_on_mavlink_vehicles_over_a_lossy_slow_autopilot_link(tmp_path, flavour):
+    """Every bridge's link to its autopilot loses 10 % of the datagrams each way and delays the rest 50 ms
+    (tests.linkfault's UDP relay between the simulated autopilots and the bridges, from the first heartbeat
+    to the end): the bridges take off and keep flying, the messages lost are counted (MAVLink sequence gaps),
+    the holds too; no collision, one component, every vehicle flying at the end."""
+    import subprocess
+    import sys
+
+    from deploy.launcher import free_udp_ports
+    from tests.conftest import ROOT
+
+    out = tmp_path / flavour
+    front = free_udp_ports(10)
+    back = free_udp_ports(10)
+    assert not set(range(front, front + 10)) & set(range(back, back + 10))
+    relay = subprocess.Popen([sys.executable, "-m", "tests.linkfault", "--seed", "5", "udp",
+                              *(f"{front + i}:{back + i}" for i in range(10))], cwd=ROOT, stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert relay.stdout.readline().strip() == "ready"
+        relay.stdin.write("loss=0.1 delay=0.05\n")
+        relay.stdin.flush()
+        assert relay.stdout.readline().startswith("ok loss=0.1 delay=0.05")
+        r = run_cli("run", "--scenario", "exp4", "--vehicles", "mavlink", "--flavour", flavour, "--mavlink-port", str(front),
+                    "--bridge-port", str(back), "--duration", "40", "--out", str(out), "--quiet", timeout=900)
+        relay.stdin.close()
+        report = relay.stdout.read()
+        relay.wait(timeout=30)
+    finally:
+        if relay.poll() is None:
+            relay.kill()
+            relay.wait()
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    lost_out = int(re.search(r"'out': (\d+)", report.split("lost", 1)[1]).group(1))  # autopilot -> bridge
+    print(f"\n{flavour}: relay {report.strip()}; bridges counted {m['mavlink_dropped']} messages missing, "
+          f"holds {m['vehicle_holds']}, failsafes {m['vehicle_failsafes']}, frame age p99 {m['vehicle_frame_age_p99_ms']} ms; "
+          f"closest pair {m['min_pair_distance_m']:.2f} m")
+    assert m["collisions"] == 0 and m["final_components"] == 1, m
+    assert m["vehicles_flying_at_end"] == 10 and m["vehicles_never_flew"] == [], m["vehicles"]
+    assert lost_out > 100 and m["mavlink_dropped"] >= 0.8 * lost_out, (lost_out, m["mavlink_dropped"])

@@ -155,6 +155,26 @@ def test_ardupilot_guided_arm_takeoff_then_flies(ardupilot):
     assert local_position(h)[0] - p0[0] < -0.3
 
 
+def test_a_take_off_whose_ack_was_lost_is_carried_out_not_refused(ardupilot):
+    """The ACK of ArduPilot's NAV_TAKEOFF lost on the link: the bridge sends it again, the vehicle already
+    climbing answers FAILED (as ArduCopter does in the air), and the bridge sees by the telemetry that the
+    first one took effect: it flies on instead of giving the vehicle up."""
+    h = ardupilot
+    ack = h.bridge._ack
+    lost, later = [], []
+
+    def lossy(msg, now):
+        if msg.command == mav2.MAV_CMD_NAV_TAKEOFF:
+            (later if lost else lost).append(msg.result)
+            if len(lost) == 1 and not later:
+                return
+        ack(msg, now)
+
+    h.bridge._ack = lossy
+    fly(h)
+    assert lost == [mav2.MAV_RESULT_ACCEPTED] and later == [mav2.MAV_RESULT_FAILED]
+
+
 def test_sensor_frame_is_the_vehicles_state_in_enu_flu(px4):
     h = px4
     fly(h)

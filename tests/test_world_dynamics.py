@@ -143,6 +143,49 @@ def test_compiled_physics_matches_the_numpy_reference(motor_tau):
         assert np.allclose(getattr(fast.ap, name), getattr(ref.ap, name), rtol=0, atol=1e-7), name
 
 
+def test_a_holding_vehicle_flies_again_only_after_setpoints_without_a_break():
+    """Setpoint loss (0.5 s) -> hold. Setpoints again, but one refused as too late every 0.3 s (a lossy, slow
+    link): it keeps holding. Then an unbroken second of them: it flies. Sim time only."""
+    from mavswarm.scenario import load
+    from world.sim import WorldSim
+
+    sim = WorldSim(load("exp4"))
+    ap = sim.scenario.autopilot
+    hz = sim.scenario.run.sensor_rate_hz
+    a = np.zeros(3)
+    held, flew = [], []
+
+    refused = []
+
+    def tick(i_sets: bool, refuse: bool = False) -> None:
+        if refuse:
+            sim.refuse_setpoint(0)
+            refused.append(sim.t)
+        elif i_sets:
+            sim.set_setpoint(0, a)
+        for i in range(1, sim.n):
+            sim.set_setpoint(i, a)
+        entered, exited, _ = sim.advance()
+        held.extend((sim.t, i) for i in entered)
+        flew.extend((sim.t, i) for i in exited)
+
+    for _ in range(int(hz)):
+        tick(True)
+    for _ in range(int(hz)):  # 1 s without vehicle 0's setpoints
+        tick(False)
+    assert [i for _, i in held] == [0] and sim.ap.failsafe[0]
+    every = round(0.3 * hz)
+    for k in range(int(3 * hz)):  # 3 s of setpoints, every 0.3 s one too late
+        tick(True, refuse=k % every == 0)
+    assert sim.ap.failsafe[0] and flew == [], "it flew on a link that keeps failing"
+    for _ in range(int(2 * hz)):
+        tick(True)
+    assert [i for _, i in flew] == [0] and not sim.ap.failsafe[0]
+    # the unbroken run began with the first setpoint after the last refusal
+    assert flew[0][0] - (refused[-1] + 1 / hz) == pytest.approx(ap.setpoint_resume_s, abs=1.5 / hz)
+    assert held == [(held[0][0], 0)] and ap.setpoint_max_age < ap.setpoint_timeout
+
+
 class _FakeClock:
     def __init__(self):
         self.t = 100.0

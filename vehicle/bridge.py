@@ -28,7 +28,7 @@ from wire import pb
 log = logging.getLogger("mavswarm.vehicle")
 
 COMMAND_RETRY_S = 1.0  # [s] a command not acknowledged is sent again after this
-COMMAND_TRIES = 3
+COMMAND_TRIES = 5  # a 10 % lossy link loses a command or its ACK 1 time in 5: 5 tries fail 1 in 3 000
 MODE_SETTLE_S = 1.5  # [s] after a mode command, the heartbeat may still show the old mode
 PRESTREAM_S = 1.0  # [s] PX4: setpoints streamed before OFFBOARD is asked for
 CLIMB_SPEED = 1.0  # [m/s] PX4 take-off by position setpoints
@@ -391,8 +391,23 @@ class Bridge:
             return
         if msg.result != mav2.MAV_RESULT_ACCEPTED:
             result = mav2.enums["MAV_RESULT"][msg.result].name if msg.result in mav2.enums["MAV_RESULT"] else str(msg.result)
-            self._fail(f"{p.what} refused by the autopilot ({result})")
+            if not (p.tries > 1 and self._took_effect(p.command)):
+                self._fail(f"{p.what} refused by the autopilot ({result})")
+            # a repeat refused because the first one, whose ACK was lost, already did it (ArduPilot answers a
+            # second NAV_TAKEOFF in the air with FAILED): the command was carried out
+            log.info("vehicle %d: %s repeated and refused (%s), but the first one took effect", self.cfg.agent_id, p.what, result)
         self._advance_startup(now, acked=p.command)
+
+    def _took_effect(self, command: int) -> bool:
+        """What ``command`` asks for is what the telemetry shows."""
+        tm = self.tm
+        if command == mav2.MAV_CMD_NAV_TAKEOFF:
+            return tm.armed and tm.landed_state in (mav2.MAV_LANDED_STATE_TAKEOFF, mav2.MAV_LANDED_STATE_IN_AIR)
+        if command == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
+            return tm.armed
+        if command == mav2.MAV_CMD_DO_SET_MODE:
+            return self.expected_mode is not None and tm.custom_mode == self.expected_mode
+        return False
 
     def on_setpoint(self, sp: pb.Setpoint, now: float) -> None:
         """The agent's newest acceleration setpoint (local ENU); not finite -> dropped and counted."""

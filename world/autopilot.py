@@ -32,6 +32,10 @@ class AutopilotParams:
     tilt_max_deg: float = 35.0  # [deg]
     reset_distance: float = 1.0  # [m] reference reset when the vehicle is this far from it
     setpoint_timeout: float = 0.5  # [s] setpoint loss -> failsafe (hover)
+    # [s] realtime: a setpoint answering a frame older than this is refused (it steers by where the others were
+    # that long ago: a slow link destabilises the swarm); refused for setpoint_timeout, the vehicle holds
+    setpoint_max_age: float = 0.25
+    setpoint_resume_s: float = 1.0  # [s] a holding vehicle flies again after this long of setpoints without a break
 
 
 @dataclass

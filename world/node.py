@@ -43,6 +43,7 @@ class WorldStats:
     rx_setpoints: int = 0
     rx_malformed: int = 0
     rx_stale: int = 0
+    rx_late: int = 0  # realtime: setpoints refused as answers to frames older than [autopilot] setpoint_max_age
     resends: int = 0
     wall_s: float = 0.0
     publish_s: float = 0.0  # wall time spent sensing and publishing
@@ -274,6 +275,10 @@ class WorldNode:
         elif sp.tick < self.last_tick_applied.get(i, -1):
             self.stats.rx_stale += 1
             return
+        elif self.sim.tick - sp.tick > self.max_age_ticks:
+            self.stats.rx_late += 1  # answers a frame too old to steer by (a slow link): refused, as if lost
+            self.sim.refuse_setpoint(i)
+            return
         else:
             tick, put_at = self.put_at[sp.tick % len(self.put_at)]
             if tick == sp.tick and sp.tick > self.last_tick_applied.get(i, -1) and put_at[i] > 0:
@@ -413,6 +418,7 @@ class WorldNode:
 
     def run(self, resend_s: float = 1.0) -> WorldStats:
         self.last_tick_applied: dict[int, int] = {}
+        self.max_age_ticks = self.sc.autopilot.setpoint_max_age / self.sim.dt_frame + 1e-9
         self.t_wall0 = time.monotonic()
         self.running = True
         self._event(pb.EVENT_KIND_RUN_STARTED, sorted(self.alive), detail=f"{self.sc.name} seed {self.sc.run.seed} {self.mode}")
@@ -572,7 +578,8 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
         # the run is flown: a line that cannot be written (a full disk under the log) does not change that
         say(
             f"world: {stats.ticks} ticks in {stats.wall_s:.2f} s, setpoints {stats.rx_setpoints}, "
-            f"malformed {stats.rx_malformed}, stale {stats.rx_stale}, resends {stats.resends}, collisions {node.sim.collisions}; "
+            f"malformed {stats.rx_malformed}, stale {stats.rx_stale}, late {stats.rx_late}, resends {stats.resends}, "
+            f"collisions {node.sim.collisions}; "
             f"per tick: publish {1e3 * stats.publish_s / max(stats.ticks, 1):.2f} ms, "
             f"wait {1e3 * stats.wait_s / max(stats.ticks, 1):.2f} ms, "
             f"physics {1e3 * stats.physics_s / max(stats.ticks, 1):.2f} ms; "

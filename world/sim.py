@@ -81,6 +81,7 @@ class WorldSim:
             self.vs.rotor[:] = 0.0
         self.a_cmd_world = np.zeros((self.n, 3))
         self.last_setpoint_t = np.zeros(self.n)  # [s] sim time of each vehicle's newest setpoint
+        self.streak_t0 = np.zeros(self.n)  # [s] since when its setpoints have come without a break (inf: broken)
         self.substeps = sc.run.physics_substeps
         self.dt_frame = sc.dt
         self.dt_phys = sc.dt / self.substeps
@@ -142,8 +143,15 @@ class WorldSim:
 
     def set_setpoint(self, i: int, accel_local: np.ndarray) -> None:
         """Apply agent ``i``'s acceleration setpoint (its local frame) from now on."""
+        if self.t - self.last_setpoint_t[i] > self.app.setpoint_max_age + 1e-9 or not np.isfinite(self.streak_t0[i]):
+            self.streak_t0[i] = self.t  # a new run of setpoints begins
         self.a_cmd_world[i] = self.R_world_local[i] @ accel_local
         self.last_setpoint_t[i] = self.t
+
+    def refuse_setpoint(self, i: int) -> None:
+        """Agent ``i``'s setpoint came too late to steer by: its run of setpoints is broken (a vehicle holding
+        position stays until they come again without a break for ``setpoint_resume_s``)."""
+        self.streak_t0[i] = np.inf
 
     def set_yaw(self, i: int, yaw_local: float) -> None:
         """Vehicle ``i`` turns to ``yaw_local`` [rad] in its local frame."""
@@ -170,15 +178,19 @@ class WorldSim:
     def advance(self) -> tuple[list[int], list[int], list[Contact]]:
         """Integrate one sensor period. Returns (vehicles entering failsafe, leaving it, new contacts)."""
         stale = (self.t - self.last_setpoint_t) > self.app.setpoint_timeout + 1e-9
-        entered = np.flatnonzero(stale & ~self.ap.failsafe).tolist()
-        exited = np.flatnonzero(~stale & self.ap.failsafe).tolist()
+        # a holding vehicle flies again once its setpoints have come without a break for setpoint_resume_s: a
+        # link that delivers now and then would otherwise toggle it between holding and flying on stale data
+        steady = (self.t - self.streak_t0) >= self.app.setpoint_resume_s - 1e-9
+        hold = stale | (self.ap.failsafe & ~steady)
+        entered = np.flatnonzero(hold & ~self.ap.failsafe).tolist()
+        exited = np.flatnonzero(~hold & self.ap.failsafe).tolist()
         if entered:
             self.ap.hold[entered] = self.vs.x[entered]
             self.a_cmd_world[entered] = 0.0
         if exited:
             self.ap.x_d[exited] = self.vs.x[exited]
             self.ap.v_d[exited] = self.vs.v[exited]
-        self.ap.failsafe = stale
+        self.ap.failsafe = hold
         before = self.vs
         if self.physics == "compiled":
             # a fresh vehicle state: views of it handed out before (AgentSensors) keep this tick's values;
