@@ -102,3 +102,22 @@ def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
     assert late.pair_contacts > 0 and late.min_pair_m < 0.4
     guarded = fly(sc, without_lead)
     assert guarded.pair_contacts == 0 and guarded.min_pair_m > 0.45
+
+
+def test_the_worlds_latency_quantiles_in_fixed_memory_match_the_exact_ones():
+    """world.node.LatencyHistogram against numpy's percentiles of the same 200 000 latencies (log-normal
+    around 5 ms, some over a second): within 1 %; its memory does not grow with the count."""
+    from world.node import LatencyHistogram
+
+    rng = np.random.default_rng(11)
+    lat = np.concatenate([rng.lognormal(np.log(5e-3), 0.6, 199_000), rng.uniform(1.0, 3.0, 1000)])
+    h = LatencyHistogram()
+    size = h.counts.nbytes
+    for x in lat:
+        h.add(float(x))
+    for q in (0.5, 0.9, 0.99, 0.999):
+        assert h.quantile(q) == pytest.approx(np.quantile(lat, q), rel=0.01), q
+    assert h.count == len(lat) and h.counts.nbytes == size
+    h.add(1e-9)
+    h.add(1e3)
+    assert h.counts[0] == 1 and h.counts[-1] == 1

@@ -157,6 +157,7 @@ class Bridge:
         self.hold_xy: np.ndarray | None = None
         self.link_ok = False
         self.ages_ms: deque[float] = deque(maxlen=4096)
+        self.last_text = ""  # the autopilot's newest STATUSTEXT (named when it refuses a command)
         self.last_frame_pos_rx = -math.inf
         self._phase_before_loss = "configuring"
         self._mode_at_loss: int | None = None
@@ -270,6 +271,7 @@ class Bridge:
             self._ack(msg, now)
         elif mtype == "STATUSTEXT":
             log.info("vehicle %d autopilot: %s", self.cfg.agent_id, msg.text)
+            self.last_text = msg.text
 
     def _odometry(self, msg, now: float) -> None:
         """ODOMETRY in the local NED frame, body FRD child frame (PX4's): one sample of attitude, rates,
@@ -392,7 +394,8 @@ class Bridge:
         if msg.result != mav2.MAV_RESULT_ACCEPTED:
             result = mav2.enums["MAV_RESULT"][msg.result].name if msg.result in mav2.enums["MAV_RESULT"] else str(msg.result)
             if not (p.tries > 1 and self._took_effect(p.command)):
-                self._fail(f"{p.what} refused by the autopilot ({result})")
+                said = f'; it said "{self.last_text}"' if self.last_text else ""
+                self._fail(f"{p.what} refused by the autopilot ({result}){said}")
             # a repeat refused because the first one, whose ACK was lost, already did it (ArduPilot answers a
             # second NAV_TAKEOFF in the air with FAILED): the command was carried out
             log.info("vehicle %d: %s repeated and refused (%s), but the first one took effect", self.cfg.agent_id, p.what, result)

@@ -37,6 +37,31 @@ WAKE_S = 0.05  # [s] lockstep: longest wait for a setpoint before liveliness and
 MAX_LAG_S = 0.1  # [s] realtime: how far behind the wall clock the world catches up; beyond, the schedule slips
 
 
+class LatencyHistogram:
+    """Latencies in logarithmic bins (1 us .. 100 s, 1 % wide): quantiles to within 0.5 % in fixed memory,
+    however long the flight (a list of every one grew the world by 45 MB in 30 minutes of sim1)."""
+
+    LO, HI, RATIO = 1e-6, 100.0, 1.01
+
+    def __init__(self) -> None:
+        self.edges = self.LO * self.RATIO ** np.arange(int(np.ceil(np.log(self.HI / self.LO) / np.log(self.RATIO))) + 1)
+        self.counts = np.zeros(len(self.edges) + 1, np.int64)  # [0]: below LO, [-1]: above HI
+        self.count = 0
+
+    def add(self, seconds: float) -> None:
+        self.counts[int(np.searchsorted(self.edges, seconds, side="right"))] += 1
+        self.count += 1
+
+    def quantile(self, q: float) -> float:
+        """The ``q`` quantile [s]: the geometric middle of the bin it falls in."""
+        k = int(np.searchsorted(np.cumsum(self.counts), q * self.count, side="left"))
+        if k == 0:
+            return self.LO
+        if k >= len(self.edges):
+            return self.HI
+        return float(np.sqrt(self.edges[k - 1] * self.edges[k]))
+
+
 @dataclass
 class WorldStats:
     ticks: int = 0
@@ -52,17 +77,17 @@ class WorldStats:
     publish_cpu_s: float = 0.0  # CPU time of the world's main thread in each phase
     wait_cpu_s: float = 0.0
     physics_cpu_s: float = 0.0
-    # realtime: each setpoint's latency from its frame's put to its arrival here [s], and frames answered
-    latency_s: list[float] = field(default_factory=list)
+    # realtime: each setpoint's latency from its frame's put to its arrival here, and frames answered
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)
     frames_sent: int = 0
     frames_answered: int = 0  # setpoints answering a frame no earlier setpoint of that agent answered
     slips: int = 0  # realtime: times the world fell more than MAX_LAG_S behind and its schedule slipped
     slipped_s: float = 0.0  # the wall time given up so [s]
 
     def latency_line(self) -> str:
-        if not self.latency_s:
+        if not self.latency.count:
             return ""
-        p50, p99 = np.percentile(np.asarray(self.latency_s) * 1e3, [50, 99])
+        p50, p99 = (1e3 * self.latency.quantile(q) for q in (0.50, 0.99))
         skipped = 100.0 * (1.0 - self.frames_answered / max(self.frames_sent, 1))
         return (f"; realtime: frame -> setpoint p50 {p50:.2f} ms, p99 {p99:.2f} ms, frames answered "
                 f"{self.frames_answered} of {self.frames_sent} ({skipped:.2f} % unanswered)")
@@ -282,7 +307,7 @@ class WorldNode:
         else:
             tick, put_at = self.put_at[sp.tick % len(self.put_at)]
             if tick == sp.tick and sp.tick > self.last_tick_applied.get(i, -1) and put_at[i] > 0:
-                self.stats.latency_s.append(time.monotonic() - put_at[i])
+                self.stats.latency.add(time.monotonic() - put_at[i])
                 self.stats.frames_answered += 1
         self.last_tick_applied[i] = sp.tick
         self.sim.set_setpoint(i, a)

@@ -350,6 +350,8 @@ class SimAutopilot:
             return A.MAV_RESULT_DENIED
         if self.fl is ARDUPILOT:
             if self.custom_mode != AP_GUIDED or not self.landed:
+                self.statustext(A.MAV_SEVERITY_CRITICAL, "Takeoff: not in GUIDED" if self.custom_mode != AP_GUIDED
+                                else "Takeoff: already flying")
                 return A.MAV_RESULT_FAILED
             alt = alt_param if math.isfinite(alt_param) and alt_param > 0 else self.sc.mavlink.takeoff_altitude_m
         else:
