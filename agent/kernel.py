@@ -18,6 +18,8 @@ import math
 import numpy as np
 from numba import njit
 
+from perception.circle import circle_pose
+
 
 @njit(cache=True)
 def los_cov(r0, r1, r2, range_coeff, sigma_bearing, min_sigma, out):
@@ -333,51 +335,6 @@ def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, prm
     return out
 
 
-@njit(cache=True)
-def circle_pose(Q, radius, centres, normals):
-    """``agent.detector.circle_pose`` compiled (the tests hold the two equal): the two circles of ``radius``
-    whose image is the conic ``Q`` (3, 3), normalized coordinates; centres and normals (2, 3) written in
-    place, normals towards the camera. Returns False when Q is no ellipse's cone."""
-    qmax = np.abs(Q).max()
-    if not qmax > 0.0:
-        return False
-    Qn = Q / qmax
-    w, V = np.linalg.eigh(Qn)
-    npos = (w[0] > 0) + (w[1] > 0) + (w[2] > 0)
-    if npos == 1:  # two eigenvalues of one sign: make them the positive ones
-        w = -w[::-1].copy()
-        V = V[:, ::-1].copy()
-    elif npos != 2:
-        return False
-    l3, l2, l1 = -w[0], w[1], w[2]
-    if not (l3 > 0.0 and l2 > 0.0):
-        return False
-    sa = math.sqrt(max(l1 - l2, 0.0) / (l1 + l3))
-    sc = math.sqrt((l2 + l3) / (l1 + l3))
-    e1, e2, e3 = V[:, 2], V[:, 1], V[:, 0]
-    for k in range(2):
-        sign = 1.0 if k == 0 else -1.0
-        n = sign * sa * e1 + sc * e3
-        n = n / math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-        p = e2 - (e2[0] * n[0] + e2[1] * n[1] + e2[2] * n[2]) * n
-        p = p / math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2])
-        q = np.array([n[1] * p[2] - n[2] * p[1], n[2] * p[0] - n[0] * p[2], n[0] * p[1] - n[1] * p[0]])
-        Qp, Qq, Qnn = Qn @ p, Qn @ q, Qn @ n
-        alpha = 0.5 * ((p * Qp).sum() + (q * Qq).sum())
-        s0, t0 = -(p * Qnn).sum() / alpha, -(q * Qnn).sum() / alpha
-        rho2 = s0 * s0 + t0 * t0 - (n * Qnn).sum() / alpha
-        d = radius / math.sqrt(max(rho2, 1e-300))
-        c = d * (n + s0 * p + t0 * q)
-        if c[2] < 0:
-            c = -c
-        if (n * c).sum() >= 0:
-            n = -n
-        for j in range(3):
-            centres[k, j] = c[j]
-            normals[k, j] = n[j]
-    return True
-
-
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel with the types the agent uses."""
     x = np.zeros((2, 6))
@@ -394,7 +351,7 @@ def warm_up() -> None:
     ids, hits, misses = np.arange(2, dtype=np.int64), np.ones(2, np.int64), np.zeros(2, np.int64)
     lifecycle(x, ids, hits, misses, np.zeros(2, np.bool_), np.ones(2, np.bool_), 3, 2, 8, 0.01)
     los_covariances(z, 0.01, 1e-3, 0.01)
-    circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))
+    circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
     prm = np.ones(20)
     swarm_force(x[:, :3].copy(), x[:, 3:].copy(), True, own, own, z, z, np.ones(1), True, np.array([1.0, 0, 0]), prm, True,
                 np.zeros(3))

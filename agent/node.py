@@ -121,7 +121,7 @@ class AgentNode:
         if scenario.sensors.mode == "images":
             import cv2
 
-            from agent.vision import RigDetector
+            from perception.vision import RigDetector
 
             cv2.setNumThreads(1)  # one MAV per process, many processes per machine: no OpenCV thread pool
             self.rig = RigDetector.for_sensors(scenario.sensors)
@@ -233,7 +233,7 @@ class AgentNode:
 
     def _stash(self, sample: zenoh.Sample) -> None:
         """Keep one camera image by its stamp (or count it and drop it)."""
-        from wire import images
+        from perception import images
 
         try:
             c = keys.camera_index(str(sample.key_expr))

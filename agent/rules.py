@@ -14,40 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class RuleParams:
-    """The paper's constants are the defaults; Lr is chosen per scenario (see docs/lr.md)."""
-
-    a: float = 5.0  # [1/m] e_ij steepness
-    b: float = 4.0  # [-] e_ij offset
-    c: float = 0.6  # [-] e_ij peak limiter
-    Kd: float = 1.5  # [1/s^2 per m] spring gain, eq. (3)
-    Dd: float = 2.0  # [1/s] damper gain, eq. (3)
-    Lr: float = 1.5  # [m] rest length of the spring
-    Kg: float = 1.1  # [m/s^2] goal attraction, eq. (5)
-    Dg: float = 2.0  # [1/s] goal damping, eq. (5)
-    ao: float = -3.0  # [1/m] obstacle weight decay, eq. (7)
-    bo: float = 100.0  # [m/s^2] obstacle weight scale, eq. (7)
-    Ko: float = 1.5  # [1/s^2] obstacle spring, eq. (10)
-    Do: float = 2.0  # [1/s] obstacle damper, eq. (10)
-    a_max: float = 3.5  # [m/s^2] setpoint saturation
-    min_speed: float = 0.1  # [m/s] below this the flight direction is the previous one
-    goal_arrival_radius: float = 3.0  # [m] inside it the goal pull falls linearly to 0; 0 = eq. (5) literally
-    saturation: str = "prioritized"  # "prioritized" (in the order of ``priority``) or "uniform" (scale F_swarm)
-    # prioritized order (Reynolds 1987): close neighbours, obstacles, the other neighbours, the goal
-    n_ref: float = 3.0  # [-] F_ind beyond d_close is scaled by min(1, n_ref / neighbours); 0 = eq. (2) literally
-    d_close: float = 0.7  # [m] neighbours nearer than this act at full strength and first (collision avoidance)
-    # the lower priorities (the other neighbours, the goal) never pull towards a neighbour nearer than d_close:
-    # their component towards it is taken out (docs/rules.md: a neighbour that holds position is otherwise hit)
-    keep_clear: bool = True
-    # "paper": eqs. (6)-(10) with the MAV's own flight direction H_i; "relative": the same equations with the
-    # MAV's motion relative to the obstacle, and away from a moving obstacle even when hovering (docs/rules.md)
-    obstacle_rule: str = "relative"
-    obstacle_radial: float = 1.0  # [-] relative rule: weight of "straight away" for an obstacle at >= 1 m/s
-    # [s] the setpoint's delay to make up for: the rules act on the relative state predicted this far ahead
-    # (agent.core.SwarmAgent._ahead); pipelined lockstep adds its one frame by itself (agent.node.lead_s)
-    lead_s: float = 0.0
+from mavswarm.params import RuleParams
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from agent import kernel
-from agent.params import TrackerParams
+from mavswarm.params import TrackerParams
 
 H = np.hstack([np.eye(3), np.zeros((3, 3))])  # measurement model: position
 _BIG = 1e9

@@ -58,7 +58,7 @@ def say(host: Host, text: str) -> None:
     console.say(f"mavswarm host {host.name}: {text}")
 
 
-def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool = True) -> int:  # noqa: C901
+def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, entry: str, restart: bool = True) -> int:  # noqa: C901
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     runs = runs.resolve()
     logs = runs / "logs" / f"{host.name}-{stamp}"
@@ -77,7 +77,7 @@ def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, restart: bool 
     procs = [Supervised(name, argv) for name, argv in cmds.items() if name != "router"]
     router = Supervised("router", cmds["router"])
     # a host's agents are forked from one preloaded server, as `mavswarm run` does: they share its pages
-    spawner = spawn.Spawner(f"{inv.namespace} {folder.resolve()}") if spawn.supported() else None
+    spawner = spawn.Spawner(entry, f"{inv.namespace} {folder.resolve()}") if spawn.supported() else None
     head = len(_python_cmd())
 
     def start(p: Supervised) -> Child:

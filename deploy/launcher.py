@@ -206,7 +206,8 @@ def summary_table(metrics: dict) -> str:
     return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
 
 
-def main(args) -> int:
+def main(args, entry: str) -> int:
+    """``mavswarm run``; ``entry`` ("module:function") is the CLI's main, which forked agents run."""
     settings = [parse_setting(t) for t in getattr(args, "set", None) or []]
     if getattr(args, "sensors", None):  # into the scenario file itself: every process (and a recording) flies it
         settings.append(("sensors", "mode", args.sensors))
@@ -240,13 +241,13 @@ def main(args) -> int:
         scenario_arg = args.scenario if args.scenario in BUILTIN else str(Path(args.scenario).resolve())
         if settings:  # world and agents fly the scenario as changed: the file written here
             scenario_arg = str((out / "scenario.toml").resolve())
-        return _run(args, sc, scenario_arg, listen, ns, out, logs, kill)
+        return _run(args, sc, scenario_arg, listen, ns, out, logs, kill, entry)
     except LaunchError as exc:
         print(f"mavswarm run: error: {exc}", file=sys.stderr)
         return 2
 
 
-def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path, logs: Path, kill) -> int:  # noqa: C901
+def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path, logs: Path, kill, entry: str) -> int:  # noqa: C901
     n = sc.swarm.agents
     group = ProcessGroup()
     interrupted = False
@@ -312,7 +313,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
 
         if args.agent_start == "preloaded" and spawn.supported():
             # forked from one server that imported everything once: the agents share those pages
-            spawner = spawn.Spawner(f"{ns} {out.resolve()}")
+            spawner = spawn.Spawner(entry, f"{ns} {out.resolve()}")
             agents = [group.fork(spawner, f"agent{i}", agent_argv(i), logs / f"agent{i}.log", args.agent_nice) for i in range(n)]
             server = spawner.server_pid()
         else:

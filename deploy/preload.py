@@ -12,7 +12,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import gc
 
 import agent.node  # noqa: F401 - imported for its modules (numpy, scipy, filterpy, protobuf, zenoh), no session opened
-import mavswarm.cli  # noqa: F401 - imported to load the CLI's modules before any fork
 from agent import kernel
 
 kernel.warm_up()

@@ -15,6 +15,7 @@ stopped like every other child.
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing
 import os
 import signal
@@ -36,8 +37,9 @@ def _set_comm(name: str) -> None:
         pass
 
 
-def _child(argv: list[str], log: str | None, nice: int, name: str) -> None:
-    """Runs in the forked process: the same command line as ``python -m mavswarm ARGV`` would run."""
+def _child(entry: str, argv: list[str], log: str | None, nice: int, name: str) -> None:
+    """Runs in the forked process: ``entry`` ("module:function", the CLI's main) on ``argv``, as
+    ``python -m mavswarm ARGV`` would run it."""
     os.setpgid(0, 0)  # as subprocess.Popen(process_group=0): Ctrl-C reaches the launcher, which stops us in order
     if nice:
         os.nice(nice)
@@ -46,9 +48,8 @@ def _child(argv: list[str], log: str | None, nice: int, name: str) -> None:
         os.dup2(target, fd)
         os.close(target)
     _set_comm(name)
-    from mavswarm.cli import main
-
-    code = main(argv)
+    module, _, function = entry.partition(":")
+    code = getattr(importlib.import_module(module), function)(argv)
     sys.stdout.flush()
     sys.stderr.flush()
     sys.exit(code)
@@ -91,13 +92,15 @@ class Spawner:
     server and every agent forked from it carry it in /proc/PID/environ, so ``pgrep`` and tests can tell
     whose they are (their command line is the server's, the same for every run)."""
 
-    def __init__(self, tag: str = "") -> None:
+    def __init__(self, entry: str, tag: str = "") -> None:
         os.environ["MAVSWARM_RUN"] = tag  # read when the server starts, on the first start()
+        self.entry = entry  # "module:function" each agent runs (the CLI's main: passed in, never imported here)
         self.ctx = multiprocessing.get_context("forkserver")
-        self.ctx.set_forkserver_preload(PRELOAD)
+        self.ctx.set_forkserver_preload([*PRELOAD, entry.partition(":")[0]])  # the CLI's modules loaded before any fork
 
     def start(self, argv: list[str], log: Path | None, nice: int, name: str) -> Forked:
-        p = self.ctx.Process(target=_child, args=(argv, None if log is None else str(log), nice, name), name=name, daemon=False)
+        p = self.ctx.Process(target=_child, args=(self.entry, argv, None if log is None else str(log), nice, name), name=name,
+                             daemon=False)
         p.start()
         return Forked(p)
 

@@ -377,6 +377,9 @@ def _session_error(args: argparse.Namespace, exc: Exception) -> str:
             f"refused the credentials (its log names the reason: expired, unknown issuer, no certificate)")
 
 
+ENTRY = "mavswarm.cli:main"  # what the agents forked by deploy.spawn run (passed down: deploy never imports the CLI)
+
+
 def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per verb; one handler per verb is issue 20's item 1
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -389,14 +392,14 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
         if args.command == "run":
             from deploy import launcher
 
-            return launcher.main(args)
+            return launcher.main(args, entry=ENTRY)
         if args.command == "world":
             from world import node
 
             sc = _scenario(args)
             mav = None
             if args.mavlink:
-                from vehicle.mavlink import SigningKeyError, load_signing_key
+                from wire.mavlink import SigningKeyError, load_signing_key
 
                 try:
                     key = None if args.signing_key is None else load_signing_key(args.signing_key)
@@ -423,8 +426,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
         if args.command == "vehicle":
             from vehicle import node as vnode
             from vehicle.bridge import BridgeConfig
-            from vehicle.frames import world_to_local
-            from vehicle.mavlink import flavour
+            from wire.frames import world_to_local
+            from wire.mavlink import flavour
 
             sc = _scenario(args)
             if args.id >= sc.swarm.agents:
@@ -578,7 +581,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
                 host.check_host(inv, h, folder)
             except (inventory.InventoryError, pki.CredentialError) as exc:
                 raise CliError(str(exc)) from None
-            return host.main(inv, h, folder, args.runs, restart=args.restart)
+            return host.main(inv, h, folder, args.runs, entry=ENTRY, restart=args.restart)
     except (ScenarioError, CliError, zconf.ConfigError) as exc:
         print(f"mavswarm {args.command}: error: {exc}", file=sys.stderr)
         return 2

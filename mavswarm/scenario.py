@@ -19,12 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from agent.params import TrackerParams
-from agent.rules import RuleParams
-from world.autopilot import AutopilotParams
-from world.env import Obstacles
-from world.sensors import SensorParams
-from world.vehicle import VehicleParams
+from mavswarm.env import Obstacles
+from mavswarm.params import AutopilotParams, RuleParams, SensorParams, TrackerParams, VehicleParams
 
 SCENARIO_VERSION = 1
 BUILTIN = ("sim1", "sim2", "exp3", "exp4", "exp3-fast", "crossing")

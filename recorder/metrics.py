@@ -27,7 +27,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from world.env import Obstacles
+from mavswarm.env import Obstacles
 
 
 @dataclass

@@ -12,7 +12,7 @@ from mavswarm.scenario import Scenario
 from recorder.mcap_writer import message_class
 from recorder.metrics import MetricsAccumulator
 from wire import codec, pb
-from world.viz import truth_attitudes, truth_positions
+from wire.viz import truth_attitudes, truth_positions
 
 
 def accumulator_for(sc: Scenario) -> MetricsAccumulator:

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from agent import kernel
-from agent.detector import DetectorParams, PatternDetector, circle_pose, conic_from_ellipse
 from mavswarm.camera import CalibrationError, CameraModel
+from perception.circle import circle_pose
+from perception.detector import DetectorParams, PatternDetector, conic_from_ellipse
 from world.render import CameraRenderer, Look, Panels, body_panels
 
 CAM = CameraModel.from_fov(90.0, 480)
@@ -58,15 +58,14 @@ def test_circle_pose_recovers_centre_and_normal_from_the_exact_conic():
         rim = c + 0.1 * (np.cos(t)[:, None] * p.e1[0] + np.sin(t)[:, None] * p.e2[0])
         (u, v), (w, h), ang = cv2.fitEllipse(CAM.project(rim).astype(np.float32))
         Q = CAM.K.T @ conic_from_ellipse(u, v, w / 2, h / 2, math.radians(ang)) @ CAM.K
-        centres, normals = circle_pose(Q, 0.1)
+        centres, normals = np.empty((2, 3)), np.empty((2, 3))
+        assert circle_pose(Q, 0.1, centres, normals)
+        # the oracle is the geometry the conic was made from: one solution is the true centre and normal
         err = min(np.linalg.norm(cc - c) for cc in centres)
         nerr = min(math.degrees(math.acos(min(1.0, abs(nn @ p.normal[0])))) for nn in normals)
         assert err < 2e-3 * np.linalg.norm(c) and nerr < 1.0
         assert all(nn @ cc < 0 for nn, cc in zip(normals, centres))  # the normals face the camera
-        cs, ns = np.empty((2, 3)), np.empty((2, 3))  # the compiled kernel the detector runs: the same numbers
-        assert kernel.circle_pose(Q, 0.1, cs, ns)
-        assert np.allclose(cs, np.array(centres), atol=1e-9) and np.allclose(ns, np.array(normals), atol=1e-9)
-    assert not kernel.circle_pose(np.diag([1.0, 1.0, 1.0]), 0.1, cs, ns)  # no real cone: refused
+    assert not circle_pose(np.diag([1.0, 1.0, 1.0]), 0.1, centres, normals)  # no real cone: refused
 
 
 def test_range_and_bearing_accuracy_and_recall_on_tilted_patterns():
@@ -308,8 +307,8 @@ def test_rig_detector_places_every_mav_at_its_centre():
     twice): one neighbour each, at its centre within 2 cm (0.5-2 m away)."""
     from scipy.spatial.transform import Rotation
 
-    from agent.vision import RigDetector
     from mavswarm.scenario import load
+    from perception.vision import RigDetector
     from world.render import RigRenderer
 
     se = load("exp4").with_overrides(sensors="images").sensors

@@ -69,7 +69,7 @@ def test_pipelined_lockstep_is_deterministic_and_one_frame_late(tmp_path):
 def test_pipelined_harness_flies_the_same_rule():
     """The in-process harness pipelines the same way: a sphere crossing a hovering swarm is avoided either
     way, and the flights differ (each answer acts one frame later)."""
-    from world.harness import fly as fly_harness
+    from deploy.harness import fly as fly_harness
 
     base = load("crossing").with_overrides(duration_s=8.0, seed=3)
     base = dataclasses.replace(base, run=dataclasses.replace(base.run, pipeline=False))

@@ -1,4 +1,4 @@
-"""Faults a real swarm meets, flown in one process (world.harness: the world's simulation and every agent's
+"""Faults a real swarm meets, flown in one process (deploy.harness: the world's simulation and every agent's
 core in lockstep, exactly what the processes would see). Multi-process and network faults are in
 test_multiprocess.py and test_netns.py."""
 
@@ -8,8 +8,8 @@ import dataclasses
 
 import pytest
 
+from deploy.harness import fly
 from mavswarm.scenario import load
-from world.harness import fly
 
 # (scenario, agent killed, at [s], a new agent in its place at [s]); sim1's agent 14 is the block's front
 # centre, 5, 23 and 2 front corners and edges, 13 its centre, 0 a rear corner; exp3's a spread of its ten

@@ -14,8 +14,9 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
 
 from mavswarm.scenario import load
+from perception import images
 from tests.conftest import fly, leftover, newest, run_cli, start_router
-from wire import codec, images, keys, pb, zconf
+from wire import codec, keys, pb, zconf
 from world.sim import WorldSim
 
 

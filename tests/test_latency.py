@@ -85,7 +85,7 @@ def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
     neighbours ([rules] keep_clear, the default since) saves it by itself too (0.488 m without the lead):
     the collision is shown with it off."""
     from agent.node import make_agent
-    from world.harness import fly
+    from deploy.harness import fly
 
     sc = load("sim2").with_overrides(seed=6)
     sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, pipeline=True))

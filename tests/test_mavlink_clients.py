@@ -7,7 +7,7 @@ import time
 import pytest
 
 from tests.conftest import free_udp_port, start_router
-from vehicle.mavlink import mav2, mavutil
+from wire.mavlink import mav2, mavutil
 
 
 def start_world(procs, namespace, flavour, port, *extra):

@@ -1,5 +1,5 @@
 """Obstacles faster than the swarm (issue: moving obstacles): the relative obstacle rule, flown in one process
-(world.harness: the world's simulation and every agent's core in lockstep, as `mavswarm run` flies them)."""
+(deploy.harness: the world's simulation and every agent's core in lockstep, as `mavswarm run` flies them)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
+from deploy.harness import fly
 from mavswarm.scenario import ObstacleConfig, load
-from world.harness import fly
 
 
 def crossing_case(rng: np.random.Generator, hovering: bool):

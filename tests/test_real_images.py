@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from agent.detector import DetectorParams, PatternDetector
 from mavswarm.camera import CameraModel
+from perception.detector import DetectorParams, PatternDetector
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("MAVSWARM_WHYCON_REAL", ROOT.parent / "shared" / "data" / "whycon-real"))

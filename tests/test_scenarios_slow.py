@@ -128,8 +128,8 @@ def test_exp4_on_mavlink_vehicles_through_hostile_traffic(tmp_path, flavour):
     from deploy.launcher import free_udp_ports
     from tests.conftest import ROOT, free_port
     from tests.test_vehicle_bridge import hostile_datagrams
-    from vehicle.mavlink import mav2
     from wire import pb, zconf
+    from wire.mavlink import mav2
 
     port = free_udp_ports(10)
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from world.env import Obstacles
+from mavswarm.env import Obstacles
 from world.sensors import SensorModel, SensorParams
 
 NOISELESS = SensorParams(sigma_a_px=0.0, sigma_bearing_px=0.0, dropout=0.0)

@@ -10,11 +10,10 @@ import pytest
 
 from mavswarm.scenario import load
 from tests.conftest import free_udp_port
-from vehicle import frames
 from vehicle.bridge import Bridge, BridgeConfig, BridgeError
 from vehicle.link import LinkInput, drain
-from vehicle.mavlink import ARDUPILOT, PX4, PX4_HOLD, PX4_OFFBOARD, PX4_POSCTL, mav2, mavutil
-from wire import pb
+from wire import frames, pb
+from wire.mavlink import ARDUPILOT, PX4, PX4_HOLD, PX4_OFFBOARD, PX4_POSCTL, mav2, mavutil
 from world.sim import WorldSim
 from world.sitl import MavlinkFleet
 
@@ -509,7 +508,7 @@ def test_sensor_frame_from_attitude_and_position_when_there_is_no_odometry(ardup
 def test_no_arm_waits_for_the_pilot_then_flies():
     """--no-arm: the bridge arms nothing; a pilot arms, takes off and switches to OFFBOARD (possible because
     the bridge streams hold setpoints meanwhile); from then on the agent flies the vehicle."""
-    from vehicle.mavlink import PX4_OFFBOARD
+    from wire.mavlink import PX4_OFFBOARD
 
     h = Harness(PX4, arm=False)
     try:

@@ -11,8 +11,7 @@ import pytest
 import zenoh
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-from wire import codec, keys, pb
-from world import viz
+from wire import codec, keys, pb, viz
 
 ROOT = Path(__file__).resolve().parents[1]
 

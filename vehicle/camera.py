@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from agent.detector import DetectorParams
-from agent.vision import RigDetector
 from mavswarm.camera import CameraModel, open_video, rig_bases
+from perception.detector import DetectorParams
+from perception.vision import RigDetector
 
 
 class CameraError(ValueError):

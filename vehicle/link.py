@@ -24,7 +24,7 @@ import time
 
 from pymavlink import mavutil
 
-from vehicle.mavlink import mav2
+from wire.mavlink import mav2
 
 UDP_MAX = 65535
 

@@ -22,9 +22,9 @@ import zenoh
 
 from vehicle.bridge import Bridge, BridgeConfig, BridgeError
 from vehicle.link import LinkInput, drain
-from vehicle.mavlink import SigningKeyError, load_signing_key, mav2, mavutil, pymavlink_device
 from wire import codec, keys, pb
 from wire.channel import Inbox
+from wire.mavlink import SigningKeyError, load_signing_key, mav2, mavutil, pymavlink_device
 
 log = logging.getLogger("mavswarm.vehicle")
 STATUS_PERIOD_S = 0.5  # [s] VehicleStatus

@@ -19,23 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mavswarm.params import AutopilotParams
 from world.vehicle import E3, G, Mixer, VehicleParams, VehicleState, allocate, cross, gyroscopic
-
-
-@dataclass(frozen=True)
-class AutopilotParams:
-    k_x: float = 2.0  # [N/m] position gain
-    k_v: float = 2.5  # [N s/m] velocity gain
-    k_R: float = 6.0  # [N m/rad] attitude gain
-    k_W: float = 0.5  # [N m s/rad] rate gain
-    v_max: float = 3.0  # [m/s] reference model speed limit
-    tilt_max_deg: float = 35.0  # [deg]
-    reset_distance: float = 1.0  # [m] reference reset when the vehicle is this far from it
-    setpoint_timeout: float = 0.5  # [s] setpoint loss -> failsafe (hover)
-    # [s] realtime: a setpoint answering a frame older than this is refused (it steers by where the others were
-    # that long ago: a slow link destabilises the swarm); refused for setpoint_timeout, the vehicle holds
-    setpoint_max_age: float = 0.25
-    setpoint_resume_s: float = 1.0  # [s] a holding vehicle flies again after this long of setpoints without a break
 
 
 @dataclass

@@ -14,62 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavswarm.camera import CameraModel, rig_bases
-from world.env import Obstacles
-
-
-def _cube_rig() -> tuple[tuple[float, float, float], ...]:
-    # optical axes of the six cameras, body frame (FLU): front, back, left, right, up, down
-    return ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))
-
-
-@dataclass(frozen=True)
-class SensorParams:
-    camera_axes: tuple[tuple[float, float, float], ...] = field(default_factory=_cube_rig)
-    fov_deg: float = 90.0  # [deg] full field of view of each (square) camera
-    image_px: int = 480  # [px] image width = height
-    pattern_diameter: float = 0.2  # [m] outer diameter D of the black-ring/white-disc pattern
-    min_pixels: float = 14.0  # [px] smallest apparent pattern diameter the detector finds
-    sigma_a_px: float = 0.2  # [px] WhyCon pattern-size noise (drives range noise)
-    sigma_bearing_px: float = 0.1  # [px] image-position noise (drives bearing noise)
-    dropout: float = 0.02  # [-] probability that a visible neighbour is missed
-    occluder_radius: float = 0.15  # [m] radius of a MAV's body as an occluder
-    obstacle_range: float = 6.0  # [m] obstacles sensed within this surface clearance
-    obstacle_sigma: float = 0.02  # [m] noise on obstacle centres
-    target_sigma: float = 0.02  # [m] noise on the target vector
-    # image mode (DESIGN.md section 6): the world renders each camera, the agent detects the patterns
-    mode: str = "detections"  # "detections": the world hands out noisy detections; "images": camera images
-    inner_ratio: float = 50.0 / 122.0  # [-] white disc diameter / outer diameter (WhyCon's printed pattern)
-    body_side: float = 0.3  # [m] each MAV is a cube this wide with one pattern panel on each face
-    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)  # OpenCV k1, k2, p1, p2, k3
-    blur_px: float = 0.6  # [px] Gaussian blur sigma
-    noise_px: float = 2.0  # [grey levels] pixel noise sigma
-    exposure: float = 1.0  # [-] gain on the scene's radiance
-    image_format: str = "jpeg"  # on the wire: "jpeg" or "png" (Foxglove CompressedImage), "raw" (RawImage mono8)
-    jpeg_quality: int = 75  # measured: q 90 keeps the pixel noise (26 kB a frame), q 75 smooths it (9 kB)
-
-    @property
-    def focal_px(self) -> float:
-        """[px] focal length of a camera of ``image_px`` width and ``fov_deg`` field of view."""
-        return 0.5 * self.image_px / np.tan(np.radians(self.fov_deg) / 2.0)
-
-    def camera_model(self) -> CameraModel:
-        """The intrinsics and distortion every camera of the rig shares."""
-        return CameraModel.from_fov(self.fov_deg, self.image_px, dist=self.distortion)
-
-    @property
-    def max_range(self) -> float:
-        """[m] the range at which a pattern spans exactly ``min_pixels``."""
-        return self.focal_px * self.pattern_diameter / self.min_pixels
-
-    def sigma_range(self, z: np.ndarray) -> np.ndarray:
-        """[m] WhyCon range noise at range ``z`` [m]: 2 z^2 sigma_a / (f D)."""
-        return 2.0 * z**2 * self.sigma_a_px / (self.focal_px * self.pattern_diameter)
-
-    @property
-    def sigma_bearing(self) -> float:
-        """[rad] bearing noise."""
-        return self.sigma_bearing_px / self.focal_px
+from mavswarm.camera import rig_bases
+from mavswarm.env import Obstacles
+from mavswarm.params import SensorParams
 
 
 @dataclass

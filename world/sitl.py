@@ -9,7 +9,7 @@ object it is given. ``MavlinkFleet`` gives each vehicle a UDP socket, as PX4 SIT
 (the vehicle sends to UDP ``remote_base + i`` and answers whoever talks to it).
 
 Frames: MAVLink's local frame of vehicle i is its take-off frame (origin on the ground where it stands,
-its own yaw offset in the world, NED); the body frame is FRD. Conversions come from ``vehicle.frames``.
+its own yaw offset in the world, NED); the body frame is FRD. Conversions come from ``wire.frames``.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
-from vehicle import frames
-from vehicle.mavlink import (
+from wire import frames
+from wire.mavlink import (
     AP_BRAKE,
     AP_GUIDED,
     AP_LAND,

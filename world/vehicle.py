@@ -16,31 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-G = 9.80665  # [m/s^2] standard gravity
+from mavswarm.params import G, VehicleParams
+
 E3 = np.array([0.0, 0.0, 1.0])
-
-
-@dataclass(frozen=True)
-class VehicleParams:
-    """One quadrotor's physical parameters (SI units). Defaults: a ~1 kg, 0.2 m arm MAV (DESIGN.md section 5)."""
-
-    mass: float = 1.0  # [kg]
-    arm: float = 0.2  # [m] rotor distance from the centre
-    inertia: tuple[float, float, float] = (0.010, 0.010, 0.018)  # [kg m^2] diag(J)
-    thrust_to_weight: float = 2.4  # [-] all four rotors at full thrust over weight
-    yaw_moment_coeff: float = 0.0135  # [m] rotor drag torque per newton of thrust
-    drag: float = 0.05  # [N s/m] linear body drag
-    motor_tau: float = 0.0  # [s] first-order motor lag; 0 = instantaneous
-    collision_radius: float = 0.2  # [m]
-
-    @property
-    def rotor_max(self) -> float:
-        """[N] maximum thrust of one rotor."""
-        return self.thrust_to_weight * self.mass * G / 4.0
-
-    @property
-    def J(self) -> np.ndarray:
-        return np.diag(self.inertia)
 
 
 @dataclass(frozen=True)

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.detector import Detection, DetectorParams, PatternDetector
 from mavswarm.camera import CameraModel, rig_bases
+from perception.detector import Detection, DetectorParams, PatternDetector
 
 PREFERENCE_M2 = 4e-4  # [m^2] the cost of overruling the detector's choice of normal for one face (2 cm squared)
 

@@ -37,8 +37,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from agent import kernel
 from mavswarm.camera import CameraModel
+from perception.circle import circle_pose
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
 STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels
@@ -113,45 +113,6 @@ def fit_conic(xy: np.ndarray) -> np.ndarray:
     Q = np.array([[A, B / 2, Dd / 2], [B / 2, C, E / 2], [Dd / 2, E / 2, F]])
     S = np.diag([1.0 / s, 1.0 / s, 1.0])
     return S @ Q @ S
-
-
-def circle_pose(Q: np.ndarray, radius: float) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """Centres and normals of the circles of ``radius`` whose image is the conic ``Q`` (normalized coords).
-
-    The cone X^T Q X = 0 in Q's eigenbasis is l1 x^2 + l2 y^2 - l3 z^2 = 0 (l1 >= l2 > 0, l3 > 0); a plane
-    cuts it in a circle iff its normal is n = (+-sqrt((l1 - l2)/(l1 + l3)), 0, sqrt((l2 + l3)/(l1 + l3))).
-    On the plane n . X = d the section is a circle whose centre and radius grow with d; d is chosen to give
-    ``radius``. Returns ((c1, c2), (n1, n2)), normals pointing towards the camera."""
-    Q = Q / np.abs(Q).max()
-    w, V = np.linalg.eigh(Q)
-    if (w > 0).sum() == 1:  # two eigenvalues of one sign: make them the positive ones
-        w, V = -w[::-1], V[:, ::-1]
-    # now w ascending with w[0] < 0 < w[1] <= w[2]
-    l3, l2, l1 = -w[0], w[1], w[2]
-    e3, e2, e1 = V[:, 0], V[:, 1], V[:, 2]
-    sa = math.sqrt(max(l1 - l2, 0.0) / (l1 + l3))
-    sc = math.sqrt((l2 + l3) / (l1 + l3))
-    centres, normals = [], []
-    for sign in (1.0, -1.0):
-        n = sign * sa * e1 + sc * e3
-        n /= np.linalg.norm(n)
-        # basis of the plane
-        p = e2 - (e2 @ n) * n  # e2 is perpendicular to both e1 and e3, hence to n
-        p /= np.linalg.norm(p)
-        q = _cross(n, p)
-        alpha = 0.5 * (p @ Q @ p + q @ Q @ q)
-        # points d n + s p + t q on the cone: alpha (s^2 + t^2) + 2 d (s p.Qn + t q.Qn) + d^2 n.Qn = 0
-        s0, t0 = -(p @ Q @ n) / alpha, -(q @ Q @ n) / alpha  # centre at d = 1
-        rho2 = s0 * s0 + t0 * t0 - (n @ Q @ n) / alpha
-        rho = math.sqrt(max(rho2, 1e-300))
-        d = radius / rho
-        c = d * (n + s0 * p + t0 * q)
-        if c[2] < 0:
-            c = -c
-        nn = n if n @ c < 0 else -n  # towards the camera
-        centres.append(c)
-        normals.append(nn)
-    return (centres[0], centres[1]), (normals[0], normals[1])
 
 
 @dataclass
@@ -416,7 +377,7 @@ class PatternDetector:
         else:
             Q = cam.K.T @ conic_from_ellipse(cx, cy, a, b, theta) @ cam.K
         cs, ns = np.empty((2, 3)), np.empty((2, 3))
-        if not np.isfinite(Q).all() or not kernel.circle_pose(Q, 0.5 * p.diameter, cs, ns):
+        if not np.isfinite(Q).all() or not circle_pose(Q, 0.5 * p.diameter, cs, ns):
             return fail("no circle pose")
         centres, normals = (cs[0], cs[1]), (ns[0], ns[1])
         # the two-fold solution: the one whose concentric inner circle projects where the disc is
@@ -523,10 +484,6 @@ def _sum_moments(a: dict, b: dict) -> dict:
     m20, m02, m11 = a["m20"] + b["m20"], a["m02"] + b["m02"], a["m11"] + b["m11"]
     cx, cy = m10 / m00, m01 / m00
     return {"m00": m00, "m10": m10, "m01": m01, "mu20": m20 - cx * m10, "mu02": m02 - cy * m01, "mu11": m11 - cx * m01}
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _round(m: dict, tol: float) -> bool:

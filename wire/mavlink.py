@@ -3,7 +3,7 @@ ardupilotmega dialect (a superset of common), the flight modes of PX4 and ArduPi
 signing keys and connection URLs.
 
 pymavlink reads ``MAVLINK20`` when it is first imported; this module sets it before importing, so import
-pymavlink through here (``from vehicle.mavlink import mavutil, mav2``).
+pymavlink through here (``from wire.mavlink import mavutil, mav2``).
 """
 
 from __future__ import annotations

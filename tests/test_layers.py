@@ -1,0 +1,125 @@
+"""The house's structure keeps itself: every import of the package code (lazy ones inside functions too)
+runs downhill through the layers, no role imports another, and no modules import each other in a circle.
+
+    cli         mavswarm/cli.py, mavswarm/__main__.py                      imported by nothing of ours
+    deploy      deploy/                                                    launching, hosts, in-process harness
+    roles       world/  agent/  vehicle/  recorder/                        side by side, none imports another
+    perception  perception/                                                detector, circle pose, images
+    config      mavswarm/scenario.py, params.py, camera.py, env.py, ...   what every process reads
+    wire        wire/                                                      messages, keys, MAVLink, frames, Foxglove
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+from tests.conftest import ROOT
+
+PACKAGES = ("wire", "mavswarm", "perception", "agent", "world", "vehicle", "recorder", "deploy")
+ROLES = ("agent", "world", "vehicle", "recorder")
+CLI = {"mavswarm.cli", "mavswarm.__main__"}
+
+
+def layer(module: str) -> int:
+    top = module.split(".")[0]
+    if module in CLI:
+        return 5
+    return {"wire": 0, "mavswarm": 1, "perception": 2, "deploy": 4}.get(top, 3 if top in ROLES else -1)
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            rel = f.relative_to(ROOT)
+            if rel.parts[:2] == ("wire", "gen"):  # protoc's output
+                continue
+            out[".".join(rel.with_suffix("").parts).removesuffix(".__init__")] = f
+    return out
+
+
+def imports(path: Path) -> list[tuple[str, int]]:
+    """Every module of ours that ``path`` imports, with the line (``from pkg import mod`` names the module)."""
+    mods = modules()
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [(a.name, node.lineno) for a in node.names if a.name.split(".")[0] in PACKAGES]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.split(".")[0] in PACKAGES:
+            subs = [f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in mods]
+            out += [(m, node.lineno) for m in subs] or [(node.module, node.lineno)]
+    return out
+
+
+def graph() -> dict[str, set[str]]:
+    mods = modules()
+    g: dict[str, set[str]] = {m: set() for m in mods}
+    for m, path in mods.items():
+        for target, _ in imports(path):
+            while target not in mods and "." in target:  # wire.gen.mavswarm.v1.messages_pb2 -> wire
+                target = target.rsplit(".", 1)[0]
+            if target in mods and target != m:
+                g[m].add(target)
+    return g
+
+
+def test_every_module_of_ours_has_a_layer():
+    assert [m for m in modules() if layer(m) < 0] == []
+
+
+def test_imports_run_only_downhill_and_no_role_imports_another():
+    bad = []
+    for m, path in modules().items():
+        for target, line in imports(path):
+            if layer(target) > layer(m):
+                bad.append(f"{path.relative_to(ROOT)}:{line} imports {target} (layer {layer(target)} above {layer(m)})")
+            elif layer(m) == layer(target) == 3 and m.split(".")[0] != target.split(".")[0]:
+                bad.append(f"{path.relative_to(ROOT)}:{line}: role {m.split('.')[0]} imports role {target}")
+            elif target in CLI and m not in CLI:
+                bad.append(f"{path.relative_to(ROOT)}:{line} imports the CLI")
+    assert bad == []
+
+
+def test_no_modules_import_each_other_in_a_circle():
+    g = graph()
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    circles: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(g[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                circles.append(sorted(comp))
+
+    for v in sorted(g):
+        if v not in index:
+            visit(v)
+    assert circles == []
+
+
+def test_the_checker_sees_a_role_importing_another_and_a_lazy_upward_import(tmp_path):
+    """The checker itself: a lazy import inside a function is read, and both kinds of fault are named."""
+    f = tmp_path / "probe.py"
+    f.write_text("def f():\n    from deploy.launcher import main\n    import agent.core\n")
+    found = imports(f)
+    assert ("deploy.launcher", 2) in found and ("agent.core", 3) in found
+    assert layer("deploy.launcher") > layer("world.sim") and layer("agent.core") == layer("world.sim") == 3
