@@ -15,6 +15,7 @@ import numpy as np
 from agent import kernel
 from agent.rules import Forces, RuleParams, flight_direction
 from agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
+from mavswarm.params import SensorParams
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -49,30 +50,6 @@ class SensorInput:
 
 
 @dataclass(frozen=True)
-class CameraNoise:
-    """What the agent knows of its camera rig's noise (the same WhyCon model the world simulates)."""
-
-    focal_px: float = 240.0
-    pattern_diameter: float = 0.2
-    sigma_a_px: float = 0.2
-    sigma_bearing_px: float = 0.1
-    obstacle_sigma: float = 0.02  # [m] noise on obstacle centres
-    target_sigma: float = 0.02  # [m] noise on the target vector
-
-    @property
-    def range_coeff(self) -> float:
-        """[1/m] WhyCon's range noise is sigma_r = range_coeff z^2 (z the distance)."""
-        return 2.0 * self.sigma_a_px / (self.focal_px * self.pattern_diameter)
-
-    def sigma_range(self, z: np.ndarray) -> np.ndarray:
-        return self.range_coeff * z**2
-
-    @property
-    def sigma_bearing(self) -> float:
-        return self.sigma_bearing_px / self.focal_px
-
-
-@dataclass(frozen=True)
 class AgentOutput:
     accel: np.ndarray  # (3,) local frame [m/s^2]
     forces: Forces
@@ -83,7 +60,7 @@ class AgentOutput:
 @dataclass
 class SwarmAgent:
     rules: RuleParams = field(default_factory=RuleParams)
-    camera: CameraNoise = field(default_factory=CameraNoise)
+    camera: SensorParams = field(default_factory=SensorParams)  # the rig's WhyCon noise model, as the world simulates it
     tracker_params: TrackerParams = field(default_factory=TrackerParams)
     p_odom: np.ndarray = field(default_factory=lambda: np.zeros(3))
     t_last: float | None = None

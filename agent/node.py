@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from agent import kernel
-from agent.core import AgentOutput, CameraNoise, SensorInput, SwarmAgent
+from agent.core import AgentOutput, SensorInput, SwarmAgent
 from mavswarm.scenario import Scenario
 from wire import codec, keys, pb
 from wire.channel import Pump, drain, fifo, ring
@@ -30,13 +30,8 @@ log = logging.getLogger("mavswarm.agent")
 IMAGE_WAIT_S = 2.0  # [s] lockstep, image mode: longest wait for a frame's camera images
 
 
-def camera_noise(sc: Scenario) -> CameraNoise:
-    s = sc.sensors
-    return CameraNoise(s.focal_px, s.pattern_diameter, s.sigma_a_px, s.sigma_bearing_px, s.obstacle_sigma, s.target_sigma)
-
-
 def make_agent(sc: Scenario) -> SwarmAgent:
-    return SwarmAgent(rules=sc.rules, camera=camera_noise(sc), tracker_params=sc.tracker, lead_s=lead_s(sc))
+    return SwarmAgent(rules=sc.rules, camera=sc.sensors, tracker_params=sc.tracker, lead_s=lead_s(sc))
 
 
 def lead_s(sc: Scenario, lockstep: bool = True) -> float:

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from agent.core import CameraNoise
 from agent.tracker import BatchedBank, FilterpyBank, Tracker, TrackerParams, cv_model, los_covariance
+from mavswarm.params import SensorParams
 
-CAM = CameraNoise()
+CAM = SensorParams()
 DT = 1 / 30
 
 
