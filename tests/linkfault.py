@@ -17,6 +17,7 @@ the frames carried and lost per direction and exits. Seeded: the same traffic lo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fcntl
 import heapq
 import os
@@ -102,6 +103,23 @@ class Wire:
     def report(self) -> str:
         return f"carried {self.carried}; lost {self.lost}"
 
+    def run(self, sel: selectors.BaseSelector, take, put) -> None:
+        """Until stdin ends: each readable source of ``sel`` drained by ``take(key)`` (which ``send``s what it
+        read), each frame due delivered by ``put(to, frame)`` (one that cannot be, e.g. to a device not up
+        yet, is dropped: a wire with nothing plugged in)."""
+        sel.register(sys.stdin, selectors.EVENT_READ, None)
+        print("ready", flush=True)
+        while True:
+            for key, _ in sel.select(self.timeout()):
+                if key.data is None:
+                    if not self.control():
+                        return
+                else:
+                    take(key)
+            for to, frame in self.due():
+                with contextlib.suppress(OSError):
+                    put(to, frame)
+
 
 def run_tap(a: str, b: str, wire: Wire) -> None:
     fds = {"a": tap(a), "b": tap(b)}
@@ -109,25 +127,16 @@ def run_tap(a: str, b: str, wire: Wire) -> None:
     sel = selectors.DefaultSelector()
     for side, fd in fds.items():
         sel.register(fd, selectors.EVENT_READ, side)
-    sel.register(sys.stdin, selectors.EVENT_READ, None)
-    print("ready", flush=True)
-    while True:
-        for key, _ in sel.select(wire.timeout()):
-            if key.data is None:
-                if not wire.control():
-                    return
-                continue
-            while True:
-                try:
-                    frame = os.read(fds[key.data], 65536)
-                except OSError:  # nothing more now (EAGAIN), or the device is down
-                    break
-                wire.send(f"{key.data}->{other[key.data]}", other[key.data], frame)
-        for to, frame in wire.due():
+
+    def take(key) -> None:
+        while True:
             try:
-                os.write(fds[to], frame)
-            except OSError:
-                pass  # the device is not up (yet): a wire with nothing plugged in
+                frame = os.read(fds[key.data], 65536)
+            except OSError:  # nothing more now (EAGAIN), or the device is down
+                return
+            wire.send(f"{key.data}->{other[key.data]}", other[key.data], frame)
+
+    wire.run(sel, take, lambda to, frame: os.write(fds[to], frame))
 
 
 def run_udp(pairs: list[tuple[int, int]], wire: Wire) -> None:
@@ -143,30 +152,21 @@ def run_udp(pairs: list[tuple[int, int]], wire: Wire) -> None:
         for sock, side in ((front, "front"), (back, "back")):
             sock.setblocking(False)
             sel.register(sock, selectors.EVENT_READ, (side, route))
-    sel.register(sys.stdin, selectors.EVENT_READ, None)
-    print("ready", flush=True)
-    while True:
-        for key, _ in sel.select(wire.timeout()):
-            if key.data is None:
-                if not wire.control():
-                    return
-                continue
-            side, route = key.data
-            while True:
-                try:
-                    data, addr = key.fileobj.recvfrom(65536)
-                except OSError:
-                    break
-                if side == "front":
-                    route["peer"] = addr
-                    wire.send("out", (route["back"], route["target"]), data)
-                elif route["peer"] is not None:
-                    wire.send("back", (route["front"], route["peer"]), data)
-        for (sock, addr), frame in wire.due():
+
+    def take(key) -> None:
+        side, route = key.data
+        while True:
             try:
-                sock.sendto(frame, addr)
+                data, addr = key.fileobj.recvfrom(65536)
             except OSError:
-                pass
+                return
+            if side == "front":
+                route["peer"] = addr
+                wire.send("out", (route["back"], route["target"]), data)
+            elif route["peer"] is not None:
+                wire.send("back", (route["front"], route["peer"]), data)
+
+    wire.run(sel, take, lambda to, frame: to[0].sendto(frame, to[1]))
 
 
 def main() -> int:

@@ -270,43 +270,9 @@ def test_a_host_cut_off_holds_and_rejoins_while_the_rest_flies_on(net, hosts, tm
     expire after the 1.5 s lease, its agents' tokens go, and the world stops waiting for them: host 3's agents
     fly on while host 2's vehicles hold position (failsafe). When the link returns, host 2's agents rejoin
     and the swarm ends as one component, without a collision."""
-    inv, out = inventory(tmp_path, net, namespace, "lockstep", 7450)
-    runs = tmp_path / "runs"
-    start_all(hosts, net, inv, out, runs)
-    got: queue.Queue = queue.Queue()
-    with operator_session(out) as op:
-        subs = [op.declare_subscriber(k, lambda s: got.put((time.monotonic(), str(s.key_expr), s.payload.to_bytes())))
-                for k in (f"{namespace}/world/clock", f"{namespace}/agent/*/setpoint", f"{namespace}/world/events")]
-        log: list[tuple[float, str, bytes]] = []
-
-        def take(until: float, stop=lambda item: False) -> bool:
-            while time.monotonic() < until:
-                try:
-                    item = got.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                log.append(item)
-                if stop(item):
-                    return True
-            return False
-
-        def sim_time(item) -> float:
-            return pb.Clock.FromString(item[2]).header.stamp_ns * 1e-9 if item[1].endswith("/world/clock") else 0.0
-
-        assert take(time.monotonic() + 300, lambda it: sim_time(it) >= 8.0), "the run did not reach t = 8 s"
-        cut = time.monotonic()
-        net.link(2, up=False)
-        take(cut + 3.0)
-        net.link(2, up=True)
-        back = time.monotonic()
-        finished = take(back + 240, lambda it: it[1].endswith("/world/events")
-                        and pb.WorldEvent.FromString(it[2]).kind == pb.EVENT_KIND_RUN_FINISHED)
-        for s in subs:
-            s.undeclare()
-    assert finished, "the run did not finish"
-    codes = hosts.wait(120)
-    assert codes == {"ground": 0, "mav-a": 0, "mav-b": 0}, {n: e.read_text()[-1500:] for n, _, e in hosts.procs}
-
+    flight, m, _ = fly_with_fault(net, hosts, tmp_path, namespace, "lockstep", 7450, lambda: net.link(2, up=False),
+                                  lambda: net.link(2, up=True), 3.0, at_s=8.0, finish_s=240.0)
+    cut, back, log = flight.on, flight.off, flight.log
     setpoints = [(it[0], int(it[1].split("/")[-2])) for it in log if it[1].endswith("/setpoint")]
     clock = [(it[0], sim_time(it)) for it in log if it[1].endswith("/world/clock")]
     gaps = [(b[0] - a[0], b[0]) for a, b in zip(clock, clock[1:]) if cut - 1 < a[0] < back + 1]
@@ -321,10 +287,7 @@ def test_a_host_cut_off_holds_and_rejoins_while_the_rest_flies_on(net, hosts, tm
     assert set(range(5)) <= after, f"host 2's agents did not rejoin: {sorted(after)}"
     rejoined = min(t for t, i in setpoints if t > back and i < 5) - back
     print(f"world stalled {stall:.2f} s after the cut; host 2's agents back {rejoined:.2f} s after the link")
-    events = [pb.WorldEvent.FromString(it[2]) for it in log if it[1].endswith("/world/events")]
-    held = {i for e in events if e.kind == pb.EVENT_KIND_FAILSAFE_ENTERED for i in e.agents}
-    assert held == set(range(5)), f"failsafe: {sorted(held)}"
-    _, m = analyze(runs)
+    assert flight.held() == set(range(5)), f"failsafe: {sorted(flight.held())}"
     assert m["collisions"] == 0 and m["final_components"] == 1, m
 
 
@@ -433,10 +396,15 @@ class Flight:
         return sum(1 for _, _, p in self.of("/world/events") if pb.WorldEvent.FromString(p).kind == pb.EVENT_KIND_FAILSAFE_ENTERED)
 
 
+def sim_time(item: tuple[float, str, bytes]) -> float:
+    """The sim time a world clock message of the operator's log says (0 for any other message)."""
+    return pb.Clock.FromString(item[2]).header.stamp_ns * 1e-9 if item[1].endswith("/world/clock") else 0.0
+
+
 def fly_with_fault(net: Net, hosts: Hosts, tmp_path: Path, namespace: str, mode: str, port: int, apply, undo,
-                   hold_s: float, at_s: float = 5.0) -> tuple[Flight, dict, dict]:
+                   hold_s: float, at_s: float = 5.0, finish_s: float = 300.0) -> tuple[Flight, dict, dict]:
     """exp4 over the three hosts; ``apply()`` at sim time ``at_s``, ``undo()`` ``hold_s`` wall seconds later;
-    the run to its end. Returns what the operator saw, the recording's metrics, and the recording's losses
+    the run to its end (within ``finish_s`` after). Returns what the operator saw, the recording's metrics, and the recording's losses
     (per key: dropped by the recorder, gaps in the publisher's sequence numbers)."""
     inv, out = inventory(tmp_path, net, namespace, mode, port)
     runs = tmp_path / "runs"
@@ -458,16 +426,13 @@ def fly_with_fault(net: Net, hosts: Hosts, tmp_path: Path, namespace: str, mode:
                     return True
             return False
 
-        def sim_time(item) -> float:
-            return pb.Clock.FromString(item[2]).header.stamp_ns * 1e-9 if item[1].endswith("/world/clock") else 0.0
-
         assert take(time.monotonic() + 300, lambda it: sim_time(it) >= at_s), f"the run did not reach t = {at_s} s"
         on = time.monotonic()
         apply()
         take(on + hold_s)
         undo()
         off = time.monotonic()
-        finished = take(off + 300, lambda it: it[1].endswith("/world/events")
+        finished = take(off + finish_s, lambda it: it[1].endswith("/world/events")
                         and pb.WorldEvent.FromString(it[2]).kind == pb.EVENT_KIND_RUN_FINISHED)
         for s in subs:
             s.undeclare()
