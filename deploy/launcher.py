@@ -347,9 +347,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         print("\nmavswarm run: interrupted; all processes stopped", file=sys.stderr)
         return 130
     rec = recorder_summary(logs / "recorder.log") if args.record else None
-    cut = (rec or {}).get("cut")
-    metrics["recording_cut"] = None if cut is None else {"at_s": None if cut["at_s"] is None else round(cut["at_s"], 3),
-                                                         "reason": cut["reason"]}  # as analyze reads it from the file
+    metrics["recording_cut"] = (rec or {}).get("cut")  # the recorder's summary gives it as analyze reads it from the file
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     report = write_report(out, metrics, obs.metrics)
     print(f"\nmavswarm run: {sc.name}, {n} agents, {args.mode}, seed {sc.run.seed} -> {out}")

@@ -12,11 +12,12 @@ import os
 import sys
 
 
-def say(text: str) -> bool:
-    """Print ``text`` on stderr; False (and stderr muted from here on) where it cannot be written."""
+def say(text: str, stream: str = "stderr") -> bool:
+    """Print ``text`` on ``stream`` ("stderr" or "stdout"); False (and that stream muted from here on)
+    where it cannot be written."""
     try:
-        print(text, file=sys.stderr, flush=True)
+        print(text, file=getattr(sys, stream), flush=True)
         return True
     except OSError:
-        sys.stderr = open(os.devnull, "w")
+        setattr(sys, stream, open(os.devnull, "w"))
         return False

@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 from mavswarm.scenario import ScenarioError, parse
-from recorder.mcap_writer import CUT_METADATA
+from recorder.mcap_writer import CUT_METADATA, cut_of
 from recorder.observer import RunObserver
 from recorder.reading import Recording, RecordingError, recording_paths
 from recorder.report import write_report
@@ -50,13 +50,6 @@ def observe(paths: list[Path]) -> tuple[RunObserver, float | None, dict | None]:
     wall = (t_end - t_start) * 1e-9 if t_start is not None and t_end is not None else None
     return obs, wall, cut_of(rec.metadata.get(CUT_METADATA))
 
-
-def cut_of(meta: dict[str, str] | None) -> dict | None:
-    """metrics.json's ``recording_cut``: the sim time of the last message recorded and the recorder's reason."""
-    if meta is None:
-        return None
-    stamp = int(meta.get("stamp_ns", "-1"))
-    return {"at_s": round(stamp * 1e-9, 3) if stamp >= 0 else None, "reason": meta.get("reason", "")}
 
 
 def main(files: list[Path], out: Path | None) -> int:

@@ -77,6 +77,15 @@ def missing(last_seq: int | None, seq: int) -> int:
     return seq - last_seq - 1 if last_seq is not None and seq > last_seq + 1 else 0
 
 
+def cut_of(meta: dict[str, str] | None) -> dict | None:
+    """A ``mavswarm.cut`` record as metrics.json's ``recording_cut``: the sim time of the last message
+    recorded [s] and the recorder's reason (None for a whole recording)."""
+    if meta is None:
+        return None
+    stamp = int(meta.get("stamp_ns", "-1"))
+    return {"at_s": round(stamp * 1e-9, 3) if stamp >= 0 else None, "reason": meta.get("reason", "")}
+
+
 def parse_counts(text: str) -> dict[str, int | None]:
     """The fields of a ``mavswarm.counts`` metadata value."""
     out: dict[str, int | None] = {}
@@ -103,7 +112,7 @@ class RunWriter:
     files: list[Path] = field(default_factory=list)
     totals: dict[str, KeyCounts] = field(default_factory=dict)
     last_stamp_ns: int = -1  # the newest sim stamp written (where a cut recording ends, in sim time)
-    cut_reason: str | None = None
+    cut_record: dict[str, str] | None = None  # the mavswarm.cut record, once cut
 
     def __post_init__(self) -> None:
         self.path = Path(self.path)
@@ -240,9 +249,8 @@ class RunWriter:
     def cut(self, reason: str, log_time_ns: int) -> None:
         """Stop here, for ``reason``: the file ends with a ``mavswarm.cut`` record saying why and where (sim
         time of the newest message, arrival time), then closes complete and indexed."""
-        self.cut_reason = reason
-        self._w.add_metadata(CUT_METADATA, {"reason": reason, "stamp_ns": str(self.last_stamp_ns),
-                                            "log_time_ns": str(log_time_ns)})
+        self.cut_record = {"reason": reason, "stamp_ns": str(self.last_stamp_ns), "log_time_ns": str(log_time_ns)}
+        self._w.add_metadata(CUT_METADATA, self.cut_record)
         self.close()
 
     def __enter__(self) -> RunWriter:

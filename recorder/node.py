@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import errno
 import json
-import os
 import shutil
 import signal
 import socket
-import sys
 import threading
 import time
 from collections import deque
@@ -27,7 +25,7 @@ import zenoh
 
 from mavswarm import __version__
 from mavswarm.console import say
-from recorder.mcap_writer import REORDER_WINDOW, RunWriter, missing
+from recorder.mcap_writer import REORDER_WINDOW, RunWriter, cut_of, missing
 from wire import codec, keys
 from wire.channel import drain, fifo
 
@@ -142,8 +140,7 @@ class DiskGuard:
                 f"{self.min_free / 2**20:g} MiB are kept free (--min-free-mb)")
 
 
-def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseException], guard: DiskGuard | None = None,
-                 cut: threading.Event | None = None) -> None:
+def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseException], guard: DiskGuard | None = None) -> None:
     last_flush = time.monotonic()
     try:
         while True:
@@ -151,9 +148,7 @@ def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseExcept
             # what the batch adds, plus the chunk the writer holds in memory until it is full
             reason = guard.short(sum(len(item[2]) + 64 for item in batch) + w.chunk_size) if guard and batch else None
             if reason is not None:
-                w.cut(reason, time.time_ns())
-                if cut is not None:
-                    cut.set()
+                w.cut(reason, time.time_ns())  # the reader sees w.cut_record and stops taking samples
                 return
             for kind, key, payload, schema, t, seq, stamp in batch:
                 if kind == "data":
@@ -195,17 +190,16 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     q = Queue(queue_bytes)
     ledger = Ledger()
     errors: list[BaseException] = []
-    cut = threading.Event()
-    writer = threading.Thread(target=_writer_loop, args=(w, q, ledger, errors, guard, cut), name="mcap-writer", daemon=True)
+    writer = threading.Thread(target=_writer_loop, args=(w, q, ledger, errors, guard), name="mcap-writer", daemon=True)
     writer.start()
     try:
         with zenoh.open(conf) as session:
             sub = session.declare_subscriber(keys.everything(ns), fifo(1 << 16))
             live = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
             token = session.liveliness().declare_token(f"{ns}/alive/recorder")
-            print(f"mavswarm record: writing {w.active}", file=sys.stderr, flush=True)
+            _say(f"writing {w.active}")
             quiet_since = linger_until = None
-            while not errors and not cut.is_set():
+            while not errors and w.cut_record is None:
                 got = _take(live, sub, q, ledger)
                 now = time.monotonic()
                 if stop.is_set():
@@ -271,16 +265,13 @@ def _outcome(w: RunWriter, errors: list[BaseException]) -> int:
                "gaps": sum(c.gaps for c in w.totals.values()),
                "duplicates": sum(c.duplicates for c in w.totals.values()), "lossy_keys": lossy,
                "received": {k: c.received for k, c in sorted(w.totals.items())}}
-    if w.cut_reason is not None:
-        at = w.last_stamp_ns * 1e-9 if w.last_stamp_ns >= 0 else None
-        summary["cut"] = {"reason": w.cut_reason, "at_s": at}
-        _say(f"recording cut at t = {'?' if at is None else f'{at:.1f}'} s: {w.cut_reason}; "
+    cut = summary["cut"] = cut_of(w.cut_record)
+    if cut is not None:
+        at = "?" if cut["at_s"] is None else f"{cut['at_s']:.1f}"
+        _say(f"recording cut at t = {at} s: {cut['reason']}; "
              f"{', '.join(str(f) for f in w.files)} complete up to there")
-    try:
-        print(json.dumps(summary), flush=True)
-    except OSError:  # stdout on the full disk: the line on stderr said it
-        sys.stdout = open(os.devnull, "w")
-    return EXIT_CUT if w.cut_reason is not None else 0
+    say(json.dumps(summary), "stdout")  # on a full disk the line on stderr said it
+    return EXIT_CUT if cut is not None else 0
 
 
 def _say(text: str) -> None:
