@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from mavswarm.camera import CalibrationError, CameraModel, open_video, quiet_opencv
-from perception.detector import Detection, DetectorParams, PatternDetector
+from mavswarm.perception.detector import Detection, DetectorParams, PatternDetector
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg"}

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent import kernel
-from agent.rules import Forces, RuleParams, flight_direction
-from agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
+from mavswarm.agent import kernel
+from mavswarm.agent.rules import Forces, RuleParams, flight_direction
+from mavswarm.agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
 from mavswarm.params import SensorParams
 
 

@@ -18,7 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
-from perception.circle import circle_pose
+from mavswarm.perception.circle import circle_pose
 
 
 @njit(cache=True)

@@ -20,11 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from agent import kernel
-from agent.core import AgentOutput, SensorInput, SwarmAgent
+from mavswarm.agent import kernel
+from mavswarm.agent.core import AgentOutput, SensorInput, SwarmAgent
 from mavswarm.scenario import Scenario
-from wire import codec, keys, pb
-from wire.channel import Pump, drain, fifo, ring
+from mavswarm.wire import codec, keys, pb
+from mavswarm.wire.channel import Pump, drain, fifo, ring
 
 log = logging.getLogger("mavswarm.agent")
 IMAGE_WAIT_S = 2.0  # [s] lockstep, image mode: longest wait for a frame's camera images
@@ -116,7 +116,7 @@ class AgentNode:
         if scenario.sensors.mode == "images":
             import cv2
 
-            from perception.vision import RigDetector
+            from mavswarm.perception.vision import RigDetector
 
             cv2.setNumThreads(1)  # one MAV per process, many processes per machine: no OpenCV thread pool
             self.rig = RigDetector.for_sensors(scenario.sensors)
@@ -228,7 +228,7 @@ class AgentNode:
 
     def _stash(self, sample: zenoh.Sample) -> None:
         """Keep one camera image by its stamp (or count it and drop it)."""
-        from perception import images
+        from mavswarm.perception import images
 
         try:
             c = keys.camera_index(str(sample.key_expr))

@@ -25,7 +25,7 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
-from agent import kernel
+from mavswarm.agent import kernel
 from mavswarm.params import TrackerParams
 
 H = np.hstack([np.eye(3), np.zeros((3, 3))])  # measurement model: position

@@ -45,7 +45,7 @@ def publisher(endpoint: str, key: str, rate: float, seconds: float, size: int) -
     """Child mode: after 'go' on stdin, put ``rate`` messages/s of ``size`` bytes for ``seconds``."""
     import zenoh
 
-    from wire import codec, pb, zconf
+    from mavswarm.wire import codec, pb, zconf
 
     payload = random.Random(key).randbytes(size)
     with zenoh.open(zconf.make_config("client", [endpoint])) as s:

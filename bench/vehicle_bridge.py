@@ -66,8 +66,8 @@ def floor_child(port: int, udp: int, duration: float) -> None:
 
     import zenoh
 
-    from wire import pb, zconf
-    from wire.channel import Inbox
+    from mavswarm.wire import pb, zconf
+    from mavswarm.wire.channel import Inbox
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", udp))
@@ -110,8 +110,8 @@ def floor(duration: float) -> dict:
     import zenoh
 
     sys.path.insert(0, str(ROOT))
-    from deploy.launcher import free_port, free_udp_ports
-    from wire import pb, zconf
+    from mavswarm.deploy.launcher import free_port, free_udp_ports
+    from mavswarm.wire import pb, zconf
 
     port, udp = free_port(), free_udp_ports(1)
     before = cpu_times()

@@ -33,9 +33,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
 
 from mavswarm.scenario import load  # noqa: E402
-from world.autopilot import AutopilotState  # noqa: E402
-from world.sim import WorldSim  # noqa: E402
-from world.vehicle import VehicleState  # noqa: E402
+from mavswarm.world.autopilot import AutopilotState  # noqa: E402
+from mavswarm.world.sim import WorldSim  # noqa: E402
+from mavswarm.world.vehicle import VehicleState  # noqa: E402
 
 
 def clusters(n: int) -> np.ndarray:

@@ -11,10 +11,10 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from agent.core import SensorInput, SwarmAgent
-from agent.node import make_agent
+from mavswarm.agent.core import SensorInput, SwarmAgent
+from mavswarm.agent.node import make_agent
 from mavswarm.scenario import Scenario
-from world.sim import WorldSim
+from mavswarm.world.sim import WorldSim
 
 
 @dataclass(frozen=True)

@@ -15,12 +15,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from deploy import pki, spawn
-from deploy.inventory import Host, Inventory, InventoryError, router_identity
-from deploy.launcher import Child, LaunchError, ProcessGroup, _python_cmd, last_line, wait_router
-from deploy.render import commands
 from mavswarm import console
-from recorder.node import EXIT_CUT
+from mavswarm.deploy import pki, spawn
+from mavswarm.deploy.inventory import Host, Inventory, InventoryError, router_identity
+from mavswarm.deploy.launcher import Child, LaunchError, ProcessGroup, _python_cmd, last_line, wait_router
+from mavswarm.deploy.render import commands
+from mavswarm.recorder.node import EXIT_CUT
 
 BACKOFF_S = (1.0, 2.0, 5.0, 10.0)
 

@@ -15,7 +15,7 @@ from functools import cached_property
 from pathlib import Path
 
 from mavswarm.scenario import BUILTIN, Scenario, ScenarioError, load
-from wire.keys import check_namespace
+from mavswarm.wire.keys import check_namespace
 
 INVENTORY_VERSION = 1
 _NAME_RE = re.compile(r"^[a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?$")

@@ -21,14 +21,14 @@ from pathlib import Path
 
 import zenoh
 
-from deploy import spawn
 from mavswarm import __version__
+from mavswarm.deploy import spawn
+from mavswarm.recorder.node import EXIT_CUT
+from mavswarm.recorder.observer import FLYING_PHASES, RunObserver
+from mavswarm.recorder.report import write_report
 from mavswarm.scenario import BUILTIN, Scenario, load, parse_setting, with_settings
-from recorder.node import EXIT_CUT
-from recorder.observer import FLYING_PHASES, RunObserver
-from recorder.report import write_report
-from wire import codec, keys, zconf
-from wire.channel import drain, fifo
+from mavswarm.wire import codec, keys, zconf
+from mavswarm.wire.channel import drain, fifo
 
 
 class LaunchError(Exception):
@@ -387,8 +387,8 @@ def _secure(args, sc: Scenario, listen: str, ns: str, out: Path) -> Path:
     """``--secure``: the run as a one-host deployment (``OUT/secure``): mutual TLS on the router's port,
     a certificate per process and the access control of ``mavswarm deploy render``. Returns the host's
     folder of generated files."""
-    from deploy.inventory import InventoryError, load_inventory
-    from deploy.render import render
+    from mavswarm.deploy.inventory import InventoryError, load_inventory
+    from mavswarm.deploy.render import render
 
     if args.vehicles == "mavlink":
         raise LaunchError("--secure flies simulated vehicles only for now: vehicle bridges have no identities in "
@@ -512,8 +512,8 @@ def warm_up_kernels() -> None:
     """Compile the agent's and the world's Numba kernels once, here, before any process starts (and before
     this process opens Zenoh): with an empty cache 27 agents would otherwise each compile the same code at
     the same time; with a warm cache this only loads it."""
-    from agent import kernel as agent_kernel
-    from world import kernel as world_kernel
+    from mavswarm.agent import kernel as agent_kernel
+    from mavswarm.world import kernel as world_kernel
 
     agent_kernel.warm_up()
     world_kernel.warm_up()

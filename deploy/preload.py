@@ -11,8 +11,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import gc
 
-import agent.node  # noqa: F401 - imported for its modules (numpy, scipy, filterpy, protobuf, zenoh), no session opened
-from agent import kernel
+import mavswarm.agent.node  # noqa: F401 - imported for its modules (numpy, scipy, filterpy, protobuf, zenoh), no session opened
+from mavswarm.agent import kernel
 
 kernel.warm_up()
 gc.collect()

@@ -27,11 +27,11 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from deploy import pki
-from deploy.inventory import OPERATOR, Host, Inventory, agent_identity, router_identity
+from mavswarm.deploy import pki
+from mavswarm.deploy.inventory import OPERATOR, Host, Inventory, agent_identity, router_identity
+from mavswarm.recorder.node import EXIT_CUT
 from mavswarm.scenario import BUILTIN
-from recorder.node import EXIT_CUT
-from wire import zconf
+from mavswarm.wire import zconf
 
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]

@@ -23,7 +23,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-PRELOAD = ["deploy.preload"]
+PRELOAD = ["mavswarm.deploy.preload"]
 
 
 def _set_comm(name: str) -> None:

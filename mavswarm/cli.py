@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 
 from mavswarm import __version__
-from wire import zconf
-from wire.keys import check_namespace
+from mavswarm.wire import zconf
+from mavswarm.wire.keys import check_namespace
 
 
 class CliError(Exception):
@@ -352,7 +352,7 @@ def _session_error(args: argparse.Namespace, exc: Exception) -> str:
     certificate visibly is the cause (the router says no more than that it refused), why."""
     import json
 
-    from deploy import pki
+    from mavswarm.deploy import pki
 
     text = str(exc).split(" at /")[0].strip()
     if "Unable to connect" not in text:
@@ -390,16 +390,16 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
 
     try:
         if args.command == "run":
-            from deploy import launcher
+            from mavswarm.deploy import launcher
 
             return launcher.main(args, entry=ENTRY)
         if args.command == "world":
-            from world import node
+            from mavswarm.world import node
 
             sc = _scenario(args)
             mav = None
             if args.mavlink:
-                from wire.mavlink import SigningKeyError, load_signing_key
+                from mavswarm.wire.mavlink import SigningKeyError, load_signing_key
 
                 try:
                     key = None if args.signing_key is None else load_signing_key(args.signing_key)
@@ -416,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
                 raise CliError("--signing-key needs --mavlink")
             return node.main(zconf.config_from_args(args), sc, args.namespace, args.mode, args.wait, tuple(args.await_tokens), mav)
         if args.command == "agent":
-            from agent import node
+            from mavswarm.agent import node
 
             sc = _scenario(args)
             if args.id >= sc.swarm.agents:
@@ -424,10 +424,10 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
             return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every,
                              args.every_frame, args.world_grace, args.null)
         if args.command == "vehicle":
-            from vehicle import node as vnode
-            from vehicle.bridge import BridgeConfig
-            from wire.frames import world_to_local
-            from wire.mavlink import flavour
+            from mavswarm.vehicle import node as vnode
+            from mavswarm.vehicle.bridge import BridgeConfig
+            from mavswarm.wire.frames import world_to_local
+            from mavswarm.wire.mavlink import flavour
 
             sc = _scenario(args)
             if args.id >= sc.swarm.agents:
@@ -445,7 +445,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
             cam = None
             if args.camera not in ("world", "none"):
                 from mavswarm.camera import CalibrationError, CameraModel
-                from vehicle.camera import CameraConfig
+                from mavswarm.vehicle.camera import CameraConfig
 
                 if math.hypot(*args.camera_axis) == 0:
                     raise CliError("--camera-axis 0,0,0: the optical axis must be a non-zero vector")
@@ -462,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
         if args.command == "record":
             import datetime as dt
 
-            from recorder import node
+            from mavswarm.recorder import node
 
             meta = {}
             for item in args.meta:
@@ -481,7 +481,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
                              split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)),
                              min_free_bytes=int(args.min_free_mb * (1 << 20)))
         if args.command == "sweep":
-            from deploy import sweep
+            from mavswarm.deploy import sweep
 
             try:
                 r = sweep.run(args.scenario, sweep.parse_seeds(args.seeds), args.set, args.out, agents=args.agents,
@@ -492,7 +492,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
         if args.command == "detect":
             import datetime as dt
 
-            from agent import camera_check
+            from mavswarm.agent import camera_check
 
             if args.inner_ratio is not None and not args.inner_ratio < 0.9:
                 raise CliError(f"--inner-ratio {args.inner_ratio}: must be in (0, 0.9)")
@@ -511,25 +511,25 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
                   f"(p99 {summary['ms_per_frame_p99']:.2f}); wrote {summary['out']}")
             return 0
         if args.command == "analyze":
-            from recorder.analyze import AnalyzeError
-            from recorder.analyze import main as analyze_main
-            from recorder.reading import RecordingError
+            from mavswarm.recorder.analyze import AnalyzeError
+            from mavswarm.recorder.analyze import main as analyze_main
+            from mavswarm.recorder.reading import RecordingError
 
             try:
                 return analyze_main(args.file, args.out)
             except (AnalyzeError, RecordingError) as exc:
                 raise CliError(str(exc)) from None
         if args.command == "recover":
-            from recorder.recover import RecoverError
-            from recorder.recover import main as recover_main
+            from mavswarm.recorder.recover import RecoverError
+            from mavswarm.recorder.recover import main as recover_main
 
             try:
                 return recover_main(args.file, args.out)
             except RecoverError as exc:
                 raise CliError(str(exc)) from None
         if args.command == "replay":
-            from recorder import replay
-            from recorder.reading import RecordingError
+            from mavswarm.recorder import replay
+            from mavswarm.recorder.reading import RecordingError
 
             if not (args.rate > 0 and math.isfinite(args.rate)):
                 raise CliError(f"--rate {args.rate}: must be a number > 0 (1 = recorded speed, 10 = ten times faster)")
@@ -542,7 +542,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
             except (replay.ReplayError, RecordingError) as exc:
                 raise CliError(str(exc)) from None
         if args.command == "router":
-            from deploy import router
+            from mavswarm.deploy import router
 
             if args.config is not None and not args.listen:
                 conf = zconf.make_config("router", args.connect, None, args.config)
@@ -552,7 +552,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
                 conf = zconf.make_config("router", args.connect, listen, args.config)
             return router.main(conf, listen, args.log_denied)
         if args.command == "deploy":
-            from deploy import inventory, pki, render
+            from mavswarm.deploy import inventory, pki, render
 
             if args.deploy_command == "init":
                 if args.file.exists() and not args.force:
@@ -572,7 +572,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
             print(f"  operator -> {out / 'operator'}\n  keep {out / 'authority' / 'ca.key'} off the vehicles")
             return 0
         if args.command == "host":
-            from deploy import host, inventory, pki, render
+            from mavswarm.deploy import host, inventory, pki, render
 
             try:
                 inv = inventory.load_inventory(args.inventory)

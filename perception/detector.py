@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 from mavswarm.camera import CameraModel
-from perception.circle import circle_pose
+from mavswarm.perception.circle import circle_pose
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
 STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels

@@ -15,7 +15,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
 from mavswarm.camera import CameraModel
-from wire.codec import Malformed
+from mavswarm.wire.codec import Malformed
 
 FORMATS = ("jpeg", "png", "raw")
 

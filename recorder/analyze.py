@@ -9,11 +9,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from mavswarm.recorder.mcap_writer import CUT_METADATA, cut_of
+from mavswarm.recorder.observer import RunObserver
+from mavswarm.recorder.reading import Recording, RecordingError, recording_paths
+from mavswarm.recorder.report import write_report
 from mavswarm.scenario import ScenarioError, parse
-from recorder.mcap_writer import CUT_METADATA, cut_of
-from recorder.observer import RunObserver
-from recorder.reading import Recording, RecordingError, recording_paths
-from recorder.report import write_report
 
 
 class AnalyzeError(Exception):

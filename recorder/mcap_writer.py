@@ -31,7 +31,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from mavswarm import __version__
-from wire import pb  # noqa: F401  (registers mavswarm.v1 types)
+from mavswarm.wire import pb  # noqa: F401  (registers mavswarm.v1 types)
 
 PROFILE = "mavswarm"
 CUT_METADATA = "mavswarm.cut"  # a recording stopped before the run ended (a full disk): why, and where

@@ -25,9 +25,9 @@ import zenoh
 
 from mavswarm import __version__
 from mavswarm.console import say
-from recorder.mcap_writer import REORDER_WINDOW, RunWriter, cut_of, missing
-from wire import codec, keys
-from wire.channel import drain, fifo
+from mavswarm.recorder.mcap_writer import REORDER_WINDOW, RunWriter, cut_of, missing
+from mavswarm.wire import codec, keys
+from mavswarm.wire.channel import drain, fifo
 
 FLUSH_S = 0.5  # [s] between chunk flushes: at most this much (plus the queue) is lost to a kill -9
 IDLE_S = 0.001  # [s] the reader sleeps when Zenoh had nothing

@@ -8,11 +8,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mavswarm import __version__
+from mavswarm.recorder.mcap_writer import message_class
+from mavswarm.recorder.metrics import MetricsAccumulator
 from mavswarm.scenario import Scenario
-from recorder.mcap_writer import message_class
-from recorder.metrics import MetricsAccumulator
-from wire import codec, pb
-from wire.viz import truth_attitudes, truth_positions
+from mavswarm.wire import codec, pb
+from mavswarm.wire.viz import truth_attitudes, truth_positions
 
 
 def accumulator_for(sc: Scenario) -> MetricsAccumulator:

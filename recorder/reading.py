@@ -19,8 +19,8 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 
-from recorder.mcap_writer import split_names
-from recorder.recover import MAGIC
+from mavswarm.recorder.mcap_writer import split_names
+from mavswarm.recorder.recover import MAGIC
 
 
 class RecordingError(Exception):

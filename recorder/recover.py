@@ -19,7 +19,7 @@ from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, 
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from recorder.mcap_writer import PROFILE, KeyCounts, missing
+from mavswarm.recorder.mcap_writer import PROFILE, KeyCounts, missing
 
 MAGIC = b"\x89MCAP0\r\n"
 _OPCODE_FOOTER = 0x02

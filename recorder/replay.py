@@ -20,9 +20,9 @@ from pathlib import Path
 
 import zenoh
 
-from recorder.mcap_writer import LIVELINESS_SCHEMA
-from recorder.reading import Recording, recording_paths
-from wire import codec, keys, pb
+from mavswarm.recorder.mcap_writer import LIVELINESS_SCHEMA
+from mavswarm.recorder.reading import Recording, recording_paths
+from mavswarm.wire import codec, keys, pb
 
 
 class ReplayError(Exception):

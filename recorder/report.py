@@ -20,7 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from recorder.metrics import MetricsAccumulator
+from mavswarm.recorder.metrics import MetricsAccumulator
 
 SNAPSHOTS = 4
 TRAIL_S = 3.0

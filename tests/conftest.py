@@ -16,7 +16,7 @@ MAVSWARM = [sys.executable, "-m", "mavswarm"]
 def pytest_sessionstart(session):
     """Compile the Numba kernels once before any test starts agent and world processes (as `mavswarm run`
     does), so a fresh clone's first multi-process test does not compile them in every process at once."""
-    from deploy.launcher import warm_up_kernels
+    from mavswarm.deploy.launcher import warm_up_kernels
 
     warm_up_kernels()
 

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 
 from mavswarm.camera import CameraModel
+from mavswarm.world.render import CameraRenderer, Look, Panels
 from tests.conftest import run_cli
-from world.render import CameraRenderer, Look, Panels
 
 RATIO = 50.0 / 122.0
 

@@ -15,9 +15,9 @@ import zenoh
 from conftest import leftover, run_cli
 from cryptography import x509
 
-from deploy import pki
-from deploy.inventory import load_inventory
-from deploy.render import access_control, roles, router_zid
+from mavswarm.deploy import pki
+from mavswarm.deploy.inventory import load_inventory
+from mavswarm.deploy.render import access_control, roles, router_zid
 
 INV = """\
 version = 1
@@ -281,7 +281,7 @@ def test_host_refuses_missing_or_mismatched_credentials_and_starts_nothing(rende
 
 
 def test_made_configs_turn_zenoh_shared_memory_off_and_a_file_decides_for_itself(tmp_path):
-    from wire import zconf
+    from mavswarm.wire import zconf
 
     for mode in ("client", "router"):
         conf = zconf.make_config(mode, ["tcp/127.0.0.1:7447"])

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from mavswarm.camera import CalibrationError, CameraModel
-from perception.circle import circle_pose
-from perception.detector import DetectorParams, PatternDetector, conic_from_ellipse
-from world.render import CameraRenderer, Look, Panels, body_panels
+from mavswarm.perception.circle import circle_pose
+from mavswarm.perception.detector import DetectorParams, PatternDetector, conic_from_ellipse
+from mavswarm.world.render import CameraRenderer, Look, Panels, body_panels
 
 CAM = CameraModel.from_fov(90.0, 480)
 D = 0.2
@@ -307,9 +307,9 @@ def test_rig_detector_places_every_mav_at_its_centre():
     twice): one neighbour each, at its centre within 2 cm (0.5-2 m away)."""
     from scipy.spatial.transform import Rotation
 
+    from mavswarm.perception.vision import RigDetector
     from mavswarm.scenario import load
-    from perception.vision import RigDetector
-    from world.render import RigRenderer
+    from mavswarm.world.render import RigRenderer
 
     se = load("exp4").with_overrides(sensors="images").sensors
     rig_r, rig_d = RigRenderer(se, 0), RigDetector.for_sensors(se)

@@ -5,18 +5,18 @@ import json
 
 import numpy as np
 
-from agent.node import make_agent
-from deploy.launcher import MEMORY_KEYS
+from mavswarm.agent.node import make_agent
+from mavswarm.deploy.launcher import MEMORY_KEYS
 from mavswarm.scenario import load
+from mavswarm.world.sim import WorldSim
 from tests.conftest import fly
-from world.sim import WorldSim
 
 
 def fly_in_process(seed: int, ticks: int = 60) -> np.ndarray:
     sc = load("exp4").with_overrides(agents=5, seed=seed)
     w = WorldSim(sc)
     agents = [make_agent(sc) for _ in range(w.n)]
-    from agent.core import SensorInput
+    from mavswarm.agent.core import SensorInput
 
     out = []
     for _ in range(ticks):
@@ -69,7 +69,7 @@ def test_pipelined_lockstep_is_deterministic_and_one_frame_late(tmp_path):
 def test_pipelined_harness_flies_the_same_rule():
     """The in-process harness pipelines the same way: a sphere crossing a hovering swarm is avoided either
     way, and the flights differ (each answer acts one frame later)."""
-    from deploy.harness import fly as fly_harness
+    from mavswarm.deploy.harness import fly as fly_harness
 
     base = load("crossing").with_overrides(duration_s=8.0, seed=3)
     base = dataclasses.replace(base, run=dataclasses.replace(base.run, pipeline=False))

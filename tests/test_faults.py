@@ -8,7 +8,7 @@ import dataclasses
 
 import pytest
 
-from deploy.harness import fly
+from mavswarm.deploy.harness import fly
 from mavswarm.scenario import load
 
 # (scenario, agent killed, at [s], a new agent in its place at [s]); sim1's agent 14 is the block's front

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from wire import frames as f
+from mavswarm.wire import frames as f
 
 
 def test_vectors_enu_ned_flu_frd_by_hand():

@@ -13,11 +13,11 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
 
+from mavswarm.perception import images
 from mavswarm.scenario import load
-from perception import images
+from mavswarm.wire import codec, keys, pb, zconf
+from mavswarm.world.sim import WorldSim
 from tests.conftest import fly, leftover, newest, run_cli, start_router
-from wire import codec, keys, pb, zconf
-from world.sim import WorldSim
 
 
 def test_images_are_deterministic_and_independent_of_who_else_is_rendered():

@@ -12,10 +12,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.core import SensorInput
-from agent.node import make_agent
+from mavswarm.agent.core import SensorInput
+from mavswarm.agent.node import make_agent
 from mavswarm.scenario import load
-from world.sim import WorldSim
+from mavswarm.world.sim import WorldSim
 
 
 def settled_accel(delay_frames: int, n_ref: float | None = None, seconds: float = 9.0) -> tuple[float, float]:
@@ -61,7 +61,7 @@ def test_the_former_crowd_scaling_oscillates_with_one_frame_of_latency():
 def test_the_lead_predicts_the_relative_positions_by_hand():
     """SwarmAgent._ahead: every relative position carried on by its relative velocity for lead_s; the
     velocities as measured."""
-    from agent.core import SwarmAgent
+    from mavswarm.agent.core import SwarmAgent
 
     ag = SwarmAgent(lead_s=0.1)
     L, dL = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]])
@@ -84,8 +84,8 @@ def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
     keep plain lockstep's margin (0.490 m; 0.489 m in plain lockstep for this seed). Keeping clear of close
     neighbours ([rules] keep_clear, the default since) saves it by itself too (0.488 m without the lead):
     the collision is shown with it off."""
-    from agent.node import make_agent
-    from deploy.harness import fly
+    from mavswarm.agent.node import make_agent
+    from mavswarm.deploy.harness import fly
 
     sc = load("sim2").with_overrides(seed=6)
     sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, pipeline=True))
@@ -107,7 +107,7 @@ def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
 def test_the_worlds_latency_quantiles_in_fixed_memory_match_the_exact_ones():
     """world.node.LatencyHistogram against numpy's percentiles of the same 200 000 latencies (log-normal
     around 5 ms, some over a second): within 1 %; its memory does not grow with the count."""
-    from world.node import LatencyHistogram
+    from mavswarm.world.node import LatencyHistogram
 
     rng = np.random.default_rng(11)
     lat = np.concatenate([rng.lognormal(np.log(5e-3), 0.6, 199_000), rng.uniform(1.0, 3.0, 1000)])

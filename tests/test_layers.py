@@ -1,5 +1,7 @@
 """The house's structure keeps itself: every import of the package code (lazy ones inside functions too)
 runs downhill through the layers, no role imports another, and no modules import each other in a circle.
+Every folder installs under the one namespace (wire/ as mavswarm.wire, agent/ as mavswarm.agent, ...), and
+nothing imports it by its bare folder name.
 
     cli         mavswarm/cli.py, mavswarm/__main__.py                      imported by nothing of ours
     deploy      deploy/                                                    launching, hosts, in-process harness
@@ -16,15 +18,25 @@ from pathlib import Path
 
 from tests.conftest import ROOT
 
+# The folders, each installed as mavswarm.<folder> (pyproject's package-dir); mavswarm/ itself is the configuration
+# and, on top, the CLI.
 PACKAGES = ("wire", "mavswarm", "perception", "agent", "world", "vehicle", "recorder", "deploy")
 ROLES = ("agent", "world", "vehicle", "recorder")
 CLI = {"mavswarm.cli", "mavswarm.__main__"}
 
 
+def package(module: str) -> str:
+    """The folder a module of ours lives in: mavswarm.agent.core -> agent, mavswarm.scenario -> mavswarm."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == "mavswarm" and len(parts) > 1 and parts[1] in PACKAGES else parts[0]
+
+
 def layer(module: str) -> int:
-    top = module.split(".")[0]
+    if module.split(".")[0] != "mavswarm":
+        return -1
     if module in CLI:
         return 5
+    top = package(module)
     return {"wire": 0, "mavswarm": 1, "perception": 2, "deploy": 4}.get(top, 3 if top in ROLES else -1)
 
 
@@ -35,7 +47,8 @@ def modules() -> dict[str, Path]:
             rel = f.relative_to(ROOT)
             if rel.parts[:2] == ("wire", "gen"):  # protoc's output
                 continue
-            out[".".join(rel.with_suffix("").parts).removesuffix(".__init__")] = f
+            name = ".".join(rel.with_suffix("").parts).removesuffix(".__init__")
+            out[name if pkg == "mavswarm" else f"mavswarm.{name}"] = f
     return out
 
 
@@ -57,7 +70,7 @@ def graph() -> dict[str, set[str]]:
     g: dict[str, set[str]] = {m: set() for m in mods}
     for m, path in mods.items():
         for target, _ in imports(path):
-            while target not in mods and "." in target:  # wire.gen.mavswarm.v1.messages_pb2 -> wire
+            while target not in mods and "." in target:  # mavswarm.wire.gen.mavswarm.v1.messages_pb2 -> mavswarm.wire
                 target = target.rsplit(".", 1)[0]
             if target in mods and target != m:
                 g[m].add(target)
@@ -72,10 +85,12 @@ def test_imports_run_only_downhill_and_no_role_imports_another():
     bad = []
     for m, path in modules().items():
         for target, line in imports(path):
-            if layer(target) > layer(m):
+            if layer(target) < 0:
+                bad.append(f"{path.relative_to(ROOT)}:{line} imports {target}, outside the mavswarm namespace")
+            elif layer(target) > layer(m):
                 bad.append(f"{path.relative_to(ROOT)}:{line} imports {target} (layer {layer(target)} above {layer(m)})")
-            elif layer(m) == layer(target) == 3 and m.split(".")[0] != target.split(".")[0]:
-                bad.append(f"{path.relative_to(ROOT)}:{line}: role {m.split('.')[0]} imports role {target}")
+            elif layer(m) == layer(target) == 3 and package(m) != package(target):
+                bad.append(f"{path.relative_to(ROOT)}:{line}: role {package(m)} imports role {target}")
             elif target in CLI and m not in CLI:
                 bad.append(f"{path.relative_to(ROOT)}:{line} imports the CLI")
     assert bad == []
@@ -117,9 +132,12 @@ def test_no_modules_import_each_other_in_a_circle():
 
 
 def test_the_checker_sees_a_role_importing_another_and_a_lazy_upward_import(tmp_path):
-    """The checker itself: a lazy import inside a function is read, and both kinds of fault are named."""
+    """The checker itself: a lazy import inside a function is read, and each kind of fault is named."""
     f = tmp_path / "probe.py"
-    f.write_text("def f():\n    from deploy.launcher import main\n    import agent.core\n")
+    f.write_text("def f():\n    from mavswarm.deploy.launcher import main\n    import mavswarm.agent.core\n    import world.sim\n")
     found = imports(f)
-    assert ("deploy.launcher", 2) in found and ("agent.core", 3) in found
-    assert layer("deploy.launcher") > layer("world.sim") and layer("agent.core") == layer("world.sim") == 3
+    assert ("mavswarm.deploy.launcher", 2) in found and ("mavswarm.agent.core", 3) in found and ("world.sim", 4) in found
+    assert layer("mavswarm.deploy.launcher") > layer("mavswarm.world.sim")
+    assert layer("mavswarm.agent.core") == layer("mavswarm.world.sim") == 3
+    assert package("mavswarm.agent.core") != package("mavswarm.world.sim")
+    assert layer("world.sim") < 0  # a bare folder name is outside the namespace

@@ -6,8 +6,8 @@ import time
 
 import pytest
 
+from mavswarm.wire.mavlink import mav2, mavutil
 from tests.conftest import free_udp_port, start_router
-from wire.mavlink import mav2, mavutil
 
 
 def start_world(procs, namespace, flavour, port, *extra):

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from deploy.harness import fly
+from mavswarm.deploy.harness import fly
 from mavswarm.scenario import ObstacleConfig, load
 
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from mavswarm.wire import codec, keys, pb, zconf
 from tests.conftest import MAVSWARM, ROOT, fly, free_port, leftover, newest, run_cli, start_router
-from wire import codec, keys, pb, zconf
 
 
 def test_run_four_agents_lockstep(tmp_path, namespace):
@@ -456,7 +456,7 @@ def test_the_end_of_a_run_is_the_worlds_not_who_exits_first():
     """The order processes leave in at the end (injected): once the world finished the run, a process that
     exited 0 left with it (agents follow the world's token, which can go before its last events arrive); a
     crash or kill is a failure whenever it came; before the end every exit is."""
-    from deploy.launcher import real_deaths, vehicle_lines
+    from mavswarm.deploy.launcher import real_deaths, vehicle_lines
 
     died = {"agent3": (49.7, 0), "agent5": (12.0, -9), "recorder": (49.9, 0)}
     assert real_deaths(died, finished=True) == {"agent5": (12.0, -9)}

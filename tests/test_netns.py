@@ -22,9 +22,9 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from recorder.mcap_writer import parse_counts
+from mavswarm.recorder.mcap_writer import parse_counts
+from mavswarm.wire.gen.mavswarm.v1 import messages_pb2 as pb
 from tests.conftest import ROOT, Procs, run_cli
-from wire.gen.mavswarm.v1 import messages_pb2 as pb
 
 
 def _subnet(tag: str) -> str:

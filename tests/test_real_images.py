@@ -23,7 +23,7 @@ import pytest
 from conftest import run_cli
 
 from mavswarm.camera import CameraModel
-from perception.detector import DetectorParams, PatternDetector
+from mavswarm.perception.detector import DetectorParams, PatternDetector
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("MAVSWARM_WHYCON_REAL", ROOT.parent / "shared" / "data" / "whycon-real"))

@@ -20,13 +20,13 @@ from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from deploy.launcher import MEMORY_KEYS
-from recorder.mcap_writer import RunWriter, parse_counts
-from recorder.node import EXIT_CUT
-from recorder.reading import Recording, recording_paths
-from recorder.recover import RecoverError, recover
+from mavswarm.deploy.launcher import MEMORY_KEYS
+from mavswarm.recorder.mcap_writer import RunWriter, parse_counts
+from mavswarm.recorder.node import EXIT_CUT
+from mavswarm.recorder.reading import Recording, recording_paths
+from mavswarm.recorder.recover import RecoverError, recover
+from mavswarm.wire import codec, pb, zconf
 from tests.conftest import ROOT, leftover, run_cli, start_router
-from wire import codec, pb, zconf
 
 
 class JsonDecoderFactory(McapDecoderFactory):
@@ -444,7 +444,7 @@ def test_the_ledger_tells_gaps_late_samples_duplicates_and_restarts_apart():
     """Sequence numbers as a lossy mesh delivers them: a late duplicate never resets the count (it once made
     the next sample look like thousands lost), a late sample takes its gap back, a restarted publisher
     (numbers far behind the newest) is counted afresh."""
-    from recorder.node import Ledger
+    from mavswarm.recorder.node import Ledger
 
     led = Ledger()
     for seq in [*range(1, 101), 50, 50, *range(101, 201)]:  # two duplicates of 50

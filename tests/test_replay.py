@@ -11,9 +11,9 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from recorder.mcap_writer import RunWriter
+from mavswarm.recorder.mcap_writer import RunWriter
+from mavswarm.wire import codec, keys, pb, zconf
 from tests.conftest import run_cli, start_router
-from wire import codec, keys, pb, zconf
 
 T0 = 1_700_000_000_000_000_000  # log times: wall-clock ns, as the recorder writes them
 
@@ -252,8 +252,8 @@ class FakeClock:
 
 @pytest.mark.parametrize("rate", [1.0, 4.0])
 def test_replay_schedule_is_the_recorded_spacing_over_rate(tmp_path, rate):
-    from recorder.reading import Recording
-    from recorder.replay import Replayer
+    from mavswarm.recorder.reading import Recording
+    from mavswarm.recorder.replay import Replayer
 
     path = tmp_path / "rec.mcap"
     rec = make_recording(path, "ns")
@@ -276,8 +276,8 @@ def test_replay_schedule_is_the_recorded_spacing_over_rate(tmp_path, rate):
 def test_replay_schedule_catches_up_after_stalls_without_drifting(tmp_path):
     """A machine that oversleeps by up to 30 ms: no message goes early, none later than the worst stall,
     and the order holds (lateness never accumulates)."""
-    from recorder.reading import Recording
-    from recorder.replay import Replayer
+    from mavswarm.recorder.reading import Recording
+    from mavswarm.recorder.replay import Replayer
 
     path = tmp_path / "rec.mcap"
     rec = make_recording(path, "ns")
@@ -294,8 +294,8 @@ def test_replay_clock_never_runs_ahead_of_the_playback(tmp_path):
     """At rate 10 with a 200 Hz clock on a machine that oversleeps by up to 30 ms (300 ms of recording):
     every clock tick says at most the time of the next message still to be played — the player never
     claims to be further than it is (CI once saw a tick 135 ms past the recording's last message)."""
-    from recorder.reading import Recording
-    from recorder.replay import Replayer
+    from mavswarm.recorder.reading import Recording
+    from mavswarm.recorder.replay import Replayer
 
     path = tmp_path / "rec.mcap"
     rec = make_recording(path, "ns")

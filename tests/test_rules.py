@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent import rules
-from agent.rules import RuleParams
+from mavswarm.agent import rules
+from mavswarm.agent.rules import RuleParams
 
 P = RuleParams()
 LITERAL = dataclasses.replace(P, n_ref=0.0, d_close=0.0, goal_arrival_radius=0.0, saturation="uniform")
@@ -139,8 +139,8 @@ def test_compiled_swarm_force_matches_the_numpy_rules(seed, saturation, obstacle
     target, a flight direction and obstacles, and with H parallel to F_io."""
     import dataclasses
 
-    from agent import kernel
-    from agent.core import kernel_params
+    from mavswarm.agent import kernel
+    from mavswarm.agent.core import kernel_params
 
     rng = np.random.default_rng(seed)
     p = dataclasses.replace(RuleParams(), saturation=saturation, obstacle_rule=obstacle_rule)

@@ -6,8 +6,8 @@ import re
 import pytest
 from mcap.reader import make_reader
 
-from deploy.launcher import MEMORY_KEYS
-from recorder.mcap_writer import parse_counts
+from mavswarm.deploy.launcher import MEMORY_KEYS
+from mavswarm.recorder.mcap_writer import parse_counts
 from tests.conftest import run_cli
 
 pytestmark = pytest.mark.slow
@@ -125,11 +125,11 @@ def test_exp4_on_mavlink_vehicles_through_hostile_traffic(tmp_path, flavour):
     import numpy as np
     import zenoh
 
-    from deploy.launcher import free_udp_ports
+    from mavswarm.deploy.launcher import free_udp_ports
+    from mavswarm.wire import pb, zconf
+    from mavswarm.wire.mavlink import mav2
     from tests.conftest import ROOT, free_port
     from tests.test_vehicle_bridge import hostile_datagrams
-    from wire import pb, zconf
-    from wire.mavlink import mav2
 
     port = free_udp_ports(10)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -204,7 +204,7 @@ def test_exp4_on_mavlink_vehicles_over_a_lossy_slow_autopilot_link(tmp_path, fla
     import subprocess
     import sys
 
-    from deploy.launcher import free_udp_ports
+    from mavswarm.deploy.launcher import free_udp_ports
     from tests.conftest import ROOT
 
     out = tmp_path / flavour

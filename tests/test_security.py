@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from deploy import pki
+from mavswarm.deploy import pki
 from tests.conftest import free_port, run_cli, start_router
 
 WAIT_S = 20.0  # the longest a message that must arrive may take (a loaded 2-core machine)
@@ -284,7 +284,7 @@ def test_a_unit_reads_its_key_from_systemds_credentials_not_the_host_folder(depl
     """The rendered units hand each process its own key through LoadCredential (a copy in
     $CREDENTIALS_DIRECTORY only its user reads): with the key gone from the host folder, agent 0's own
     config still connects, with the copies, and receives its sensors."""
-    from wire import zconf
+    from mavswarm.wire import zconf
 
     d, ns = deployment, deployment.ns
     creds = tmp_path / "credentials"
@@ -307,7 +307,7 @@ def test_the_routers_log_condenses_decisions_and_names_who_was_denied():
     and passes Zenoh's warnings through. Driven with lines as Zenoh 1.10 writes them, on an injected clock."""
     import io
 
-    from deploy.router import LogCondenser
+    from mavswarm.deploy.router import LogCondenser
 
     t = [0.0]
     out = io.StringIO()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mavswarm.env import Obstacles
-from world.sensors import SensorModel, SensorParams
+from mavswarm.world.sensors import SensorModel, SensorParams
 
 NOISELESS = SensorParams(sigma_a_px=0.0, sigma_bearing_px=0.0, dropout=0.0)
 I3 = np.eye(3)
@@ -156,7 +156,7 @@ def _occluded_reference(L, r, mask, radius):
 
 @pytest.mark.parametrize("layout", ["block", "random", "line"])
 def test_compiled_occlusion_equals_the_tensor_test(layout):
-    from world import kernel
+    from mavswarm.world import kernel
 
     rng = np.random.default_rng(5)
     if layout == "block":  # a dense crowd: most candidates hidden behind the first shell

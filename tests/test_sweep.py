@@ -9,7 +9,7 @@ import tomllib
 
 import pytest
 
-from deploy.sweep import SweepError, parse_seeds, parse_sets, points
+from mavswarm.deploy.sweep import SweepError, parse_seeds, parse_sets, points
 from mavswarm.scenario import BUILTIN, ScenarioError, dumps, load, parse, parse_setting, with_settings
 from tests.conftest import run_cli
 

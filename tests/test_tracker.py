@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from agent.tracker import BatchedBank, FilterpyBank, Tracker, TrackerParams, cv_model, los_covariance
+from mavswarm.agent.tracker import BatchedBank, FilterpyBank, Tracker, TrackerParams, cv_model, los_covariance
 from mavswarm.params import SensorParams
 
 CAM = SensorParams()
@@ -149,7 +149,7 @@ def test_unknown_backend_is_refused():
 
 
 def test_target_filter_gives_vector_and_rate():
-    from agent.tracker import TargetFilter
+    from mavswarm.agent.tracker import TargetFilter
 
     rng = np.random.default_rng(2)
     f = TargetFilter(sigma=0.02)
@@ -170,7 +170,7 @@ def test_target_filter_gives_vector_and_rate():
 
 
 def test_compiled_gating_matches_numpy():
-    from agent import kernel
+    from mavswarm.agent import kernel
 
     rng = np.random.default_rng(3)
     x = rng.normal(scale=3.0, size=(7, 6))
@@ -209,11 +209,11 @@ def test_duplicate_tracks_are_merged_keeping_the_stronger():
 def test_warm_up_compiles_what_the_agent_runs():
     """After warm_up() an agent's frames (and the world's ticks) need no further compilation (else every agent process
     would compile on its first frame, at the same time as the others, and stall the first lockstep tick)."""
-    from agent import kernel
-    from agent.node import make_agent
+    from mavswarm.agent import kernel
+    from mavswarm.agent.node import make_agent
     from mavswarm.scenario import load
-    from world import kernel as world_kernel
-    from world.sim import WorldSim
+    from mavswarm.world import kernel as world_kernel
+    from mavswarm.world.sim import WorldSim
 
     kernel.warm_up()
     world_kernel.warm_up()
@@ -223,8 +223,8 @@ def test_warm_up_compiles_what_the_agent_runs():
     sc = load("exp3")
     sim = WorldSim(sc)
     agents = [make_agent(sc) for _ in range(sim.n)]
-    from agent.node import sensor_input
-    from world.node import sensor_message
+    from mavswarm.agent.node import sensor_input
+    from mavswarm.world.node import sensor_message
 
     for _ in range(20):
         for a, s in zip(agents, sim.sense()):

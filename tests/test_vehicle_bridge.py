@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from mavswarm.scenario import load
+from mavswarm.vehicle.bridge import Bridge, BridgeConfig, BridgeError
+from mavswarm.vehicle.link import LinkInput, drain
+from mavswarm.wire import frames, pb
+from mavswarm.wire.mavlink import ARDUPILOT, PX4, PX4_HOLD, PX4_OFFBOARD, PX4_POSCTL, mav2, mavutil
+from mavswarm.world.sim import WorldSim
+from mavswarm.world.sitl import MavlinkFleet
 from tests.conftest import free_udp_port
-from vehicle.bridge import Bridge, BridgeConfig, BridgeError
-from vehicle.link import LinkInput, drain
-from wire import frames, pb
-from wire.mavlink import ARDUPILOT, PX4, PX4_HOLD, PX4_OFFBOARD, PX4_POSCTL, mav2, mavutil
-from world.sim import WorldSim
-from world.sitl import MavlinkFleet
 
 
 class Harness:
@@ -508,7 +508,7 @@ def test_sensor_frame_from_attitude_and_position_when_there_is_no_odometry(ardup
 def test_no_arm_waits_for_the_pilot_then_flies():
     """--no-arm: the bridge arms nothing; a pilot arms, takes off and switches to OFFBOARD (possible because
     the bridge streams hold setpoints meanwhile); from then on the agent flies the vehicle."""
-    from wire.mavlink import PX4_OFFBOARD
+    from mavswarm.wire.mavlink import PX4_OFFBOARD
 
     h = Harness(PX4, arm=False)
     try:
@@ -576,8 +576,8 @@ def test_own_camera_frames_carry_the_detectors_neighbours_at_the_autopilots_cloc
     """--camera SOURCE: a rendered image of a neighbour's cube in front of the MAV goes through the detector;
     the SensorFrame carries its centre in the body frame, stamped in the autopilot's clock at capture."""
     from mavswarm.camera import CameraModel
-    from vehicle.camera import CameraConfig, CameraSource
-    from world.render import CameraRenderer, Look, body_panels
+    from mavswarm.vehicle.camera import CameraConfig, CameraSource
+    from mavswarm.world.render import CameraRenderer, Look, body_panels
 
     h = Harness(PX4, camera="/dev/video0")
     try:

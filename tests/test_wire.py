@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-from wire import codec, keys, pb, viz
+from mavswarm.wire import codec, keys, pb, viz
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,7 +36,7 @@ def test_sensor_frame_round_trip():
 
 
 def test_sensor_input_unpacks_frames_and_refuses_bad_packing():
-    from agent.node import sensor_input
+    from mavswarm.agent.node import sensor_input
 
     msg = sensor_frame()
     f = sensor_input(msg)
@@ -168,7 +168,7 @@ def test_inbox_never_loses_a_wake_up():
     saw its agent's setpoints again.)"""
     import select
 
-    from wire.channel import Inbox
+    from mavswarm.wire.channel import Inbox
 
     switch = sys.getswitchinterval()
     sys.setswitchinterval(1e-6)  # hand the GIL over as often as possible, to interleave the threads finely
@@ -200,7 +200,7 @@ def test_inbox_serves_several_subscriptions_in_the_polling_thread():
     in arrival order; a full inbox drops its oldest and counts it."""
     import select
 
-    from wire.channel import Inbox
+    from mavswarm.wire.channel import Inbox
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')

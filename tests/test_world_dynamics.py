@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from world.autopilot import AutopilotParams, AutopilotState, control, reference_step
-from world.vehicle import G, Mixer, VehicleParams, VehicleState, allocate, expm_so3, hat, step
+from mavswarm.world.autopilot import AutopilotParams, AutopilotState, control, reference_step
+from mavswarm.world.vehicle import G, Mixer, VehicleParams, VehicleState, allocate, expm_so3, hat, step
 
 VP = VehicleParams()
 MX = Mixer.for_params(VP)
@@ -121,7 +121,7 @@ def test_compiled_physics_matches_the_numpy_reference(motor_tau):
     import dataclasses
 
     from mavswarm.scenario import load
-    from world.sim import WorldSim
+    from mavswarm.world.sim import WorldSim
 
     sc = load("exp4")
     sc = dataclasses.replace(sc, vehicle=dataclasses.replace(sc.vehicle, motor_tau=motor_tau))
@@ -147,7 +147,7 @@ def test_a_holding_vehicle_flies_again_only_after_setpoints_without_a_break():
     """Setpoint loss (0.5 s) -> hold. Setpoints again, but one refused as too late every 0.3 s (a lossy, slow
     link): it keeps holding. Then an unbroken second of them: it flies. Sim time only."""
     from mavswarm.scenario import load
-    from world.sim import WorldSim
+    from mavswarm.world.sim import WorldSim
 
     sim = WorldSim(load("exp4"))
     ap = sim.scenario.autopilot
@@ -198,7 +198,7 @@ def test_realtime_schedule_catches_up_jitter_and_slips_past_a_stall():
     """world.node.FrameSchedule on an injected clock: frames are due every dt from the start; a lag up to
     max_lag is caught up (frames due at once until the world is on time again), a longer one is not — the
     schedule slips by it and says so, so no burst of simulated time follows a stall."""
-    from world.node import FrameSchedule
+    from mavswarm.world.node import FrameSchedule
 
     clock = _FakeClock()
     s = FrameSchedule(0.1, max_lag=0.25, clock=clock)

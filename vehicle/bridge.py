@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from wire import frames, pb
-from wire.mavlink import ACCEL_ONLY, MULTICOPTERS, POSITION_ONLY, Flavour, flavour_of_autopilot, mav2, mode_name
+from mavswarm.wire import frames, pb
+from mavswarm.wire.mavlink import ACCEL_ONLY, MULTICOPTERS, POSITION_ONLY, Flavour, flavour_of_autopilot, mav2, mode_name
 
 log = logging.getLogger("mavswarm.vehicle")
 

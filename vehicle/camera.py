@@ -17,8 +17,8 @@ import cv2
 import numpy as np
 
 from mavswarm.camera import CameraModel, open_video, rig_bases
-from perception.detector import DetectorParams
-from perception.vision import RigDetector
+from mavswarm.perception.detector import DetectorParams
+from mavswarm.perception.vision import RigDetector
 
 
 class CameraError(ValueError):

@@ -24,7 +24,7 @@ import time
 
 from pymavlink import mavutil
 
-from wire.mavlink import mav2
+from mavswarm.wire.mavlink import mav2
 
 UDP_MAX = 65535
 

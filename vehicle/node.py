@@ -20,11 +20,11 @@ from pathlib import Path
 
 import zenoh
 
-from vehicle.bridge import Bridge, BridgeConfig, BridgeError
-from vehicle.link import LinkInput, drain
-from wire import codec, keys, pb
-from wire.channel import Inbox
-from wire.mavlink import SigningKeyError, load_signing_key, mav2, mavutil, pymavlink_device
+from mavswarm.vehicle.bridge import Bridge, BridgeConfig, BridgeError
+from mavswarm.vehicle.link import LinkInput, drain
+from mavswarm.wire import codec, keys, pb
+from mavswarm.wire.channel import Inbox
+from mavswarm.wire.mavlink import SigningKeyError, load_signing_key, mav2, mavutil, pymavlink_device
 
 log = logging.getLogger("mavswarm.vehicle")
 STATUS_PERIOD_S = 0.5  # [s] VehicleStatus
@@ -146,7 +146,7 @@ class BridgeNode:
                                                         self.inbox.callback(self._guard(self.on_detections))))
         self.camera = None
         if camera is not None:
-            from vehicle.camera import CameraSource
+            from mavswarm.vehicle.camera import CameraSource
 
             self.camera = CameraSource(camera, self._guard(lambda nb, t: self.bridge.on_camera(nb, t, time.monotonic())))
             self.camera.start()  # a source that cannot be opened fails here, before the link is read
@@ -257,7 +257,7 @@ class BridgeNode:
 
 
 def main(conf: zenoh.Config, cfg: BridgeConfig, url: str, ns: str, signing_key: Path | None, camera=None) -> int:
-    from vehicle.camera import CameraError, open_capture
+    from mavswarm.vehicle.camera import CameraError, open_capture
 
     if camera is not None:
         try:  # before anything else is opened: a camera that cannot be read is the first thing to say

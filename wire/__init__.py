@@ -1,5 +1,5 @@
 """The shared wire contract: protobuf messages, Zenoh key expressions, encoding and QoS helpers."""
 
-from wire.gen.mavswarm.v1 import messages_pb2 as pb
+from mavswarm.wire.gen.mavswarm.v1 import messages_pb2 as pb
 
 __all__ = ["pb"]

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavswarm.params import AutopilotParams
-from world.vehicle import E3, G, Mixer, VehicleParams, VehicleState, allocate, cross, gyroscopic
+from mavswarm.world.vehicle import E3, G, Mixer, VehicleParams, VehicleState, allocate, cross, gyroscopic
 
 
 @dataclass

@@ -305,8 +305,8 @@ def in_view(b: np.ndarray, bases: np.ndarray, tan_half: float) -> np.ndarray:
 
 def warm_up() -> None:
     """Compile (or load from the cache) ``advance`` with the types the world uses, before the run starts."""
-    from world.autopilot import AutopilotParams
-    from world.vehicle import G, Mixer, VehicleParams
+    from mavswarm.world.autopilot import AutopilotParams
+    from mavswarm.world.vehicle import G, Mixer, VehicleParams
 
     vp, app = VehicleParams(), AutopilotParams()
     mixer = Mixer.for_params(vp)

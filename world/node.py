@@ -27,10 +27,10 @@ from scipy.spatial.transform import Rotation
 
 from mavswarm.console import say
 from mavswarm.scenario import Scenario
-from wire import codec, keys, pb, viz
-from wire.channel import Pump, drain, fifo
-from world import kernel
-from world.sim import AgentSensors, Contact, WorldSim
+from mavswarm.wire import codec, keys, pb, viz
+from mavswarm.wire.channel import Pump, drain, fifo
+from mavswarm.world import kernel
+from mavswarm.world.sim import AgentSensors, Contact, WorldSim
 
 log = logging.getLogger("mavswarm.world")
 WAKE_S = 0.05  # [s] lockstep: longest wait for a setpoint before liveliness and re-sends are looked at
@@ -200,7 +200,7 @@ class WorldNode:
         if self.sim.images_mode:
             # each camera's optical frame in the body frame: columns = its axes, i.e. the rig basis transposed
             self.camera_q = Rotation.from_matrix(np.swapaxes(self.sim.rig.bases, 1, 2)).as_quat()
-            from perception import images
+            from mavswarm.perception import images
 
             se = scenario.sensors
             ncam = len(se.camera_axes)
@@ -373,7 +373,7 @@ class WorldNode:
     def _publish_images(self, active: np.ndarray) -> dict[int, list]:
         """Image mode: render, encode and put every camera image of the active agents (before their frames,
         which they answer once the images of the same stamp are in); calibrations once a second."""
-        from perception import images
+        from mavswarm.perception import images
 
         sim, se = self.sim, self.sc.sensors
         stamp = sim.stamp_ns
@@ -537,8 +537,8 @@ class WorldNode:
     def _mavlink_loop(self, n_ticks: int) -> None:
         """Realtime with the fleet's MAVLink: commands in, the firmwares' control, physics, telemetry out
         (before the camera detections of the same instant, so a bridge has the state they belong to)."""
-        from wire.mavlink import flavour
-        from world.sitl import MavlinkFleet
+        from mavswarm.wire.mavlink import flavour
+        from mavswarm.world.sitl import MavlinkFleet
 
         opt = self.mavlink
         fleet = self.fleet = MavlinkFleet(self.sc, flavour(opt.flavour), opt.host, opt.remote_base, opt.signing_key)

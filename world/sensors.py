@@ -31,7 +31,7 @@ class SensorModel:
 
     def in_view(self, b_body: np.ndarray) -> np.ndarray:
         """(M,) bool: which body-frame bearings (M, 3) fall inside at least one camera's field of view."""
-        from world import kernel
+        from mavswarm.world import kernel
 
         return kernel.in_view(np.ascontiguousarray(b_body, dtype=float).reshape(-1, 3), self.bases, self.tan_half)
 
@@ -47,7 +47,7 @@ class SensorModel:
         """
         from scipy.spatial import cKDTree  # here: whoever reads a scenario (a vehicle bridge) needs no scipy
 
-        from world import kernel
+        from mavswarm.world import kernel
 
         p = self.params
         n = x.shape[0]

@@ -14,10 +14,10 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
-from world import kernel
-from world.autopilot import AutopilotState, control, reference_step
-from world.sensors import SensorModel
-from world.vehicle import G, Mixer, VehicleState, step, yaw_matrices
+from mavswarm.world import kernel
+from mavswarm.world.autopilot import AutopilotState, control, reference_step
+from mavswarm.world.sensors import SensorModel
+from mavswarm.world.vehicle import G, Mixer, VehicleState, step, yaw_matrices
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ class WorldSim:
         self.images_mode = sc.sensors.mode == "images"
         self.rig = None
         if self.images_mode:
-            from world.render import RigRenderer
+            from mavswarm.world.render import RigRenderer
 
             self.rig = RigRenderer(sc.sensors, sc.run.seed)
         self.obstacles = sc.obstacle_set()

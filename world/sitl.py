@@ -24,8 +24,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
-from wire import frames
-from wire.mavlink import (
+from mavswarm.wire import frames
+from mavswarm.wire.mavlink import (
     AP_BRAKE,
     AP_GUIDED,
     AP_LAND,
