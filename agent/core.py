@@ -12,8 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavswarm.agent import kernel
-from mavswarm.agent.rules import Forces, RuleParams, flight_direction
+from mavswarm.agent.rules import Forces, RuleParams, Rules, evaluate, flight_direction
 from mavswarm.agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
 from mavswarm.params import SensorParams
 
@@ -26,13 +25,6 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
     ])
-
-
-def kernel_params(p: RuleParams) -> np.ndarray:
-    """RuleParams as the parameter vector of ``agent.kernel.swarm_force``."""
-    return np.array([p.a, p.b, p.c, p.Kd, p.Dd, p.Lr, p.Kg, p.Dg, p.ao, p.bo, p.Ko, p.Do, p.a_max,
-                     p.goal_arrival_radius, p.n_ref, p.d_close, 1.0 if p.obstacle_rule == "relative" else 0.0,
-                     p.obstacle_radial, p.min_speed, 1.0 if p.keep_clear else 0.0], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -77,7 +69,7 @@ class SwarmAgent:
                              min_sigma=max(cam.obstacle_sigma, 1e-3), backend=backend)
         self.obstacles = Tracker(obst, 0.0, 0.0)  # no range-dependent part
         self.target = TargetFilter(sigma=max(cam.target_sigma, 1e-3))
-        self._rule_prm = kernel_params(self.rules)
+        self._rules = Rules.of(self.rules)
 
     def step(self, s: SensorInput) -> AgentOutput:
         dt = 0.0 if self.t_last is None else max(s.t - self.t_last, 0.0)
@@ -111,11 +103,7 @@ class SwarmAgent:
         # 4. eqs. (2)-(11)
         H = flight_direction(v, self.H_prev, self.rules)
         self.H_prev = H
-        none = np.zeros(3)
-        f = kernel.swarm_force(L, dL, L_ig is not None, none if L_ig is None else L_ig, none if dL_ig is None else dL_ig,
-                               L_oi, dL_oi, ob_view.extra, H is not None, none if H is None else H, self._rule_prm,
-                               self.rules.saturation == "prioritized", np.ascontiguousarray(v, dtype=np.float64))
-        forces = Forces(f[0], f[1], f[2], f[3], f[4])
+        forces = evaluate(L, dL, L_ig, dL_ig, L_oi, dL_oi, ob_view.extra, H, v, self._rules)
         tentative = len(self.neighbours) - len(nb_view.ids)
         return AgentOutput(forces.accel, forces, nb_view, tentative)
 

@@ -1,7 +1,11 @@
-"""The swarm rules of Saska, Vakula, Preucil (ICRA 2014), eqs. (2)-(11), as pure functions.
+"""The swarm rules of Saska, Vakula, Preucil (ICRA 2014), eqs. (2)-(11): one compiled function per equation.
 
-All vectors are in the MAV's local level frame (its own frame's axes, origin at the MAV), shapes noted.
-Ambiguities of the paper resolved as in DESIGN.md section 6:
+Each function carries its equation above it; ``swarm_force`` composes them into the per-frame kernel the agent
+runs. Changing a rule is changing its one function here. The parameters reach every function as ``p``, a
+``Rules`` record (``p.Lr``), made from the scenario's ``RuleParams`` by ``Rules.of``.
+
+All vectors are in the MAV's local level frame (its own frame's axes, origin at the MAV); a vector of three is
+an array (3,) or a tuple of three floats. Ambiguities of the paper resolved as in DESIGN.md section 6:
 - L_oi points from the obstacle to the MAV; Psi_io is the angle between the flight direction and the
   direction towards the obstacle, so delta = 2 flying straight at it, 1 passing, 0 flying away.
 - d_oi is the clearance to the obstacle's surface, not the distance to its centre.
@@ -10,11 +14,47 @@ Ambiguities of the paper resolved as in DESIGN.md section 6:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from mavswarm.params import RuleParams
+
+
+class Rules(NamedTuple):
+    """RuleParams as the compiled rules read them (see mavswarm.params.RuleParams for each field's meaning)."""
+
+    a: float
+    b: float
+    c: float
+    Kd: float
+    Dd: float
+    Lr: float
+    Kg: float
+    Dg: float
+    ao: float
+    bo: float
+    Ko: float
+    Do: float
+    a_max: float
+    min_speed: float
+    goal_arrival_radius: float
+    n_ref: float
+    d_close: float
+    keep_clear: bool
+    relative: bool  # obstacle_rule == "relative"
+    obstacle_radial: float
+    prioritized: bool  # saturation == "prioritized"
+
+    @classmethod
+    def of(cls, p: RuleParams) -> Rules:
+        return cls(float(p.a), float(p.b), float(p.c), float(p.Kd), float(p.Dd), float(p.Lr), float(p.Kg), float(p.Dg),
+                   float(p.ao), float(p.bo), float(p.Ko), float(p.Do), float(p.a_max), float(p.min_speed),
+                   float(p.goal_arrival_radius), float(p.n_ref), float(p.d_close), bool(p.keep_clear),
+                   p.obstacle_rule == "relative", float(p.obstacle_radial), p.saturation == "prioritized")
 
 
 @dataclass(frozen=True)
@@ -25,189 +65,255 @@ class Forces:
     f_swarm: np.ndarray  # (3,) eq (11)
     accel: np.ndarray  # (3,) saturated setpoint
 
+    @classmethod
+    def of(cls, rows: np.ndarray) -> Forces:
+        """From ``swarm_force``'s (5, 3) rows."""
+        return cls(rows[0], rows[1], rows[2], rows[3], rows[4])
 
-def weight(dist: np.ndarray, p: RuleParams) -> np.ndarray:
-    """Eq. (4): e_ij = 1/(exp(a|L| - b) + c) + 1/(exp(0.5 a |L| - b) + c), |L| in metres."""
-    return 1.0 / (np.exp(p.a * dist - p.b) + p.c) + 1.0 / (np.exp(0.5 * p.a * dist - p.b) + p.c)
+
+@njit(cache=True)
+def norm(a0, a1, a2):
+    return math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
 
 
-def pair_forces(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> np.ndarray:
-    """Eqs. (3)-(4) per neighbour: e_ij [Kd (|L_ij| - Lr) L_ij + Dd dL_ij/dt]; L, dL (M, 3) -> (M, 3)."""
-    dist = np.linalg.norm(L, axis=1)
+# Eq. (4): e_ij = 1 / (exp(a |L_ij| - b) + c) + 1 / (exp(0.5 a |L_ij| - b) + c), |L_ij| in metres: the weight that
+# emulates the camera's range (peak 3.23 at contact, below 1 % of it beyond 3 m with the paper's a, b, c).
+@njit(cache=True)
+def weight(dist, p):
+    return 1.0 / (math.exp(p.a * dist - p.b) + p.c) + 1.0 / (math.exp(0.5 * p.a * dist - p.b) + p.c)
+
+
+# Eq. (3), weighted by eq. (4): e_ij F_ij = e_ij [Kd (|L_ij| - Lr) L_ij + Dd dL_ij/dt], one neighbour's spring and
+# damper; L, dL (3,), dist = |L|.
+@njit(cache=True)
+def pair_force(L, dL, dist, p):
     e = weight(dist, p)
-    return e[:, None] * (p.Kd * (dist - p.Lr)[:, None] * L + p.Dd * dL)
+    return (e * (p.Kd * (dist - p.Lr) * L[0] + p.Dd * dL[0]),
+            e * (p.Kd * (dist - p.Lr) * L[1] + p.Dd * dL[1]),
+            e * (p.Kd * (dist - p.Lr) * L[2] + p.Dd * dL[2]))
 
 
-def individual_parts(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (2) split in two: (close, rest), both (3,).
-
-    ``close`` sums the neighbours nearer than ``d_close`` at full strength. ``rest`` sums the others, scaled
-    by min(1, n_ref / M) when the MAV tracks M > n_ref neighbours: eq. (2) sums over every neighbour, so
-    its stiffness and damping grow with the crowd (Dd * sum e_ij ~ 75 1/s in a 27-MAV block) far past what
-    a 30 Hz camera loop and a real vehicle's response can close stably. With few neighbours, or n_ref = 0,
-    and d_close = 0, this is eq. (2) exactly.
-    """
-    if L.shape[0] == 0:
-        return np.zeros(3), np.zeros(3)
-    dist = np.linalg.norm(L, axis=1)
-    F = pair_forces(L, dL, p)
-    near = dist < p.d_close
-    close = F[near].sum(axis=0)
-    rest = F[~near].sum(axis=0)
+# Eq. (2): F_ind = sum_j e_ij F_ij over the M neighbours, L, dL (M, 3), split in two: (close, rest). ``close``
+# sums the neighbours nearer than d_close at full strength; ``rest`` the others, scaled by min(1, n_ref / M): eq.
+# (2) sums over every neighbour, so its stiffness and damping grow with the crowd (Dd sum e_ij ~ 75 1/s in a
+# 27-MAV block) far past what a 30 Hz camera loop and a real vehicle's response close stably. With n_ref = 0 and
+# d_close = 0 this is eq. (2) exactly, in ``rest``.
+@njit(cache=True)
+def individual(L, dL, p):
+    close = np.zeros(3)
+    rest = np.zeros(3)
     m = L.shape[0]
+    for j in range(m):
+        dist = norm(L[j, 0], L[j, 1], L[j, 2])
+        f = pair_force(L[j], dL[j], dist, p)
+        part = close if dist < p.d_close else rest
+        for k in range(3):
+            part[k] += f[k]
     if p.n_ref > 0 and m > p.n_ref:
-        rest = rest * (p.n_ref / m)
+        for k in range(3):
+            rest[k] *= p.n_ref / m
     return close, rest
 
 
-def f_individual(L: np.ndarray, dL: np.ndarray, p: RuleParams) -> np.ndarray:
-    """Eq. (2): F_ind = sum_j e_ij F_ij (see ``individual_parts`` for the crowd scaling); (M, 3) -> (3,)."""
-    close, rest = individual_parts(L, dL, p)
-    return close + rest
-
-
-def f_goal(L_ig: np.ndarray | None, dL_ig: np.ndarray | None, p: RuleParams) -> np.ndarray:
-    """Eq. (5): Kg L_ig/|L_ig| + Dg dL_ig/dt; zero without a target.
-
-    With ``goal_arrival_radius`` R > 0 the pull is Kg L_ig / max(|L_ig|, R) (Reynolds' "arrival"): the
-    same as eq. (5) farther than R, falling linearly to zero at the goal, so a swarm that has arrived is not
-    squeezed onto the goal point by a constant pull on every MAV.
-    """
-    if L_ig is None:
-        return np.zeros(3)
-    n = float(np.linalg.norm(L_ig))
-    scale = max(n, p.goal_arrival_radius)
-    pull = L_ig / scale if scale > 1e-9 else np.zeros(3)
-    return p.Kg * pull + p.Dg * (dL_ig if dL_ig is not None else 0.0)
-
-
-def obstacle_delta(H_i: np.ndarray, L_oi: np.ndarray) -> np.ndarray:
-    """Eq. (8): delta = 1 + cos(Psi_io), Psi_io between H_i (3,) and the direction towards each obstacle.
-
-    L_oi (K, 3) points from obstacle to MAV, so the direction towards the obstacle is -L_oi.
-    """
-    n = np.linalg.norm(L_oi, axis=1)
-    towards = -L_oi / np.maximum(n, 1e-12)[:, None]
-    return 1.0 + towards @ H_i
-
-
-def lateral_push(H_i: np.ndarray, F_io: np.ndarray) -> np.ndarray:
-    """Eq. (9): unit H_oi = (H_i x F_io) x H_i per obstacle (K, 3); F_io's direction where H_i || F_io."""
-    H = np.cross(np.cross(H_i[None, :], F_io), H_i[None, :])
-    nH = np.linalg.norm(H, axis=1)
-    nF = np.linalg.norm(F_io, axis=1)
-    parallel = nH <= 1e-6 * np.maximum(nF, 1e-12)
-    out = np.where(parallel[:, None], F_io / np.maximum(nF, 1e-12)[:, None], H / np.maximum(nH, 1e-12)[:, None])
-    out[nF <= 1e-12] = 0.0
+# Eq. (5): F_goal = Kg L_ig / |L_ig| + Dg dL_ig/dt, zero without a target. With goal_arrival_radius R > 0 the pull
+# is Kg L_ig / max(|L_ig|, R) (Reynolds' "arrival"): eq. (5) farther than R, falling linearly to zero at the goal,
+# so a swarm that has arrived is not squeezed onto the goal point by a constant pull on every MAV.
+@njit(cache=True)
+def goal(has_goal, L_ig, dL_ig, p):
+    out = np.zeros(3)
+    if has_goal:
+        scale = max(norm(L_ig[0], L_ig[1], L_ig[2]), p.goal_arrival_radius)
+        for k in range(3):
+            out[k] = p.Kg * (L_ig[k] / scale if scale > 1e-9 else 0.0) + p.Dg * dL_ig[k]
     return out
 
 
-def f_obstacles(
-    L_oi: np.ndarray, dL_oi: np.ndarray, radius: np.ndarray, H_i: np.ndarray, p: RuleParams
-) -> np.ndarray:
-    """Eqs. (6)-(10): sum_o delta e_oi H_oi/|H_oi|.
-
-    L_oi (K, 3) obstacle centre -> MAV, dL_oi (K, 3) its rate, radius (K,), H_i (3,) unit flight direction.
-    """
-    if L_oi.shape[0] == 0:
-        return np.zeros(3)
-    d = np.linalg.norm(L_oi, axis=1) - radius  # clearance to the surface
-    e = p.bo * np.exp(p.ao * d)  # eq. (7)
-    delta = obstacle_delta(H_i, L_oi)  # eq. (8)
-    F_io = p.Ko * L_oi + p.Do * dL_oi  # eq. (10)
-    return ((delta * e)[:, None] * lateral_push(H_i, F_io)).sum(axis=0)  # eq. (6), (9)
+# Eq. (7): e_oi = bo exp(ao d_oi), d_oi the clearance to the obstacle's surface.
+@njit(cache=True)
+def obstacle_weight(clearance, p):
+    return p.bo * math.exp(p.ao * clearance)
 
 
-def _side(H: np.ndarray) -> np.ndarray:
-    """A unit vector perpendicular to H (3,), horizontal where it can be: the step aside from a head-on course."""
-    s = np.cross(H, [0.0, 0.0, 1.0])
-    if np.linalg.norm(s) < 1e-6:
-        s = np.cross(H, [1.0, 0.0, 0.0])
-    return s / np.linalg.norm(s)
+# Eq. (10): F_io = Ko L_oi + Do dL_oi/dt, L_oi from the obstacle's centre to the MAV.
+@njit(cache=True)
+def obstacle_force(L, dL, p):
+    return p.Ko * L[0] + p.Do * dL[0], p.Ko * L[1] + p.Do * dL[1], p.Ko * L[2] + p.Do * dL[2]
 
 
-def f_obstacles_relative(L_oi: np.ndarray, dL_oi: np.ndarray, radius: np.ndarray, v_i: np.ndarray, p: RuleParams) -> np.ndarray:
-    """Eqs. (6)-(10) measured against the MAV's motion relative to each obstacle (obstacle_rule = "relative").
+# Eq. (8): delta_io = 1 + cos Psi_io, Psi_io between the course H (unit) and the direction towards the obstacle,
+# -L / |L|: 2 flying straight at it, 1 passing, 0 flying away.
+@njit(cache=True)
+def heading_factor(L, H, nL):
+    return 1.0 - (L[0] * H[0] + L[1] * H[1] + L[2] * H[2]) / nL
 
-    dL_oi is the MAV's velocity relative to obstacle o, so with H_io = dL_oi / |dL_oi| in place of H_i:
-    delta (eq. 8) grows as the two close in, whichever of them moves, and H_oi (eq. 9) pushes across the
-    relative course. For a static obstacle that is the paper's rule. A moving obstacle adds a push straight
-    away from it, weighted by its speed (``obstacle_radial`` at >= 1 m/s): a hovering MAV it comes at is
-    pushed aside and back instead of not at all, and a head-on course (H_io parallel to F_io) steps aside.
-    A MAV not moving relative to the obstacle gets delta = 1 along F_io."""
+
+# Eq. (9): H_oi = (H x F_io) x H, F_io's part across the course H (unit); returned with its length.
+@njit(cache=True)
+def across(H, F):
+    c0, c1, c2 = H[1] * F[2] - H[2] * F[1], H[2] * F[0] - H[0] * F[2], H[0] * F[1] - H[1] * F[0]
+    h0, h1, h2 = c1 * H[2] - c2 * H[1], c2 * H[0] - c0 * H[2], c0 * H[1] - c1 * H[0]
+    return (h0, h1, h2), norm(h0, h1, h2)
+
+
+# Eqs. (6)-(10) for one obstacle, the paper's rule: delta_io e_io H_oi / |H_oi| with the MAV's own flight
+# direction H (unit); without one yet (hovering from the start) delta = 1 and the push is along F_io; where H is
+# parallel to F_io, H_oi is undefined and the push falls back to F_io's own direction.
+@njit(cache=True)
+def obstacle_push(L, dL, radius, has_H, H, p):
+    nL = norm(L[0], L[1], L[2])
+    e = obstacle_weight(nL - radius, p)
+    F = obstacle_force(L, dL, p)
+    nF = norm(F[0], F[1], F[2])
+    if not has_H:
+        s = e / max(nF, 1e-12)
+        return s * F[0], s * F[1], s * F[2]
+    delta = heading_factor(L, H, max(nL, 1e-12))
+    if nF <= 1e-12:
+        return 0.0, 0.0, 0.0
+    lat, n_lat = across(H, F)
+    if n_lat <= 1e-6 * max(nF, 1e-12):
+        lat, n_lat = F, nF
+    s = delta * e / max(n_lat, 1e-12)
+    return s * lat[0], s * lat[1], s * lat[2]
+
+
+# Eqs. (6)-(10) for one obstacle against the MAV's motion relative to it (obstacle_rule = "relative"): dL is the
+# MAV's velocity relative to the obstacle, and with H_io = dL / |dL| in place of H_i, delta (eq. 8) grows as the
+# two close in, whichever moves, and H_oi (eq. 9) pushes across the relative course. For a static obstacle that
+# is the paper's rule. A moving obstacle adds a push straight away from it, weighted by its speed
+# (kappa = obstacle_radial at >= 1 m/s): a hovering MAV it comes at is pushed aside and back instead of not at
+# all, and a head-on course (H_io parallel to F_io) steps aside, horizontally where it can. A MAV not moving
+# relative to the obstacle gets delta = 1 along F_io. ``v`` (3,) is the MAV's own velocity.
+@njit(cache=True)
+def obstacle_push_relative(L, dL, radius, v, p):
+    nL = max(norm(L[0], L[1], L[2]), 1e-12)
+    e = obstacle_weight(nL - radius, p)
+    F = obstacle_force(L, dL, p)
+    nF = norm(F[0], F[1], F[2])
+    kappa = p.obstacle_radial * min(1.0, norm(v[0] - dL[0], v[1] - dL[1], v[2] - dL[2]))
+    s_rel = norm(dL[0], dL[1], dL[2])
+    if s_rel >= p.min_speed:
+        H = (dL[0] / s_rel, dL[1] / s_rel, dL[2] / s_rel)
+        delta = heading_factor(L, H, nL)
+        lat, n_lat = across(H, F)
+        if n_lat <= 1e-6 * max(nF, 1e-12):
+            if kappa == 0.0:
+                lat, n_lat = F, nF
+            else:  # head-on: step aside, H x z, or H x x when H is vertical
+                s = (H[1], -H[0], 0.0)
+                if norm(s[0], s[1], s[2]) < 1e-6:
+                    s = (0.0, H[2], -H[1])
+                n_s = norm(s[0], s[1], s[2])
+                lat, n_lat = (s[0] / n_s, s[1] / n_s, s[2] / n_s), 1.0
+    else:
+        delta, lat, n_lat = 1.0, F, nF
+    if n_lat <= 1e-12:
+        lat, n_lat = (L[0], L[1], L[2]), nL
+    u0, u1, u2 = lat[0] / n_lat + kappa * L[0] / nL, lat[1] / n_lat + kappa * L[1] / nL, lat[2] / n_lat + kappa * L[2] / nL
+    nu = norm(u0, u1, u2)
+    if nu <= 1e-12:
+        return 0.0, 0.0, 0.0
+    return delta * e * u0 / nu, delta * e * u1 / nu, delta * e * u2 / nu
+
+
+# Eq. (6): F_obs = sum_o delta_io e_io H_oi / |H_oi| over the K obstacles, L_oi, dL_oi (K, 3), radius (K,).
+@njit(cache=True)
+def obstacles(L_oi, dL_oi, radius, has_H, H, v, p):
     out = np.zeros(3)
     for o in range(L_oi.shape[0]):
-        L, dL = L_oi[o], dL_oi[o]
-        nL = max(float(np.linalg.norm(L)), 1e-12)
-        e = p.bo * np.exp(p.ao * (nL - radius[o]))  # eq. (7)
-        F = p.Ko * L + p.Do * dL  # eq. (10)
-        nF = float(np.linalg.norm(F))
-        v_o = v_i - dL
-        kappa = p.obstacle_radial * min(1.0, float(np.linalg.norm(v_o)))
-        s_rel = float(np.linalg.norm(dL))
-        if s_rel >= p.min_speed:
-            H = dL / s_rel
-            delta = 1.0 - float(L @ H) / nL  # eq. (8) with the relative course
-            lat = np.cross(np.cross(H, F), H)  # eq. (9)
-            n_lat = float(np.linalg.norm(lat))
-            if n_lat <= 1e-6 * max(nF, 1e-12):
-                lat, n_lat = (F, nF) if kappa == 0.0 else (_side(H), 1.0)
+        if p.relative:
+            f = obstacle_push_relative(L_oi[o], dL_oi[o], radius[o], v, p)
         else:
-            delta, lat, n_lat = 1.0, F, nF
-        if n_lat <= 1e-12:
-            lat, n_lat = L, nL
-        u = lat / n_lat + kappa * L / nL
-        nu = float(np.linalg.norm(u))
-        if nu > 1e-12:
-            out += delta * e * u / nu
+            f = obstacle_push(L_oi[o], dL_oi[o], radius[o], has_H, H, p)
+        for k in range(3):
+            out[k] += f[k]
     return out
 
 
-def saturate(a: np.ndarray, a_max: float) -> np.ndarray:
-    n = np.linalg.norm(a)
-    return a * (a_max / n) if n > a_max else a
-
-
-def keep_clear(f: np.ndarray, L: np.ndarray, d_close: float) -> np.ndarray:
-    """``f`` (3,) without its components towards the neighbours nearer than ``d_close`` (L (M, 3), each
-    neighbour relative to the MAV), taken out one neighbour after the other, nearest first.
-
-    Eq. (3)'s spring is Kd (|L| - Lr) L: its push is largest at |L| = Lr / 2 and falls to zero at contact. A
-    neighbour that answers it (every MAV of a flying swarm) pushes back as hard, so the pair keeps apart; one
-    that does not (a MAV holding position after its agent died or lost its link) leaves the whole avoidance to
-    the other — whose goal pull and the cohesion of the swarm flying on beyond it then press it on into that
-    MAV, past the spring's peak, where the push only weakens (measured in one process: sim1 with the front
-    MAV's agent killed at 8 s, closest pair 0.047 m). Pulled no longer towards a close neighbour, the MAV is
-    stopped by eq. (3)'s damper and held off by its spring, whatever the neighbour does."""
-    if L.shape[0] == 0:
-        return f
-    dist = np.linalg.norm(L, axis=1)
-    for j in np.argsort(dist, kind="stable"):
-        if dist[j] >= d_close or dist[j] <= 1e-9:
+# Keep clear: ``f`` (3,) loses, in place, its components towards the neighbours nearer than d_close (L (M, 3)),
+# nearest first. Eq. (3)'s spring pushes hardest at |L| = Lr / 2 and not at all at contact; a neighbour that
+# answers it pushes back as hard, one that does not (a MAV holding position after its agent died or lost its
+# link) leaves the whole avoidance to the other, whose goal pull and the cohesion of the swarm beyond press it on
+# past the spring's peak into that MAV (sim1, front MAV's agent killed at 8 s: closest pair 0.047 m). Pulled no
+# longer towards a close neighbour, the MAV is stopped by eq. (3)'s damper and held off by its spring.
+@njit(cache=True)
+def keep_clear(f, L, d_close):
+    m = L.shape[0]
+    dist = np.empty(m)
+    for j in range(m):
+        dist[j] = norm(L[j, 0], L[j, 1], L[j, 2])
+    for j in np.argsort(dist, kind="mergesort"):
+        d = dist[j]
+        if d >= d_close or d <= 1e-9:
             continue
-        u = L[j] / dist[j]
-        towards = float(f @ u)
-        if towards > 0.0:
-            f = f - towards * u
+        t = (f[0] * L[j, 0] + f[1] * L[j, 1] + f[2] * L[j, 2]) / d
+        if t > 0.0:
+            for k in range(3):
+                f[k] -= t * L[j, k] / d
     return f
 
 
-def allocate(parts: tuple[np.ndarray, ...], a_max: float) -> np.ndarray:
-    """Reynolds' prioritized acceleration allocation: take the requests in order, each truncated to what is
-    left of the magnitude budget ``a_max``, so a lower-priority request never dilutes a higher one."""
-    total = np.zeros(3)
+# Eq. (11)'s setpoint, prioritized (Reynolds 1987): the requests in order, each truncated to what is left of the
+# magnitude budget a_max, so a lower priority never dilutes a higher one. parts (N, 3) in priority order.
+@njit(cache=True)
+def allocate(parts, a_max):
+    out = np.zeros(3)
     left = a_max
-    for f in parts:
-        n = float(np.linalg.norm(f))
+    for i in range(parts.shape[0]):
+        n = norm(parts[i, 0], parts[i, 1], parts[i, 2])
         if left <= 0.0:
             break
-        if n <= left:
-            total = total + f
-            left -= n
-        else:
-            total = total + f * (left / n)
-            left = 0.0
-    return total
+        s = 1.0 if n <= left else left / n
+        for k in range(3):
+            out[k] += parts[i, k] * s
+        left = left - n if n <= left else 0.0
+    return out
+
+
+# Eq. (11)'s setpoint, uniform: F_swarm scaled down to a_max when longer.
+@njit(cache=True)
+def saturate(f, a_max):
+    n = norm(f[0], f[1], f[2])
+    s = a_max / n if n > a_max else 1.0
+    return f * s
+
+
+# Eq. (11): F_swarm = F_ind + F_goal + F_obs, and the acceleration setpoint: (5, 3) rows f_ind, f_goal, f_obs,
+# f_swarm, accel. Prioritized: close neighbours, obstacles, the other neighbours, the goal; with keep_clear the
+# last two never pull towards a close neighbour.
+@njit(cache=True)
+def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, v, p):
+    close, rest = individual(L, dL, p)
+    g = goal(has_goal, L_ig, dL_ig, p)
+    obs = obstacles(L_oi, dL_oi, radius, has_H, H, v, p)
+    out = np.zeros((5, 3))
+    for k in range(3):
+        out[0, k] = close[k] + rest[k]
+        out[1, k] = g[k]
+        out[2, k] = obs[k]
+        out[3, k] = out[0, k] + g[k] + obs[k]
+    if p.prioritized:
+        if p.keep_clear:
+            keep_clear(rest, L, p.d_close)
+            keep_clear(g, L, p.d_close)
+        parts = np.empty((4, 3))
+        parts[0], parts[1], parts[2], parts[3] = close, obs, rest, g
+        out[4] = allocate(parts, p.a_max)
+    else:
+        out[4] = saturate(out[3], p.a_max)
+    return out
+
+
+def evaluate(L: np.ndarray, dL: np.ndarray, L_ig: np.ndarray | None, dL_ig: np.ndarray | None, L_oi: np.ndarray,
+             dL_oi: np.ndarray, radius: np.ndarray, H: np.ndarray | None, v: np.ndarray | None, p: Rules) -> Forces:
+    """``swarm_force`` from Python's point of view: no target or no flight direction is None (``v``, the MAV's
+    velocity, None for zero), and the five rows come back as ``Forces``."""
+    none = np.zeros(3)
+    f64 = lambda a: none if a is None else np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    rows = swarm_force(f64(L).reshape(-1, 3), f64(dL).reshape(-1, 3), L_ig is not None, f64(L_ig), f64(dL_ig),
+                       f64(L_oi).reshape(-1, 3), f64(dL_oi).reshape(-1, 3), f64(radius).reshape(-1), H is not None, f64(H),
+                       f64(v), p)
+    return Forces.of(rows)
 
 
 def flight_direction(v: np.ndarray, previous: np.ndarray | None, p: RuleParams) -> np.ndarray | None:
@@ -218,34 +324,7 @@ def flight_direction(v: np.ndarray, previous: np.ndarray | None, p: RuleParams) 
     return previous
 
 
-def swarm_force(
-    L: np.ndarray, dL: np.ndarray,
-    L_ig: np.ndarray | None, dL_ig: np.ndarray | None,
-    L_oi: np.ndarray, dL_oi: np.ndarray, radius: np.ndarray,
-    H_i: np.ndarray | None, p: RuleParams, v_i: np.ndarray | None = None,
-) -> Forces:
-    """Eq. (11): F_swarm = F_ind + F_goal + F_obs, and the setpoint saturated to ``a_max``.
-
-    Without a flight direction (hovering from the start) delta = 1 and the push is along F_io. ``v_i`` (3,),
-    the MAV's velocity, is what the relative obstacle rule needs.
-    """
-    f_close, f_rest = individual_parts(L, dL, p)
-    fi = f_close + f_rest
-    fg = f_goal(L_ig, dL_ig, p)
-    if p.obstacle_rule == "relative":
-        fo = f_obstacles_relative(L_oi, dL_oi, radius, np.zeros(3) if v_i is None else v_i, p)
-    elif H_i is None and L_oi.shape[0]:
-        d = np.linalg.norm(L_oi, axis=1) - radius
-        F_io = p.Ko * L_oi + p.Do * dL_oi
-        nF = np.maximum(np.linalg.norm(F_io, axis=1), 1e-12)
-        fo = ((p.bo * np.exp(p.ao * d))[:, None] * F_io / nF[:, None]).sum(axis=0)
-    else:
-        fo = f_obstacles(L_oi, dL_oi, radius, H_i, p) if H_i is not None else np.zeros(3)
-    fs = fi + fg + fo
-    if p.saturation == "prioritized":
-        if p.keep_clear:
-            f_rest, fg = keep_clear(f_rest, L, p.d_close), keep_clear(fg, L, p.d_close)
-        accel = allocate((f_close, fo, f_rest, fg), p.a_max)
-    else:
-        accel = saturate(fs, p.a_max)
-    return Forces(fi, fg, fo, fs, accel)
+def warm_up() -> None:
+    """Compile (or load from the cache) the rules with the types the agent uses."""
+    x, z, one = np.ones((2, 3)), np.ones((1, 3)) * 2.0, np.array([1.0, 0.0, 0.0])
+    swarm_force(x, x, True, one, one, z, z, np.ones(1), True, one, np.zeros(3), Rules.of(RuleParams()))

@@ -32,18 +32,6 @@ H = np.hstack([np.eye(3), np.zeros((3, 3))])  # measurement model: position
 _BIG = 1e9
 
 
-def los_covariance(rel: np.ndarray, range_coeff: float, sigma_bearing: float, min_sigma: float = 0.0) -> np.ndarray:
-    """Measurement covariances (M, 3, 3) anisotropic along the lines of sight ``rel`` (M, 3):
-    R = s_r^2 u u^T + s_t^2 (I - u u^T), s_r = range_coeff r^2 (WhyCon's range noise), s_t = r sigma_bearing,
-    each >= min_sigma. The numpy twin of ``agent.kernel.los_cov``, which the tracker runs."""
-    r = np.maximum(np.linalg.norm(rel, axis=1), 1e-6)
-    u = rel / r[:, None]
-    uu = u[:, :, None] * u[:, None, :]
-    sr2 = np.maximum(range_coeff * r**2, min_sigma) ** 2
-    st2 = np.maximum(r * sigma_bearing, max(min_sigma, 1e-4)) ** 2
-    return sr2[:, None, None] * uu + st2[:, None, None] * (np.eye(3) - uu)
-
-
 @lru_cache(maxsize=64)
 def _cv_model_cached(dt_key: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
     F, Q = cv_model(max(dt_key, 1e-4), accel_sigma)

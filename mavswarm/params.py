@@ -83,12 +83,9 @@ class SensorParams:
     @property
     def range_coeff(self) -> float:
         """[1/m] WhyCon's range noise is sigma_r = range_coeff z^2 at range z: range_coeff = 2 sigma_a / (f D).
-        The one source of the model: the world draws its noise from it, the agent's covariance uses it."""
+        The one source of the coefficient: the world's noise and the agent's covariance both take it
+        (mavswarm.perception.noise)."""
         return 2.0 * self.sigma_a_px / (self.focal_px * self.pattern_diameter)
-
-    def sigma_range(self, z: np.ndarray) -> np.ndarray:
-        """[m] WhyCon range noise at range ``z`` [m]."""
-        return self.range_coeff * z**2
 
     @property
     def sigma_bearing(self) -> float:

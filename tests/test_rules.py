@@ -1,4 +1,5 @@
-"""The swarm rules (eqs. 2-11) against hand-computed values and invariants."""
+"""The swarm rules (eqs. 2-11), each compiled function against hand-computed values and invariants: the oracle
+is the paper's arithmetic written out here, not a second implementation."""
 
 import dataclasses
 
@@ -8,10 +9,22 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mavswarm.agent import rules
-from mavswarm.agent.rules import RuleParams
+from mavswarm.agent.rules import Rules, RuleParams
 
 P = RuleParams()
+R = Rules.of(P)
 LITERAL = dataclasses.replace(P, n_ref=0.0, d_close=0.0, goal_arrival_radius=0.0, saturation="uniform")
+PAPER = Rules.of(dataclasses.replace(P, obstacle_rule="paper"))
+Z3 = np.zeros(3)
+
+
+def f_individual(L, dL, p: RuleParams):
+    close, rest = rules.individual(np.asarray(L, float), np.asarray(dL, float), Rules.of(p))
+    return close + rest
+
+
+def force(L, dL, L_ig, dL_ig, L_oi, dL_oi, radius, H, p: RuleParams, v=None) -> rules.Forces:
+    return rules.evaluate(L, dL, L_ig, dL_ig, L_oi, dL_oi, radius, H, v, Rules.of(p))
 
 
 @pytest.mark.parametrize(
@@ -20,13 +33,13 @@ LITERAL = dataclasses.replace(P, n_ref=0.0, d_close=0.0, goal_arrival_radius=0.0
 )
 def test_weight_eq4_hand_values(d, expected):
     # e = 1/(exp(5 d - 4) + 0.6) + 1/(exp(2.5 d - 4) + 0.6)
-    assert rules.weight(np.array([d]), P)[0] == pytest.approx(expected, abs=1e-6)
+    assert rules.weight(d, R) == pytest.approx(expected, abs=1e-6)
 
 
 def test_weight_support_matches_camera_range():
-    peak = rules.weight(np.array([0.0]), P)[0]
-    assert rules.weight(np.array([3.0]), P)[0] / peak < 0.01
-    assert rules.weight(np.array([2.5]), P)[0] / peak > 0.01
+    peak = rules.weight(0.0, R)
+    assert rules.weight(3.0, R) / peak < 0.01
+    assert rules.weight(2.5, R) / peak > 0.01
 
 
 def test_spring_term_single_neighbour():
@@ -34,40 +47,40 @@ def test_spring_term_single_neighbour():
     Lr = 1.5
     p = dataclasses.replace(LITERAL, Lr=Lr)
     L = np.array([[2.0, 0.0, 0.0]])
-    f = rules.f_individual(L, np.zeros((1, 3)), p)
+    f = f_individual(L, np.zeros((1, 3)), p)
     assert f == pytest.approx([0.3038359 * 1.5 * 0.5 * 2.0, 0, 0], abs=1e-6)
     # closer than Lr: repulsion
-    f = rules.f_individual(np.array([[0.0, 1.0, 0.0]]), np.zeros((1, 3)), p)
+    f = f_individual(np.array([[0.0, 1.0, 0.0]]), np.zeros((1, 3)), p)
     assert f == pytest.approx([0, 1.5162355 * 1.5 * (1.0 - Lr) * 1.0, 0], abs=1e-6)
     # at the rest length only the damper acts: e(Lr) Dd dL
-    f = rules.f_individual(np.array([[Lr, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.5]]), p)
+    f = f_individual(np.array([[Lr, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.5]]), p)
     assert f == pytest.approx([0, 0, 0.7549279 * 2.0 * 0.5], abs=1e-6)
 
 
 def test_two_agent_equilibrium_is_rest_length():
     p = dataclasses.replace(LITERAL, Lr=1.5)
-    assert np.allclose(rules.f_individual(np.array([[0.0, 0.0, 1.5]]), np.zeros((1, 3)), p), 0.0)
+    assert np.allclose(f_individual(np.array([[0.0, 0.0, 1.5]]), np.zeros((1, 3)), p), 0.0)
 
 
 def test_neighbour_normalisation_scales_only_crowds():
     p = dataclasses.replace(P, n_ref=3.0)
     L = np.array([[1.0, 0, 0], [-1.0, 0.2, 0], [0, 1.0, 0]])
-    assert np.allclose(rules.f_individual(L, np.zeros((3, 3)), p), rules.f_individual(L, np.zeros((3, 3)), LITERAL))
+    assert np.allclose(f_individual(L, np.zeros((3, 3)), p), f_individual(L, np.zeros((3, 3)), LITERAL))
     L6 = np.vstack([L, L + 0.1])
-    full = rules.f_individual(L6, np.zeros((6, 3)), LITERAL)
-    assert np.allclose(rules.f_individual(L6, np.zeros((6, 3)), p), full * 3.0 / 6.0)
+    full = f_individual(L6, np.zeros((6, 3)), LITERAL)
+    assert np.allclose(f_individual(L6, np.zeros((6, 3)), p), full * 3.0 / 6.0)
 
 
 def test_goal_term_eq5():
     L_ig = np.array([10.0, 0.0, 0.0])
     v = np.array([0.5, 0.0, 0.0])
-    f = rules.f_goal(L_ig, -v, LITERAL)  # static goal: dL_ig/dt = -v
+    f = rules.goal(True, L_ig, -v, Rules.of(LITERAL))  # static goal: dL_ig/dt = -v
     assert f == pytest.approx([1.1 - 2.0 * 0.5, 0, 0])
     # arrival: inside the radius the pull falls linearly
     p = dataclasses.replace(P, goal_arrival_radius=3.0)
-    assert rules.f_goal(np.array([1.5, 0, 0]), np.zeros(3), p) == pytest.approx([1.1 * 0.5, 0, 0])
-    assert rules.f_goal(L_ig, np.zeros(3), p) == pytest.approx([1.1, 0, 0])
-    assert np.all(rules.f_goal(None, None, P) == 0)
+    assert rules.goal(True, np.array([1.5, 0, 0]), Z3, Rules.of(p)) == pytest.approx([1.1 * 0.5, 0, 0])
+    assert rules.goal(True, L_ig, Z3, Rules.of(p)) == pytest.approx([1.1, 0, 0])
+    assert np.all(rules.goal(False, Z3, Z3, R) == 0)
 
 
 @pytest.mark.parametrize("psi_deg, delta", [(0.0, 2.0), (90.0, 1.0), (180.0, 0.0)])
@@ -76,14 +89,14 @@ def test_obstacle_delta_ratio(psi_deg, delta):
     L_oi = np.array([[-3.0, 0.0, 0.0]])  # obstacle -> MAV
     psi = np.radians(psi_deg)
     H = np.array([np.cos(psi), np.sin(psi), 0.0])
-    assert rules.obstacle_delta(H, L_oi)[0] == pytest.approx(delta, abs=1e-12)
+    assert rules.heading_factor(L_oi[0], H, np.linalg.norm(L_oi[0])) == pytest.approx(delta, abs=1e-12)
 
 
 def test_obstacle_weight_uses_surface_clearance():
     H = np.array([0.0, 1.0, 0.0])  # passing tangentially: delta = 1
     L_oi = np.array([[-1.5, 0.0, 0.0]])
-    small = rules.f_obstacles(L_oi, np.zeros((1, 3)), np.array([0.5]), H, P)
-    big = rules.f_obstacles(L_oi + np.array([[-1.0, 0, 0]]), np.zeros((1, 3)), np.array([1.5]), H, P)
+    small = rules.obstacles(L_oi, np.zeros((1, 3)), np.array([0.5]), True, H, Z3, PAPER)
+    big = rules.obstacles(L_oi + np.array([[-1.0, 0, 0]]), np.zeros((1, 3)), np.array([1.5]), True, H, Z3, PAPER)
     # same clearance (1 m), same weight: bo exp(ao * 1)
     assert np.linalg.norm(small) == pytest.approx(100 * np.exp(-3.0), rel=1e-9)
     assert np.linalg.norm(big) == pytest.approx(np.linalg.norm(small), rel=1e-9)
@@ -94,19 +107,19 @@ def test_obstacle_weight_uses_surface_clearance():
 def test_obstacle_parallel_case_is_finite():
     H = np.array([1.0, 0.0, 0.0])
     L_oi = np.array([[-2.0, 0.0, 0.0]])  # flying straight at it: H || F_io
-    f = rules.f_obstacles(L_oi, np.zeros((1, 3)), np.array([0.5]), H, P)
+    f = rules.obstacles(L_oi, np.zeros((1, 3)), np.array([0.5]), True, H, Z3, PAPER)
     assert np.all(np.isfinite(f))
     assert f[0] < 0  # falls back to F_io's own direction: away from the obstacle
-    f0 = rules.f_obstacles(np.zeros((1, 3)), np.zeros((1, 3)), np.array([0.5]), H, P)
+    f0 = rules.obstacles(np.zeros((1, 3)), np.zeros((1, 3)), np.array([0.5]), True, H, Z3, PAPER)
     assert np.all(np.isfinite(f0))
 
 
 def test_prioritized_allocation():
     hi = np.array([3.0, 0, 0])
     lo = np.array([0, 2.0, 0])
-    out = rules.allocate((hi, lo), 3.5)
+    out = rules.allocate(np.array([hi, lo]), 3.5)
     assert out == pytest.approx([3.0, 0.5, 0])
-    assert rules.allocate((np.array([0, 0, 10.0]), lo), 3.5) == pytest.approx([0, 0, 3.5])
+    assert rules.allocate(np.array([[0, 0, 10.0], lo]), 3.5) == pytest.approx([0, 0, 3.5])
 
 
 vec = st.lists(st.floats(-5, 5, allow_nan=False), min_size=3, max_size=3).map(np.array)
@@ -118,51 +131,18 @@ def test_swarm_force_always_finite_and_saturated(nbrs, obst, v, goal):
     L = np.array(nbrs).reshape(-1, 3)
     Lo = np.array(obst).reshape(-1, 3)
     H = rules.flight_direction(v, None, P)
-    f = rules.swarm_force(L, L * 0.1, goal, -v, Lo, Lo * 0.1, np.full(len(Lo), 0.3), H, P)
+    f = force(L, L * 0.1, goal, -v, Lo, Lo * 0.1, np.full(len(Lo), 0.3), H, P, v)
     for part in (f.f_ind, f.f_goal, f.f_obs, f.f_swarm, f.accel):
         assert np.all(np.isfinite(part))
     assert np.linalg.norm(f.accel) <= P.a_max + 1e-9
+    assert np.allclose(f.f_swarm, f.f_ind + f.f_goal + f.f_obs, rtol=1e-12, atol=1e-12)  # eq. (11)
 
 
 def test_pairwise_forces_are_symmetric():
     # eq. (3) is antisymmetric in i, j: F_ij = -F_ji
     L = np.array([[0.7, -0.3, 0.2]])
     dL = np.array([[0.1, 0.2, -0.1]])
-    assert np.allclose(rules.f_individual(L, dL, LITERAL), -rules.f_individual(-L, -dL, LITERAL))
-
-
-@pytest.mark.parametrize("seed", range(6))
-@pytest.mark.parametrize("saturation", ["prioritized", "uniform"])
-@pytest.mark.parametrize("obstacle_rule", ["paper", "relative"])
-def test_compiled_swarm_force_matches_the_numpy_rules(seed, saturation, obstacle_rule):
-    """agent.kernel.swarm_force (what the agent runs) equals rules.swarm_force, with and without a
-    target, a flight direction and obstacles, and with H parallel to F_io."""
-    import dataclasses
-
-    from mavswarm.agent import kernel
-    from mavswarm.agent.core import kernel_params
-
-    rng = np.random.default_rng(seed)
-    p = dataclasses.replace(RuleParams(), saturation=saturation, obstacle_rule=obstacle_rule)
-    m, k = int(rng.integers(0, 12)), int(rng.integers(0, 3))
-    v = rng.normal(size=3) if seed % 2 else np.zeros(3)
-    L, dL = rng.normal(scale=1.5, size=(m, 3)), rng.normal(size=(m, 3))
-    L_oi, dL_oi = rng.normal(scale=3.0, size=(k, 3)), rng.normal(size=(k, 3))
-    radius = rng.uniform(0.3, 1.0, k)
-    goal = rng.random() < 0.7
-    L_ig, dL_ig = (rng.normal(scale=5.0, size=3), rng.normal(size=3)) if goal else (None, None)
-    H = None if seed == 0 else rules.flight_direction(rng.normal(size=3), None, p)
-    if seed == 5 and k:
-        dL_oi[0] = 0.0
-        H = L_oi[0] / np.linalg.norm(L_oi[0])  # H parallel to F_io
-    if seed == 4 and k:  # head-on: the relative course parallel to F_io, a moving obstacle
-        dL_oi[0] = -0.8 * L_oi[0] / np.linalg.norm(L_oi[0])
-    ref = rules.swarm_force(L, dL, L_ig, dL_ig, L_oi, dL_oi, radius, H, p, v)
-    z = np.zeros(3)
-    out = kernel.swarm_force(L, dL, goal, z if L_ig is None else L_ig, z if dL_ig is None else dL_ig, L_oi, dL_oi,
-                             radius, H is not None, z if H is None else H, kernel_params(p), saturation == "prioritized", v)
-    for row, want in zip(out, (ref.f_ind, ref.f_goal, ref.f_obs, ref.f_swarm, ref.accel)):
-        assert np.allclose(row, want, rtol=1e-12, atol=1e-12)
+    assert np.allclose(f_individual(L, dL, LITERAL), -f_individual(-L, -dL, LITERAL))
 
 
 def _one_obstacle(L_oi, dL_oi, v_i, rule, radius=0.5):
@@ -170,8 +150,8 @@ def _one_obstacle(L_oi, dL_oi, v_i, rule, radius=0.5):
 
     p = dataclasses.replace(RuleParams(), obstacle_rule=rule)
     H = rules.flight_direction(v_i, None, p)
-    return rules.swarm_force(np.zeros((0, 3)), np.zeros((0, 3)), None, None, np.array([L_oi], float),
-                             np.array([dL_oi], float), np.array([radius]), H, p, np.asarray(v_i, float)).f_obs
+    return force(np.zeros((0, 3)), np.zeros((0, 3)), None, None, np.array([L_oi], float),
+                 np.array([dL_oi], float), np.array([radius]), H, p, np.asarray(v_i, float)).f_obs
 
 
 def test_relative_obstacle_rule_is_the_papers_for_a_static_obstacle():
@@ -213,13 +193,30 @@ def test_keep_clear_hand_computed():
     e = 1 / (np.exp(5 * 0.4 - 4) + 0.6) + 1 / (np.exp(2.5 * 0.4 - 4) + 0.6)  # eq. (4) at 0.4 m: 2.8990
     push = e * 1.5 * (0.4 - 1.5) * 0.4  # eq. (3): -1.9133 along x
     ahead = np.array([[0.4, 0.0, 0.0]])
-    out = rules.swarm_force(ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
+    out = force(ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
                             np.zeros((0, 3)), np.zeros(0), None, p)
     assert np.allclose(out.accel, [push, 1.1 / np.sqrt(2), 0.0], atol=1e-12)  # the goal's x part gone, its y kept
-    off = rules.swarm_force(ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
+    off = force(ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
                             np.zeros((0, 3)), np.zeros(0), None, dataclasses.replace(p, keep_clear=False))
     assert np.allclose(off.accel, [push + 1.1 / np.sqrt(2), 1.1 / np.sqrt(2), 0.0], atol=1e-12)
-    behind = rules.swarm_force(-ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
+    behind = force(-ahead, np.zeros((1, 3)), np.array([10.0, 10.0, 0.0]), np.zeros(3), np.zeros((0, 3)),
                                np.zeros((0, 3)), np.zeros(0), None, p)
     assert np.allclose(behind.accel, [-push + 1.1 / np.sqrt(2), 1.1 / np.sqrt(2), 0.0], atol=1e-12)  # pulls away: kept
     assert np.allclose(rules.keep_clear(np.array([1.0, 0.0, 0.0]), np.array([[0.8, 0.0, 0.0]]), 0.7), [1.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("saturation", ["prioritized", "uniform"])
+def test_eq11_composes_the_rules_and_saturates(saturation):
+    """Eq. (11) by hand: a close neighbour 0.4 m ahead (its push, eq. 3, -1.9133 along x) and a goal far along +y
+    (1.1), a_max = 2. Prioritized, the push comes first whole and the goal gets what is left of the budget; uniform,
+    their sum is scaled to a_max."""
+    p = dataclasses.replace(RuleParams(), a_max=2.0, saturation=saturation)
+    e = 1 / (np.exp(5 * 0.4 - 4) + 0.6) + 1 / (np.exp(2.5 * 0.4 - 4) + 0.6)
+    push = e * 1.5 * (0.4 - 1.5) * 0.4
+    f = force(np.array([[0.4, 0.0, 0.0]]), np.zeros((1, 3)), np.array([0.0, 100.0, 0.0]), np.zeros(3),
+              np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), None, p)
+    assert np.allclose(f.f_swarm, [push, 1.1, 0.0], atol=1e-12)
+    if saturation == "prioritized":
+        assert np.allclose(f.accel, [push, 2.0 - abs(push), 0.0], atol=1e-12)
+    else:
+        assert np.allclose(f.accel, np.array([push, 1.1, 0.0]) * 2.0 / np.hypot(push, 1.1), atol=1e-12)

@@ -22,7 +22,7 @@ def test_default_rig_geometry():
     assert p.focal_px == pytest.approx(240.0)
     assert p.max_range == pytest.approx(240 * 0.2 / 14)  # ~3.4 m: the pattern spans 14 px
     # WhyCon range noise at 2 m: 2 z^2 sigma_a / (f D)
-    assert p.sigma_range(np.array([2.0]))[0] == pytest.approx(2 * 4 * 0.2 / (240 * 0.2))
+    assert p.range_coeff * 2.0**2 == pytest.approx(2 * 4 * 0.2 / (240 * 0.2))
 
 
 def test_range_limit():
@@ -83,8 +83,8 @@ def test_noise_statistics_match_whycon_formula():
     L = np.tile([[0.0, 0.0, z]], (20000, 1))
     noisy = m.add_noise(L, rng)
     r = np.linalg.norm(noisy, axis=1)
-    assert np.std(r - z) == pytest.approx(p.sigma_range(np.array([z]))[0], rel=0.03)
-    assert abs(np.mean(r - z)) < 3 * p.sigma_range(np.array([z]))[0] / np.sqrt(len(r))
+    assert np.std(r - z) == pytest.approx((p.range_coeff * z**2), rel=0.03)
+    assert abs(np.mean(r - z)) < 3 * (p.range_coeff * z**2) / np.sqrt(len(r))
     bearing = np.arccos(np.clip(noisy[:, 2] / r, -1, 1))
     # the angle off the true line of sight is Rayleigh with scale sigma_theta (two perpendicular axes)
     assert np.sqrt(np.mean(bearing**2) / 2) == pytest.approx(p.sigma_bearing, rel=0.03)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from mavswarm.agent.tracker import BatchedBank, FilterpyBank, Tracker, TrackerParams, cv_model, los_covariance
+from mavswarm.agent.tracker import BatchedBank, FilterpyBank, Tracker, TrackerParams, cv_model
+from mavswarm.perception.noise import los_covariances
 from mavswarm.params import SensorParams
 
 CAM = SensorParams()
@@ -28,7 +29,7 @@ def noisy(truth, rng):
     n -= np.einsum("ij,ij->i", n, u)[:, None] * u
     u2 = u + CAM.sigma_bearing * n
     u2 /= np.linalg.norm(u2, axis=1, keepdims=True)
-    return u2 * (r + CAM.sigma_range(r) * rng.standard_normal(len(r)))[:, None]
+    return u2 * (r + (CAM.range_coeff * r**2) * rng.standard_normal(len(r)))[:, None]
 
 
 def run(params, seconds=5.0, seed=3, dropout=0.0):
@@ -105,10 +106,23 @@ def test_dropouts_do_not_break_tracks():
     assert len(ids) == 2
 
 
+def whycon_covariance(rel, range_coeff, sigma_bearing, min_sigma):
+    """The oracle, built another way than perception.noise: R = Q diag(s_r^2, s_t^2, s_t^2) Q^T with Q an orthonormal
+    basis whose first axis is the line of sight; s_r = range_coeff r^2 (WhyCon's range error from the pattern's
+    apparent size), s_t = r sigma_bearing, each at least min_sigma (s_t at least 0.1 mm)."""
+    out = []
+    for v in rel:
+        r = max(float(np.linalg.norm(v)), 1e-6)
+        Q = np.linalg.qr(np.column_stack([v / r, np.eye(3)]))[0][:, :3]
+        s_r, s_t = max(range_coeff * r * r, min_sigma), max(r * sigma_bearing, min_sigma, 1e-4)
+        out.append(Q @ np.diag([s_r**2, s_t**2, s_t**2]) @ Q.T)
+    return np.array(out)
+
+
 def test_los_covariance_is_anisotropic():
     rel = np.array([[0.0, 0.0, 2.0]])
-    R = los_covariance(rel, CAM.range_coeff, CAM.sigma_bearing)[0]
-    assert R[2, 2] == pytest.approx(CAM.sigma_range(np.array([2.0]))[0] ** 2)
+    R = los_covariances(rel, CAM.range_coeff, CAM.sigma_bearing, 0.0)[0]
+    assert R[2, 2] == pytest.approx((CAM.range_coeff * 2.0**2) ** 2)
     assert R[0, 0] == pytest.approx((2.0 * CAM.sigma_bearing) ** 2, rel=1e-3)
     assert R[2, 2] > 100 * R[0, 0]
 
@@ -127,7 +141,7 @@ def test_batched_bank_equals_filterpy_kalmanfilter():
         reference.predict(F, Q)
         rows = np.flatnonzero(rng.random(4) < 0.7)
         z = rng.normal(size=(len(rows), 3))
-        R = los_covariance(z + 2.0, CAM.range_coeff, CAM.sigma_bearing, 0.01)
+        R = los_covariances(z + 2.0, CAM.range_coeff, CAM.sigma_bearing, 0.01)
         batched.update(rows, z, R)
         reference.update(rows, z, R)
     assert np.allclose(batched.x, reference.x, atol=1e-9)
@@ -169,7 +183,7 @@ def test_target_filter_gives_vector_and_rate():
     assert f.relative(own_p, own_v) == (None, None)  # lost after max_misses
 
 
-def test_compiled_gating_matches_numpy():
+def test_compiled_gating_matches_numpy_and_the_whycon_covariance():
     from mavswarm.agent import kernel
 
     rng = np.random.default_rng(3)
@@ -179,14 +193,15 @@ def test_compiled_gating_matches_numpy():
     z = rng.normal(scale=3.0, size=(5, 3))
     own = np.array([0.3, -0.2, 0.1])
     d2, R_t, S_inv = kernel.gate(x, P, z, own, CAM.range_coeff, CAM.sigma_bearing, 0.01)
-    R_ref = los_covariance(x[:, :3] - own, CAM.range_coeff, CAM.sigma_bearing, 0.01)
+    R_ref = whycon_covariance(x[:, :3] - own, CAM.range_coeff, CAM.sigma_bearing, 0.01)
     S_ref = np.linalg.inv(P[:, :3, :3] + R_ref)
     y = z[None, :, :] - x[:, None, :3]
     assert np.allclose(R_t, R_ref, rtol=1e-12, atol=1e-15)
     assert np.allclose(S_inv, S_ref, rtol=1e-9)
     assert np.allclose(d2, ((y @ S_ref) * y).sum(axis=2), rtol=1e-9)
-    assert np.allclose(kernel.los_covariances(z, CAM.range_coeff, CAM.sigma_bearing, 0.01),
-                       los_covariance(z, CAM.range_coeff, CAM.sigma_bearing, 0.01), rtol=1e-12, atol=1e-15)
+    for sigma, floor in [(CAM.sigma_bearing, 0.01), (0.05, 0.0), (0.0, 0.3)]:  # bearing-, range- and floor-bound
+        assert np.allclose(los_covariances(z, CAM.range_coeff, sigma, floor), whycon_covariance(z, CAM.range_coeff, sigma, floor),
+                           rtol=1e-9, atol=1e-15)
 
 
 def test_duplicate_tracks_are_merged_keeping_the_stronger():
@@ -217,8 +232,13 @@ def test_warm_up_compiles_what_the_agent_runs():
 
     kernel.warm_up()
     world_kernel.warm_up()
-    names = ("predict", "gate", "update", "lifecycle", "los_covariances", "swarm_force")
+    from mavswarm.agent import rules
+    from mavswarm.perception import noise
+
+    names = ("predict", "gate", "update", "lifecycle")
     before = {n: len(getattr(kernel, n).signatures) for n in names}
+    before["los_covariances"] = len(noise.los_covariances.signatures)
+    before["swarm_force"] = len(rules.swarm_force.signatures)
     before["advance"] = len(world_kernel.advance.signatures)
     sc = load("exp3")
     sim = WorldSim(sc)
@@ -231,5 +251,7 @@ def test_warm_up_compiles_what_the_agent_runs():
             sim.set_setpoint(s.agent_id, a.step(sensor_input(sensor_message(s, "x"))).accel)
         sim.advance()
     after = {n: len(getattr(kernel, n).signatures) for n in names}
+    after["los_covariances"] = len(noise.los_covariances.signatures)
+    after["swarm_force"] = len(rules.swarm_force.signatures)
     after["advance"] = len(world_kernel.advance.signatures)
     assert after == before

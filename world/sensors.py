@@ -17,6 +17,7 @@ import numpy as np
 from mavswarm.camera import rig_bases
 from mavswarm.env import Obstacles
 from mavswarm.params import SensorParams
+from mavswarm.perception import noise
 
 
 @dataclass
@@ -110,7 +111,7 @@ class SensorModel:
         n -= np.einsum("ij,ij->i", n, u)[:, None] * u  # perpendicular to the line of sight
         u_noisy = u + p.sigma_bearing * n
         u_noisy /= np.linalg.norm(u_noisy, axis=1, keepdims=True)
-        r_noisy = r + self.params.sigma_range(r) * rng.standard_normal(r.shape[0])
+        r_noisy = r + noise.range_sigma(r, p.range_coeff) * rng.standard_normal(r.shape[0])
         return u_noisy * r_noisy[:, None]
 
     def sense_obstacles(
