@@ -14,8 +14,6 @@ Numba caches the compiled code next to this file (``cache=True``); ``warm_up()``
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mavswarm.agent import rules
-from mavswarm.agent.rules import Rules, RuleParams
+from mavswarm.agent.rules import RuleParams, Rules
 
 P = RuleParams()
 R = Rules.of(P)

@@ -7,8 +7,8 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 from mavswarm.agent.tracker import BatchedBank, FilterpyBank, Tracker, TrackerParams, cv_model
-from mavswarm.perception.noise import los_covariances
 from mavswarm.params import SensorParams
+from mavswarm.perception.noise import los_covariances
 
 CAM = SensorParams()
 DT = 1 / 30

@@ -1,54 +1,121 @@
-"""Rigid-body dynamics and the simulated autopilot."""
+"""Rigid-body dynamics and the simulated autopilot: the compiled equations against oracles computed another
+way (scipy's rotation vectors, scipy's ODE solver on eq. 1, closed forms) and the closed loop's behaviour."""
 
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
+from scipy.spatial.transform import Rotation
 
-from mavswarm.world.autopilot import AutopilotParams, AutopilotState, control, reference_step
-from mavswarm.world.vehicle import G, Mixer, VehicleParams, VehicleState, allocate, expm_so3, hat, step
+from mavswarm.world import kernel
+from mavswarm.world.autopilot import AutopilotParams, AutopilotState, allocate, reference_step
+from mavswarm.world.vehicle import G, Mixer, VehicleParams, VehicleState, expm_so3, motors, rigid_body_step
 
 VP = VehicleParams()
 MX = Mixer.for_params(VP)
 AP = AutopilotParams()
 DT = 1.0 / 600.0
+PH = kernel.Physics.of(VP, AP, G, DT)
 
 
 def fly(vs, ap, accel_fn, seconds, yaw_fn=None):
-    """Close the loop for ``seconds``; accel_fn(t) -> (N, 3) acceleration setpoints [m/s^2]."""
+    """Close the loop for ``seconds`` (in place); accel_fn(t) -> (N, 3) acceleration setpoints [m/s^2]."""
     for k in range(int(round(seconds / DT))):
         t = k * DT
         if yaw_fn is not None:
             ap.yaw_d = yaw_fn(t)
-        a_ff = reference_step(ap, vs, accel_fn(t), DT, AP)
-        vs = step(vs, control(ap, vs, a_ff, VP, AP, MX), DT, VP, MX)
+        a = np.ascontiguousarray(accel_fn(t), dtype=float)
+        kernel.advance(vs.x, vs.v, vs.R, vs.W, vs.rotor, ap.x_d, ap.v_d, np.ascontiguousarray(ap.yaw_d, float),
+                       ap.failsafe, ap.hold, a, MX.A, MX.A_inv, PH, 1)
     return vs
 
 
 def test_mixer_round_trip_and_limits():
-    f = np.array([VP.mass * G])
-    M = np.array([[0.05, -0.03, 0.01]])
-    rotor = allocate(f, M, VP, MX)
-    wrench = rotor @ MX.A.T
-    assert wrench[0] == pytest.approx(np.concatenate([f, M[0]]))
-    huge = allocate(np.array([1e3]), np.zeros((1, 3)), VP, MX)
-    assert np.all(huge <= VP.rotor_max + 1e-12) and np.all(huge >= 0)
+    wrench = np.array([VP.mass * G, 0.05, -0.03, 0.01])
+    rotor = np.empty(4)
+    allocate(wrench, MX.A_inv, PH, rotor)
+    assert MX.A @ rotor == pytest.approx(wrench)
+    allocate(np.array([1e3, 0.0, 0.0, 0.0]), MX.A_inv, PH, rotor)
+    assert np.all(rotor <= VP.rotor_max + 1e-12) and np.all(rotor >= 0)
 
 
-def test_expm_is_a_rotation_and_matches_small_angle():
+def test_expm_is_scipys_rotation_vector():
     rng = np.random.default_rng(0)
-    phi = rng.normal(size=(50, 3))
-    R = expm_so3(phi)
-    assert np.allclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=1e-12)
-    assert np.allclose(np.linalg.det(R), 1.0)
-    small = 1e-7 * phi
-    assert np.allclose(expm_so3(small), np.eye(3) + hat(small), atol=1e-13)
+    E = np.empty((3, 3))
+    for phi in [*rng.normal(size=(50, 3)), *(1e-7 * rng.normal(size=(5, 3)))]:
+        expm_so3(phi[0], phi[1], phi[2], E)
+        assert np.allclose(E, Rotation.from_rotvec(phi).as_matrix(), atol=1e-13)
 
 
-def test_free_fall_without_thrust():
-    vs = VehicleState.hover(np.zeros((1, 3)), np.zeros(1), VP)
+def test_motor_lag_is_the_exact_first_order_response():
+    """tau r' = r_cmd - r: after n substeps of a constant command r = r_cmd + (r0 - r_cmd) exp(-n dt / tau)."""
+    import dataclasses
+
+    p = kernel.Physics.of(dataclasses.replace(VP, motor_tau=0.03), AP, G, DT)
+    rotor, cmd = np.full(4, 1.0), np.array([2.0, 3.0, 0.5, 1.0])
+    for _ in range(30):
+        motors(rotor, cmd, p)
+    assert rotor == pytest.approx(cmd + (1.0 - cmd) * np.exp(-30 * DT / 0.03), rel=1e-12)
+
+
+def test_free_fall_with_linear_drag_is_the_closed_form():
+    x, v, R, W = np.array([0.0, 0.0, 0.0]), np.zeros(3), np.eye(3), np.zeros(3)
+    scratch = np.empty(4), np.empty((3, 3)), np.empty((3, 3))
     for _ in range(600):
-        vs = step(vs, np.zeros((1, 4)), DT, VP, MX)
-    # 1 s of free fall with light linear drag: close to g t^2 / 2
-    assert vs.x[0, 2] == pytest.approx(-G / 2, rel=0.02)
+        rigid_body_step(x, v, R, W, np.zeros(4), MX.A, PH, *scratch)
+    k, t = VP.drag / VP.mass, 600 * DT  # v' = -g - k v: z = -(g / k) (t - (1 - exp(-k t)) / k)
+    assert x[2] == pytest.approx(-(G / k) * (t - (1.0 - np.exp(-k * t)) / k), rel=1e-9)
+    assert v[2] == pytest.approx(-(G / k) * (1.0 - np.exp(-k * t)), rel=1e-9)
+
+
+def test_rigid_body_converges_to_scipys_ode_solver_on_eq1():
+    """Eq. (1) under constant, uneven rotor thrusts (the vehicle climbs, tilts 8.6 deg and spins): the compiled
+    step against solve_ivp of x' = v, m v' = -m g e3 + f R e3 - c_d v, R' = R hat(W), J W' = M - W x J W over 0.5 s.
+    The errors are those of the stated scheme: first order in x and v (the force held over a substep), second
+    in R (the mid-step rate), none to speak of in W (RK4) - halving the substep halves or quarters them."""
+    rotor = np.array([0.62, 0.58, 0.63, 0.57]) * VP.mass * G / 2.4
+    f, M = (MX.A @ rotor)[0], (MX.A @ rotor)[1:]
+    J = np.asarray(VP.inertia)
+
+    def rhs(_, y):
+        v, R, W = y[3:6], y[6:15].reshape(3, 3), y[15:18]
+        hat = np.array([[0, -W[2], W[1]], [W[2], 0, -W[0]], [-W[1], W[0], 0]])
+        return np.concatenate([v, f / VP.mass * R[:, 2] - [0, 0, G] - VP.drag / VP.mass * v, (R @ hat).ravel(),
+                               (M - np.cross(W, J * W)) / J])
+
+    T = 0.5
+    ref = solve_ivp(rhs, (0, T), np.concatenate([np.zeros(6), np.eye(3).ravel(), np.zeros(3)]), rtol=1e-12, atol=1e-13).y[:, -1]
+    errors = []
+    for n in (300, 600):
+        p = kernel.Physics.of(VP, AP, G, T / n)
+        x, v, R, W = np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3)
+        scratch = np.empty(4), np.empty((3, 3)), np.empty((3, 3))
+        for _ in range(n):
+            rigid_body_step(x, v, R, W, rotor, MX.A, p, *scratch)
+        errors.append([np.abs(a - b).max() for a, b in [(x, ref[:3]), (v, ref[3:6]), (R.ravel(), ref[6:15]), (W, ref[15:])]])
+    assert np.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())) > 5  # it did turn
+    (ex1, ev1, eR1, eW1), (ex2, ev2, eR2, eW2) = errors
+    assert ex1 < 5e-4 and ev1 < 3e-3 and eR1 < 1e-7 and eW1 < 1e-12
+    assert 1.8 < ex1 / ex2 < 2.2 and 1.8 < ev1 / ev2 < 2.2 and 3.6 < eR1 / eR2 < 4.4
+
+
+def test_reference_model_saturates_resets_and_holds():
+    """v_d <- sat(v_d + a dt, v_max), x_d <- x_d + v_d dt; far from the vehicle it restarts at the vehicle's state;
+    in failsafe it is the held position at rest."""
+    x, v, x_d, v_d, hold, a_ff = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.empty(3)
+    a = np.array([3.0, 4.0, 0.0])  # 5 m/s^2
+    reference_step(x, v, x_d, v_d, hold, a, False, PH, a_ff)
+    assert v_d == pytest.approx(a * DT) and x_d == pytest.approx(a * DT * DT) and a_ff == pytest.approx(a)
+    v_d[:] = [0.6 * AP.v_max, 0.8 * AP.v_max, 0.0]
+    x_d[:] = 0.0
+    reference_step(x, v, x_d, v_d, hold, a, False, PH, a_ff)
+    assert np.linalg.norm(v_d) == pytest.approx(AP.v_max) and np.all(a_ff == 0.0)  # saturated: no feed-forward
+    x_d[:], v_d[:] = [AP.reset_distance + 0.5, 0.0, 0.0], 0.0
+    v[:] = [0.3, 0.0, 0.0]
+    reference_step(x, v, x_d, v_d, hold, np.zeros(3), False, PH, a_ff)
+    assert np.all(x_d == x) and np.all(v_d == v)  # restarted at the vehicle
+    hold[:] = [0.1, 0.2, 3.0]
+    reference_step(x, v, x_d, v_d, hold, a, True, PH, a_ff)
+    assert np.all(x_d == hold) and np.all(v_d == 0.0) and np.all(a_ff == 0.0)
 
 
 def test_hover_holds_altitude_within_2cm():
@@ -111,36 +178,6 @@ def test_failsafe_holds_position():
     vs = fly(vs, ap, lambda t: np.array([[1.0, 0.0, 0.0]]), 6.0)  # the setpoint is ignored in failsafe
     assert np.linalg.norm(vs.x - held) < 0.6  # stops within its braking distance and comes back
     assert np.linalg.norm(vs.v) < 0.05
-
-
-@pytest.mark.parametrize("motor_tau", [0.0, 0.02])
-def test_compiled_physics_matches_the_numpy_reference(motor_tau):
-    """world.kernel.advance runs the same equations as reference_step/control/step: equal to 1e-7 over 5 s
-    of hard random manoeuvres (rounding differences grow along the flight), a vehicle in failsafe, the
-    speed limit and the reference reset included."""
-    import dataclasses
-
-    from mavswarm.scenario import load
-    from mavswarm.world.sim import WorldSim
-
-    sc = load("exp4")
-    sc = dataclasses.replace(sc, vehicle=dataclasses.replace(sc.vehicle, motor_tau=motor_tau))
-    fast, ref = WorldSim(sc), WorldSim(sc)
-    ref.physics = "numpy"
-    rng = np.random.default_rng(7)
-    for tick in range(150):
-        accel = rng.normal(scale=4.0, size=(fast.n, 3))
-        for i in range(fast.n):
-            if i == 2 and 40 <= tick < 90:
-                continue  # setpoint loss: failsafe, then resumed
-            fast.set_setpoint(i, accel[i])
-            ref.set_setpoint(i, accel[i])
-        assert fast.advance()[:2] == ref.advance()[:2]
-    assert fast.ap.failsafe.sum() == 0 and np.abs(ref.vs.v).max() > 1.0
-    for name in ("x", "v", "R", "W", "rotor"):
-        assert np.allclose(getattr(fast.vs, name), getattr(ref.vs, name), rtol=0, atol=1e-7), name
-    for name in ("x_d", "v_d", "hold"):
-        assert np.allclose(getattr(fast.ap, name), getattr(ref.ap, name), rtol=0, atol=1e-7), name
 
 
 def test_a_holding_vehicle_flies_again_only_after_setpoints_without_a_break():

@@ -1,26 +1,24 @@
-"""Simulated autopilot, batched over vehicles: a reference model following the acceleration setpoint, and
-the geometric SE(3) tracking controller of Lee, Leok, McClamroch, "Geometric tracking control of a
-quadrotor UAV on SE(3)", CDC 2010 (the paper's [13]), in z-up form.
+"""Simulated autopilot: a reference model following the acceleration setpoint, and the geometric SE(3) tracking
+controller of Lee, Leok, McClamroch, "Geometric tracking control of a quadrotor UAV on SE(3)", CDC 2010 (the
+paper's [13]), in z-up form; one compiled function each (``reference_step``, ``se3_control``, ``allocate``), run
+per vehicle and substep by ``world.kernel.advance``; the parameters arrive as ``p``, a ``world.kernel.Physics``.
 
-Reference model (DESIGN.md section 5):
-    v_d <- sat(v_d + a_d dt, v_max),  x_d <- x_d + v_d dt,  reset to the vehicle's state when far.
-Controller:
-    A = -k_x e_x - k_v e_v + m g e3 + m a_d        (tilt-limited)
-    f = A . R e3,  b3d = A / |A|,  R_d = [b2d x b3d, b2d, b3d] with b2d = b3d x b1c / |b3d x b1c|
-    e_R = vee(R_d^T R - R^T R_d) / 2,  e_W = W
-    M = -k_R e_R - k_W e_W + W x J W
 Failsafe: with no setpoint for ``setpoint_timeout`` the vehicle holds the position where it entered it, as
 PX4's offboard-loss failsafe does.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from mavswarm.params import AutopilotParams
-from mavswarm.world.vehicle import E3, G, Mixer, VehicleParams, VehicleState, allocate, cross, gyroscopic
+from mavswarm.world.vehicle import VehicleState, gyroscopic
+
+__all__ = ["AutopilotParams", "AutopilotState", "allocate", "reference_step", "se3_control"]
 
 
 @dataclass
@@ -40,53 +38,82 @@ class AutopilotState:
         )
 
 
-def reference_step(ap: AutopilotState, vs: VehicleState, a_d: np.ndarray, dt: float, p: AutopilotParams) -> np.ndarray:
-    """Advance the reference model in place; returns the feed-forward acceleration actually used (N, 3)."""
-    a_ff = np.where(ap.failsafe[:, None], 0.0, a_d)
-    v_d = ap.v_d + a_ff * dt
-    speed = np.linalg.norm(v_d, axis=1)
-    over = speed > p.v_max
-    if over.any():
-        v_d[over] *= (p.v_max / speed[over])[:, None]
-        a_ff = np.where(over[:, None], 0.0, a_ff)
-    v_d = np.where(ap.failsafe[:, None], 0.0, v_d)
-    x_d = np.where(ap.failsafe[:, None], ap.hold, ap.x_d + v_d * dt)
-    far = np.linalg.norm(vs.x - x_d, axis=1) > p.reset_distance
-    if far.any():
-        x_d[far] = vs.x[far]
-        v_d[far] = np.where(ap.failsafe[far, None], 0.0, vs.v[far])
-        ap.hold[far & ap.failsafe] = vs.x[far & ap.failsafe]
-    ap.x_d, ap.v_d = x_d, v_d
-    return a_ff
+# The reference model, one substep: v_d <- sat(v_d + a_d dt, v_max) (the feed-forward a_ff dropped while
+# saturated), x_d <- x_d + v_d dt; in failsafe a_ff = 0, v_d = 0 and x_d is the held position; farther than
+# reset_distance from the vehicle the reference restarts at its state. x, v, x_d, v_d, hold, a_cmd, a_ff (3,);
+# x_d, v_d, hold and a_ff written in place.
+@njit(cache=True, inline="always")
+def reference_step(x, v, x_d, v_d, hold, a_cmd, failsafe, p, a_ff):
+    dt = p.dt
+    for k in range(3):
+        a_ff[k] = 0.0 if failsafe else a_cmd[k]
+    vd0, vd1, vd2 = v_d[0] + a_ff[0] * dt, v_d[1] + a_ff[1] * dt, v_d[2] + a_ff[2] * dt
+    speed = math.sqrt(vd0 * vd0 + vd1 * vd1 + vd2 * vd2)
+    if speed > p.v_max:
+        s = p.v_max / speed
+        vd0, vd1, vd2 = vd0 * s, vd1 * s, vd2 * s
+        a_ff[0] = a_ff[1] = a_ff[2] = 0.0
+    if failsafe:
+        vd0 = vd1 = vd2 = 0.0
+        xd0, xd1, xd2 = hold[0], hold[1], hold[2]
+    else:
+        xd0, xd1, xd2 = x_d[0] + vd0 * dt, x_d[1] + vd1 * dt, x_d[2] + vd2 * dt
+    e0, e1, e2 = x[0] - xd0, x[1] - xd1, x[2] - xd2
+    if math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) > p.reset_distance:
+        xd0, xd1, xd2 = x[0], x[1], x[2]
+        if failsafe:
+            vd0 = vd1 = vd2 = 0.0
+            hold[0], hold[1], hold[2] = x[0], x[1], x[2]
+        else:
+            vd0, vd1, vd2 = v[0], v[1], v[2]
+    x_d[0], x_d[1], x_d[2] = xd0, xd1, xd2
+    v_d[0], v_d[1], v_d[2] = vd0, vd1, vd2
 
 
-def control(
-    ap: AutopilotState, vs: VehicleState, a_ff: np.ndarray, vp: VehicleParams, p: AutopilotParams, mixer: Mixer
-) -> np.ndarray:
-    """Lee et al. SE(3) controller: rotor thrust commands (N, 4) [N] tracking (x_d, v_d, a_ff, yaw_d)."""
-    m = vp.mass
-    e_x = vs.x - ap.x_d
-    e_v = vs.v - ap.v_d
-    A = -p.k_x * e_x - p.k_v * e_v + m * G * E3 + m * a_ff
-    # tilt limit: keep the horizontal part within tan(tilt_max) of the vertical part, vertical >= 0.1 m g
-    A[:, 2] = np.maximum(A[:, 2], 0.1 * m * G)
-    horiz = np.linalg.norm(A[:, :2], axis=1)
-    limit = np.tan(np.radians(p.tilt_max_deg)) * A[:, 2]
-    scale = np.where(horiz > limit, limit / np.maximum(horiz, 1e-12), 1.0)
-    A[:, :2] *= scale[:, None]
+# Lee et al.'s SE(3) controller, into ``wrench`` (4,) = (f, M):
+#   A = -k_x e_x - k_v e_v + m g e3 + m a_ff, tilt-limited (horizontal within tan(tilt_max) of the vertical part,
+#       the vertical at least 0.1 m g)
+#   f = max(A . R e3, 0),  b3d = A / |A|,  b2d = b3d x b1c / |b3d x b1c|, b1c = (cos yaw, sin yaw, 0),
+#   R_d = [b2d x b3d, b2d, b3d],  e_R = vee(R_d^T R - R^T R_d) / 2,  e_W = W
+#   M = -k_R e_R - k_W e_W + W x J W
+# x, v, x_d, v_d, a_ff, W (3,); R (3, 3) body -> world; cy, sy the desired yaw's cosine and sine; A, Rd, E scratch.
+@njit(cache=True, inline="always")
+def se3_control(x, v, R, W, x_d, v_d, a_ff, cy, sy, p, wrench, A, Rd, E):
+    m, g = p.mass, p.g
+    A[0] = -p.k_x * (x[0] - x_d[0]) - p.k_v * (v[0] - v_d[0]) + m * a_ff[0]
+    A[1] = -p.k_x * (x[1] - x_d[1]) - p.k_v * (v[1] - v_d[1]) + m * a_ff[1]
+    A[2] = -p.k_x * (x[2] - x_d[2]) - p.k_v * (v[2] - v_d[2]) + m * g + m * a_ff[2]
+    A[2] = max(A[2], 0.1 * m * g)
+    horiz = math.sqrt(A[0] * A[0] + A[1] * A[1])
+    limit = p.tan_tilt * A[2]
+    if horiz > limit:
+        s = limit / max(horiz, 1e-12)
+        A[0] *= s
+        A[1] *= s
+    f = A[0] * R[0, 2] + A[1] * R[1, 2] + A[2] * R[2, 2]
+    nA = math.sqrt(A[0] * A[0] + A[1] * A[1] + A[2] * A[2])
+    b30, b31, b32 = A[0] / nA, A[1] / nA, A[2] / nA
+    b20, b21, b22 = -b32 * sy, b32 * cy, b30 * sy - b31 * cy
+    n2 = math.sqrt(b20 * b20 + b21 * b21 + b22 * b22)
+    b20, b21, b22 = b20 / n2, b21 / n2, b22 / n2
+    Rd[0, 0], Rd[1, 0], Rd[2, 0] = b21 * b32 - b22 * b31, b22 * b30 - b20 * b32, b20 * b31 - b21 * b30
+    Rd[0, 1], Rd[1, 1], Rd[2, 1] = b20, b21, b22
+    Rd[0, 2], Rd[1, 2], Rd[2, 2] = b30, b31, b32
+    for r in range(3):  # X = Rd^T R; e_R = vee(X - X^T) / 2
+        for c in range(3):
+            E[r, c] = Rd[0, r] * R[0, c] + Rd[1, r] * R[1, c] + Rd[2, r] * R[2, c]
+    eR0, eR1, eR2 = 0.5 * (E[2, 1] - E[1, 2]), 0.5 * (E[0, 2] - E[2, 0]), 0.5 * (E[1, 0] - E[0, 1])
+    g0, g1, g2 = gyroscopic(W[0], W[1], W[2], p)
+    wrench[0] = max(f, 0.0)
+    wrench[1] = -p.k_R * eR0 - p.k_W * W[0] + g0
+    wrench[2] = -p.k_R * eR1 - p.k_W * W[1] + g1
+    wrench[3] = -p.k_R * eR2 - p.k_W * W[2] + g2
 
-    b3 = vs.R[:, :, 2]
-    f = np.einsum("ij,ij->i", A, b3)
-    b3d = A / np.linalg.norm(A, axis=1, keepdims=True)
-    cy, sy = np.cos(ap.yaw_d), np.sin(ap.yaw_d)
-    # b2d = b3d x b1c with b1c = (cos yaw, sin yaw, 0)
-    b2d = np.stack([-b3d[:, 2] * sy, b3d[:, 2] * cy, b3d[:, 0] * sy - b3d[:, 1] * cy], axis=1)
-    b2d /= np.linalg.norm(b2d, axis=1, keepdims=True)
-    b1d = cross(b2d, b3d)
-    R_d = np.stack([b1d, b2d, b3d], axis=2)
-    X = np.swapaxes(R_d, 1, 2) @ vs.R  # e_R = vee(R_d^T R - R^T R_d) / 2 = vee(X - X^T) / 2
-    e_R = 0.5 * np.stack([X[:, 2, 1] - X[:, 1, 2], X[:, 0, 2] - X[:, 2, 0], X[:, 1, 0] - X[:, 0, 1]], axis=1)
-    e_W = vs.W
-    Jd = np.asarray(vp.inertia)
-    M = -p.k_R * e_R - p.k_W * e_W + gyroscopic(vs.W, Jd)
-    return allocate(np.maximum(f, 0.0), M, vp, mixer)
+
+# Control allocation: the rotor thrusts (4,) realising the wrench (f, M) through the mixer's inverse, each
+# within [0, rotor_max], into ``cmd``.
+@njit(cache=True, inline="always")
+def allocate(wrench, A_inv, p, cmd):
+    for j in range(4):
+        c = A_inv[j, 0] * wrench[0] + A_inv[j, 1] * wrench[1] + A_inv[j, 2] * wrench[2] + A_inv[j, 3] * wrench[3]
+        cmd[j] = min(max(c, 0.0), p.rotor_max)

@@ -1,8 +1,7 @@
-"""The world's physics tick compiled with Numba: autopilot and rigid-body dynamics, vehicle by vehicle.
+"""The world's per-tick arithmetic compiled with Numba: the physics tick (``advance``, composing the equations of
+``world.autopilot`` and ``world.vehicle``, vehicle by vehicle), the sensors' occlusion search and fields of view.
 
-``world.autopilot`` and ``world.vehicle`` hold the same equations in batched numpy: they are the readable
-reference and what the dynamics tests exercise; ``tests/test_world_dynamics.py`` holds this kernel to them
-to 1e-7 after 5 s of hard manoeuvres. The numpy form costs ~150 array operations per substep whatever the
+A batched numpy form of the physics cost ~150 array operations per substep whatever the
 swarm's size (8 ms per 30 Hz tick at 510 Hz physics, the serial part of every lockstep tick); compiled, a
 tick of 27 vehicles takes ~0.2 ms. Vehicles are independent between sensor frames, so the loop runs each
 vehicle through all substeps in turn.
@@ -14,166 +13,75 @@ Numba caches the compiled code next to this file (``cache=True``); the first pro
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-# layout of the parameter vector ``prm`` (built by ``params_vector``)
-_MASS, _G, _DRAG, _JX, _JY, _JZ, _ROTOR_MAX, _ALPHA, _KX, _KV, _KR, _KW, _VMAX, _TAN_TILT, _RESET = range(15)
+from mavswarm.world.autopilot import allocate, reference_step, se3_control
+from mavswarm.world.vehicle import motors, rigid_body_step
 
 
-def params_vector(vp, app, g: float, dt: float) -> np.ndarray:
-    """The kernel's parameter vector from VehicleParams ``vp`` and AutopilotParams ``app`` (one substep ``dt``)."""
-    alpha = 1.0 - math.exp(-dt / vp.motor_tau) if vp.motor_tau > 0.0 else 1.0
-    return np.array([
-        vp.mass, g, vp.drag, *vp.inertia, vp.rotor_max, alpha,
-        app.k_x, app.k_v, app.k_R, app.k_W, app.v_max, math.tan(math.radians(app.tilt_max_deg)), app.reset_distance,
-    ], dtype=np.float64)
+class Physics(NamedTuple):
+    """The vehicle's and the autopilot's parameters as the compiled physics reads them (``p.mass``), for one
+    substep of ``dt``; see mavswarm.params.VehicleParams and AutopilotParams for each field's meaning."""
+
+    mass: float
+    g: float
+    drag: float
+    jx: float
+    jy: float
+    jz: float
+    rotor_max: float
+    alpha: float  # the motors' lag over one substep, 1 - exp(-dt / motor_tau); 1 without lag
+    k_x: float
+    k_v: float
+    k_R: float
+    k_W: float
+    v_max: float
+    tan_tilt: float
+    reset_distance: float
+    dt: float
+    cv: float  # the translation's closed-form RK4 coefficients (world.vehicle.translate)
+    cx: float
+
+    @classmethod
+    def of(cls, vp, app, g: float, dt: float) -> Physics:
+        alpha = 1.0 - math.exp(-dt / vp.motor_tau) if vp.motor_tau > 0.0 else 1.0
+        kap = vp.drag / vp.mass * dt
+        cv = dt * (1.0 - kap / 2.0 + kap * kap / 6.0 - kap * kap * kap / 24.0)
+        cx = dt * dt * (0.5 - kap / 6.0 + kap * kap / 24.0)
+        jx, jy, jz = (float(j) for j in vp.inertia)
+        return cls(float(vp.mass), float(g), float(vp.drag), jx, jy, jz, float(vp.rotor_max), alpha, float(app.k_x),
+                   float(app.k_v), float(app.k_R), float(app.k_W), float(app.v_max),
+                   math.tan(math.radians(app.tilt_max_deg)), float(app.reset_distance), float(dt), cv, cx)
 
 
 @njit(cache=True)
-def _gyro(w0, w1, w2, jx, jy, jz):
-    """W x J W for diagonal J."""
-    return w1 * w2 * (jz - jy), w2 * w0 * (jx - jz), w0 * w1 * (jy - jx)
-
-
-@njit(cache=True)
-def _wdot(w0, w1, w2, m0, m1, m2, jx, jy, jz):
-    g0, g1, g2 = _gyro(w0, w1, w2, jx, jy, jz)
-    return (m0 - g0) / jx, (m1 - g1) / jy, (m2 - g2) / jz
-
-
-@njit(cache=True)
-def advance(x, v, R, W, rotor, x_d, v_d, yaw_d, failsafe, hold, a_cmd, A, A_inv, prm, dt, substeps):  # noqa: C901 - the physics tick compiled in one kernel (Numba inlines little across calls); issue 20 item 2
-    """Integrate every vehicle ``substeps`` steps of ``dt``, in place.
+def advance(x, v, R, W, rotor, x_d, v_d, yaw_d, failsafe, hold, a_cmd, A, A_inv, p, substeps):
+    """Integrate every vehicle ``substeps`` substeps of ``p.dt``, in place: per substep the reference model, the
+    SE(3) controller, the allocation, the motors and the rigid body (world.autopilot, world.vehicle).
 
     x, v, W, x_d, v_d, hold, a_cmd (N, 3); R (N, 3, 3) body -> world; rotor (N, 4); yaw_d (N,);
-    failsafe (N,) bool; A, A_inv (4, 4) the mixer; prm from ``params_vector``.
+    failsafe (N,) bool; A, A_inv (4, 4) the mixer; p a ``Physics``.
     """
-    m, g, drag = prm[_MASS], prm[_G], prm[_DRAG]
-    jx, jy, jz = prm[_JX], prm[_JY], prm[_JZ]
-    rmax, alpha = prm[_ROTOR_MAX], prm[_ALPHA]
-    kx, kv, kR, kW = prm[_KX], prm[_KV], prm[_KR], prm[_KW]
-    vmax, tan_tilt, reset = prm[_VMAX], prm[_TAN_TILT], prm[_RESET]
-    kap = drag / m * dt
-    cv = dt * (1.0 - kap / 2.0 + kap * kap / 6.0 - kap * kap * kap / 24.0)
-    cx = dt * dt * (0.5 - kap / 6.0 + kap * kap / 24.0)
     a_ff = np.empty(3)
-    Acmd = np.empty(3)
+    acc = np.empty(3)
     wrench = np.empty(4)
-    rot = np.empty(4)
+    cmd = np.empty(4)
     Rd = np.empty((3, 3))
     E = np.empty((3, 3))
     Rn = np.empty((3, 3))
     for i in range(x.shape[0]):
         cy, sy = math.cos(yaw_d[i]), math.sin(yaw_d[i])
+        xi, vi, Ri, Wi, ri, xdi, vdi, hi, ai = x[i], v[i], R[i], W[i], rotor[i], x_d[i], v_d[i], hold[i], a_cmd[i]
         fs = failsafe[i]
         for _ in range(substeps):
-            # ---- reference model (world.autopilot.reference_step)
-            for k in range(3):
-                a_ff[k] = 0.0 if fs else a_cmd[i, k]
-            vd0 = v_d[i, 0] + a_ff[0] * dt
-            vd1 = v_d[i, 1] + a_ff[1] * dt
-            vd2 = v_d[i, 2] + a_ff[2] * dt
-            speed = math.sqrt(vd0 * vd0 + vd1 * vd1 + vd2 * vd2)
-            if speed > vmax:
-                s = vmax / speed
-                vd0, vd1, vd2 = vd0 * s, vd1 * s, vd2 * s
-                a_ff[0] = a_ff[1] = a_ff[2] = 0.0
-            if fs:
-                vd0 = vd1 = vd2 = 0.0
-                xd0, xd1, xd2 = hold[i, 0], hold[i, 1], hold[i, 2]
-            else:
-                xd0, xd1, xd2 = x_d[i, 0] + vd0 * dt, x_d[i, 1] + vd1 * dt, x_d[i, 2] + vd2 * dt
-            e0, e1, e2 = x[i, 0] - xd0, x[i, 1] - xd1, x[i, 2] - xd2
-            if math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) > reset:
-                xd0, xd1, xd2 = x[i, 0], x[i, 1], x[i, 2]
-                if fs:
-                    vd0 = vd1 = vd2 = 0.0
-                    hold[i, 0], hold[i, 1], hold[i, 2] = x[i, 0], x[i, 1], x[i, 2]
-                else:
-                    vd0, vd1, vd2 = v[i, 0], v[i, 1], v[i, 2]
-            x_d[i, 0], x_d[i, 1], x_d[i, 2] = xd0, xd1, xd2
-            v_d[i, 0], v_d[i, 1], v_d[i, 2] = vd0, vd1, vd2
-
-            # ---- SE(3) controller (world.autopilot.control)
-            Acmd[0] = -kx * (x[i, 0] - xd0) - kv * (v[i, 0] - vd0) + m * a_ff[0]
-            Acmd[1] = -kx * (x[i, 1] - xd1) - kv * (v[i, 1] - vd1) + m * a_ff[1]
-            Acmd[2] = -kx * (x[i, 2] - xd2) - kv * (v[i, 2] - vd2) + m * g + m * a_ff[2]
-            Acmd[2] = max(Acmd[2], 0.1 * m * g)
-            horiz = math.sqrt(Acmd[0] * Acmd[0] + Acmd[1] * Acmd[1])
-            limit = tan_tilt * Acmd[2]
-            if horiz > limit:
-                s = limit / max(horiz, 1e-12)
-                Acmd[0] *= s
-                Acmd[1] *= s
-            f = Acmd[0] * R[i, 0, 2] + Acmd[1] * R[i, 1, 2] + Acmd[2] * R[i, 2, 2]
-            nA = math.sqrt(Acmd[0] * Acmd[0] + Acmd[1] * Acmd[1] + Acmd[2] * Acmd[2])
-            b30, b31, b32 = Acmd[0] / nA, Acmd[1] / nA, Acmd[2] / nA
-            b20, b21, b22 = -b32 * sy, b32 * cy, b30 * sy - b31 * cy
-            n2 = math.sqrt(b20 * b20 + b21 * b21 + b22 * b22)
-            b20, b21, b22 = b20 / n2, b21 / n2, b22 / n2
-            Rd[0, 0], Rd[1, 0], Rd[2, 0] = b21 * b32 - b22 * b31, b22 * b30 - b20 * b32, b20 * b31 - b21 * b30
-            Rd[0, 1], Rd[1, 1], Rd[2, 1] = b20, b21, b22
-            Rd[0, 2], Rd[1, 2], Rd[2, 2] = b30, b31, b32
-            # X = Rd^T R; e_R = vee(X - X^T) / 2
-            for r in range(3):
-                for c in range(3):
-                    E[r, c] = Rd[0, r] * R[i, 0, c] + Rd[1, r] * R[i, 1, c] + Rd[2, r] * R[i, 2, c]
-            eR0, eR1, eR2 = 0.5 * (E[2, 1] - E[1, 2]), 0.5 * (E[0, 2] - E[2, 0]), 0.5 * (E[1, 0] - E[0, 1])
-            w0, w1, w2 = W[i, 0], W[i, 1], W[i, 2]
-            g0, g1, g2 = _gyro(w0, w1, w2, jx, jy, jz)
-            wrench[0] = max(f, 0.0)
-            wrench[1] = -kR * eR0 - kW * w0 + g0
-            wrench[2] = -kR * eR1 - kW * w1 + g1
-            wrench[3] = -kR * eR2 - kW * w2 + g2
-            # allocation, clipped to [0, rotor_max], then the motors (first-order lag when alpha < 1)
-            for j in range(4):
-                cmd = A_inv[j, 0] * wrench[0] + A_inv[j, 1] * wrench[1] + A_inv[j, 2] * wrench[2] + A_inv[j, 3] * wrench[3]
-                cmd = min(max(cmd, 0.0), rmax)
-                r_j = rotor[i, j] + alpha * (cmd - rotor[i, j]) if alpha < 1.0 else cmd
-                rot[j] = min(max(r_j, 0.0), rmax)
-                rotor[i, j] = rot[j]
-
-            # ---- rigid body (world.vehicle.step)
-            for j in range(4):
-                wrench[j] = A[j, 0] * rot[0] + A[j, 1] * rot[1] + A[j, 2] * rot[2] + A[j, 3] * rot[3]
-            f, M0, M1, M2 = wrench[0], wrench[1], wrench[2], wrench[3]
-            for k in range(3):
-                c_k = f / m * R[i, k, 2] - (g if k == 2 else 0.0)
-                acc = c_k - drag / m * v[i, k]
-                x[i, k] = x[i, k] + dt * v[i, k] + cx * acc
-                v[i, k] = v[i, k] + cv * acc
-            k10, k11, k12 = _wdot(w0, w1, w2, M0, M1, M2, jx, jy, jz)
-            k20, k21, k22 = _wdot(w0 + 0.5 * dt * k10, w1 + 0.5 * dt * k11, w2 + 0.5 * dt * k12, M0, M1, M2, jx, jy, jz)
-            k30, k31, k32 = _wdot(w0 + 0.5 * dt * k20, w1 + 0.5 * dt * k21, w2 + 0.5 * dt * k22, M0, M1, M2, jx, jy, jz)
-            k40, k41, k42 = _wdot(w0 + dt * k30, w1 + dt * k31, w2 + dt * k32, M0, M1, M2, jx, jy, jz)
-            n0 = w0 + dt / 6.0 * (k10 + 2 * k20 + 2 * k30 + k40)
-            n1 = w1 + dt / 6.0 * (k11 + 2 * k21 + 2 * k31 + k41)
-            n2_ = w2 + dt / 6.0 * (k12 + 2 * k22 + 2 * k32 + k42)
-            W[i, 0], W[i, 1], W[i, 2] = n0, n1, n2_
-            # R <- R expm(hat(phi)), phi the mid-step rate times dt (Rodrigues), then re-orthonormalise
-            p0, p1, p2 = 0.5 * (w0 + n0) * dt, 0.5 * (w1 + n1) * dt, 0.5 * (w2 + n2_) * dt
-            th2 = p0 * p0 + p1 * p1 + p2 * p2
-            th = math.sqrt(th2)
-            if th < 1e-6:
-                a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-            else:
-                a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
-            d = 1.0 - b * th2
-            E[0, 0], E[0, 1], E[0, 2] = d + b * p0 * p0, -a * p2 + b * p0 * p1, a * p1 + b * p0 * p2
-            E[1, 0], E[1, 1], E[1, 2] = a * p2 + b * p1 * p0, d + b * p1 * p1, -a * p0 + b * p1 * p2
-            E[2, 0], E[2, 1], E[2, 2] = -a * p1 + b * p2 * p0, a * p0 + b * p2 * p1, d + b * p2 * p2
-            for r in range(3):
-                for c in range(3):
-                    Rn[r, c] = R[i, r, 0] * E[0, c] + R[i, r, 1] * E[1, c] + R[i, r, 2] * E[2, c]
-            # R <- 1.5 R - 0.5 R (R^T R)
-            for r in range(3):
-                for c in range(3):
-                    E[r, c] = Rn[0, r] * Rn[0, c] + Rn[1, r] * Rn[1, c] + Rn[2, r] * Rn[2, c]
-            for r in range(3):
-                for c in range(3):
-                    R[i, r, c] = 1.5 * Rn[r, c] - 0.5 * (Rn[r, 0] * E[0, c] + Rn[r, 1] * E[1, c] + Rn[r, 2] * E[2, c])
+            reference_step(xi, vi, xdi, vdi, hi, ai, fs, p, a_ff)
+            se3_control(xi, vi, Ri, Wi, xdi, vdi, a_ff, cy, sy, p, wrench, acc, Rd, E)
+            allocate(wrench, A_inv, p, cmd)
+            motors(ri, cmd, p)
+            rigid_body_step(xi, vi, Ri, Wi, ri, A, p, wrench, E, Rn)
 
 
 _NZ, _NP = 24, 48  # direction bins for the occlusion search: cos(polar angle) x azimuth, equal areas
@@ -305,8 +213,8 @@ def in_view(b: np.ndarray, bases: np.ndarray, tan_half: float) -> np.ndarray:
 
 def warm_up() -> None:
     """Compile (or load from the cache) ``advance`` with the types the world uses, before the run starts."""
-    from mavswarm.world.autopilot import AutopilotParams
-    from mavswarm.world.vehicle import G, Mixer, VehicleParams
+    from mavswarm.params import AutopilotParams, G, VehicleParams
+    from mavswarm.world.vehicle import Mixer
 
     vp, app = VehicleParams(), AutopilotParams()
     mixer = Mixer.for_params(vp)
@@ -314,6 +222,6 @@ def warm_up() -> None:
     R = np.eye(3)[None].copy()
     rotor = np.full((1, 4), vp.mass * G / 4)
     advance(x, v, R, W, rotor, x_d, v_d, np.zeros(1), np.zeros(1, np.bool_), hold, a, mixer.A, mixer.A_inv,
-            params_vector(vp, app, G, 0.002), 0.002, 1)
+            Physics.of(vp, app, G, 0.002), 1)
     occluded(np.zeros((1, 1, 3)), np.zeros((1, 1)), np.zeros((1, 1), np.bool_), 0.1, np.zeros((1, 1), np.bool_))
     in_view(np.zeros((1, 3)), np.eye(3)[None].copy(), 1.0)

@@ -15,9 +15,9 @@ from scipy.spatial.transform import Rotation
 
 from mavswarm.scenario import Scenario
 from mavswarm.world import kernel
-from mavswarm.world.autopilot import AutopilotState, control, reference_step
+from mavswarm.world.autopilot import AutopilotState
 from mavswarm.world.sensors import SensorModel
-from mavswarm.world.vehicle import G, Mixer, VehicleState, step, yaw_matrices
+from mavswarm.world.vehicle import G, Mixer, VehicleState, yaw_matrices
 
 
 @dataclass(frozen=True)
@@ -85,8 +85,7 @@ class WorldSim:
         self.substeps = sc.run.physics_substeps
         self.dt_frame = sc.dt
         self.dt_phys = sc.dt / self.substeps
-        self.physics = "compiled"  # or "numpy": the batched reference implementation (tests compare the two)
-        self._prm = kernel.params_vector(self.vp, self.app, G, self.dt_phys)
+        self._physics = kernel.Physics.of(self.vp, self.app, G, self.dt_phys)
         self._pair_contacts: set[tuple[int, int]] = set()
         self._obst_contacts: set[tuple[int, int]] = set()
         self.collisions = 0
@@ -192,20 +191,13 @@ class WorldSim:
             self.ap.v_d[exited] = self.vs.v[exited]
         self.ap.failsafe = hold
         before = self.vs
-        if self.physics == "compiled":
-            # a fresh vehicle state: views of it handed out before (AgentSensors) keep this tick's values;
-            # the autopilot's arrays are handed to no one and are integrated in place
-            vs, ap = self.vs, self.ap
-            vs = VehicleState(x=vs.x.copy(), v=vs.v.copy(), R=vs.R.copy(), W=vs.W.copy(), rotor=vs.rotor.copy())
-            kernel.advance(vs.x, vs.v, vs.R, vs.W, vs.rotor, ap.x_d, ap.v_d, np.ascontiguousarray(ap.yaw_d, float),
-                           ap.failsafe, ap.hold, self.a_cmd_world, self.mixer.A, self.mixer.A_inv, self._prm,
-                           self.dt_phys, self.substeps)
-            self.vs = vs
-        else:
-            for _ in range(self.substeps):
-                a_ff = reference_step(self.ap, self.vs, self.a_cmd_world, self.dt_phys, self.app)
-                rotor = control(self.ap, self.vs, a_ff, self.vp, self.app, self.mixer)
-                self.vs = step(self.vs, rotor, self.dt_phys, self.vp, self.mixer)
+        # a fresh vehicle state: views of it handed out before (AgentSensors) keep this tick's values; the
+        # autopilot's arrays are handed to no one and are integrated in place
+        vs, ap = self.vs, self.ap
+        vs = VehicleState(x=vs.x.copy(), v=vs.v.copy(), R=vs.R.copy(), W=vs.W.copy(), rotor=vs.rotor.copy())
+        kernel.advance(vs.x, vs.v, vs.R, vs.W, vs.rotor, ap.x_d, ap.v_d, np.ascontiguousarray(ap.yaw_d, float),
+                       ap.failsafe, ap.hold, self.a_cmd_world, self.mixer.A, self.mixer.A_inv, self._physics, self.substeps)
+        self.vs = vs
         if self.ground:
             self._ground_contact(before)
         self.tick += 1

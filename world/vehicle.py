@@ -1,24 +1,24 @@
-"""Rigid-body quadrotor dynamics, batched over vehicles (the paper's eq. 1, written z-up).
+"""Rigid-body quadrotor dynamics (the paper's eq. 1, written z-up), one compiled function per equation:
 
-    x' = v
-    m v' = -m g e3 + f R e3 - c_d v
-    R' = R hat(W)
-    J W' + W x J W = M
+    x' = v,  m v' = -m g e3 + f R e3 - c_d v         translate: RK4 with the force held over the step
+    J W' + W x J W = M                                euler_rates, rotate: RK4 on W
+    R' = R hat(W)                                     expm_so3 + reorthonormalise: R stays in SO(3)
+    tau r' = r_cmd - r                                motors: first-order lag, exact discretisation
 
-Translation is integrated with RK4 (force held over the step), rotation with the exponential map plus a
-first-order re-orthonormalisation, so R stays in SO(3). Shapes: N vehicles, x/v/W (N, 3), R (N, 3, 3)
-(body -> world), rotor thrusts (N, 4).
+``rigid_body_step`` composes them for one vehicle and one substep; ``world.kernel.advance`` runs it with the
+autopilot for every vehicle. The states of N vehicles: x/v/W (N, 3), R (N, 3, 3) (body -> world), rotor
+thrusts (N, 4). The parameters arrive as ``p``, a ``world.kernel.Physics`` record (``p.mass``).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from mavswarm.params import G, VehicleParams
-
-E3 = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -65,100 +65,93 @@ def yaw_matrices(yaw: np.ndarray) -> np.ndarray:
     return R
 
 
-def gyroscopic(W: np.ndarray, J_diag: np.ndarray) -> np.ndarray:
-    """W x J W for a diagonal inertia J: (Wy Wz (Jz - Jy), Wz Wx (Jx - Jz), Wx Wy (Jy - Jx)); W (N, 3)."""
-    return W[:, [1, 2, 0]] * W[:, [2, 0, 1]] * (J_diag[[2, 0, 1]] - J_diag[[1, 2, 0]])
+# W x J W for the diagonal inertia J = diag(jx, jy, jz): the gyroscopic moment.
+@njit(cache=True, inline="always")
+def gyroscopic(w0, w1, w2, p):
+    return w1 * w2 * (p.jz - p.jy), w2 * w0 * (p.jx - p.jz), w0 * w1 * (p.jy - p.jx)
 
 
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (N, 3) arrays (several times faster than np.cross at small N)."""
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+# Euler's equation: W' = J^-1 (M - W x J W).
+@njit(cache=True, inline="always")
+def euler_rates(w0, w1, w2, M0, M1, M2, p):
+    g0, g1, g2 = gyroscopic(w0, w1, w2, p)
+    return (M0 - g0) / p.jx, (M1 - g1) / p.jy, (M2 - g2) / p.jz
 
 
-def hat(w: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) skew-symmetric matrices, hat(w) @ u = w x u."""
-    K = np.zeros((w.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2] = -w[:, 2], w[:, 1]
-    K[:, 1, 0], K[:, 1, 2] = w[:, 2], -w[:, 0]
-    K[:, 2, 0], K[:, 2, 1] = -w[:, 1], w[:, 0]
-    return K
+# The motors: tau r' = r_cmd - r, exactly discretised over a substep (alpha = 1 - exp(-dt / tau); alpha = 1
+# without lag), each thrust within [0, rotor_max]; ``rotor`` (4,) in place, ``cmd`` (4,) already clipped.
+@njit(cache=True, inline="always")
+def motors(rotor, cmd, p):
+    for j in range(4):
+        r_j = rotor[j] + p.alpha * (cmd[j] - rotor[j]) if p.alpha < 1.0 else cmd[j]
+        rotor[j] = min(max(r_j, 0.0), p.rotor_max)
 
 
-def expm_so3(phi: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula, batched: (N, 3) rotation vectors -> (N, 3, 3) rotation matrices.
-
-    exp(hat(phi)) = I + sin(t)/t hat(phi) + (1 - cos t)/t^2 (phi phi^T - t^2 I),  t = |phi|.
-    """
-    theta2 = np.einsum("ij,ij->i", phi, phi)
-    theta = np.sqrt(theta2)
-    small = theta < 1e-6
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(theta) / safe)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(theta)) / (safe * safe))
-    out = a[:, None, None] * hat(phi) + b[:, None, None] * (phi[:, :, None] * phi[:, None, :])
-    diag = 1.0 - b * theta2
-    out[:, 0, 0] += diag
-    out[:, 1, 1] += diag
-    out[:, 2, 2] += diag
-    return out
+# m v' = -m g e3 + f R e3 - c_d v, the force held over the step: the ODE is linear, v' = c - k v, and RK4 on it
+# reduces to v += cv a, x += dt v + cx a with a = c - k v (p.cv, p.cx: RK4's polynomial in k dt). x, v (3,) in
+# place, R (3, 3) body -> world, f the collective thrust [N].
+@njit(cache=True, inline="always")
+def translate(x, v, R, f, p):
+    for k in range(3):
+        c_k = f / p.mass * R[k, 2] - (p.g if k == 2 else 0.0)
+        acc = c_k - p.drag / p.mass * v[k]
+        x[k] = x[k] + p.dt * v[k] + p.cx * acc
+        v[k] = v[k] + p.cv * acc
 
 
-def allocate(f: np.ndarray, M: np.ndarray, params: VehicleParams, mixer: Mixer) -> np.ndarray:
-    """Rotor thrusts (N, 4) realising collective thrust f (N,) and moments M (N, 3), clipped to [0, f_max]."""
-    wrench = np.concatenate([f[:, None], M], axis=1)
-    rotor = wrench @ mixer.A_inv.T
-    return np.clip(rotor, 0.0, params.rotor_max)
+# J W' + W x J W = M by RK4 over one substep; returns the new body rates.
+@njit(cache=True, inline="always")
+def rotate(w0, w1, w2, M0, M1, M2, p):
+    dt = p.dt
+    k10, k11, k12 = euler_rates(w0, w1, w2, M0, M1, M2, p)
+    k20, k21, k22 = euler_rates(w0 + 0.5 * dt * k10, w1 + 0.5 * dt * k11, w2 + 0.5 * dt * k12, M0, M1, M2, p)
+    k30, k31, k32 = euler_rates(w0 + 0.5 * dt * k20, w1 + 0.5 * dt * k21, w2 + 0.5 * dt * k22, M0, M1, M2, p)
+    k40, k41, k42 = euler_rates(w0 + dt * k30, w1 + dt * k31, w2 + dt * k32, M0, M1, M2, p)
+    return (w0 + dt / 6.0 * (k10 + 2 * k20 + 2 * k30 + k40),
+            w1 + dt / 6.0 * (k11 + 2 * k21 + 2 * k31 + k41),
+            w2 + dt / 6.0 * (k12 + 2 * k22 + 2 * k32 + k42))
 
 
-def step(
-    s: VehicleState,
-    rotor_cmd: np.ndarray,
-    dt: float,
-    params: VehicleParams,
-    mixer: Mixer,
-    disturbance: np.ndarray | None = None,
-) -> VehicleState:
-    """Advance the N vehicles by ``dt`` [s] under commanded rotor thrusts (N, 4) [N]; returns the new state.
-
-    ``disturbance`` (N, 3) is an external force in the world frame [N] (e.g. wind); None for none.
-    """
-    if params.motor_tau > 0.0:
-        # first-order motor lag, exact discretisation
-        alpha = 1.0 - np.exp(-dt / params.motor_tau)
-        rotor = s.rotor + alpha * (rotor_cmd - s.rotor)
+# Rodrigues: exp(hat(phi)) = I + sin(t)/t hat(phi) + (1 - cos t)/t^2 (phi phi^T - t^2 I), t = |phi|, into E (3, 3)
+# (series for t < 1e-6).
+@njit(cache=True, inline="always")
+def expm_so3(p0, p1, p2, E):
+    th2 = p0 * p0 + p1 * p1 + p2 * p2
+    th = math.sqrt(th2)
+    if th < 1e-6:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
     else:
-        rotor = rotor_cmd
-    rotor = np.clip(rotor, 0.0, params.rotor_max)
-    wrench = rotor @ mixer.A.T  # (N, 4): f, Mx, My, Mz
-    f, M = wrench[:, 0], wrench[:, 1:]
-    m = params.mass
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    d = 1.0 - b * th2
+    E[0, 0], E[0, 1], E[0, 2] = d + b * p0 * p0, -a * p2 + b * p0 * p1, a * p1 + b * p0 * p2
+    E[1, 0], E[1, 1], E[1, 2] = a * p2 + b * p1 * p0, d + b * p1 * p1, -a * p0 + b * p1 * p2
+    E[2, 0], E[2, 1], E[2, 2] = -a * p1 + b * p2 * p0, a * p0 + b * p2 * p1, d + b * p2 * p2
 
-    # m v' = -m g e3 + f R e3 - c_d v (+ disturbance), force held over the step: the ODE is linear,
-    # v' = c - k v, and RK4 applied to it reduces to the closed form below (same numbers, fewer operations)
-    c = (f / m)[:, None] * s.R[:, :, 2]
-    c[:, 2] -= G
-    if disturbance is not None:
-        c = c + disturbance / m
-    kap = params.drag / m * dt
-    acc = c - (params.drag / m) * s.v
-    v_new = s.v + (dt * (1.0 - kap / 2.0 + kap**2 / 6.0 - kap**3 / 24.0)) * acc
-    x_new = s.x + dt * s.v + (dt * dt * (0.5 - kap / 6.0 + kap**2 / 24.0)) * acc
 
-    # J W' = M - W x J W: RK4 on W
-    Jd = np.asarray(params.inertia)
+# R' = R hat(W) over one substep: R <- R exp(hat(phi)), phi the mid-step rate times dt, then one first-order
+# re-orthonormalisation R <- R (3 I - R^T R) / 2. R (3, 3) in place; E, Rn (3, 3) scratch.
+@njit(cache=True, inline="always")
+def attitude_step(R, w0, w1, w2, n0, n1, n2, p, E, Rn):
+    expm_so3(0.5 * (w0 + n0) * p.dt, 0.5 * (w1 + n1) * p.dt, 0.5 * (w2 + n2) * p.dt, E)
+    for r in range(3):
+        for c in range(3):
+            Rn[r, c] = R[r, 0] * E[0, c] + R[r, 1] * E[1, c] + R[r, 2] * E[2, c]
+    for r in range(3):
+        for c in range(3):
+            E[r, c] = Rn[0, r] * Rn[0, c] + Rn[1, r] * Rn[1, c] + Rn[2, r] * Rn[2, c]
+    for r in range(3):
+        for c in range(3):
+            R[r, c] = 1.5 * Rn[r, c] - 0.5 * (Rn[r, 0] * E[0, c] + Rn[r, 1] * E[1, c] + Rn[r, 2] * E[2, c])
 
-    def wdot(W: np.ndarray) -> np.ndarray:
-        return (M - gyroscopic(W, Jd)) / Jd
 
-    k1 = wdot(s.W)
-    k2 = wdot(s.W + 0.5 * dt * k1)
-    k3 = wdot(s.W + 0.5 * dt * k2)
-    k4 = wdot(s.W + dt * k3)
-    W_new = s.W + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-    # R' = R hat(W): exponential map with the mid-step rate, then R <- R (3I - R^T R) / 2
-    R_new = s.R @ expm_so3(0.5 * (s.W + W_new) * dt)
-    R_new = 1.5 * R_new - 0.5 * (R_new @ (np.swapaxes(R_new, 1, 2) @ R_new))
-    return VehicleState(x=x_new, v=v_new, R=R_new, W=W_new, rotor=rotor)
+# One vehicle, one substep of eq. (1) under its rotor thrusts (4,): the mixer A gives the wrench (f, M), then
+# translation, body rates and attitude. x, v, W (3,), R (3, 3) in place; wrench (4,), E, Rn (3, 3) scratch.
+@njit(cache=True, inline="always")
+def rigid_body_step(x, v, R, W, rotor, A, p, wrench, E, Rn):
+    for j in range(4):
+        wrench[j] = A[j, 0] * rotor[0] + A[j, 1] * rotor[1] + A[j, 2] * rotor[2] + A[j, 3] * rotor[3]
+    translate(x, v, R, wrench[0], p)
+    w0, w1, w2 = W[0], W[1], W[2]
+    n0, n1, n2 = rotate(w0, w1, w2, wrench[1], wrench[2], wrench[3], p)
+    W[0], W[1], W[2] = n0, n1, n2
+    attitude_step(R, w0, w1, w2, n0, n1, n2, p, E, Rn)
