@@ -10,31 +10,50 @@ from __future__ import annotations
 import ipaddress
 import re
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
+from mavswarm.fields import build, check_version, spec
 from mavswarm.scenario import BUILTIN, Scenario, ScenarioError, load
 from mavswarm.wire.keys import check_namespace
 
 INVENTORY_VERSION = 1
 _NAME_RE = re.compile(r"^[a-z0-9]([a-z0-9-]{0,61}[a-z0-9])?$")
-_TOP = {"version", "namespace", "scenario", "agents", "mode", "port", "core", "cert_days", "host"}
-_HOST = {"name", "address", "port", "world", "recorder", "agents"}
 
 
 class InventoryError(ValueError):
     """An inventory that cannot be used; the message names the file and the field."""
 
 
+def _dns_label(name: str) -> str:
+    if not _NAME_RE.match(name):
+        raise ValueError(f"{name!r}: use lower-case letters, digits and '-' (a DNS label)")
+    return name
+
+
+def _ip(address: str) -> str:
+    try:
+        return str(ipaddress.ip_address(address))
+    except ValueError:
+        raise ValueError(f"{address!r}: expected an IPv4 or IPv6 address") from None
+
+
+def _namespace(ns: str) -> str:
+    check_namespace(ns)
+    return ns
+
+
 @dataclass(frozen=True)
 class Host:
-    name: str
-    address: str
-    port: int
+    """One ``[[host]]`` table: a machine, its router and what runs on it."""
+
+    name: str = spec(check=_dns_label)  # its router's identity is router-NAME
+    address: str = spec(check=_ip)  # the address its router listens on and the others connect to
+    port: int | None = spec(None, ge=1, le=65535)  # its router's mutual-TLS port; None: the inventory's port
     world: bool = False
     recorder: bool = False
-    agents: tuple[int, ...] = ()
+    agents: tuple[int, ...] = spec((), ge=0)  # the agent indices it runs
 
     @property
     def endpoint(self) -> str:
@@ -100,95 +119,44 @@ class Inventory:
         return load(self.scenario).with_overrides(agents=self.agents)
 
 
-def _type(where: str, value, tp, what: str):
-    if tp is int and isinstance(value, bool) or not isinstance(value, tp):
-        raise InventoryError(f"{where}: expected {what}, got {value!r}")
-    return value
+@dataclass(frozen=True)
+class _File:
+    """The inventory file's top level, each field as the validator (mavswarm.fields) reads it."""
+
+    version: int = spec(choices=(INVENTORY_VERSION,))
+    namespace: str = spec("mavswarm", check=_namespace)
+    scenario: str = "sim1"  # a built-in name or a TOML path (relative to the inventory)
+    agents: int | None = spec(None, gt=0)  # None: the scenario's
+    mode: str = spec("lockstep", choices=("lockstep", "realtime"))
+    port: int = spec(7447, ge=1, le=65535)
+    core: str | None = None  # None: every router connects to those listed before it (a mesh)
+    cert_days: int = spec(365, ge=1)
+    host: tuple[Host, ...] = ()
 
 
-def load_inventory(path: Path) -> Inventory:  # noqa: C901 - a validator of its own; one validator for both formats is issue 20's item 3
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise InventoryError(f"{path}: cannot read the inventory ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InventoryError(f"{path}: not valid TOML: {exc}") from None
-    where = str(path)
-    for key in data:
-        if key not in _TOP:
-            raise InventoryError(f"{where}: unknown field {key!r}; allowed: {', '.join(sorted(_TOP))}")
-    if "version" not in data:
-        raise InventoryError(f"{where}: missing field 'version' (allowed: {INVENTORY_VERSION})")
-    if data["version"] != INVENTORY_VERSION:
-        raise InventoryError(f"{where}: version {data['version']!r} is not supported (allowed: {INVENTORY_VERSION})")
-    ns = _type(f"{where}: namespace", data.get("namespace", "mavswarm"), str, "a string")
-    try:
-        check_namespace(ns)
-    except ValueError as exc:
-        raise InventoryError(f"{where}: namespace: {exc}") from None
-    scenario = _type(f"{where}: scenario", data.get("scenario", "sim1"), str, "a built-in name or a TOML path")
-    if scenario not in BUILTIN:
-        p = Path(scenario)
-        scenario = str((p if p.is_absolute() else path.parent / p).resolve())
-    mode = _type(f"{where}: mode", data.get("mode", "lockstep"), str, "a string")
-    if mode not in ("lockstep", "realtime"):
-        raise InventoryError(f"{where}: mode {mode!r}: allowed: lockstep, realtime")
-    port = _port(f"{where}: port", data.get("port", 7447))
-    cert_days = _type(f"{where}: cert_days", data.get("cert_days", 365), int, "an integer number of days")
-    if cert_days < 1:
-        raise InventoryError(f"{where}: cert_days {cert_days}: must be >= 1")
-    try:
-        sc = load(scenario)
-    except ScenarioError as exc:
-        raise InventoryError(f"{where}: scenario: {exc}") from None
-    agents = data.get("agents", sc.swarm.agents)
-    _type(f"{where}: agents", agents, int, "an integer >= 1")
-    if agents < 1:
-        raise InventoryError(f"{where}: agents {agents}: must be >= 1")
-
-    raw_hosts = data.get("host")
-    if not isinstance(raw_hosts, list) or not raw_hosts or not all(isinstance(h, dict) for h in raw_hosts):
+def _placed(f: _File, agents: int, where: str) -> list[Host]:
+    """The hosts, each with its port, once checked against each other: unique names and endpoints, every agent
+    0..agents-1 on exactly one host, one world, at most one recorder."""
+    if not f.host:
         raise InventoryError(f"{where}: expected at least one [[host]] table")
     hosts: list[Host] = []
     placed: dict[int, str] = {}
     endpoints: dict[tuple[str, int], str] = {}
-    for k, h in enumerate(raw_hosts):
-        hw = f"{where}: host[{k}]"
-        for key in h:
-            if key not in _HOST:
-                raise InventoryError(f"{hw}: unknown field {key!r}; allowed: {', '.join(sorted(_HOST))}")
-        for key in ("name", "address"):
-            if key not in h:
-                raise InventoryError(f"{hw}: missing field {key!r}")
-        name = _type(f"{hw}.name", h["name"], str, "a string")
-        if not _NAME_RE.match(name):
-            raise InventoryError(f"{hw}.name {name!r}: use lower-case letters, digits and '-' (a DNS label)")
-        if any(o.name == name for o in hosts):
-            raise InventoryError(f"{hw}.name {name!r}: another host has this name")
-        hw = f"{where}: host {name!r}"
-        address = _type(f"{hw}.address", h["address"], str, "an IP address")
-        try:
-            address = str(ipaddress.ip_address(address))
-        except ValueError:
-            raise InventoryError(f"{hw}.address {address!r}: expected an IPv4 or IPv6 address") from None
-        hport = _port(f"{hw}.port", h.get("port", port))
-        if (address, hport) in endpoints:
-            raise InventoryError(f"{hw}: address {address} port {hport} is already host {endpoints[(address, hport)]!r}'s")
-        endpoints[(address, hport)] = name
-        ids = h.get("agents", [])
-        if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
-            raise InventoryError(f"{hw}.agents: expected a list of agent indices, got {ids!r}")
-        for i in ids:
-            if not 0 <= i < agents:
+    for h in f.host:
+        hw = f"{where}: host {h.name!r}"
+        if any(o.name == h.name for o in hosts):
+            raise InventoryError(f"{hw}.name: another host has this name")
+        h = replace(h, port=f.port if h.port is None else h.port)
+        if (h.address, h.port) in endpoints:
+            raise InventoryError(f"{hw}: address {h.address} port {h.port} is already host {endpoints[(h.address, h.port)]!r}'s")
+        endpoints[(h.address, h.port)] = h.name
+        for i in h.agents:
+            if not i < agents:
                 raise InventoryError(f"{hw}.agents: agent {i} does not exist (the swarm has agents 0..{agents - 1})")
             if i in placed:
                 raise InventoryError(f"{hw}.agents: agent {i} is placed twice (also on host {placed[i]!r})")
-            placed[i] = name
-        hosts.append(Host(name, address, hport, _type(f"{hw}.world", h.get("world", False), bool, "true or false"),
-                          _type(f"{hw}.recorder", h.get("recorder", False), bool, "true or false"), tuple(ids)))
+            placed[i] = h.name
+        hosts.append(h)
     missing = [i for i in range(agents) if i not in placed]
     if missing:
         more = f" (and {len(missing) - 8} more)" if len(missing) > 8 else ""
@@ -200,18 +168,37 @@ def load_inventory(path: Path) -> Inventory:  # noqa: C901 - a validator of its 
             raise InventoryError(f"{where}: {role} is placed on more than one host ({', '.join(on)})")
     if not any(h.world for h in hosts):
         raise InventoryError(f"{where}: no host runs the world (set world = true on one host)")
-    core = data.get("core")
-    if core is not None:
-        _type(f"{where}: core", core, str, "a host name")
-        if core not in {h.name for h in hosts}:
-            raise InventoryError(f"{where}: core {core!r} is not a host; hosts: {', '.join(h.name for h in hosts)}")
-    return Inventory(path.resolve(), ns, scenario, agents, mode, tuple(hosts), core, cert_days, text)
+    return hosts
 
 
-def _port(where: str, v) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 65535:
-        raise InventoryError(f"{where}: expected a port number 1-65535, got {v!r}")
-    return v
+def load_inventory(path: Path) -> Inventory:
+    """Read and validate an inventory: each field as declared (``_File``, ``Host``), then what relates them
+    (every agent placed once, one world, unique names and endpoints, the core a host)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InventoryError(f"{path}: cannot read the inventory ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InventoryError(f"{path}: not valid TOML: {exc}") from None
+    where = str(path)
+    check_version(data, where, INVENTORY_VERSION, InventoryError)
+    f = build(_File, data, where, InventoryError, name=lambda key: f"{where}: {key}")
+    scenario = f.scenario
+    if scenario not in BUILTIN:
+        p = Path(scenario)
+        scenario = str((p if p.is_absolute() else path.parent / p).resolve())
+    try:
+        sc = load(scenario)
+    except ScenarioError as exc:
+        raise InventoryError(f"{where}: scenario: {exc}") from None
+    agents = sc.swarm.agents if f.agents is None else f.agents
+    hosts = _placed(f, agents, where)
+    if f.core is not None and f.core not in {h.name for h in hosts}:
+        raise InventoryError(f"{where}: core {f.core!r} is not a host; hosts: {', '.join(h.name for h in hosts)}")
+    return Inventory(path.resolve(), f.namespace, scenario, agents, f.mode, tuple(hosts), f.core, f.cert_days, text)
 
 
 EXAMPLE = """\

@@ -11,7 +11,6 @@ import dataclasses
 import json
 import math
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from mavswarm.env import Obstacles
+from mavswarm.fields import build, check_version, coerce, spec
 from mavswarm.params import AutopilotParams, RuleParams, SensorParams, TrackerParams, VehicleParams
 
 SCENARIO_VERSION = 1
@@ -32,11 +32,11 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class RunConfig:
-    duration_s: float = 60.0  # [s] sim time
-    seed: int = 0
-    sensor_rate_hz: float = 30.0  # camera frame rate = agent rate = lockstep tick rate
-    physics_substeps: int = 17  # physics steps per sensor frame (510 Hz at 30 Hz)
-    scene_rate_hz: float = 10.0  # scene and tf publication rate
+    duration_s: float = spec(60.0, gt=0)  # [s] sim time
+    seed: int = spec(0, ge=0)
+    sensor_rate_hz: float = spec(30.0, gt=0)  # camera frame rate = agent rate = lockstep tick rate
+    physics_substeps: int = spec(17, gt=0)  # physics steps per sensor frame (510 Hz at 30 Hz)
+    scene_rate_hz: float = spec(10.0, gt=0)  # scene and tf publication rate
     # lockstep: the agents answer frame k while the world integrates with their answers to frame k-1 (one
     # frame of camera-to-actuator latency, as a real camera pipeline and realtime mode have, which the agents
     # lead their rules by); overlaps the world's serial part of each tick with the agents' work, and stays
@@ -47,10 +47,10 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class SwarmConfig:
-    agents: int = 27
-    spacing_m: float = 0.5  # [m] grid spacing of the start block
+    agents: int = spec(27, gt=0)
+    spacing_m: float = spec(0.5, gt=0)  # [m] grid spacing of the start block
     center: tuple[float, float, float] = (0.0, 0.0, 3.0)  # [m] world ENU
-    yaw_offset_deg: float = 180.0  # local frames' yaw offsets are drawn uniformly in +-this
+    yaw_offset_deg: float = spec(180.0, ge=0)  # local frames' yaw offsets are drawn uniformly in +-this
 
 
 @dataclass(frozen=True)
@@ -61,24 +61,24 @@ class TargetConfig:
 @dataclass(frozen=True)
 class ObstacleConfig:
     center: tuple[float, float, float] = (10.0, 0.0, 3.0)  # [m] at t = 0
-    radius: float = 1.0  # [m]
+    radius: float = spec(1.0, gt=0)  # [m]
     velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [m/s]
 
 
 @dataclass(frozen=True)
 class MetricsConfig:
     settled_window_s: tuple[float, float] = (4.0, 8.0)  # window whose mean closest-neighbour distance is "settled"
-    equilibrium_band: float = 0.10  # +-10 %
-    equilibrium_hold_s: float = 2.0
-    goal_radius_m: float = 1.5
+    equilibrium_band: float = spec(0.10, gt=0)  # +-10 %
+    equilibrium_hold_s: float = spec(2.0, gt=0)
+    goal_radius_m: float = spec(1.5, gt=0)
 
 
 @dataclass(frozen=True)
 class MavlinkConfig:
     """The simulated fleet as MAVLink autopilots (``mavswarm world --mavlink``) and its vehicle bridges."""
 
-    takeoff_altitude_m: float = 3.0  # [m] above the take-off point, where bridges hand over to the agents
-    ground_spacing_m: float = 1.0  # [m] the vehicles stand on a square grid on the ground at this spacing
+    takeoff_altitude_m: float = spec(3.0, gt=0)  # [m] above the take-off point, where bridges hand over to the agents
+    ground_spacing_m: float = spec(1.0, gt=0)  # [m] the vehicles stand on a square grid on the ground at this spacing
     origin_lat_deg: float = 47.397742  # world origin on the globe (HOME_POSITION); PX4 SITL's default
     origin_lon_deg: float = 8.545594
     origin_alt_m: float = 488.0  # [m] AMSL of the ground
@@ -189,7 +189,7 @@ def _image_rig(sc: Scenario) -> Scenario:
     return dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, **changes)) if changes else sc
 
 
-# ---- loading and validation -------------------------------------------------------------------------
+# ---- loading and validation (each field declares what it accepts: mavswarm.fields) ---------------------
 
 _SECTIONS: dict[str, type] = {
     "run": RunConfig, "swarm": SwarmConfig, "target": TargetConfig, "rules": RuleParams,
@@ -198,87 +198,13 @@ _SECTIONS: dict[str, type] = {
 }
 _TOP = {"version", "name", "description", "obstacles", *_SECTIONS}
 
-# fields that must be > 0 (the rest are free, or checked below)
-_POSITIVE = {
-    "duration_s", "sensor_rate_hz", "physics_substeps", "scene_rate_hz", "agents", "spacing_m", "radius",
-    "a", "c", "a_max", "mass", "arm", "thrust_to_weight", "collision_radius", "fov_deg", "image_px",
-    "pattern_diameter", "min_pixels", "v_max", "tilt_max_deg", "setpoint_timeout", "setpoint_max_age", "reset_distance",
-    "equilibrium_hold_s", "goal_radius_m", "equilibrium_band", "gate_chi2", "confirm_hits", "Lr",
-    "takeoff_altitude_m", "ground_spacing_m", "body_side", "exposure",
-}
-_NONNEGATIVE = {"seed", "setpoint_resume_s", "yaw_offset_deg", "dropout", "drag", "motor_tau", "sigma_a_px", "sigma_bearing_px",
-                "occluder_radius", "obstacle_range", "obstacle_sigma", "target_sigma", "Kd", "Dd", "Kg", "Dg",
-                "bo", "Ko", "Do", "min_speed", "k_x", "k_v", "k_R", "k_W", "accel_sigma", "tentative_misses",
-                "max_misses", "init_speed_sigma", "merge_distance", "blur_px", "noise_px", "lead_s"}
+def _section(cls: type, table: Any, where: str) -> Any:
+    return build(cls, table, where, ScenarioError)
 
 
-def _type_name(tp: Any) -> str:
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {_type_name(args[0])}"
-        return f"a list of {len(args)} numbers"
-    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(tp, str(tp))
-
-
-def _coerce(value: Any, tp: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list):
-            raise ScenarioError(f"{where}: expected {_type_name(tp)}, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], f"{where}[{k}]") for k, v in enumerate(value))
-        if len(value) != len(args):
-            raise ScenarioError(f"{where}: expected {_type_name(tp)}, got {len(value)} values")
-        return tuple(_coerce(v, a, f"{where}[{k}]") for k, (v, a) in enumerate(zip(value, args)))
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ScenarioError(f"{where}: expected a finite number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ScenarioError(f"{where}: expected a string, got {value!r}")
-        return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ScenarioError(f"{where}: expected true or false, got {value!r}")
-        return value
-    raise ScenarioError(f"{where}: unsupported field type {tp}")  # pragma: no cover
-
-
-def _build(cls: type, table: Any, where: str) -> Any:
-    if not isinstance(table, dict):
-        raise ScenarioError(f"{where}: expected a table, got {table!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls) if f.init]
-    kwargs = {}
-    for key, value in table.items():
-        if key not in names:
-            raise ScenarioError(f"{where}: unknown field {key!r}; allowed: {', '.join(names)}")
-        fw = f"{where}.{key}"
-        v = _coerce(value, hints[key], fw)
-        for item in (v if isinstance(v, tuple) and key != "camera_axes" else (v,)):
-            if isinstance(item, (int, float)) and not isinstance(item, bool):
-                if key in _POSITIVE and not item > 0:
-                    raise ScenarioError(f"{fw}: must be > 0, got {v!r}")
-                if key in _NONNEGATIVE and not item >= 0:
-                    raise ScenarioError(f"{fw}: must be >= 0, got {v!r}")
-        kwargs[key] = v
-    if cls is SensorParams and "camera_axes" in kwargs:
-        axes = kwargs["camera_axes"]
-        if not axes or any(len(a) != 3 or np.linalg.norm(a) == 0 for a in axes):
-            raise ScenarioError(f"{where}.camera_axes: expected a non-empty list of non-zero [x, y, z] axes")
-    return cls(**kwargs)
-
-
-def parse(text: str, origin: str) -> Scenario:  # noqa: C901 - a branch per table; validation on the fields is issue 20's item 3
-    """Parse and validate TOML ``text``; ``origin`` names the file in errors."""
+def parse(text: str, origin: str) -> Scenario:
+    """Parse and validate TOML ``text``; ``origin`` names the file in errors. Each field is validated where it is
+    declared (mavswarm.fields); what relates several fields is checked here."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -286,49 +212,33 @@ def parse(text: str, origin: str) -> Scenario:  # noqa: C901 - a branch per tabl
     for key in data:
         if key not in _TOP:
             raise ScenarioError(f"{origin}: unknown field {key!r}; allowed: {', '.join(sorted(_TOP))}")
-    if "version" not in data:
-        raise ScenarioError(f"{origin}: missing field 'version' (allowed: {SCENARIO_VERSION})")
-    if data["version"] != SCENARIO_VERSION or isinstance(data["version"], bool):
-        raise ScenarioError(f"{origin}: version {data['version']!r} is not supported (allowed: {SCENARIO_VERSION})")
+    check_version(data, origin, SCENARIO_VERSION, ScenarioError)
     if not isinstance(data.get("name"), str) or not data["name"]:
         raise ScenarioError(f"{origin}: field 'name' must be a non-empty string")
     kwargs: dict[str, Any] = {
         "version": SCENARIO_VERSION, "name": data["name"],
-        "description": _coerce(data.get("description", ""), str, f"{origin}: description"),
+        "description": coerce(data.get("description", ""), str, f"{origin}: description", ScenarioError),
     }
     for section, cls in _SECTIONS.items():
         if section in data:
-            kwargs[section] = _build(cls, data[section], f"{origin}: [{section}]")
+            kwargs[section] = _section(cls, data[section], f"{origin}: [{section}]")
     obstacles = data.get("obstacles", [])
     if not isinstance(obstacles, list):
         raise ScenarioError(f"{origin}: [[obstacles]] must be an array of tables")
-    kwargs["obstacles"] = tuple(_build(ObstacleConfig, o, f"{origin}: [[obstacles]][{k}]") for k, o in enumerate(obstacles))
+    kwargs["obstacles"] = tuple(_section(ObstacleConfig, o, f"{origin}: [[obstacles]][{k}]") for k, o in enumerate(obstacles))
     sc = _image_rig(Scenario(**kwargs, source=text, sensors_given=frozenset(data.get("sensors", {}))))
     physics_hz = sc.run.sensor_rate_hz * sc.run.physics_substeps
     if physics_hz < 500:
         raise ScenarioError(
             f"{origin}: [run]: physics at {physics_hz:g} Hz (sensor_rate_hz x physics_substeps); must be >= 500 Hz"
         )
-    choices = {("tracker", "backend"): ("batched", "filterpy"), ("rules", "saturation"): ("prioritized", "uniform"),
-               ("rules", "obstacle_rule"): ("paper", "relative"),
-               ("sensors", "mode"): ("detections", "images"), ("sensors", "image_format"): ("jpeg", "png", "raw")}
-    for (section, name), allowed in choices.items():
-        value = getattr(getattr(sc, section), name)
-        if value not in allowed:
-            raise ScenarioError(f"{origin}: [{section}].{name}: must be one of {', '.join(allowed)}, got {value!r}")
     w = sc.metrics.settled_window_s
     if not w[0] < w[1]:
         raise ScenarioError(f"{origin}: [metrics].settled_window_s: expected [start, end] with start < end, got {list(w)}")
     se = sc.sensors
-    if not 0.0 < se.inner_ratio < 0.9:
-        raise ScenarioError(f"{origin}: [sensors].inner_ratio: must be in (0, 0.9), got {se.inner_ratio}")
     if se.body_side <= se.pattern_diameter:
         raise ScenarioError(f"{origin}: [sensors].body_side: must exceed pattern_diameter ({se.pattern_diameter} m) "
                             f"so the panel leaves white around the ring, got {se.body_side}")
-    if not 1 <= se.jpeg_quality <= 100:
-        raise ScenarioError(f"{origin}: [sensors].jpeg_quality: must be in 1..100, got {se.jpeg_quality}")
-    if sc.sensors.dropout >= 1.0:
-        raise ScenarioError(f"{origin}: [sensors].dropout: must be in [0, 1), got {sc.sensors.dropout}")
     return sc
 
 

@@ -225,7 +225,7 @@ BAD = [
     ("agents = 11\n", "agents 10 are placed on no host"),
     ("colour = 1\n", "unknown field 'colour'"),
     ("version = 2\n", "version 2 is not supported"),
-    ('mode = "warp"\n', "mode 'warp': allowed: lockstep, realtime"),
+    ('mode = "warp"\n', "mode: must be one of lockstep, realtime, got 'warp'"),
 ]
 
 
@@ -245,6 +245,9 @@ def test_render_refuses_a_bad_inventory_naming_the_field(tmp_path, prefix, messa
     ("agents = [5, 6, 7, 8, 9]", "agents = [5, 6, 7, 8, 9, 10]", "agent 10 does not exist"),
     ('address = "192.0.2.12"\nport = 7448', 'address = "192.0.2.11"\nport = 7447', "address 192.0.2.11 port 7447 is already host 'mav-a'"),
     ('address = "192.0.2.12"', 'address = "mav-b.local"', "expected an IPv4 or IPv6 address"),
+    ('port = 7448', 'port = 70000', "host[2].port: must be in 1..65535, got 70000"),
+    ('name = "mav-b"', 'name = "Mav_B"', "host[2].name: 'Mav_B': use lower-case letters, digits and '-'"),
+    ('name = "mav-b"', 'nick = "mav-b"', "host[2]: unknown field 'nick'; allowed: name, address, port, world, recorder, agents"),
     ('name = "mav-b"', 'name = "mav-a"', "another host has this name"),
     ("world = true\n", "", "no host runs the world"),
 ])

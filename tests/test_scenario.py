@@ -66,3 +66,33 @@ def test_yaw_offsets_are_seeded():
     a, b, c = load("sim1"), load("sim1"), load("sim1").with_overrides(seed=1)
     assert np.array_equal(a.yaw_offsets(), b.yaw_offsets())
     assert not np.array_equal(a.yaw_offsets(), c.yaw_offsets())
+
+
+def test_every_declared_limit_and_choice_is_enforced_naming_the_field():
+    """Each field's spec (mavswarm.fields) is what the validator holds a file to: for every field of every section
+    that declares limits or choices, a value outside them is refused with the field named and what is allowed."""
+    import dataclasses
+    import typing
+
+    from mavswarm.fields import SPEC
+    from mavswarm.scenario import _SECTIONS
+
+    checked = 0
+    for section, cls in _SECTIONS.items():
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            s = f.metadata.get(SPEC)
+            if s is None or (s.limits() is None and s.choices is None):
+                continue
+            if s.choices is not None:
+                bad, needle = '"nonsense"', f"[{section}].{f.name}: must be one of {', '.join(s.choices)}, got 'nonsense'"
+            else:
+                edge = s.gt if s.gt is not None else s.ge - 1 if s.ge is not None else s.lt if s.lt is not None else s.le + 1
+                scalar = int(edge) if hints[f.name] is int else float(edge)
+                bad = f"[{scalar}, {scalar}, {scalar}]" if typing.get_origin(hints[f.name]) is tuple else str(scalar)
+                needle = f"[{section}].{f.name}: must be {s.limits()}"
+            with pytest.raises(ScenarioError) as err:
+                parse(f'version = 1\nname = "x"\n[{section}]\n{f.name} = {bad}', "my.toml")
+            assert needle in str(err.value), (section, f.name, str(err.value))
+            checked += 1
+    assert checked >= 60
