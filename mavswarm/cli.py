@@ -426,8 +426,8 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
         if args.command == "vehicle":
             from mavswarm.vehicle import node as vnode
             from mavswarm.vehicle.bridge import BridgeConfig
+            from mavswarm.wire.flavours import flavour
             from mavswarm.wire.frames import world_to_local
-            from mavswarm.wire.mavlink import flavour
 
             sc = _scenario(args)
             if args.id >= sc.swarm.agents:

@@ -12,7 +12,11 @@ from mavswarm.scenario import load
 from mavswarm.vehicle.bridge import Bridge, BridgeConfig, BridgeError
 from mavswarm.vehicle.link import LinkInput, drain
 from mavswarm.wire import frames, pb
-from mavswarm.wire.mavlink import ARDUPILOT, PX4, PX4_HOLD, PX4_OFFBOARD, PX4_POSCTL, mav2, mavutil
+from mavswarm.wire.flavours import ARDUPILOT, PX4
+from mavswarm.wire.flavours.px4 import HOLD as PX4_HOLD
+from mavswarm.wire.flavours.px4 import OFFBOARD as PX4_OFFBOARD
+from mavswarm.wire.flavours.px4 import POSCTL as PX4_POSCTL
+from mavswarm.wire.mavlink import mav2, mavutil
 from mavswarm.world.sim import WorldSim
 from mavswarm.world.sitl import MavlinkFleet
 from tests.conftest import free_udp_port
@@ -274,7 +278,7 @@ def test_the_deadline_never_moves_later_until_poll_runs(px4):
 def test_a_pilots_mode_change_stops_the_bridge_commanding(px4):
     h = px4
     fly(h)
-    h.ap._set_mode(PX4_POSCTL, h.sim.t)  # the pilot flips the RC mode switch to Position
+    h.ap.set_mode(PX4_POSCTL, h.sim.t)  # the pilot flips the RC mode switch to Position
     h.run_until(lambda: h.bridge.phase == "pilot", max_s=3.0, setpoint_enu=(1.0, 0.0, 0.0))
     assert "POSCTL" in h.bridge.detail
     sent = h.bridge.counters.setpoints_sent
@@ -508,7 +512,7 @@ def test_sensor_frame_from_attitude_and_position_when_there_is_no_odometry(ardup
 def test_no_arm_waits_for_the_pilot_then_flies():
     """--no-arm: the bridge arms nothing; a pilot arms, takes off and switches to OFFBOARD (possible because
     the bridge streams hold setpoints meanwhile); from then on the agent flies the vehicle."""
-    from mavswarm.wire.mavlink import PX4_OFFBOARD
+    from mavswarm.wire.flavours.px4 import OFFBOARD as PX4_OFFBOARD
 
     h = Harness(PX4, arm=False)
     try:
@@ -516,10 +520,10 @@ def test_no_arm_waits_for_the_pilot_then_flies():
         for _ in range(60):
             h.step(setpoint_enu=(0.0, 0.0, 0.0))
         assert not h.ap.armed and h.bridge.counters.setpoints_sent > 0  # hold setpoints, no commands
-        h.ap._arm(True, force=False, now=h.sim.t)  # the pilot
-        h.ap._takeoff(float("nan"))
+        h.ap.arm(True, force=False, now=h.sim.t)  # the pilot
+        h.ap.takeoff(float("nan"))
         h.run_until(lambda: h.ap.takeoff_alt is None and h.ap.truth.p_local[2] > 2.8, max_s=15.0, setpoint_enu=(0.0, 0.0, 0.0))
-        assert h.ap._set_mode(PX4_OFFBOARD, h.sim.t) == mav2.MAV_RESULT_ACCEPTED  # needs the streamed setpoints
+        assert h.ap.set_mode(PX4_OFFBOARD, h.sim.t) == mav2.MAV_RESULT_ACCEPTED  # needs the streamed setpoints
         h.run_until(lambda: h.bridge.phase == "flying", max_s=3.0, setpoint_enu=(0.0, 0.0, 0.0))
         p0 = local_position(h).copy()
         for _ in range(30):

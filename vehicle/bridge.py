@@ -18,22 +18,52 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
 from mavswarm.wire import frames, pb
-from mavswarm.wire.mavlink import ACCEL_ONLY, MULTICOPTERS, POSITION_ONLY, Flavour, flavour_of_autopilot, mav2, mode_name
+from mavswarm.wire.flavours import Flavour, Step, flavour_of_autopilot
+from mavswarm.wire.mavlink import ACCEL_ONLY, MULTICOPTERS, POSITION_ONLY, mav2
 
 log = logging.getLogger("mavswarm.vehicle")
 
 COMMAND_RETRY_S = 1.0  # [s] a command not acknowledged is sent again after this
 COMMAND_TRIES = 5  # a 10 % lossy link loses a command or its ACK 1 time in 5: 5 tries fail 1 in 3 000
 MODE_SETTLE_S = 1.5  # [s] after a mode command, the heartbeat may still show the old mode
-PRESTREAM_S = 1.0  # [s] PX4: setpoints streamed before OFFBOARD is asked for
-CLIMB_SPEED = 1.0  # [m/s] PX4 take-off by position setpoints
+PRESTREAM_S = 1.0  # [s] Step.PRESTREAM: setpoints streamed before the offboard mode is asked for
+CLIMB_SPEED = 1.0  # [m/s] Step.CLIMB_BY_SETPOINTS: take-off by position setpoints
 ALT_TOLERANCE = 0.1  # [m] take-off done when this close to the take-off altitude ...
 REST_SPEED = 0.1  # [m/s] ... and this slow
 PAIR_MS = 5.0  # [ms] telemetry this close to a camera frame's stamp (or newer) is of its instant
+
+
+class Phase(StrEnum):
+    """Where the bridge is in the flight's life (VehicleStatus.phase); each has its handler in ``Bridge.poll``."""
+
+    CONNECTING = "connecting"  # waiting for the autopilot's heartbeat
+    CONFIGURING = "configuring"  # telemetry asked for, waiting for attitude and position
+    WAITING_PILOT = "waiting_pilot"  # --no-arm: a pilot arms, takes off and switches to the offboard mode
+    PRESTREAM = "prestream"  # the start-up steps (Flavour.startup) ...
+    SET_MODE = "set_mode"
+    ARMING = "arming"
+    TAKEOFF_CMD = "takeoff_cmd"
+    TAKING_OFF = "taking_off"  # ... the last: climbing to the take-off altitude
+    FLYING = "flying"  # the agent's setpoints reach the vehicle
+    HOLDING = "holding"  # the agent fell silent: the vehicle holds until it speaks again
+    LINK_LOST = "link_lost"
+    PILOT = "pilot"  # someone else took the vehicle: the bridge commands it no more
+    STOPPED = "stopped"
+
+
+# the phase each start-up step is taken in
+STEP_PHASE = {Step.PRESTREAM: Phase.PRESTREAM, Step.SET_MODE: Phase.SET_MODE, Step.ARM: Phase.ARMING,
+              Step.TAKEOFF_COMMAND: Phase.TAKEOFF_CMD, Step.CLIMB_BY_SETPOINTS: Phase.TAKING_OFF, Step.CLIMB: Phase.TAKING_OFF}
+STARTUP = frozenset(STEP_PHASE.values())
+COMMANDING = STARTUP | {Phase.FLYING, Phase.HOLDING}
+# a step that is done when its command is acknowledged
+STEP_COMMAND = {Phase.SET_MODE: mav2.MAV_CMD_DO_SET_MODE, Phase.ARMING: mav2.MAV_CMD_COMPONENT_ARM_DISARM,
+                Phase.TAKEOFF_CMD: mav2.MAV_CMD_NAV_TAKEOFF}
 
 
 class BridgeError(Exception):
@@ -43,7 +73,7 @@ class BridgeError(Exception):
 @dataclass(frozen=True)
 class BridgeConfig:
     agent_id: int
-    flavour: Flavour | None = None  # None: whatever the heartbeat says (PX4 or ArduPilot)
+    flavour: Flavour | None = None  # None: whatever the heartbeat says (any registered flavour)
     takeoff_altitude_m: float = 3.0
     arm: bool = True  # False (--no-arm): a pilot arms, takes off and switches to OFFBOARD/GUIDED
     a_max: float = 3.5  # [m/s^2] setpoints are clamped to this norm
@@ -138,7 +168,7 @@ class Bridge:
         self.sysid: int | None = cfg.sysid
         self.tm = Telemetry()
         self.counters = Counters()
-        self.phase = "connecting"
+        self.phase = Phase.CONNECTING
         self.detail = ""
         self.t_start = now
         self.t_phase = now
@@ -152,13 +182,14 @@ class Bridge:
         self.sp_ned: tuple[float, float, float] | None = None  # newest agent acceleration, NED [m/s^2]
         self.sp_rx = -math.inf
         self.sp_tick = -1
-        self.climb_z: float | None = None  # PX4 take-off: the position setpoint's altitude, climbing [m up]
+        self.climb_z: float | None = None  # Step.CLIMB_BY_SETPOINTS: the position setpoint's altitude, climbing [m up]
         self.hold_xy: np.ndarray | None = None
         self.link_ok = False
         self.ages_ms: deque[float] = deque(maxlen=4096)
         self.last_text = ""  # the autopilot's newest STATUSTEXT (named when it refuses a command)
         self.last_frame_pos_rx = -math.inf
-        self._phase_before_loss = "configuring"
+        self._phase_before_loss = Phase.CONFIGURING
+        self._step = -1  # the start-up step (index into the flavour's startup) under way
         self._mode_at_loss: int | None = None
         self._gap_point: np.ndarray | None = None  # [m] NED: where the vehicle is held while the link is down
         self.pending_det: pb.CameraDetections | None = None
@@ -174,9 +205,9 @@ class Bridge:
     @property
     def commanding(self) -> bool:
         """True while the bridge sends the vehicle setpoints or commands."""
-        return self.phase in ("prestream", "set_mode", "arming", "takeoff_cmd", "taking_off", "flying", "holding")
+        return self.phase in COMMANDING
 
-    def _set_phase(self, phase: str, now: float, detail: str | None = None) -> None:
+    def _set_phase(self, phase: Phase, now: float, detail: str | None = None) -> None:
         if phase != self.phase:
             log.info("vehicle %d: %s -> %s%s", self.cfg.agent_id, self.phase, phase, f" ({detail})" if detail else "")
         self.phase, self.t_phase = phase, now
@@ -206,7 +237,7 @@ class Bridge:
     def mode_name(self) -> str:
         if self.tm.custom_mode is None or self.fl is None:
             return ""
-        return mode_name(self.fl.name, self.tm.custom_mode)
+        return self.fl.mode_name(self.tm.custom_mode)
 
     def _fail(self, why: str) -> None:
         raise BridgeError(f"vehicle {self.cfg.agent_id}{'' if self.sysid is None else f' (system {self.sysid})'}: {why}")
@@ -219,7 +250,7 @@ class Bridge:
         log.info("vehicle %d: autopilot system %s at %s; anything else on the link is ignored", self.cfg.agent_id,
                  self.sysid, peer)
 
-    def on_mavlink(self, msg, now: float) -> None:  # noqa: C901 - a branch per MAVLink message; a handler per message and phase is issue 20's item 4
+    def on_mavlink(self, msg, now: float) -> None:
         self.counters.rx += 1
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
@@ -241,36 +272,44 @@ class Bridge:
         if last is not None:
             self.counters.dropped += (seq - last - 1) % 256
         self._last_seq[comp] = seq
-        tm = self.tm
-        tm.any_rx = now
-        if mtype == "HEARTBEAT":
-            if msg.get_srcComponent() != mav2.MAV_COMP_ID_AUTOPILOT1:
-                return
+        self.tm.any_rx = now
+        handler = self._MESSAGE_HANDLERS.get(mtype)
+        if handler is not None:
+            getattr(self, handler)(msg, now)
+
+    # ---- one handler per MAVLink message (on_mavlink) ----------------------------------------------
+
+    def _on_heartbeat(self, msg, now: float) -> None:
+        if msg.get_srcComponent() == mav2.MAV_COMP_ID_AUTOPILOT1:
             self._heartbeat(msg, now)
-        elif mtype == "ATTITUDE_QUATERNION" and self.telemetry_source != "odometry":
-            q = (msg.q1, msg.q2, msg.q3, msg.q4)
-            n = math.sqrt(sum(c * c for c in q))
-            if not math.isfinite(n) or abs(n - 1.0) > 1e-2:
-                self.counters.malformed += 1
-                return
-            tm.att_hist.append((msg.time_boot_ms, tuple(c / n for c in q), (msg.rollspeed, msg.pitchspeed, msg.yawspeed), now))
-            self._try_pending(now)
-        elif mtype == "LOCAL_POSITION_NED" and self.telemetry_source != "odometry":
-            p, v = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
-            if not all(map(math.isfinite, p + v)):
-                self.counters.malformed += 1
-                return
-            tm.pos_hist.append((msg.time_boot_ms, p, v, now))
-            self._try_pending(now)
-        elif mtype == "ODOMETRY":
-            self._odometry(msg, now)
-        elif mtype == "EXTENDED_SYS_STATE":
-            tm.landed_state = msg.landed_state
-        elif mtype == "COMMAND_ACK":
-            self._ack(msg, now)
-        elif mtype == "STATUSTEXT":
-            log.info("vehicle %d autopilot: %s", self.cfg.agent_id, msg.text)
-            self.last_text = msg.text
+
+    def _on_attitude(self, msg, now: float) -> None:
+        if self.telemetry_source == "odometry":
+            return
+        q = (msg.q1, msg.q2, msg.q3, msg.q4)
+        n = math.sqrt(sum(c * c for c in q))
+        if not math.isfinite(n) or abs(n - 1.0) > 1e-2:
+            self.counters.malformed += 1
+            return
+        self.tm.att_hist.append((msg.time_boot_ms, tuple(c / n for c in q), (msg.rollspeed, msg.pitchspeed, msg.yawspeed), now))
+        self._try_pending(now)
+
+    def _on_position(self, msg, now: float) -> None:
+        if self.telemetry_source == "odometry":
+            return
+        p, v = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
+        if not all(map(math.isfinite, p + v)):
+            self.counters.malformed += 1
+            return
+        self.tm.pos_hist.append((msg.time_boot_ms, p, v, now))
+        self._try_pending(now)
+
+    def _on_landed_state(self, msg, now: float) -> None:
+        self.tm.landed_state = msg.landed_state
+
+    def _on_statustext(self, msg, now: float) -> None:
+        log.info("vehicle %d autopilot: %s", self.cfg.agent_id, msg.text)
+        self.last_text = msg.text
 
     def _odometry(self, msg, now: float) -> None:
         """ODOMETRY in the local NED frame, body FRD child frame (PX4's): one sample of attitude, rates,
@@ -306,8 +345,8 @@ class Bridge:
         if self.fl is None:
             self.fl = flavour_of_autopilot(msg.autopilot)
             if self.fl is None:
-                self._fail(f"autopilot type {msg.autopilot} is neither PX4 nor ArduPilot (use --flavour)")
-        elif self.phase == "connecting" and flavour_of_autopilot(msg.autopilot) not in (None, self.fl):
+                self._fail(f"autopilot type {msg.autopilot} is of no known flavour (use --flavour)")
+        elif self.phase == Phase.CONNECTING and flavour_of_autopilot(msg.autopilot) not in (None, self.fl):
             self._fail(f"--flavour {self.fl.name}, but the heartbeat says autopilot {msg.autopilot} "
                        f"({flavour_of_autopilot(msg.autopilot).name})")
         if msg.type not in MULTICOPTERS:
@@ -318,13 +357,13 @@ class Bridge:
         tm.heartbeats += 1
         if not self.link_ok:
             self.link_ok = True
-            if self.phase == "link_lost":
+            if self.phase == Phase.LINK_LOST:
                 self._set_phase(self._phase_before_loss, now, "link back")
                 self._send_step_command(now)
                 self._recover_from_failsafe(now)
-        if self.phase == "connecting":
+        if self.phase == Phase.CONNECTING:
             self.conn.mav.srcSystem = self.sysid
-            self._set_phase("configuring", now, f"{self.fl.name} autopilot, system {self.sysid}")
+            self._set_phase(Phase.CONFIGURING, now, f"{self.fl.name} autopilot, system {self.sysid}")
             self._request_intervals(now)
         self._check_pilot(now)
 
@@ -334,28 +373,28 @@ class Bridge:
         without setpoints), not a pilot — fly on in the offboard mode instead of giving the vehicle up. A
         pilot's other modes, or a disarm, still hand the vehicle over (_check_pilot)."""
         fl, tm = self.fl, self.tm
-        if (self.phase in ("flying", "taking_off") and self.expected_mode == fl.offboard_mode and tm.armed
+        if (self.phase in (Phase.FLYING, Phase.TAKING_OFF) and self.expected_mode == fl.offboard_mode and tm.armed
                 and tm.custom_mode == fl.hold_mode and self._mode_at_loss != fl.hold_mode):
             self.counters.failsafes += 1
             log.warning("vehicle %d: the autopilot held while the link was down (its failsafe): back to %s",
-                        self.cfg.agent_id, mode_name(fl.name, fl.offboard_mode))
-            if fl.name == "px4" and self.sp_ned is not None and now - self.sp_rx < self.cfg.setpoint_timeout_s:
+                        self.cfg.agent_id, fl.mode_name(fl.offboard_mode))
+            if fl.stream_before_offboard and self.sp_ned is not None and now - self.sp_rx < self.cfg.setpoint_timeout_s:
                 self._stream_accel(now)
-            self._set_mode(fl.offboard_mode, "mode change back to " + mode_name(fl.name, fl.offboard_mode), now)
+            self._set_mode(fl.offboard_mode, "mode change back to " + fl.mode_name(fl.offboard_mode), now)
             self.pending = None  # a refusal is not fatal: the vehicle holds, and the next link-back tries again
 
     def _stream_through_gap(self, now: float) -> None:
         """The autopilot fell silent, but it may still hear us (a one-way loss, or its messages drowned in
-        hostile traffic): keep streaming what the phase before the loss streamed, so that PX4's offboard-loss
+        hostile traffic): keep streaming what the phase before the loss streamed, so that the offboard-loss
         failsafe does not fire because of the bridge's own silence — the agent's accelerations while they are
         fresh, else the position where the vehicle was when the link went."""
         before = self._phase_before_loss
-        if before not in ("flying", "taking_off", "prestream", "set_mode", "arming") or self._gap_point is None \
-                or now - self.last_stream < self.cfg.stream_period_s:
+        if before not in (Phase.FLYING, Phase.TAKING_OFF, Phase.PRESTREAM, Phase.SET_MODE, Phase.ARMING) \
+                or self._gap_point is None or now - self.last_stream < self.cfg.stream_period_s:
             return
-        if before == "flying" and self.sp_ned is not None and now - self.sp_rx < self.cfg.setpoint_timeout_s:
+        if before == Phase.FLYING and self.sp_ned is not None and now - self.sp_rx < self.cfg.setpoint_timeout_s:
             self._stream_accel(now)
-        elif self.fl.name == "px4" or before == "flying":
+        elif self.fl.stream_before_offboard or before == Phase.FLYING:
             self._stream_position(self._gap_point, now)
 
     def _interval(self, mid: int, interval_us: float) -> None:
@@ -398,7 +437,14 @@ class Bridge:
             # a repeat refused because the first one, whose ACK was lost, already did it (ArduPilot answers a
             # second NAV_TAKEOFF in the air with FAILED): the command was carried out
             log.info("vehicle %d: %s repeated and refused (%s), but the first one took effect", self.cfg.agent_id, p.what, result)
-        self._advance_startup(now, acked=p.command)
+        if STEP_COMMAND.get(self.phase) == p.command:
+            self._next_step(now)
+
+    _MESSAGE_HANDLERS = {  # the message type -> the method that handles it
+        "HEARTBEAT": "_on_heartbeat", "ATTITUDE_QUATERNION": "_on_attitude", "LOCAL_POSITION_NED": "_on_position",
+        "ODOMETRY": "_odometry", "EXTENDED_SYS_STATE": "_on_landed_state", "COMMAND_ACK": "_ack",
+        "STATUSTEXT": "_on_statustext",
+    }
 
     def _took_effect(self, command: int) -> bool:
         """What ``command`` asks for is what the telemetry shows."""
@@ -421,9 +467,9 @@ class Bridge:
         if n > self.cfg.a_max:
             a = tuple(c * self.cfg.a_max / n for c in a)
         self.sp_ned, self.sp_rx, self.sp_tick = frames.enu_ned3(a), now, sp.tick
-        if self.phase == "flying":
+        if self.phase == Phase.FLYING:
             self._stream_accel(now)
-        elif self.phase == "holding":
+        elif self.phase == Phase.HOLDING:
             self._resume(now)
 
     # ---- the agent's sensor frame ------------------------------------------------------------------
@@ -477,7 +523,7 @@ class Bridge:
         """The SensorFrame for the agent from the telemetry nearest ``det``'s instant (None: no camera, the
         newest); None while the link is down or the state is not known yet."""
         tm = self.tm
-        if not self.link_ok or not tm.known or self.phase == "connecting":
+        if not self.link_ok or not tm.known or self.phase == Phase.CONNECTING:
             return None
         if det is not None:
             # the state at the camera's instant (the same clock in simulation), not merely the newest
@@ -536,38 +582,29 @@ class Bridge:
 
     # ---- the flight's life -------------------------------------------------------------------------
 
-    def _advance_startup(self, now: float, acked: int | None = None) -> None:
+    def _begin(self, now: float) -> None:
+        """Attitude and position are known: take off by the flavour's start-up steps (or wait for a pilot)."""
         fl, tm = self.fl, self.tm
-        if self.phase == "configuring":
-            if not tm.known:
-                return
-            if not self.cfg.arm:
-                self._set_phase("waiting_pilot", now, "waiting for a pilot to arm, take off and switch to "
-                                + ("OFFBOARD" if fl.name == "px4" else "GUIDED"))
-                return
-            if tm.armed and tm.landed_state == mav2.MAV_LANDED_STATE_IN_AIR:
-                self._fail("the vehicle is already flying; start the bridge with --no-arm to take it over in the air")
-            self.hold_xy = tm.p_ned[:2].copy()
-            if fl.name == "px4":
-                self.climb_z = -tm.p_ned[2]
-                self._set_phase("prestream", now, "streaming setpoints before OFFBOARD")
-            else:
-                self._set_phase("set_mode", now)
-                self._send_step_command(now)
-        elif self.phase == "prestream" and now - self.t_phase >= PRESTREAM_S:
-            self._set_phase("set_mode", now)
-            self._send_step_command(now)
-        elif self.phase == "set_mode" and acked == mav2.MAV_CMD_DO_SET_MODE:
-            self._set_phase("arming", now)
-            self._send_step_command(now)
-        elif self.phase == "arming" and acked == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
-            if fl.name == "px4":
-                self._set_phase("taking_off", now, f"climbing to {self.cfg.takeoff_altitude_m:g} m by setpoints")
-            else:
-                self._set_phase("takeoff_cmd", now)
-                self._send_step_command(now)
-        elif self.phase == "takeoff_cmd" and acked == mav2.MAV_CMD_NAV_TAKEOFF:
-            self._set_phase("taking_off", now, f"climbing to {self.cfg.takeoff_altitude_m:g} m")
+        if not self.cfg.arm:
+            self._set_phase(Phase.WAITING_PILOT, now, "waiting for a pilot to arm, take off and switch to "
+                            + fl.mode_name(fl.offboard_mode))
+            return
+        if tm.armed and tm.landed_state == mav2.MAV_LANDED_STATE_IN_AIR:
+            self._fail("the vehicle is already flying; start the bridge with --no-arm to take it over in the air")
+        self.hold_xy = tm.p_ned[:2].copy()
+        self.climb_z = -tm.p_ned[2] if Step.CLIMB_BY_SETPOINTS in fl.startup else None
+        self._step = -1
+        self._next_step(now)
+
+    def _next_step(self, now: float) -> None:
+        """On to the next start-up step: its phase, and its command if it has one."""
+        self._step += 1
+        step = self.fl.startup[self._step]
+        detail = {Step.PRESTREAM: "streaming setpoints before " + self.fl.mode_name(self.fl.offboard_mode),
+                  Step.CLIMB_BY_SETPOINTS: f"climbing to {self.cfg.takeoff_altitude_m:g} m by setpoints",
+                  Step.CLIMB: f"climbing to {self.cfg.takeoff_altitude_m:g} m"}.get(step)
+        self._set_phase(STEP_PHASE[step], now, detail)
+        self._send_step_command(now)
 
     def _send_step_command(self, now: float) -> None:
         """The command of the start-up step the bridge is in (none for the steps that wait on telemetry).
@@ -575,24 +612,24 @@ class Bridge:
         lost, or answered while the link was down (an ACK then has no step to advance) — each is harmless
         to repeat (a mode already set, a vehicle already armed or climbing)."""
         fl = self.fl
-        if self.phase == "set_mode":
-            self._set_mode(fl.offboard_mode, "mode change to " + mode_name(fl.name, fl.offboard_mode), now)
-        elif self.phase == "arming":
+        if self.phase == Phase.SET_MODE:
+            self._set_mode(fl.offboard_mode, "mode change to " + fl.mode_name(fl.offboard_mode), now)
+        elif self.phase == Phase.ARMING:
             self._command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "arming", now)
-        elif self.phase == "takeoff_cmd":
+        elif self.phase == Phase.TAKEOFF_CMD:
             self._command(mav2.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, self.cfg.takeoff_altitude_m), "take-off", now)
 
     def _resume(self, now: float) -> None:
-        """Agent setpoints came back while holding: fly again (PX4 needs them streaming before OFFBOARD)."""
-        if self.fl.name == "px4":
+        """Agent setpoints came back while holding: fly again (streaming first where the offboard mode needs it)."""
+        if self.fl.stream_before_offboard:
             self._stream_accel(now)
-        self._set_mode(self.fl.offboard_mode, "mode change back to " + mode_name(self.fl.name, self.fl.offboard_mode), now)
+        self._set_mode(self.fl.offboard_mode, "mode change back to " + self.fl.mode_name(self.fl.offboard_mode), now)
         self.pending = None  # a refusal here is not fatal: the vehicle keeps holding and we try again
-        self._set_phase("flying", now, "agent setpoints resumed")
+        self._set_phase(Phase.FLYING, now, "agent setpoints resumed")
 
     def _check_pilot(self, now: float) -> None:
         """Someone else changed the mode or disarmed the vehicle: stop commanding it."""
-        if self.phase not in ("taking_off", "flying", "holding") or self.expected_mode is None:
+        if self.phase not in (Phase.TAKING_OFF, Phase.FLYING, Phase.HOLDING) or self.expected_mode is None:
             return
         # after our own mode or arm command, the heartbeat may still show the state before it: judge only once
         # it had time to settle and two heartbeats came since (wall time alone is not enough: an autopilot
@@ -602,35 +639,46 @@ class Bridge:
         tm = self.tm
         if tm.custom_mode != self.expected_mode or not tm.armed:
             what = "disarmed" if not tm.armed else f"mode changed to {self.mode_name()}"
-            self._set_phase("pilot", now, f"{what} by a pilot or a failsafe: not commanding this vehicle any more")
+            self._set_phase(Phase.PILOT, now, f"{what} by a pilot or a failsafe: not commanding this vehicle any more")
             log.warning("vehicle %d: %s", self.cfg.agent_id, self.detail)
 
-    def poll(self, now: float) -> None:  # noqa: C901 - a branch per flight phase; an Enum with one handler per phase is issue 20's item 4
-        """Timed work: heartbeat out, link watchdog, command retries, setpoint streaming, phase timeouts."""
-        cfg, tm = self.cfg, self.tm
+    def poll(self, now: float) -> None:
+        """Timed work: heartbeat out, link watchdog, command retries, then the phase's own (its handler)."""
+        cfg = self.cfg
         self.last_poll = now
         if now - self.last_hb_sent >= 1.0:
             self._send(self.conn.mav.heartbeat_encode(mav2.MAV_TYPE_ONBOARD_CONTROLLER, mav2.MAV_AUTOPILOT_INVALID, 0, 0,
                                                       mav2.MAV_STATE_ACTIVE))
             self.last_hb_sent = now
-        if self.phase == "connecting":
+        if self.phase == Phase.CONNECTING:
             if now - self.t_start > cfg.heartbeat_timeout_s:
                 self._fail(f"no heartbeat from an autopilot within {cfg.heartbeat_timeout_s:g} s (--heartbeat-timeout)")
             return
-        # lost: nothing at all for link_timeout, or a heartbeat (1 Hz) more than link_timeout late
+        self._watch_link(now)
+        if self.phase == Phase.LINK_LOST:
+            self._stream_through_gap(now)
+            return
+        self._retry(now)
+        handler = self._HANDLERS.get(self.phase)
+        if handler is not None:
+            getattr(self, handler)(now)
+        self._check_pilot(now)
+
+    def _watch_link(self, now: float) -> None:
+        """Lost: nothing at all for link_timeout, or a heartbeat (1 Hz) more than link_timeout late."""
+        cfg, tm = self.cfg, self.tm
         silent = now - tm.any_rx > cfg.link_timeout_s
         if self.link_ok and (silent or now - tm.heartbeat_rx > 1.0 + cfg.link_timeout_s):
             self.link_ok = False
             self._phase_before_loss = self.phase
             self._mode_at_loss = tm.custom_mode
             if tm.known:
-                self._gap_point = tm.p_ned.copy() if self.phase == "flying" else self._hold_point()
+                self._gap_point = tm.p_ned.copy() if self.phase == Phase.FLYING else self._hold_point()
             what = "no message" if silent else "no heartbeat"
-            self._set_phase("link_lost", now, f"{what} from the autopilot for {cfg.link_timeout_s:g} s: sensor frames stopped")
+            self._set_phase(Phase.LINK_LOST, now, f"{what} from the autopilot for {cfg.link_timeout_s:g} s: sensor frames stopped")
             log.warning("vehicle %d: MAVLink link lost", cfg.agent_id)
-        if self.phase == "link_lost":
-            self._stream_through_gap(now)
-            return
+
+    def _retry(self, now: float) -> None:
         p = self.pending
         if p is not None and now - p.sent_at > COMMAND_RETRY_S:
             if p.tries >= COMMAND_TRIES:
@@ -638,44 +686,64 @@ class Bridge:
             self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, p.command, p.tries, *p.params))
             p.sent_at, p.tries = now, p.tries + 1
             self._changes_state(p.command, now)
-        if self.phase == "configuring":
-            if self.telemetry_source == "odometry?" and now - self.t_intervals > 1.0:
-                self._fall_back_to_attitude_and_position(now, "no ODOMETRY within 1 s")
-            elif now - self.t_intervals > 5.0 and not tm.known:
-                self._fail(f"no attitude and position telemetry ({self.telemetry_source}) 5 s after asking for it")
-            self._advance_startup(now)
-        elif self.phase == "prestream":
-            if now - self.last_stream >= cfg.stream_period_s:
-                self._stream_position(self._hold_point(), now)
-            self._advance_startup(now)
-        elif self.phase in ("set_mode", "arming") and self.fl.name == "px4":
-            if now - self.last_stream >= cfg.stream_period_s:
-                self._stream_position(self._hold_point(), now)
-        elif self.phase == "taking_off":
-            alt = -tm.p_ned[2]
-            if self.fl.name == "px4":
-                self.climb_z = min(self.climb_z + CLIMB_SPEED * max(now - self.last_stream, 0.0), cfg.takeoff_altitude_m) \
-                    if self.last_stream > -math.inf else self.climb_z
-                if now - self.last_stream >= cfg.stream_period_s:
-                    self._stream_position(self._hold_point(), now)
-            # done when there and at rest: accelerations alone would carry a climb rate on for ever
-            if abs(alt - cfg.takeoff_altitude_m) < ALT_TOLERANCE and float(np.linalg.norm(tm.v_ned)) < REST_SPEED:
-                self._set_phase("flying", now, "at take-off altitude: the agent flies")
-                if now - self.sp_rx >= cfg.setpoint_timeout_s:
-                    self._hold(now)
-        elif self.phase == "flying":
+
+    def _stream_hold_point(self, now: float) -> None:
+        if now - self.last_stream >= self.cfg.stream_period_s:
+            self._stream_position(self._hold_point(), now)
+
+    # ---- one handler per phase (poll) --------------------------------------------------------------
+
+    def _on_configuring(self, now: float) -> None:
+        if self.telemetry_source == "odometry?" and now - self.t_intervals > 1.0:
+            self._fall_back_to_attitude_and_position(now, "no ODOMETRY within 1 s")
+        elif now - self.t_intervals > 5.0 and not self.tm.known:
+            self._fail(f"no attitude and position telemetry ({self.telemetry_source}) 5 s after asking for it")
+        if self.tm.known:
+            self._begin(now)
+
+    def _on_prestream(self, now: float) -> None:
+        self._stream_hold_point(now)
+        if now - self.t_phase >= PRESTREAM_S:
+            self._next_step(now)
+
+    def _on_command_step(self, now: float) -> None:
+        """SET_MODE, ARMING, TAKEOFF_CMD wait for their ACK (_ack); the offboard mode may need the stream on."""
+        if self.fl.stream_before_offboard and self.phase != Phase.TAKEOFF_CMD:
+            self._stream_hold_point(now)
+
+    def _on_taking_off(self, now: float) -> None:
+        cfg, tm = self.cfg, self.tm
+        if Step.CLIMB_BY_SETPOINTS in self.fl.startup:
+            if self.last_stream > -math.inf:
+                self.climb_z = min(self.climb_z + CLIMB_SPEED * max(now - self.last_stream, 0.0), cfg.takeoff_altitude_m)
+            self._stream_hold_point(now)
+        # done when there and at rest: accelerations alone would carry a climb rate on for ever
+        if abs(-tm.p_ned[2] - cfg.takeoff_altitude_m) < ALT_TOLERANCE and float(np.linalg.norm(tm.v_ned)) < REST_SPEED:
+            self._set_phase(Phase.FLYING, now, "at take-off altitude: the agent flies")
             if now - self.sp_rx >= cfg.setpoint_timeout_s:
                 self._hold(now)
-            elif now - self.last_stream >= cfg.stream_period_s:
-                self._stream_accel(now)
-        elif self.phase == "waiting_pilot":
-            if self.fl.name == "px4" and now - self.last_stream >= cfg.stream_period_s:
-                self.hold_xy, self.climb_z = tm.p_ned[:2].copy(), -tm.p_ned[2]
-                self._stream_position(self._hold_point(), now)  # lets the pilot switch to OFFBOARD
-            if tm.armed and tm.custom_mode == self.fl.offboard_mode and tm.landed_state == mav2.MAV_LANDED_STATE_IN_AIR:
-                self.expected_mode = self.fl.offboard_mode
-                self._set_phase("flying", now, "the pilot handed over")
-        self._check_pilot(now)
+
+    def _on_flying(self, now: float) -> None:
+        if now - self.sp_rx >= self.cfg.setpoint_timeout_s:
+            self._hold(now)
+        elif now - self.last_stream >= self.cfg.stream_period_s:
+            self._stream_accel(now)
+
+    def _on_waiting_pilot(self, now: float) -> None:
+        tm, fl = self.tm, self.fl
+        if fl.stream_before_offboard and now - self.last_stream >= self.cfg.stream_period_s:
+            self.hold_xy, self.climb_z = tm.p_ned[:2].copy(), -tm.p_ned[2]
+            self._stream_position(self._hold_point(), now)  # lets the pilot switch to the offboard mode
+        if tm.armed and tm.custom_mode == fl.offboard_mode and tm.landed_state == mav2.MAV_LANDED_STATE_IN_AIR:
+            self.expected_mode = fl.offboard_mode
+            self._set_phase(Phase.FLYING, now, "the pilot handed over")
+
+    _HANDLERS = {  # the phase -> the method that does its timed work
+        Phase.CONFIGURING: "_on_configuring", Phase.PRESTREAM: "_on_prestream", Phase.SET_MODE: "_on_command_step",
+        Phase.ARMING: "_on_command_step", Phase.TAKEOFF_CMD: "_on_command_step", Phase.TAKING_OFF: "_on_taking_off",
+        Phase.FLYING: "_on_flying", Phase.WAITING_PILOT: "_on_waiting_pilot",
+        # HOLDING waits for agent setpoints (on_setpoint); PILOT and STOPPED command nothing
+    }
 
     def next_deadline(self, now: float) -> float:
         """The latest time ``poll`` must run again (sooner is harmless): the process sleeps until then
@@ -684,17 +752,17 @@ class Bridge:
         asks after every message it handled, and a message never postpones work that is due)."""
         cfg = self.cfg
         t = [self.last_hb_sent + 1.0, self.last_poll + 0.25]
-        if self.phase == "connecting":
+        if self.phase == Phase.CONNECTING:
             t.append(self.t_start + cfg.heartbeat_timeout_s)
-        elif self.phase in ("configuring", "set_mode", "arming", "takeoff_cmd", "prestream", "taking_off", "waiting_pilot"):
+        elif self.phase in STARTUP | {Phase.CONFIGURING, Phase.WAITING_PILOT}:
             # the start-up steps follow telemetry and stream position setpoints: every stream period from the
             # last poll — a time fixed until poll runs, never "now + period", which every message handled
             # moved on (at 30 Hz telemetry, poll then ran only on the status deadline: PX4's take-off
             # setpoints went out at 2 Hz, and a simulated PX4 with COM_OF_LOSS_T 0.5 s failed over)
             t.append(self.last_poll + cfg.stream_period_s)
-        elif self.phase == "flying":
+        elif self.phase == Phase.FLYING:
             t += [self.last_stream + cfg.stream_period_s, self.sp_rx + cfg.setpoint_timeout_s]
-        elif self.phase == "link_lost" and self._gap_point is not None:
+        elif self.phase == Phase.LINK_LOST and self._gap_point is not None:
             t.append(self.last_stream + cfg.stream_period_s)
         if self.link_ok:
             t.append(self.tm.any_rx + cfg.link_timeout_s)
@@ -703,22 +771,22 @@ class Bridge:
         return min(t)
 
     def _hold(self, now: float) -> None:
-        self._set_phase("holding", now, f"no agent setpoint for {self.cfg.setpoint_timeout_s:g} s: holding position")
+        self._set_phase(Phase.HOLDING, now, f"no agent setpoint for {self.cfg.setpoint_timeout_s:g} s: holding position")
         self.counters.holds += 1
-        self._set_mode(self.fl.hold_mode, "mode change to " + mode_name(self.fl.name, self.fl.hold_mode), now)
+        self._set_mode(self.fl.hold_mode, "mode change to " + self.fl.mode_name(self.fl.hold_mode), now)
         self.pending = None  # best effort: a vehicle that refuses holds by its own offboard-loss failsafe
 
     def stop(self, now: float) -> None:
         """Leaving: a vehicle we were flying is told to hold, so none is left being commanded."""
-        if self.phase in ("taking_off", "flying", "set_mode", "arming", "takeoff_cmd") and self.fl is not None and self.link_ok:
+        if self.phase in STARTUP - {Phase.PRESTREAM} | {Phase.FLYING} and self.fl is not None and self.link_ok:
             self._set_mode(self.fl.hold_mode, "hold on exit", now)
             self.pending = None
-        self._set_phase("stopped", now)
+        self._set_phase(Phase.STOPPED, now)
 
     def status(self, now: float) -> pb.VehicleStatus:
         c = self.counters
         st = pb.VehicleStatus(agent_id=self.cfg.agent_id, system_id=self.sysid or 0, flavour=self.fl.name if self.fl else "",
-                              phase=self.phase, autopilot_mode=self.mode_name(), armed=self.tm.armed, link_ok=self.link_ok,
+                              phase=self.phase.value, autopilot_mode=self.mode_name(), armed=self.tm.armed, link_ok=self.link_ok,
                               mavlink_rx=c.rx, mavlink_tx=c.tx, mavlink_malformed=c.malformed, mavlink_foreign=c.foreign,
                               frames_published=c.frames, setpoints_sent=c.setpoints_sent,
                               setpoints_rejected=c.setpoints_rejected, detail=self.detail,

@@ -1,6 +1,6 @@
 """MAVLink vocabulary shared by the vehicle bridge and the world's simulated autopilots: MAVLink 2 with the
-ardupilotmega dialect (a superset of common), the flight modes of PX4 and ArduPilot Copter, type masks,
-signing keys and connection URLs.
+ardupilotmega dialect (a superset of common), type masks, signing keys and connection URLs (each autopilot
+family's modes and rules: ``mavswarm.wire.flavours``).
 
 pymavlink reads ``MAVLINK20`` when it is first imported; this module sets it before importing, so import
 pymavlink through here (``from wire.mavlink import mavutil, mav2``).
@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -20,8 +19,6 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 mavutil.set_dialect("ardupilotmega")
-
-FLAVOURS = ("px4", "ardupilot")
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
 IGNORE_POSITION = 0b0000_0000_0111
@@ -38,89 +35,6 @@ MULTICOPTERS = {
     mav2.MAV_TYPE_QUADROTOR, mav2.MAV_TYPE_HEXAROTOR, mav2.MAV_TYPE_OCTOROTOR, mav2.MAV_TYPE_TRICOPTER,
     mav2.MAV_TYPE_COAXIAL, mav2.MAV_TYPE_DODECAROTOR, mav2.MAV_TYPE_DECAROTOR,
 }
-
-# ---- PX4: custom_mode = main_mode << 16 | sub_mode << 24 (px4_custom_mode.h) -------------------------
-PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
-PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6, "FOLLOW_TARGET": 8,
-                "PRECLAND": 9}
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
-
-
-def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-
-
-PX4_OFFBOARD = px4_custom_mode(6)
-PX4_HOLD = px4_custom_mode(4, 3)  # AUTO_LOITER
-PX4_TAKEOFF = px4_custom_mode(4, 2)
-PX4_LAND = px4_custom_mode(4, 6)
-PX4_POSCTL = px4_custom_mode(3)
-
-# ---- ArduPilot Copter: custom_mode = the mode number (ArduCopter mode.h) ----------------------------
-AP_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6,
-            "CIRCLE": 7, "LAND": 9, "DRIFT": 11, "SPORT": 13, "POSHOLD": 16, "BRAKE": 17, "SMART_RTL": 21}
-AP_GUIDED = AP_MODES["GUIDED"]
-AP_BRAKE = AP_MODES["BRAKE"]
-AP_LAND = AP_MODES["LAND"]
-AP_STABILIZE = AP_MODES["STABILIZE"]
-
-
-def mode_name(flavour: str, custom_mode: int) -> str:
-    """A heartbeat's custom_mode by name, e.g. 'OFFBOARD', 'AUTO_LOITER', 'GUIDED'."""
-    if flavour == "px4":
-        main, sub = px4_mode_parts(custom_mode)
-        mname = next((k for k, v in PX4_MAIN.items() if v == main), f"MAIN{main}")
-        if mname == "AUTO":
-            return "AUTO_" + next((k for k, v in PX4_AUTO_SUB.items() if v == sub), f"SUB{sub}")
-        return mname
-    return next((k for k, v in AP_MODES.items() if v == custom_mode), f"MODE{custom_mode}")
-
-
-@dataclass(frozen=True)
-class Flavour:
-    """What a bridge needs to know of an autopilot family."""
-
-    name: str
-    autopilot: int  # MAV_AUTOPILOT_*
-    offboard_mode: int  # custom_mode the swarm flies in
-    hold_mode: int  # custom_mode commanded when the agent falls silent
-
-    def set_mode_params(self, custom_mode: int) -> tuple[float, float, float]:
-        """MAV_CMD_DO_SET_MODE params 1-3 for ``custom_mode``."""
-        base = float(mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
-        if self.name == "px4":
-            main, sub = px4_mode_parts(custom_mode)
-            return base, float(main), float(sub)
-        return base, float(custom_mode), 0.0
-
-
-PX4 = Flavour("px4", mav2.MAV_AUTOPILOT_PX4, PX4_OFFBOARD, PX4_HOLD)
-ARDUPILOT = Flavour("ardupilot", mav2.MAV_AUTOPILOT_ARDUPILOTMEGA, AP_GUIDED, AP_BRAKE)
-
-
-def flavour(name: str) -> Flavour:
-    if name == "px4":
-        return PX4
-    if name == "ardupilot":
-        return ARDUPILOT
-    raise ValueError(f"flavour {name!r}: must be one of {', '.join(FLAVOURS)}")
-
-
-def flavour_of_autopilot(autopilot: int) -> Flavour | None:
-    return {mav2.MAV_AUTOPILOT_PX4: PX4, mav2.MAV_AUTOPILOT_ARDUPILOTMEGA: ARDUPILOT}.get(autopilot)
-
-
-def mode_from_set_mode(fl: Flavour, base_mode: float, main: float, sub: float) -> int | None:
-    """The custom_mode a MAV_CMD_DO_SET_MODE (params 1-3) asks for; None when it does not use custom modes."""
-    if not int(base_mode) & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-        return None
-    if fl.name == "px4":
-        return px4_custom_mode(int(main), int(sub))
-    return int(main)
-
 
 # ---- signing keys ----------------------------------------------------------------------------------
 

@@ -537,7 +537,7 @@ class WorldNode:
     def _mavlink_loop(self, n_ticks: int) -> None:
         """Realtime with the fleet's MAVLink: commands in, the firmwares' control, physics, telemetry out
         (before the camera detections of the same instant, so a bridge has the state they belong to)."""
-        from mavswarm.wire.mavlink import flavour
+        from mavswarm.wire.flavours import flavour
         from mavswarm.world.sitl import MavlinkFleet
 
         opt = self.mavlink

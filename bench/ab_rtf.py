@@ -1,0 +1,59 @@
+"""Benchmark: two installs of mavswarm side by side, lockstep rtf interleaved run by run (A, B, A, B, ...), so that
+the host's mood hits both alike. Each install is a Python interpreter whose environment has mavswarm installed,
+e.g. a clone of the commit before a change with its own ``make`` venv (``/tmp/before/.venv/bin/python``) against
+this tree's. Prints each run, the medians, the ratio B / A, the CPU model and the host's steal. Not a test.
+
+    .venv/bin/python bench/ab_rtf.py --a /tmp/before/.venv/bin/python --b .venv/bin/python [--scenario sim1]
+        [--duration 20] [--repeat 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from lockstep_rtf import cpu_model, cpu_times, steal_percent
+
+
+def one(python: str, scenario: str, duration: float) -> tuple[float, float | None]:
+    before = cpu_times()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        r = subprocess.run([python, "-m", "mavswarm", "run", "--scenario", scenario, "--mode", "lockstep", "--duration",
+                            str(duration), "--out", str(out), "--quiet"], cwd=tmp, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise SystemExit(f"{python}: run failed: {r.stderr[-1000:]}")
+        return float(json.loads((out / "metrics.json").read_text())["rtf"]), steal_percent(before, cpu_times())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--a", required=True, help="the interpreter of install A (before)")
+    ap.add_argument("--b", required=True, help="the interpreter of install B (after)")
+    ap.add_argument("--scenario", default="sim1")
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--repeat", type=int, default=5)
+    a = ap.parse_args()
+    print(f"# lockstep {a.scenario}, {a.duration:g} s sim, A = {a.a}, B = {a.b}, interleaved x {a.repeat}, {cpu_model()}")
+    rtf: dict[str, list[float]] = {"A": [], "B": []}
+    steal: list[float] = []
+    for k in range(a.repeat):
+        for name, py in (("A", a.a), ("B", a.b)):
+            r, s = one(py, a.scenario, a.duration)
+            rtf[name].append(r)
+            if s is not None:
+                steal.append(s)
+            print(f"run {k + 1} {name}: rtf {r:.3f} (steal {s if s is None else f'{s:.1f}'} %)", flush=True)
+    ma, mb = statistics.median(rtf["A"]), statistics.median(rtf["B"])
+    lo, hi = min(steal, default=0), max(steal, default=0)
+    print(f"median rtf A {ma:.3f}, B {mb:.3f}; B / A = {mb / ma:.3f}; host steal {lo:.0f}..{hi:.0f} %")
+
+
+if __name__ == "__main__":
+    main()
