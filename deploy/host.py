@@ -58,7 +58,7 @@ def say(host: Host, text: str) -> None:
     console.say(f"mavswarm host {host.name}: {text}")
 
 
-def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, entry: str, restart: bool = True) -> int:  # noqa: C901
+def main(inv: Inventory, host: Host, folder: Path, runs: Path, *, entry: str, restart: bool = True) -> int:  # noqa: C901 - a host's life in one supervision loop: start, restart per role (router, world, recorder, agents), stop
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     runs = runs.resolve()
     logs = runs / "logs" / f"{host.name}-{stamp}"

@@ -247,7 +247,7 @@ def main(args, entry: str) -> int:
         return 2
 
 
-def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path, logs: Path, kill, entry: str) -> int:  # noqa: C901
+def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path, logs: Path, kill, entry: str) -> int:  # noqa: C901 - the run's start-up in order (router, recorder, world, agents, each awaited), then _follow
     n = sc.swarm.agents
     group = ProcessGroup()
     interrupted = False

@@ -380,7 +380,247 @@ def _session_error(args: argparse.Namespace, exc: Exception) -> str:
 ENTRY = "mavswarm.cli:main"  # what the agents forked by deploy.spawn run (passed down: deploy never imports the CLI)
 
 
-def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per verb; one handler per verb is issue 20's item 1
+def _run(args: argparse.Namespace) -> int:
+    """Fly a scenario: router, world, agents and recorder on this machine (deploy.launcher)."""
+    from mavswarm.deploy import launcher
+
+    return launcher.main(args, entry=ENTRY)
+
+
+def _world(args: argparse.Namespace) -> int:
+    """The world process: the simulation, optionally as a fleet of MAVLink autopilots."""
+    from mavswarm.world import node
+
+    sc = _scenario(args)
+    mav = None
+    if args.mavlink:
+        from mavswarm.wire.mavlink import SigningKeyError, load_signing_key
+
+        try:
+            key = None if args.signing_key is None else load_signing_key(args.signing_key)
+        except SigningKeyError as exc:
+            raise CliError(str(exc)) from None
+        if args.mavlink_port + sc.swarm.agents - 1 > 65535:
+            raise CliError(f"--mavlink-port {args.mavlink_port}: {sc.swarm.agents} vehicles need ports up to "
+                           f"{args.mavlink_port + sc.swarm.agents - 1} (> 65535)")
+        if sc.sensors.mode == "images":
+            raise CliError("--mavlink with image mode: the vehicle bridges take detections, not images "
+                           "(use --sensors detections)")
+        mav = node.MavlinkOptions(args.flavour, args.mavlink_host, args.mavlink_port, key)
+    elif args.signing_key is not None:
+        raise CliError("--signing-key needs --mavlink")
+    return node.main(zconf.config_from_args(args), sc, args.namespace, args.mode, args.wait, tuple(args.await_tokens), mav)
+
+
+def _agent(args: argparse.Namespace) -> int:
+    """One agent process: localization and the swarm rules for MAV ``--id``."""
+    from mavswarm.agent import node
+
+    sc = _scenario(args)
+    if args.id >= sc.swarm.agents:
+        raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
+    return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every,
+                     args.every_frame, args.world_grace, args.null)
+
+
+def _vehicle(args: argparse.Namespace) -> int:
+    """One vehicle bridge: a MAVLink autopilot (and optionally the MAV's own camera) to its agent."""
+    from mavswarm.vehicle import node as vnode
+    from mavswarm.vehicle.bridge import BridgeConfig
+    from mavswarm.wire.flavours import flavour
+    from mavswarm.wire.frames import world_to_local
+
+    sc = _scenario(args)
+    if args.id >= sc.swarm.agents:
+        raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
+    target = args.target_local
+    if target is None and sc.target is not None:
+        origin, yaw = sc.home_pose(args.id)
+        target = tuple(float(c) for c in world_to_local(sc.target.position, origin, yaw))
+    cfg = BridgeConfig(
+        agent_id=args.id, flavour=None if args.flavour is None else flavour(args.flavour),
+        takeoff_altitude_m=args.takeoff_altitude or sc.mavlink.takeoff_altitude_m, arm=args.arm,
+        a_max=sc.rules.a_max, setpoint_timeout_s=sc.autopilot.setpoint_timeout,
+        heartbeat_timeout_s=args.heartbeat_timeout, camera_rate_hz=sc.run.sensor_rate_hz, camera=args.camera,
+        sysid=args.sysid, target_local=target)
+    cam = None
+    if args.camera not in ("world", "none"):
+        from mavswarm.camera import CalibrationError, CameraModel
+        from mavswarm.vehicle.camera import CameraConfig
+
+        if math.hypot(*args.camera_axis) == 0:
+            raise CliError("--camera-axis 0,0,0: the optical axis must be a non-zero vector")
+        try:
+            model = sc.sensors.camera_model() if args.calibration is None else CameraModel.from_file(args.calibration)
+        except CalibrationError as exc:
+            raise CliError(str(exc)) from None
+        s = sc.sensors
+        cam = CameraConfig(args.camera, model, args.camera_axis, s.pattern_diameter, s.inner_ratio, s.body_side,
+                           sc.run.sensor_rate_hz)
+    elif args.calibration is not None:
+        raise CliError("--calibration needs --camera SOURCE")
+    return vnode.main(zconf.config_from_args(args), cfg, args.mavlink, args.namespace, args.signing_key, cam)
+
+
+def _record(args: argparse.Namespace) -> int:
+    """The recorder: every message of a run into MCAP."""
+    import datetime as dt
+
+    from mavswarm.recorder import node
+
+    meta = {}
+    for item in args.meta:
+        k, sep, v = item.partition("=")
+        if not sep or not k:
+            raise CliError(f"--meta {item!r}: expected KEY=VALUE")
+        meta[k] = v
+    for f in args.attach:
+        if not f.is_file():
+            raise CliError(f"--attach {f}: no such file")
+    out = args.out or Path("runs") / f"record-{dt.datetime.now(dt.UTC):%Y%m%dT%H%M%SZ}.mcap"
+    if out.suffix != ".mcap":
+        raise CliError(f"--out {out}: the file name must end in .mcap")
+    return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
+                     split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
+                     split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)),
+                     min_free_bytes=int(args.min_free_mb * (1 << 20)))
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    """One scenario over seeds and parameter values."""
+    from mavswarm.deploy import sweep
+
+    try:
+        r = sweep.run(args.scenario, sweep.parse_seeds(args.seeds), args.set, args.out, agents=args.agents,
+                      duration=args.duration, sensors=args.sensors, jobs=args.jobs, record=args.record)
+    except sweep.SweepError as exc:
+        raise CliError(str(exc)) from None
+    return 0 if r["failed"] == 0 else 1
+
+
+def _detect(args: argparse.Namespace) -> int:
+    """The pattern detector on images, videos or a camera."""
+    import datetime as dt
+
+    from mavswarm.agent import camera_check
+
+    if args.inner_ratio is not None and not args.inner_ratio < 0.9:
+        raise CliError(f"--inner-ratio {args.inner_ratio}: must be in (0, 0.9)")
+    if args.ratio_tolerance is not None and not args.ratio_tolerance < 0.5:
+        raise CliError(f"--ratio-tolerance {args.ratio_tolerance}: must be in (0, 0.5)")
+    out = args.out or Path(f"detect-{dt.datetime.now(dt.UTC):%Y%m%dT%H%M%SZ}")
+    try:
+        summary = camera_check.run(args.inputs, out, calibration=args.calibration, fov_deg=args.fov,
+                                   diameter=args.pattern_diameter, inner_ratio=args.inner_ratio,
+                                   ratio_tolerance=args.ratio_tolerance, fmt=args.format,
+                                   max_frames=args.frames, annotated=args.annotate, explain=args.explain)
+    except camera_check.InputError as exc:
+        raise CliError(str(exc)) from None
+    print(f"frames {summary['frames']}, detections {summary['detections']} ({summary['per_frame_mean']:.2f} per frame, "
+          f"{summary['frames_with_none']} frames with none), {summary['ms_per_frame_p50']:.2f} ms per frame "
+          f"(p99 {summary['ms_per_frame_p99']:.2f}); wrote {summary['out']}")
+    return 0
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    """Metrics and figures from a recording."""
+    from mavswarm.recorder.analyze import AnalyzeError
+    from mavswarm.recorder.analyze import main as analyze_main
+    from mavswarm.recorder.reading import RecordingError
+
+    try:
+        return analyze_main(args.file, args.out)
+    except (AnalyzeError, RecordingError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def _recover(args: argparse.Namespace) -> int:
+    """A recording cut short, made readable."""
+    from mavswarm.recorder.recover import RecoverError
+    from mavswarm.recorder.recover import main as recover_main
+
+    try:
+        return recover_main(args.file, args.out)
+    except RecoverError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _replay(args: argparse.Namespace) -> int:
+    """A recording played back onto Zenoh."""
+    from mavswarm.recorder import replay
+    from mavswarm.recorder.reading import RecordingError
+
+    if not (args.rate > 0 and math.isfinite(args.rate)):
+        raise CliError(f"--rate {args.rate}: must be a number > 0 (1 = recorded speed, 10 = ten times faster)")
+    if not (args.start_offset >= 0 and math.isfinite(args.start_offset)):
+        raise CliError(f"--start-offset {args.start_offset}: must be a number of seconds >= 0")
+    try:
+        return replay.main(zconf.config_from_args(args), args.file, rate=args.rate, start_offset=args.start_offset,
+                           loop=args.loop, topics=args.topics, exclude=args.exclude_topics, clock_hz=args.clock,
+                           namespace=args.namespace)
+    except (replay.ReplayError, RecordingError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def _router(args: argparse.Namespace) -> int:
+    """A Zenoh router."""
+    from mavswarm.deploy import router
+
+    if args.config is not None and not args.listen:
+        conf = zconf.make_config("router", args.connect, None, args.config)
+        listen = router.listen_endpoints(conf)
+    else:
+        listen = args.listen or [zconf.DEFAULT_ROUTER]
+        conf = zconf.make_config("router", args.connect, listen, args.config)
+    return router.main(conf, listen, args.log_denied)
+
+
+def _deploy(args: argparse.Namespace) -> int:
+    """Inventories: write an example, render hosts' configurations."""
+    from mavswarm.deploy import inventory, pki, render
+
+    if args.deploy_command == "init":
+        if args.file.exists() and not args.force:
+            raise CliError(f"{args.file}: exists; choose another name or pass --force")
+        args.file.write_text(inventory.EXAMPLE)
+        print(f"wrote {args.file}: edit the hosts, then: mavswarm deploy render {args.file} --out DIR")
+        return 0
+    try:
+        inv = inventory.load_inventory(args.inventory)
+        out = args.out or render.default_out(args.inventory)
+        folders = render.render(inv, out, args.install_dir, args.mavswarm)
+    except (inventory.InventoryError, pki.CredentialError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"rendered {len(folders)} hosts to {out}:")
+    for h, f in zip(inv.hosts, folders):
+        print(f"  {h.name} ({h.endpoint}): {', '.join(['router', *h.identities()])} -> {f}")
+    print(f"  operator -> {out / 'operator'}\n  keep {out / 'authority' / 'ca.key'} off the vehicles")
+    return 0
+
+
+def _host(args: argparse.Namespace) -> int:
+    """One host's share of an inventory."""
+    from mavswarm.deploy import host, inventory, pki, render
+
+    try:
+        inv = inventory.load_inventory(args.inventory)
+        h = inv.host(args.name)
+        folder = (args.dir or render.default_out(args.inventory)) / "hosts" / h.name
+        host.check_host(inv, h, folder)
+    except (inventory.InventoryError, pki.CredentialError) as exc:
+        raise CliError(str(exc)) from None
+    return host.main(inv, h, folder, args.runs, entry=ENTRY, restart=args.restart)
+
+
+# one handler per verb
+VERBS = {
+    "run": _run, "world": _world, "agent": _agent, "vehicle": _vehicle, "record": _record,
+    "sweep": _sweep, "detect": _detect, "analyze": _analyze, "recover": _recover, "replay": _replay,
+    "router": _router, "deploy": _deploy, "host": _host,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -389,199 +629,7 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
     from mavswarm.scenario import ScenarioError
 
     try:
-        if args.command == "run":
-            from mavswarm.deploy import launcher
-
-            return launcher.main(args, entry=ENTRY)
-        if args.command == "world":
-            from mavswarm.world import node
-
-            sc = _scenario(args)
-            mav = None
-            if args.mavlink:
-                from mavswarm.wire.mavlink import SigningKeyError, load_signing_key
-
-                try:
-                    key = None if args.signing_key is None else load_signing_key(args.signing_key)
-                except SigningKeyError as exc:
-                    raise CliError(str(exc)) from None
-                if args.mavlink_port + sc.swarm.agents - 1 > 65535:
-                    raise CliError(f"--mavlink-port {args.mavlink_port}: {sc.swarm.agents} vehicles need ports up to "
-                                   f"{args.mavlink_port + sc.swarm.agents - 1} (> 65535)")
-                if sc.sensors.mode == "images":
-                    raise CliError("--mavlink with image mode: the vehicle bridges take detections, not images "
-                                   "(use --sensors detections)")
-                mav = node.MavlinkOptions(args.flavour, args.mavlink_host, args.mavlink_port, key)
-            elif args.signing_key is not None:
-                raise CliError("--signing-key needs --mavlink")
-            return node.main(zconf.config_from_args(args), sc, args.namespace, args.mode, args.wait, tuple(args.await_tokens), mav)
-        if args.command == "agent":
-            from mavswarm.agent import node
-
-            sc = _scenario(args)
-            if args.id >= sc.swarm.agents:
-                raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
-            return node.main(zconf.config_from_args(args), args.id, sc, args.namespace, args.exit_with_world, args.status_every,
-                             args.every_frame, args.world_grace, args.null)
-        if args.command == "vehicle":
-            from mavswarm.vehicle import node as vnode
-            from mavswarm.vehicle.bridge import BridgeConfig
-            from mavswarm.wire.flavours import flavour
-            from mavswarm.wire.frames import world_to_local
-
-            sc = _scenario(args)
-            if args.id >= sc.swarm.agents:
-                raise CliError(f"--id {args.id}: scenario {sc.name} has agents 0..{sc.swarm.agents - 1}")
-            target = args.target_local
-            if target is None and sc.target is not None:
-                origin, yaw = sc.home_pose(args.id)
-                target = tuple(float(c) for c in world_to_local(sc.target.position, origin, yaw))
-            cfg = BridgeConfig(
-                agent_id=args.id, flavour=None if args.flavour is None else flavour(args.flavour),
-                takeoff_altitude_m=args.takeoff_altitude or sc.mavlink.takeoff_altitude_m, arm=args.arm,
-                a_max=sc.rules.a_max, setpoint_timeout_s=sc.autopilot.setpoint_timeout,
-                heartbeat_timeout_s=args.heartbeat_timeout, camera_rate_hz=sc.run.sensor_rate_hz, camera=args.camera,
-                sysid=args.sysid, target_local=target)
-            cam = None
-            if args.camera not in ("world", "none"):
-                from mavswarm.camera import CalibrationError, CameraModel
-                from mavswarm.vehicle.camera import CameraConfig
-
-                if math.hypot(*args.camera_axis) == 0:
-                    raise CliError("--camera-axis 0,0,0: the optical axis must be a non-zero vector")
-                try:
-                    model = sc.sensors.camera_model() if args.calibration is None else CameraModel.from_file(args.calibration)
-                except CalibrationError as exc:
-                    raise CliError(str(exc)) from None
-                s = sc.sensors
-                cam = CameraConfig(args.camera, model, args.camera_axis, s.pattern_diameter, s.inner_ratio, s.body_side,
-                                   sc.run.sensor_rate_hz)
-            elif args.calibration is not None:
-                raise CliError("--calibration needs --camera SOURCE")
-            return vnode.main(zconf.config_from_args(args), cfg, args.mavlink, args.namespace, args.signing_key, cam)
-        if args.command == "record":
-            import datetime as dt
-
-            from mavswarm.recorder import node
-
-            meta = {}
-            for item in args.meta:
-                k, sep, v = item.partition("=")
-                if not sep or not k:
-                    raise CliError(f"--meta {item!r}: expected KEY=VALUE")
-                meta[k] = v
-            for f in args.attach:
-                if not f.is_file():
-                    raise CliError(f"--attach {f}: no such file")
-            out = args.out or Path("runs") / f"record-{dt.datetime.now(dt.UTC):%Y%m%dT%H%M%SZ}.mcap"
-            if out.suffix != ".mcap":
-                raise CliError(f"--out {out}: the file name must end in .mcap")
-            return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
-                             split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
-                             split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)),
-                             min_free_bytes=int(args.min_free_mb * (1 << 20)))
-        if args.command == "sweep":
-            from mavswarm.deploy import sweep
-
-            try:
-                r = sweep.run(args.scenario, sweep.parse_seeds(args.seeds), args.set, args.out, agents=args.agents,
-                              duration=args.duration, sensors=args.sensors, jobs=args.jobs, record=args.record)
-            except sweep.SweepError as exc:
-                raise CliError(str(exc)) from None
-            return 0 if r["failed"] == 0 else 1
-        if args.command == "detect":
-            import datetime as dt
-
-            from mavswarm.agent import camera_check
-
-            if args.inner_ratio is not None and not args.inner_ratio < 0.9:
-                raise CliError(f"--inner-ratio {args.inner_ratio}: must be in (0, 0.9)")
-            if args.ratio_tolerance is not None and not args.ratio_tolerance < 0.5:
-                raise CliError(f"--ratio-tolerance {args.ratio_tolerance}: must be in (0, 0.5)")
-            out = args.out or Path(f"detect-{dt.datetime.now(dt.UTC):%Y%m%dT%H%M%SZ}")
-            try:
-                summary = camera_check.run(args.inputs, out, calibration=args.calibration, fov_deg=args.fov,
-                                           diameter=args.pattern_diameter, inner_ratio=args.inner_ratio,
-                                           ratio_tolerance=args.ratio_tolerance, fmt=args.format,
-                                           max_frames=args.frames, annotated=args.annotate, explain=args.explain)
-            except camera_check.InputError as exc:
-                raise CliError(str(exc)) from None
-            print(f"frames {summary['frames']}, detections {summary['detections']} ({summary['per_frame_mean']:.2f} per frame, "
-                  f"{summary['frames_with_none']} frames with none), {summary['ms_per_frame_p50']:.2f} ms per frame "
-                  f"(p99 {summary['ms_per_frame_p99']:.2f}); wrote {summary['out']}")
-            return 0
-        if args.command == "analyze":
-            from mavswarm.recorder.analyze import AnalyzeError
-            from mavswarm.recorder.analyze import main as analyze_main
-            from mavswarm.recorder.reading import RecordingError
-
-            try:
-                return analyze_main(args.file, args.out)
-            except (AnalyzeError, RecordingError) as exc:
-                raise CliError(str(exc)) from None
-        if args.command == "recover":
-            from mavswarm.recorder.recover import RecoverError
-            from mavswarm.recorder.recover import main as recover_main
-
-            try:
-                return recover_main(args.file, args.out)
-            except RecoverError as exc:
-                raise CliError(str(exc)) from None
-        if args.command == "replay":
-            from mavswarm.recorder import replay
-            from mavswarm.recorder.reading import RecordingError
-
-            if not (args.rate > 0 and math.isfinite(args.rate)):
-                raise CliError(f"--rate {args.rate}: must be a number > 0 (1 = recorded speed, 10 = ten times faster)")
-            if not (args.start_offset >= 0 and math.isfinite(args.start_offset)):
-                raise CliError(f"--start-offset {args.start_offset}: must be a number of seconds >= 0")
-            try:
-                return replay.main(zconf.config_from_args(args), args.file, rate=args.rate, start_offset=args.start_offset,
-                                   loop=args.loop, topics=args.topics, exclude=args.exclude_topics, clock_hz=args.clock,
-                                   namespace=args.namespace)
-            except (replay.ReplayError, RecordingError) as exc:
-                raise CliError(str(exc)) from None
-        if args.command == "router":
-            from mavswarm.deploy import router
-
-            if args.config is not None and not args.listen:
-                conf = zconf.make_config("router", args.connect, None, args.config)
-                listen = router.listen_endpoints(conf)
-            else:
-                listen = args.listen or [zconf.DEFAULT_ROUTER]
-                conf = zconf.make_config("router", args.connect, listen, args.config)
-            return router.main(conf, listen, args.log_denied)
-        if args.command == "deploy":
-            from mavswarm.deploy import inventory, pki, render
-
-            if args.deploy_command == "init":
-                if args.file.exists() and not args.force:
-                    raise CliError(f"{args.file}: exists; choose another name or pass --force")
-                args.file.write_text(inventory.EXAMPLE)
-                print(f"wrote {args.file}: edit the hosts, then: mavswarm deploy render {args.file} --out DIR")
-                return 0
-            try:
-                inv = inventory.load_inventory(args.inventory)
-                out = args.out or render.default_out(args.inventory)
-                folders = render.render(inv, out, args.install_dir, args.mavswarm)
-            except (inventory.InventoryError, pki.CredentialError) as exc:
-                raise CliError(str(exc)) from None
-            print(f"rendered {len(folders)} hosts to {out}:")
-            for h, f in zip(inv.hosts, folders):
-                print(f"  {h.name} ({h.endpoint}): {', '.join(['router', *h.identities()])} -> {f}")
-            print(f"  operator -> {out / 'operator'}\n  keep {out / 'authority' / 'ca.key'} off the vehicles")
-            return 0
-        if args.command == "host":
-            from mavswarm.deploy import host, inventory, pki, render
-
-            try:
-                inv = inventory.load_inventory(args.inventory)
-                h = inv.host(args.name)
-                folder = (args.dir or render.default_out(args.inventory)) / "hosts" / h.name
-                host.check_host(inv, h, folder)
-            except (inventory.InventoryError, pki.CredentialError) as exc:
-                raise CliError(str(exc)) from None
-            return host.main(inv, h, folder, args.runs, entry=ENTRY, restart=args.restart)
+        return VERBS[args.command](args)
     except (ScenarioError, CliError, zconf.ConfigError) as exc:
         print(f"mavswarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -590,7 +638,6 @@ def main(argv: list[str] | None = None) -> int:  # noqa: C901 - a branch per ver
     except ZError as exc:
         print(f"mavswarm {args.command}: error: {_session_error(args, exc)}", file=sys.stderr)
         return 2
-    raise AssertionError(args.command)  # pragma: no cover
 
 
 if __name__ == "__main__":
