@@ -29,20 +29,22 @@ def fly(vs, ap, accel_fn, seconds, yaw_fn=None):
     return vs
 
 
+def rows(M: np.ndarray) -> tuple:
+    return tuple(tuple(float(c) for c in r) for r in M)
+
+
 def test_mixer_round_trip_and_limits():
-    wrench = np.array([VP.mass * G, 0.05, -0.03, 0.01])
-    rotor = np.empty(4)
-    allocate(wrench, MX.A_inv, PH, rotor)
-    assert MX.A @ rotor == pytest.approx(wrench)
-    allocate(np.array([1e3, 0.0, 0.0, 0.0]), MX.A_inv, PH, rotor)
+    wrench = (VP.mass * G, 0.05, -0.03, 0.01)
+    rotor = allocate(wrench, rows(MX.A_inv), PH)
+    assert MX.A @ np.array(rotor) == pytest.approx(wrench)
+    rotor = np.array(allocate((1e3, 0.0, 0.0, 0.0), rows(MX.A_inv), PH))
     assert np.all(rotor <= VP.rotor_max + 1e-12) and np.all(rotor >= 0)
 
 
 def test_expm_is_scipys_rotation_vector():
     rng = np.random.default_rng(0)
-    E = np.empty((3, 3))
     for phi in [*rng.normal(size=(50, 3)), *(1e-7 * rng.normal(size=(5, 3)))]:
-        expm_so3(phi[0], phi[1], phi[2], E)
+        E = np.array(expm_so3(tuple(float(c) for c in phi)))
         assert np.allclose(E, Rotation.from_rotvec(phi).as_matrix(), atol=1e-13)
 
 
@@ -51,17 +53,16 @@ def test_motor_lag_is_the_exact_first_order_response():
     import dataclasses
 
     p = kernel.Physics.of(dataclasses.replace(VP, motor_tau=0.03), AP, G, DT)
-    rotor, cmd = np.full(4, 1.0), np.array([2.0, 3.0, 0.5, 1.0])
+    rotor, cmd = (1.0, 1.0, 1.0, 1.0), (2.0, 3.0, 0.5, 1.0)
     for _ in range(30):
-        motors(rotor, cmd, p)
-    assert rotor == pytest.approx(cmd + (1.0 - cmd) * np.exp(-30 * DT / 0.03), rel=1e-12)
+        rotor = motors(rotor, cmd, p)
+    assert rotor == pytest.approx(np.array(cmd) + (1.0 - np.array(cmd)) * np.exp(-30 * DT / 0.03), rel=1e-12)
 
 
 def test_free_fall_with_linear_drag_is_the_closed_form():
-    x, v, R, W = np.array([0.0, 0.0, 0.0]), np.zeros(3), np.eye(3), np.zeros(3)
-    scratch = np.empty(4), np.empty((3, 3)), np.empty((3, 3))
+    x, v, R, W = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), rows(np.eye(3)), (0.0, 0.0, 0.0)
     for _ in range(600):
-        rigid_body_step(x, v, R, W, np.zeros(4), MX.A, PH, *scratch)
+        x, v, R, W = rigid_body_step(x, v, R, W, (0.0, 0.0, 0.0, 0.0), rows(MX.A), PH)
     k, t = VP.drag / VP.mass, 600 * DT  # v' = -g - k v: z = -(g / k) (t - (1 - exp(-k t)) / k)
     assert x[2] == pytest.approx(-(G / k) * (t - (1.0 - np.exp(-k * t)) / k), rel=1e-9)
     assert v[2] == pytest.approx(-(G / k) * (1.0 - np.exp(-k * t)), rel=1e-9)
@@ -87,10 +88,10 @@ def test_rigid_body_converges_to_scipys_ode_solver_on_eq1():
     errors = []
     for n in (300, 600):
         p = kernel.Physics.of(VP, AP, G, T / n)
-        x, v, R, W = np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3)
-        scratch = np.empty(4), np.empty((3, 3)), np.empty((3, 3))
+        x, v, R, W = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), rows(np.eye(3)), (0.0, 0.0, 0.0)
         for _ in range(n):
-            rigid_body_step(x, v, R, W, rotor, MX.A, p, *scratch)
+            x, v, R, W = rigid_body_step(x, v, R, W, tuple(float(r) for r in rotor), rows(MX.A), p)
+        x, v, R, W = (np.array(a) for a in (x, v, R, W))
         errors.append([np.abs(a - b).max() for a, b in [(x, ref[:3]), (v, ref[3:6]), (R.ravel(), ref[6:15]), (W, ref[15:])]])
     assert np.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())) > 5  # it did turn
     (ex1, ev1, eR1, eW1), (ex2, ev2, eR2, eW2) = errors
@@ -101,21 +102,18 @@ def test_rigid_body_converges_to_scipys_ode_solver_on_eq1():
 def test_reference_model_saturates_resets_and_holds():
     """v_d <- sat(v_d + a dt, v_max), x_d <- x_d + v_d dt; far from the vehicle it restarts at the vehicle's state;
     in failsafe it is the held position at rest."""
-    x, v, x_d, v_d, hold, a_ff = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.empty(3)
-    a = np.array([3.0, 4.0, 0.0])  # 5 m/s^2
-    reference_step(x, v, x_d, v_d, hold, a, False, PH, a_ff)
-    assert v_d == pytest.approx(a * DT) and x_d == pytest.approx(a * DT * DT) and a_ff == pytest.approx(a)
-    v_d[:] = [0.6 * AP.v_max, 0.8 * AP.v_max, 0.0]
-    x_d[:] = 0.0
-    reference_step(x, v, x_d, v_d, hold, a, False, PH, a_ff)
-    assert np.linalg.norm(v_d) == pytest.approx(AP.v_max) and np.all(a_ff == 0.0)  # saturated: no feed-forward
-    x_d[:], v_d[:] = [AP.reset_distance + 0.5, 0.0, 0.0], 0.0
-    v[:] = [0.3, 0.0, 0.0]
-    reference_step(x, v, x_d, v_d, hold, np.zeros(3), False, PH, a_ff)
-    assert np.all(x_d == x) and np.all(v_d == v)  # restarted at the vehicle
-    hold[:] = [0.1, 0.2, 3.0]
-    reference_step(x, v, x_d, v_d, hold, a, True, PH, a_ff)
-    assert np.all(x_d == hold) and np.all(v_d == 0.0) and np.all(a_ff == 0.0)
+    z = (0.0, 0.0, 0.0)
+    a = (3.0, 4.0, 0.0)  # 5 m/s^2
+    x_d, v_d, hold, a_ff = reference_step(z, z, z, z, z, a, False, PH)
+    assert v_d == pytest.approx(np.array(a) * DT) and x_d == pytest.approx(np.array(a) * DT * DT) and a_ff == a
+    x_d, v_d, hold, a_ff = reference_step(z, z, z, (0.6 * AP.v_max, 0.8 * AP.v_max, 0.0), z, a, False, PH)
+    assert np.linalg.norm(v_d) == pytest.approx(AP.v_max) and a_ff == z  # saturated: no feed-forward
+    v = (0.3, 0.0, 0.0)
+    x_d, v_d, hold, a_ff = reference_step(z, v, (AP.reset_distance + 0.5, 0.0, 0.0), z, z, z, False, PH)
+    assert x_d == z and v_d == v  # restarted at the vehicle
+    held = (0.1, 0.2, 3.0)
+    x_d, v_d, hold, a_ff = reference_step((0.1, 0.2, 2.9), v, z, v, held, a, True, PH)
+    assert x_d == held and v_d == z and a_ff == z and hold == held
 
 
 def test_hover_holds_altitude_within_2cm():

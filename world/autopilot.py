@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 from mavswarm.params import AutopilotParams
-from mavswarm.world.vehicle import VehicleState, gyroscopic
+from mavswarm.world.vehicle import VehicleState, gyroscopic, mix, mul3, transpose3
 
 __all__ = ["AutopilotParams", "AutopilotState", "allocate", "reference_step", "se3_control"]
 
@@ -40,80 +40,71 @@ class AutopilotState:
 
 # The reference model, one substep: v_d <- sat(v_d + a_d dt, v_max) (the feed-forward a_ff dropped while
 # saturated), x_d <- x_d + v_d dt; in failsafe a_ff = 0, v_d = 0 and x_d is the held position; farther than
-# reset_distance from the vehicle the reference restarts at its state. x, v, x_d, v_d, hold, a_cmd, a_ff (3,);
-# x_d, v_d, hold and a_ff written in place.
+# reset_distance from the vehicle the reference restarts at its state. Vectors as tuples (world.vehicle); returns
+# the new (x_d, v_d, hold, a_ff).
 @njit(cache=True, inline="always")
-def reference_step(x, v, x_d, v_d, hold, a_cmd, failsafe, p, a_ff):
+def reference_step(x, v, x_d, v_d, hold, a_cmd, failsafe, p):
     dt = p.dt
-    for k in range(3):
-        a_ff[k] = 0.0 if failsafe else a_cmd[k]
+    a_ff = (0.0, 0.0, 0.0) if failsafe else a_cmd
     vd0, vd1, vd2 = v_d[0] + a_ff[0] * dt, v_d[1] + a_ff[1] * dt, v_d[2] + a_ff[2] * dt
     speed = math.sqrt(vd0 * vd0 + vd1 * vd1 + vd2 * vd2)
     if speed > p.v_max:
         s = p.v_max / speed
         vd0, vd1, vd2 = vd0 * s, vd1 * s, vd2 * s
-        a_ff[0] = a_ff[1] = a_ff[2] = 0.0
+        a_ff = (0.0, 0.0, 0.0)
     if failsafe:
         vd0 = vd1 = vd2 = 0.0
-        xd0, xd1, xd2 = hold[0], hold[1], hold[2]
+        xd0, xd1, xd2 = hold
     else:
         xd0, xd1, xd2 = x_d[0] + vd0 * dt, x_d[1] + vd1 * dt, x_d[2] + vd2 * dt
     e0, e1, e2 = x[0] - xd0, x[1] - xd1, x[2] - xd2
     if math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) > p.reset_distance:
-        xd0, xd1, xd2 = x[0], x[1], x[2]
+        xd0, xd1, xd2 = x
         if failsafe:
             vd0 = vd1 = vd2 = 0.0
-            hold[0], hold[1], hold[2] = x[0], x[1], x[2]
+            hold = x
         else:
-            vd0, vd1, vd2 = v[0], v[1], v[2]
-    x_d[0], x_d[1], x_d[2] = xd0, xd1, xd2
-    v_d[0], v_d[1], v_d[2] = vd0, vd1, vd2
+            vd0, vd1, vd2 = v
+    return (xd0, xd1, xd2), (vd0, vd1, vd2), hold, a_ff
 
 
-# Lee et al.'s SE(3) controller, into ``wrench`` (4,) = (f, M):
+# Lee et al.'s SE(3) controller, the wrench (f, Mx, My, Mz):
 #   A = -k_x e_x - k_v e_v + m g e3 + m a_ff, tilt-limited (horizontal within tan(tilt_max) of the vertical part,
 #       the vertical at least 0.1 m g)
 #   f = max(A . R e3, 0),  b3d = A / |A|,  b2d = b3d x b1c / |b3d x b1c|, b1c = (cos yaw, sin yaw, 0),
 #   R_d = [b2d x b3d, b2d, b3d],  e_R = vee(R_d^T R - R^T R_d) / 2,  e_W = W
 #   M = -k_R e_R - k_W e_W + W x J W
-# x, v, x_d, v_d, a_ff, W (3,); R (3, 3) body -> world; cy, sy the desired yaw's cosine and sine; A, Rd, E scratch.
+# Vectors and R (body -> world, rows) as tuples; cy, sy the desired yaw's cosine and sine.
 @njit(cache=True, inline="always")
-def se3_control(x, v, R, W, x_d, v_d, a_ff, cy, sy, p, wrench, A, Rd, E):
+def se3_control(x, v, R, W, x_d, v_d, a_ff, cy, sy, p):
     m, g = p.mass, p.g
-    A[0] = -p.k_x * (x[0] - x_d[0]) - p.k_v * (v[0] - v_d[0]) + m * a_ff[0]
-    A[1] = -p.k_x * (x[1] - x_d[1]) - p.k_v * (v[1] - v_d[1]) + m * a_ff[1]
-    A[2] = -p.k_x * (x[2] - x_d[2]) - p.k_v * (v[2] - v_d[2]) + m * g + m * a_ff[2]
-    A[2] = max(A[2], 0.1 * m * g)
-    horiz = math.sqrt(A[0] * A[0] + A[1] * A[1])
-    limit = p.tan_tilt * A[2]
+    A0 = -p.k_x * (x[0] - x_d[0]) - p.k_v * (v[0] - v_d[0]) + m * a_ff[0]
+    A1 = -p.k_x * (x[1] - x_d[1]) - p.k_v * (v[1] - v_d[1]) + m * a_ff[1]
+    A2 = -p.k_x * (x[2] - x_d[2]) - p.k_v * (v[2] - v_d[2]) + m * g + m * a_ff[2]
+    A2 = max(A2, 0.1 * m * g)
+    horiz = math.sqrt(A0 * A0 + A1 * A1)
+    limit = p.tan_tilt * A2
     if horiz > limit:
         s = limit / max(horiz, 1e-12)
-        A[0] *= s
-        A[1] *= s
-    f = A[0] * R[0, 2] + A[1] * R[1, 2] + A[2] * R[2, 2]
-    nA = math.sqrt(A[0] * A[0] + A[1] * A[1] + A[2] * A[2])
-    b30, b31, b32 = A[0] / nA, A[1] / nA, A[2] / nA
+        A0 *= s
+        A1 *= s
+    f = A0 * R[0][2] + A1 * R[1][2] + A2 * R[2][2]
+    nA = math.sqrt(A0 * A0 + A1 * A1 + A2 * A2)
+    b30, b31, b32 = A0 / nA, A1 / nA, A2 / nA
     b20, b21, b22 = -b32 * sy, b32 * cy, b30 * sy - b31 * cy
     n2 = math.sqrt(b20 * b20 + b21 * b21 + b22 * b22)
     b20, b21, b22 = b20 / n2, b21 / n2, b22 / n2
-    Rd[0, 0], Rd[1, 0], Rd[2, 0] = b21 * b32 - b22 * b31, b22 * b30 - b20 * b32, b20 * b31 - b21 * b30
-    Rd[0, 1], Rd[1, 1], Rd[2, 1] = b20, b21, b22
-    Rd[0, 2], Rd[1, 2], Rd[2, 2] = b30, b31, b32
-    for r in range(3):  # X = Rd^T R; e_R = vee(X - X^T) / 2
-        for c in range(3):
-            E[r, c] = Rd[0, r] * R[0, c] + Rd[1, r] * R[1, c] + Rd[2, r] * R[2, c]
-    eR0, eR1, eR2 = 0.5 * (E[2, 1] - E[1, 2]), 0.5 * (E[0, 2] - E[2, 0]), 0.5 * (E[1, 0] - E[0, 1])
-    g0, g1, g2 = gyroscopic(W[0], W[1], W[2], p)
-    wrench[0] = max(f, 0.0)
-    wrench[1] = -p.k_R * eR0 - p.k_W * W[0] + g0
-    wrench[2] = -p.k_R * eR1 - p.k_W * W[1] + g1
-    wrench[3] = -p.k_R * eR2 - p.k_W * W[2] + g2
+    Rd = ((b21 * b32 - b22 * b31, b20, b30), (b22 * b30 - b20 * b32, b21, b31), (b20 * b31 - b21 * b30, b22, b32))
+    E = mul3(transpose3(Rd), R)  # X = Rd^T R; e_R = vee(X - X^T) / 2
+    eR0, eR1, eR2 = 0.5 * (E[2][1] - E[1][2]), 0.5 * (E[0][2] - E[2][0]), 0.5 * (E[1][0] - E[0][1])
+    g0, g1, g2 = gyroscopic(W, p)
+    return max(f, 0.0), -p.k_R * eR0 - p.k_W * W[0] + g0, -p.k_R * eR1 - p.k_W * W[1] + g1, -p.k_R * eR2 - p.k_W * W[2] + g2
 
 
-# Control allocation: the rotor thrusts (4,) realising the wrench (f, M) through the mixer's inverse, each
-# within [0, rotor_max], into ``cmd``.
+# Control allocation: the rotor thrusts realising the wrench (f, M) through the mixer's inverse (rows), each
+# within [0, rotor_max].
 @njit(cache=True, inline="always")
-def allocate(wrench, A_inv, p, cmd):
-    for j in range(4):
-        c = A_inv[j, 0] * wrench[0] + A_inv[j, 1] * wrench[1] + A_inv[j, 2] * wrench[2] + A_inv[j, 3] * wrench[3]
-        cmd[j] = min(max(c, 0.0), p.rotor_max)
+def allocate(wrench, A_inv, p):
+    c = mix(A_inv, wrench)
+    hi = p.rotor_max
+    return min(max(c[0], 0.0), hi), min(max(c[1], 0.0), hi), min(max(c[2], 0.0), hi), min(max(c[3], 0.0), hi)

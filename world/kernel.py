@@ -63,25 +63,40 @@ def advance(x, v, R, W, rotor, x_d, v_d, yaw_d, failsafe, hold, a_cmd, A, A_inv,
     SE(3) controller, the allocation, the motors and the rigid body (world.autopilot, world.vehicle).
 
     x, v, W, x_d, v_d, hold, a_cmd (N, 3); R (N, 3, 3) body -> world; rotor (N, 4); yaw_d (N,);
-    failsafe (N,) bool; A, A_inv (4, 4) the mixer; p a ``Physics``.
+    failsafe (N,) bool; A, A_inv (4, 4) the mixer; p a ``Physics``. Each vehicle's state is read into tuples
+    once, flown through the substeps and written back.
     """
-    a_ff = np.empty(3)
-    acc = np.empty(3)
-    wrench = np.empty(4)
-    cmd = np.empty(4)
-    Rd = np.empty((3, 3))
-    E = np.empty((3, 3))
-    Rn = np.empty((3, 3))
+    Am, Ai = _rows4(A), _rows4(A_inv)
     for i in range(x.shape[0]):
         cy, sy = math.cos(yaw_d[i]), math.sin(yaw_d[i])
-        xi, vi, Ri, Wi, ri, xdi, vdi, hi, ai = x[i], v[i], R[i], W[i], rotor[i], x_d[i], v_d[i], hold[i], a_cmd[i]
         fs = failsafe[i]
+        xi, vi, Wi, ai = _vec(x, i), _vec(v, i), _vec(W, i), _vec(a_cmd, i)
+        xd, vd, hi = _vec(x_d, i), _vec(v_d, i), _vec(hold, i)
+        Ri = ((R[i, 0, 0], R[i, 0, 1], R[i, 0, 2]), (R[i, 1, 0], R[i, 1, 1], R[i, 1, 2]), (R[i, 2, 0], R[i, 2, 1], R[i, 2, 2]))
+        ri = (rotor[i, 0], rotor[i, 1], rotor[i, 2], rotor[i, 3])
         for _ in range(substeps):
-            reference_step(xi, vi, xdi, vdi, hi, ai, fs, p, a_ff)
-            se3_control(xi, vi, Ri, Wi, xdi, vdi, a_ff, cy, sy, p, wrench, acc, Rd, E)
-            allocate(wrench, A_inv, p, cmd)
-            motors(ri, cmd, p)
-            rigid_body_step(xi, vi, Ri, Wi, ri, A, p, wrench, E, Rn)
+            xd, vd, hi, a_ff = reference_step(xi, vi, xd, vd, hi, ai, fs, p)
+            wrench = se3_control(xi, vi, Ri, Wi, xd, vd, a_ff, cy, sy, p)
+            ri = motors(ri, allocate(wrench, Ai, p), p)
+            xi, vi, Ri, Wi = rigid_body_step(xi, vi, Ri, Wi, ri, Am, p)
+        for k in range(3):
+            x[i, k], v[i, k], W[i, k] = xi[k], vi[k], Wi[k]
+            x_d[i, k], v_d[i, k], hold[i, k] = xd[k], vd[k], hi[k]
+            for c in range(3):
+                R[i, k, c] = Ri[k][c]
+        for j in range(4):
+            rotor[i, j] = ri[j]
+
+
+@njit(cache=True, inline="always")
+def _vec(a, i):
+    return a[i, 0], a[i, 1], a[i, 2]
+
+
+@njit(cache=True, inline="always")
+def _rows4(M):
+    return ((M[0, 0], M[0, 1], M[0, 2], M[0, 3]), (M[1, 0], M[1, 1], M[1, 2], M[1, 3]),
+            (M[2, 0], M[2, 1], M[2, 2], M[2, 3]), (M[3, 0], M[3, 1], M[3, 2], M[3, 3]))
 
 
 _NZ, _NP = 24, 48  # direction bins for the occlusion search: cos(polar angle) x azimuth, equal areas

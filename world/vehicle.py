@@ -65,57 +65,91 @@ def yaw_matrices(yaw: np.ndarray) -> np.ndarray:
     return R
 
 
+# The compiled functions take and return small vectors and matrices as tuples (a vector (x, y, z), a matrix a
+# tuple of rows): values in registers, where array arguments would cost each inlined call a reference count.
+
+
+@njit(cache=True, inline="always")
+def mul3(A, B):
+    """The 3 x 3 product A B of row tuples, each entry summed in the order k = 0, 1, 2."""
+    return ((A[0][0] * B[0][0] + A[0][1] * B[1][0] + A[0][2] * B[2][0], A[0][0] * B[0][1] + A[0][1] * B[1][1] + A[0][2] * B[2][1],
+             A[0][0] * B[0][2] + A[0][1] * B[1][2] + A[0][2] * B[2][2]),
+            (A[1][0] * B[0][0] + A[1][1] * B[1][0] + A[1][2] * B[2][0], A[1][0] * B[0][1] + A[1][1] * B[1][1] + A[1][2] * B[2][1],
+             A[1][0] * B[0][2] + A[1][1] * B[1][2] + A[1][2] * B[2][2]),
+            (A[2][0] * B[0][0] + A[2][1] * B[1][0] + A[2][2] * B[2][0], A[2][0] * B[0][1] + A[2][1] * B[1][1] + A[2][2] * B[2][1],
+             A[2][0] * B[0][2] + A[2][1] * B[1][2] + A[2][2] * B[2][2]))
+
+
+@njit(cache=True, inline="always")
+def transpose3(A):
+    return (A[0][0], A[1][0], A[2][0]), (A[0][1], A[1][1], A[2][1]), (A[0][2], A[1][2], A[2][2])
+
+
 # W x J W for the diagonal inertia J = diag(jx, jy, jz): the gyroscopic moment.
 @njit(cache=True, inline="always")
-def gyroscopic(w0, w1, w2, p):
-    return w1 * w2 * (p.jz - p.jy), w2 * w0 * (p.jx - p.jz), w0 * w1 * (p.jy - p.jx)
+def gyroscopic(W, p):
+    return W[1] * W[2] * (p.jz - p.jy), W[2] * W[0] * (p.jx - p.jz), W[0] * W[1] * (p.jy - p.jx)
 
 
 # Euler's equation: W' = J^-1 (M - W x J W).
 @njit(cache=True, inline="always")
-def euler_rates(w0, w1, w2, M0, M1, M2, p):
-    g0, g1, g2 = gyroscopic(w0, w1, w2, p)
-    return (M0 - g0) / p.jx, (M1 - g1) / p.jy, (M2 - g2) / p.jz
+def euler_rates(W, M, p):
+    g = gyroscopic(W, p)
+    return (M[0] - g[0]) / p.jx, (M[1] - g[1]) / p.jy, (M[2] - g[2]) / p.jz
 
 
 # The motors: tau r' = r_cmd - r, exactly discretised over a substep (alpha = 1 - exp(-dt / tau); alpha = 1
-# without lag), each thrust within [0, rotor_max]; ``rotor`` (4,) in place, ``cmd`` (4,) already clipped.
+# without lag), each thrust within [0, rotor_max]; rotor and cmd (4 thrusts [N]), cmd already clipped.
 @njit(cache=True, inline="always")
 def motors(rotor, cmd, p):
-    for j in range(4):
-        r_j = rotor[j] + p.alpha * (cmd[j] - rotor[j]) if p.alpha < 1.0 else cmd[j]
-        rotor[j] = min(max(r_j, 0.0), p.rotor_max)
+    if p.alpha < 1.0:
+        r = (rotor[0] + p.alpha * (cmd[0] - rotor[0]), rotor[1] + p.alpha * (cmd[1] - rotor[1]),
+             rotor[2] + p.alpha * (cmd[2] - rotor[2]), rotor[3] + p.alpha * (cmd[3] - rotor[3]))
+    else:
+        r = cmd
+    hi = p.rotor_max
+    return min(max(r[0], 0.0), hi), min(max(r[1], 0.0), hi), min(max(r[2], 0.0), hi), min(max(r[3], 0.0), hi)
+
+
+# The mixer: the wrench (f, Mx, My, Mz) = A rotor.
+@njit(cache=True, inline="always")
+def mix(A, rotor):
+    return (A[0][0] * rotor[0] + A[0][1] * rotor[1] + A[0][2] * rotor[2] + A[0][3] * rotor[3],
+            A[1][0] * rotor[0] + A[1][1] * rotor[1] + A[1][2] * rotor[2] + A[1][3] * rotor[3],
+            A[2][0] * rotor[0] + A[2][1] * rotor[1] + A[2][2] * rotor[2] + A[2][3] * rotor[3],
+            A[3][0] * rotor[0] + A[3][1] * rotor[1] + A[3][2] * rotor[2] + A[3][3] * rotor[3])
 
 
 # m v' = -m g e3 + f R e3 - c_d v, the force held over the step: the ODE is linear, v' = c - k v, and RK4 on it
-# reduces to v += cv a, x += dt v + cx a with a = c - k v (p.cv, p.cx: RK4's polynomial in k dt). x, v (3,) in
-# place, R (3, 3) body -> world, f the collective thrust [N].
+# reduces to v += cv a, x += dt v + cx a with a = c - k v (p.cv, p.cx: RK4's polynomial in k dt). R body -> world,
+# f the collective thrust [N]; returns the new (x, v).
 @njit(cache=True, inline="always")
 def translate(x, v, R, f, p):
-    for k in range(3):
-        c_k = f / p.mass * R[k, 2] - (p.g if k == 2 else 0.0)
-        acc = c_k - p.drag / p.mass * v[k]
-        x[k] = x[k] + p.dt * v[k] + p.cx * acc
-        v[k] = v[k] + p.cv * acc
+    a0 = f / p.mass * R[0][2] - p.drag / p.mass * v[0]
+    a1 = f / p.mass * R[1][2] - p.drag / p.mass * v[1]
+    a2 = (f / p.mass * R[2][2] - p.g) - p.drag / p.mass * v[2]
+    return ((x[0] + p.dt * v[0] + p.cx * a0, x[1] + p.dt * v[1] + p.cx * a1, x[2] + p.dt * v[2] + p.cx * a2),
+            (v[0] + p.cv * a0, v[1] + p.cv * a1, v[2] + p.cv * a2))
 
 
 # J W' + W x J W = M by RK4 over one substep; returns the new body rates.
 @njit(cache=True, inline="always")
-def rotate(w0, w1, w2, M0, M1, M2, p):
+def rotate(W, M, p):
     dt = p.dt
-    k10, k11, k12 = euler_rates(w0, w1, w2, M0, M1, M2, p)
-    k20, k21, k22 = euler_rates(w0 + 0.5 * dt * k10, w1 + 0.5 * dt * k11, w2 + 0.5 * dt * k12, M0, M1, M2, p)
-    k30, k31, k32 = euler_rates(w0 + 0.5 * dt * k20, w1 + 0.5 * dt * k21, w2 + 0.5 * dt * k22, M0, M1, M2, p)
-    k40, k41, k42 = euler_rates(w0 + dt * k30, w1 + dt * k31, w2 + dt * k32, M0, M1, M2, p)
-    return (w0 + dt / 6.0 * (k10 + 2 * k20 + 2 * k30 + k40),
-            w1 + dt / 6.0 * (k11 + 2 * k21 + 2 * k31 + k41),
-            w2 + dt / 6.0 * (k12 + 2 * k22 + 2 * k32 + k42))
+    k1 = euler_rates(W, M, p)
+    k2 = euler_rates((W[0] + 0.5 * dt * k1[0], W[1] + 0.5 * dt * k1[1], W[2] + 0.5 * dt * k1[2]), M, p)
+    k3 = euler_rates((W[0] + 0.5 * dt * k2[0], W[1] + 0.5 * dt * k2[1], W[2] + 0.5 * dt * k2[2]), M, p)
+    k4 = euler_rates((W[0] + dt * k3[0], W[1] + dt * k3[1], W[2] + dt * k3[2]), M, p)
+    return (W[0] + dt / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+            W[1] + dt / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]),
+            W[2] + dt / 6.0 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]))
 
 
-# Rodrigues: exp(hat(phi)) = I + sin(t)/t hat(phi) + (1 - cos t)/t^2 (phi phi^T - t^2 I), t = |phi|, into E (3, 3)
-# (series for t < 1e-6).
+# Rodrigues: exp(hat(phi)) = I + sin(t)/t hat(phi) + (1 - cos t)/t^2 (phi phi^T - t^2 I), t = |phi| (series for
+# t < 1e-6).
 @njit(cache=True, inline="always")
-def expm_so3(p0, p1, p2, E):
+def expm_so3(phi):
+    p0, p1, p2 = phi
     th2 = p0 * p0 + p1 * p1 + p2 * p2
     th = math.sqrt(th2)
     if th < 1e-6:
@@ -123,35 +157,28 @@ def expm_so3(p0, p1, p2, E):
     else:
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
     d = 1.0 - b * th2
-    E[0, 0], E[0, 1], E[0, 2] = d + b * p0 * p0, -a * p2 + b * p0 * p1, a * p1 + b * p0 * p2
-    E[1, 0], E[1, 1], E[1, 2] = a * p2 + b * p1 * p0, d + b * p1 * p1, -a * p0 + b * p1 * p2
-    E[2, 0], E[2, 1], E[2, 2] = -a * p1 + b * p2 * p0, a * p0 + b * p2 * p1, d + b * p2 * p2
+    return ((d + b * p0 * p0, -a * p2 + b * p0 * p1, a * p1 + b * p0 * p2),
+            (a * p2 + b * p1 * p0, d + b * p1 * p1, -a * p0 + b * p1 * p2),
+            (-a * p1 + b * p2 * p0, a * p0 + b * p2 * p1, d + b * p2 * p2))
 
 
-# R' = R hat(W) over one substep: R <- R exp(hat(phi)), phi the mid-step rate times dt, then one first-order
-# re-orthonormalisation R <- R (3 I - R^T R) / 2. R (3, 3) in place; E, Rn (3, 3) scratch.
+# R' = R hat(W) over one substep: R <- R exp(hat(phi)), phi the mid-step rate (W before, Wn after) times dt, then
+# one first-order re-orthonormalisation R <- R (3 I - R^T R) / 2.
 @njit(cache=True, inline="always")
-def attitude_step(R, w0, w1, w2, n0, n1, n2, p, E, Rn):
-    expm_so3(0.5 * (w0 + n0) * p.dt, 0.5 * (w1 + n1) * p.dt, 0.5 * (w2 + n2) * p.dt, E)
-    for r in range(3):
-        for c in range(3):
-            Rn[r, c] = R[r, 0] * E[0, c] + R[r, 1] * E[1, c] + R[r, 2] * E[2, c]
-    for r in range(3):
-        for c in range(3):
-            E[r, c] = Rn[0, r] * Rn[0, c] + Rn[1, r] * Rn[1, c] + Rn[2, r] * Rn[2, c]
-    for r in range(3):
-        for c in range(3):
-            R[r, c] = 1.5 * Rn[r, c] - 0.5 * (Rn[r, 0] * E[0, c] + Rn[r, 1] * E[1, c] + Rn[r, 2] * E[2, c])
+def attitude_step(R, W, Wn, p):
+    Rn = mul3(R, expm_so3((0.5 * (W[0] + Wn[0]) * p.dt, 0.5 * (W[1] + Wn[1]) * p.dt, 0.5 * (W[2] + Wn[2]) * p.dt)))
+    E = mul3(transpose3(Rn), Rn)
+    C = mul3(Rn, E)
+    return ((1.5 * Rn[0][0] - 0.5 * C[0][0], 1.5 * Rn[0][1] - 0.5 * C[0][1], 1.5 * Rn[0][2] - 0.5 * C[0][2]),
+            (1.5 * Rn[1][0] - 0.5 * C[1][0], 1.5 * Rn[1][1] - 0.5 * C[1][1], 1.5 * Rn[1][2] - 0.5 * C[1][2]),
+            (1.5 * Rn[2][0] - 0.5 * C[2][0], 1.5 * Rn[2][1] - 0.5 * C[2][1], 1.5 * Rn[2][2] - 0.5 * C[2][2]))
 
 
-# One vehicle, one substep of eq. (1) under its rotor thrusts (4,): the mixer A gives the wrench (f, M), then
-# translation, body rates and attitude. x, v, W (3,), R (3, 3) in place; wrench (4,), E, Rn (3, 3) scratch.
+# One vehicle, one substep of eq. (1) under its rotor thrusts: the mixer A gives the wrench (f, M), then
+# translation, body rates and attitude; returns the new (x, v, R, W).
 @njit(cache=True, inline="always")
-def rigid_body_step(x, v, R, W, rotor, A, p, wrench, E, Rn):
-    for j in range(4):
-        wrench[j] = A[j, 0] * rotor[0] + A[j, 1] * rotor[1] + A[j, 2] * rotor[2] + A[j, 3] * rotor[3]
-    translate(x, v, R, wrench[0], p)
-    w0, w1, w2 = W[0], W[1], W[2]
-    n0, n1, n2 = rotate(w0, w1, w2, wrench[1], wrench[2], wrench[3], p)
-    W[0], W[1], W[2] = n0, n1, n2
-    attitude_step(R, w0, w1, w2, n0, n1, n2, p, E, Rn)
+def rigid_body_step(x, v, R, W, rotor, A, p):
+    f, M0, M1, M2 = mix(A, rotor)
+    x, v = translate(x, v, R, f, p)
+    Wn = rotate(W, (M0, M1, M2), p)
+    return x, v, attitude_step(R, W, Wn, p), Wn
