@@ -23,6 +23,8 @@ import zenoh
 
 from mavswarm import __version__
 from mavswarm.deploy import spawn
+from mavswarm.deploy.cpu import CpuSampler
+from mavswarm.deploy.cpu import summary_line as cpu_line
 from mavswarm.recorder.node import EXIT_CUT
 from mavswarm.recorder.observer import FLYING_PHASES, RunObserver
 from mavswarm.recorder.report import write_report
@@ -352,6 +354,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     report = write_report(out, metrics, obs.metrics)
     print(f"\nmavswarm run: {sc.name}, {n} agents, {args.mode}, seed {sc.run.seed} -> {out}")
     print(summary_table(metrics))
+    if (line := cpu_line(metrics)) is not None:
+        print(line)
     print(f"  report: {report}")
     for line in died_lines(died, out, logs):
         print(line)
@@ -523,9 +527,11 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
             vehicles: list[Child], server: int | None = None):
     n = sc.swarm.agents
     memory = MemorySampler()
+    cpu = CpuSampler()
     others = {c.name: c.proc.pid for c in group.children if c not in agents}
     if server is not None:
         others["agent-server"] = server
+    everyone = {**{a.name: a.proc.pid for a in agents}, **others}
     obs = RunObserver(sc, ns)
     alive: set[str] = set()  # every process whose liveliness token was ever seen (a short run's may be gone again)
     data = [session.declare_subscriber(k, fifo(1 << 17)) for k in
@@ -595,6 +601,8 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                 memory.maybe_sample(time.monotonic(), agents, others)
             c = obs.clock
             t = None if c is None else c.header.stamp_ns * 1e-9
+            if obs.started and not obs.finished:
+                cpu.maybe_sample(time.monotonic(), t, everyone)
             if c is not None:
                 progress.show(t, c.rtf, c.collisions, c.agents_alive, n)
                 if kill and not killed and t >= kill[1]:
@@ -634,6 +642,7 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         obs.feed(*item)
     metrics = obs.report(wall)
     metrics.update(memory.metrics())
+    metrics.update(cpu.metrics())
     return metrics, world.proc.wait() == 0, obs, real_deaths(died, obs.finished)
 
 

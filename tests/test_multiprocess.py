@@ -32,6 +32,12 @@ def test_run_four_agents_lockstep(tmp_path, namespace):
     # agents forked from the preloaded server (the default) share what they imported: the budget is 60 MB
     assert 5 < m["agent_pss_mb_mean"] <= m["agent_pss_mb_max"] < 60
     assert m["processes_measured"] == 4 + 4  # agents, world, router, recorder, the agents' server
+    # where the time went: every process's CPU per simulated second, and the bound it sets (no speed asserted)
+    cpu = m["cpu_s_per_sim_s"]
+    assert {"world", "router", "recorder", "agents_sum", "agents_median", "agents_max", "total"} <= set(cpu)
+    assert cpu["agents_median"] <= cpu["agents_max"] <= cpu["agents_sum"] <= cpu["total"]
+    assert cpu["world"] > 0 and cpu["agents_median"] > 0 and m["rtf_cpu_bound"] == round(m["cpu_cores"] / cpu["total"], 3)
+    assert m["wakeups_per_s"]["world"] > 0 and "CPU per simulated second: world" in r.stdout
     assert leftover(namespace) == []
 
 

@@ -1,0 +1,54 @@
+"""Where a run's time goes (mavswarm.deploy.cpu): /proc read as proc(5) lays it out, rates from the first and the
+last sample, the figures per kind of process — on an injected reader and a /proc tree written here."""
+
+import os
+
+import pytest
+
+from mavswarm.deploy.cpu import TICKS, CpuSampler, read_proc, summary_line
+
+
+def test_read_proc_takes_utime_stime_after_the_command_and_sums_every_threads_switches(tmp_path):
+    pid = 4242
+    d = tmp_path / str(pid)
+    (d / "task" / "1").mkdir(parents=True)
+    (d / "task" / "2").mkdir()
+    # a command name with spaces and a parenthesis in it; utime 250, stime 50 ticks (fields 14 and 15)
+    fields = ["S", "1", "1", "1", "0", "-1", "0", "0", "0", "0", "0", "250", "50", "0", "0", "20", "0", "3"]
+    (d / "stat").write_text(f"{pid} (mavswarm w) rld) " + " ".join(fields) + "\n")
+    (d / "task" / "1" / "status").write_text("Name:\tx\nvoluntary_ctxt_switches:\t7\nnonvoluntary_ctxt_switches:\t3\n")
+    (d / "task" / "2" / "status").write_text("Name:\ty\nvoluntary_ctxt_switches:\t5\n")
+    assert read_proc(pid, tmp_path) == (pytest.approx(300 / TICKS), 12)
+    assert read_proc(4343, tmp_path) is None  # gone
+
+
+def test_read_proc_of_this_process():
+    cpu, switches = read_proc(os.getpid())
+    assert cpu > 0 and switches >= 0
+
+
+def test_rates_and_figures_per_kind_of_process():
+    """Two samples 10 s of sim apart (5 s of wall: rtf 2): CPU over sim time, wake-ups over wall time."""
+    now = {"world": (1.0, 100), "router": (0.5, 1000), "agent0": (0.2, 10), "agent1": (0.4, 30), "agent-server": (0.1, 0)}
+    s = CpuSampler(reader=lambda pid: now[pid])
+    pids = {k: k for k in now}
+    s.maybe_sample(0.0, None, pids)  # no sim time yet: nothing
+    s.maybe_sample(0.0, 1.0, pids)
+    s.maybe_sample(1.0, 3.0, pids)  # within the period: skipped
+    now = {"world": (4.0, 600), "router": (2.0, 6000), "agent0": (0.7, 60), "agent1": (1.4, 130), "agent-server": (0.1, 0)}
+    s.maybe_sample(5.0, 11.0, pids)
+    m = s.metrics(cores=2)
+    c, w = m["cpu_s_per_sim_s"], m["wakeups_per_s"]
+    assert c["world"] == 0.3 and c["router"] == 0.15 and c["agent-server"] == 0.0
+    assert c["agents_sum"] == 0.15 and c["agents_median"] == 0.075 and c["agents_max"] == 0.1
+    assert c["total"] == 0.6 and m["rtf_cpu_bound"] == round(2 / 0.6, 3) and m["cpu_cores"] == 2
+    assert w["world"] == 100.0 and w["router"] == 1000.0 and w["agents_median"] == 15.0 and w["agents_max"] == 20.0
+    line = summary_line(m)
+    assert "world 0.300" in line and "agents 0.150 (median 0.0750, max 0.1000)" in line and "rtf <= 2 cores / 0.600 = 3.333" in line
+
+
+def test_a_process_sampled_once_or_a_run_without_samples_gives_nothing():
+    s = CpuSampler(reader=lambda pid: (1.0, 1))
+    assert s.metrics() == {} and summary_line({}) is None
+    s.maybe_sample(0.0, 1.0, {"world": 1})
+    assert s.metrics() == {}
