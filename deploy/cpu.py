@@ -4,8 +4,8 @@ Lockstep cannot run faster than the machine computes: rtf <= cores / (the CPU al
 second). ``CpuSampler`` reads each process's CPU time (``/proc/PID/stat``: utime + stime, all threads) and its
 voluntary context switches (``/proc/PID/task/*/status``, summed over threads: each is a thread that blocked and
 was woken again) while the run flies, and turns the first and the last sample of each process into rates: CPU
-over the simulated time between them, wake-ups over the wall time. The samples are few (every 2 s, longer for big
-swarms: well under 1 % of a core); a process that exited keeps its last sample.
+over the simulated time between them, wake-ups over the wall time. A process that exited keeps its last sample;
+the reads cost well under 1 % of a core.
 """
 
 from __future__ import annotations
@@ -18,14 +18,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+CPU_KEYS = ("cpu_s_per_sim_s", "wakeups_per_s", "cpu_cores", "rtf_cpu_bound")  # what metrics() adds: the host's, not the flight's
 
 
-def read_proc(pid: int, root: Path = Path("/proc")) -> tuple[float, int] | None:
-    """(CPU seconds, voluntary context switches) of process ``pid`` so far; None where it cannot be read."""
+def read_cpu(pid: int, root: Path = Path("/proc")) -> float | None:
+    """CPU seconds (user + system, every thread) of process ``pid`` so far; None where it cannot be read."""
     try:
         stat = (root / str(pid) / "stat").read_text()
         fields = stat[stat.rindex(")") + 2:].split()  # after the command name, which may hold spaces
-        cpu = (int(fields[11]) + int(fields[12])) / TICKS  # utime, stime: fields 14 and 15 of proc(5)
+        return (int(fields[11]) + int(fields[12])) / TICKS  # utime, stime: fields 14 and 15 of proc(5)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def read_wakeups(pid: int, root: Path = Path("/proc")) -> int | None:
+    """Voluntary context switches of every thread of process ``pid`` so far; None where it cannot be read."""
+    try:
         switches = 0
         for task in (root / str(pid) / "task").iterdir():
             try:
@@ -35,47 +43,63 @@ def read_proc(pid: int, root: Path = Path("/proc")) -> tuple[float, int] | None:
                         break
             except OSError:  # the thread ended meanwhile
                 continue
-        return cpu, switches
-    except (OSError, ValueError, IndexError):
+        return switches
+    except (OSError, ValueError):
         return None
 
 
 @dataclass(frozen=True)
 class Sample:
-    cpu_s: float
-    wakeups: int
+    value: float
     wall_s: float
     sim_s: float
 
 
 @dataclass
 class CpuSampler:
-    reader: Callable[[int], tuple[float, int] | None] = read_proc
-    period_s: float = 2.0
-    first: dict[str, Sample] = field(default_factory=dict)
-    last: dict[str, Sample] = field(default_factory=dict)
-    last_at: float = -math.inf
+    """CPU time sampled often (one small read a process: the last sample of a process that exits is at most
+    ``cpu_period_s`` old), wake-ups less often (a read per thread)."""
 
-    def maybe_sample(self, wall_s: float, sim_s: float | None, pids: dict[str, int]) -> None:
-        """Sample every process of ``pids`` (name -> pid) if the period is up; ``sim_s`` the run's sim time now."""
-        if sim_s is None or wall_s - self.last_at < max(self.period_s, 0.02 * len(pids)):
+    cpu_reader: Callable[[int], float | None] = read_cpu
+    wake_reader: Callable[[int], int | None] = read_wakeups
+    cpu_period_s: float = 0.25  # at least; 5 ms more per process (100 agents: every 0.5 s)
+    wake_period_s: float = 0.5  # at least; 20 ms more per process (100 agents: every 2 s)
+    cpu: tuple[dict[str, Sample], dict[str, Sample]] = field(default_factory=lambda: ({}, {}))
+    wake: tuple[dict[str, Sample], dict[str, Sample]] = field(default_factory=lambda: ({}, {}))
+    cpu_at: float = -math.inf
+    wake_at: float = -math.inf
+
+    def maybe_sample(self, wall_s: float, sim_s: float | None, pids: dict[str, int], force: bool = False) -> None:
+        """Sample the processes of ``pids`` (name -> pid) whose period is up (all: ``force``, the run's end);
+        ``sim_s`` the run's sim time now."""
+        if sim_s is None:
             return
-        self.last_at = wall_s
-        for name, pid in pids.items():
-            got = self.reader(pid)
-            if got is None:
+        n = len(pids)
+        for kind, reader, period in (("cpu", self.cpu_reader, max(self.cpu_period_s, 0.005 * n)),
+                                     ("wake", self.wake_reader, max(self.wake_period_s, 0.02 * n))):
+            if not force and wall_s - getattr(self, f"{kind}_at") < period:
                 continue
-            s = Sample(got[0], got[1], wall_s, sim_s)
-            self.first.setdefault(name, s)
-            self.last[name] = s
+            setattr(self, f"{kind}_at", wall_s)
+            first, last = getattr(self, kind)
+            for name, pid in pids.items():
+                v = reader(pid)
+                if v is not None:
+                    first.setdefault(name, Sample(v, wall_s, sim_s))
+                    last[name] = Sample(v, wall_s, sim_s)
 
-    def rates(self) -> dict[str, tuple[float, float]]:
-        """name -> (CPU seconds per simulated second, wake-ups per wall second), for every process sampled twice."""
+    def rates(self) -> dict[str, tuple[float, float | None]]:
+        """name -> (CPU seconds per simulated second, wake-ups per wall second or None), for every process whose
+        CPU was sampled at two sim times."""
         out = {}
-        for name, a in self.first.items():
-            b = self.last[name]
-            if b.sim_s > a.sim_s and b.wall_s > a.wall_s:
-                out[name] = ((b.cpu_s - a.cpu_s) / (b.sim_s - a.sim_s), (b.wakeups - a.wakeups) / (b.wall_s - a.wall_s))
+        for name, a in self.cpu[0].items():
+            b = self.cpu[1][name]
+            if b.sim_s <= a.sim_s:
+                continue
+            w = None
+            wa, wb = self.wake[0].get(name), self.wake[1].get(name)
+            if wa is not None and wb.wall_s > wa.wall_s:
+                w = (wb.value - wa.value) / (wb.wall_s - wa.wall_s)
+            out[name] = ((b.value - a.value) / (b.sim_s - a.sim_s), w)
         return out
 
     def metrics(self, cores: int | None = None) -> dict:
@@ -87,14 +111,16 @@ class CpuSampler:
         agents = [v for k, v in r.items() if k.startswith("agent") and k[5:].isdigit()]
         bridges = [v for k, v in r.items() if k.startswith("vehicle")]
         cpu: dict[str, float] = {k: v[0] for k, v in r.items() if not (k.startswith(("agent", "vehicle")) and k[-1].isdigit())}
-        wake: dict[str, float] = {k: v[1] for k, v in r.items() if k in cpu}
+        wake: dict[str, float] = {k: v[1] for k, v in r.items() if k in cpu and v[1] is not None}
         for label, group in (("agents", agents), ("vehicles", bridges)):
             if group:
                 cpu[f"{label}_sum"] = sum(c for c, _ in group)
                 cpu[f"{label}_median"] = statistics.median(c for c, _ in group)
                 cpu[f"{label}_max"] = max(c for c, _ in group)
-                wake[f"{label}_median"] = statistics.median(w for _, w in group)
-                wake[f"{label}_max"] = max(w for _, w in group)
+                ws = [w for _, w in group if w is not None]
+                if ws:
+                    wake[f"{label}_median"] = statistics.median(ws)
+                    wake[f"{label}_max"] = max(ws)
         total = sum(c for c, _ in r.values())
         if cores is None:
             cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

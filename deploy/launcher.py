@@ -23,7 +23,7 @@ import zenoh
 
 from mavswarm import __version__
 from mavswarm.deploy import spawn
-from mavswarm.deploy.cpu import CpuSampler
+from mavswarm.deploy.cpu import CPU_KEYS, CpuSampler
 from mavswarm.deploy.cpu import summary_line as cpu_line
 from mavswarm.recorder.node import EXIT_CUT
 from mavswarm.recorder.observer import FLYING_PHASES, RunObserver
@@ -476,6 +476,9 @@ def pss_mb(pid: int) -> float | None:
 
 
 MEMORY_KEYS = ("agent_pss_mb_mean", "agent_pss_mb_max", "processes_pss_mb_total", "processes_measured", "processes_pss_mb")
+# the launcher's own measurements of its processes (memory, CPU): in metrics.json, not in a recording, and the
+# host's rather than the flight's (a short run may have too few CPU samples for figures)
+MEASURED_KEYS = (*MEMORY_KEYS, *CPU_KEYS)
 
 
 @dataclass
@@ -620,6 +623,8 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                 if not obs.finished:
                     raise LaunchError(f"the world exited with status {world.proc.returncode} before the run finished "
                                       f"(see {world.log.with_suffix('.err.log') if world.log else 'its log'})")
+        c = obs.clock  # the run's end: every process still there sampled once more, its figures up to here
+        cpu.maybe_sample(time.monotonic(), None if c is None else c.header.stamp_ns * 1e-9, everyone, force=True)
         # 3. the vehicle bridges leave first, so their final status (counters, how each flight ended) is
         #    part of the run for the launcher and the recorder alike
         for v in vehicles:

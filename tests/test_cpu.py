@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from mavswarm.deploy.cpu import TICKS, CpuSampler, read_proc, summary_line
+from mavswarm.deploy.cpu import TICKS, CpuSampler, read_cpu, read_wakeups, summary_line
 
 
 def test_read_proc_takes_utime_stime_after_the_command_and_sums_every_threads_switches(tmp_path):
@@ -18,19 +18,18 @@ def test_read_proc_takes_utime_stime_after_the_command_and_sums_every_threads_sw
     (d / "stat").write_text(f"{pid} (mavswarm w) rld) " + " ".join(fields) + "\n")
     (d / "task" / "1" / "status").write_text("Name:\tx\nvoluntary_ctxt_switches:\t7\nnonvoluntary_ctxt_switches:\t3\n")
     (d / "task" / "2" / "status").write_text("Name:\ty\nvoluntary_ctxt_switches:\t5\n")
-    assert read_proc(pid, tmp_path) == (pytest.approx(300 / TICKS), 12)
-    assert read_proc(4343, tmp_path) is None  # gone
+    assert read_cpu(pid, tmp_path) == pytest.approx(300 / TICKS) and read_wakeups(pid, tmp_path) == 12
+    assert read_cpu(4343, tmp_path) is None and read_wakeups(4343, tmp_path) is None  # gone
 
 
 def test_read_proc_of_this_process():
-    cpu, switches = read_proc(os.getpid())
-    assert cpu > 0 and switches >= 0
+    assert read_cpu(os.getpid()) > 0 and read_wakeups(os.getpid()) >= 0
 
 
 def test_rates_and_figures_per_kind_of_process():
     """Two samples 10 s of sim apart (5 s of wall: rtf 2): CPU over sim time, wake-ups over wall time."""
     now = {"world": (1.0, 100), "router": (0.5, 1000), "agent0": (0.2, 10), "agent1": (0.4, 30), "agent-server": (0.1, 0)}
-    s = CpuSampler(reader=lambda pid: now[pid])
+    s = CpuSampler(cpu_reader=lambda pid: now[pid][0], wake_reader=lambda pid: now[pid][1], cpu_period_s=2.0, wake_period_s=2.0)
     pids = {k: k for k in now}
     s.maybe_sample(0.0, None, pids)  # no sim time yet: nothing
     s.maybe_sample(0.0, 1.0, pids)
@@ -48,7 +47,19 @@ def test_rates_and_figures_per_kind_of_process():
 
 
 def test_a_process_sampled_once_or_a_run_without_samples_gives_nothing():
-    s = CpuSampler(reader=lambda pid: (1.0, 1))
+    s = CpuSampler(cpu_reader=lambda pid: 1.0, wake_reader=lambda pid: 1)
     assert s.metrics() == {} and summary_line({}) is None
     s.maybe_sample(0.0, 1.0, {"world": 1})
     assert s.metrics() == {}
+
+
+def test_the_runs_end_is_sampled_whatever_the_period():
+    """A run shorter than the period: its start and its end (forced) still give each process two samples."""
+    cpu = {"world": 1.0}
+    s = CpuSampler(cpu_reader=lambda pid: cpu[pid], wake_reader=lambda pid: 0, cpu_period_s=2.0)
+    s.maybe_sample(0.0, 0.5, {"world": "world"})
+    cpu["world"] = 1.5
+    s.maybe_sample(0.8, 3.0, {"world": "world"})  # within the period
+    assert s.metrics() == {}
+    s.maybe_sample(0.8, 3.0, {"world": "world"}, force=True)
+    assert s.metrics(cores=1)["cpu_s_per_sim_s"]["world"] == 0.2

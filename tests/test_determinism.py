@@ -6,7 +6,7 @@ import json
 import numpy as np
 
 from mavswarm.agent.node import make_agent
-from mavswarm.deploy.launcher import MEMORY_KEYS
+from mavswarm.deploy.launcher import MEASURED_KEYS
 from mavswarm.scenario import load
 from mavswarm.world.sim import WorldSim
 from tests.conftest import fly
@@ -41,8 +41,8 @@ def test_same_seed_same_metrics_over_zenoh(tmp_path):
         out = tmp_path / f"r{k}"
         fly(out, f"det{k}{tmp_path.name[-6:]}", "--scenario", "exp4", "--agents", "3", "--duration", "3", "--seed", "7")
         m = json.loads((out / "metrics.json").read_text())
-        for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEMORY_KEYS):
-            m.pop(timing)
+        for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEASURED_KEYS):
+            m.pop(timing, None)
         runs.append(m)
     diff = {k: (runs[0][k], runs[1].get(k)) for k in runs[0] if runs[0][k] != runs[1].get(k)}
     assert not diff
@@ -58,8 +58,8 @@ def test_pipelined_lockstep_is_deterministic_and_one_frame_late(tmp_path):
         fly(out, f"pipe{k}{tmp_path.name[-6:]}", "--scenario", "exp4", "--agents", "4", "--duration", "4", "--seed", "3",
             "--no-record", *extra)
         m = json.loads((out / "metrics.json").read_text())
-        for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEMORY_KEYS):
-            m.pop(timing)
+        for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEASURED_KEYS):
+            m.pop(timing, None)
         runs.append(m)
     assert runs[0] == runs[1]
     assert runs[0]["collisions"] == 0 and runs[0]["localization_samples"] > 0

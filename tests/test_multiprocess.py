@@ -36,7 +36,7 @@ def test_run_four_agents_lockstep(tmp_path, namespace):
     cpu = m["cpu_s_per_sim_s"]
     assert {"world", "router", "recorder", "agents_sum", "agents_median", "agents_max", "total"} <= set(cpu)
     assert cpu["agents_median"] <= cpu["agents_max"] <= cpu["agents_sum"] <= cpu["total"]
-    assert cpu["world"] > 0 and cpu["agents_median"] > 0 and m["rtf_cpu_bound"] == round(m["cpu_cores"] / cpu["total"], 3)
+    assert cpu["world"] > 0 and cpu["agents_median"] > 0 and m["rtf_cpu_bound"] == pytest.approx(m["cpu_cores"] / cpu["total"], rel=2e-3)
     assert m["wakeups_per_s"]["world"] > 0 and "CPU per simulated second: world" in r.stdout
     assert leftover(namespace) == []
 

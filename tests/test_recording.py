@@ -20,7 +20,7 @@ from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from mavswarm.deploy.launcher import MEMORY_KEYS
+from mavswarm.deploy.launcher import MEASURED_KEYS
 from mavswarm.recorder.mcap_writer import RunWriter, parse_counts
 from mavswarm.recorder.node import EXIT_CUT
 from mavswarm.recorder.reading import Recording, recording_paths
@@ -94,8 +94,8 @@ def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
     for m in (offline, live):
         assert m.pop("rtf") == pytest.approx(m["sim_duration_s"] / m["wall_s"], rel=0.01)
     assert abs(offline.pop("wall_s") - live.pop("wall_s")) < 0.5 * live.get("sim_duration_s", 3)
-    for k in MEMORY_KEYS:  # the launcher's own measurement of its processes, not in the recording
-        live.pop(k)
+    for k in MEASURED_KEYS:  # the launcher's own measurement of its processes, not in the recording
+        live.pop(k, None)
     assert offline == live
     report = (tmp_path / "an" / "report.md").read_text()
     for fig in ("neighbour_distance.png", "snapshots.png", "localization_error.png"):

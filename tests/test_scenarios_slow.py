@@ -6,7 +6,7 @@ import re
 import pytest
 from mcap.reader import make_reader
 
-from mavswarm.deploy.launcher import MEMORY_KEYS
+from mavswarm.deploy.launcher import MEASURED_KEYS
 from mavswarm.recorder.mcap_writer import parse_counts
 from tests.conftest import run_cli
 
@@ -41,8 +41,8 @@ def check_recording(out, live):
     live = dict(live)
     for timing in ("wall_s", "rtf"):
         offline.pop(timing), live.pop(timing)
-    for k in MEMORY_KEYS:
-        live.pop(k)
+    for k in MEASURED_KEYS:
+        live.pop(k, None)
     assert offline == live
 
 
@@ -93,8 +93,8 @@ def test_exp4_on_mavlink_vehicles(tmp_path, flavour):
     offline = json.loads((out / "an" / "metrics.json").read_text())
     for timing in ("wall_s", "rtf"):
         offline.pop(timing), m.pop(timing)
-    for k in MEMORY_KEYS:
-        m.pop(k)
+    for k in MEASURED_KEYS:
+        m.pop(k, None)
     assert offline == m
     print(flavour, "min pair", m["min_pair_distance_m"], "frame age p99", m["vehicle_frame_age_p99_ms"])
 

@@ -18,10 +18,10 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mavswarm.deploy.launcher import MEMORY_KEYS  # noqa: E402
+from mavswarm.deploy.launcher import MEASURED_KEYS  # noqa: E402
 from mavswarm.scenario import BUILTIN  # noqa: E402
 
-VOLATILE = ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEMORY_KEYS)
+VOLATILE = ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEASURED_KEYS)
 
 
 def flown(name: str) -> dict:
