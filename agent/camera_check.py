@@ -125,7 +125,7 @@ def annotate(img: np.ndarray, dets: list[Detection]) -> np.ndarray:
     return out
 
 
-def run(inputs: list[str], out: Path, *, calibration: Path | None = None, fov_deg: float | None = None,  # noqa: C901 - one pass over every frame of every input; split with the CLI's handlers (issue 20)
+def run(inputs: list[str], out: Path, *, calibration: Path | None = None, fov_deg: float | None = None,  # noqa: C901 - one pass over every frame of every input (decode, detect, annotate, tally)
         diameter: float = 0.2, inner_ratio: float | None = None, ratio_tolerance: float | None = None, fmt: str = "csv",
         max_frames: int | None = None, annotated: bool = True, explain: bool = False) -> dict:
     """Detect in every frame, write ``out``/detections.<fmt> and the annotated frames; returns the summary.

@@ -526,7 +526,7 @@ def warm_up_kernels() -> None:
     world_kernel.warm_up()
 
 
-def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill,  # noqa: C901 - the run's stages in one loop over one set of pumps; to split (issue 20)
+def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill,  # noqa: C901 - the run's stages in one loop over one set of pumps (start-up, flight, the bridges' exit, the last messages)
             vehicles: list[Child], server: int | None = None):
     n = sc.swarm.agents
     memory = MemorySampler()
