@@ -19,6 +19,14 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 # messages are small and Python, not copying, is what each one costs.
 SHARED_MEMORY = False
 
+# Zenoh's own threads: one receiving thread per process instead of two. Every mavswarm process has one or a
+# few links and small messages; with two, both woke for each message (a sim1 agent: rx-0 and rx-1 each 42
+# times a second at 42 frames a second) and the pair cost a wake-up and a cache miss more per message.
+# Measured (bench/ab_rtf.py, sim1, 27 agents, 4 interleaved pairs): rtf 1.71 -> 1.93, every pair faster.
+# Set before any session opens (the runtime reads it once); a ZENOH_RUNTIME of your own wins.
+RUNTIME = "(rx: (worker_threads: 1))"
+os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
+
 
 def add_args(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
     parser.add_argument(
