@@ -1,7 +1,8 @@
 """Benchmark: two installs of mavswarm side by side, lockstep rtf interleaved run by run (A, B, A, B, ...), so that
 the host's mood hits both alike. Each install is a Python interpreter whose environment has mavswarm installed,
 e.g. a clone of the commit before a change with its own ``make`` venv (``/tmp/before/.venv/bin/python``) against
-this tree's. Prints each run, the medians, the ratio B / A, the CPU model and the host's steal. Not a test.
+this tree's. Prints each run, the medians, the ratio B / A, the CPU all processes spent per simulated second where
+both installs report it (less at the host's mercy than rtf), the CPU model and the host's steal. Not a test.
 
     .venv/bin/python bench/ab_rtf.py --a /tmp/before/.venv/bin/python --b .venv/bin/python [--scenario sim1]
         [--duration 20] [--repeat 5]
@@ -21,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lockstep_rtf import cpu_model, cpu_times, steal_percent
 
 
-def one(python: str, scenario: str, duration: float) -> tuple[float, float | None]:
+def one(python: str, scenario: str, duration: float) -> tuple[float, float | None, float | None]:
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
@@ -29,7 +30,8 @@ def one(python: str, scenario: str, duration: float) -> tuple[float, float | Non
                             str(duration), "--out", str(out), "--quiet"], cwd=tmp, capture_output=True, text=True)
         if r.returncode != 0:
             raise SystemExit(f"{python}: run failed: {r.stderr[-1000:]}")
-        return float(json.loads((out / "metrics.json").read_text())["rtf"]), steal_percent(before, cpu_times())
+        m = json.loads((out / "metrics.json").read_text())
+        return float(m["rtf"]), steal_percent(before, cpu_times()), (m.get("cpu_s_per_sim_s") or {}).get("total")
 
 
 def main() -> None:
@@ -42,16 +44,24 @@ def main() -> None:
     a = ap.parse_args()
     print(f"# lockstep {a.scenario}, {a.duration:g} s sim, A = {a.a}, B = {a.b}, interleaved x {a.repeat}, {cpu_model()}")
     rtf: dict[str, list[float]] = {"A": [], "B": []}
+    cpu: dict[str, list[float]] = {"A": [], "B": []}
     steal: list[float] = []
     for k in range(a.repeat):
         for name, py in (("A", a.a), ("B", a.b)):
-            r, s = one(py, a.scenario, a.duration)
+            r, s, c = one(py, a.scenario, a.duration)
             rtf[name].append(r)
+            if c is not None:
+                cpu[name].append(c)
             if s is not None:
                 steal.append(s)
-            print(f"run {k + 1} {name}: rtf {r:.3f} (steal {s if s is None else f'{s:.1f}'} %)", flush=True)
+            cpu_text = "" if c is None else f", CPU {c:.3f} s per simulated second"
+            print(f"run {k + 1} {name}: rtf {r:.3f}{cpu_text} (steal {s if s is None else f'{s:.1f}'} %)", flush=True)
     ma, mb = statistics.median(rtf["A"]), statistics.median(rtf["B"])
     lo, hi = min(steal, default=0), max(steal, default=0)
+    if cpu["A"] and cpu["B"]:
+        ca, cb = statistics.median(cpu["A"]), statistics.median(cpu["B"])
+        print(f"median CPU per simulated second (all processes, where the install reports it) A {ca:.3f}, B {cb:.3f}; "
+              f"B / A = {cb / ca:.3f}")
     print(f"median rtf A {ma:.3f}, B {mb:.3f}; B / A = {mb / ma:.3f}; host steal {lo:.0f}..{hi:.0f} %")
 
 

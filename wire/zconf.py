@@ -22,7 +22,9 @@ SHARED_MEMORY = False
 # Zenoh's own threads: one receiving thread per process instead of two. Every mavswarm process has one or a
 # few links and small messages; with two, both woke for each message (a sim1 agent: rx-0 and rx-1 each 42
 # times a second at 42 frames a second) and the pair cost a wake-up and a cache miss more per message.
-# Measured (bench/ab_rtf.py, sim1, 27 agents, 4 interleaved pairs): rtf 1.71 -> 1.93, every pair faster.
+# Measured (bench/ab_rtf.py, sim1, 27 agents, 6 interleaved pairs, both set by the environment): all processes'
+# CPU per simulated second 1.306 -> 1.227 (-6 %), rtf 1.277 -> 1.346 (+5 %, within the host's noise: two of the
+# six pairs went the other way).
 # Set before any session opens (the runtime reads it once); a ZENOH_RUNTIME of your own wins.
 RUNTIME = "(rx: (worker_threads: 1))"
 os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
