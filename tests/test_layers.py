@@ -141,3 +141,14 @@ def test_the_checker_sees_a_role_importing_another_and_a_lazy_upward_import(tmp_
     assert layer("mavswarm.agent.core") == layer("mavswarm.world.sim") == 3
     assert package("mavswarm.agent.core") != package("mavswarm.world.sim")
     assert layer("world.sim") < 0  # a bare folder name is outside the namespace
+
+
+def test_every_package_of_ours_is_in_the_wheel():
+    """pyproject lists the packages the wheel installs (each folder as mavswarm.<folder>): one left out — a new
+    subpackage such as wire/flavours — works in the editable tree and is missing from every real install."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {m for m, path in modules().items() if path.name == "__init__.py"}
+    found |= {"mavswarm.wire.gen", "mavswarm.wire.gen.mavswarm", "mavswarm.wire.gen.mavswarm.v1"}  # protoc's output
+    assert found == listed
