@@ -11,8 +11,7 @@ import pytest
 import zenoh
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-from mavswarm.wire import codec, keys, pb, viz, zconf
-from tests.conftest import free_port
+from mavswarm.wire import codec, keys, pb, viz
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -246,32 +245,3 @@ def test_inbox_serves_several_subscriptions_in_the_polling_thread():
         for sub in subs:
             sub.undeclare()
     inbox.close()
-
-
-def test_zenoh_runs_one_receiving_thread_unless_told_otherwise(tmp_path):
-    """zconf sets ZENOH_RUNTIME's rx pool to one thread before any session opens (two woke for each message);
-    a ZENOH_RUNTIME of the user's own is left as it is. Seen from the threads of a process with a session open."""
-    import os
-
-    port = free_port()
-    probe = (  # two sessions linked over TCP, a message across: the link's receiving threads are up
-        "import os, pathlib, time, zenoh\n"
-        "from mavswarm.wire import zconf\n"
-        f"ep = 'tcp/127.0.0.1:{port}'\n"
-        "with zenoh.open(zconf.make_config('peer', None, [ep])) as a, zenoh.open(zconf.make_config('client', [ep])) as b:\n"
-        "    sub = a.declare_subscriber('probe/x')\n"
-        "    t0 = time.monotonic()\n"
-        "    while sub.try_recv() is None and time.monotonic() - t0 < 20:\n"
-        "        b.put('probe/x', b'1')\n"
-        "        time.sleep(0.05)\n"
-        "    names = [pathlib.Path(t, 'comm').read_text().strip() for t in pathlib.Path('/proc/self/task').iterdir()]\n"
-        "    print(os.environ['ZENOH_RUNTIME'], sorted(n for n in names if n.startswith('rx-')))\n"
-    )
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split(" [")[0] == zconf.RUNTIME and out.stdout.strip().endswith("['rx-0']"), out.stdout
-    mine = "(rx: (worker_threads: 3))"
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env={**env, "ZENOH_RUNTIME": mine},
-                         timeout=60, cwd=tmp_path)
-    assert out.returncode == 0 and out.stdout.startswith(mine) and "'rx-2'" in out.stdout, out.stdout + out.stderr

@@ -19,15 +19,11 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 # messages are small and Python, not copying, is what each one costs.
 SHARED_MEMORY = False
 
-# Zenoh's own threads: one receiving thread per process instead of two. Every mavswarm process has one or a
-# few links and small messages; with two, both woke for each message (a sim1 agent: rx-0 and rx-1 each 42
-# times a second at 42 frames a second) and the pair cost a wake-up and a cache miss more per message.
-# Measured (bench/ab_rtf.py, sim1, 27 agents, 6 interleaved pairs, both set by the environment): all processes'
-# CPU per simulated second 1.306 -> 1.227 (-6 %), rtf 1.277 -> 1.346 (+5 %, within the host's noise: two of the
-# six pairs went the other way).
-# Set before any session opens (the runtime reads it once); a ZENOH_RUNTIME of your own wins.
-RUNTIME = "(rx: (worker_threads: 1))"
-os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
+# Zenoh's own threads stay as Zenoh sets them. Tried: one receiving thread per process instead of two
+# (ZENOH_RUNTIME='(rx: (worker_threads: 1))'; with two, both woke for each message): all processes' CPU per
+# simulated second -6 % in sim1 (bench/ab_rtf.py, 6 pairs; rtf +5 %, noise-sized), but a cut link's lease then
+# expired only behind the blocked read: the world waited more than the 3 s cut of tests/test_netns.py for the
+# host that was gone (1.5 s with two threads). A fault that must be seen in time beats 6 % of CPU.
 
 
 def add_args(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
