@@ -71,21 +71,21 @@ class Forces:
         return cls(rows[0], rows[1], rows[2], rows[3], rows[4])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def norm(a0, a1, a2):
     return math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
 
 
 # Eq. (4): e_ij = 1 / (exp(a |L_ij| - b) + c) + 1 / (exp(0.5 a |L_ij| - b) + c), |L_ij| in metres: the weight that
 # emulates the camera's range (peak 3.23 at contact, below 1 % of it beyond 3 m with the paper's a, b, c).
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def weight(dist, p):
     return 1.0 / (math.exp(p.a * dist - p.b) + p.c) + 1.0 / (math.exp(0.5 * p.a * dist - p.b) + p.c)
 
 
 # Eq. (3), weighted by eq. (4): e_ij F_ij = e_ij [Kd (|L_ij| - Lr) L_ij + Dd dL_ij/dt], one neighbour's spring and
 # damper; L, dL (3,), dist = |L|.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pair_force(L, dL, dist, p):
     e = weight(dist, p)
     return (e * (p.Kd * (dist - p.Lr) * L[0] + p.Dd * dL[0]),
@@ -98,7 +98,7 @@ def pair_force(L, dL, dist, p):
 # (2) sums over every neighbour, so its stiffness and damping grow with the crowd (Dd sum e_ij ~ 75 1/s in a
 # 27-MAV block) far past what a 30 Hz camera loop and a real vehicle's response close stably. With n_ref = 0 and
 # d_close = 0 this is eq. (2) exactly, in ``rest``.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def individual(L, dL, p):
     close = np.zeros(3)
     rest = np.zeros(3)
@@ -118,7 +118,7 @@ def individual(L, dL, p):
 # Eq. (5): F_goal = Kg L_ig / |L_ig| + Dg dL_ig/dt, zero without a target. With goal_arrival_radius R > 0 the pull
 # is Kg L_ig / max(|L_ig|, R) (Reynolds' "arrival"): eq. (5) farther than R, falling linearly to zero at the goal,
 # so a swarm that has arrived is not squeezed onto the goal point by a constant pull on every MAV.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def goal(has_goal, L_ig, dL_ig, p):
     out = np.zeros(3)
     if has_goal:
@@ -129,26 +129,26 @@ def goal(has_goal, L_ig, dL_ig, p):
 
 
 # Eq. (7): e_oi = bo exp(ao d_oi), d_oi the clearance to the obstacle's surface.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def obstacle_weight(clearance, p):
     return p.bo * math.exp(p.ao * clearance)
 
 
 # Eq. (10): F_io = Ko L_oi + Do dL_oi/dt, L_oi from the obstacle's centre to the MAV.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def obstacle_force(L, dL, p):
     return p.Ko * L[0] + p.Do * dL[0], p.Ko * L[1] + p.Do * dL[1], p.Ko * L[2] + p.Do * dL[2]
 
 
 # Eq. (8): delta_io = 1 + cos Psi_io, Psi_io between the course H (unit) and the direction towards the obstacle,
 # -L / |L|: 2 flying straight at it, 1 passing, 0 flying away.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def heading_factor(L, H, nL):
     return 1.0 - (L[0] * H[0] + L[1] * H[1] + L[2] * H[2]) / nL
 
 
 # Eq. (9): H_oi = (H x F_io) x H, F_io's part across the course H (unit); returned with its length.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def across(H, F):
     c0, c1, c2 = H[1] * F[2] - H[2] * F[1], H[2] * F[0] - H[0] * F[2], H[0] * F[1] - H[1] * F[0]
     h0, h1, h2 = c1 * H[2] - c2 * H[1], c2 * H[0] - c0 * H[2], c0 * H[1] - c1 * H[0]
@@ -158,7 +158,7 @@ def across(H, F):
 # Eqs. (6)-(10) for one obstacle, the paper's rule: delta_io e_io H_oi / |H_oi| with the MAV's own flight
 # direction H (unit); without one yet (hovering from the start) delta = 1 and the push is along F_io; where H is
 # parallel to F_io, H_oi is undefined and the push falls back to F_io's own direction.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def obstacle_push(L, dL, radius, has_H, H, p):
     nL = norm(L[0], L[1], L[2])
     e = obstacle_weight(nL - radius, p)
@@ -184,7 +184,7 @@ def obstacle_push(L, dL, radius, has_H, H, p):
 # (kappa = obstacle_radial at >= 1 m/s): a hovering MAV it comes at is pushed aside and back instead of not at
 # all, and a head-on course (H_io parallel to F_io) steps aside, horizontally where it can. A MAV not moving
 # relative to the obstacle gets delta = 1 along F_io. ``v`` (3,) is the MAV's own velocity.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def obstacle_push_relative(L, dL, radius, v, p):
     nL = max(norm(L[0], L[1], L[2]), 1e-12)
     e = obstacle_weight(nL - radius, p)
@@ -217,7 +217,7 @@ def obstacle_push_relative(L, dL, radius, v, p):
 
 
 # Eq. (6): F_obs = sum_o delta_io e_io H_oi / |H_oi| over the K obstacles, L_oi, dL_oi (K, 3), radius (K,).
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def obstacles(L_oi, dL_oi, radius, has_H, H, v, p):
     out = np.zeros(3)
     for o in range(L_oi.shape[0]):
@@ -236,7 +236,7 @@ def obstacles(L_oi, dL_oi, radius, has_H, H, v, p):
 # link) leaves the whole avoidance to the other, whose goal pull and the cohesion of the swarm beyond press it on
 # past the spring's peak into that MAV (sim1, front MAV's agent killed at 8 s: closest pair 0.047 m). Pulled no
 # longer towards a close neighbour, the MAV is stopped by eq. (3)'s damper and held off by its spring.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def keep_clear(f, L, d_close):
     m = L.shape[0]
     dist = np.empty(m)
@@ -255,7 +255,7 @@ def keep_clear(f, L, d_close):
 
 # Eq. (11)'s setpoint, prioritized (Reynolds 1987): the requests in order, each truncated to what is left of the
 # magnitude budget a_max, so a lower priority never dilutes a higher one. parts (N, 3) in priority order.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def allocate(parts, a_max):
     out = np.zeros(3)
     left = a_max
@@ -271,7 +271,7 @@ def allocate(parts, a_max):
 
 
 # Eq. (11)'s setpoint, uniform: F_swarm scaled down to a_max when longer.
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def saturate(f, a_max):
     n = norm(f[0], f[1], f[2])
     s = a_max / n if n > a_max else 1.0
