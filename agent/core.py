@@ -12,11 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavswarm.agent.rules import Forces, RuleParams, Rules, flight_direction, swarm_force
+from mavswarm.agent.rules import Forces, RuleParams, Rules, evaluate, flight_direction
 from mavswarm.agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
 from mavswarm.params import SensorParams
-
-_ZERO3 = np.zeros(3)  # never written: the rules write only arrays of their own
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -105,10 +103,7 @@ class SwarmAgent:
         # 4. eqs. (2)-(11)
         H = flight_direction(v, self.H_prev, self.rules)
         self.H_prev = H
-        none = _ZERO3  # the compiled rules take arrays: no target or no flight direction is a flag and zeros
-        forces = Forces.of(swarm_force(L, dL, L_ig is not None, none if L_ig is None else L_ig, none if dL_ig is None else dL_ig,
-                                       L_oi, dL_oi, ob_view.extra, H is not None, none if H is None else H,
-                                       np.ascontiguousarray(v, dtype=np.float64), self._rules))
+        forces = evaluate(L, dL, L_ig, dL_ig, L_oi, dL_oi, ob_view.extra, H, v, self._rules)
         tentative = len(self.neighbours) - len(nb_view.ids)
         return AgentOutput(forces.accel, forces, nb_view, tentative)
 

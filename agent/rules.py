@@ -306,14 +306,16 @@ def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, v, 
 
 def evaluate(L: np.ndarray, dL: np.ndarray, L_ig: np.ndarray | None, dL_ig: np.ndarray | None, L_oi: np.ndarray,
              dL_oi: np.ndarray, radius: np.ndarray, H: np.ndarray | None, v: np.ndarray | None, p: Rules) -> Forces:
-    """``swarm_force`` from Python's point of view: no target or no flight direction is None (``v``, the MAV's
-    velocity, None for zero), and the five rows come back as ``Forces``."""
-    none = np.zeros(3)
-    f64 = lambda a: none if a is None else np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    rows = swarm_force(f64(L).reshape(-1, 3), f64(dL).reshape(-1, 3), L_ig is not None, f64(L_ig), f64(dL_ig),
-                       f64(L_oi).reshape(-1, 3), f64(dL_oi).reshape(-1, 3), f64(radius).reshape(-1), H is not None, f64(H),
-                       f64(v), p)
-    return Forces.of(rows)
+    """``swarm_force`` from Python's point of view (the agent's step calls it every frame): no target or no flight
+    direction is None (``v``, the MAV's velocity, None for zero), and the five rows come back as ``Forces``. The
+    arrays go in as they are — float64, (M, 3), (K, 3), (K,) — with no conversion on the per-frame path."""
+    none = _ZERO3
+    return Forces.of(swarm_force(L, dL, L_ig is not None, none if L_ig is None else L_ig, none if dL_ig is None else dL_ig,
+                                 L_oi, dL_oi, radius, H is not None, none if H is None else H,
+                                 none if v is None else np.ascontiguousarray(v, dtype=np.float64), p))
+
+
+_ZERO3 = np.zeros(3)  # never written: the rules write only arrays of their own
 
 
 def flight_direction(v: np.ndarray, previous: np.ndarray | None, p: RuleParams) -> np.ndarray | None:

@@ -48,7 +48,7 @@ TOY = Flavour(
     startup=(Step.ARM, Step.SET_MODE, Step.TAKEOFF_COMMAND, Step.CLIMB), stream_before_offboard=False,
     encode_mode=lambda mode: (float(mode), 0.0), decode_mode=lambda p2, p3: int(p2),
     name_of=lambda mode: next((k for k, v in TOY_MODES.items() if v == mode), f"TOY{mode}"),
-    params=lambda sc, sysid: {"TOY_LOSS_S": (sc.autopilot.setpoint_timeout, False), "TOY_DISARM_S": (1.0, False),
+    params=lambda sc, sysid, climb, land: {"TOY_LOSS_S": (sc.autopilot.setpoint_timeout, False), "TOY_DISARM_S": (1.0, False),
                               "TOY_ID": (sysid, True)},
     offboard_timeout_param="TOY_LOSS_S", disarm_delay_param="TOY_DISARM_S", bytewise_params=False, version=1 << 24,
     sends_odometry=False, set_mode=_toy_set_mode, arm_refusal=lambda fw, now: None, takeoff=_toy_takeoff,
@@ -82,7 +82,7 @@ def test_the_flavour_data_is_consistent(name, toy):
     assert Step.ARM in fl.startup and Step.SET_MODE in fl.startup
     assert fl.startup[-1] in (Step.CLIMB, Step.CLIMB_BY_SETPOINTS)  # the last step climbs
     assert (Step.PRESTREAM in fl.startup) <= fl.stream_before_offboard  # prestreaming is for a mode that needs it
-    assert {fl.offboard_timeout_param, fl.disarm_delay_param} <= set(fl.params(_scenario(), 1))
+    assert {fl.offboard_timeout_param, fl.disarm_delay_param} <= set(fl.params(_scenario(), 1, 1.0, 0.7))
 
 
 def _scenario():

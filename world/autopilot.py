@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 from mavswarm.params import AutopilotParams
-from mavswarm.world.vehicle import VehicleState, gyroscopic, mix, mul3, transpose3
+from mavswarm.world.vehicle import VehicleState, clip_thrusts, gyroscopic, mix, mul3, transpose3
 
 __all__ = ["AutopilotParams", "AutopilotState", "allocate", "reference_step", "se3_control"]
 
@@ -105,6 +105,4 @@ def se3_control(x, v, R, W, x_d, v_d, a_ff, cy, sy, p):
 # within [0, rotor_max].
 @njit(cache=True, inline="always")
 def allocate(wrench, A_inv, p):
-    c = mix(A_inv, wrench)
-    hi = p.rotor_max
-    return min(max(c[0], 0.0), hi), min(max(c[1], 0.0), hi), min(max(c[2], 0.0), hi), min(max(c[3], 0.0), hi)
+    return clip_thrusts(mix(A_inv, wrench), p)

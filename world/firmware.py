@@ -65,7 +65,7 @@ class Firmware:
         self.fl = fl
         self.sc = sc
         self.origin, self.yaw0 = sc.home_pose(index)
-        self.params = {name: Param(v, integer) for name, (v, integer) in fl.params(sc, self.sysid).items()}
+        self.params = {name: Param(v, integer) for name, (v, integer) in fl.params(sc, self.sysid, CLIMB_SPEED, LAND_SPEED).items()}
         self.param_names = sorted(self.params)
         self.armed = False
         self.custom_mode = fl.boot_mode

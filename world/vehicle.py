@@ -98,6 +98,13 @@ def euler_rates(W, M, p):
     return (M[0] - g[0]) / p.jx, (M[1] - g[1]) / p.jy, (M[2] - g[2]) / p.jz
 
 
+# Each of four rotor thrusts within [0, rotor_max].
+@njit(cache=True, inline="always")
+def clip_thrusts(r, p):
+    hi = p.rotor_max
+    return min(max(r[0], 0.0), hi), min(max(r[1], 0.0), hi), min(max(r[2], 0.0), hi), min(max(r[3], 0.0), hi)
+
+
 # The motors: tau r' = r_cmd - r, exactly discretised over a substep (alpha = 1 - exp(-dt / tau); alpha = 1
 # without lag), each thrust within [0, rotor_max]; rotor and cmd (4 thrusts [N]), cmd already clipped.
 @njit(cache=True, inline="always")
@@ -107,8 +114,7 @@ def motors(rotor, cmd, p):
              rotor[2] + p.alpha * (cmd[2] - rotor[2]), rotor[3] + p.alpha * (cmd[3] - rotor[3]))
     else:
         r = cmd
-    hi = p.rotor_max
-    return min(max(r[0], 0.0), hi), min(max(r[1], 0.0), hi), min(max(r[2], 0.0), hi), min(max(r[3], 0.0), hi)
+    return clip_thrusts(r, p)
 
 
 # The mixer: the wrench (f, Mx, My, Mz) = A rotor.

@@ -20,10 +20,11 @@ def name_of(mode: int) -> str:
     return next((k for k, v in MODES.items() if v == mode), f"MODE{mode}")
 
 
-def params(sc, sysid: int) -> dict[str, tuple[float, bool]]:
+def params(sc, sysid: int, climb: float, land: float) -> dict[str, tuple[float, bool]]:
     return {
         "GUID_TIMEOUT": (3.0, False), "SYSID_THISMAV": (sysid, True), "FRAME_CLASS": (1, True),
-        "PILOT_SPEED_UP": (100.0, False), "LAND_SPEED": (70.0, False), "DISARM_DELAY": (2.0, True),
+        "PILOT_SPEED_UP": (100.0 * climb, False), "LAND_SPEED": (100.0 * land, False),  # [cm/s]
+        "DISARM_DELAY": (2.0, True),
     }
 
 

@@ -45,7 +45,8 @@ class Flavour:
     decode_mode: Callable[[float, float], int]  # ... and back
     name_of: Callable[[int], str]  # a custom_mode by name, e.g. 'AUTO_LOITER'
     # the simulated firmware
-    params: Callable[[Any, int], dict[str, tuple[float, bool]]]  # (scenario, sysid) -> name: (value, integer)
+    # (scenario, sysid, climb speed [m/s], landing speed [m/s] the firmware flies) -> name: (value, integer)
+    params: Callable[[Any, int, float, float], dict[str, tuple[float, bool]]]
     offboard_timeout_param: str  # the offboard/guided setpoint-loss timeout [s]
     disarm_delay_param: str  # landed this long -> disarm [s]
     bytewise_params: bool  # integer parameters byte-wise in PARAM_VALUE's float (else cast)

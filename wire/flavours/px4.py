@@ -38,10 +38,10 @@ def name_of(mode: int) -> str:
     return mname
 
 
-def params(sc, sysid: int) -> dict[str, tuple[float, bool]]:
+def params(sc, sysid: int, climb: float, land: float) -> dict[str, tuple[float, bool]]:
     return {
         "COM_OF_LOSS_T": (sc.autopilot.setpoint_timeout, False), "MIS_TAKEOFF_ALT": (sc.mavlink.takeoff_altitude_m, False),
-        "MPC_TKO_SPEED": (1.0, False), "MPC_LAND_SPEED": (0.7, False), "COM_DISARM_LAND": (2.0, False),
+        "MPC_TKO_SPEED": (climb, False), "MPC_LAND_SPEED": (land, False), "COM_DISARM_LAND": (2.0, False),
         "MAV_SYS_ID": (sysid, True), "SYS_AUTOSTART": (4001, True), "SYS_HITL": (0, True),
         "CAL_GYRO0_ID": (1, True), "CAL_ACC0_ID": (1, True), "CAL_MAG0_ID": (1, True),
     }
