@@ -14,7 +14,10 @@ per-key counts of its own span.
 from __future__ import annotations
 
 import json
+import logging
 import os
+import struct
+import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -27,6 +30,8 @@ import foxglove_schemas_protobuf.PosesInFrame_pb2
 import foxglove_schemas_protobuf.RawImage_pb2
 import foxglove_schemas_protobuf.SceneUpdate_pb2  # noqa: F401
 from google.protobuf import descriptor_pool, message_factory
+from mcap.data_stream import RecordBuilder
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -40,6 +45,72 @@ _LIVELINESS_JSONSCHEMA = json.dumps({
     "title": LIVELINESS_SCHEMA, "type": "object",
     "properties": {"alive": {"type": "boolean", "description": "the token was declared (true) or undeclared"}},
 }).encode()
+
+
+log = logging.getLogger(__name__)
+
+
+class SpooledChunkIndexes:
+    """The chunk indexes of an MCAP file being written, kept in an unlinked file beside it until the summary.
+
+    ``mcap``'s writer keeps one ``ChunkIndex`` per chunk in memory until the file closes, each with a dict of
+    every channel's message-index offset: about 8 KiB a chunk at 100 channels, a chunk every ``FLUSH_S`` —
+    60 MB an hour. This takes the writer's list's place: each index is written out as its record when the
+    chunk ends, and read back one record at a time while the summary is written, so the file comes out
+    byte for byte as the writer would have made it (tests/test_recording.py)."""
+
+    def __init__(self, folder: Path):
+        self._f = tempfile.TemporaryFile(dir=folder, prefix=".chunk-indexes-")
+        self._n = 0
+
+    def append(self, index: ChunkIndex) -> None:
+        b = RecordBuilder()
+        index.write(b)
+        self._f.write(b.end())
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self):
+        self._f.flush()
+        self._f.seek(0)
+        try:
+            for _ in range(self._n):
+                head = self._f.read(9)  # opcode, length
+                yield _Record(head + self._f.read(struct.unpack_from("<Q", head, 1)[0]))
+        finally:
+            self._f.seek(0, os.SEEK_END)
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class _Record:
+    """One record as written: ``write`` puts its bytes into the summary."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
+
+
+_CHUNK_INDEXES = "_Writer__chunk_indices"  # mcap.writer.Writer's list (tests/test_recording.py holds us to it)
+
+
+def spool_chunk_indexes(writer: Writer, folder: Path) -> SpooledChunkIndexes | None:
+    """Give ``writer`` a spool for its chunk indexes; None (and a warning) where its ``mcap`` version keeps
+    them otherwise — the recording is as good, its memory only grows by a chunk index per flush."""
+    if getattr(writer, _CHUNK_INDEXES, None) != []:
+        log.warning("mcap %s keeps its chunk indexes otherwise: they stay in memory until the file closes",
+                    getattr(__import__("mcap"), "__version__", "?"))
+        return None
+    spool = SpooledChunkIndexes(folder)
+    setattr(writer, _CHUNK_INDEXES, spool)
+    return spool
 
 
 @lru_cache(maxsize=256)
@@ -139,6 +210,7 @@ class RunWriter:
             raise FileExistsError(f"{self.current} exists; choose another name")
         self._f = open(self.active, "xb")  # ... nor what a killed one left (mavswarm recover reads it)
         self._w = Writer(self._f, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
+        self._spool = spool_chunk_indexes(self._w, self.active.parent)
         self._w.start(profile=PROFILE, library=f"mavswarm {__version__}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -152,6 +224,8 @@ class RunWriter:
     def _close_file(self) -> None:
         self._w.add_metadata("mavswarm.counts", {k: c.text() for k, c in sorted(self.counts.items())})
         self._w.finish()
+        if self._spool is not None:
+            self._spool.close()
         self._f.close()
         os.replace(self.active, self.current)
         self.files.append(self.current)

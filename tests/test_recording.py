@@ -459,3 +459,63 @@ def test_the_ledger_tells_gaps_late_samples_duplicates_and_restarts_apart():
     for seq in (1, 2, 3):
         led.see("k", seq)
     assert led.take() == {} and led.last_seq["k"] == 3
+
+
+def _chunks(writer, ids: list[int], chunks: int, each: int = 2, t: int = 0) -> int:
+    """``chunks`` chunks of the channels ``ids``, ``each`` messages per channel per chunk (a chunk per flush,
+    as the recorder makes them); the last log time."""
+    for _ in range(chunks):
+        for _ in range(each):
+            for ch in ids:
+                t += 1000
+                writer.add_message(ch, log_time=t, data=b"x" * 16, publish_time=t)
+        writer.flush()
+    return t
+
+
+def test_chunk_indexes_wait_on_disk_and_the_file_comes_out_byte_for_byte_the_same(tmp_path):
+    """mcap's writer keeps a chunk index (a dict of 100 channels' offsets, ~8 KiB) per chunk until the file
+    closes; the recorder spools them beside the file: its memory stays flat over a long flight, and the
+    file is the very bytes the writer alone makes, its summary read back by mcap's reader."""
+    import io
+    import tracemalloc
+
+    from mcap.writer import Writer
+
+    from mavswarm.recorder.mcap_writer import spool_chunk_indexes
+
+    files = {}
+    for spooled in (False, True):
+        buf = io.BytesIO()
+        w = Writer(buf)
+        spool = spool_chunk_indexes(w, tmp_path) if spooled else None
+        assert (spool is not None) == spooled  # (the writer is the one this module knows)
+        w.start(profile="test", library="test")
+        _chunks(w, [w.register_channel(f"k/{c}", "", 0) for c in range(100)], 300)
+        w.finish()
+        files[spooled] = buf.getvalue()
+        if spool:
+            assert len(spool) == 300
+            spool.close()
+    assert files[True] == files[False]
+    summary = make_reader(io.BytesIO(files[True])).get_summary()
+    assert len(summary.chunk_indexes) == 300 and len(summary.chunk_indexes[-1].message_index_offsets) == 100
+    assert sum(1 for _ in make_reader(io.BytesIO(files[True])).iter_messages()) == 300 * 2 * 100
+
+    growth = {}
+    for spooled in (False, True):
+        w = Writer(open(os.devnull, "wb"))
+        spool = spool_chunk_indexes(w, tmp_path) if spooled else None
+        w.start(profile="test", library="test")
+        ids = [w.register_channel(f"k/{c}", "", 0) for c in range(100)]
+        t = _chunks(w, ids, 20)  # the first minute: buffers, counts
+        tracemalloc.start()
+        before = tracemalloc.get_traced_memory()[0]
+        _chunks(w, ids, 400, t=t)
+        growth[spooled] = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+        w.finish()
+        if spool:
+            spool.close()
+    assert growth[False] > 400 * 4000, growth  # what the writer alone keeps: ~8 KiB a chunk
+    assert growth[True] < 400 * 50, growth  # spooled: nothing per chunk (3.5 KB over the 400 here)
