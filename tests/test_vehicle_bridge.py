@@ -178,6 +178,48 @@ def test_a_take_off_whose_ack_was_lost_is_carried_out_not_refused(ardupilot):
     assert lost == [mav2.MAV_RESULT_ACCEPTED] and later == [mav2.MAV_RESULT_FAILED]
 
 
+def _lose_the_take_off_ack_and_the_landed_state(h: Harness, landed_state_back_after_s: float) -> list[int]:
+    """The NAV_TAKEOFF's first ACK lost, and every EXTENDED_SYS_STATE (the landed state, 1 Hz) from then on
+    for ``landed_state_back_after_s``: the results of the NAV_TAKEOFFs the bridge heard."""
+    ack, landed = h.bridge._ack, h.bridge._on_landed_state
+    heard, lost_at = [], []
+
+    def lossy_ack(msg, now):
+        if msg.command == mav2.MAV_CMD_NAV_TAKEOFF and not lost_at:
+            lost_at.append(now)
+            return
+        if msg.command == mav2.MAV_CMD_NAV_TAKEOFF:
+            heard.append(msg.result)
+        ack(msg, now)
+
+    def lossy_landed(msg, now):
+        if lost_at and now - lost_at[0] < landed_state_back_after_s:
+            return
+        landed(msg, now)
+
+    h.bridge._ack, h.bridge._on_landed_state = lossy_ack, lossy_landed
+    return heard
+
+
+def test_a_refused_repeat_waits_for_the_telemetry_that_shows_the_first_took_effect(ardupilot):
+    """As above, and the landed state that would show the climb lost too for 2 s (it comes at 1 Hz; the
+    FAILED came 0.1 s after the repeat): the bridge waits for the telemetry instead of giving the vehicle
+    up on the spot (one ArduPilot run in three over a 10 % lossy link did)."""
+    h = ardupilot
+    heard = _lose_the_take_off_ack_and_the_landed_state(h, 2.0)
+    fly(h)
+    assert heard == [mav2.MAV_RESULT_FAILED] and h.bridge.refused is None
+
+
+def test_a_refused_repeat_whose_effect_never_shows_is_a_refusal(ardupilot):
+    h = ardupilot
+    heard = _lose_the_take_off_ack_and_the_landed_state(h, math.inf)
+    with pytest.raises(BridgeError, match=r"take-off refused by the autopilot \(MAV_RESULT_FAILED\); it said "
+                                          r"\"Takeoff: already flying\", and the telemetry did not show it carried out within 3 s"):
+        fly(h)
+    assert heard == [mav2.MAV_RESULT_FAILED]
+
+
 def test_sensor_frame_is_the_vehicles_state_in_enu_flu(px4):
     h = px4
     fly(h)

@@ -30,6 +30,7 @@ log = logging.getLogger("mavswarm.vehicle")
 
 COMMAND_RETRY_S = 1.0  # [s] a command not acknowledged is sent again after this
 COMMAND_TRIES = 5  # a 10 % lossy link loses a command or its ACK 1 time in 5: 5 tries fail 1 in 3 000
+EFFECT_WAIT_S = 3.0  # [s] a refused repeat is judged by telemetry this long (the landed state comes at 1 Hz)
 MODE_SETTLE_S = 1.5  # [s] after a mode command, the heartbeat may still show the old mode
 PRESTREAM_S = 1.0  # [s] Step.PRESTREAM: setpoints streamed before the offboard mode is asked for
 CLIMB_SPEED = 1.0  # [m/s] Step.CLIMB_BY_SETPOINTS: take-off by position setpoints
@@ -116,6 +117,17 @@ class _Pending:
 
 
 @dataclass
+class _Refused:
+    """A repeated command the autopilot refused: the first try may have been carried out with its ACK lost
+    (ArduPilot answers a second NAV_TAKEOFF in the air with FAILED). Judged by the telemetry until ``until``:
+    carried out once the telemetry shows it, refused if it never does."""
+
+    pending: _Pending
+    why: str
+    until: float
+
+
+@dataclass
 class Telemetry:
     armed: bool = False
     custom_mode: int | None = None
@@ -173,6 +185,7 @@ class Bridge:
         self.t_start = now
         self.t_phase = now
         self.pending: _Pending | None = None
+        self.refused: _Refused | None = None
         self.expected_mode: int | None = None
         self.mode_cmd_at = -math.inf
         self.mode_cmd_hb = 0  # heartbeats received when the last mode or arm command went out
@@ -222,6 +235,7 @@ class Bridge:
         p = tuple(params) + (0.0,) * (7 - len(params))
         self._send(self.conn.mav.command_long_encode(self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1, command, 0, *p))
         self.pending = _Pending(command, p, what, now)
+        self.refused = None  # (a new command: whatever a refused one did no longer decides anything)
         self._changes_state(command, now)
 
     def _changes_state(self, command: int, now: float) -> None:
@@ -431,14 +445,32 @@ class Bridge:
             return
         if msg.result != mav2.MAV_RESULT_ACCEPTED:
             result = mav2.enums["MAV_RESULT"][msg.result].name if msg.result in mav2.enums["MAV_RESULT"] else str(msg.result)
-            if not (p.tries > 1 and self._took_effect(p.command)):
-                said = f'; it said "{self.last_text}"' if self.last_text else ""
-                self._fail(f"{p.what} refused by the autopilot ({result}){said}")
-            # a repeat refused because the first one, whose ACK was lost, already did it (ArduPilot answers a
-            # second NAV_TAKEOFF in the air with FAILED): the command was carried out
-            log.info("vehicle %d: %s repeated and refused (%s), but the first one took effect", self.cfg.agent_id, p.what, result)
-        if STEP_COMMAND.get(self.phase) == p.command:
+            said = f'; it said "{self.last_text}"' if self.last_text else ""
+            why = f"{p.what} refused by the autopilot ({result}){said}"
+            if p.tries == 1:
+                self._fail(why)
+            # a repeat, refused perhaps because the first one did it: the telemetry tells (see _judge_refused)
+            self.refused = _Refused(p, why, now + EFFECT_WAIT_S)
+            self._judge_refused(now)
+            return
+        self._carried_out(p.command, now)
+
+    def _carried_out(self, command: int, now: float) -> None:
+        if STEP_COMMAND.get(self.phase) == command:
             self._next_step(now)
+
+    def _judge_refused(self, now: float) -> None:
+        """A refused repeat: carried out once the telemetry shows its effect, else a refusal when the wait is
+        over (the landed state that shows a take-off comes at 1 Hz, and may be lost too)."""
+        r = self.refused
+        if r is None:
+            return
+        if self._took_effect(r.pending.command):
+            self.refused = None
+            log.info("vehicle %d: %s repeated and refused, but the first one took effect", self.cfg.agent_id, r.pending.what)
+            self._carried_out(r.pending.command, now)
+        elif now >= r.until:
+            self._fail(f"{r.why}, and the telemetry did not show it carried out within {EFFECT_WAIT_S:g} s")
 
     _MESSAGE_HANDLERS = {  # the message type -> the method that handles it
         "HEARTBEAT": "_on_heartbeat", "ATTITUDE_QUATERNION": "_on_attitude", "LOCAL_POSITION_NED": "_on_position",
@@ -658,6 +690,7 @@ class Bridge:
         if self.phase == Phase.LINK_LOST:
             self._stream_through_gap(now)
             return
+        self._judge_refused(now)
         self._retry(now)
         handler = self._HANDLERS.get(self.phase)
         if handler is not None:
@@ -768,6 +801,8 @@ class Bridge:
             t.append(self.tm.any_rx + cfg.link_timeout_s)
         if self.pending is not None:
             t.append(self.pending.sent_at + COMMAND_RETRY_S)
+        if self.refused is not None:
+            t.append(self.refused.until)
         return min(t)
 
     def _hold(self, now: float) -> None:
