@@ -2,7 +2,7 @@
 
 Each function carries its equation above it; ``swarm_force`` composes them into the per-frame kernel the agent
 runs. Changing a rule is changing its one function here. The parameters reach every function as ``p``, a
-``Rules`` record (``p.Lr``), made from the scenario's ``RuleParams`` by ``Rules.of``.
+record with a field per constant (``p.Lr``), made from the scenario's ``RuleParams`` by ``Rules.of``.
 
 All vectors are in the MAV's local level frame (its own frame's axes, origin at the MAV); a vector of three is
 an array (3,) or a tuple of three floats. Ambiguities of the paper resolved as in DESIGN.md section 6:
@@ -15,7 +15,6 @@ an array (3,) or a tuple of three floats. Ambiguities of the paper resolved as i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -24,41 +23,31 @@ from numba import njit
 from mavswarm.params import RuleParams
 
 
-class Rules(NamedTuple):
-    """RuleParams as the compiled rules read them (see mavswarm.params.RuleParams for each field's meaning)."""
+class Rules:
+    """RuleParams as the compiled rules read them (see mavswarm.params.RuleParams for each field's meaning): a
+    numpy record, one field per constant, so that ``p.Lr`` in a compiled function is one load. ``Rules.of``
+    gives it in a one-element array, which is what ``swarm_force`` takes (a call unboxes an array in 0.3 µs,
+    a record or a named tuple of 21 fields in 3 µs: per frame of every agent); ``Rules.of(...)[0]`` is the
+    record the equations' functions take when called one by one (tests)."""
 
-    a: float
-    b: float
-    c: float
-    Kd: float
-    Dd: float
-    Lr: float
-    Kg: float
-    Dg: float
-    ao: float
-    bo: float
-    Ko: float
-    Do: float
-    a_max: float
-    min_speed: float
-    goal_arrival_radius: float
-    n_ref: float
-    d_close: float
-    keep_clear: bool
-    relative: bool  # obstacle_rule == "relative"
-    obstacle_radial: float
-    prioritized: bool  # saturation == "prioritized"
+    FLOATS = ("a", "b", "c", "Kd", "Dd", "Lr", "Kg", "Dg", "ao", "bo", "Ko", "Do", "a_max", "min_speed",
+              "goal_arrival_radius", "n_ref", "d_close", "obstacle_radial")
+    FLAGS = ("keep_clear", "relative", "prioritized")  # relative: obstacle_rule == "relative"; prioritized:
+    # saturation == "prioritized"
+    DTYPE = np.dtype([(f, np.float64) for f in FLOATS] + [(f, np.bool_) for f in FLAGS], align=True)
 
     @classmethod
-    def of(cls, p: RuleParams) -> Rules:
-        return cls(float(p.a), float(p.b), float(p.c), float(p.Kd), float(p.Dd), float(p.Lr), float(p.Kg), float(p.Dg),
-                   float(p.ao), float(p.bo), float(p.Ko), float(p.Do), float(p.a_max), float(p.min_speed),
-                   float(p.goal_arrival_radius), float(p.n_ref), float(p.d_close), bool(p.keep_clear),
-                   p.obstacle_rule == "relative", float(p.obstacle_radial), p.saturation == "prioritized")
+    def of(cls, p: RuleParams) -> np.ndarray:
+        rec = np.zeros(1, dtype=cls.DTYPE)
+        for f in cls.FLOATS:
+            rec[f] = float(getattr(p, f))
+        rec["keep_clear"] = bool(p.keep_clear)
+        rec["relative"] = p.obstacle_rule == "relative"
+        rec["prioritized"] = p.saturation == "prioritized"
+        return rec
 
 
-@dataclass(frozen=True)
-class Forces:
+class Forces(NamedTuple):
     f_ind: np.ndarray  # (3,) eqs (2)-(4)
     f_goal: np.ndarray  # (3,) eq (5)
     f_obs: np.ndarray  # (3,) eqs (6)-(10)
@@ -282,7 +271,8 @@ def saturate(f, a_max):
 # f_swarm, accel. Prioritized: close neighbours, obstacles, the other neighbours, the goal; with keep_clear the
 # last two never pull towards a close neighbour.
 @njit(cache=True)
-def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, v, p):
+def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, v, prm):
+    p = prm[0]
     close, rest = individual(L, dL, p)
     g = goal(has_goal, L_ig, dL_ig, p)
     obs = obstacles(L_oi, dL_oi, radius, has_H, H, v, p)
@@ -305,10 +295,11 @@ def swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, v, 
 
 
 def evaluate(L: np.ndarray, dL: np.ndarray, L_ig: np.ndarray | None, dL_ig: np.ndarray | None, L_oi: np.ndarray,
-             dL_oi: np.ndarray, radius: np.ndarray, H: np.ndarray | None, v: np.ndarray | None, p: Rules) -> Forces:
+             dL_oi: np.ndarray, radius: np.ndarray, H: np.ndarray | None, v: np.ndarray | None, p: np.ndarray) -> Forces:
     """``swarm_force`` from Python's point of view (the agent's step calls it every frame): no target or no flight
-    direction is None (``v``, the MAV's velocity, None for zero), and the five rows come back as ``Forces``. The
-    arrays go in as they are — float64, (M, 3), (K, 3), (K,) — with no conversion on the per-frame path."""
+    direction is None (``v``, the MAV's velocity, None for zero), ``p`` is ``Rules.of(...)``, and the five rows
+    come back as ``Forces``. The arrays go in as they are — float64, (M, 3), (K, 3), (K,) — with no conversion
+    on the per-frame path."""
     none = _ZERO3
     return Forces.of(swarm_force(L, dL, L_ig is not None, none if L_ig is None else L_ig, none if dL_ig is None else dL_ig,
                                  L_oi, dL_oi, radius, H is not None, none if H is None else H,

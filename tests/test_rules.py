@@ -12,14 +12,14 @@ from mavswarm.agent import rules
 from mavswarm.agent.rules import RuleParams, Rules
 
 P = RuleParams()
-R = Rules.of(P)
+R = Rules.of(P)[0]  # the record, for the equations' functions one by one
 LITERAL = dataclasses.replace(P, n_ref=0.0, d_close=0.0, goal_arrival_radius=0.0, saturation="uniform")
-PAPER = Rules.of(dataclasses.replace(P, obstacle_rule="paper"))
+PAPER = Rules.of(dataclasses.replace(P, obstacle_rule="paper"))[0]
 Z3 = np.zeros(3)
 
 
 def f_individual(L, dL, p: RuleParams):
-    close, rest = rules.individual(np.asarray(L, float), np.asarray(dL, float), Rules.of(p))
+    close, rest = rules.individual(np.asarray(L, float), np.asarray(dL, float), Rules.of(p)[0])
     return close + rest
 
 
@@ -74,12 +74,12 @@ def test_neighbour_normalisation_scales_only_crowds():
 def test_goal_term_eq5():
     L_ig = np.array([10.0, 0.0, 0.0])
     v = np.array([0.5, 0.0, 0.0])
-    f = rules.goal(True, L_ig, -v, Rules.of(LITERAL))  # static goal: dL_ig/dt = -v
+    f = rules.goal(True, L_ig, -v, Rules.of(LITERAL)[0])  # static goal: dL_ig/dt = -v
     assert f == pytest.approx([1.1 - 2.0 * 0.5, 0, 0])
     # arrival: inside the radius the pull falls linearly
     p = dataclasses.replace(P, goal_arrival_radius=3.0)
-    assert rules.goal(True, np.array([1.5, 0, 0]), Z3, Rules.of(p)) == pytest.approx([1.1 * 0.5, 0, 0])
-    assert rules.goal(True, L_ig, Z3, Rules.of(p)) == pytest.approx([1.1, 0, 0])
+    assert rules.goal(True, np.array([1.5, 0, 0]), Z3, Rules.of(p)[0]) == pytest.approx([1.1 * 0.5, 0, 0])
+    assert rules.goal(True, L_ig, Z3, Rules.of(p)[0]) == pytest.approx([1.1, 0, 0])
     assert np.all(rules.goal(False, Z3, Z3, R) == 0)
 
 
