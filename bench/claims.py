@@ -5,7 +5,7 @@ already flown are not flown again), then from each sweep.csv: how many runs were
 pair and no MAV-obstacle contact), the closest pair and the obstacle clearance of the worst seed, the
 equilibrium and goal times (median and worst; a run that never got there is counted as such), the final
 components (worst) and the localization RMSE (median and worst). Writes OUT/claims.md and prints it. Not
-a test: the table goes in the README.
+a test: the table goes in docs/results.md.
 
     .venv/bin/python bench/claims.py [--seeds 0-9] [--scenarios sim1 sim2 ...] [--out runs/claims] [--jobs N]
 """

@@ -8,8 +8,8 @@ is each agent's PSS as `mavswarm run` measures it (metrics.json ``agent_pss_mb_m
 ``processes_pss_mb_total``). The floor: the same lockstep loop flown by null agents (`mavswarm agent
 --null`: every frame answered at once, no localization or rules), interleaved run by run with the real
 agents at ``--floor-agents``; rtf(swarm) / rtf(floor) hardly depends on the host. With them, pipelined
-lockstep (``[run] pipeline = true``) for its gain over the plain default. Not a test: figures go in the
-README.
+lockstep (``[run] pipeline = true``) for its gain over the plain default. Not a test: figures go in
+docs/results.md.
 
     .venv/bin/python bench/lockstep_rtf.py [--agents 10 27 50 100] [--duration 20] [--repeat 3] [--floor-agents 27]
 """

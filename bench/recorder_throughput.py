@@ -7,7 +7,7 @@
 2. 300 kB image-sized messages from one publisher at rising rates: the highest MB/s sustained likewise.
 
 Each step runs ``--seconds`` and is repeated ``--repeat`` times (the median achieved rate is printed).
-Not a test: figures go in the README.
+Not a test: figures go in docs/results.md.
 
     .venv/bin/python bench/recorder_throughput.py [--seconds 3] [--repeat 3]
 """

@@ -7,7 +7,7 @@
 2. sim1's real-time factor with `mavswarm run` and `mavswarm run --secure` (recording on), median of
    ``--repeat`` runs each, interleaved so both see the same machine.
 
-Not a test: figures go in the README.
+Not a test: figures go in docs/results.md.
 
     .venv/bin/python bench/security_cost.py [--pings 2000] [--duration 20] [--repeat 3]
 """

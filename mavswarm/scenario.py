@@ -40,7 +40,7 @@ class RunConfig:
     # lockstep: the agents answer frame k while the world integrates with their answers to frame k-1 (one
     # frame of camera-to-actuator latency, as a real camera pipeline and realtime mode have, which the agents
     # lead their rules by); overlaps the world's serial part of each tick with the agents' work, and stays
-    # deterministic. Off by measurement (README, "Pipelined lockstep"): every built-in scenario keeps its
+    # deterministic. Off by measurement (docs/results.md, "Pipelined lockstep"): every built-in scenario keeps its
     # bars over 10 seeds, but sim1's layout scaled to 50 MAVs touches (0.399 m; plain lockstep 0.487)
     pipeline: bool = False
 

@@ -447,7 +447,7 @@ def fly_with_fault(net: Net, hosts: Hosts, tmp_path: Path, namespace: str, mode:
 
 
 def check(flight: Flight, m: dict, losses: dict, what: str, mode: str) -> None:
-    """The fault's figures printed (README: several machines), then what must hold after any of them."""
+    """The fault's figures printed (docs/several-machines.md), then what must hold after any of them."""
     gaps = sum(c["gaps"] for c in losses.values())
     dropped = sum(c["dropped"] for c in losses.values())
     rejoin = flight.rejoin(range(5))
