@@ -14,8 +14,10 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q -e .
 	touch $@
 
-$(TEST_STAMP): pyproject.toml | $(BIN)/python
+$(TEST_STAMP): pyproject.toml tests/js/package-lock.json | $(BIN)/python
 	$(BIN)/pip install -q -e '.[test]'
+	# the Foxglove WebSocket client the live-view test runs (npm @foxglove/ws-protocol); skipped without node
+	if command -v npm >/dev/null; then npm ci --prefix tests/js --no-audit --no-fund --loglevel=error; fi
 	touch $@ $(STAMP)
 
 run: $(STAMP)

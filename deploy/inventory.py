@@ -77,6 +77,7 @@ def router_identity(host: str) -> str:
 
 
 OPERATOR = "operator"
+VIEWER = "viewer"  # mavswarm view at the ground station: reads everything, publishes nothing
 
 
 @dataclass(frozen=True)
@@ -110,7 +111,7 @@ class Inventory:
 
     def identities(self) -> list[str]:
         """Every identity the deployment issues a certificate to."""
-        ids = [router_identity(h.name) for h in self.hosts] + [OPERATOR]
+        ids = [router_identity(h.name) for h in self.hosts] + [OPERATOR, VIEWER]
         return ids + [i for h in self.hosts for i in h.identities()]
 
     @cached_property

@@ -285,6 +285,15 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
             rec_cmd += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
             group.start("recorder", rec_cmd + common("recorder"), logs / "recorder.log")
             awaited += ["--await", "recorder"]
+        if getattr(args, "live", None) is not None:
+            # the live view, as a ground station would run it (in a secured run with the viewer's own identity)
+            view_conn = common("viewer") if secure is None else [
+                "--config", str(secure.parent.parent / "operator" / "zenoh" / "viewer.json5"), "--namespace", ns]
+            group.start("viewer", _python_cmd() + ["view", "--port", str(args.live), "--scenario", str(out / "scenario.toml")]
+                        + view_conn, logs / "viewer.log")
+            awaited += ["--await", "viewer"]
+            if args.live:
+                print(f"mavswarm run: live in Foxglove: Open connection, ws://127.0.0.1:{args.live}", file=sys.stderr, flush=True)
         world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
                                      "--mode", args.mode] + awaited + common("world")

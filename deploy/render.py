@@ -4,7 +4,7 @@ Written under ``OUT``::
 
     inventory.toml                 the inventory rendered (a copy)
     authority/ca.pem, ca.key       the deployment's certificate authority: keep ca.key off the vehicles
-    operator/                      the operator's key, certificate and client config (a ground station)
+    operator/                      the operator's and the live view's keys, certificates and client configs (a ground station)
     hosts/<host>/
         ca.pem                     the authority's certificate (what every session trusts)
         router.json5               the host's Zenoh router: mutual TLS, its links, the access control
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mavswarm.deploy import pki
-from mavswarm.deploy.inventory import OPERATOR, Host, Inventory, agent_identity, router_identity
+from mavswarm.deploy.inventory import OPERATOR, VIEWER, Host, Inventory, agent_identity, router_identity
 from mavswarm.recorder.node import EXIT_CUT
 from mavswarm.scenario import BUILTIN
 from mavswarm.wire import zconf
@@ -64,6 +64,8 @@ def roles(inv: Inventory) -> dict[str, Role]:
         OPERATOR: Role(publish=(f"{ns}/**",), subscribe=(f"{ns}/**",),
                        tokens=(f"{ns}/alive/launcher", f"{ns}/alive/replay", f"{ns}/alive/replay/**"),
                        watch=(f"{ns}/alive/**",)),
+        # mavswarm view (a live Foxglove view) at the ground station: reads what the recorder reads, sends nothing
+        VIEWER: Role(subscribe=(f"{ns}/**",), tokens=(f"{ns}/alive/viewer",), watch=(f"{ns}/alive/**",)),
     }
     for i in range(inv.agents):
         out[agent_identity(i)] = Role(publish=(f"{ns}/agent/{i}/setpoint", f"{ns}/agent/{i}/status"),
@@ -238,9 +240,10 @@ def render(inv: Inventory, out: Path, install_dir: Path | None = None, exe: str 
     op_root = (install_dir / "operator") if install_dir else op
     op.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(ca_cert, op / "ca.pem")
-    pki.issue(ca, OPERATOR, op / "certs" / f"{OPERATOR}.pem", op / "certs" / f"{OPERATOR}.key", days=inv.cert_days)
-    _dump(op / "zenoh" / f"{OPERATOR}.json5", client_config(inv.world_host, op_root, OPERATOR),
-          f"Zenoh client config of the operator (connects to host {inv.world_host.name})")
+    for ident, what in ((OPERATOR, "the operator"), (VIEWER, "the live view (mavswarm view)")):
+        pki.issue(ca, ident, op / "certs" / f"{ident}.pem", op / "certs" / f"{ident}.key", days=inv.cert_days)
+        _dump(op / "zenoh" / f"{ident}.json5", client_config(inv.world_host, op_root, ident),
+              f"Zenoh client config of {what} (connects to host {inv.world_host.name})")
     return folders
 
 

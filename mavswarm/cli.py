@@ -63,6 +63,11 @@ def nonnegative_float(text: str) -> float:
     return v
 
 
+def port_or_any(text: str) -> int:
+    """A port number, or 0 for any free one."""
+    return 0 if text.strip() == "0" else port_number(text)
+
+
 def port_number(text: str) -> int:
     try:
         v = int(text)
@@ -145,6 +150,8 @@ def build_parser() -> Parser:
     run.add_argument("--ready-timeout", type=positive_float, default=180.0, help="seconds to wait for all processes")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--no-record", dest="record", action="store_false", help="do not record OUT/run.mcap")
+    run.add_argument("--live", type=port_or_any, nargs="?", const=8765, default=None, metavar="PORT",
+                     help="watch it live in Foxglove: a mavswarm view on ws://127.0.0.1:PORT (default 8765)")
     run.add_argument("--agent-nice", type=nonnegative_int, default=None, metavar="N",
                      help="run agents at this nice level, below the world and router (default 10 in lockstep, "
                           "0 in realtime and with MAVLink vehicles, where nobody waits for a late agent)")
@@ -250,6 +257,16 @@ def build_parser() -> Parser:
                         help="stop recording (the file closes complete, marked as cut) while this much is still free on "
                              "its disk (default 64)")
     _zenoh_args(record, "client")
+
+    view = sub.add_parser("view", help="the swarm live in Foxglove: a Foxglove WebSocket server of every message of a "
+                                       "namespace (as a recording has them)")
+    view.add_argument("--port", type=port_or_any, default=8765, help="the WebSocket server's port (default 8765, "
+                                                                      "Foxglove's; 0: any free one)")
+    view.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1; 0.0.0.0 for any)")
+    view.add_argument("--scenario", default=None, help="the run's scenario (built-in name or TOML path): with it the "
+                                                       "run's metrics are served too, as computed from the truth")
+    view.add_argument("--agents", type=positive_int, default=None)
+    _zenoh_args(view, "client")
 
     _detect_parser(sub)
     sw = sub.add_parser("sweep", help="one scenario over seeds and parameter values: a mavswarm run per point")
@@ -486,6 +503,14 @@ def _record(args: argparse.Namespace) -> int:
                      min_free_bytes=int(args.min_free_mb * (1 << 20)))
 
 
+def _view(args: argparse.Namespace) -> int:
+    """The live view: a Foxglove WebSocket server of what the namespace carries."""
+    from mavswarm.recorder import live
+
+    sc = None if args.scenario is None else _scenario(args)
+    return live.main(zconf.config_from_args(args), args.namespace, args.host, args.port, sc)
+
+
 def _sweep(args: argparse.Namespace) -> int:
     """One scenario over seeds and parameter values."""
     from mavswarm.deploy import sweep
@@ -616,7 +641,7 @@ def _host(args: argparse.Namespace) -> int:
 VERBS = {
     "run": _run, "world": _world, "agent": _agent, "vehicle": _vehicle, "record": _record,
     "sweep": _sweep, "detect": _detect, "analyze": _analyze, "recover": _recover, "replay": _replay,
-    "router": _router, "deploy": _deploy, "host": _host,
+    "router": _router, "deploy": _deploy, "host": _host, "view": _view,
 }
 
 

@@ -114,6 +114,22 @@ def spool_chunk_indexes(writer: Writer, folder: Path) -> SpooledChunkIndexes | N
 
 
 @lru_cache(maxsize=256)
+def schema_data(schema: str) -> tuple[str, bytes] | None:
+    """(schema encoding, schema bytes) for a sample whose encoding names ``schema``: the liveliness tokens' JSON
+    schema, a protobuf type's FileDescriptorSet (mavswarm's own or Foxglove's), or None for a type unknown
+    here (its bytes travel without a schema). What the recording and the live view both embed."""
+    if schema == LIVELINESS_SCHEMA:
+        return "jsonschema", _LIVELINESS_JSONSCHEMA
+    cls = message_class(schema) if schema else None
+    return None if cls is None else ("protobuf", build_file_descriptor_set(cls).SerializeToString())
+
+
+def message_encoding(schema: str) -> str:
+    """The MCAP / Foxglove message encoding of a sample whose encoding names ``schema``."""
+    return "json" if schema == LIVELINESS_SCHEMA else ("protobuf" if schema_data(schema) else "")
+
+
+@lru_cache(maxsize=256)
 def message_class(schema: str) -> Any | None:
     """The protobuf class registered under ``schema`` (a full type name), or None (looked up once per name:
     the observer asks for every message)."""
@@ -246,23 +262,16 @@ class RunWriter:
 
     def _schema_id(self, schema: str) -> int:
         if schema not in self._schemas:
-            if schema == LIVELINESS_SCHEMA:
-                self._schemas[schema] = self._w.register_schema(schema, "jsonschema", _LIVELINESS_JSONSCHEMA)
-            else:
-                cls = message_class(schema) if schema else None
-                if cls is None:
-                    self._schemas[schema] = 0  # an unknown type: stored as raw bytes without a schema
-                else:
-                    fds = build_file_descriptor_set(cls)
-                    self._schemas[schema] = self._w.register_schema(schema, "protobuf", fds.SerializeToString())
+            found = schema_data(schema)
+            # an unknown type: stored as raw bytes without a schema (0)
+            self._schemas[schema] = self._w.register_schema(schema, *found) if found else 0
         return self._schemas[schema]
 
     def _channel(self, key: str, schema: str) -> int:
         ch = self._channels.get(key)
         if ch is None:
             sid = self._schema_id(schema)
-            encoding = "json" if schema == LIVELINESS_SCHEMA else ("protobuf" if sid else "")
-            ch = self._channels[key] = self._w.register_channel(key, encoding, sid, {"schema": schema})
+            ch = self._channels[key] = self._w.register_channel(key, message_encoding(schema), sid, {"schema": schema})
         return ch
 
     def _counts(self, key: str) -> tuple[KeyCounts, KeyCounts]:

@@ -26,8 +26,8 @@ import zenoh
 from mavswarm import __version__
 from mavswarm.console import say
 from mavswarm.recorder.mcap_writer import REORDER_WINDOW, RunWriter, cut_of, missing
-from mavswarm.wire import codec, keys
-from mavswarm.wire.channel import drain, fifo
+from mavswarm.wire import codec
+from mavswarm.wire.channel import drain, fifo, observing
 
 FLUSH_S = 0.5  # [s] between chunk flushes: at most this much (plus the queue) is lost to a kill -9
 IDLE_S = 0.001  # [s] the reader sleeps when Zenoh had nothing
@@ -193,10 +193,7 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     writer = threading.Thread(target=_writer_loop, args=(w, q, ledger, errors, guard), name="mcap-writer", daemon=True)
     writer.start()
     try:
-        with zenoh.open(conf) as session:
-            sub = session.declare_subscriber(keys.everything(ns), fifo(1 << 16))
-            live = session.liveliness().declare_subscriber(keys.alive_any(ns), fifo(4096), history=True)
-            token = session.liveliness().declare_token(f"{ns}/alive/recorder")
+        with zenoh.open(conf) as session, observing(session, ns, "recorder", fifo(1 << 16), fifo(4096)) as (sub, live):
             _say(f"writing {w.active}")
             quiet_since = linger_until = None
             while not errors and w.cut_record is None:
@@ -213,9 +210,6 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
                         break
                 if not got:
                     time.sleep(IDLE_S)
-            token.undeclare()
-            live.undeclare()
-            sub.undeclare()
     finally:
         q.close()
         writer.join()

@@ -95,6 +95,7 @@ def test_render_writes_configs_zenoh_accepts_with_mutual_tls_and_links(rendered)
     assert not (hosts / "mav-a" / "certs" / "world.key").exists()
     # the operator connects to the world's host
     op = json5(out / "operator" / "zenoh" / "operator.json5")
+    assert (out / "operator" / "zenoh" / "viewer.json5").is_file() and (out / "operator" / "certs" / "viewer.pem").is_file()
     assert op["connect"]["endpoints"] == ["tls/192.0.2.10:7447"]
 
 
@@ -142,6 +143,11 @@ def test_access_control_gives_each_agent_only_its_own_keys(tmp_path, namespace):
     ingress_puts = [by_id[i] for i in pol["agent-3"]["rules"] if "put" in by_id[i]["messages"] and by_id[i]["flows"] == ["ingress"]]
     assert [k for rule in ingress_puts for k in rule["key_exprs"]] == list(a3.publish)
     assert all(rule["permission"] == "allow" for rule in acl["rules"])
+    # the live view (mavswarm view) reads every key of the namespace and may send none
+    viewer = [by_id[i] for i in pol["viewer"]["rules"]]
+    assert not any("put" in rule["messages"] and rule["flows"] == ["ingress"] for rule in viewer)
+    assert any(rule["flows"] == ["egress"] and "put" in rule["messages"] and rule["key_exprs"] == [f"{namespace}/**"]
+               for rule in viewer)
 
 
 def test_systemd_units_verify_and_compose_parses(rendered):

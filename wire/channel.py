@@ -15,9 +15,12 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import zenoh
+
+from mavswarm.wire import keys
 
 
 def fifo(depth: int = 4096) -> zenoh.handlers.FifoChannel:
@@ -39,6 +42,22 @@ def drain(sub: zenoh.Subscriber, limit: int = 1_000_000) -> list[zenoh.Sample]:
             break
         out.append(s)
     return out
+
+
+@contextmanager
+def observing(session: zenoh.Session, ns: str, who: str, data, tokens) -> Iterator[tuple[zenoh.Subscriber, zenoh.Subscriber]]:
+    """Everything of namespace ``ns``, as the recorder and the live view take it: every key into the handler
+    ``data``, every liveliness token (those already declared too) into ``tokens``, and this process's own token
+    ``<ns>/alive/<who>`` while it listens; all undeclared on leaving."""
+    sub = session.declare_subscriber(keys.everything(ns), data)
+    live = session.liveliness().declare_subscriber(keys.alive_any(ns), tokens, history=True)
+    token = session.liveliness().declare_token(f"{ns}/alive/{who}")
+    try:
+        yield sub, live
+    finally:
+        token.undeclare()
+        live.undeclare()
+        sub.undeclare()
 
 
 _PUMPS: list[threading.Thread] = []

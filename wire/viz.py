@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
@@ -19,6 +21,12 @@ TRAIL_S = 3.0  # [s] of each MAV's path drawn behind it in the scene
 
 def mav_frame(i: int) -> str:
     return f"mav{i}"
+
+
+def local_frame(i: int) -> str:
+    """MAV i's own level frame, in which its agent tracks its neighbours: origin at the MAV, z up, the yaw of
+    its local frame (unknown to the MAV itself, known to the world)."""
+    return f"mav{i}/local"
 
 
 def camera_frame(i: int, c: int) -> str:
@@ -52,9 +60,11 @@ def truth_attitudes(msg: PosesInFrame) -> np.ndarray:
     return np.array([(p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w) for p in msg.poses], float).reshape(-1, 4)
 
 
-def tf(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray, camera_q: np.ndarray | None = None) -> FrameTransforms:
+def tf(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray, camera_q: np.ndarray | None = None,
+       local_yaw: np.ndarray | None = None) -> FrameTransforms:
     """world -> mav<i> for every MAV; with ``camera_q`` (C, 4) (image mode) also mav<i> -> mav<i>/camera<c>,
-    each camera's optical frame in the body frame, so Foxglove can place the images in 3D."""
+    each camera's optical frame in the body frame, so Foxglove can place the images in 3D; with ``local_yaw``
+    (N,) [rad] also world -> mav<i>/local, the frame the agent's tracks are in (``local_frame``)."""
     msg = FrameTransforms()
     ts = _stamp(stamp_ns)
     for i, (p, q) in enumerate(zip(x.tolist(), q_xyzw.tolist())):
@@ -63,11 +73,28 @@ def tf(stamp_ns: int, x: np.ndarray, q_xyzw: np.ndarray, camera_q: np.ndarray | 
         t.parent_frame_id, t.child_frame_id = WORLD_FRAME, mav_frame(i)
         t.translation.x, t.translation.y, t.translation.z = p
         t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = q
+        if local_yaw is not None:
+            t = msg.transforms.add()
+            t.timestamp.CopyFrom(ts)
+            t.parent_frame_id, t.child_frame_id = WORLD_FRAME, local_frame(i)
+            t.translation.x, t.translation.y, t.translation.z = p
+            half = 0.5 * float(local_yaw[i])
+            t.rotation.z, t.rotation.w = math.sin(half), math.cos(half)
         for c, qc in enumerate(() if camera_q is None else camera_q.tolist()):
             t = msg.transforms.add()
             t.timestamp.CopyFrom(ts)
             t.parent_frame_id, t.child_frame_id = mav_frame(i), camera_frame(i, c)
             t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = qc
+    return msg
+
+
+def tracks(stamp_ns: int, i: int, p_rel_local: list[tuple[float, float, float]], diameter: float) -> SceneUpdate:
+    """Agent i's confirmed tracks as spheres in its own frame (``local_frame(i)``): where it believes its
+    neighbours are, to be seen against the truth."""
+    msg = SceneUpdate()
+    e = msg.entities.add(timestamp=_stamp(stamp_ns), frame_id=local_frame(i), id=f"tracks{i}")
+    for p in p_rel_local:
+        _sphere(e, np.asarray(p, float), diameter, (1.0, 0.55, 0.0, 0.6))
     return msg
 
 

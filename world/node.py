@@ -339,7 +339,7 @@ class WorldNode:
         self.pub_clock.put(clock)
         if sim.tick % self.scene_every == 0:
             self.trail.append(sim.vs.x.copy())
-            self.pub_tf.put(viz.tf(sim.stamp_ns, sim.vs.x, q, self.camera_q), sim.stamp_ns)
+            self.pub_tf.put(viz.tf(sim.stamp_ns, sim.vs.x, q, self.camera_q, sim.local_yaw), sim.stamp_ns)
             self.pub_scene.put(viz.scene(
                 sim.stamp_ns, sim.vs.x, sim.vp.collision_radius, sim.ap.failsafe,
                 sim.obstacles.centres(sim.t), sim.obstacles.radius, sim.goal, np.stack(self.trail)), sim.stamp_ns)

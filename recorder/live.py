@@ -1,0 +1,152 @@
+"""``mavswarm view``: the swarm live in Foxglove.
+
+A process of its own that subscribes as the recorder does — every key under ``<ns>/**`` and every liveliness
+token, with its own Zenoh identity in a secured deployment — and serves each key as a channel of a Foxglove
+WebSocket server (``foxglove-sdk``): the bytes as they came, with the protobuf schema the recording embeds
+(``recorder.mcap_writer.schema_data``), so the channels are a recording's and the layout of docs/foxglove
+works live as it does on a file: the world's truth as ``foxglove.SceneUpdate`` and ``/tf`` frames, each
+statuses, events, camera images. Each agent's confirmed tracks go out as well on ``<ns>/live/agent/<i>/tracks``
+(``foxglove.SceneUpdate``: a sphere where the agent believes each neighbour is, in its own frame
+``mav<i>/local``, which the world's ``/tf`` places), to be seen against the truth. With the run's scenario it
+also serves ``<ns>/live/metrics``: the run's metrics as the recorder's observer computes them from the truth,
+as JSON, twice a second.
+
+A slow viewer never slows the run: Zenoh hands samples to a ring on the Rust side (the oldest are dropped
+when the viewer lags, never the swarm's publishers held up), and the server keeps at most ``BACKLOG``
+messages per client (a slow client loses its oldest, the others are not held up either).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import foxglove
+import zenoh
+
+from mavswarm.console import say
+from mavswarm.recorder.mcap_writer import message_encoding, schema_data
+from mavswarm.scenario import Scenario
+from mavswarm.wire import codec, keys, pb, viz
+from mavswarm.wire.channel import drain, observing, ring
+
+BACKLOG = 1024  # messages buffered per client before its oldest are dropped
+METRICS_S = 0.5  # [s] between two metrics messages
+IDLE_S = 0.002  # [s] the loop sleeps when Zenoh had nothing
+ALIVE = b'{"alive": true}', b'{"alive": false}'
+STATUS = pb.AgentStatus.DESCRIPTOR.full_name
+SCENE = "foxglove.SceneUpdate"
+TRACK_DIAMETER = 0.25  # [m] a track's sphere
+
+
+@dataclass
+class LiveView:
+    """Zenoh samples -> Foxglove channels, one per key, made when a key is first seen."""
+
+    ns: str
+    context: foxglove.Context
+    scenario: Scenario | None = None
+    channels: dict[str, foxglove.Channel] = field(default_factory=dict)
+    forwarded: int = 0
+    malformed: int = 0
+    observer: object | None = None
+
+    def __post_init__(self) -> None:
+        if self.scenario is not None:
+            from mavswarm.recorder.observer import RunObserver
+
+            self.observer = RunObserver(self.scenario, self.ns)
+        self.metrics = foxglove.Channel(f"{self.ns}/live/metrics", message_encoding="json", context=self.context)
+
+    def channel(self, key: str, schema: str) -> foxglove.Channel:
+        ch = self.channels.get(key)
+        if ch is None:
+            found = schema_data(schema)
+            fx = foxglove.Schema(name=schema, encoding=found[0], data=found[1]) if found else None
+            ch = self.channels[key] = foxglove.Channel(key, schema=fx, message_encoding=message_encoding(schema) or "unknown",
+                                                       context=self.context)
+        return ch
+
+    def sample(self, key: str, payload: bytes, schema: str, t_ns: int) -> None:
+        self.channel(key, schema).log(payload, log_time=t_ns)
+        self.forwarded += 1
+        if self.observer is not None:
+            self.observer.feed(key, payload, schema)
+        if schema == STATUS:
+            self._tracks(key, payload, t_ns)
+
+    def _tracks(self, key: str, payload: bytes, t_ns: int) -> None:
+        i = keys.agent_id_from_key(key, self.ns)
+        try:
+            st = pb.AgentStatus.FromString(payload)
+        except Exception:  # (protobuf's DecodeError and friends) a malformed status: counted, not drawn
+            self.malformed += 1
+            return
+        if i is None:
+            return
+        msg = viz.tracks(st.header.stamp_ns, i, [(t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z) for t in st.tracks],
+                         TRACK_DIAMETER)
+        self.channel(f"{self.ns}/live/agent/{i}/tracks", SCENE).log(msg.SerializeToString(), log_time=t_ns)
+
+    def token(self, key: str, alive: bool, t_ns: int) -> None:
+        from mavswarm.recorder.mcap_writer import LIVELINESS_SCHEMA
+
+        self.channel(key, LIVELINESS_SCHEMA).log(ALIVE[0] if alive else ALIVE[1], log_time=t_ns)
+
+    def publish_metrics(self, wall_s: float, t_ns: int) -> None:
+        if self.observer is not None and self.observer.started:
+            m = self.observer.report(wall_s)
+            self.metrics.log(json.dumps(m, default=_plain).encode(), log_time=t_ns)
+
+
+def _plain(x):
+    """numpy scalars and arrays, sets, as JSON takes them."""
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    if isinstance(x, (set, frozenset)):
+        return sorted(x)
+    return str(x)
+
+
+def main(conf: zenoh.Config, ns: str, host: str, port: int, scenario: Scenario | None = None,
+         ready: threading.Event | None = None) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    context = foxglove.Context()
+    try:
+        server = foxglove.start_server(name=f"mavswarm {ns}", host=host, port=port, context=context,
+                                       message_backlog_size=BACKLOG)
+    except Exception as exc:  # (foxglove-sdk raises its own error types: a port in use, an address not here)
+        say(f"mavswarm view: error: cannot serve on {host}:{port}: {exc}")
+        return 2
+    view = LiveView(ns, context, scenario)
+    t0 = time.monotonic()
+    try:
+        with zenoh.open(conf) as session, observing(session, ns, "viewer", ring(1 << 14), ring(4096)) as (sub, live):
+            say(f"mavswarm view ready: ws://{host}:{server.port} (namespace {ns}); open it in Foxglove")
+            if ready is not None:
+                ready.set()
+            next_metrics = 0.0
+            while not stop.is_set():
+                got = False
+                for s in drain(live):
+                    got = True
+                    view.token(str(s.key_expr), s.kind == zenoh.SampleKind.PUT, time.time_ns())
+                for s in drain(sub, 4096):
+                    got = True
+                    view.sample(str(s.key_expr), s.payload.to_bytes(), codec.schema_of(s.encoding), time.time_ns())
+                now = time.monotonic()
+                if now >= next_metrics:
+                    view.publish_metrics(now - t0, time.time_ns())
+                    next_metrics = now + METRICS_S
+                if not got:
+                    time.sleep(IDLE_S)
+    finally:
+        server.stop()
+    say(f"mavswarm view: {view.forwarded} messages forwarded on {len(view.channels)} channels"
+        + (f"; {view.malformed} malformed statuses dropped" if view.malformed else ""))
+    return 0

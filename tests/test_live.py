@@ -1,0 +1,120 @@
+"""The live view against a client nobody here wrote: `mavswarm run --live PORT` serves the run on a Foxglove
+WebSocket server, and the Foxglove WebSocket protocol's own client library (npm ``@foxglove/ws-protocol``,
+in tests/js, decoding with protobufjs as the Foxglove app does) subscribes to every channel advertised during
+the flight and decodes the messages with the schemas the server advertised: the scene, the frames, each
+agent's tracks and status, the world's events and clock, the metrics as they are computed.
+
+Skipped, with the reason, where node or the client library is not installed (`npm ci` in tests/js)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import MAVSWARM, ROOT, free_port, leftover
+
+JS = ROOT / "tests" / "js"
+
+
+def _why_not() -> str | None:
+    if shutil.which("node") is None:
+        return "node is not installed"
+    if not (JS / "node_modules" / "@foxglove" / "ws-protocol").is_dir():
+        return "the Foxglove client library is not installed (cd tests/js && npm ci)"
+    return None
+
+
+def _wait_listening(port: int, proc: subprocess.Popen, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        if proc.poll() is not None:
+            raise AssertionError(f"the run exited {proc.returncode} before its live view listened: {proc.stderr.read()[-3000:]}")
+        time.sleep(0.05)
+    raise AssertionError(f"nothing listened on {port} within {timeout} s")
+
+
+def test_a_foxglove_client_decodes_the_live_run(tmp_path, namespace, procs):
+    why = _why_not()
+    if why:
+        pytest.skip(why)
+    port = free_port()
+    run = procs.start(["run", "--scenario", "exp4", "--agents", "3", "--duration", "30", "--mode", "realtime", "--live", str(port),
+                       "--namespace", namespace, "--out", str(tmp_path / "run"), "--quiet"], stdout=subprocess.DEVNULL, text=True)
+    _wait_listening(port, run, 120.0)
+    r = subprocess.run(["node", str(JS / "client.js"), f"ws://127.0.0.1:{port}", "6"], cwd=JS, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    seen = json.loads(r.stdout.strip().splitlines()[-1])
+    procs.stop_all()
+    assert not seen["errors"], seen["errors"][:5]
+    schemas = {c["topic"]: c["schemaName"] for c in seen["advertised"]}
+    ns = namespace
+    want = {f"{ns}/world/scene": "foxglove.SceneUpdate", f"{ns}/world/tf": "foxglove.FrameTransforms",
+            f"{ns}/world/clock": "mavswarm.v1.Clock", f"{ns}/agent/0/status": "mavswarm.v1.AgentStatus",
+            f"{ns}/agent/0/sensors": "mavswarm.v1.SensorFrame", f"{ns}/agent/0/setpoint": "mavswarm.v1.Setpoint"}
+    for topic, schema in want.items():
+        assert schemas.get(topic) == schema, (topic, schemas.get(topic), sorted(schemas))
+    got = seen["decoded"]
+    for topic in want:
+        assert got.get(topic, {}).get("count", 0) > 0, (topic, {k: v["count"] for k, v in got.items()})
+    scene = got[f"{ns}/world/scene"]["first"]
+    assert len([e for e in scene["entities"] if e.get("spheres")]) >= 3  # the three MAVs drawn
+    tracks = f"{ns}/live/agent/0/tracks"  # agent 0's tracks, in its own frame, which /tf places in the world
+    assert schemas.get(tracks) == "foxglove.SceneUpdate" and got[tracks]["count"] > 0, sorted(schemas)
+    # (protobufjs names the fields as the descriptor does: frame_id, not frameId)
+    assert any(e["frame_id"] == "mav0/local" for e in got[tracks]["first"]["entities"])
+    frames = {t["child_frame_id"] for t in got[f"{ns}/world/tf"]["first"]["transforms"]}
+    assert {"mav0", "mav0/local"} <= frames, sorted(frames)
+    metrics = got.get(f"{ns}/live/metrics", {})
+    assert metrics.get("count", 0) > 0 and "collisions" in metrics["first"], metrics
+    assert any(t.startswith(f"{ns}/alive/") and schemas[t] == "mavswarm.Liveliness" for t in schemas)
+    assert leftover(namespace) == []
+
+
+def test_view_names_a_port_it_cannot_serve_on(tmp_path, namespace):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = subprocess.run(MAVSWARM + ["view", "--port", str(port), "--namespace", namespace, "--connect", f"tcp/127.0.0.1:{free_port()}"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and f"cannot serve on 127.0.0.1:{port}" in r.stderr, r.stderr[-2000:]
+    assert Path(tmp_path).exists()
+
+
+def test_the_view_draws_each_agents_tracks_in_its_own_frame_and_counts_a_malformed_status(namespace, monkeypatch):
+    """LiveView alone (no server, no Zenoh): a status becomes the agent's tracks as spheres in mav<i>/local,
+    every key a channel with its schema, a status that does not parse is counted, not drawn."""
+    import foxglove
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    from mavswarm.recorder.live import LiveView
+    from mavswarm.wire import pb
+
+    ctx = foxglove.Context()
+    got: list[tuple[str, bytes]] = []  # what the channels were given to log, in order
+    view = LiveView(namespace, ctx)
+    st = pb.AgentStatus(agent_id=2, tick=7)
+    st.header.stamp_ns = 7_000_000
+    for x in (1.0, -0.5):
+        t = st.tracks.add(id=1)
+        t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z = x, 0.25, 0.0
+    monkeypatch.setattr(foxglove.Channel, "log", lambda self, msg, **kw: got.append((self.topic(), msg)))
+    view.sample(f"{namespace}/agent/2/status", st.SerializeToString(), "mavswarm.v1.AgentStatus", 1)
+    view.sample(f"{namespace}/agent/2/status", b"\xff\xff\xff", "mavswarm.v1.AgentStatus", 2)
+    assert [topic for topic, _ in got] == [f"{namespace}/agent/2/status", f"{namespace}/live/agent/2/tracks",
+                                            f"{namespace}/agent/2/status"]
+    scene = SceneUpdate.FromString(got[1][1])
+    (e,) = scene.entities
+    assert e.frame_id == "mav2/local" and [round(s.pose.position.x, 3) for s in e.spheres] == [1.0, -0.5]
+    assert view.malformed == 1 and view.forwarded == 2
+    assert view.channels[f"{namespace}/agent/2/status"].schema_name() == "mavswarm.v1.AgentStatus"
