@@ -208,6 +208,11 @@ def summary_table(metrics: dict) -> str:
     return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
 
 
+def default_out(name: str) -> Path:
+    """Where a run of scenario ``name`` goes unless told: runs/<name>-<UTC time>."""
+    return Path("runs") / f"{name}-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}"
+
+
 def main(args, entry: str) -> int:
     """``mavswarm run``; ``entry`` ("module:function") is the CLI's main, which forked agents run."""
     settings = [parse_setting(t) for t in getattr(args, "set", None) or []]
@@ -235,8 +240,7 @@ def main(args, entry: str) -> int:
         if args.listen:
             check_endpoint_free(args.listen)
         listen = args.listen or f"tcp/127.0.0.1:{free_port()}"
-        stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-        out: Path = args.out or Path("runs") / f"{sc.name}-{stamp}"
+        out: Path = args.out or default_out(sc.name)
         logs = out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         (out / "scenario.toml").write_text(sc.source)

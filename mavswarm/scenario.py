@@ -151,6 +151,18 @@ class Scenario:
             radius=np.array([o.radius for o in self.obstacles], float),
         )
 
+    def changed(self, settings: dict[str, Any]) -> Scenario:
+        """This scenario with ``{"section.field": value}`` set, validated as a scenario file is (a wrong name
+        or value raises ScenarioError naming the field and what it allows), e.g.
+        ``load("exp4").changed({"swarm.agents": 5, "rules.Lr": 2.5})``."""
+        parsed = []
+        for name, v in settings.items():
+            section, dot, fld = name.partition(".")
+            if not (dot and section and fld):
+                raise ScenarioError(f"{name!r}: give a setting as 'section.field', e.g. 'rules.Lr'")
+            parsed.append((section, fld, v))
+        return with_settings(self, parsed, "changed()")
+
     def with_overrides(self, *, agents: int | None = None, duration_s: float | None = None, seed: int | None = None,
                        sensors: str | None = None) -> Scenario:
         run, swarm, sens = self.run, self.swarm, self.sensors

@@ -7,6 +7,7 @@ decoded with the schemas embedded in the file, so the numbers are what any MCAP 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 from mavswarm.recorder.mcap_writer import CUT_METADATA, cut_of
@@ -20,9 +21,11 @@ class AnalyzeError(Exception):
     """A file that is not a complete mavswarm recording."""
 
 
-def observe(paths: list[Path]) -> tuple[RunObserver, float | None, dict | None]:
+def observe(paths: list[Path], on_status: Callable[[object], None] | None = None,
+            ) -> tuple[RunObserver, float | None, dict | None]:
     """The run's observer fed with every recorded message, the recorded wall time of the run, and where and
-    why the recording was cut short (None for a whole one)."""
+    why the recording was cut short (None for a whole one). ``on_status`` is given every agent status the
+    observer decoded."""
     try:
         rec = Recording.open(paths)
         name = ", ".join(map(str, paths))
@@ -32,7 +35,7 @@ def observe(paths: list[Path]) -> tuple[RunObserver, float | None, dict | None]:
         run = rec.metadata["mavswarm.run"]
         sc = sc.with_overrides(agents=int(run.get("agents", sc.swarm.agents)), seed=int(run.get("seed", sc.run.seed)),
                                duration_s=float(run.get("duration_s", sc.run.duration_s)), sensors=run.get("sensors"))
-        obs = RunObserver(sc, run.get("namespace", "mavswarm"), types=rec.schemas)
+        obs = RunObserver(sc, run.get("namespace", "mavswarm"), types=rec.schemas, on_status=on_status)
         t_start = t_end = None
         for schema, channel, message in rec.messages():
             was_started, was_finished = obs.started, obs.finished

@@ -58,6 +58,7 @@ class RunObserver:
     vehicles: dict[int, object] = field(default_factory=dict)  # newest VehicleStatus of each vehicle bridge
     vehicle_phase: dict[int, str] = field(default_factory=dict)  # each bridge's last phase before "stopped"
     vehicles_flew: set = field(default_factory=set)  # bridges that handed their vehicle to the agent at some time
+    on_status: Callable[[object], None] | None = None  # called with each decoded AgentStatus (recorder.flight keeps its tracks)
 
     def __post_init__(self) -> None:
         self.metrics = accumulator_for(self.scenario)
@@ -86,6 +87,8 @@ class RunObserver:
                 if not np.isfinite(rel).all():
                     raise codec.Malformed("status track with a non-finite position")
                 self.metrics.add_status(st.agent_id, st.header.stamp_ns, rel)
+                if self.on_status is not None:
+                    self.on_status(st)
                 self.step_us.append(st.step_time_us)
                 self.agent_malformed[st.agent_id] = st.rx_malformed
                 self.agent_bad_images[st.agent_id] = st.rx_bad_images

@@ -1,5 +1,6 @@
-"""The docs stay true: every shell block marked runnable (a fence opened with ``sh runnable``) in the README
-and docs/ runs as a user would type it, in a fresh folder, and succeeds; the README fits on a page; every
+"""The docs stay true: every block marked runnable (a fence opened with ``sh runnable`` or ``python runnable``)
+in the README and docs/ runs as a user would type it — a shell script with the venv's ``mavswarm`` on the
+PATH, a Python script with the venv's Python — in a fresh folder, and succeeds; the README fits on a page; every
 page of docs/ starts with the command a user types; every relative link resolves; the README's CLI table
 names every verb the CLI has."""
 
@@ -25,20 +26,21 @@ def _blocks(page: Path):
         yield m.group(1), m.group(2).split(), m.group(3)
 
 
-RUNNABLE = [(page, script) for page in PAGES for lang, tags, script in _blocks(page) if "runnable" in tags]
+RUNNABLE = [(page, lang, script) for page in PAGES for lang, tags, script in _blocks(page) if "runnable" in tags]
 
 
-def test_there_are_runnable_blocks_and_they_are_shell():
-    assert len(RUNNABLE) >= 5
+def test_there_are_runnable_blocks_and_they_are_shell_or_python():
+    assert len(RUNNABLE) >= 6
     for page in PAGES:
         for lang, tags, _ in _blocks(page):
-            assert "runnable" not in tags or lang == "sh", (page.name, lang)
+            assert "runnable" not in tags or lang in ("sh", "python"), (page.name, lang)
 
 
-@pytest.mark.parametrize("page, script", RUNNABLE, ids=[f"{p.stem}-{i}" for i, (p, _) in enumerate(RUNNABLE)])
-def test_a_runnable_block_runs_as_typed(page, script, tmp_path):
+@pytest.mark.parametrize("page, lang, script", RUNNABLE, ids=[f"{p.stem}-{i}" for i, (p, _, _) in enumerate(RUNNABLE)])
+def test_a_runnable_block_runs_as_typed(page, lang, script, tmp_path):
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
-    r = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
+    cmd = ["bash", "-euo", "pipefail", "-c", script] if lang == "sh" else [sys.executable, "-c", script]
+    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=600, stdin=subprocess.DEVNULL)
     assert r.returncode == 0, f"{page.name}:\n{script}\nexit {r.returncode}\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     assert leftover(str(tmp_path)) == []

@@ -6,7 +6,8 @@ user-wide locator, ``$HOME/.cache/numba``; the rendered systemd units give each 
 own, ``CacheDirectory=``), and a second start loads them instead of compiling again.
 
 The new environments take the dependencies from this one (a ``.pth`` line; nothing is downloaded) and
-mavswarm itself from the wheel or the sdist alone. Start-up times are printed (``-s``), not asserted."""
+mavswarm itself from the wheel or the sdist alone. The wheel's install, read-only, flies exp4 from a folder
+outside the checkout. Start-up times are printed (``-s``), not asserted."""
 
 from __future__ import annotations
 
@@ -111,5 +112,14 @@ def test_the_wheel_installs_and_caches_its_kernels_per_user_on_a_read_only_site_
     warm = start()
     again = {p: p.stat().st_mtime_ns for p in cache.rglob("*.nb[ic]")}
     assert again == stamps, "the second start wrote its cache again: it compiled instead of loading"
+    # and it flies: exp4 from a folder outside the checkout, every process reading the read-only install
+    fly = f'mount --bind "{site}" "{site}" && mount -o remount,bind,ro "{site}" "{site}" && exec "{py.parent / "mavswarm"}" "$@"'
+    r = subprocess.run(["unshare", "--mount", "sh", "-c", fly, "sh", "run", "--scenario", "exp4", "--agents", "3",
+                        "--duration", "3", "--out", "flight", "--quiet"],
+                       cwd=tmp_path / "elsewhere", env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    assert (tmp_path / "elsewhere" / "flight" / "run.mcap").stat().st_size > 10_000
+    after = {p: p.stat().st_mtime_ns for p in cache.rglob("*.nb[ic]")}
+    assert {p.name for p in after if after[p] != stamps.get(p)} == set()  # the agents loaded the cache too
     print(f"\nan agent's start-up work (imports + every compiled kernel) from a read-only site-packages: "
           f"cold {cold:.1f} s (compiles into {cache}), warm {warm:.1f} s (loads it); {len(index)} kernels cached")

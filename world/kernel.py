@@ -240,3 +240,6 @@ def warm_up() -> None:
             Physics.of(vp, app, G, 0.002), 1)
     occluded(np.zeros((1, 1, 3)), np.zeros((1, 1)), np.zeros((1, 1), np.bool_), 0.1, np.zeros((1, 1), np.bool_))
     in_view(np.zeros((1, 3)), np.eye(3)[None].copy(), 1.0)
+    from mavswarm.perception import noise
+
+    noise.range_sigma(np.zeros(1), 0.0)  # the world's sensor draws its noise for an array of ranges (world.sensors)
