@@ -42,6 +42,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=5)
     a = ap.parse_args()
+    a.a, a.b = (str(Path(p).absolute()) for p in (a.a, a.b))  # the runs start in a folder of their own
     print(f"# lockstep {a.scenario}, {a.duration:g} s sim, A = {a.a}, B = {a.b}, interleaved x {a.repeat}, {cpu_model()}")
     rtf: dict[str, list[float]] = {"A": [], "B": []}
     cpu: dict[str, list[float]] = {"A": [], "B": []}

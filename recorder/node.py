@@ -39,13 +39,20 @@ WRITER_ROUND_S = 0.05  # [s] the writer takes what queued up this often: one wak
 WAKE_BYTES = 4 << 20  # ... or as soon as this much is waiting
 
 
+# A skipped number is remembered until the key is this far past it: a sample that late (another route, a
+# re-delivery) still takes its gap back; one later still is counted as a duplicate and its gap stays. With
+# REORDER_WINDOW (4096) holes per key, a 30-minute realtime sim1 whose router dropped sensor frames on their
+# way to the recorder held ~9 MB of them (+12 % RSS); 256 per key is at most ~20 kB.
+LATE_WINDOW = 256
+
+
 @dataclass
 class Ledger:
     """Per key, since the writer last looked: samples the queue dropped and sequence numbers never seen."""
 
     lock: threading.Lock = field(default_factory=threading.Lock)
     last_seq: dict[str, int] = field(default_factory=dict)  # the newest sequence number per key
-    holes: dict[str, set[int]] = field(default_factory=dict)  # numbers skipped, within REORDER_WINDOW of the newest
+    holes: dict[str, set[int]] = field(default_factory=dict)  # numbers skipped, within LATE_WINDOW of the newest
     pending: dict[str, list[int]] = field(default_factory=dict)  # key -> [dropped, gaps, duplicates]
 
     def see(self, key: str, seq: int | None) -> None:
@@ -63,10 +70,10 @@ class Ledger:
                 last = None
             gaps = missing(last, seq)
             if gaps:
-                holes.update(range(max(last + 1, seq - REORDER_WINDOW), seq))
+                holes.update(range(max(last + 1, seq - LATE_WINDOW), seq))
             self.last_seq[key] = seq
-            if len(holes) > REORDER_WINDOW:
-                holes.difference_update([h for h in holes if h <= seq - REORDER_WINDOW])
+            if len(holes) > LATE_WINDOW:
+                holes.difference_update([h for h in holes if h <= seq - LATE_WINDOW])
         elif seq in holes:
             holes.discard(seq)
             gaps = -1

@@ -73,7 +73,9 @@ def test_render_writes_configs_zenoh_accepts_with_mutual_tls_and_links(rendered)
     hosts = out / "hosts"
     assert sorted(p.name for p in hosts.iterdir()) == ["ground", "mav-a", "mav-b"]
     for h in ("ground", "mav-a", "mav-b"):
-        zenoh.Config.from_file(str(hosts / h / "router.json5"))  # Zenoh's own parser and validation
+        routed = zenoh.Config.from_file(str(hosts / h / "router.json5"))  # Zenoh's own parser and validation
+        # the router's links hold a tick's burst of express frames (wire.zconf.ROUTER_REAL_TIME_QUEUE)
+        assert json.loads(routed.get_json("transport/link/tx/queue/size/real_time")) == 16
         for f in (hosts / h / "zenoh").iterdir():
             conf = zenoh.Config.from_file(str(f))
             # shared memory off, as in every config mavswarm makes (wire.zconf.SHARED_MEMORY)
@@ -295,6 +297,8 @@ def test_made_configs_turn_zenoh_shared_memory_off_and_a_file_decides_for_itself
     for mode in ("client", "router"):
         conf = zconf.make_config(mode, ["tcp/127.0.0.1:7447"])
         assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+        queue = json.loads(conf.get_json("transport/link/tx/queue/size/real_time"))
+        assert queue == (zconf.ROUTER_REAL_TIME_QUEUE if mode == "router" else 2)  # a router's links only
     own = tmp_path / "own.json5"
     own.write_text('{ mode: "client", transport: { shared_memory: { enabled: true } } }')
     conf = zconf.make_config("client", None, None, own)

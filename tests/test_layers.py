@@ -3,12 +3,16 @@ runs downhill through the layers, no role imports another, and no modules import
 Every folder installs under the one namespace (wire/ as mavswarm.wire, agent/ as mavswarm.agent, ...), and
 nothing imports it by its bare folder name.
 
-    cli         mavswarm/cli.py, mavswarm/__main__.py                      imported by nothing of ours
+    cli         mavswarm/cli.py, mavswarm/__main__.py, mavswarm/api.py     imported by nothing of ours (but the facade)
     deploy      deploy/                                                    launching, hosts, in-process harness
     roles       world/  agent/  vehicle/  recorder/                        side by side, none imports another
     perception  perception/                                                detector, circle pose, images
     config      mavswarm/scenario.py, params.py, camera.py, env.py, ...   what every process reads
     wire        wire/                                                      messages, keys, MAVLink, frames, Foxglove
+
+The one exception, the facade: ``mavswarm/__init__.py`` hands out the Python API's names (``mavswarm.run``)
+by loading ``mavswarm.api`` on first use (PEP 562's module ``__getattr__``), an import inside a function that
+nothing below the API ever runs. It is allowed as that import only, and held to being lazy.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ from tests.conftest import ROOT
 # and, on top, the CLI.
 PACKAGES = ("wire", "mavswarm", "perception", "agent", "world", "vehicle", "recorder", "deploy")
 ROLES = ("agent", "world", "vehicle", "recorder")
-CLI = {"mavswarm.cli", "mavswarm.__main__"}
+CLI = {"mavswarm.cli", "mavswarm.__main__", "mavswarm.api"}
+FACADE = ("mavswarm", "mavswarm.api")  # (importer, imported): the package's lazy re-export of the API
 
 
 def package(module: str) -> str:
@@ -52,11 +57,17 @@ def modules() -> dict[str, Path]:
     return out
 
 
-def imports(path: Path) -> list[tuple[str, int]]:
-    """Every module of ours that ``path`` imports, with the line (``from pkg import mod`` names the module)."""
+def imports(path: Path, *, top_level_only: bool = False) -> list[tuple[str, int]]:
+    """Every module of ours that ``path`` imports, with the line (``from pkg import mod`` names the module);
+    ``top_level_only``: those outside any function."""
     mods = modules()
     out = []
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    tree = ast.parse(path.read_text(), str(path))
+    nodes = ast.walk(tree)
+    if top_level_only:
+        inner = {id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef)) for n in ast.walk(f)}
+        nodes = (n for n in ast.walk(tree) if id(n) not in inner)
+    for node in nodes:
         if isinstance(node, ast.Import):
             out += [(a.name, node.lineno) for a in node.names if a.name.split(".")[0] in PACKAGES]
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.split(".")[0] in PACKAGES:
@@ -72,9 +83,17 @@ def graph() -> dict[str, set[str]]:
         for target, _ in imports(path):
             while target not in mods and "." in target:  # mavswarm.wire.gen.mavswarm.v1.messages_pb2 -> mavswarm.wire
                 target = target.rsplit(".", 1)[0]
-            if target in mods and target != m:
+            if target in mods and target != m and (m, target) != FACADE:
                 g[m].add(target)
     return g
+
+
+def test_the_facade_loads_the_api_lazily_and_is_the_only_exception():
+    """``mavswarm/__init__.py`` imports the API inside its ``__getattr__`` only: importing any layer of the
+    package (which runs ``mavswarm/__init__``) never loads the launcher."""
+    init = modules()["mavswarm"]
+    assert "mavswarm.api" in [t for t, _ in imports(init)]
+    assert "mavswarm.api" not in [t for t, _ in imports(init, top_level_only=True)]
 
 
 def test_every_module_of_ours_has_a_layer():
@@ -85,6 +104,8 @@ def test_imports_run_only_downhill_and_no_role_imports_another():
     bad = []
     for m, path in modules().items():
         for target, line in imports(path):
+            if (m, target) == FACADE:
+                continue  # held to being lazy by its own test
             if layer(target) < 0:
                 bad.append(f"{path.relative_to(ROOT)}:{line} imports {target}, outside the mavswarm namespace")
             elif layer(target) > layer(m):

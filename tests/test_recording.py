@@ -461,6 +461,23 @@ def test_the_ledger_tells_gaps_late_samples_duplicates_and_restarts_apart():
     assert led.take() == {} and led.last_seq["k"] == 3
 
 
+def test_the_ledger_remembers_a_bounded_number_of_holes_however_long_a_key_keeps_losing():
+    """A key that loses every other sample for a long flight (a router dropping sensor frames on the way to
+    the recorder): every gap is counted, the numbers kept to take a late sample back stay within LATE_WINDOW
+    of the newest (they grew to 4096 per key: +12 % of the recorder's RSS in 30 minutes), and a sample within
+    the window still takes its gap back."""
+    from mavswarm.recorder.node import LATE_WINDOW, Ledger
+
+    led = Ledger()
+    for seq in range(1, 200_001, 2):
+        led.see("k", seq)
+    assert led.take() == {"k": [0, 99_999, 0]}
+    assert len(led.holes["k"]) <= 2 * LATE_WINDOW
+    assert min(led.holes["k"]) > 199_999 - 2 * LATE_WINDOW
+    led.see("k", 199_998 - 2 * (LATE_WINDOW // 4))  # late, within the window: not lost after all
+    assert led.take() == {"k": [0, -1, 0]}
+
+
 def _chunks(writer, ids: list[int], chunks: int, each: int = 2, t: int = 0) -> int:
     """``chunks`` chunks of the channels ``ids``, ``each`` messages per channel per chunk (a chunk per flush,
     as the recorder makes them); the last log time."""

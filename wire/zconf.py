@@ -25,6 +25,16 @@ SHARED_MEMORY = False
 # expired only behind the blocked read: the world waited more than the 3 s cut of tests/test_netns.py for the
 # host that was gone (1.5 s with two threads). A fault that must be seen in time beats 6 % of CPU.
 
+# A router's links queue this many batches of real-time priority (Zenoh's default: 2). Sensor frames and
+# setpoints go out express (a batch each), so on the link to the recorder, which carries every key, a tick's
+# burst of 27 sensor frames overran two batches whenever the router's sending task was a moment late, and
+# DROP congestion control dropped them after 1 ms: a 3-minute realtime sim1 recording missed 4 430 sensor
+# # frames (up to 11 % of one agent's in 30 minutes), 472 with 16, the router's RSS the same
+# (bench/long_flight.py, AMD EPYC, 2026-12-22). 16 is Zenoh 1.10's most (RBLEN): with 17 the router panics
+# on its first link. The agents' own links, one frame a tick each, never filled; a slow or dead subscriber
+# still loses its own frames, nobody else's.
+ROUTER_REAL_TIME_QUEUE = 16
+
 
 def add_args(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
     parser.add_argument(
@@ -58,6 +68,8 @@ def make_config(
     conf.insert_json5("scouting/multicast/enabled", "false")
     if config_file is None:
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(SHARED_MEMORY))
+        if mode == "router":
+            conf.insert_json5("transport/link/tx/queue/size/real_time", str(ROUTER_REAL_TIME_QUEUE))
     if mode == "client" and not connect and not (config_file and json.loads(conf.get_json("connect/endpoints"))):
         connect = [DEFAULT_ROUTER]
     if connect:
