@@ -34,6 +34,8 @@ test-slow: $(TEST_STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/lockstep_rtf.py
+	# 200 agents: completes with none lost (one 10 s run, ~2 min on 2 cores)
+	$(BIN)/python bench/lockstep_rtf.py --agents 200 --repeat 1 --duration 10 --floor-agents 0
 	$(BIN)/python bench/vehicle_bridge.py
 	$(BIN)/python bench/security_cost.py
 	$(BIN)/python bench/world_scaling.py

@@ -87,9 +87,12 @@ class LiveView:
             return
         if i is None:
             return
+        ch = self.channel(f"{self.ns}/live/agent/{i}/tracks", SCENE)
+        if not ch.has_sinks():  # nobody subscribed: drawing them was 45 % of the view's CPU (sim1, 27 agents)
+            return
         msg = viz.tracks(st.header.stamp_ns, i, [(t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z) for t in st.tracks],
                          TRACK_DIAMETER)
-        self.channel(f"{self.ns}/live/agent/{i}/tracks", SCENE).log(msg.SerializeToString(), log_time=t_ns)
+        ch.log(msg.SerializeToString(), log_time=t_ns)
 
     def token(self, key: str, alive: bool, t_ns: int) -> None:
         from mavswarm.recorder.mcap_writer import LIVELINESS_SCHEMA

@@ -109,6 +109,12 @@ def test_the_view_draws_each_agents_tracks_in_its_own_frame_and_counts_a_malform
         t = st.tracks.add(id=1)
         t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z = x, 0.25, 0.0
     monkeypatch.setattr(foxglove.Channel, "log", lambda self, msg, **kw: got.append((self.topic(), msg)))
+    view.sample(f"{namespace}/agent/2/status", st.SerializeToString(), "mavswarm.v1.AgentStatus", 0)
+    # nobody subscribed to the tracks: the channel is there (advertised), nothing drawn
+    assert [topic for topic, _ in got] == [f"{namespace}/agent/2/status"] and f"{namespace}/live/agent/2/tracks" in view.channels
+    got.clear()
+    view.forwarded = 0
+    monkeypatch.setattr(foxglove.Channel, "has_sinks", lambda self: True)  # a client subscribed
     view.sample(f"{namespace}/agent/2/status", st.SerializeToString(), "mavswarm.v1.AgentStatus", 1)
     view.sample(f"{namespace}/agent/2/status", b"\xff\xff\xff", "mavswarm.v1.AgentStatus", 2)
     assert [topic for topic, _ in got] == [f"{namespace}/agent/2/status", f"{namespace}/live/agent/2/tracks",
