@@ -26,7 +26,9 @@ from mavswarm.camera import CameraModel
 from mavswarm.perception.detector import DetectorParams, PatternDetector
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("MAVSWARM_WHYCON_REAL", ROOT.parent / "shared" / "data" / "whycon-real"))
+# beside the checkout, or where this workplace keeps them (a CI clone elsewhere still finds them)
+_CANDIDATES = [ROOT.parent / "shared" / "data" / "whycon-real", Path("/work/shared/data/whycon-real")]
+DATA = Path(os.environ.get("MAVSWARM_WHYCON_REAL") or next((p for p in _CANDIDATES if p.is_dir()), _CANDIDATES[0]))
 
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"no real photographs at {DATA} (set MAVSWARM_WHYCON_REAL)")
 

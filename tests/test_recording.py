@@ -413,7 +413,8 @@ def test_foxglove_layout_matches_what_a_recording_holds(exp4_run):
     for t, _, _, d in msgs:
         if t == f"{ns}/world/tf":
             frames |= {tr.child_frame_id for tr in d.transforms}
-    assert frames == {"world", "mav0", "mav1", "mav2"}
+    # each MAV's body and its local frame (the agent's own, where the live view draws its tracks)
+    assert frames == {"world", "mav0", "mav1", "mav2", "mav0/local", "mav1/local", "mav2/local"}
     scenes = [d for t, _, _, d in msgs if t == f"{ns}/world/scene"]
     last = scenes[-1]
     assert {e.frame_id for e in last.entities} == {"world"}
