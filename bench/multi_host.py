@@ -31,8 +31,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from lockstep_rtf import cpu_model  # noqa: E402 - found through the sys.path entry above
 
 from mavswarm.wire import pb  # noqa: E402
-from tests.conftest import run_cli  # noqa: E402
-from tests.test_netns import Hosts, Net, analyze, operator_session, sim_time  # noqa: E402
+from tests.test_netns import Hosts, Net, analyze, inventory, operator_session, sim_time  # noqa: E402
 
 HZ = os.sysconf("SC_CLK_TCK")
 # CPU per simulated second measured on one host (docs/results.md, "Where the time goes"): per agent process, and per
@@ -80,34 +79,7 @@ def main() -> None:
         scenario = tmp / "scenario.toml"  # the built-in one, flown for --duration
         text = (ROOT / "mavswarm" / "scenarios" / f"{a.scenario}.toml").read_text()
         scenario.write_text(re.sub(r"(?m)^duration_s = .*$", f"duration_s = {a.duration}", text, count=1))
-        inv = tmp / "swarm.toml"
-        inv.write_text(f"""version = 1
-namespace = "{ns}"
-scenario = "{scenario}"
-agents = {a.agents}
-mode = "realtime"
-port = 7447
-
-[[host]]
-name = "ground"
-address = "{net.address(1)}"
-world = true
-recorder = true
-
-[[host]]
-name = "mav-a"
-address = "{net.address(2)}"
-agents = {list(range(half))}
-
-[[host]]
-name = "mav-b"
-address = "{net.address(3)}"
-agents = {list(range(half, a.agents))}
-""")
-        out = tmp / "deploy"
-        r = run_cli("deploy", "render", str(inv), "--out", str(out))
-        if r.returncode:
-            raise SystemExit(r.stderr)
+        inv, out = inventory(tmp, net, ns, "realtime", 7447, scenario=str(scenario), agents=a.agents)
         runs = tmp / "runs"
         for k, name in enumerate(("ground", "mav-a", "mav-b"), 1):
             hosts.start(net, k, name, inv, out, runs)

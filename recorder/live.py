@@ -28,7 +28,7 @@ import foxglove
 import zenoh
 
 from mavswarm.console import say
-from mavswarm.recorder.mcap_writer import message_encoding, schema_data
+from mavswarm.recorder.mcap_writer import LIVELINESS_SCHEMA, message_encoding, schema_data
 from mavswarm.scenario import Scenario
 from mavswarm.wire import codec, keys, pb, viz
 from mavswarm.wire.channel import drain, observing, ring
@@ -95,8 +95,6 @@ class LiveView:
         ch.log(msg.SerializeToString(), log_time=t_ns)
 
     def token(self, key: str, alive: bool, t_ns: int) -> None:
-        from mavswarm.recorder.mcap_writer import LIVELINESS_SCHEMA
-
         self.channel(key, LIVELINESS_SCHEMA).log(ALIVE[0] if alive else ALIVE[1], log_time=t_ns)
 
     def publish_metrics(self, wall_s: float, t_ns: int) -> None:

@@ -194,12 +194,17 @@ def hosts():
     h.group.stop_all(grace_s=20.0)
 
 
-def inventory(tmp_path: Path, net: Net, ns: str, mode: str, port: int, extra: str = "") -> tuple[Path, Path]:
+def inventory(tmp_path: Path, net: Net, ns: str, mode: str, port: int, extra: str = "", *, scenario: str = "exp4",
+              agents: int = 10) -> tuple[Path, Path]:
+    """A rendered three-host inventory: the ground host (world, recorder) and two MAV hosts with half the
+    ``agents`` each (bench/multi_host.py flies it too)."""
     inv = tmp_path / "swarm.toml"
+    count = "" if agents == 10 else f"agents = {agents}\n"  # exp4's own 10 unless told
+    half = agents // 2
     inv.write_text(f"""version = 1
 namespace = "{ns}"
-scenario = "exp4"
-mode = "{mode}"
+scenario = "{scenario}"
+{count}mode = "{mode}"
 port = {port}
 {extra}
 
@@ -212,12 +217,12 @@ recorder = true
 [[host]]
 name = "mav-a"
 address = "{net.address(2)}"
-agents = [0, 1, 2, 3, 4]
+agents = {list(range(half))}
 
 [[host]]
 name = "mav-b"
 address = "{net.address(3)}"
-agents = [5, 6, 7, 8, 9]
+agents = {list(range(half, agents))}
 """)
     out = tmp_path / "deploy"
     r = run_cli("deploy", "render", str(inv), "--out", str(out))
