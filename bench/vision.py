@@ -29,9 +29,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
 
+from mavswarm.perception import images  # noqa: E402
 from mavswarm.perception.detector import DetectorParams, PatternDetector  # noqa: E402
 from mavswarm.scenario import load, with_settings  # noqa: E402
-from mavswarm.wire import images  # noqa: E402
 from mavswarm.world.render import CameraRenderer, Look, Panels  # noqa: E402
 from mavswarm.world.sim import WorldSim  # noqa: E402
 

@@ -285,7 +285,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
             facts = {"scenario": sc.name, "seed": sc.run.seed, "agents": n, "mode": args.mode, "vehicles": args.vehicles,
                      "sensors": sc.sensors.mode,
                      "duration_s": sc.run.duration_s, "mavswarm_version": __version__, "host": socket.gethostname()}
-            rec_cmd = _python_cmd() + ["record", "--out", str(out / "run.mcap"), "--attach", str(out / "scenario.toml")]
+            rec_cmd = _python_cmd() + ["record", "--out", str(out / "run.mcap"), "--attach", str(out / "scenario.toml"),
+                                       "--camera-every", str(sc.record.camera_every)]
             rec_cmd += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
             group.start("recorder", rec_cmd + common("recorder"), logs / "recorder.log")
             awaited += ["--await", "recorder"]

@@ -251,6 +251,9 @@ def build_parser() -> Parser:
                         help="start a new file <stem>_<k>.mcap after this many MB")
     record.add_argument("--split-duration", type=positive_float, default=None, metavar="S",
                         help="start a new file <stem>_<k>.mcap after this many seconds")
+    record.add_argument("--camera-every", type=nonnegative_int, default=1, metavar="N",
+                        help="image mode's camera images: record one in N of each camera's (1, the default: all; "
+                             "0: none); everything else is always recorded in full")
     record.add_argument("--queue-mb", type=positive_float, default=256.0, metavar="MB",
                         help="the writer's queue; what does not fit is dropped and counted (default 256)")
     record.add_argument("--min-free-mb", type=nonnegative_float, default=64.0, metavar="MB",
@@ -500,7 +503,7 @@ def _record(args: argparse.Namespace) -> int:
     return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
                      split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
                      split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)),
-                     min_free_bytes=int(args.min_free_mb * (1 << 20)))
+                     min_free_bytes=int(args.min_free_mb * (1 << 20)), camera_every=args.camera_every)
 
 
 def _view(args: argparse.Namespace) -> int:

@@ -87,6 +87,16 @@ class MavlinkConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    """What ``mavswarm run`` records of image mode's cameras (everything else is always recorded in full)."""
+
+    # one image in this many of each camera's (by its sequence number; 1: every image, 0: none). Every
+    # image of sim1 is 5.7 GB a simulated minute; one in 10 is a view at 3 Hz for Foxglove and the report.
+    # `mavswarm replay` of a recording into a fresh agent reproduces its setpoints only with 1.
+    camera_every: int = spec(10, ge=0)
+
+
+@dataclass(frozen=True)
 class Scenario:
     version: int
     name: str
@@ -102,6 +112,7 @@ class Scenario:
     tracker: TrackerParams = field(default_factory=TrackerParams)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
     source: str = ""  # the TOML text it was read from
     sensors_given: frozenset[str] = frozenset()  # the [sensors] fields the file set (the rest are defaults)
 
@@ -206,7 +217,7 @@ def _image_rig(sc: Scenario) -> Scenario:
 _SECTIONS: dict[str, type] = {
     "run": RunConfig, "swarm": SwarmConfig, "target": TargetConfig, "rules": RuleParams,
     "sensors": SensorParams, "vehicle": VehicleParams, "autopilot": AutopilotParams,
-    "tracker": TrackerParams, "metrics": MetricsConfig, "mavlink": MavlinkConfig,
+    "tracker": TrackerParams, "metrics": MetricsConfig, "mavlink": MavlinkConfig, "record": RecordConfig,
 }
 _TOP = {"version", "name", "description", "obstacles", *_SECTIONS}
 

@@ -43,6 +43,12 @@ from mavswarm.perception.circle import circle_pose
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
 STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels
 _THRESHOLDS = (128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208)  # tried in turn while nothing is found
+# ... but not one on a peak of the image's histogram: that many pixels this near it (a flat background and
+# its noise) would be cut into thousands of specks (a 640 x 640 frame segmented at its background's level:
+# 21 515 contours, 37 ms, against 35 and 0.19 ms a few levels away); a pattern's threshold, midway between
+# its black and its white, lies where only edges are
+SEARCH_BAND = 3  # [grey levels] either side of the threshold
+SEARCH_PEAK = 0.25  # the part of the image within the band that makes it a peak
 
 
 @dataclass(frozen=True)
@@ -161,7 +167,7 @@ class PatternDetector:
         self.frames += 1
         if not self.tracks or lost or self.frames % max(p.full_every, 1) == 0:
             self.full_scans += 1
-            thr = self.threshold if found or self.tracks else float(_THRESHOLDS[self._thr_index % len(_THRESHOLDS)])
+            thr = self.threshold if found or self.tracks else self._search_threshold(gray)
             new = [d for d in self._scan(gray, thr, (0, 0, w, h), found) if not _duplicate(d, found)]
             if not new and not found:
                 self._thr_index += 1  # WhyCon: nothing found, try another threshold next time
@@ -171,6 +177,17 @@ class PatternDetector:
             self.threshold = float(np.mean([d.threshold for d in found]))
         self.tracks = [_Track(d.box, d.threshold) for d in found]
         return found
+
+    def _search_threshold(self, gray: np.ndarray) -> float:
+        """While nothing is found (WhyCon: another threshold each frame): the next of the ladder that is not on
+        a peak of ``gray``'s histogram (if all are, the next)."""
+        cum = np.concatenate([[0], np.cumsum(np.bincount(gray[::4, ::4].ravel(), minlength=256))])  # every 16th pixel
+        for _ in range(len(_THRESHOLDS)):
+            t = _THRESHOLDS[self._thr_index % len(_THRESHOLDS)]
+            if cum[min(t + SEARCH_BAND + 1, 256)] - cum[max(t - SEARCH_BAND, 0)] <= SEARCH_PEAK * cum[-1]:
+                break
+            self._thr_index += 1
+        return float(_THRESHOLDS[self._thr_index % len(_THRESHOLDS)])
 
     def detect_still(self, gray: np.ndarray, why: list | None = None) -> list[Detection]:
         """Patterns in one photograph, with nothing known of earlier frames: the whole image is segmented at
@@ -337,7 +354,7 @@ class PatternDetector:
         ct, st = math.cos(theta), math.sin(theta)
         q = outer[::2, 0, :].astype(np.float64) + (off[0], off[1]) - (cx + rx0, cy + ry0)
         rr = np.hypot((q[:, 0] * ct + q[:, 1] * st) / a, (-q[:, 0] * st + q[:, 1] * ct) / b)
-        dev = float(np.abs(rr / np.median(rr) - 1.0).max())
+        dev = float(np.abs(rr / _median(rr) - 1.0).max())
         if dev > max(p.outline_tolerance, 1.6 / b):
             return fail(f"the outline departs {100 * dev:.0f} % from the ellipse")
         # WhyCon: the disc is the ring's inner rim, concentric, so both axes shrink by one ratio
@@ -367,7 +384,7 @@ class PatternDetector:
             dark_rim = int(((roi < 0.5 * (black + paper)) & (rim > 0)).sum())
             if dark_rim > p.margin_dark_fraction * n_rim:
                 return fail(f"no white margin around the ring ({100 * dark_rim / n_rim:.0f} % of it dark)")
-            margin = float(np.median(roi[rim > 0]))
+            margin = _median(roi[rim > 0])
             if margin < paper - p.margin_tolerance * (paper - black):
                 return fail(f"the margin ({margin:.0f}) is not the disc's white ({paper:.0f})")
         cx, cy = cx + rx0, cy + ry0
@@ -484,6 +501,13 @@ def _sum_moments(a: dict, b: dict) -> dict:
     m20, m02, m11 = a["m20"] + b["m20"], a["m02"] + b["m02"], a["m11"] + b["m11"]
     cx, cy = m10 / m00, m01 / m00
     return {"m00": m00, "m10": m10, "m01": m01, "mu20": m20 - cx * m10, "mu02": m02 - cy * m01, "mu11": m11 - cx * m01}
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a small 1-D array, without its overhead (a sort: 3 us against 30 for a few hundred values)."""
+    s = np.sort(x)
+    n = s.size
+    return float(s[n // 2]) if n % 2 else 0.5 * (float(s[n // 2 - 1]) + float(s[n // 2]))
 
 
 def _round(m: dict, tol: float) -> bool:

@@ -224,6 +224,30 @@ def test_tracking_searches_near_the_last_patterns_and_scans_the_image_now_and_th
     assert seen[-1] == 2
 
 
+def test_searching_skips_thresholds_on_the_backgrounds_level():
+    """While nothing is found each frame tries another threshold of the ladder (WhyCon), but none on a peak
+    of the image's histogram: a camera that sees only sky or a wall is not cut into thousands of specks of
+    its own noise. Then a pattern that comes into view is still found."""
+    from mavswarm.perception.detector import _THRESHOLDS, SEARCH_BAND
+
+    r = CameraRenderer(CAM, Look(background=160 / 255, noise_px=2.0), seed=21)
+    rng = np.random.default_rng(22)
+    det = PatternDetector(CAM, PARAMS)
+    tried = []
+    scan = det._scan
+    det._scan = lambda gray, thr, *a, **k: (tried.append(thr), scan(gray, thr, *a, **k))[1]
+    empty = r.render(np.eye(3), np.zeros(3), [], rng=rng)
+    level = float(np.median(empty))
+    for _ in range(2 * len(_THRESHOLDS)):
+        assert det.detect(empty) == []
+    assert len(tried) == 2 * len(_THRESHOLDS)
+    assert 160 in _THRESHOLDS and 160.0 not in tried and all(abs(t - level) > SEARCH_BAND for t in tried)
+    assert len(set(tried)) == len(_THRESHOLDS) - 1  # every other step of the ladder, in turn
+    p = Panels.sheet([0.1, 0.0, 1.5], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)
+    found = [len(det.detect(r.render(np.eye(3), np.zeros(3), [p], rng=rng))) for _ in range(len(_THRESHOLDS))]
+    assert found[-1] == 1
+
+
 def test_bgr_input_and_bad_dtype():
     r = CameraRenderer(CAM, LOOK, seed=16)
     p = Panels.sheet([0.1, 0.0, 1.5], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)

@@ -74,17 +74,24 @@ def test_exp4_flies_on_its_cameras_and_the_recording_shows_them(tmp_path, namesp
     assert m["collisions"] == 0 and m["min_pair_distance_m"] > 0.4 and m["final_components"] == 1
     assert m["localization_rmse_2m_m"] is not None and m["localization_rmse_2m_m"] <= 0.05
     assert m["agent_bad_images"] == 0 and m["agent_missing_images"] == 0
-    seen_topics, decoded = set(), 0
+    seen_topics, decoded, stamps, frames = set(), 0, {}, 0
     with open(out / "run.mcap", "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(topics=[keys.camera(namespace, 3, c) for c in range(6)]
-                                                              + [keys.camera_calibration(namespace, 3, 0)]):
+                                                              + [keys.camera_calibration(namespace, 3, 0), keys.sensors(namespace, 3)]):
             seen_topics.add(channel.topic)
-            if schema.name == "foxglove.CompressedImage" and decoded < 20:
-                img = cv2.imdecode(np.frombuffer(CompressedImage.FromString(message.data).data, np.uint8), cv2.IMREAD_GRAYSCALE)
-                assert img.shape == (640, 640)  # image mode's rig: 120 deg, 640 px
-                decoded += 1
-    assert len(seen_topics) == 7 and decoded == 20
+            if channel.topic == keys.sensors(namespace, 3):
+                frames += 1
+            elif schema.name == "foxglove.CompressedImage":
+                msg = CompressedImage.FromString(message.data)
+                stamps.setdefault(msg.timestamp.ToNanoseconds(), set()).add(channel.topic)
+                if decoded < 20:
+                    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_GRAYSCALE)
+                    assert img.shape == (640, 640)  # image mode's rig: 120 deg, 640 px
+                    decoded += 1
+    assert len(seen_topics) == 8 and decoded == 20
+    # recorded by default: one image in 10 of each camera, whole frames of the rig; every sensor frame
+    assert frames >= 359 and abs(len(stamps) - frames / 10) <= 2 and all(len(v) == 6 for v in stamps.values())
     # the shipped Foxglove layout's image panel shows a camera this recording holds
     from pathlib import Path
 
@@ -143,3 +150,49 @@ def test_bad_camera_messages_are_counted_and_dropped(procs, namespace):
             sub.undeclare()
     assert world.wait(timeout=60) == 0
     assert injected and last.rx_bad_images == 5 and last.tick >= 80 and last.missing_images == 0
+
+
+def test_an_image_mode_recording_with_every_image_replays_into_a_fresh_agent_bit_for_bit(tmp_path, namespace, procs):
+    """`[record] camera_every = 1` records every camera image: replaying agent 0's sensor frames and images
+    into a fresh `mavswarm agent` (the world absent) re-runs its detector, localization and rules on the
+    recorded pixels and gives the recorded setpoints, bit for bit. By default (one image in 10) the same
+    run records every 10th frame of each camera, whole frames of every rig."""
+    import threading
+
+    out = tmp_path / "run"
+    fly(out, namespace, "--scenario", "exp4", "--sensors", "images", "--agents", "3", "--duration", "3",
+        "--set", "record.camera_every=1", timeout=600)
+    path = out / "run.mcap"
+    recorded, n_images = {}, 0
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        for _, channel, message in reader.iter_messages(topics=[keys.setpoint(namespace, 0)]
+                                                        + [keys.camera(namespace, 0, c) for c in range(6)]):
+            if channel.topic == keys.setpoint(namespace, 0):
+                sp = pb.Setpoint.FromString(message.data)
+                recorded[sp.header.stamp_ns] = (sp.accel.x, sp.accel.y, sp.accel.z)
+            else:
+                n_images += 1
+    assert len(recorded) > 60 and n_images >= 6 * len(recorded)  # every image of every frame
+    endpoint = start_router(procs)
+    got: dict[int, tuple] = {}
+    done = threading.Event()
+    with zenoh.open(zconf.make_config("client", [endpoint])) as s:
+        def on_setpoint(smp):
+            m = pb.Setpoint.FromString(smp.payload.to_bytes())
+            got.setdefault(m.header.stamp_ns, (m.accel.x, m.accel.y, m.accel.z))
+            if set(recorded) <= set(got):
+                done.set()
+
+        s.declare_subscriber(keys.setpoint(namespace, 0), on_setpoint)
+        seen = threading.Event()
+        s.liveliness().declare_subscriber(keys.alive_agent(namespace, 0), lambda smp: seen.set(), history=True)
+        procs.start(["agent", "--id", "0", "--scenario", str(out / "scenario.toml"), "--agents", "3", "--every-frame",
+                     "--connect", endpoint, "--namespace", namespace])
+        assert seen.wait(60), "the agent did not come up"
+        r = run_cli("replay", str(path), "--connect", endpoint, "--topics", keys.sensors(namespace, 0),
+                    keys.camera_any(namespace, 0), timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert done.wait(30), f"{len(set(recorded) - set(got))} of {len(recorded)} recorded setpoints not answered"
+    assert {t: got[t] for t in recorded} == recorded  # bit for bit: the same pixels, the same detections and rules

@@ -64,6 +64,11 @@ def camera_index(key: str) -> int | None:
     return int(tail) if head and tail.isdigit() else None
 
 
+def is_camera_image(key: str) -> bool:
+    """Whether ``key`` is one of image mode's camera images (``.../agent/<i>/camera/<c>``)."""
+    return camera_index(key) is not None
+
+
 def camera_detections(ns: str, i: int) -> str:
     """MAVLink mode: what MAV i's cameras detect (world -> vehicle bridge i)."""
     return f"{ns}/agent/{i}/camera/detections"
