@@ -355,9 +355,8 @@ class WorldNode:
         build = sensor_message if self.mavlink is None else detections_message
         put_at = np.zeros(self.n)
         self.put_at[self.sim.tick % len(self.put_at)] = (self.sim.tick, put_at)
-        if self.sim.images_mode:
-            self._publish_images(active)
-        for s in self.sim.sense(active):
+
+        def put_frame(s) -> None:
             msg = build(s, f"{viz.mav_frame(s.agent_id)}/base_link")
             if self.mavlink is None:
                 msg.clock = pb.CLOCK_MODE_LOCKSTEP if self.mode == "lockstep" else pb.CLOCK_MODE_REALTIME
@@ -365,14 +364,24 @@ class WorldNode:
             self.sent_frames[s.agent_id] = msg
             self.pub_sensors[s.agent_id].put(msg)
             put_at[s.agent_id] = time.monotonic()
+
+        sensed = {s.agent_id: s for s in self.sim.sense(active)}
+        if self.sim.images_mode:
+            # each agent's images, then its frame, as soon as they are rendered: agent i measures its
+            # patterns while the world renders agent i + 1's (the images' noise is drawn per agent and tick,
+            # the frames' from the world's generator before any rendering: the order changes nothing)
+            self._publish_images(active, lambda i: put_frame(sensed.pop(i)) if i in sensed else None)
+        for s in sensed.values():
+            put_frame(s)
         if self.fleet is not None:
             for i in self.sent_frames:
                 self.fleet.telemetry_one(self.sim, i, self.sim.t)
         self.stats.frames_sent += len(self.sent_frames)
 
-    def _publish_images(self, active: np.ndarray) -> dict[int, list]:
-        """Image mode: render, encode and put every camera image of the active agents (before their frames,
-        which they answer once the images of the same stamp are in); calibrations once a second."""
+    def _publish_images(self, active: np.ndarray, then=None) -> dict[int, list]:
+        """Image mode: render, encode and put every camera image of the active agents, agent by agent, each
+        agent's followed by ``then(i)`` (its frame, which it answers once the images of the same stamp are in);
+        calibrations once a second."""
         from mavswarm.perception import images
 
         sim, se = self.sim, self.sc.sensors
@@ -396,12 +405,13 @@ class WorldNode:
                 else:
                     msg = images.encode(shot, se.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality)
                 out.append(msg)
+            for pub, m in zip(self.pub_images[i], out):
+                pub.put(m, stamp)
+            if then is not None:
+                then(i)
             return out
 
         self.sent_images = sim.render(active, encode)
-        for i, msgs in self.sent_images.items():
-            for pub, m in zip(self.pub_images[i], msgs):
-                pub.put(m, stamp)
         return self.sent_images
 
     def _resend(self, agents: set[int], frames: dict[int, pb.SensorFrame], images: dict[int, list], stamp_ns: int) -> None:

@@ -136,9 +136,10 @@ class CameraRenderer:
                 cc = R_cam_world @ (c - x_cam)
                 items.append((float(np.linalg.norm(cc)) - float(r), 1, (cc, float(r))))
         items.sort(key=lambda it: -it[0])
+        outlines = self._outlines(objects, R_cam_world, x_cam)
         drawn = None
         for _, kind, payload in items:
-            box = self._sphere(img, *payload) if kind else self._object(img, payload, R_cam_world, x_cam)
+            box = self._sphere(img, *payload) if kind else self._object(img, *outlines.get(id(payload), (None, 1)))
             if box is not None:
                 drawn = box if drawn is None else (min(drawn[0], box[0]), min(drawn[1], box[1]),
                                                    max(drawn[2], box[2]), max(drawn[3], box[3]))
@@ -156,29 +157,48 @@ class CameraRenderer:
 
     # ---- objects -------------------------------------------------------------------------------------
 
-    def _object(self, img: np.ndarray, obj: Panels, R: np.ndarray, x_cam: np.ndarray):
+    def _outlines(self, objects: list[Panels], R: np.ndarray, x_cam: np.ndarray) -> dict[int, tuple[np.ndarray, int]]:
+        """Every object's outlines in the image, for all objects at once (one projection): id(object) -> (uv
+        (V, M, 2) of the V panels that face the camera, the supersampling S it is drawn with). The object's size
+        in pixels picks S; fillPoly fills every pixel whose centre is within half a pixel of the outline, so
+        every outline is drawn half a canvas pixel (in metres at the panel's depth) smaller."""
+        if not objects:
+            return {}
         cam = self.camera
-        h, w = img.shape
-        C = (obj.centre - x_cam) @ R.T  # (P, 3) panel centres in the camera frame
-        vis = np.einsum("ij,ij->i", obj.normal @ R.T, C) < 0  # the printed side faces the camera
-        if not vis.any():
-            return None
-        C = C[vis]
-        A1, A2 = obj.e1[vis] @ R.T, obj.e2[vis] @ R.T
         f = cam.focal_px
-        # the object's size in pixels picks the supersampling S; fillPoly fills every pixel whose centre is
-        # within half a pixel of the outline, so every outline is drawn half a canvas pixel (in metres at
-        # the panel's depth) smaller
-        zmin = float(C[:, 2].min())
-        if zmin < NEAR + obj.half:
-            return None
-        side = 2.0 * obj.half * f / zmin
-        S = 4 if side <= 48 else 2 if side <= 144 else 1  # sub-pixel edges where a pixel is a large part of the pattern
-        shrink = 0.5 / S * C[:, 2] / f  # (V,) [m]
-        base = np.repeat([obj.half, obj.radius, obj.radius * obj.inner_ratio], _SIZES)
-        Sz = base[None, :] - shrink[:, None]  # (V, M)
-        P = C[:, None, :] + (Sz * _UNIT[:, 0])[..., None] * A1[:, None, :] + (Sz * _UNIT[:, 1])[..., None] * A2[:, None, :]
+        counts = [o.centre.shape[0] for o in objects]
+        C = (np.concatenate([o.centre for o in objects]) - x_cam) @ R.T  # (T, 3) panel centres in the camera frame
+        N = np.concatenate([o.normal for o in objects]) @ R.T
+        vis = np.einsum("ij,ij->i", N, C) < 0  # the printed side faces the camera
+        owner = np.repeat(np.arange(len(objects)), counts)
+        half = np.array([o.half for o in objects])
+        zmin = np.full(len(objects), np.inf)
+        np.minimum.at(zmin, owner[vis], C[vis, 2])
+        ok = zmin >= NEAR + half  # nothing of it nearer than the near plane
+        side = 2.0 * half * f / np.where(ok, zmin, 1.0)
+        S_obj = np.where(side <= 48, 4, np.where(side <= 144, 2, 1))  # sub-pixel edges where a pixel is a large part of the pattern
+        keep = vis & ok[owner]
+        if not keep.any():
+            return {}
+        o_k = owner[keep]
+        Ck = C[keep]
+        A1 = np.concatenate([o.e1 for o in objects])[keep] @ R.T
+        A2 = np.concatenate([o.e2 for o in objects])[keep] @ R.T
+        shrink = 0.5 / S_obj[o_k] * Ck[:, 2] / f  # (V,) [m]
+        base = np.array([[o.half, o.radius, o.radius * o.inner_ratio] for o in objects])[o_k]  # (V, 3)
+        Sz = np.repeat(base, _SIZES, axis=1) - shrink[:, None]  # (V, M)
+        P = Ck[:, None, :] + (Sz * _UNIT[:, 0])[..., None] * A1[:, None, :] + (Sz * _UNIT[:, 1])[..., None] * A2[:, None, :]
         uv = cam.project(P.reshape(-1, 3)).reshape(P.shape[0], -1, 2)
+        out = {}
+        for k in np.unique(o_k):
+            out[id(objects[k])] = (uv[o_k == k], int(S_obj[k]))
+        return out
+
+    def _object(self, img: np.ndarray, uv: np.ndarray | None, S: int):
+        """One object from its outlines (``_outlines``); the box it was drawn in, or None."""
+        if uv is None:
+            return None
+        h, w = img.shape
         nsq = _SIZES[0]
         sq = uv[:, :nsq].reshape(-1, 2)
         lo, hi = sq.min(axis=0), sq.max(axis=0)
