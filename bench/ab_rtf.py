@@ -22,12 +22,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lockstep_rtf import cpu_model, cpu_times, steal_percent
 
 
-def one(python: str, scenario: str, duration: float) -> tuple[float, float | None, float | None]:
+def one(python: str, scenario: str, duration: float, sensors: str = "detections") -> tuple[float, float | None, float | None]:
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         r = subprocess.run([python, "-m", "mavswarm", "run", "--scenario", scenario, "--mode", "lockstep", "--duration",
-                            str(duration), "--out", str(out), "--quiet"], cwd=tmp, capture_output=True, text=True)
+                            str(duration), "--sensors", sensors, "--out", str(out), "--quiet"], cwd=tmp, capture_output=True,
+                           text=True)
         if r.returncode != 0:
             raise SystemExit(f"{python}: run failed: {r.stderr[-1000:]}")
         m = json.loads((out / "metrics.json").read_text())
@@ -41,6 +42,7 @@ def main() -> None:
     ap.add_argument("--scenario", default="sim1")
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--sensors", choices=("detections", "images"), default="detections", help="what the agents fly on")
     a = ap.parse_args()
     a.a, a.b = (str(Path(p).absolute()) for p in (a.a, a.b))  # the runs start in a folder of their own
     print(f"# lockstep {a.scenario}, {a.duration:g} s sim, A = {a.a}, B = {a.b}, interleaved x {a.repeat}, {cpu_model()}")
@@ -49,7 +51,7 @@ def main() -> None:
     steal: list[float] = []
     for k in range(a.repeat):
         for name, py in (("A", a.a), ("B", a.b)):
-            r, s, c = one(py, a.scenario, a.duration)
+            r, s, c = one(py, a.scenario, a.duration, a.sensors)
             rtf[name].append(r)
             if c is not None:
                 cpu[name].append(c)

@@ -8,7 +8,8 @@ is each agent's PSS as `mavswarm run` measures it (metrics.json ``agent_pss_mb_m
 ``processes_pss_mb_total``). The floor: the same lockstep loop flown by null agents (`mavswarm agent
 --null`: every frame answered at once, no localization or rules), interleaved run by run with the real
 agents at ``--floor-agents``; rtf(swarm) / rtf(floor) hardly depends on the host. With them, pipelined
-lockstep (``[run] pipeline = true``) for its gain over the plain default. Not a test: figures go in
+lockstep (``[run] pipeline = true``) for its gain over the plain default, and each transport lever (``--transport
+peers``: world and agents linked directly, the router kept for the recorder), by real and by null agents. Not a test: figures go in
 docs/results.md.
 
     .venv/bin/python bench/lockstep_rtf.py [--agents 10 27 50 100] [--duration 20] [--repeat 3] [--floor-agents 27]
@@ -94,6 +95,9 @@ def main() -> None:
     done: dict[int, list[dict]] = {}
     floor: list[dict] = []
     piped: list[dict] = []
+    # transport levers, each flown by the real agents and by null ones beside the plain runs
+    levers = {"--transport peers": ("--transport", "peers")}
+    lever_runs: dict[str, tuple[list[dict], list[dict]]] = {k: ([], []) for k in levers}
     for n in a.agents:
         runs = []
         for _ in range(a.repeat):
@@ -101,6 +105,9 @@ def main() -> None:
             if n == a.floor_agents:  # interleaved: the floor and the pipelined loop see the same host as the swarm
                 floor.append(one(n, a.duration, a.scenario, null=True))
                 piped.append(one(n, a.duration, a.scenario, extra=("--set", "run.pipeline=true")))
+                for name, extra in levers.items():
+                    lever_runs[name][0].append(one(n, a.duration, a.scenario, extra=extra))
+                    lever_runs[name][1].append(one(n, a.duration, a.scenario, null=True, extra=extra))
         done[n] = runs
         rtf = [r["rtf"] for r in runs]
         med = {k: statistics.median(r.get(k) or 0.0 for r in runs)
@@ -147,6 +154,18 @@ def main() -> None:
               f"| {gain:.2f} | {min(r['min_pair_distance_m'] for r in piped):.3f} | {max(r['collisions'] for r in piped)} "
               f"| {_steal(piped)} |", flush=True)
         print(f"<!-- pipelined: {piped[-1]['world_line']} -->", flush=True)
+        print()
+        print(f"| {n} agents, transport lever | rtf (median) | floor with it: rtf | rtf / rtf(plain) | floor / floor(plain) "
+              "| rtf / rtf(its floor) | CPU per sim s: router | total | wake-ups/s: router | host steal [%] |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        c = "cpu_s_per_sim_s"
+        for name, (real, null) in lever_runs.items():
+            print(f"| `{name}` | {statistics.median(r['rtf'] for r in real):.2f} | {statistics.median(r['rtf'] for r in null):.2f} "
+                  f"| {statistics.median(r['rtf'] / p['rtf'] for r, p in zip(real, done[n])):.2f} "
+                  f"| {statistics.median(r['rtf'] / p['rtf'] for r, p in zip(null, floor)):.2f} "
+                  f"| {statistics.median(r['rtf'] / f['rtf'] for r, f in zip(real, null)):.2f} "
+                  f"| {statistics.median(r[c]['router'] for r in real):.3f} | {statistics.median(r[c]['total'] for r in real):.3f} "
+                  f"| {statistics.median(r['wakeups_per_s']['router'] for r in real):.0f} | {_steal(real + null)} |", flush=True)
 
 
 if __name__ == "__main__":

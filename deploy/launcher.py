@@ -231,6 +231,9 @@ def main(args, entry: str) -> int:
             if args.mode == "lockstep":
                 raise LaunchError("--mode lockstep: MAVLink vehicles fly on the wall clock; use --mode realtime or leave it out")
             args.mode = "realtime"
+        if getattr(args, "transport", "router") == "peers" and (args.secure or args.vehicles == "mavlink"):
+            raise LaunchError("--transport peers is for one host's simulated run: not with "
+                              + ("--secure (peers' links have no access control here)" if args.secure else "--vehicles mavlink"))
         args.mode = args.mode or "lockstep"
         if args.agent_nice is None:
             # lockstep: the world's serial part of each tick must not wait behind the agents; realtime: an
@@ -299,9 +302,13 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
             awaited += ["--await", "viewer"]
             if args.live:
                 print(f"mavswarm run: live in Foxglove: Open connection, ws://127.0.0.1:{args.live}", file=sys.stderr, flush=True)
+        # --transport peers: the world listens for its agents, each agent links to it directly (the router
+        # still carries what the recorder, the launcher and a viewer read)
+        world_peer = f"tcp/127.0.0.1:{free_port()}" if getattr(args, "transport", "router") == "peers" else None
+        peer_world = ["--zenoh-mode", "peer", "--listen", world_peer] if world_peer else []
         world_cmd = _python_cmd() + ["world", "--scenario", scenario_arg, "--agents", str(n),
                                      "--duration", repr(sc.run.duration_s), "--seed", str(sc.run.seed),
-                                     "--mode", args.mode] + awaited + common("world")
+                                     "--mode", args.mode] + awaited + common("world") + peer_world
         mavlink = args.vehicles == "mavlink"
         if mavlink:
             mav_port = getattr(args, "mavlink_port", None) or free_udp_ports(n)
@@ -324,8 +331,9 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         # cores, and the world's serial part of each lockstep tick must not wait behind 27 agents
         def agent_argv(i: int) -> list[str]:
             null = ["--null"] if args.null_agents else []
+            peer = ["--zenoh-mode", "peer", "--connect", world_peer] if world_peer else []
             return (["agent", "--id", str(i), "--scenario", scenario_arg, "--agents", str(n), "--exit-with-world", *null]
-                    + common(f"agent-{i}"))
+                    + common(f"agent-{i}") + peer)
 
         if args.agent_start == "preloaded" and spawn.supported():
             # forked from one server that imported everything once: the agents share those pages

@@ -158,6 +158,10 @@ def build_parser() -> Parser:
     run.add_argument("--secure", action="store_true",
                      help="mutual TLS and access control as on several machines: a certificate per process, "
                           "each allowed only its own keys (files in OUT/secure)")
+    run.add_argument("--transport", choices=("router", "peers"), default="router",
+                     help="router (default): every process a client of the run's router; peers: the world and the "
+                          "agents Zenoh peers with a direct link each (world <-> agent i), the router kept for the "
+                          "recorder and the rest (one host; not with --secure or --vehicles mavlink)")
     run.add_argument("--agent-start", choices=("preloaded", "exec"), default="preloaded",
                      help="preloaded (default): agents are forked from one server process that imported and "
                           "compiled everything once, so they share those pages; exec: each agent is a fresh "

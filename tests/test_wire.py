@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-from mavswarm.wire import codec, keys, pb, viz
+from mavswarm.wire import codec, keys, pb, viz, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -245,3 +245,56 @@ def test_inbox_serves_several_subscriptions_in_the_polling_thread():
         for sub in subs:
             sub.undeclare()
     inbox.close()
+
+
+def test_peers_link_directly_and_the_router_never_delivers_twice():
+    """`--transport peers`' configs: a world peer (listening) and an agent peer linked to it and to the router,
+    a client of the router (the recorder): each sample reaches each subscriber once, and the peers' own link
+    carries on without the router."""
+    from tests.conftest import free_port
+
+    def until(cond, act, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while not cond() and time.monotonic() < deadline:
+            act()
+            time.sleep(0.05)
+        return cond()
+
+    r_ep, w_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zconf.make_config("router", listen=[r_ep]))
+    try:
+        with zenoh.open(zconf.make_config("peer", connect=[r_ep], listen=[w_ep])) as world, \
+                zenoh.open(zconf.make_config("peer", connect=[w_ep, r_ep])) as agent, \
+                zenoh.open(zconf.make_config("peer", connect=[w_ep, r_ep])) as other, \
+                zenoh.open(zconf.make_config("client", connect=[r_ep])) as recorder:
+            got = {"agent": [], "recorder": [], "world": []}
+            agent.declare_subscriber("t/frame", lambda s: got["agent"].append(s.payload.to_bytes()))
+            recorder.declare_subscriber("t/**", lambda s: got["recorder"].append(s.payload.to_bytes()))
+            world.declare_subscriber("t/setpoint", lambda s: got["world"].append(s.payload.to_bytes()))
+            pw, pa = world.declare_publisher("t/frame"), agent.declare_publisher("t/setpoint")
+            # every subscription known where it matters (declarations travel on their own)
+            assert until(lambda: got["agent"] and got["world"] and len(set(got["recorder"])) == 2,
+                         lambda: (pw.put(b"probe-f"), pa.put(b"probe-s")))
+            assert str(agent.info.zid()) in {str(z) for z in world.info.peers_zid()}  # the direct link
+            # ... and only the links it was given: agents never link to each other (no gossip)
+            assert str(other.info.zid()) not in {str(z) for z in agent.info.peers_zid()}
+            quiet = time.monotonic() + 0.3
+            until(lambda: time.monotonic() > quiet, lambda: None)
+            for k in got:
+                got[k].clear()
+            frames, setpoints = [b"f%d" % k for k in range(10)], [b"s%d" % k for k in range(10)]
+            for f, s in zip(frames, setpoints):
+                pw.put(f)
+                pa.put(s)
+            assert until(lambda: len(got["agent"]) >= 10 and len(got["world"]) >= 10 and len(got["recorder"]) >= 20, lambda: None)
+            quiet = time.monotonic() + 0.5  # a second delivery, were there one, would come now
+            until(lambda: time.monotonic() > quiet, lambda: None)
+            assert got["agent"] == frames and got["world"] == setpoints
+            assert sorted(got["recorder"]) == sorted(frames + setpoints)
+            router.close()
+            router = None
+            got["agent"].clear()
+            assert until(lambda: b"after" in got["agent"], lambda: pw.put(b"after"))  # world -> agent without the router
+    finally:
+        if router is not None:
+            router.close()

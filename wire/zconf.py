@@ -47,7 +47,13 @@ def add_args(parser: argparse.ArgumentParser, *, default_mode: str = "client") -
     )
     parser.add_argument("--config", "-c", type=Path, default=None, help="Zenoh JSON5 config file")
     parser.add_argument("--namespace", default="mavswarm", help="key namespace (default: mavswarm)")
-    parser.set_defaults(zenoh_mode=default_mode)
+    if default_mode == "client":
+        parser.add_argument("--zenoh-mode", dest="zenoh_mode", choices=("client", "peer"), default="client",
+                            help="client (default: everything through the router) or peer (direct links to the peers "
+                                 "it --connects to, the router for the rest; a peer listens, on --listen or a free "
+                                 "loopback port)")
+    else:
+        parser.set_defaults(zenoh_mode=default_mode)
 
 
 def make_config(
@@ -70,6 +76,15 @@ def make_config(
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(SHARED_MEMORY))
         if mode == "router":
             conf.insert_json5("transport/link/tx/queue/size/real_time", str(ROUTER_REAL_TIME_QUEUE))
+            # peers that link to each other and to this router are not brokered by it as well (as rmw_zenoh's
+            # router: gossip is off, so it could not see that they are linked); clients always are
+            conf.insert_json5("routing/router/peers_failover_brokering", "false")
+    if mode == "peer":
+        # a peer links to exactly the endpoints it is given (no gossip: 27 agents would otherwise mesh with
+        # each other, 351 links that carry nothing) and listens, as peers must
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        if not listen and not (config_file and json.loads(conf.get_json("listen/endpoints"))):
+            listen = ["tcp/127.0.0.1:0"]
     if mode == "client" and not connect and not (config_file and json.loads(conf.get_json("connect/endpoints"))):
         connect = [DEFAULT_ROUTER]
     if connect:
