@@ -5,13 +5,14 @@ this tree's. Prints each run, the medians, the ratio B / A, the CPU all processe
 both installs report it (less at the host's mercy than rtf), the CPU model and the host's steal. Not a test.
 
     .venv/bin/python bench/ab_rtf.py --a /tmp/before/.venv/bin/python --b .venv/bin/python [--scenario sim1]
-        [--duration 20] [--repeat 5]
+        [--duration 20] [--repeat 5] [--sensors images] [--a-args ARGS] [--b-args ARGS]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import statistics
 import subprocess
 import sys
@@ -22,13 +23,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lockstep_rtf import cpu_model, cpu_times, steal_percent
 
 
-def one(python: str, scenario: str, duration: float, sensors: str = "detections") -> tuple[float, float | None, float | None]:
+def one(python: str, scenario: str, duration: float, sensors: str = "detections",
+        extra: tuple[str, ...] = ()) -> tuple[float, float | None, float | None]:
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         r = subprocess.run([python, "-m", "mavswarm", "run", "--scenario", scenario, "--mode", "lockstep", "--duration",
-                            str(duration), "--sensors", sensors, "--out", str(out), "--quiet"], cwd=tmp, capture_output=True,
-                           text=True)
+                            str(duration), "--sensors", sensors, "--out", str(out), "--quiet", *extra], cwd=tmp,
+                           capture_output=True, text=True)
         if r.returncode != 0:
             raise SystemExit(f"{python}: run failed: {r.stderr[-1000:]}")
         m = json.loads((out / "metrics.json").read_text())
@@ -43,15 +45,20 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--sensors", choices=("detections", "images"), default="detections", help="what the agents fly on")
+    ap.add_argument("--a-args", default="", metavar="ARGS", help="more `mavswarm run` arguments for A (one string)")
+    ap.add_argument("--b-args", default="", metavar="ARGS", help="... for B: one install, two ways to fly, e.g. "
+                                                                   "--b-args='--transport peers'")
     a = ap.parse_args()
     a.a, a.b = (str(Path(p).absolute()) for p in (a.a, a.b))  # the runs start in a folder of their own
-    print(f"# lockstep {a.scenario}, {a.duration:g} s sim, A = {a.a}, B = {a.b}, interleaved x {a.repeat}, {cpu_model()}")
+    print(f"# lockstep {a.scenario}, {a.duration:g} s sim, --sensors {a.sensors}, A = {a.a} {a.a_args}, B = {a.b} {a.b_args}, "
+          f"interleaved x {a.repeat}, {cpu_model()}")
+    extra = {"A": tuple(shlex.split(a.a_args)), "B": tuple(shlex.split(a.b_args))}
     rtf: dict[str, list[float]] = {"A": [], "B": []}
     cpu: dict[str, list[float]] = {"A": [], "B": []}
     steal: list[float] = []
     for k in range(a.repeat):
         for name, py in (("A", a.a), ("B", a.b)):
-            r, s, c = one(py, a.scenario, a.duration, a.sensors)
+            r, s, c = one(py, a.scenario, a.duration, a.sensors, extra[name])
             rtf[name].append(r)
             if c is not None:
                 cpu[name].append(c)

@@ -8,8 +8,9 @@ is each agent's PSS as `mavswarm run` measures it (metrics.json ``agent_pss_mb_m
 ``processes_pss_mb_total``). The floor: the same lockstep loop flown by null agents (`mavswarm agent
 --null`: every frame answered at once, no localization or rules), interleaved run by run with the real
 agents at ``--floor-agents``; rtf(swarm) / rtf(floor) hardly depends on the host. With them, pipelined
-lockstep (``[run] pipeline = true``) for its gain over the plain default, and each transport lever (``--transport
-peers``: world and agents linked directly, the router kept for the recorder), by real and by null agents. Not a test: figures go in
+lockstep (``[run] pipeline = true``) for its gain over the plain default, and each transport lever against the
+default (``--transport router``: every process through the router instead of the world and agents linked as
+peers; ``--status-every 10``: fewer status messages), by real and by null agents. Not a test: figures go in
 docs/results.md.
 
     .venv/bin/python bench/lockstep_rtf.py [--agents 10 27 50 100] [--duration 20] [--repeat 3] [--floor-agents 27]
@@ -96,7 +97,7 @@ def main() -> None:
     floor: list[dict] = []
     piped: list[dict] = []
     # transport levers, each flown by the real agents and by null ones beside the plain runs
-    levers = {"--transport peers": ("--transport", "peers")}
+    levers = {"--transport router": ("--transport", "router"), "--status-every 10": ("--status-every", "10")}
     lever_runs: dict[str, tuple[list[dict], list[dict]]] = {k: ([], []) for k in levers}
     for n in a.agents:
         runs = []
@@ -155,7 +156,7 @@ def main() -> None:
               f"| {_steal(piped)} |", flush=True)
         print(f"<!-- pipelined: {piped[-1]['world_line']} -->", flush=True)
         print()
-        print(f"| {n} agents, transport lever | rtf (median) | floor with it: rtf | rtf / rtf(plain) | floor / floor(plain) "
+        print(f"| {n} agents, transport lever | rtf (median) | floor with it: rtf | rtf / rtf(default) | floor / floor(default) "
               "| rtf / rtf(its floor) | CPU per sim s: router | total | wake-ups/s: router | host steal [%] |")
         print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         c = "cpu_s_per_sim_s"

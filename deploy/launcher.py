@@ -213,6 +213,21 @@ def default_out(name: str) -> Path:
     return Path("runs") / f"{name}-{dt.datetime.now(dt.UTC).strftime('%Y%m%dT%H%M%SZ')}"
 
 
+def choose_transport(requested: str, secure: bool, vehicles: str, sensors: str) -> str:
+    """``--transport``: "router" or "peers" as asked (peers only for one host's simulated, unsecured run), or
+    for "auto" peers where they were measured to pay (x1.10 rtf in lockstep sim1) and the router where they do
+    not or cannot: mutual TLS and access control are the router's, MAVLink bridges stay its clients, and in
+    image mode the world would send each image twice (to its agent, and to the router for the recorder: x0.97)."""
+    if requested == "peers" and (secure or vehicles == "mavlink"):
+        raise LaunchError("--transport peers is for one host's simulated run: not with "
+                          + ("--secure (peers' links have no access control here)" if secure else "--vehicles mavlink"))
+    if requested == "auto":
+        return "router" if secure or vehicles == "mavlink" or sensors == "images" else "peers"
+    if requested not in ("router", "peers"):
+        raise LaunchError(f"--transport: must be one of auto, router, peers, got {requested!r}")
+    return requested
+
+
 def main(args, entry: str) -> int:
     """``mavswarm run``; ``entry`` ("module:function") is the CLI's main, which forked agents run."""
     settings = [parse_setting(t) for t in getattr(args, "set", None) or []]
@@ -231,9 +246,8 @@ def main(args, entry: str) -> int:
             if args.mode == "lockstep":
                 raise LaunchError("--mode lockstep: MAVLink vehicles fly on the wall clock; use --mode realtime or leave it out")
             args.mode = "realtime"
-        if getattr(args, "transport", "router") == "peers" and (args.secure or args.vehicles == "mavlink"):
-            raise LaunchError("--transport peers is for one host's simulated run: not with "
-                              + ("--secure (peers' links have no access control here)" if args.secure else "--vehicles mavlink"))
+        args.transport = choose_transport(getattr(args, "transport", "router"), args.secure, args.vehicles,
+                                          sc.sensors.mode)
         args.mode = args.mode or "lockstep"
         if args.agent_nice is None:
             # lockstep: the world's serial part of each tick must not wait behind the agents; realtime: an
@@ -286,6 +300,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         awaited = ["--await", "launcher"]
         if args.record:
             facts = {"scenario": sc.name, "seed": sc.run.seed, "agents": n, "mode": args.mode, "vehicles": args.vehicles,
+                     "transport": args.transport,
                      "sensors": sc.sensors.mode,
                      "duration_s": sc.run.duration_s, "mavswarm_version": __version__, "host": socket.gethostname()}
             rec_cmd = _python_cmd() + ["record", "--out", str(out / "run.mcap"), "--attach", str(out / "scenario.toml"),
@@ -332,8 +347,9 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
         def agent_argv(i: int) -> list[str]:
             null = ["--null"] if args.null_agents else []
             peer = ["--zenoh-mode", "peer", "--connect", world_peer] if world_peer else []
-            return (["agent", "--id", str(i), "--scenario", scenario_arg, "--agents", str(n), "--exit-with-world", *null]
-                    + common(f"agent-{i}") + peer)
+            every = ["--status-every", str(args.status_every)] if getattr(args, "status_every", 3) != 3 else []
+            return (["agent", "--id", str(i), "--scenario", scenario_arg, "--agents", str(n), "--exit-with-world", *null,
+                     *every] + common(f"agent-{i}") + peer)
 
         if args.agent_start == "preloaded" and spawn.supported():
             # forked from one server that imported everything once: the agents share those pages

@@ -158,10 +158,14 @@ def build_parser() -> Parser:
     run.add_argument("--secure", action="store_true",
                      help="mutual TLS and access control as on several machines: a certificate per process, "
                           "each allowed only its own keys (files in OUT/secure)")
-    run.add_argument("--transport", choices=("router", "peers"), default="router",
-                     help="router (default): every process a client of the run's router; peers: the world and the "
-                          "agents Zenoh peers with a direct link each (world <-> agent i), the router kept for the "
-                          "recorder and the rest (one host; not with --secure or --vehicles mavlink)")
+    run.add_argument("--transport", choices=("auto", "router", "peers"), default="auto",
+                     help="peers: the world and the agents Zenoh peers with a direct link each (world <-> agent i), the "
+                          "router kept for the recorder and the rest (measured 10 %% faster in lockstep sim1); router: "
+                          "every process a client of the run's router; auto (default): peers, but router with --secure, "
+                          "--vehicles mavlink or --sensors images")
+    run.add_argument("--status-every", type=positive_int, default=3, metavar="K",
+                     help="each agent publishes its status (tracks, step time) every K-th frame (default 3); the "
+                          "localization metrics are sampled as often")
     run.add_argument("--agent-start", choices=("preloaded", "exec"), default="preloaded",
                      help="preloaded (default): agents are forked from one server process that imported and "
                           "compiled everything once, so they share those pages; exec: each agent is a fresh "

@@ -38,6 +38,9 @@ from tests.conftest import run_cli
         (["vehicle", "--id", "0"], "--mavlink"),
         (["run", "--vehicles", "mavlink", "--mode", "lockstep"], "--mode lockstep: MAVLink vehicles fly on the wall clock"),
         (["run", "--vehicles", "px4"], "invalid choice: 'px4'"),
+        (["run", "--transport", "mesh"], "invalid choice: 'mesh'"),
+        (["run", "--transport", "peers", "--secure"], "--transport peers is for one host's simulated run: not with --secure"),
+        (["run", "--status-every", "0"], "--status-every: 0 is not an integer >= 1"),
         (["world", "--signing-key", "k.key"], "--signing-key needs --mavlink"),
         (["world", "--mavlink", "--mavlink-port", "70000"], "--mavlink-port: 70000 is not a port number"),
         (["world", "--mavlink", "--mavlink-port", "65530"], "vehicles need ports up to"),
@@ -49,6 +52,18 @@ def test_bad_flags(args, needle):
     assert needle in r.stderr
     assert "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    "secure, vehicles, sensors, expected",
+    [(False, "sim", "detections", "peers"), (True, "sim", "detections", "router"),
+     (False, "mavlink", "detections", "router"), (False, "sim", "images", "router")],
+)
+def test_auto_transport_is_peers_only_where_they_were_measured_to_pay(secure, vehicles, sensors, expected):
+    from deploy.launcher import choose_transport
+
+    assert choose_transport("auto", secure, vehicles, sensors) == expected
+    assert choose_transport("router", secure, vehicles, sensors) == "router"  # asked for: always granted
 
 
 def test_bad_scenario_file_names_the_field(tmp_path):

@@ -36,13 +36,13 @@ def test_same_seed_same_flight_in_process():
 
 
 def test_same_seed_same_metrics_over_zenoh(tmp_path):
-    """Two lockstep runs of one seed give the same metrics, the second with the world and the agents linked
-    directly as Zenoh peers (`--transport peers`) instead of through the router: the transport changes nothing."""
+    """Two lockstep runs of one seed give the same metrics, one with the world and the agents linked directly
+    as Zenoh peers (`--transport peers`, the default), one through the router: the transport changes nothing."""
     runs = []
     for k in range(2):
         out = tmp_path / f"r{k}"
         fly(out, f"det{k}{tmp_path.name[-6:]}", "--scenario", "exp4", "--agents", "3", "--duration", "3", "--seed", "7",
-            *(["--transport", "peers"] if k else []))
+            "--transport", ("router", "peers")[k])
         m = json.loads((out / "metrics.json").read_text())
         for timing in ("wall_s", "rtf", "agent_step_us_p50", "agent_step_us_p99", *MEASURED_KEYS):
             m.pop(timing, None)
