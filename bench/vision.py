@@ -1,7 +1,7 @@
 """Benchmark: image mode. The detector's time per 480 x 480 frame, the renderer's and the codec's time and
 size per image, and whole runs on rendered images (real-time factor, bytes on the wire, recording size).
 
-    .venv/bin/python bench/vision.py [--repeat 200] [--runs exp4:10 sim1:5] [--no-runs]
+    .venv/bin/python bench/vision.py [--repeat 200] [--runs exp4:10 sim1:5 exp4:10:realtime] [--no-runs]
 
 Detector: a "full search" is a first frame (no previous patterns: the whole image is segmented and every
 candidate measured); a "tracked frame" is the steady state, where each pattern is looked for in a window
@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import re
 import statistics
 import subprocess
 import sys
@@ -29,9 +32,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
 
+from mavswarm.camera import CameraModel  # noqa: E402
 from mavswarm.perception import images  # noqa: E402
 from mavswarm.perception.detector import DetectorParams, PatternDetector  # noqa: E402
+from mavswarm.perception.vision import RigDetector  # noqa: E402
 from mavswarm.scenario import load, with_settings  # noqa: E402
+from mavswarm.wire import codec  # noqa: E402
 from mavswarm.world.render import CameraRenderer, Look, Panels  # noqa: E402
 from mavswarm.world.sim import WorldSim  # noqa: E402
 
@@ -96,13 +102,111 @@ def codec_rows(n: int) -> tuple[float, list[tuple[str, float, float, float]]]:
     return render_ms, rows
 
 
+WHYCON_REAL = Path(os.environ.get("MAVSWARM_WHYCON_REAL") or ROOT.parent / "shared" / "data" / "whycon-real")
+
+
+def crowd_photo(n: int = 48, size: tuple[int, int] = (1280, 720)) -> tuple[np.ndarray, list[tuple[float, float]]] | None:
+    """A 1280 x 720 photograph of ``n`` patterns, made of real ones: the e-Yantra print (a phone photograph of a
+    printed pattern, ring 1195 px, disc 0.36 of it) resampled ``n`` times at rings of 20-80 px and tilts to 50
+    deg, with its paper, onto the pattern-free overhead frame of a real arena (checkerboard, tape roll,
+    people). None without the photographs. Returns the image and the patterns' centres."""
+    bg = cv2.imread(str(WHYCON_REAL / "bargavan_overhead_negative.jpg"), cv2.IMREAD_GRAYSCALE)
+    src = cv2.imread(str(WHYCON_REAL / "eyantra_swift_drone_whycon_closeup.jpg"), cv2.IMREAD_GRAYSCALE)
+    if bg is None or src is None:
+        return None
+    w, h = size
+    out = cv2.resize(bg, (w, h), interpolation=cv2.INTER_AREA)
+    centre, ring = np.array([2023.0, 1439.0]), 1195.0
+    mask = np.zeros(src.shape, np.uint8)
+    cv2.circle(mask, (int(centre[0]), int(centre[1])), int(0.62 * ring), 255, -1)  # the print's paper
+    cols = 8
+    rows = math.ceil(n / cols)
+    centres = []
+    for k in range(n):
+        px = (20, 30, 45, 60, 80)[k % 5]
+        tilt, az = math.radians((0, 30, 45, 50)[k % 4]), 0.7 * k
+        ca, sa = math.cos(az), math.sin(az)
+        R = np.array([[ca, -sa], [sa, ca]])
+        F = R @ np.diag([1.0, math.cos(tilt)]) @ R.T * (px / ring)
+        c = np.array([(k % cols + 0.5) * w / cols, (k // cols + 0.5) * h / rows])
+        A = np.eye(3)
+        A[:2, :2] = F
+        A[:2, 2] = c - F @ centre
+        view = cv2.warpPerspective(src, A, (w, h), flags=cv2.INTER_AREA)
+        m = cv2.warpPerspective(mask, A, (w, h), flags=cv2.INTER_AREA)
+        out = ((out.astype(np.uint16) * (255 - m) + view.astype(np.uint16) * m) // 255).astype(np.uint8)
+        centres.append((float(c[0]), float(c[1])))
+    return out, centres
+
+
+def photo_row(n: int) -> tuple[float, int, int] | None:
+    """``mavswarm detect``'s work on one photograph (``detect_still``: every threshold of the ladder):
+    median ms, patterns found near their centres, detections elsewhere."""
+    made = crowd_photo()
+    if made is None:
+        return None
+    img, centres = made
+    det = PatternDetector(CameraModel.from_fov(90.0, img.shape[1], img.shape[0]), DetectorParams(diameter=0.122))
+    found = det.detect_still(img)
+    hit = sum(any(abs(d.u - x) < 8 and abs(d.v - y) < 8 for d in found) for x, y in centres)
+    false = sum(not any(abs(d.u - x) < 8 and abs(d.v - y) < 8 for x, y in centres) for d in found)
+    return median_ms(lambda: det.detect_still(img), n), hit, false
+
+
+def flight_rows(ticks: int = 60) -> dict[str, float]:
+    """exp4 in image mode, flown in this process from 2 s on: the world's render + JPEG encode per camera image
+    (empty cameras included: their image is encoded once), and the busiest MAV's frame as its agent handles
+    it (six JPEGs decoded, the detector on each, patterns to MAVs), with the detector's time per pattern it
+    measured."""
+    sc = load("exp4").with_overrides(sensors="images")
+    se = sc.sensors
+    sim = WorldSim(sc)
+    for _ in range(60):
+        sim.advance()
+    world_ms, frames = [], []
+    empty = [images.encode(im, se.image_format, 0, "", se.jpeg_quality) for im in sim.rig.empty]
+    for _ in range(ticks):
+        sim.advance()
+        t0 = time.perf_counter()
+        shots = sim.render()
+        msgs = {i: [empty[s] if isinstance(s, int) else images.encode(s, se.image_format, 0, "f", se.jpeg_quality)
+                    for s in v] for i, v in shots.items()}
+        world_ms.append(1e3 * (time.perf_counter() - t0) / sum(len(v) for v in shots.values()))
+        frames.append({i: [m.SerializeToString() for m in v] for i, v in msgs.items()})
+    rigs = {i: RigDetector.for_sensors(se) for i in frames[0]}
+    cam = se.camera_model()
+    per: dict[int, list[float]] = {i: [] for i in rigs}
+    det_ms: dict[int, list[float]] = {i: [] for i in rigs}
+    patterns: dict[int, int] = {i: 0 for i in rigs}
+    for fr in frames:
+        for i, blobs in fr.items():
+            t0 = time.perf_counter()
+            imgs = {c: images.decode(codec.decode(images.CompressedImage, b, None, check_finite=False), cam) for c, b in enumerate(blobs)}
+            t1 = time.perf_counter()
+            _, seen = rigs[i].neighbours(imgs)
+            t2 = time.perf_counter()
+            per[i].append(1e3 * (t2 - t0))
+            det_ms[i].append(1e3 * (t2 - t1))
+            patterns[i] += len(seen)
+    busiest = max(patterns, key=patterns.get)
+    k = patterns[busiest] / len(frames)
+    return {"world_ms_per_image": statistics.median(world_ms), "agent_ms_per_frame": statistics.median(per[busiest]),
+            "busiest_patterns_per_frame": k, "detector_ms_per_pattern": sum(det_ms[busiest]) / max(patterns[busiest], 1),
+            "busiest": busiest}
+
+
+LINE = re.compile(r"frames answered (\d+) of (\d+)")
+
+
 def run(spec: str) -> dict:
-    name, _, dur = spec.partition(":")
+    """One recorded image-mode run, ``SCENARIO[:SECONDS[:MODE]]`` (lockstep unless MODE is realtime)."""
+    name, dur, mode = (spec.split(":") + ["10", "lockstep"])[:3]
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         r = subprocess.run([sys.executable, "-m", "mavswarm", "run", "--scenario", name, "--sensors", "images",
-                            "--duration", dur or "10", "--out", str(out), "--quiet"], cwd=ROOT, capture_output=True, text=True)
+                            "--duration", dur or "10", "--mode", mode or "lockstep", "--out", str(out), "--quiet"],
+                           cwd=ROOT, capture_output=True, text=True)
         if r.returncode != 0:
             raise SystemExit(f"run {spec} failed: {r.stderr[-1500:]}")
         m = json.loads((out / "metrics.json").read_text())
@@ -117,17 +221,22 @@ def run(spec: str) -> dict:
                     cam_bytes += len(message.data)
         m["camera_MB"] = cam_bytes / 1e6
         m["file_MB"] = (out / "run.mcap").stat().st_size / 1e6
+        got = LINE.search((out / "logs" / "world.err.log").read_text())
+        m["unanswered_pct"] = 100.0 * (1 - int(got[1]) / max(int(got[2]), 1)) if got else None
         m["steal"] = steal_percent(before, cpu_times())
+        sc = load(name)
+        m["sensor_rate_hz"], m["cameras"] = sc.run.sensor_rate_hz, len(sc.sensors.camera_axes)
         return m
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=200)
-    ap.add_argument("--runs", nargs="*", default=["exp4:10", "sim1:5"], metavar="SCENARIO:SECONDS")
+    ap.add_argument("--runs", nargs="*", default=["exp4:10", "sim1:5", "exp4:10:realtime"], metavar="SCENARIO:SECONDS[:MODE]")
     ap.add_argument("--no-runs", action="store_true")
     a = ap.parse_args()
     cv2.setNumThreads(1)
+    before = cpu_times()
     print(f"# image mode, {cpu_model()}; detector on 480 x 480 mono8 frames (90 deg)")
     print("| detector frame | patterns | full search [ms] | tracked frame [ms] |")
     print("|---|---:|---:|---:|")
@@ -140,16 +249,38 @@ def main() -> None:
     print("|---|---:|---:|---:|")
     for fmt, enc, dec, kb in rows:
         print(f"| {fmt} | {enc:.2f} | {dec:.2f} | {kb:.1f} |", flush=True)
+    f = flight_rows()
+    photo = photo_row(min(a.repeat, 20))
+    print(f"\n| offline figure (issue 21's goals) | measured | goal |\n|---|---:|---:|\n"
+          f"| world: render + encode per camera image (exp4 from 2 s, 60 ticks, median of ticks) | "
+          f"{f['world_ms_per_image']:.2f} ms | <= 0.25 ms |\n"
+          f"| agent: decode + detect + patterns to MAVs per frame, six cameras, exp4's busiest MAV "
+          f"({f['busiest_patterns_per_frame']:.1f} patterns a frame) | {f['agent_ms_per_frame']:.2f} ms | <= 3 ms |\n"
+          f"| detector per measured pattern (that MAV: detector time / patterns) | {f['detector_ms_per_pattern']:.3f} ms "
+          f"| <= 0.05 ms |")
+    if photo is None:
+        print(f"| mavswarm detect, 1280 x 720 photograph of 48 patterns | — (no photographs at {WHYCON_REAL}) | <= 10 ms |")
+    else:
+        print(f"| mavswarm detect, 1280 x 720 photograph of 48 real prints resampled onto a real arena (found "
+              f"{photo[1]} of 48, {photo[2]} elsewhere) | {photo[0]:.1f} ms | <= 10 ms |")
+    print(f"(host steal {steal_percent(before, cpu_times()):.1f} %)", flush=True)
     if a.no_runs:
         return
-    print("\n| run (image mode, recorded) | rtf | collisions | RMSE <= 2 m [m] | RMSE [m] | detector range error p50 / p95 [%] "
-          "| camera MB/s on the wire | recording MB per sim minute | host steal [%] |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("\n| run (image mode, recorded) | rtf | collisions | frames unanswered [%] | RMSE <= 2 m [m] | detector range "
+          "error p50 / p95 [%] | CPU per sim s: world / agents (max) / recorder / total | world CPU per image [ms] "
+          "| busiest agent's CPU per frame [ms] | camera MB/s on the wire | recording MB per sim minute | host steal [%] |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for spec in a.runs:
         m = run(spec)
         sim_s, wall = m["sim_duration_s"], m["wall_s"]
-        print(f"| {spec} ({m['agents']} MAVs) | {m['rtf']:.3f} | {m['collisions']} | {m['localization_rmse_2m_m']} | "
-              f"{m['localization_rmse_m']} | {m.get('detector_range_error_p50_pct')} / {m.get('detector_range_error_p95_pct')} | "
+        c = m.get("cpu_s_per_sim_s") or {}
+        hz, cams = m["sensor_rate_hz"], m["cameras"] * m["agents"]
+        cpu = (f"{c.get('world', 0):.2f} / {c.get('agents_sum', 0):.2f} ({c.get('agents_max', 0):.3f}) / "
+               f"{c.get('recorder', 0):.2f} / {c.get('total', 0):.2f}") if c else "—"
+        un = "—" if m.get("unanswered_pct") is None else f"{m['unanswered_pct']:.2f}"
+        print(f"| {spec} ({m['agents']} MAVs) | {m['rtf']:.3f} | {m['collisions']} | {un} | {m['localization_rmse_2m_m']} | "
+              f"{m.get('detector_range_error_p50_pct')} / {m.get('detector_range_error_p95_pct')} | {cpu} | "
+              f"{1e3 * c.get('world', 0) / (hz * cams):.2f} | {1e3 * c.get('agents_max', 0) / hz:.1f} | "
               f"{m['camera_MB'] / wall:.1f} | {m['file_MB'] * 60.0 / sim_s:.0f} | {m['steal']:.1f} |", flush=True)
 
 

@@ -49,6 +49,8 @@ _THRESHOLDS = (128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208)  # tr
 # its black and its white, lies where only edges are
 SEARCH_BAND = 3  # [grey levels] either side of the threshold
 SEARCH_PEAK = 0.25  # the part of the image within the band that makes it a peak
+EDGE_ON_MARGIN = 0.85  # an outline whose (minor + 1 px) / (major + 1 px) lies below this x min_axis_ratio is not measured:
+# in exp4 flight 81 % of the edge-on faces rejected before their measurement, no pattern lost (measured)
 
 
 @dataclass(frozen=True)
@@ -199,6 +201,54 @@ class PatternDetector:
             gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
         if gray.dtype != np.uint8:
             raise ValueError(f"image dtype {gray.dtype}: expected uint8")
+        if why is not None:  # --explain: every region measured at every threshold, each failure said
+            return self._still_explained(gray, why)
+        # each region that looks like a ring at several thresholds is measured once or twice, not at each: first
+        # at the middle of the thresholds it was segmented at (a pattern segments as a ring between its black
+        # and its white, so near its midpoint), then at the one nearest the midpoint that measurement gives
+        h, w = gray.shape
+        groups: list[list[tuple[float, tuple]]] = []  # one per place: (threshold, candidate, (u, v))
+        for thr in STILL_THRESHOLDS:
+            for cand in self._candidates(gray, float(thr), (0, 0, w, h)):
+                gx, gy, bw, bh = cand[3]
+                u, v, r = gx + 0.5 * bw, gy + 0.5 * bh, 0.5 * max(bw, bh)
+                g = next((g for g in groups if abs(g[0][2][0] - u) < max(2.0, 0.3 * r)
+                          and abs(g[0][2][1] - v) < max(2.0, 0.3 * r)), None)
+                if g is None:
+                    groups.append([(float(thr), cand, (u, v))])
+                else:
+                    g.append((float(thr), cand, (u, v)))
+        found: list[Detection] = []
+        for g in groups:
+            det = self._measure_once(gray, g)
+            if det is not None and not _duplicate(det, found):
+                found.append(det)
+        return found[: self.params.max_patterns]
+
+    def _measure_once(self, gray: np.ndarray, group: list[tuple[float, tuple, tuple]]) -> Detection | None:
+        """One place's region, segmented at several thresholds: measured at the thresholds nearest their middle
+        until a measurement succeeds, then again at the threshold nearest the pattern's midpoint if that one
+        was not tried; the measurement from the threshold nearer its own midpoint is kept."""
+        mid = 0.5 * (group[0][0] + group[-1][0])
+        tried: set[float] = set()
+        det, thr = None, 0.0
+        for thr, cand, _ in sorted(group, key=lambda it: abs(it[0] - mid)):
+            tried.add(thr)
+            det = self._refine(gray, *cand)
+            if det is not None:
+                break
+        if det is None:
+            return None
+        t_near, cand, _ = min(group, key=lambda it: abs(it[0] - det.threshold))
+        if t_near not in tried:
+            again = self._refine(gray, *cand)
+            if again is not None and abs(t_near - again.threshold) < abs(thr - det.threshold):
+                return again
+        return det
+
+    def _still_explained(self, gray: np.ndarray, why: list) -> list[Detection]:
+        """``detect_still`` measuring every region at every threshold (each failure goes into ``why``), keeping
+        each pattern's measurement from the threshold nearest its own midpoint."""
         h, w = gray.shape
         best: list[tuple[Detection, float]] = []  # (detection, |segmentation threshold - its midpoint|)
         for thr in STILL_THRESHOLDS:
@@ -213,11 +263,24 @@ class PatternDetector:
 
     # ---- one segmentation of a window ----------------------------------------------------------------
 
-    def _scan(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],  # noqa: C901 - the region tests in order, each a condition and its reason (--explain); compiled in the speed work
+    def _scan(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],
               known: list[Detection] = (), why: list | None = None) -> list[Detection]:
         """Patterns in the window ``win`` (x0, y0, x1, y1) segmented at ``thr``; regions at the places of
         ``known`` patterns are not measured again. ``why``, when given, receives ``(x, y, w, h, reason)`` for
         every ring-like region (a dark region with a hole) that was not taken for a pattern."""
+        out = []
+        for outer, hole, off, box in self._candidates(gray, thr, win, known, why):
+            det = self._refine(gray, outer, hole, off, box,
+                               (lambda reason, box=box: why.append((*box, f"{reason} (threshold {thr:.0f})")))
+                               if why is not None else None)
+            if det is not None:
+                out.append(det)
+        return out
+
+    def _candidates(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],  # noqa: C901 - the region tests in order, each a condition and its reason (--explain)
+                    known: list[Detection] = (), why: list | None = None) -> list[tuple]:
+        """The regions of ``win`` segmented at ``thr`` that pass the region tests, to be measured: (outer
+        contour, the disc's contour, the window's offset, box (x, y, w, h) in the image)."""
         x0, y0, x1, y1 = win
         sub = gray[y0:y1, x0:x1]
         _, dark = cv2.threshold(sub, thr, 255, cv2.THRESH_BINARY_INV)
@@ -284,16 +347,20 @@ class PatternDetector:
             if np.linalg.norm(co - ci) > p.centre_tolerance * max(bw, bh) + 1.0:
                 reject(box, "the disc is off the ring's centre")
                 continue
-            if not _round(mo, p.roundness_tolerance):
+            el_o = _ellipse(mo)
+            if el_o is None or abs(el_o[5] - 1.0) > p.roundness_tolerance:
                 reject(box, "the outline is not an ellipse (area)")
+                continue
+            # seen too nearly edge-on to measure, already in the segmented outline (a margin below the test on
+            # the grey levels: the outline runs half a pixel inside the edge, its axes' ratio lies lower)
+            if (el_o[3] + 1.0) / (el_o[2] + 1.0) < EDGE_ON_MARGIN * p.min_axis_ratio:
+                reject(box, f"seen edge-on (axes of the outline {el_o[3] / el_o[2]:.2f}, below min_axis_ratio "
+                            f"{p.min_axis_ratio:.2f})")
                 continue
             if not _round(mi, p.disc_roundness_tolerance):
                 reject(box, "the disc is not round (area)")
                 continue
-            det = self._refine(gray, outer, contours[holes[j]], (x0, y0), box,
-                               (lambda reason, box=box: reject(box, reason)) if why is not None else None)
-            if det is not None:
-                out.append(det)
+            out.append((outer, contours[holes[j]], (x0, y0), box))
         return out
 
     def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],  # noqa: C901 - the measurement's tests in order, each a condition and its reason (--explain)
@@ -335,8 +402,8 @@ class PatternDetector:
         dark = (paper - roi) * (1.0 / (paper - black))
         ring_w = dark * near
         disc_w = (1.0 - dark) * disc_near
-        outer_m = _sum_moments(cv2.moments(ring_w), cv2.moments(disc_w))
         inner_m = cv2.moments(disc_w)
+        outer_m = _sum_moments(cv2.moments(ring_w), inner_m)
         el = _ellipse(outer_m, p.blur_px)
         el_in = _ellipse(inner_m, p.blur_px)
         if el is None or el_in is None:
