@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 from mavswarm.camera import CameraModel
-from mavswarm.perception.circle import circle_pose
+from mavswarm.perception.circle import circle_image_centre, circle_pose, ellipse_conic, pattern_pose
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
 STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels
@@ -98,17 +98,7 @@ class Detection:
         return float(np.linalg.norm(self.p_cam))
 
 
-def conic_from_ellipse(cx: float, cy: float, a: float, b: float, theta: float) -> np.ndarray:
-    """(3, 3) symmetric conic matrix Q with [u v 1] Q [u v 1]^T = 0 on the ellipse (theta in rad)."""
-    c, s = math.cos(theta), math.sin(theta)
-    R = np.array([[c, -s], [s, c]])
-    A = R @ np.diag([1.0 / a**2, 1.0 / b**2]) @ R.T
-    ctr = np.array([cx, cy])
-    Q = np.zeros((3, 3))
-    Q[:2, :2] = A
-    Q[:2, 2] = Q[2, :2] = -A @ ctr
-    Q[2, 2] = ctr @ A @ ctr - 1.0
-    return Q
+conic_from_ellipse = ellipse_conic  # (3, 3) conic of an ellipse in pixels: compiled in perception.circle
 
 
 def fit_conic(xy: np.ndarray) -> np.ndarray:
@@ -456,21 +446,22 @@ class PatternDetector:
                 return fail(f"the margin ({margin:.0f}) is not the disc's white ({paper:.0f})")
         cx, cy = cx + rx0, cy + ry0
         cam = self.camera
-        if cam.distorted:
-            Q = fit_conic(cam.normalize(_ellipse_points(cx, cy, a, b, theta, 24)))
+        cs, ns, errs = np.empty((2, 3)), np.empty((2, 3)), np.empty(2)
+        # the two-fold solution: the one whose concentric inner circle projects where the disc is comes first
+        su, sv = el_in[0] + rx0 - cx, el_in[1] + ry0 - cy
+        if not cam.distorted:
+            if not pattern_pose(cam.K.T @ ellipse_conic(cx, cy, a, b, theta) @ cam.K, 0.5 * p.diameter, ratio, cam.K,
+                                su, sv, cs, ns, errs):
+                return fail("no circle pose")
         else:
-            Q = cam.K.T @ conic_from_ellipse(cx, cy, a, b, theta) @ cam.K
-        cs, ns = np.empty((2, 3)), np.empty((2, 3))
-        if not np.isfinite(Q).all() or not circle_pose(Q, 0.5 * p.diameter, cs, ns):
-            return fail("no circle pose")
+            Q = fit_conic(cam.normalize(_ellipse_points(cx, cy, a, b, theta, 24)))
+            if not np.isfinite(Q).all() or not circle_pose(Q, 0.5 * p.diameter, cs, ns):
+                return fail("no circle pose")
+            for k in range(2):
+                errs[k] = np.linalg.norm(_inner_shift(cam, cs[k], ns[k], 0.5 * p.diameter, ratio) - (su, sv))
+            if errs[1] < errs[0]:
+                cs, ns, errs = cs[::-1].copy(), ns[::-1].copy(), errs[::-1].copy()
         centres, normals = (cs[0], cs[1]), (ns[0], ns[1])
-        # the two-fold solution: the one whose concentric inner circle projects where the disc is
-        shift_meas = np.array([el_in[0] + rx0 - cx, el_in[1] + ry0 - cy])
-        errs = [np.linalg.norm(_inner_shift(cam, c, n, 0.5 * p.diameter, ratio) - shift_meas)
-                for c, n in zip(centres, normals)]
-        if errs[1] < errs[0]:
-            centres, normals = (centres[1], centres[0]), (normals[1], normals[0])
-            errs = [errs[1], errs[0]]
         pos = centres[0]
         if not np.isfinite(pos).all() or pos[2] <= 0:
             return fail("no circle pose in front of the camera")
@@ -525,21 +516,8 @@ def _ellipse_points(cx: float, cy: float, a: float, b: float, theta: float, n: i
 
 def _centre_px(cam: CameraModel, c: np.ndarray, n: np.ndarray, r: float) -> tuple[float, float]:
     """Pixel position of the centre of the ellipse that a circle (centre ``c``, unit normal ``n``, radius
-    ``r``, camera frame) projects to. On the plane n.X = d the circle is |X - c|^2 = r^2; with X = d x / n.x
-    the rays x through it form the cone x^T (d^2 I - d (c n^T + n c^T) + (|c|^2 - r^2) n n^T) x = 0, whose
-    conic [[A, b], [b^T, e]] in normalized coordinates has its centre at -A^-1 b."""
-    c0, c1, c2 = float(c[0]), float(c[1]), float(c[2])
-    n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
-    d = c0 * n0 + c1 * n1 + c2 * n2
-    k = c0 * c0 + c1 * c1 + c2 * c2 - r * r
-    a00 = d * d - 2 * d * c0 * n0 + k * n0 * n0
-    a11 = d * d - 2 * d * c1 * n1 + k * n1 * n1
-    a01 = -d * (c0 * n1 + n0 * c1) + k * n0 * n1
-    b0 = -d * (c0 * n2 + n0 * c2) + k * n0 * n2
-    b1 = -d * (c1 * n2 + n1 * c2) + k * n1 * n2
-    det = a00 * a11 - a01 * a01
-    x = -(a11 * b0 - a01 * b1) / det
-    y = -(a00 * b1 - a01 * b0) / det
+    ``r``, camera frame) projects to (``circle_image_centre``, through the camera's lens)."""
+    x, y = circle_image_centre(np.ascontiguousarray(c, np.float64), np.ascontiguousarray(n, np.float64), float(r))
     if cam.distorted:
         u, v = cam.project(np.array([[x, y, 1.0]]))[0]
         return float(u), float(v)
