@@ -268,8 +268,9 @@ def main() -> None:
         return
     print("\n| run (image mode, recorded) | rtf | collisions | frames unanswered [%] | RMSE <= 2 m [m] | detector range "
           "error p50 / p95 [%] | CPU per sim s: world / agents (max) / recorder / total | world CPU per image [ms] "
-          "| busiest agent's CPU per frame [ms] | camera MB/s on the wire | recording MB per sim minute | host steal [%] |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| busiest agent's CPU per frame [ms] | agent PSS mean / max [MB] | camera MB/s on the wire | recording MB per sim minute "
+          "| host steal [%] |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for spec in a.runs:
         m = run(spec)
         sim_s, wall = m["sim_duration_s"], m["wall_s"]
@@ -281,6 +282,7 @@ def main() -> None:
         print(f"| {spec} ({m['agents']} MAVs) | {m['rtf']:.3f} | {m['collisions']} | {un} | {m['localization_rmse_2m_m']} | "
               f"{m.get('detector_range_error_p50_pct')} / {m.get('detector_range_error_p95_pct')} | {cpu} | "
               f"{1e3 * c.get('world', 0) / (hz * cams):.2f} | {1e3 * c.get('agents_max', 0) / hz:.1f} | "
+              f"{m.get('agent_pss_mb_mean')} / {m.get('agent_pss_mb_max')} | "
               f"{m['camera_MB'] / wall:.1f} | {m['file_MB'] * 60.0 / sim_s:.0f} | {m['steal']:.1f} |", flush=True)
 
 

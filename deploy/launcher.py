@@ -286,15 +286,19 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
     secure = _secure(args, sc, listen, ns, out) if args.secure else None
     spawner: spawn.Spawner | None = None
 
+    # image mode with raw images (or "auto": raw on one host): every process of this host takes and passes Zenoh
+    # shared-memory buffers (the world's images reach the agents and the recorder without a copy through a socket)
+    shm = ["--shared-memory"] if sc.sensors.mode == "images" and sc.sensors.image_format in ("raw", "auto") else []
+
     def common(ident: str) -> list[str]:
         """How process ``ident`` reaches the router: plain TCP, or mutual TLS as its own identity."""
         if secure is None:
-            return ["--connect", listen, "--namespace", ns]
+            return ["--connect", listen, "--namespace", ns, *shm]
         return ["--config", str(secure / "zenoh" / f"{ident}.json5"), "--namespace", ns]
 
     try:
         warm_up_kernels()
-        router_args = ["router", "--listen", listen] if secure is None else ["router", "--config", str(secure / "router.json5")]
+        router_args = ["router", "--listen", listen, *shm] if secure is None else ["router", "--config", str(secure / "router.json5")]
         router = group.start("router", _python_cmd() + router_args, logs / "router.log", boost=True)
         wait_router(router, 30.0)
         awaited = ["--await", "launcher"]
@@ -304,7 +308,7 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                      "sensors": sc.sensors.mode,
                      "duration_s": sc.run.duration_s, "mavswarm_version": __version__, "host": socket.gethostname()}
             rec_cmd = _python_cmd() + ["record", "--out", str(out / "run.mcap"), "--attach", str(out / "scenario.toml"),
-                                       "--camera-every", str(sc.record.camera_every)]
+                                       "--camera-every", str(sc.record.camera_every), "--camera-jpeg", str(sc.record.camera_jpeg)]
             rec_cmd += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
             group.start("recorder", rec_cmd + common("recorder"), logs / "recorder.log")
             awaited += ["--await", "recorder"]

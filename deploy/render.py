@@ -177,7 +177,8 @@ def commands(inv: Inventory, host: Host, root: Path, mavswarm: list[str], record
         scen = inv.flown
         facts = {"scenario": scen.name, "seed": scen.run.seed, "agents": inv.agents, "mode": inv.mode, "vehicles": "sim",
                  "duration_s": scen.run.duration_s, "inventory": inv.path.name}
-        rec = mavswarm + ["record", "--attach", str(root / "scenario.toml"), "--camera-every", str(scen.record.camera_every)]
+        rec = mavswarm + ["record", "--attach", str(root / "scenario.toml"), "--camera-every", str(scen.record.camera_every),
+                          "--camera-jpeg", str(scen.record.camera_jpeg)]
         rec += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
         rec += ["--out", record_out] if record_out else []
         out["recorder"] = rec + common + conf("recorder")

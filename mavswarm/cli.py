@@ -262,6 +262,9 @@ def build_parser() -> Parser:
     record.add_argument("--camera-every", type=nonnegative_int, default=1, metavar="N",
                         help="image mode's camera images: record one in N of each camera's (1, the default: all; "
                              "0: none); everything else is always recorded in full")
+    record.add_argument("--camera-jpeg", type=int, choices=range(0, 101), default=75, metavar="Q",
+                        help="a kept raw camera image (foxglove.RawImage) is recorded as JPEG of quality Q when not every "
+                             "image is (--camera-every other than 1); 0: raw (default 75)")
     record.add_argument("--queue-mb", type=positive_float, default=256.0, metavar="MB",
                         help="the writer's queue; what does not fit is dropped and counted (default 256)")
     record.add_argument("--min-free-mb", type=nonnegative_float, default=64.0, metavar="MB",
@@ -511,7 +514,8 @@ def _record(args: argparse.Namespace) -> int:
     return node.main(zconf.config_from_args(args), args.namespace, out, meta, args.attach,
                      split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
                      split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)),
-                     min_free_bytes=int(args.min_free_mb * (1 << 20)), camera_every=args.camera_every)
+                     min_free_bytes=int(args.min_free_mb * (1 << 20)), camera_every=args.camera_every,
+                     camera_jpeg=args.camera_jpeg)
 
 
 def _view(args: argparse.Namespace) -> int:
@@ -603,11 +607,11 @@ def _router(args: argparse.Namespace) -> int:
     from mavswarm.deploy import router
 
     if args.config is not None and not args.listen:
-        conf = zconf.make_config("router", args.connect, None, args.config)
+        conf = zconf.make_config("router", args.connect, None, args.config, args.shared_memory)
         listen = router.listen_endpoints(conf)
     else:
         listen = args.listen or [zconf.DEFAULT_ROUTER]
-        conf = zconf.make_config("router", args.connect, listen, args.config)
+        conf = zconf.make_config("router", args.connect, listen, args.config, args.shared_memory)
     return router.main(conf, listen, args.log_denied)
 
 

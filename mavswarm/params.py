@@ -72,7 +72,7 @@ class SensorParams:
     noise_px: float = spec(2.0, ge=0)  # [grey levels] pixel noise sigma
     exposure: float = spec(1.0, gt=0)  # [-] gain on the scene's radiance
     # on the wire: "jpeg" or "png" (Foxglove CompressedImage), "raw" (RawImage mono8)
-    image_format: str = spec("jpeg", choices=("jpeg", "png", "raw"))
+    image_format: str = spec("auto", choices=("auto", "jpeg", "png", "raw"))  # auto: raw through shared memory on one host, JPEG to others
     jpeg_quality: int = spec(75, ge=1, le=100)  # measured: q 90 keeps the pixel noise (26 kB a frame), q 75 smooths it (9 kB)
 
     @property

@@ -94,6 +94,9 @@ class RecordConfig:
     # image of sim1 is 5.7 GB a simulated minute; one in 10 is a view at 3 Hz for Foxglove and the report.
     # `mavswarm replay` of a recording into a fresh agent reproduces its setpoints only with 1.
     camera_every: int = spec(10, ge=0)
+    # a kept image that flew raw (``[sensors] image_format = "raw"``, through shared memory) is recorded as
+    # JPEG of this quality unless every image is (camera_every = 1: what the agents saw, bit for bit); 0: raw
+    camera_jpeg: int = spec(75, ge=0, le=100)
 
 
 @dataclass(frozen=True)

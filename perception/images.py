@@ -13,11 +13,21 @@ import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.message import DecodeError
 
 from mavswarm.camera import CameraModel
 from mavswarm.wire.codec import Malformed
 
 FORMATS = ("jpeg", "png", "raw")
+
+
+def wire_format(fmt: str, shared_memory: bool) -> str:
+    """The format the world sends ``[sensors] image_format`` in: "auto" is raw mono8 where its session takes
+    shared memory (every receiver on its host: no encoding, no decoding, no copy through a socket), JPEG where
+    not (receivers on other hosts)."""
+    if fmt == "auto":
+        return "raw" if shared_memory else "jpeg"
+    return fmt
 
 
 def message_type(fmt: str) -> type:
@@ -37,6 +47,21 @@ def encode(img: np.ndarray, fmt: str, stamp_ns: int, frame_id: str, jpeg_quality
         msg = CompressedImage(frame_id=frame_id, data=buf.tobytes(), format=fmt)
     msg.timestamp.FromNanoseconds(int(stamp_ns))
     return msg
+
+
+def raw_to_jpeg(payload: bytes, quality: int) -> bytes | None:
+    """A serialized mono8 ``foxglove.RawImage`` as a serialized JPEG ``foxglove.CompressedImage`` of the same
+    stamp and frame (what a recording keeps of images that flew raw); None if it is no such image."""
+    msg = RawImage()
+    try:
+        msg.ParseFromString(payload)
+    except (DecodeError, RuntimeError, ValueError):  # not an image
+        return None
+    if msg.encoding != "mono8" or msg.step != msg.width or len(msg.data) != msg.width * msg.height or not msg.width:
+        return None
+    out = encode(np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width), "jpeg", 0, msg.frame_id, quality)
+    out.timestamp.CopyFrom(msg.timestamp)
+    return out.SerializeToString()
 
 
 def decode(msg: CompressedImage | RawImage, camera: CameraModel) -> np.ndarray:

@@ -25,6 +25,7 @@ import zenoh
 
 from mavswarm import __version__
 from mavswarm.console import say
+from mavswarm.perception import images
 from mavswarm.recorder.mcap_writer import REORDER_WINDOW, RunWriter, cut_of, missing
 from mavswarm.wire import codec, keys
 from mavswarm.wire.channel import drain, fifo, observing
@@ -175,7 +176,8 @@ def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseExcept
 
 def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: list[Path], *,
          split_bytes: int | None = None, split_s: float | None = None, queue_bytes: int = 256 << 20,
-         min_free_bytes: int = int(MIN_FREE_MB * (1 << 20)), camera_every: int = 1) -> int:
+         min_free_bytes: int = int(MIN_FREE_MB * (1 << 20)), camera_every: int = 1,
+         camera_jpeg: int = 0) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -183,7 +185,7 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     now = time.time_ns()
     facts = {"mavswarm_version": __version__, "host": socket.gethostname(),
              "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now / 1e9)), **meta, "namespace": ns,
-             "camera_every": str(camera_every)}
+             "camera_every": str(camera_every), "camera_jpeg": str(camera_jpeg if camera_every != 1 else 0)}
     guard = DiskGuard(out.parent, min_free_bytes)
     if (reason := guard.short(0)) is not None:
         _say(f"error: not recording: {reason}")
@@ -205,7 +207,7 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
             _say(f"writing {w.active}")
             quiet_since = linger_until = None
             while not errors and w.cut_record is None:
-                got = _take(live, sub, q, ledger, camera_every)
+                got = _take(live, sub, q, ledger, camera_every, camera_jpeg if camera_every != 1 else 0)
                 now = time.monotonic()
                 if stop.is_set():
                     if linger_until is None:
@@ -226,11 +228,12 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     return _outcome(w, errors)
 
 
-def _take(live, sub, q: Queue, ledger: Ledger, camera_every: int = 1) -> bool:
+def _take(live, sub, q: Queue, ledger: Ledger, camera_every: int = 1, camera_jpeg: int = 0) -> bool:
     """What Zenoh holds for the recorder (tokens, then samples) into the writer's queue; whether there was any.
     A camera image is kept only when its sequence number is a multiple of ``camera_every`` (0: never): the
     images of one frame share their number, so what is kept is whole frames of every MAV's rig. Its number
-    is still counted (gaps are the link's, not the decimation's)."""
+    is still counted (gaps are the link's, not the decimation's). With ``camera_jpeg`` a raw camera image
+    kept is recorded as a JPEG of that quality (a raw image that does not parse is recorded as it came)."""
     got = False
     for s in drain(live):
         got = True
@@ -241,12 +244,17 @@ def _take(live, sub, q: Queue, ledger: Ledger, camera_every: int = 1) -> bool:
     for s in drain(sub, 4096):
         got = True
         key = str(s.key_expr)
-        payload = s.payload.to_bytes()
         seq, stamp = codec.unpack_attachment(s.attachment)
         ledger.see(key, seq)
-        if camera_every != 1 and keys.is_camera_image(key) and (camera_every == 0 or (seq or 0) % camera_every):
-            continue
-        if not q.offer(("data", key, payload, codec.schema_of(s.encoding), time.time_ns(), seq, stamp), len(payload) + 128):
+        camera = camera_every != 1 and keys.is_camera_image(key)
+        if camera and (camera_every == 0 or (seq or 0) % camera_every):
+            continue  # not even copied
+        payload, schema = s.payload.to_bytes(), codec.schema_of(s.encoding)
+        if camera and camera_jpeg and schema == images.RawImage.DESCRIPTOR.full_name:
+            jpeg = images.raw_to_jpeg(payload, camera_jpeg)
+            if jpeg is not None:
+                payload, schema = jpeg, images.CompressedImage.DESCRIPTOR.full_name
+        if not q.offer(("data", key, payload, schema, time.time_ns(), seq, stamp), len(payload) + 128):
             ledger.drop(key)
     return got
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import queue
+import time
 
 import cv2
 import numpy as np
@@ -17,7 +18,7 @@ from mavswarm.perception import images
 from mavswarm.scenario import load
 from mavswarm.wire import codec, keys, pb, zconf
 from mavswarm.world.sim import WorldSim
-from tests.conftest import fly, leftover, newest, run_cli, start_router
+from tests.conftest import fly, free_port, leftover, newest, run_cli, start_router
 
 
 def test_images_are_deterministic_and_independent_of_who_else_is_rendered():
@@ -196,3 +197,88 @@ def test_an_image_mode_recording_with_every_image_replays_into_a_fresh_agent_bit
         assert r.returncode == 0, r.stderr
         assert done.wait(30), f"{len(set(recorded) - set(got))} of {len(recorded)} recorded setpoints not answered"
     assert {t: got[t] for t in recorded} == recorded  # bit for bit: the same pixels, the same detections and rules
+
+
+def test_raw_images_go_through_shared_memory_and_a_full_pool_falls_back_to_the_socket():
+    """Two sessions of this host that take shared memory (``make_config(shared_memory=True)``: no implicit
+    per-session pools): a raw image put from the world's pool arrives as a Zenoh shared-memory buffer, the same
+    bytes; a pool with no room left puts the next image by socket, counted, and nothing is lost."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    a = zconf.make_config("peer", None, [ep], shared_memory=True)
+    assert json.loads(a.get_json("transport/shared_memory/enabled")) is True
+    assert json.loads(a.get_json("transport/shared_memory/transport_optimization/enabled")) is False
+    assert json.loads(zconf.make_config("peer", None, [ep]).get_json("transport/shared_memory/enabled")) is False
+    b = zconf.make_config("peer", [ep], None, shared_memory=True)
+    from zenoh import shm
+
+    img = (np.arange(640 * 640) % 253).astype(np.uint8).reshape(640, 640)
+    msg = images.encode(img, "raw", 9, "mav0/camera0")
+    size = msg.ByteSize()
+    pool = shm.ShmProvider.default_backend(size + 4096)  # room for one image
+    with zenoh.open(a) as sa, zenoh.open(b) as sb:
+        got: queue.Queue = queue.Queue()
+        sub = sb.declare_subscriber("t/img", lambda s: got.put((s.payload.as_shm() is not None, s.payload.to_bytes())))
+        pub = codec.declare(sa, "t/img", RawImage)
+        deadline = time.monotonic() + 20
+        while True:  # before the sessions are linked a put goes nowhere: put until one arrives
+            pub.put(msg, 9)
+            try:
+                got.get(timeout=0.2)
+                break
+            except queue.Empty:
+                assert time.monotonic() < deadline, "the sessions never linked"
+        held = codec.shm_buffer(pool, b"x" * size)  # the pool's one buffer taken: no room for an image
+        assert held is not None and codec.shm_buffer(pool, msg.SerializeToString()) is None
+        pub.put(msg, 9, pool)
+        in_shm, data = got.get(timeout=10)
+        assert not in_shm and pub.shm_misses == 1  # by socket, counted
+        del held
+        pub.put(msg, 9, pool)
+        in_shm, data = got.get(timeout=10)
+        assert in_shm and pub.shm_misses == 1
+        assert np.array_equal(images.decode(RawImage.FromString(data), load("exp4").with_overrides(sensors="images")
+                                            .sensors.camera_model()), img)
+        sub.undeclare()
+
+
+def test_image_mode_with_raw_images_flies_over_shared_memory_and_records_jpeg(tmp_path, namespace):
+    """`--set sensors.image_format=raw`: the launcher has every process take shared memory, the world puts its
+    images from its pool (its summary says how many went by socket), the agents miss none, and the recording
+    keeps one image in 10 as JPEG (`[record] camera_jpeg`) of the rig's size."""
+    out = tmp_path / "run"
+    fly(out, namespace, "--scenario", "exp4", "--agents", "3", "--duration", "2", "--sensors", "images",
+        "--set", "sensors.image_format=raw", timeout=600)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["agent_bad_images"] == 0 and m["agent_missing_images"] == 0 and m["collisions"] == 0
+    assert "images in shared memory" in (out / "logs" / "world.err.log").read_text()
+    kinds, shapes = set(), set()
+    with open(out / "run.mcap", "rb") as f:
+        for schema, _, message in make_reader(f).iter_messages(topics=[keys.camera(namespace, 1, c) for c in range(6)]):
+            kinds.add(schema.name)
+            img = cv2.imdecode(np.frombuffer(CompressedImage.FromString(message.data).data, np.uint8), cv2.IMREAD_GRAYSCALE)
+            shapes.add(img.shape)
+    assert kinds == {"foxglove.CompressedImage"} and shapes == {(640, 640)}
+    assert leftover(namespace) == []
+
+
+def test_a_raw_image_recorded_as_jpeg_keeps_its_stamp_and_frame_and_junk_is_kept_as_it_came():
+    img = (np.arange(64 * 48) % 200).astype(np.uint8).reshape(48, 64)
+    raw = images.encode(img, "raw", 12345, "mav2/camera4").SerializeToString()
+    jpg = CompressedImage.FromString(images.raw_to_jpeg(raw, 90))
+    assert jpg.format == "jpeg" and jpg.frame_id == "mav2/camera4" and jpg.timestamp.ToNanoseconds() == 12345
+    assert np.abs(cv2.imdecode(np.frombuffer(jpg.data, np.uint8), cv2.IMREAD_GRAYSCALE).astype(int) - img).max() < 12
+    assert images.raw_to_jpeg(b"\xff\x00 junk", 75) is None
+    assert images.raw_to_jpeg(RawImage(width=4, height=4, encoding="rgb8", step=12, data=bytes(48)).SerializeToString(), 75) is None
+
+
+def test_the_world_does_not_make_a_pool_larger_than_dev_shm_can_hold(monkeypatch, tmp_path):
+    """A POSIX segment larger than its file system kills its writer with SIGBUS (a container's /dev/shm is
+    64 MB by default): the world then sends its raw images by socket, and says so."""
+    from mavswarm.world import node as world_node
+
+    class Tiny:
+        f_bavail, f_frsize = 16, 4096  # 64 kB free
+
+    monkeypatch.setattr(world_node.os, "statvfs", lambda path: Tiny())
+    assert world_node._image_pool(10 << 20) is None

@@ -98,10 +98,14 @@ class SeqPublisher:
 
     publisher: zenoh.Publisher
     seq: int = 0
+    shm_misses: int = 0
 
-    def put(self, msg: Message, stamp_ns: int | None = None) -> int:
+    def put(self, msg: Message, stamp_ns: int | None = None, shm=None) -> int:
         """Serialise and put ``msg``; if it has a ``header`` its ``seq`` is set and its stamp goes into the
-        attachment (else ``stamp_ns``, for Foxglove types). Returns the sequence number."""
+        attachment (else ``stamp_ns``, for Foxglove types). With ``shm`` (a ``zenoh.shm.ShmProvider``) the
+        bytes go in one of its buffers (a subscriber of the same host maps it instead of receiving a copy);
+        when the pool has no room left they are put as usual (counted in ``shm_misses``). Returns the
+        sequence number."""
         self.seq += 1
         if "header" in msg.DESCRIPTOR.fields_by_name:
             header = msg.header
@@ -109,11 +113,32 @@ class SeqPublisher:
                 header.seq = self.seq
             if stamp_ns is None:
                 stamp_ns = header.stamp_ns
-        self.publisher.put(msg.SerializeToString(), attachment=pack_seq(self.seq, stamp_ns))
+        data = msg.SerializeToString()
+        if shm is not None:
+            buf = shm_buffer(shm, data)
+            if buf is not None:
+                self.publisher.put(buf, attachment=pack_seq(self.seq, stamp_ns))
+                return self.seq
+            self.shm_misses += 1
+        self.publisher.put(data, attachment=pack_seq(self.seq, stamp_ns))
         return self.seq
 
     def undeclare(self) -> None:
         self.publisher.undeclare()
+
+
+def shm_buffer(provider, data: bytes):
+    """``data`` in a buffer of ``provider`` (a ``zenoh.shm.ShmProvider``), or None when it has no room even
+    after collecting what every receiver has let go (never blocks: a receiver that holds on cannot stall the
+    sender)."""
+    from zenoh import shm
+
+    try:
+        buf = provider.alloc(len(data), shm.GarbageCollect(shm.JustAlloc(), shm.Defragment()))
+    except zenoh.ZError:
+        return None
+    buf[:] = data
+    return buf
 
 
 def declare(

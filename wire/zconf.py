@@ -54,6 +54,9 @@ def add_args(parser: argparse.ArgumentParser, *, default_mode: str = "client") -
                                  "loopback port)")
     else:
         parser.set_defaults(zenoh_mode=default_mode)
+    parser.add_argument("--shared-memory", action="store_true",
+                        help="take and pass Zenoh shared-memory buffers (processes of one host; mavswarm run sets it "
+                             "in image mode with raw images: the world's images reach the agents without a copy)")
 
 
 def make_config(
@@ -61,8 +64,12 @@ def make_config(
     connect: list[str] | None = None,
     listen: list[str] | None = None,
     config_file: Path | None = None,
+    shared_memory: bool = False,
 ) -> zenoh.Config:
-    """A Zenoh config in ``mode`` ("client", "peer" or "router") with multicast scouting off.
+    """A Zenoh config in ``mode`` ("client", "peer" or "router") with multicast scouting off; with
+    ``shared_memory`` it takes and passes Zenoh shared-memory buffers (processes of one host: image mode's raw
+    images go from the world's pool to the agents without a copy through a socket), without the implicit
+    per-session pools (``transport_optimization``, the memory SHARED_MEMORY = False was measured to save).
 
     Clients connect to ``connect`` (default the local router); nothing is discovered implicitly, so
     which process talks to which is exactly what the flags say.
@@ -73,7 +80,9 @@ def make_config(
         conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if config_file is None:
-        conf.insert_json5("transport/shared_memory/enabled", json.dumps(SHARED_MEMORY))
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(SHARED_MEMORY or shared_memory))
+        if shared_memory and not SHARED_MEMORY:
+            conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
         if mode == "router":
             conf.insert_json5("transport/link/tx/queue/size/real_time", str(ROUTER_REAL_TIME_QUEUE))
             # peers that link to each other and to this router are not brokered by it as well (as rmw_zenoh's
@@ -126,5 +135,5 @@ def use_credentials(conf: zenoh.Config, folder: Path) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    return make_config(args.zenoh_mode, args.connect, args.listen, args.config)
+    return make_config(args.zenoh_mode, args.connect, args.listen, args.config, getattr(args, "shared_memory", False))
 

@@ -11,12 +11,14 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import signal
 import sys
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -166,7 +168,7 @@ class MavlinkOptions:
 
 class WorldNode:
     def __init__(self, session: zenoh.Session, scenario: Scenario, ns: str, mode: str, await_tokens: tuple[str, ...] = (),
-                 mavlink: MavlinkOptions | None = None):
+                 mavlink: MavlinkOptions | None = None, shared_memory: bool = False):
         self.session = session
         self.sc = scenario
         self.ns = ns
@@ -197,6 +199,8 @@ class WorldNode:
         self.sent_images: dict[int, list] = {}
         self.empty_encoded: list = []
         self.camera_q = None
+        self.shm = None  # image mode, raw images over shared memory: the pool they are put from
+        self.image_format = "jpeg"  # image mode: what the images are sent as (``[sensors] image_format``, "auto" resolved)
         if self.sim.images_mode:
             # each camera's optical frame in the body frame: columns = its axes, i.e. the rig basis transposed
             self.camera_q = Rotation.from_matrix(np.swapaxes(self.sim.rig.bases, 1, 2)).as_quat()
@@ -204,10 +208,13 @@ class WorldNode:
 
             se = scenario.sensors
             ncam = len(se.camera_axes)
-            self.pub_images = [[codec.declare(session, keys.camera(ns, i, c), images.message_type(se.image_format),
+            self.image_format = images.wire_format(se.image_format, shared_memory)
+            self.pub_images = [[codec.declare(session, keys.camera(ns, i, c), images.message_type(self.image_format),
                                               realtime=True, reliable=reliable) for c in range(ncam)] for i in range(self.n)]
             self.pub_calib = [[codec.declare(session, keys.camera_calibration(ns, i, c), images.CameraCalibration)
                                for c in range(ncam)] for i in range(self.n)]
+            if shared_memory and self.image_format == "raw":
+                self.shm = _image_pool(SHM_TICKS * self.n * ncam * (self.sim.rig.camera.width * self.sim.rig.camera.height + 256))
         self.pub_truth = codec.declare(session, keys.truth(ns), PosesInFrame)
         self.pub_scene = codec.declare(session, keys.scene(ns), SceneUpdate)  # 10 Hz: BLOCK, so recordings are whole
         self.pub_tf = codec.declare(session, keys.tf(ns), FrameTransforms)
@@ -392,7 +399,7 @@ class WorldNode:
                 for c, pub in enumerate(self.pub_calib[i]):
                     pub.put(images.calibration(cam, stamp, viz.camera_frame(i, c)), stamp)
         if not self.empty_encoded:  # an empty camera's image is one of a few: encoded once
-            self.empty_encoded = [images.encode(img, se.image_format, 0, "", se.jpeg_quality) for img in sim.rig.empty]
+            self.empty_encoded = [images.encode(img, self.image_format, 0, "", se.jpeg_quality) for img in sim.rig.empty]
 
         def encode(i: int, shots: list) -> list:
             out = []
@@ -403,10 +410,10 @@ class WorldNode:
                     msg.frame_id = viz.camera_frame(i, c)
                     msg.timestamp.FromNanoseconds(stamp)
                 else:
-                    msg = images.encode(shot, se.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality)
+                    msg = images.encode(shot, self.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality)
                 out.append(msg)
             for pub, m in zip(self.pub_images[i], out):
-                pub.put(m, stamp)
+                pub.put(m, stamp, self.shm)
             if then is not None:
                 then(i)
             return out
@@ -418,7 +425,7 @@ class WorldNode:
         """Put the same frames again (same bytes, same noise: a re-send never changes the run)."""
         for i in agents:
             for pub, m in zip(self.pub_images[i] if self.pub_images else (), images.get(i, ())):
-                pub.put(m, stamp_ns)
+                pub.put(m, stamp_ns, self.shm)
             if i in frames:
                 self.pub_sensors[i].put(frames[i])
 
@@ -581,6 +588,28 @@ class WorldNode:
         self.sub_alive.undeclare()  # sub_sp is pumped: the session's close undeclares it
 
 
+SHM_TICKS = 4  # raw images over shared memory: the world's pool holds this many ticks of every camera's images
+SHM_DIR = Path("/dev/shm")
+
+
+def _image_pool(size: int):
+    """A Zenoh shared-memory pool of ``size`` bytes for raw images (a buffer is free again once each receiver has
+    let go of it; when none is, the image goes by socket), or None where /dev/shm has not room for it: a
+    POSIX segment larger than its file system (a container's default is 64 MB) kills its writer with SIGBUS."""
+    try:
+        st = os.statvfs(SHM_DIR)
+        free = st.f_bavail * st.f_frsize
+    except OSError:
+        free = 0
+    if free < 1.5 * size:
+        say(f"world: {SHM_DIR} has {free / 2**20:.0f} MB free, the raw images' pool needs {size / 2**20:.0f} MB (x 1.5): "
+            "images go by socket (a container: --shm-size)")
+        return None
+    from zenoh import shm
+
+    return shm.ShmProvider.default_backend(size)
+
+
 DROP_WAIT_US = 50_000  # realtime: how long a frame may wait for room in the world's own link before it is dropped
 
 
@@ -592,8 +621,9 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
         # enough to lose 6-7 % of sim1's frames (measured). Up to 1.5 frames of wait keeps them; a dead remote
         # host is the routers' business (their queues drop at Zenoh's default), never this link's.
         conf.insert_json5(key, str(DROP_WAIT_US))
+    shared_memory = json.loads(conf.get_json("transport/shared_memory/enabled")) is True
     with zenoh.open(conf) as session:
-        node = WorldNode(session, scenario, ns, mode, await_tokens, mavlink)
+        node = WorldNode(session, scenario, ns, mode, await_tokens, mavlink, shared_memory)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: node.stop.set())
         log.info("world up: %s, %d agents, %s; waiting for agents", scenario.name, node.n, node.mode)
@@ -621,6 +651,8 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
             f"cpu per tick: publish {1e3 * stats.publish_cpu_s / max(stats.ticks, 1):.2f} ms, "
             f"wait {1e3 * stats.wait_cpu_s / max(stats.ticks, 1):.2f} ms, physics {1e3 * stats.physics_cpu_s / max(stats.ticks, 1):.2f} ms"
             + (stats.latency_line() if node.mode == "realtime" else "")
-            + (f"; behind the wall clock: slipped {stats.slipped_s:.2f} s in {stats.slips} slips" if node.mode == "realtime" else ""),
+            + (f"; behind the wall clock: slipped {stats.slipped_s:.2f} s in {stats.slips} slips" if node.mode == "realtime" else "")
+            + (f"; images in shared memory, {sum(p.shm_misses for row in node.pub_images for p in row)} put by socket "
+               "(no room in the pool)" if node.shm is not None else ""),
         )
         return 130 if node.stop.is_set() else 0
