@@ -153,23 +153,24 @@ def photo_row(n: int) -> tuple[float, int, int] | None:
     return median_ms(lambda: det.detect_still(img), n), hit, false
 
 
-def flight_rows(ticks: int = 60) -> dict[str, float]:
-    """exp4 in image mode, flown in this process from 2 s on: the world's render + JPEG encode per camera image
-    (empty cameras included: their image is encoded once), and the busiest MAV's frame as its agent handles
-    it (six JPEGs decoded, the detector on each, patterns to MAVs), with the detector's time per pattern it
-    measured."""
+def flight_rows(fmt: str, ticks: int = 60) -> dict[str, float]:
+    """exp4 in image mode, flown in this process from 2 s on: the world's render + encode in ``fmt`` per camera
+    image (empty cameras included: their image is encoded once), and the busiest MAV's frame as its agent
+    handles it (six images parsed and decoded, the detector on each, patterns to MAVs), with the detector's
+    time per pattern it measured. Raw is what flies on one host (through shared memory), JPEG what goes to
+    other hosts."""
     sc = load("exp4").with_overrides(sensors="images")
     se = sc.sensors
     sim = WorldSim(sc)
     for _ in range(60):
         sim.advance()
     world_ms, frames = [], []
-    empty = [images.encode(im, se.image_format, 0, "", se.jpeg_quality) for im in sim.rig.empty]
+    empty = [images.encode(im, fmt, 0, "", se.jpeg_quality) for im in sim.rig.empty]
     for _ in range(ticks):
         sim.advance()
         t0 = time.perf_counter()
         shots = sim.render()
-        msgs = {i: [empty[s] if isinstance(s, int) else images.encode(s, se.image_format, 0, "f", se.jpeg_quality)
+        msgs = {i: [empty[s] if isinstance(s, int) else images.encode(s, fmt, 0, "f", se.jpeg_quality)
                     for s in v] for i, v in shots.items()}
         world_ms.append(1e3 * (time.perf_counter() - t0) / sum(len(v) for v in shots.values()))
         frames.append({i: [m.SerializeToString() for m in v] for i, v in msgs.items()})
@@ -181,7 +182,8 @@ def flight_rows(ticks: int = 60) -> dict[str, float]:
     for fr in frames:
         for i, blobs in fr.items():
             t0 = time.perf_counter()
-            imgs = {c: images.decode(codec.decode(images.CompressedImage, b, None, check_finite=False), cam) for c, b in enumerate(blobs)}
+            imgs = {c: images.decode(codec.decode(images.message_type(fmt), b, None, check_finite=False), cam)
+                    for c, b in enumerate(blobs)}
             t1 = time.perf_counter()
             _, seen = rigs[i].neighbours(imgs)
             t2 = time.perf_counter()
@@ -200,7 +202,8 @@ LINE = re.compile(r"frames answered (\d+) of (\d+)")
 
 def run(spec: str) -> dict:
     """One recorded image-mode run, ``SCENARIO[:SECONDS[:MODE]]`` (lockstep unless MODE is realtime)."""
-    name, dur, mode = (spec.split(":") + ["10", "lockstep"])[:3]
+    parts = spec.split(":")
+    name, dur, mode = parts[0], (parts[1:2] or ["10"])[0], (parts[2:3] or ["lockstep"])[0]
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
@@ -249,20 +252,23 @@ def main() -> None:
     print("|---|---:|---:|---:|")
     for fmt, enc, dec, kb in rows:
         print(f"| {fmt} | {enc:.2f} | {dec:.2f} | {kb:.1f} |", flush=True)
-    f = flight_rows()
+    flights = {fmt: flight_rows(fmt) for fmt in ("raw", "jpeg")}
     photo = photo_row(min(a.repeat, 20))
-    print(f"\n| offline figure (issue 21's goals) | measured | goal |\n|---|---:|---:|\n"
-          f"| world: render + encode per camera image (exp4 from 2 s, 60 ticks, median of ticks) | "
-          f"{f['world_ms_per_image']:.2f} ms | <= 0.25 ms |\n"
-          f"| agent: decode + detect + patterns to MAVs per frame, six cameras, exp4's busiest MAV "
-          f"({f['busiest_patterns_per_frame']:.1f} patterns a frame) | {f['agent_ms_per_frame']:.2f} ms | <= 3 ms |\n"
-          f"| detector per measured pattern (that MAV: detector time / patterns) | {f['detector_ms_per_pattern']:.3f} ms "
-          f"| <= 0.05 ms |")
+    print("\n| offline figure (issue 21's goals) | raw (one host: shared memory) | JPEG (to other hosts) | goal |\n"
+          "|---|---:|---:|---:|")
+    r, j = flights["raw"], flights["jpeg"]
+    print(f"| world: render + encode per camera image (exp4 from 2 s, 60 ticks, median of ticks) | "
+          f"{r['world_ms_per_image']:.2f} ms | {j['world_ms_per_image']:.2f} ms | <= 0.25 ms |\n"
+          f"| agent: images parsed and decoded, detected, patterns to MAVs, per frame of six cameras, exp4's busiest MAV "
+          f"({r['busiest_patterns_per_frame']:.1f} patterns a frame) | {r['agent_ms_per_frame']:.2f} ms | "
+          f"{j['agent_ms_per_frame']:.2f} ms | <= 3 ms |\n"
+          f"| detector per measured pattern (that MAV: detector time / patterns) | {r['detector_ms_per_pattern']:.3f} ms "
+          f"| {j['detector_ms_per_pattern']:.3f} ms | <= 0.05 ms |")
     if photo is None:
-        print(f"| mavswarm detect, 1280 x 720 photograph of 48 patterns | — (no photographs at {WHYCON_REAL}) | <= 10 ms |")
+        print(f"| mavswarm detect, 1280 x 720 photograph of 48 patterns | — (no photographs at {WHYCON_REAL}) | | <= 10 ms |")
     else:
         print(f"| mavswarm detect, 1280 x 720 photograph of 48 real prints resampled onto a real arena (found "
-              f"{photo[1]} of 48, {photo[2]} elsewhere) | {photo[0]:.1f} ms | <= 10 ms |")
+              f"{photo[1]} of 48, {photo[2]} elsewhere) | {photo[0]:.1f} ms | | <= 10 ms |")
     print(f"(host steal {steal_percent(before, cpu_times()):.1f} %)", flush=True)
     if a.no_runs:
         return

@@ -35,7 +35,10 @@ def message_type(fmt: str) -> type:
 
 
 def encode(img: np.ndarray, fmt: str, stamp_ns: int, frame_id: str, jpeg_quality: int = 90) -> CompressedImage | RawImage:
-    """A mono8 image (H, W) as the Foxglove message of ``fmt``."""
+    """A mono8 image (H, W) as the Foxglove message of ``fmt`` (jpeg, png or raw: "auto" is the world's to
+    resolve, ``wire_format``)."""
+    if fmt not in FORMATS:
+        raise ValueError(f"image format {fmt!r}: must be one of {', '.join(FORMATS)}")
     if fmt == "raw":
         msg = RawImage(frame_id=frame_id, width=img.shape[1], height=img.shape[0], encoding="mono8", step=img.shape[1],
                        data=img.tobytes())
