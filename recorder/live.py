@@ -98,7 +98,8 @@ class LiveView:
         self.channel(key, LIVELINESS_SCHEMA).log(ALIVE[0] if alive else ALIVE[1], log_time=t_ns)
 
     def publish_metrics(self, wall_s: float, t_ns: int) -> None:
-        if self.observer is not None and self.observer.started:
+        # from the run's start, or from the first truth a view sees that joined later (or missed the start event)
+        if self.observer is not None and (self.observer.started or self.observer.truth_seen):
             m = self.observer.report(wall_s)
             self.metrics.log(json.dumps(m, default=_plain).encode(), log_time=t_ns)
 

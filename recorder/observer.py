@@ -49,6 +49,7 @@ class RunObserver:
     clock: object | None = None
     started: bool = False
     finished: bool = False
+    truth_seen: int = 0  # truth messages fed: a view that joined after RUN_STARTED still sees a flying run
     events: list = field(default_factory=list)
     malformed: int = 0
     step_us: list[float] = field(default_factory=list)
@@ -79,6 +80,7 @@ class RunObserver:
                 if not np.isfinite(x).all():
                     raise codec.Malformed("truth with a non-finite position")
                 self.metrics.add_truth(stamp, x)
+                self.truth_seen += 1
                 if self.metrics.body_side:
                     self.metrics.add_attitudes(stamp, truth_attitudes(msg))
             elif key.startswith(f"{ns}/agent/") and key.endswith("/status"):

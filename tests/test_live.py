@@ -50,8 +50,9 @@ def test_a_foxglove_client_decodes_the_live_run(tmp_path, namespace, procs):
     run = procs.start(["run", "--scenario", "exp4", "--agents", "3", "--duration", "30", "--mode", "realtime", "--live", str(port),
                        "--namespace", namespace, "--out", str(tmp_path / "run"), "--quiet"], stdout=subprocess.DEVNULL, text=True)
     _wait_listening(port, run, 120.0)
-    r = subprocess.run(["node", str(JS / "client.js"), f"ws://127.0.0.1:{port}", "6"], cwd=JS, capture_output=True, text=True,
-                       timeout=120)
+    # until the run's metrics come (from the run's start, which waits for agents that may compile first), at most 60 s
+    r = subprocess.run(["node", str(JS / "client.js"), f"ws://127.0.0.1:{port}", "60", "/live/metrics"], cwd=JS,
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]
     seen = json.loads(r.stdout.strip().splitlines()[-1])
     procs.stop_all()

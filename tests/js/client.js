@@ -11,7 +11,8 @@ const { WebSocket } = require("ws");
 const protobuf = require("protobufjs");
 const descriptor = require("protobufjs/ext/descriptor");
 
-const [url, seconds] = [process.argv[2], Number(process.argv[3] || 5)];
+// listens for at most `seconds`; with `until` (a topic's ending), reports 2 s after a first message on it
+const [url, seconds, until] = [process.argv[2], Number(process.argv[3] || 5), process.argv[4]];
 // foxglove-sdk's server speaks foxglove.sdk.v1; the library's client offers foxglove.websocket.v1
 const ws = new WebSocket(url, [FoxgloveClient.SUPPORTED_SUBPROTOCOL, "foxglove.sdk.v1"]);
 const client = new FoxgloveClient({ ws });
@@ -56,15 +57,22 @@ client.on("message", ({ subscriptionId, data }) => {
     const msg = ch.decode(data);
     entry.count += 1;
     entry.first ??= msg;
+    if (until && ch.topic.endsWith(until) && !finishing) {
+      finishing = true;
+      clearTimeout(deadline);
+      setTimeout(finish, 2000);
+    }
   } catch (err) {
     if (errors.length < 50) errors.push(`${ch.topic}: ${err.message}`);
   }
 });
 client.on("error", (err) => errors.push(String(err && err.message ? err.message : err)));
 
-setTimeout(() => {
+let finishing = false;
+function finish() {
   const advertised = [...channels.values()].map(({ topic, schemaName, encoding }) => ({ topic, schemaName, encoding }));
   ws.close();
   // exit only once the line is out: a pipe takes 64 KiB at a time and process.exit would cut the rest
   process.stdout.write(JSON.stringify({ advertised, decoded, errors }) + "\n", () => process.exit(0));
-}, seconds * 1000);
+}
+const deadline = setTimeout(finish, seconds * 1000);
