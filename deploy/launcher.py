@@ -25,6 +25,7 @@ from mavswarm import __version__
 from mavswarm.deploy import spawn
 from mavswarm.deploy.cpu import CPU_KEYS, CpuSampler
 from mavswarm.deploy.cpu import summary_line as cpu_line
+from mavswarm.perception.images import wire_format
 from mavswarm.recorder.node import EXIT_CUT
 from mavswarm.recorder.observer import FLYING_PHASES, RunObserver
 from mavswarm.recorder.report import write_report
@@ -288,7 +289,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
 
     # image mode with raw images (or "auto": raw on one host): every process of this host takes and passes Zenoh
     # shared-memory buffers (the world's images reach the agents and the recorder without a copy through a socket)
-    shm = ["--shared-memory"] if sc.sensors.mode == "images" and sc.sensors.image_format in ("raw", "auto") else []
+    raw = wire_format(sc.sensors.image_format, shared_memory=True) == "raw"  # what "auto" is on one host
+    shm = ["--shared-memory"] if sc.sensors.mode == "images" and raw else []
 
     def common(ident: str) -> list[str]:
         """How process ``ident`` reaches the router: plain TCP, or mutual TLS as its own identity."""
