@@ -18,7 +18,8 @@ import numpy as np
 from numba import njit
 
 from mavswarm.agent import rules
-from mavswarm.perception.circle import circle_image_centre, circle_pose, ellipse_conic, pattern_pose
+from mavswarm.perception import measure
+from mavswarm.perception.circle import circle_image_centre, circle_pose, pattern_pose
 from mavswarm.perception.noise import los_cov, los_covariances
 
 
@@ -186,7 +187,7 @@ def warm_up() -> None:
     lifecycle(x, ids, hits, misses, np.zeros(2, np.bool_), np.ones(2, np.bool_), 3, 2, 8, 0.01)
     los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
-    pattern_pose(ellipse_conic(1.0, 1.0, 2.0, 1.0, 0.1), 0.1, 0.4, np.eye(3), 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)),
-                 np.zeros(2))
+    pattern_pose(1.0, 1.0, 2.0, 1.0, 0.1, np.eye(3), 0.1, 0.4, 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2))
+    measure.warm_up()
     circle_image_centre(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0]), 0.1)
     rules.warm_up()

@@ -92,12 +92,22 @@ def circle_image_centre(c, n, r):
 
 
 @njit(cache=True)
-def pattern_pose(Q, radius, ratio, K, shift_u, shift_v, centres, normals, errs):
-    """A pattern's pose from its ring's conic ``Q`` (normalized coordinates) seen by a pinhole ``K`` without
-    distortion: ``circle_pose``'s two circles, ordered so that the first is the one whose concentric inner circle
-    (``radius * ratio``) projects where the disc is, ``shift`` [px] from the ring's centre (perspective moves the
-    two apart in the direction of the tilt); ``errs`` (2,) receives both solutions' misfit [px]. Returns False
-    when Q holds a non-finite number or is no ellipse's cone."""
+def pattern_pose(cx, cy, a, b, theta, K, radius, ratio, shift_u, shift_v, centres, normals, errs):
+    """A pattern's pose from its ring's ellipse (centre, semi-axes, angle [rad]; pixels) seen by a pinhole ``K``
+    without distortion: ``circle_pose``'s two circles of the ellipse's cone (its conic in normalized coordinates,
+    K^T C K), ordered so that the first is the one whose concentric inner circle (``radius * ratio``) projects
+    where the disc is, ``shift`` [px] from the ring's centre (perspective moves the two apart in the direction of
+    the tilt); ``errs`` (2,) receives both solutions' misfit [px]. Returns False when the conic holds a non-finite
+    number or is no ellipse's cone."""
+    C = ellipse_conic(cx, cy, a, b, theta)
+    Q = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                for m in range(3):
+                    s += K[k, i] * C[k, m] * K[m, j]
+            Q[i, j] = s
     for i in range(3):
         for j in range(3):
             if not math.isfinite(Q[i, j]):

@@ -11,7 +11,8 @@ For one mono8 image it returns each pattern's 3D position in the camera frame:
    against its moment ellipse), not cut by the image border, and with a disc / ring diameter within
    ``ratio_tolerance`` of ``inner_ratio`` (prints differ: WhyCon 50/122, CosPhi 5/14, whycon-ros 33/70).
 3. Ellipse: from the second moments of the pattern's outer disc measured on the grey levels (edge pixels
-   count by their darkness, so the fit is sub-pixel), with the ring's own black and white levels. Then the
+   count by their darkness, so the fit is sub-pixel), with the ring's own black and white levels (one compiled
+   pass over the region's window, ``perception.measure``). Then the
    tests that real prints, lenses and light pass and clutter does not: the outline is one ellipse all round
    (its shape, not its size, which follows the threshold on a blurred edge); the disc is the ring's outline
    scaled down (never longer than it along its axis: blur only makes the disc rounder; a letter "o" is
@@ -38,7 +39,9 @@ import cv2
 import numpy as np
 
 from mavswarm.camera import CameraModel
+from mavswarm.perception import measure as M
 from mavswarm.perception.circle import circle_image_centre, circle_pose, ellipse_conic, pattern_pose
+from mavswarm.perception.measure import grey_histogram, measure_region, moment_ellipse
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
 STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels
@@ -130,6 +133,7 @@ class PatternDetector:
     _thr_index: int = 0
     threshold: float = 128.0
     full_scans: int = 0
+    _measured: np.ndarray = field(default_factory=lambda: np.empty(M.N_OUT), repr=False)
 
     def reset(self) -> None:
         self.tracks = []
@@ -141,6 +145,7 @@ class PatternDetector:
             gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
         if gray.dtype != np.uint8:
             raise ValueError(f"image dtype {gray.dtype}: expected uint8")
+        gray = np.ascontiguousarray(gray)  # the compiled measurement's layout
         p = self.params
         h, w = gray.shape
         found: list[Detection] = []
@@ -173,7 +178,7 @@ class PatternDetector:
     def _search_threshold(self, gray: np.ndarray) -> float:
         """While nothing is found (WhyCon: another threshold each frame): the next of the ladder that is not on
         a peak of ``gray``'s histogram (if all are, the next)."""
-        cum = np.concatenate([[0], np.cumsum(np.bincount(gray[::4, ::4].ravel(), minlength=256))])  # every 16th pixel
+        cum = np.concatenate([[0], np.cumsum(grey_histogram(gray, 4))]).tolist()  # every 16th pixel
         for _ in range(len(_THRESHOLDS)):
             t = _THRESHOLDS[self._thr_index % len(_THRESHOLDS)]
             if cum[min(t + SEARCH_BAND + 1, 256)] - cum[max(t - SEARCH_BAND, 0)] <= SEARCH_PEAK * cum[-1]:
@@ -191,6 +196,7 @@ class PatternDetector:
             gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
         if gray.dtype != np.uint8:
             raise ValueError(f"image dtype {gray.dtype}: expected uint8")
+        gray = np.ascontiguousarray(gray)  # the compiled measurement's layout
         if why is not None:  # --explain: every region measured at every threshold, each failure said
             return self._still_explained(gray, why)
         # each region that looks like a ring at several thresholds is measured once or twice, not at each: first
@@ -313,7 +319,7 @@ class PatternDetector:
                 holes.append(c)
                 c = hier[c][0]
             areas = [cv2.contourArea(contours[c]) for c in holes]
-            j = int(np.argmax(areas))
+            j = max(range(len(areas)), key=areas.__getitem__)
             a_in = areas[j]
             if a_in <= 0:
                 continue
@@ -332,9 +338,8 @@ class PatternDetector:
             mo, mi = cv2.moments(outer), cv2.moments(contours[holes[j]])
             if mo["m00"] <= 0 or mi["m00"] <= 0:
                 continue
-            co = np.array([mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]])
-            ci = np.array([mi["m10"] / mi["m00"], mi["m01"] / mi["m00"]])
-            if np.linalg.norm(co - ci) > p.centre_tolerance * max(bw, bh) + 1.0:
+            if math.hypot(mo["m10"] / mo["m00"] - mi["m10"] / mi["m00"], mo["m01"] / mo["m00"] - mi["m01"] / mi["m00"]) \
+                    > p.centre_tolerance * max(bw, bh) + 1.0:
                 reject(box, "the disc is off the ring's centre")
                 continue
             el_o = _ellipse(mo)
@@ -355,7 +360,8 @@ class PatternDetector:
 
     def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],  # noqa: C901 - the measurement's tests in order, each a condition and its reason (--explain)
                 box: tuple[int, int, int, int], reject=None) -> Detection | None:
-        """Sub-pixel ellipse of the outer disc from grey-level moments, then the 3D position."""
+        """Sub-pixel ellipse of the outer disc from grey-level moments (``perception.measure``), the tests on
+        it, then the 3D position. ``outer``, ``hole``: the region's and its disc's contours, offset by ``off``."""
         p = self.params
         gx, gy, bw, bh = box
         h, w = gray.shape
@@ -368,37 +374,20 @@ class PatternDetector:
         pad = m + 2
         rx0, ry0 = max(gx - pad, 0), max(gy - pad, 0)
         rx1, ry1 = min(gx + bw + pad, w), min(gy + bh + pad, h)
-        roi = gray[ry0:ry1, rx0:rx1].astype(np.float32)
-        shift = (off[0] - rx0, off[1] - ry0)
-        filled = np.zeros(roi.shape, np.uint8)
-        cv2.drawContours(filled, [outer], 0, 1, -1, offset=shift)
-        disc = np.zeros(roi.shape, np.uint8)
-        cv2.drawContours(disc, [hole], 0, 1, -1, offset=shift)
-        cv2.drawContours(disc, [hole], 0, 0, 1, offset=shift)  # the hole's contour runs on ring pixels
-        k3, k5 = _K3, _K5
-        near = cv2.dilate(filled, k5)  # the pattern and 2 px around it
-        disc_core = cv2.erode(disc, k3)
-        inside = cv2.erode(filled, k3)
-        disc_near = cv2.dilate(disc, k5) & inside  # the disc and up to 2 px of ring around it, short of the rim
-        ring_core = inside & (1 - disc_near)
-        if not ring_core.any() or not disc_core.any():
+        shift = np.array(off, np.int32)
+        r = self._measured
+        measure_region(gray, rx0, ry0, rx1, ry1, outer.reshape(-1, 2) + shift, hole.reshape(-1, 2) + shift, float(m),
+                       p.blur_px, p.min_contrast, r)
+        r = r.tolist()
+        black, paper = r[M.BLACK], r[M.PAPER]
+        if math.isnan(black) or math.isnan(paper):
             return fail("too thin to measure")
-        black = cv2.mean(roi, ring_core)[0]
-        paper = cv2.mean(roi, disc_core)[0]  # the paper's white: around the ring it may be narrow, and show background
         if paper - black < p.min_contrast:
             return fail(f"contrast {paper - black:.0f} grey levels, below {p.min_contrast:.0f}")
-        # darkness fraction, linear and unclipped (the noise of the white averages out); the outer disc is
-        # the ring's darkness plus the disc's brightness: both measured on the grey levels across their edges
-        dark = (paper - roi) * (1.0 / (paper - black))
-        ring_w = dark * near
-        disc_w = (1.0 - dark) * disc_near
-        inner_m = cv2.moments(disc_w)
-        outer_m = _sum_moments(cv2.moments(ring_w), inner_m)
-        el = _ellipse(outer_m, p.blur_px)
-        el_in = _ellipse(inner_m, p.blur_px)
-        if el is None or el_in is None:
+        cx, cy, a, b, theta, roundness = r[M.OUTER:M.OUTER + 6]
+        el_in = r[M.INNER:M.INNER + 6]
+        if math.isnan(a) or math.isnan(el_in[2]):
             return fail("no ellipse in the grey levels")
-        cx, cy, a, b, theta, roundness = el
         if 2 * a < p.min_px:
             return fail(f"{2 * a:.0f} px across, below min_px {p.min_px:.0f}")
         if abs(roundness - 1.0) > 0.5 * p.roundness_tolerance:
@@ -408,10 +397,7 @@ class PatternDetector:
         # the region's outline must be one ellipse all round: a ring partly hidden behind something is not
         # measured (its moments would place it wrongly). Its scale follows the threshold (a blurred edge
         # segments wider or narrower), so the outline's shape is compared, not its size.
-        ct, st = math.cos(theta), math.sin(theta)
-        q = outer[::2, 0, :].astype(np.float64) + (off[0], off[1]) - (cx + rx0, cy + ry0)
-        rr = np.hypot((q[:, 0] * ct + q[:, 1] * st) / a, (-q[:, 0] * st + q[:, 1] * ct) / b)
-        dev = float(np.abs(rr / _median(rr) - 1.0).max())
+        dev = r[M.OUTLINE_DEV]
         if dev > max(p.outline_tolerance, 1.6 / b):
             return fail(f"the outline departs {100 * dev:.0f} % from the ellipse")
         # WhyCon: the disc is the ring's inner rim, concentric, so both axes shrink by one ratio
@@ -431,27 +417,21 @@ class PatternDetector:
         ratio = 0.5 * (ra + rb)
         if abs(ratio - p.inner_ratio) > p.ratio_tolerance:
             return fail(f"disc / ring diameter {ratio:.2f}, not {p.inner_ratio:.2f} +- {p.ratio_tolerance:.2f}")
-        # printed on white: the paper just around the ring is bright (a glyph or a hole in clutter is not)
         # printed on white: the paper around the ring is bright all round (a glyph or a hole in clutter is not,
         # nor a letter "o" between its neighbours); where the image ends, nothing is asked of it
-        out_dist = cv2.distanceTransform(1 - filled, cv2.DIST_L2, 3)
-        rim = ((out_dist > 1.5) & (out_dist <= m)).astype(np.uint8)
-        n_rim = int(rim.sum())
+        n_rim = r[M.RIM_N]
         if n_rim:
-            dark_rim = int(((roi < 0.5 * (black + paper)) & (rim > 0)).sum())
-            if dark_rim > p.margin_dark_fraction * n_rim:
-                return fail(f"no white margin around the ring ({100 * dark_rim / n_rim:.0f} % of it dark)")
-            margin = _median(roi[rim > 0])
+            if r[M.RIM_DARK] > p.margin_dark_fraction * n_rim:
+                return fail(f"no white margin around the ring ({100 * r[M.RIM_DARK] / n_rim:.0f} % of it dark)")
+            margin = r[M.RIM_MEDIAN]
             if margin < paper - p.margin_tolerance * (paper - black):
                 return fail(f"the margin ({margin:.0f}) is not the disc's white ({paper:.0f})")
-        cx, cy = cx + rx0, cy + ry0
         cam = self.camera
         cs, ns, errs = np.empty((2, 3)), np.empty((2, 3)), np.empty(2)
         # the two-fold solution: the one whose concentric inner circle projects where the disc is comes first
-        su, sv = el_in[0] + rx0 - cx, el_in[1] + ry0 - cy
+        su, sv = el_in[0] - cx, el_in[1] - cy
         if not cam.distorted:
-            if not pattern_pose(cam.K.T @ ellipse_conic(cx, cy, a, b, theta) @ cam.K, 0.5 * p.diameter, ratio, cam.K,
-                                su, sv, cs, ns, errs):
+            if not pattern_pose(cx, cy, a, b, theta, cam.K, 0.5 * p.diameter, ratio, su, sv, cs, ns, errs):
                 return fail("no circle pose")
         else:
             Q = fit_conic(cam.normalize(_ellipse_points(cx, cy, a, b, theta, 24)))
@@ -463,7 +443,7 @@ class PatternDetector:
                 cs, ns, errs = cs[::-1].copy(), ns[::-1].copy(), errs[::-1].copy()
         centres, normals = (cs[0], cs[1]), (ns[0], ns[1])
         pos = centres[0]
-        if not np.isfinite(pos).all() or pos[2] <= 0:
+        if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])) or pos[2] <= 0:
             return fail("no circle pose in front of the camera")
         quality = max(0.0, 1.0 - abs(roundness - 1.0) / p.roundness_tolerance
                       - abs(ratio - p.inner_ratio) / max(p.ratio_tolerance, 1e-9) * 0.5)
@@ -472,22 +452,10 @@ class PatternDetector:
                          float(errs[1] - errs[0]), ratio)
 
 
-def _ellipse(m: dict, blur_px: float = 0.0) -> tuple[float, float, float, float, float, float] | None:
-    """(cx, cy, a, b, theta, roundness) of a weight image's moments: the uniform ellipse with those moments
-    (semi-axes a >= b [px], theta [rad]) and the weight's area over that ellipse's. A Gaussian blur of
-    sigma ``blur_px`` adds sigma^2 to the covariance: it is subtracted."""
-    if m["m00"] <= 0:
-        return None
-    m00 = m["m00"]
-    sxx, syy, sxy = m["mu20"] / m00 - blur_px**2, m["mu02"] / m00 - blur_px**2, m["mu11"] / m00
-    # eigenvalues of [[sxx, sxy], [sxy, syy]]
-    mean, dev = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
-    lo, hi = mean - dev, mean + dev
-    if lo <= 0:
-        return None
-    a, b = 2.0 * math.sqrt(hi), 2.0 * math.sqrt(lo)
-    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of the major axis
-    return m["m10"] / m00, m["m01"] / m00, a, b, theta, m00 / (math.pi * a * b)
+def _ellipse(m: dict) -> tuple[float, float, float, float, float, float] | None:
+    """``perception.measure.moment_ellipse`` of ``cv2.moments``' dict (a segmented outline's), or None."""
+    el = moment_ellipse(m["m00"], m["m10"], m["m01"], m["mu20"], m["mu11"], m["mu02"], 0.0)
+    return None if math.isnan(el[0]) else el
 
 
 def _disc_shape(a: float, b: float, theta: float, ai: float, bi: float, thi: float) -> tuple[float, float]:
@@ -531,28 +499,6 @@ def _inner_shift(cam: CameraModel, c: np.ndarray, n: np.ndarray, radius: float, 
     ui, vi = _centre_px(cam, c, n, radius * ratio)
     uo, vo = _centre_px(cam, c, n, radius)
     return np.array([ui - uo, vi - vo])
-
-
-_K3 = np.ones((3, 3), np.uint8)
-_K5 = np.ones((5, 5), np.uint8)
-
-
-def _sum_moments(a: dict, b: dict) -> dict:
-    """Raw and central moments of the sum of two weight images (cv2.moments of each)."""
-    m00 = a["m00"] + b["m00"]
-    if m00 <= 0:
-        return {"m00": 0.0}
-    m10, m01 = a["m10"] + b["m10"], a["m01"] + b["m01"]
-    m20, m02, m11 = a["m20"] + b["m20"], a["m02"] + b["m02"], a["m11"] + b["m11"]
-    cx, cy = m10 / m00, m01 / m00
-    return {"m00": m00, "m10": m10, "m01": m01, "mu20": m20 - cx * m10, "mu02": m02 - cy * m01, "mu11": m11 - cx * m01}
-
-
-def _median(x: np.ndarray) -> float:
-    """np.median of a small 1-D array, without its overhead (a sort: 3 us against 30 for a few hundred values)."""
-    s = np.sort(x)
-    n = s.size
-    return float(s[n // 2]) if n % 2 else 0.5 * (float(s[n // 2 - 1]) + float(s[n // 2]))
 
 
 def _round(m: dict, tol: float) -> bool:

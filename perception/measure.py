@@ -1,0 +1,282 @@
+"""The detector's measurement of one candidate pattern on the grey levels, compiled: one pass over the small
+window around the region instead of ~30 OpenCV and numpy calls (each a few microseconds of call overhead on
+a window of a few hundred pixels: 0.4 ms a pattern, the most of an image-mode agent's frame).
+
+The masks ``perception.detector`` describes - the region filled (its outer contour's polygon), the white disc
+(the largest hole's polygon without the contour's own pixels, which are ring), both eroded by 3 x 3 and dilated
+by 5 x 5, the white margin (OpenCV's ``DIST_L2`` 3 x 3 chamfer distance from the region) - are held as one run
+of pixels a row: a contour polygon's row is the span between its leftmost and rightmost point on that row
+(exact for a region whose rows are each one run, as a pattern's are; anything else is the rows' hull, and
+the outline test rejects it). Erosion is then the rows' intersection, dilation their hull, and the chamfer
+distance of a pixel the shortest 3 x 3 path to the nearest run: all per row, not per pixel; only the means
+and the moments touch each pixel once. The tests on the figures, each with its reason, stay in the detector.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# what ``measure_region`` writes into its ``out`` (18,) array
+BLACK, PAPER = 0, 1  # NaN when the ring's or the disc's core is empty
+OUTER = 2  # cx, cy, a, b, theta, roundness of the outer disc (image pixels; NaN when no ellipse)
+INNER = 8  # the same for the white disc
+OUTLINE_DEV = 14  # the outline's largest relative departure from the outer ellipse
+RIM_N, RIM_DARK, RIM_MEDIAN = 15, 16, 17  # the margin's pixels, how many of them are dark, their median grey
+N_OUT = 18
+
+HV, DIAG = 62587, 89738  # OpenCV's DIST_L2 3 x 3 steps, 0.955 and 1.3693, in its 16-bit fixed point
+_NONE = 1 << 30  # an empty row's first pixel (its last: -_NONE)
+
+
+@njit(cache=True)
+def moment_ellipse(m00, m10, m01, mu20, mu11, mu02, blur_px):
+    """(cx, cy, a, b, theta, roundness) of a weight's moments: the uniform ellipse with those moments (semi-axes
+    a >= b, theta the major axis' direction [rad]) and the weight's area over that ellipse's; all NaN when
+    there is none. A Gaussian blur of sigma ``blur_px`` adds sigma^2 to the covariance: it is subtracted."""
+    nan = math.nan
+    if not m00 > 0.0:
+        return nan, nan, nan, nan, nan, nan
+    sxx, syy, sxy = mu20 / m00 - blur_px * blur_px, mu02 / m00 - blur_px * blur_px, mu11 / m00
+    mean, dev = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
+    lo, hi = mean - dev, mean + dev
+    if not lo > 0.0:
+        return nan, nan, nan, nan, nan, nan
+    a, b = 2.0 * math.sqrt(hi), 2.0 * math.sqrt(lo)
+    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    return m10 / m00, m01 / m00, a, b, theta, m00 / (math.pi * a * b)
+
+
+@njit(cache=True)
+def grey_histogram(gray, step):
+    """The 256 grey levels' counts over every ``step``-th pixel of every ``step``-th row of ``gray`` (uint8)."""
+    hist = np.zeros(256, np.int64)
+    for y in range(0, gray.shape[0], step):
+        for x in range(0, gray.shape[1], step):
+            hist[gray[y, x]] += 1
+    return hist
+
+
+@njit(cache=True)
+def _runs(pts, x0, y0, lo, hi):
+    """Each window row's span [lo, hi] of a contour's points ``pts`` (N, 2) (image pixels); empty rows lo > hi."""
+    lo[:] = _NONE
+    hi[:] = -_NONE
+    for j in range(pts.shape[0]):
+        x, y = pts[j, 0] - x0, pts[j, 1] - y0
+        lo[y] = min(lo[y], x)
+        hi[y] = max(hi[y], x)
+
+
+@njit(cache=True)
+def _erode(lo, hi, W, olo, ohi):
+    """3 x 3 erosion of the rows' runs (beyond the window counts as set, OpenCV's default)."""
+    H = lo.size
+    for y in range(H):
+        a, b = -_NONE, _NONE
+        for yy in range(max(y - 1, 0), min(y + 2, H)):
+            if lo[yy] > hi[yy]:
+                a, b = _NONE, -_NONE
+                break
+            a = max(a, lo[yy] + 1 if lo[yy] > 0 else 0)
+            b = min(b, hi[yy] - 1 if hi[yy] < W - 1 else W - 1)
+        olo[y], ohi[y] = a, b
+
+
+@njit(cache=True)
+def _dilate(lo, hi, W, olo, ohi):
+    """5 x 5 dilation of the rows' runs, within the window (the runs of neighbouring rows overlap)."""
+    H = lo.size
+    for y in range(H):
+        a, b = _NONE, -_NONE
+        for yy in range(max(y - 2, 0), min(y + 3, H)):
+            if lo[yy] <= hi[yy]:
+                a = min(a, lo[yy] - 2)
+                b = max(b, hi[yy] + 2)
+        olo[y], ohi[y] = max(a, 0), min(b, W - 1)
+
+
+@njit(cache=True)
+def chamfer_reach(limit, rows):
+    """For each row offset dy < ``rows``: how far along a row (dx) a pixel may lie from a run's end and still be
+    at most ``limit`` (fixed point) from it along OpenCV's ``DIST_L2`` 3 x 3 chamfer - the cheapest path of row
+    or column steps (``HV``) and diagonal ones (``DIAG``), min(dx, dy) of them diagonal; -1 when none is."""
+    r = np.full(rows, -1, np.int64)
+    for dy in range(rows):
+        dx = 0
+        while min(dx, dy) * DIAG + abs(dx - dy) * HV <= limit:
+            r[dy] = dx
+            dx += 1
+    return r
+
+
+@njit(cache=True)
+def _within(lo, hi, y, reach):
+    """The span of row ``y``'s pixels within a chamfer distance of the rows' runs (``reach`` from
+    ``chamfer_reach``): the hull of every run widened by its row's reach (the runs of neighbouring rows overlap)."""
+    a, b = _NONE, -_NONE
+    for yy in range(max(y - reach.size + 1, 0), min(y + reach.size, lo.size)):
+        r = reach[abs(yy - y)]
+        if r >= 0 and lo[yy] <= hi[yy]:
+            a, b = min(a, lo[yy] - r), max(b, hi[yy] + r)
+    return a, b
+
+
+@njit(cache=True)
+def _tally(row, a, b, mid, hist):
+    """Count ``row[a:b + 1]``'s grey levels into ``hist``; returns how many lie below ``mid``."""
+    dark = 0
+    for x in range(a, b + 1):
+        v = row[x]
+        hist[v] += 1
+        dark += v < mid
+    return dark
+
+
+@njit(cache=True)
+def _put_ellipse(out, base, m00, m10, m01, m20, m11, m02, x0, y0, blur_px):
+    """``moment_ellipse`` of raw moments (window pixels) into ``out[base:base + 6]``, its centre in the image's."""
+    if m00 > 0.0:
+        cx, cy = m10 / m00, m01 / m00
+        el = moment_ellipse(m00, m10, m01, m20 - cx * m10, m11 - cx * m01, m02 - cy * m01, blur_px)
+        out[base], out[base + 1] = el[0] + x0, el[1] + y0
+        for j in range(2, 6):
+            out[base + j] = el[j]
+
+
+@njit(cache=True)
+def measure_region(gray, x0, y0, x1, y1, outline, hole, margin, blur_px, min_contrast, out):  # noqa: C901 - one pass, in the detector's order
+    """Measure a segmented region of ``gray`` (H, W) uint8 within the window x0 <= x < x1, y0 <= y < y1 (image
+    pixels: the region and a few pixels around it): ``outline`` (N, 2) its outer contour, ``hole`` (M, 2) its
+    white disc's contour (image pixels); ``margin`` [px] the width of white paper looked at around the ring.
+    Writes the figures into ``out`` (``N_OUT``,), NaN where there is none (see the indices above)."""
+    out[:] = math.nan
+    g = gray[y0:y1, x0:x1]
+    H, W = g.shape
+    runs = np.empty((12, H), np.int64)
+    flo, fhi, hlo, hhi, dlo, dhi, ilo, ihi, nlo, nhi, clo, chi = (runs[0], runs[1], runs[2], runs[3], runs[4],
+                                                                  runs[5], runs[6], runs[7], runs[8], runs[9],
+                                                                  runs[10], runs[11])
+    _runs(outline, x0, y0, flo, fhi)  # the region filled
+    _runs(hole, x0, y0, hlo, hhi)
+    on = np.zeros((H, W), np.uint8)  # the disc: inside its contour, short of the contour's own (ring) pixels
+    for j in range(hole.shape[0]):
+        on[hole[j, 1] - y0, hole[j, 0] - x0] = 1
+    for y in range(H):
+        a, b = hlo[y], hhi[y]
+        while a <= b and on[y, a]:
+            a += 1
+        while b >= a and on[y, b]:
+            b -= 1
+        dlo[y], dhi[y] = a, b
+    _erode(flo, fhi, W, ilo, ihi)  # inside: the region short of its rim
+    _dilate(flo, fhi, W, nlo, nhi)  # near: the pattern and 2 px around it
+    _erode(dlo, dhi, W, clo, chi)  # the disc's core
+    dn = np.empty((2, H), np.int64)  # the disc and up to 2 px of ring around it, short of the rim
+    _dilate(dlo, dhi, W, dn[0], dn[1])
+    s_black = n_black = s_paper = n_paper = 0.0
+    for y in range(H):
+        a, b = max(dn[0, y], ilo[y]), min(dn[1, y], ihi[y])
+        dn[0, y], dn[1, y] = (a, b) if a <= b else (_NONE, -_NONE)
+        for x in range(ilo[y], ihi[y] + 1):  # the ring's core: inside, off the disc's neighbourhood
+            if x < a or x > b:
+                s_black += g[y, x]
+                n_black += 1.0
+        for x in range(clo[y], chi[y] + 1):
+            s_paper += g[y, x]
+            n_paper += 1.0
+    if n_black == 0.0 or n_paper == 0.0:
+        return
+    black, paper = s_black / n_black, s_paper / n_paper
+    out[BLACK], out[PAPER] = black, paper
+    if not paper - black >= min_contrast:
+        return
+    # each pixel's darkness, linear and unclipped: the outer disc is the ring's darkness (near) plus the disc's
+    # brightness (its neighbourhood, where the two add up to 1)
+    k = 1.0 / (paper - black)
+    o00 = o10 = o01 = o20 = o11 = o02 = 0.0
+    i00 = i10 = i01 = i20 = i11 = i02 = 0.0
+    for y in range(H):
+        a, b = dn[0, y], dn[1, y]
+        s0 = s1 = s2 = t0 = t1 = t2 = 0.0
+        for x in range(nlo[y], nhi[y] + 1):
+            d = (paper - g[y, x]) * k
+            if a <= x <= b:
+                e = 1.0 - d
+                t0 += e
+                t1 += e * x
+                t2 += e * x * x
+                d = 1.0
+            s0 += d
+            s1 += d * x
+            s2 += d * x * x
+        o00 += s0
+        o10 += s1
+        o01 += s0 * y
+        o20 += s2
+        o11 += s1 * y
+        o02 += s0 * y * y
+        i00 += t0
+        i10 += t1
+        i01 += t0 * y
+        i20 += t2
+        i11 += t1 * y
+        i02 += t0 * y * y
+    _put_ellipse(out, OUTER, o00, o10, o01, o20, o11, o02, x0, y0, blur_px)
+    _put_ellipse(out, INNER, i00, i10, i01, i20, i11, i02, x0, y0, blur_px)
+    ea, eb = out[OUTER + 2], out[OUTER + 3]
+    if ea == ea:  # the outline's shape against the ellipse's (every second point)
+        ct, st = math.cos(out[OUTER + 4]), math.sin(out[OUTER + 4])
+        n = (outline.shape[0] + 1) // 2
+        rr = np.empty(n)
+        for j in range(n):
+            qx, qy = outline[2 * j, 0] - out[OUTER], outline[2 * j, 1] - out[OUTER + 1]
+            rr[j] = math.hypot((qx * ct + qy * st) / ea, (-qx * st + qy * ct) / eb)
+        s = np.sort(rr)
+        med = s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+        dev = 0.0
+        for j in range(n):
+            dev = max(dev, abs(rr[j] / med - 1.0))
+        out[OUTLINE_DEV] = dev
+    # the paper around the ring: more than 1.5 px and at most ``margin`` from it
+    hist = np.zeros(256, np.int64)  # the margin's grey levels
+    mid = 0.5 * (black + paper)
+    rows = int(margin / 0.955) + 2
+    far, near15 = chamfer_reach(int(margin * 65536), rows), chamfer_reach(98304, rows)  # m px, 1.5 px
+    n_dark = 0
+    for y in range(H):
+        a, b = _within(flo, fhi, y, far)
+        c, d = _within(flo, fhi, y, near15)
+        a, b = max(a, 0), min(b, W - 1)
+        if c > d:
+            n_dark += _tally(g[y], a, b, mid, hist)
+        else:
+            n_dark += _tally(g[y], a, min(c - 1, b), mid, hist) + _tally(g[y], max(d + 1, a), b, mid, hist)
+    n_rim = hist.sum()
+    out[RIM_N], out[RIM_DARK] = n_rim, n_dark
+    if n_rim:
+        lo_rank, hi_rank = (n_rim - 1) // 2, n_rim // 2  # the middle one or two of the sorted values
+        c, lo_v, hi_v = 0, -1, -1
+        for v in range(256):
+            c += hist[v]
+            if lo_v < 0 and c > lo_rank:
+                lo_v = v
+            if c > hi_rank:
+                hi_v = v
+                break
+        out[RIM_MEDIAN] = 0.5 * (lo_v + hi_v)
+
+
+def warm_up() -> None:
+    """Compile ``measure_region`` and ``grey_histogram`` for the detector's argument types (a ring drawn on a
+    small image)."""
+    g = np.full((24, 24), 200, np.uint8)
+    yy, xx = np.mgrid[:24, :24]
+    r2 = (xx - 12) ** 2 + (yy - 12) ** 2
+    g[(r2 <= 64) & (r2 > 9)] = 20
+    ring = np.ascontiguousarray(np.argwhere((r2 <= 64) & (r2 > 49))[:, ::-1], np.int32)
+    disc = np.ascontiguousarray(np.argwhere((r2 <= 16) & (r2 > 9))[:, ::-1], np.int32)
+    measure_region(g, 0, 0, 24, 24, ring, disc, 2.0, 0.0, 30.0, np.empty(N_OUT))
+    grey_histogram(g, 4)
