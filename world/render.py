@@ -113,6 +113,7 @@ class CameraRenderer:
         else:
             self.noise_pos = self.noise_neg = None
         self.level = lambda r: float(np.clip(255.0 * r * look.exposure, 0.0, 255.0))
+        self.white, self.black = self.level(look.white), self.level(look.black)
 
     def render(self, R_cam_world: np.ndarray, x_cam: np.ndarray, objects: list[Panels],
                spheres: tuple[np.ndarray, np.ndarray] | None = None, rng: np.random.Generator | None = None,
@@ -195,34 +196,31 @@ class CameraRenderer:
         return out
 
     def _object(self, img: np.ndarray, uv: np.ndarray | None, S: int):
-        """One object from its outlines (``_outlines``); the box it was drawn in, or None."""
+        """One object from its outlines (``_outlines``); the box it was drawn in, or None. Drawn on its box of
+        the image enlarged S times (each pixel S x S), then averaged back: each pixel takes what covers each
+        part of it (the panels' white, the ring's black, the disc's white; what was there before elsewhere)."""
         if uv is None:
             return None
         h, w = img.shape
         nsq = _SIZES[0]
-        sq = uv[:, :nsq].reshape(-1, 2)
-        lo, hi = sq.min(axis=0), sq.max(axis=0)
-        x0, y0 = max(int(math.floor(lo[0])) - 1, 0), max(int(math.floor(lo[1])) - 1, 0)
-        x1, y1 = min(int(math.ceil(hi[0])) + 2, w), min(int(math.ceil(hi[1])) + 2, h)
+        sq = uv[:, :nsq]
+        x0, y0 = max(int(math.floor(sq[..., 0].min())) - 1, 0), max(int(math.floor(sq[..., 1].min())) - 1, 0)
+        x1, y1 = min(int(math.ceil(sq[..., 0].max())) + 2, w), min(int(math.ceil(sq[..., 1].max())) + 2, h)
         if x1 <= x0 or y1 <= y0:
             return None
-        cov = np.zeros(((y1 - y0) * S, (x1 - x0) * S), np.float32)
-        val = np.zeros_like(cov)
-        white, black = self.level(self.look.white), self.level(self.look.black)
-        fix = np.round(np.clip((uv - (x0, y0) + 0.5) * S - 0.5, -1e5, 1e5) * (1 << _SUB)).astype(np.int32)
+        box = img[y0:y1, x0:x1]
+        canvas = box.astype(np.float32) if S == 1 else cv2.resize(box, None, fx=S, fy=S, interpolation=cv2.INTER_NEAREST).astype(np.float32)
+        fix = (uv - (x0 - 0.5, y0 - 0.5)) * S - 0.5
+        np.clip(fix, -1e5, 1e5, out=fix)
+        fix = np.rint(fix * (1 << _SUB)).astype(np.int32)
         n_out = nsq + _SIZES[1]
-        squares = list(fix[:, :nsq])
-        cv2.fillPoly(cov, squares, 1.0, cv2.LINE_8, _SUB)
-        cv2.fillPoly(val, squares, white, cv2.LINE_8, _SUB)
-        cv2.fillPoly(val, list(fix[:, nsq:n_out]), black, cv2.LINE_8, _SUB)
-        cv2.fillPoly(val, list(fix[:, n_out:]), white, cv2.LINE_8, _SUB)
+        cv2.fillPoly(canvas, list(fix[:, :nsq]), self.white, cv2.LINE_8, _SUB)
+        cv2.fillPoly(canvas, list(fix[:, nsq:n_out]), self.black, cv2.LINE_8, _SUB)
+        cv2.fillPoly(canvas, list(fix[:, n_out:]), self.white, cv2.LINE_8, _SUB)
         if S > 1:
-            cov = cv2.resize(cov, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
-            val = cv2.resize(val, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
-        sub = img[y0:y1, x0:x1].astype(np.float32)
-        sub *= 1.0 - cov
-        sub += val + 0.5
-        img[y0:y1, x0:x1] = np.clip(sub, 0, 255).astype(np.uint8)
+            canvas = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        canvas += 0.5
+        box[:] = canvas  # truncated: rounded
         return (x0, y0, x1, y1)
 
     def _sphere(self, img: np.ndarray, c: np.ndarray, r: float):
