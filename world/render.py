@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from mavswarm.camera import CameraModel
 
@@ -79,6 +80,31 @@ _SQ_EDGES = np.concatenate([_SQ[k] + np.linspace(0, 1, 8, endpoint=False)[:, Non
 # square's corners move inwards by sqrt(2) times an edge's shift: close enough for half a canvas pixel
 _UNIT = np.concatenate([_SQ_EDGES, np.column_stack(_C96), np.column_stack(_C64)])
 _SIZES = (_SQ_EDGES.shape[0], _C96[0].size, _C64[0].size)
+_SEG = np.repeat(np.arange(3), _SIZES)  # which outline each of _UNIT's points belongs to
+
+
+@njit(cache=True)
+def project_outlines(C, A1, A2, base, shrink, K, dist, distorted, uv):
+    """The image (``uv`` (V, M, 2) [px]) of V panels' outlines: panel k's plane through ``C[k]`` spanned by
+    ``A1[k]``, ``A2[k]`` (camera frame), its square, rim and disc (``_UNIT``) of sizes ``base[k]`` less
+    ``shrink[k]`` [m]; through the camera (``CameraModel.project``'s model and arithmetic)."""
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    for k in range(C.shape[0]):
+        for m in range(_UNIT.shape[0]):
+            s = base[k, _SEG[m]] - shrink[k]
+            su, sv = s * _UNIT[m, 0], s * _UNIT[m, 1]
+            X = C[k, 0] + su * A1[k, 0] + sv * A2[k, 0]
+            Y = C[k, 1] + su * A1[k, 1] + sv * A2[k, 1]
+            Z = C[k, 2] + su * A1[k, 2] + sv * A2[k, 2]
+            x = X / Z
+            y = Y / Z
+            if distorted:
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                        y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+            uv[k, m, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+            uv[k, m, 1] = K[1, 1] * y + K[1, 2]
 
 
 def _shrink(pts: np.ndarray, d: float) -> np.ndarray:
@@ -114,6 +140,8 @@ class CameraRenderer:
             self.noise_pos = self.noise_neg = None
         self.level = lambda r: float(np.clip(255.0 * r * look.exposure, 0.0, 255.0))
         self.white, self.black = self.level(look.white), self.level(look.black)
+        self._dist = np.zeros(5)
+        self._dist[: min(5, camera.dist.size)] = np.asarray(camera.dist, float).reshape(-1)[:5]
 
     def render(self, R_cam_world: np.ndarray, x_cam: np.ndarray, objects: list[Panels],
                spheres: tuple[np.ndarray, np.ndarray] | None = None, rng: np.random.Generator | None = None,
@@ -128,19 +156,16 @@ class CameraRenderer:
             img = np.full((h, w), int(round(self.level(look.background))), np.uint8)
         else:
             img = np.clip(background.astype(np.float32) * 255.0 * look.exposure + 0.5, 0, 255).astype(np.uint8)
-        items = []  # (distance, kind, payload)
-        for obj in objects:
-            d = float(np.linalg.norm(obj.centre.mean(axis=0) - x_cam))
-            items.append((d, 0, obj))
+        outlines = self._outlines(objects, R_cam_world, x_cam)
+        items = [(d, 0, (uv, S)) for uv, S, d in outlines]  # (distance, kind, payload), drawn farthest first
         if spheres is not None:
             for c, r in zip(*spheres):
                 cc = R_cam_world @ (c - x_cam)
                 items.append((float(np.linalg.norm(cc)) - float(r), 1, (cc, float(r))))
-        items.sort(key=lambda it: -it[0])
-        outlines = self._outlines(objects, R_cam_world, x_cam)
+        items.sort(key=lambda it: -round(it[0], 9))  # objects equally far (a lattice) in the order given, then spheres
         drawn = None
         for _, kind, payload in items:
-            box = self._sphere(img, *payload) if kind else self._object(img, *outlines.get(id(payload), (None, 1)))
+            box = self._sphere(img, *payload) if kind else self._object(img, *payload)
             if box is not None:
                 drawn = box if drawn is None else (min(drawn[0], box[0]), min(drawn[1], box[1]),
                                                    max(drawn[2], box[2]), max(drawn[3], box[3]))
@@ -158,17 +183,19 @@ class CameraRenderer:
 
     # ---- objects -------------------------------------------------------------------------------------
 
-    def _outlines(self, objects: list[Panels], R: np.ndarray, x_cam: np.ndarray) -> dict[int, tuple[np.ndarray, int]]:
-        """Every object's outlines in the image, for all objects at once (one projection): id(object) -> (uv
-        (V, M, 2) of the V panels that face the camera, the supersampling S it is drawn with). The object's size
-        in pixels picks S; fillPoly fills every pixel whose centre is within half a pixel of the outline, so
-        every outline is drawn half a canvas pixel (in metres at the panel's depth) smaller."""
+    def _outlines(self, objects: list[Panels], R: np.ndarray, x_cam: np.ndarray) -> list[tuple[np.ndarray, int, float]]:
+        """The outlines in the image of every object with something to draw, for all objects at once (one
+        projection), in the order of ``objects``: (uv (V, M, 2) of the V panels that face the camera, the
+        supersampling S it is drawn with, the distance from the camera to the middle of its panels). The
+        object's size in pixels picks S; fillPoly fills every pixel whose centre is within half a pixel of the
+        outline, so every outline is drawn half a canvas pixel (in metres at the panel's depth) smaller."""
         if not objects:
-            return {}
+            return []
         cam = self.camera
         f = cam.focal_px
         counts = [o.centre.shape[0] for o in objects]
-        C = (np.concatenate([o.centre for o in objects]) - x_cam) @ R.T  # (T, 3) panel centres in the camera frame
+        centres = np.concatenate([o.centre for o in objects])
+        C = (centres - x_cam) @ R.T  # (T, 3) panel centres in the camera frame
         N = np.concatenate([o.normal for o in objects]) @ R.T
         vis = np.einsum("ij,ij->i", N, C) < 0  # the printed side faces the camera
         owner = np.repeat(np.arange(len(objects)), counts)
@@ -180,25 +207,25 @@ class CameraRenderer:
         S_obj = np.where(side <= 48, 4, np.where(side <= 144, 2, 1))  # sub-pixel edges where a pixel is a large part of the pattern
         keep = vis & ok[owner]
         if not keep.any():
-            return {}
+            return []
         o_k = owner[keep]
         Ck = C[keep]
         A1 = np.concatenate([o.e1 for o in objects])[keep] @ R.T
         A2 = np.concatenate([o.e2 for o in objects])[keep] @ R.T
         shrink = 0.5 / S_obj[o_k] * Ck[:, 2] / f  # (V,) [m]
         base = np.array([[o.half, o.radius, o.radius * o.inner_ratio] for o in objects])[o_k]  # (V, 3)
-        Sz = np.repeat(base, _SIZES, axis=1) - shrink[:, None]  # (V, M)
-        P = Ck[:, None, :] + (Sz * _UNIT[:, 0])[..., None] * A1[:, None, :] + (Sz * _UNIT[:, 1])[..., None] * A2[:, None, :]
-        uv = cam.project(P.reshape(-1, 3)).reshape(P.shape[0], -1, 2)
-        out = {}
-        for k in np.unique(o_k):
-            out[id(objects[k])] = (uv[o_k == k], int(S_obj[k]))
-        return out
+        uv = np.empty((Ck.shape[0], _UNIT.shape[0], 2))
+        project_outlines(Ck, A1, A2, base, shrink, cam.K, self._dist, cam.distorted, uv)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        middles = np.add.reduceat(centres, starts) / np.array(counts)[:, None]
+        dist = np.sqrt(((middles - x_cam) ** 2).sum(axis=1)).tolist()
+        return [(uv[o_k == k], int(S_obj[k]), dist[k]) for k in np.unique(o_k).tolist()]
 
     def _object(self, img: np.ndarray, uv: np.ndarray | None, S: int):
         """One object from its outlines (``_outlines``); the box it was drawn in, or None. Drawn on its box of
-        the image enlarged S times (each pixel S x S), then averaged back: each pixel takes what covers each
-        part of it (the panels' white, the ring's black, the disc's white; what was there before elsewhere)."""
+        the image enlarged S times (each pixel S x S), then averaged back (``INTER_AREA``, rounded): each pixel
+        takes what covers each part of it (the panels' white, the ring's black, the disc's white; what was
+        there before elsewhere)."""
         if uv is None:
             return None
         h, w = img.shape
@@ -209,7 +236,7 @@ class CameraRenderer:
         if x1 <= x0 or y1 <= y0:
             return None
         box = img[y0:y1, x0:x1]
-        canvas = box.astype(np.float32) if S == 1 else cv2.resize(box, None, fx=S, fy=S, interpolation=cv2.INTER_NEAREST).astype(np.float32)
+        canvas = box if S == 1 else cv2.resize(box, None, fx=S, fy=S, interpolation=cv2.INTER_NEAREST)
         fix = (uv - (x0 - 0.5, y0 - 0.5)) * S - 0.5
         np.clip(fix, -1e5, 1e5, out=fix)
         fix = np.rint(fix * (1 << _SUB)).astype(np.int32)
@@ -218,9 +245,7 @@ class CameraRenderer:
         cv2.fillPoly(canvas, list(fix[:, nsq:n_out]), self.black, cv2.LINE_8, _SUB)
         cv2.fillPoly(canvas, list(fix[:, n_out:]), self.white, cv2.LINE_8, _SUB)
         if S > 1:
-            canvas = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
-        canvas += 0.5
-        box[:] = canvas  # truncated: rounded
+            box[:] = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
         return (x0, y0, x1, y1)
 
     def _sphere(self, img: np.ndarray, c: np.ndarray, r: float):
@@ -286,6 +311,8 @@ class RigRenderer:
         self.body_radius = 0.5 * math.sqrt(3.0) * params.body_side
         # a camera that sees nothing shows the background and noise: one of a few such images made once
         # (an empty camera then costs no drawing, and its encoding can be cached by whoever sends it)
+        project_outlines(np.ones((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1),
+                         self.camera.K, np.zeros(5), False, np.empty((1, _UNIT.shape[0], 2)))  # compiled (or loaded) now
         bank_rng = np.random.default_rng([seed, 78])
         self.empty = [self.renderer.render(np.eye(3), np.zeros(3), [], None, bank_rng) for _ in range(EMPTY_BANK)]
 
@@ -295,17 +322,18 @@ class RigRenderer:
         the MAVs within ``draw_range`` of it (i excluded), ``spheres`` the obstacles (centres, radii). A camera
         with nothing in view gets an index into ``self.empty`` instead of an image."""
         p = self.params
-        bodies = {int(j): None for j in near}
+        near = np.asarray(near, np.int64).reshape(-1)
+        rel = x[near] - x[i]
+        bodies: dict[int, Panels] = {}
         out = []
         for B in self.bases:
             R_cw = B @ R[i].T  # world -> camera
+            c = rel @ R_cw.T
+            lim = self.tan_half * c[:, 2] + self.body_radius * 1.5
+            seen = (c[:, 2] >= -self.body_radius) & (np.abs(c[:, 0]) <= lim) & (np.abs(c[:, 1]) <= lim)
             objs = []
-            for j in bodies:
-                c = R_cw @ (x[j] - x[i])
-                lim = self.tan_half * c[2] + self.body_radius * 1.5
-                if c[2] < -self.body_radius or abs(c[0]) > lim or abs(c[1]) > lim:
-                    continue
-                if bodies[j] is None:
+            for j in near[seen].tolist():
+                if j not in bodies:
                     bodies[j] = body_panels(x[j], R[j], p.body_side, p.pattern_diameter, p.inner_ratio)
                 objs.append(bodies[j])
             sph = None
