@@ -283,7 +283,8 @@ class PatternDetector:
         contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if hier is None:
             return []
-        hier = hier[0]
+        top = np.flatnonzero((hier[0, :, 3] == -1) & (hier[0, :, 2] != -1)).tolist()  # outer regions with a hole
+        hier = hier[0].tolist()
         p = self.params
         min_area = 0.25 * math.pi * p.min_px**2 * (1.0 - p.inner_ratio**2) * 0.3
         h, w = gray.shape
@@ -293,10 +294,8 @@ class PatternDetector:
             if why is not None:
                 why.append((*box, f"{reason} (threshold {thr:.0f})"))
 
-        for k in range(len(contours)):
-            _, _, child, parent = hier[k]
-            if parent != -1 or child == -1:
-                continue
+        for k in top:
+            child = hier[k][2]
             outer = contours[k]
             bx, by, bw, bh = cv2.boundingRect(outer)
             gx, gy = bx + x0, by + y0
@@ -374,9 +373,8 @@ class PatternDetector:
         pad = m + 2
         rx0, ry0 = max(gx - pad, 0), max(gy - pad, 0)
         rx1, ry1 = min(gx + bw + pad, w), min(gy + bh + pad, h)
-        shift = np.array(off, np.int32)
         r = self._measured
-        measure_region(gray, rx0, ry0, rx1, ry1, outer.reshape(-1, 2) + shift, hole.reshape(-1, 2) + shift, float(m),
+        measure_region(gray, rx0, ry0, rx1, ry1, outer.reshape(-1, 2), hole.reshape(-1, 2), off[0], off[1], float(m),
                        p.blur_px, p.min_contrast, r)
         r = r.tolist()
         black, paper = r[M.BLACK], r[M.PAPER]

@@ -147,10 +147,11 @@ def _put_ellipse(out, base, m00, m10, m01, m20, m11, m02, x0, y0, blur_px):
 
 
 @njit(cache=True)
-def measure_region(gray, x0, y0, x1, y1, outline, hole, margin, blur_px, min_contrast, out):  # noqa: C901 - one pass, in the detector's order
+def measure_region(gray, x0, y0, x1, y1, outline, hole, ox, oy, margin, blur_px, min_contrast, out):  # noqa: C901 - one pass, in the detector's order
     """Measure a segmented region of ``gray`` (H, W) uint8 within the window x0 <= x < x1, y0 <= y < y1 (image
     pixels: the region and a few pixels around it): ``outline`` (N, 2) its outer contour, ``hole`` (M, 2) its
-    white disc's contour (image pixels); ``margin`` [px] the width of white paper looked at around the ring.
+    white disc's contour (pixels of an image window at (``ox``, ``oy``) of ``gray``); ``margin`` [px] the width
+    of white paper looked at around the ring.
     Writes the figures into ``out`` (``N_OUT``,), NaN where there is none (see the indices above)."""
     out[:] = math.nan
     g = gray[y0:y1, x0:x1]
@@ -159,11 +160,11 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, margin, blur_px, min_con
     flo, fhi, hlo, hhi, dlo, dhi, ilo, ihi, nlo, nhi, clo, chi = (runs[0], runs[1], runs[2], runs[3], runs[4],
                                                                   runs[5], runs[6], runs[7], runs[8], runs[9],
                                                                   runs[10], runs[11])
-    _runs(outline, x0, y0, flo, fhi)  # the region filled
-    _runs(hole, x0, y0, hlo, hhi)
+    _runs(outline, x0 - ox, y0 - oy, flo, fhi)  # the region filled
+    _runs(hole, x0 - ox, y0 - oy, hlo, hhi)
     on = np.zeros((H, W), np.uint8)  # the disc: inside its contour, short of the contour's own (ring) pixels
     for j in range(hole.shape[0]):
-        on[hole[j, 1] - y0, hole[j, 0] - x0] = 1
+        on[hole[j, 1] + oy - y0, hole[j, 0] + ox - x0] = 1
     for y in range(H):
         a, b = hlo[y], hhi[y]
         while a <= b and on[y, a]:
@@ -232,7 +233,7 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, margin, blur_px, min_con
         n = (outline.shape[0] + 1) // 2
         rr = np.empty(n)
         for j in range(n):
-            qx, qy = outline[2 * j, 0] - out[OUTER], outline[2 * j, 1] - out[OUTER + 1]
+            qx, qy = outline[2 * j, 0] + ox - out[OUTER], outline[2 * j, 1] + oy - out[OUTER + 1]
             rr[j] = math.hypot((qx * ct + qy * st) / ea, (-qx * st + qy * ct) / eb)
         s = np.sort(rr)
         med = s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
@@ -278,5 +279,5 @@ def warm_up() -> None:
     g[(r2 <= 64) & (r2 > 9)] = 20
     ring = np.ascontiguousarray(np.argwhere((r2 <= 64) & (r2 > 49))[:, ::-1], np.int32)
     disc = np.ascontiguousarray(np.argwhere((r2 <= 16) & (r2 > 9))[:, ::-1], np.int32)
-    measure_region(g, 0, 0, 24, 24, ring, disc, 2.0, 0.0, 30.0, np.empty(N_OUT))
+    measure_region(g, 0, 0, 24, 24, ring, disc, 0, 0, 2.0, 0.0, 30.0, np.empty(N_OUT))
     grey_histogram(g, 4)

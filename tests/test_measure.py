@@ -15,6 +15,7 @@ from mavswarm.world.render import CameraRenderer, Look
 from tests.test_detector import CAM, random_cases, rim_inside
 
 K3, K5 = np.ones((3, 3), np.uint8), np.ones((5, 5), np.uint8)
+WIN = np.array([5, 7], np.int32)  # the contours handed over as those of an image window at (5, 7)
 
 
 def opencv_measure(gray, thr, outer, hole, blur_px):
@@ -79,8 +80,8 @@ def test_compiled_measurement_equals_opencvs_masks(noise):
         for outer, hole in rings(gray, 128):
             ref = opencv_measure(gray, 128, outer, hole, Look().blur_px)
             x0, y0, x1, y1, m = ref["window"]
-            M.measure_region(gray, x0, y0, x1, y1, outer.reshape(-1, 2).copy(), hole.reshape(-1, 2).copy(), float(m),
-                             Look().blur_px, 0.0, out)
+            M.measure_region(gray, x0, y0, x1, y1, outer.reshape(-1, 2) - WIN, hole.reshape(-1, 2) - WIN, 5, 7,
+                             float(m), Look().blur_px, 0.0, out)  # contours of a window at (5, 7)
             n += 1
             tol = 1e-9 if noise == 0 else 5e-3
             assert out[M.BLACK] == pytest.approx(ref["black"], abs=max(tol, 1e-9) * 100)
