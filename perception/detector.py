@@ -283,8 +283,8 @@ class PatternDetector:
         contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if hier is None:
             return []
-        top = np.flatnonzero((hier[0, :, 3] == -1) & (hier[0, :, 2] != -1)).tolist()  # outer regions with a hole
         hier = hier[0].tolist()
+        top = [k for k, (_, _, child, parent) in enumerate(hier) if parent == -1 and child != -1]  # outer, with a hole
         p = self.params
         min_area = 0.25 * math.pi * p.min_px**2 * (1.0 - p.inner_ratio**2) * 0.3
         h, w = gray.shape
