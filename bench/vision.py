@@ -165,15 +165,18 @@ def flight_rows(fmt: str, ticks: int = 60) -> dict[str, float]:
     for _ in range(60):
         sim.advance()
     world_ms, frames = [], []
-    empty = [images.encode(im, fmt, 0, "", se.jpeg_quality) for im in sim.rig.empty]
+    empty = [images.serialized(im, fmt, 0, "", se.jpeg_quality) for im in sim.rig.empty]  # compressed once (world)
+
+    def encode(i: int, shots: list) -> list[bytes]:  # as the world: each vehicle's serialized at once
+        return [empty[s] if isinstance(s, int) and fmt != "raw" else
+                images.serialized(sim.rig.image(s), fmt, 0, "f", se.jpeg_quality) for s in shots]
+
     for _ in range(ticks):
         sim.advance()
         t0 = time.perf_counter()
-        shots = sim.render()
-        msgs = {i: [empty[s] if isinstance(s, int) else images.encode(s, fmt, 0, "f", se.jpeg_quality)
-                    for s in v] for i, v in shots.items()}
-        world_ms.append(1e3 * (time.perf_counter() - t0) / sum(len(v) for v in shots.values()))
-        frames.append({i: [m.SerializeToString() for m in v] for i, v in msgs.items()})
+        msgs = sim.render(None, encode)
+        world_ms.append(1e3 * (time.perf_counter() - t0) / sum(len(v) for v in msgs.values()))
+        frames.append(msgs)
     rigs = {i: RigDetector.for_sensors(se) for i in frames[0]}
     cam = se.camera_model()
     per: dict[int, list[float]] = {i: [] for i in rigs}

@@ -52,6 +52,26 @@ def encode(img: np.ndarray, fmt: str, stamp_ns: int, frame_id: str, jpeg_quality
     return msg
 
 
+def serialized(img: np.ndarray, fmt: str, stamp_ns: int, frame_id: str, jpeg_quality: int = 90) -> bytes:
+    """``encode(...).SerializeToString()``, the same bytes; a raw image's pixels copied once (from the image into
+    the bytes) instead of three times (into the message, out of it, into the bytes)."""
+    if fmt != "raw":
+        return encode(img, fmt, stamp_ns, frame_id, jpeg_quality).SerializeToString()
+    h, w = img.shape
+    head = RawImage(width=w, height=h, encoding="mono8", step=w)
+    head.timestamp.FromNanoseconds(int(stamp_ns))
+    # fields in number order, as protobuf writes them: 1-5, then data (6: its tag and length), then frame_id (7)
+    n = w * h
+    length = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        length.append(byte | (0x80 if n else 0))
+        if not n:
+            break
+    return b"".join((head.SerializeToString(), b"\x32", bytes(length), np.ascontiguousarray(img, np.uint8).data,
+                     RawImage(frame_id=frame_id).SerializeToString()))
+
+
 def raw_to_jpeg(payload: bytes, quality: int) -> bytes | None:
     """A serialized mono8 ``foxglove.RawImage`` as a serialized JPEG ``foxglove.CompressedImage`` of the same
     stamp and frame (what a recording keeps of images that flew raw); None if it is no such image."""

@@ -37,6 +37,17 @@ def test_images_are_deterministic_and_independent_of_who_else_is_rendered():
     assert a.sense()[0].neighbours_body.shape == (0, 3)  # no detections from the world in image mode
 
 
+def test_serialized_images_are_protobufs_own_bytes():
+    """The world serializes a raw image by writing the message's other fields around the pixels (copied once):
+    the bytes are protobuf's own, for every format, size, stamp and frame name."""
+    rng = np.random.default_rng(4)
+    for shape in ((640, 640), (3, 5), (1, 200)):
+        img = rng.integers(0, 256, shape).astype(np.uint8)
+        for fmt in ("raw", "jpeg", "png"):
+            for stamp, frame in ((0, ""), (123_456_789_012, "mav3/camera2"), (5, "x" * 300)):
+                assert images.serialized(img, fmt, stamp, frame, 75) == images.encode(img, fmt, stamp, frame, 75).SerializeToString()
+
+
 def test_image_messages_round_trip_and_bad_ones_are_malformed():
     cam = load("exp4").sensors.camera_model()
     img = (np.arange(480 * 480) % 251).astype(np.uint8).reshape(480, 480)

@@ -100,20 +100,24 @@ class SeqPublisher:
     seq: int = 0
     shm_misses: int = 0
 
-    def put(self, msg: Message, stamp_ns: int | None = None, shm=None) -> int:
+    def put(self, msg: Message | bytes, stamp_ns: int | None = None, shm=None) -> int:
         """Serialise and put ``msg``; if it has a ``header`` its ``seq`` is set and its stamp goes into the
-        attachment (else ``stamp_ns``, for Foxglove types). With ``shm`` (a ``zenoh.shm.ShmProvider``) the
+        attachment (else ``stamp_ns``, for Foxglove types; ``msg`` may be such a message serialized already,
+        bytes). With ``shm`` (a ``zenoh.shm.ShmProvider``) the
         bytes go in one of its buffers (a subscriber of the same host maps it instead of receiving a copy);
         when the pool has no room left they are put as usual (counted in ``shm_misses``). Returns the
         sequence number."""
         self.seq += 1
-        if "header" in msg.DESCRIPTOR.fields_by_name:
-            header = msg.header
-            if "seq" in header.DESCRIPTOR.fields_by_name:
-                header.seq = self.seq
-            if stamp_ns is None:
-                stamp_ns = header.stamp_ns
-        data = msg.SerializeToString()
+        if isinstance(msg, bytes):
+            data = msg
+        else:
+            if "header" in msg.DESCRIPTOR.fields_by_name:
+                header = msg.header
+                if "seq" in header.DESCRIPTOR.fields_by_name:
+                    header.seq = self.seq
+                if stamp_ns is None:
+                    stamp_ns = header.stamp_ns
+            data = msg.SerializeToString()
         if shm is not None:
             buf = shm_buffer(shm, data)
             if buf is not None:

@@ -398,20 +398,22 @@ class WorldNode:
             for i in range(self.n):
                 for c, pub in enumerate(self.pub_calib[i]):
                     pub.put(images.calibration(cam, stamp, viz.camera_frame(i, c)), stamp)
-        if not self.empty_encoded:  # an empty camera's image is one of a few: encoded once
+        raw = self.image_format == "raw"
+        if not self.empty_encoded and not raw:  # an empty camera's image is one of a few: compressed once
             self.empty_encoded = [images.encode(img, self.image_format, 0, "", se.jpeg_quality) for img in sim.rig.empty]
 
-        def encode(i: int, shots: list) -> list:
+        def encode(i: int, shots: list) -> list[bytes]:
             out = []
             for c, shot in enumerate(shots):
-                if isinstance(shot, int):
+                if isinstance(shot, int) and not raw:
                     msg = type(self.empty_encoded[shot])()
                     msg.CopyFrom(self.empty_encoded[shot])
                     msg.frame_id = viz.camera_frame(i, c)
                     msg.timestamp.FromNanoseconds(stamp)
-                else:
-                    msg = images.encode(shot, self.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality)
-                out.append(msg)
+                    out.append(msg.SerializeToString())
+                else:  # serialized at once: the image may be the rig's buffer, drawn again for the next vehicle
+                    out.append(images.serialized(sim.rig.image(shot), self.image_format, stamp, viz.camera_frame(i, c),
+                                                 se.jpeg_quality))
             for pub, m in zip(self.pub_images[i], out):
                 pub.put(m, stamp, self.shm)
             if then is not None:

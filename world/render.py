@@ -107,6 +107,119 @@ def project_outlines(C, A1, A2, base, shrink, K, dist, distorted, uv):
             uv[k, m, 1] = K[1, 1] * y + K[1, 2]
 
 
+@njit(cache=True)
+def _spans(pts, ox, oy, S, W, first, last):
+    """The sample points inside the convex polygon ``pts`` (M, 2) [image px], row by row: sample points are the
+    pixel centres of the image S times larger, its corner at image pixel (``ox``, ``oy``), W * S of them a row.
+    Into ``first``, ``last`` (rows,): each sample row's first and last column inside (first > last: none)."""
+    rows = first.size
+    lo, hi = np.full(rows, math.inf), np.full(rows, -math.inf)
+    M = pts.shape[0]
+    for e in range(M):  # each edge's crossing of every sample row it spans, half-open: ay <= j < by
+        ax, ay = (pts[e, 0] - ox) * S - 0.5, (pts[e, 1] - oy) * S - 0.5  # sample coordinates: points at integers
+        f = (e + 1) % M
+        bx, by = (pts[f, 0] - ox) * S - 0.5, (pts[f, 1] - oy) * S - 0.5
+        if ay == by:
+            continue
+        if ay > by:
+            ax, ay, bx, by = bx, by, ax, ay
+        slope = (bx - ax) / (by - ay)
+        for j in range(max(int(math.ceil(ay)), 0), min(int(math.ceil(by)), rows)):
+            x = ax + (j - ay) * slope
+            lo[j] = min(lo[j], x)
+            hi[j] = max(hi[j], x)
+    for j in range(rows):
+        if lo[j] <= hi[j]:
+            first[j], last[j] = max(int(math.ceil(lo[j])), 0), min(int(math.floor(hi[j])), W * S - 1)
+        else:
+            first[j], last[j] = 1, 0
+
+
+@njit(cache=True)
+def draw_object(img, uv, S, shift, white, black, n_sq, n_out, box):  # noqa: C901 - one pass: spans, counts, levels
+    """One object's panels (``uv`` (V, M, 2): each panel's square, ring and disc outlines [px]) drawn into ``img``
+    (uint8) as S x S sample points a pixel (S = 2^``shift``): a point inside a disc is white, else inside a ring
+    black, else inside a square white, else what the pixel was; each pixel the mean of its points (rounded).
+    ``box`` (4,) receives the x0, y0, x1, y1 drawn in; returns False when nothing of it is in the image."""
+    h, w = img.shape
+    xmin, ymin, xmax, ymax = math.inf, math.inf, -math.inf, -math.inf
+    for k in range(uv.shape[0]):
+        for m in range(n_sq):
+            xmin, xmax = min(xmin, uv[k, m, 0]), max(xmax, uv[k, m, 0])
+            ymin, ymax = min(ymin, uv[k, m, 1]), max(ymax, uv[k, m, 1])
+    x0, y0 = max(int(math.floor(max(xmin, -1e5))) - 1, 0), max(int(math.floor(max(ymin, -1e5))) - 1, 0)
+    x1, y1 = min(int(math.ceil(min(xmax, 1e5))) + 2, w), min(int(math.ceil(min(ymax, 1e5))) + 2, h)
+    if x1 <= x0 or y1 <= y0:
+        return False
+    box[0], box[1], box[2], box[3] = x0, y0, x1, y1
+    H, W = y1 - y0, x1 - x0
+    V = uv.shape[0]
+    first, last = np.empty((3 * V, H * S), np.int64), np.empty((3 * V, H * S), np.int64)
+    for k in range(V):  # polygon 3 k + 0: panel k's square, + 1 its ring, + 2 its disc
+        _spans(uv[k, :n_sq], x0, y0, S, W, first[3 * k], last[3 * k])
+        _spans(uv[k, n_sq:n_out], x0, y0, S, W, first[3 * k + 1], last[3 * k + 1])
+        _spans(uv[k, n_out:], x0, y0, S, W, first[3 * k + 2], last[3 * k + 2])
+    A = S * S
+    cnt = np.zeros((3, W + 1), np.int64)  # a pixel row's sample counts (a difference array along the row)
+    events = np.empty(12 * V * S + 2, np.int64)  # the columns where they change
+    for y in range(H):
+        n_ev = 0
+        for p in range(3 * V):
+            kind = p % 3
+            for j in range(y * S, y * S + S):
+                i0, i1 = first[p, j], last[p, j]
+                if i0 > i1:
+                    continue
+                p0, p1 = i0 >> shift, i1 >> shift
+                if p0 == p1:
+                    cnt[kind, p0] += i1 - i0 + 1
+                    cnt[kind, p0 + 1] -= i1 - i0 + 1
+                else:
+                    a, b = S - (i0 & (S - 1)), (i1 & (S - 1)) + 1
+                    cnt[kind, p0] += a
+                    cnt[kind, p0 + 1] += S - a
+                    cnt[kind, p1] += b - S
+                    cnt[kind, p1 + 1] -= b
+                events[n_ev], events[n_ev + 1], events[n_ev + 2], events[n_ev + 3] = p0, p0 + 1, p1, p1 + 1
+                n_ev += 4
+        if n_ev == 0:
+            continue
+        ev = events[:n_ev]  # sorted (insertion: a few dozen, mostly in order)
+        for q in range(1, n_ev):
+            key = ev[q]
+            r = q - 1
+            while r >= 0 and ev[r] > key:
+                ev[r + 1] = ev[r]
+                r -= 1
+            ev[r + 1] = key
+        row = img[y0 + y, x0:x1]
+        n_sq_ = n_ring = n_disc = 0
+        for e in range(n_ev):  # runs of columns between changes: nothing of the object, all of it, or a mix
+            x = ev[e]
+            if e > 0 and x == ev[e - 1]:
+                continue
+            n_sq_ += cnt[0, x]
+            n_ring += cnt[1, x]
+            n_disc += cnt[2, x]
+            cnt[0, x] = cnt[1, x] = cnt[2, x] = 0
+            end = W
+            for f in range(e + 1, n_ev):
+                if ev[f] != x:
+                    end = ev[f]
+                    break
+            end = min(end, W)
+            if n_sq_ == 0 or x >= W:
+                continue
+            sq = min(n_sq_, A)  # two faces' squares meet on an edge
+            t = (sq - n_ring + n_disc) * white + (n_ring - n_disc) * black
+            if sq == A:
+                row[x:end] = (t + (A >> 1)) >> (2 * shift)
+            else:
+                for c in range(x, end):
+                    row[c] = ((A - sq) * row[c] + t + (A >> 1)) >> (2 * shift)
+    return True
+
+
 def _shrink(pts: np.ndarray, d: float) -> np.ndarray:
     """Move a convex polygon's vertices ``d`` px inwards: cv2.fillPoly fills every pixel whose centre is on
     or within half a pixel of the outline, i.e. the polygon grown by half a pixel."""
@@ -140,20 +253,27 @@ class CameraRenderer:
             self.noise_pos = self.noise_neg = None
         self.level = lambda r: float(np.clip(255.0 * r * look.exposure, 0.0, 255.0))
         self.white, self.black = self.level(look.white), self.level(look.black)
+        self._white_u8, self._black_u8 = int(round(self.white)), int(round(self.black))
+        self._level_bg = int(round(self.level(look.background)))
+        self._box = np.zeros(4, np.int64)
         self._dist = np.zeros(5)
         self._dist[: min(5, camera.dist.size)] = np.asarray(camera.dist, float).reshape(-1)[:5]
 
     def render(self, R_cam_world: np.ndarray, x_cam: np.ndarray, objects: list[Panels],
                spheres: tuple[np.ndarray, np.ndarray] | None = None, rng: np.random.Generator | None = None,
-               background: np.ndarray | None = None) -> np.ndarray:
+               background: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
         """A mono8 image (H, W) of ``objects`` (each a set of panels: a MAV, or a single sheet) and
         ``spheres`` ((K, 3) centres, (K,) radii) seen by a camera at ``x_cam`` whose frame is ``R_cam_world``
         (rows: camera axes in the world). ``background``: an (H, W) radiance image instead of the flat one;
-        ``rng`` picks the noise (None: no noise)."""
+        ``rng`` picks the noise (None: no noise); ``out``: an (H, W) uint8 image to draw it in (memory already
+        touched: a fresh image's pages cost more to fault in than the drawing)."""
         cam, look = self.camera, self.look
         h, w = cam.height, cam.width
-        if background is None:
-            img = np.full((h, w), int(round(self.level(look.background))), np.uint8)
+        if background is None and out is not None:
+            img = out
+            img[:] = self._level_bg
+        elif background is None:
+            img = np.full((h, w), self._level_bg, np.uint8)
         else:
             img = np.clip(background.astype(np.float32) * 255.0 * look.exposure + 0.5, 0, 255).astype(np.uint8)
         outlines = self._outlines(objects, R_cam_world, x_cam)
@@ -212,7 +332,7 @@ class CameraRenderer:
         Ck = C[keep]
         A1 = np.concatenate([o.e1 for o in objects])[keep] @ R.T
         A2 = np.concatenate([o.e2 for o in objects])[keep] @ R.T
-        shrink = 0.5 / S_obj[o_k] * Ck[:, 2] / f  # (V,) [m]
+        shrink = np.zeros(Ck.shape[0])  # (V,) [m]: each canvas pixel is taken by its centre
         base = np.array([[o.half, o.radius, o.radius * o.inner_ratio] for o in objects])[o_k]  # (V, 3)
         uv = np.empty((Ck.shape[0], _UNIT.shape[0], 2))
         project_outlines(Ck, A1, A2, base, shrink, cam.K, self._dist, cam.distorted, uv)
@@ -228,25 +348,10 @@ class CameraRenderer:
         there before elsewhere)."""
         if uv is None:
             return None
-        h, w = img.shape
-        nsq = _SIZES[0]
-        sq = uv[:, :nsq]
-        x0, y0 = max(int(math.floor(sq[..., 0].min())) - 1, 0), max(int(math.floor(sq[..., 1].min())) - 1, 0)
-        x1, y1 = min(int(math.ceil(sq[..., 0].max())) + 2, w), min(int(math.ceil(sq[..., 1].max())) + 2, h)
-        if x1 <= x0 or y1 <= y0:
+        box = self._box
+        if not draw_object(img, uv, S, S.bit_length() - 1, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], box):
             return None
-        box = img[y0:y1, x0:x1]
-        canvas = box if S == 1 else cv2.resize(box, None, fx=S, fy=S, interpolation=cv2.INTER_NEAREST)
-        fix = (uv - (x0 - 0.5, y0 - 0.5)) * S - 0.5
-        np.clip(fix, -1e5, 1e5, out=fix)
-        fix = np.rint(fix * (1 << _SUB)).astype(np.int32)
-        n_out = nsq + _SIZES[1]
-        cv2.fillPoly(canvas, list(fix[:, :nsq]), self.white, cv2.LINE_8, _SUB)
-        cv2.fillPoly(canvas, list(fix[:, nsq:n_out]), self.black, cv2.LINE_8, _SUB)
-        cv2.fillPoly(canvas, list(fix[:, n_out:]), self.white, cv2.LINE_8, _SUB)
-        if S > 1:
-            box[:] = cv2.resize(canvas, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
-        return (x0, y0, x1, y1)
+        return (int(box[0]), int(box[1]), int(box[2]), int(box[3]))
 
     def _sphere(self, img: np.ndarray, c: np.ndarray, r: float):
         """A sphere's silhouette (the cone of its tangents), clipped to the near plane."""
@@ -313,14 +418,16 @@ class RigRenderer:
         # (an empty camera then costs no drawing, and its encoding can be cached by whoever sends it)
         project_outlines(np.ones((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1),
                          self.camera.K, np.zeros(5), False, np.empty((1, _UNIT.shape[0], 2)))  # compiled (or loaded) now
+        self.buffers: list[np.ndarray] = []  # images(reuse=True) draws in these
         bank_rng = np.random.default_rng([seed, 78])
         self.empty = [self.renderer.render(np.eye(3), np.zeros(3), [], None, bank_rng) for _ in range(EMPTY_BANK)]
 
     def images(self, i: int, x: np.ndarray, R: np.ndarray, near: np.ndarray, spheres: tuple[np.ndarray, np.ndarray],
-               rng: np.random.Generator) -> list[np.ndarray | int]:
+               rng: np.random.Generator, reuse: bool = False) -> list[np.ndarray | int]:
         """MAV ``i``'s camera images; ``x`` (N, 3), ``R`` (N, 3, 3) every MAV's pose, ``near`` the indices of
         the MAVs within ``draw_range`` of it (i excluded), ``spheres`` the obstacles (centres, radii). A camera
-        with nothing in view gets an index into ``self.empty`` instead of an image."""
+        with nothing in view gets an index into ``self.empty`` instead of an image. With ``reuse`` the images are
+        drawn in the rig's own buffers, one a camera: valid until the next call."""
         p = self.params
         near = np.asarray(near, np.int64).reshape(-1)
         rel = x[near] - x[i]
@@ -346,7 +453,9 @@ class RigRenderer:
             if not objs and sph is None:
                 out.append(int(rng.integers(0, EMPTY_BANK)))
                 continue
-            out.append(self.renderer.render(R_cw, x[i], objs, sph, rng))
+            if reuse and not self.buffers:
+                self.buffers = [np.empty((self.camera.height, self.camera.width), np.uint8) for _ in self.bases]
+            out.append(self.renderer.render(R_cw, x[i], objs, sph, rng, out=self.buffers[len(out)] if reuse else None))
         return out
 
     def image(self, shot: np.ndarray | int) -> np.ndarray:

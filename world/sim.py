@@ -124,7 +124,8 @@ class WorldSim:
     def render(self, active: np.ndarray | None = None, then=None) -> dict[int, object]:
         """Image mode: every camera image (mono8) of each vehicle (``active`` marks whose), this tick; with
         ``then`` what ``then(i, shots)`` returns instead (the encoded messages), a shot being an image or, for a
-        camera with nothing in view, the index of the rig's background image it shows (``rig.empty``). The noise of vehicle i's
+        camera with nothing in view, the index of the rig's background image it shows (``rig.empty``; with ``then``
+        the images are the rig's buffers, drawn again for the next vehicle: ``then`` uses them before it returns). The noise of vehicle i's
         images comes from its own generator seeded by (seed, tick, i): who else is rendered changes nothing.
         (Rendering vehicles in threads was measured 2x slower: the per-object numpy work holds the GIL.)"""
         vs, rig = self.vs, self.rig
@@ -136,7 +137,7 @@ class WorldSim:
                 continue
             near = [j for j in tree.query_ball_point(vs.x[i], rig.draw_range) if j != i]
             rng = np.random.default_rng([self.scenario.run.seed, 3, self.tick, i])
-            shots = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, rng)
+            shots = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, rng, reuse=then is not None)  # then: used at once
             out[i] = [rig.image(s) for s in shots] if then is None else then(i, shots)
         return out
 
