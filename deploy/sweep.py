@@ -169,15 +169,26 @@ def run(scenario: str, seeds: list[int], set_flags: list[str], out: Path, *, age
     return {"points": len(rows), "failed": len(failed)}
 
 
-def _start(base: Scenario, p: Point, out: Path, cmd: list[str], record: bool):
-    folder = out / "points" / p.name
-    folder.mkdir(parents=True, exist_ok=True)
+def run_args(base: Scenario, p: Point, folder: Path) -> list[str]:
+    """The ``mavswarm run`` arguments that fly point ``p`` (its scenario written into ``folder``): the fields the
+    command line carries (agents, duration, sensors) are the point's own where it sets them, the sweep's else
+    (which may hold the sweep's own ``--agents`` / ``--duration``: those are not in the base's text)."""
     sc = with_settings(base, [(*k.split(".", 1), v) for k, v in p.params], "--set")
     path = folder / "scenario.toml"
     path.write_text(sc.source)
-    args = cmd + ["run", "--scenario", str(path.resolve()), "--seed", str(p.seed), "--agents", str(base.swarm.agents),
-                  "--duration", repr(base.run.duration_s), "--sensors", base.sensors.mode, "--out", str(folder / "run"),
-                  "--quiet", "--namespace", f"sweep{uuid.uuid4().hex[:8]}"]
+    own = {k for k, _ in p.params}
+    pick = (lambda key, mine, theirs: mine if key in own else theirs)
+    return ["run", "--scenario", str(path.resolve()), "--seed", str(p.seed),
+            "--agents", str(pick("swarm.agents", sc.swarm.agents, base.swarm.agents)),
+            "--duration", repr(pick("run.duration_s", sc.run.duration_s, base.run.duration_s)),
+            "--sensors", pick("sensors.mode", sc.sensors.mode, base.sensors.mode), "--out", str(folder / "run"),
+            "--quiet", "--namespace", f"sweep{uuid.uuid4().hex[:8]}"]
+
+
+def _start(base: Scenario, p: Point, out: Path, cmd: list[str], record: bool):
+    folder = out / "points" / p.name
+    folder.mkdir(parents=True, exist_ok=True)
+    args = cmd + run_args(base, p, folder)
     if not record:
         args.append("--no-record")
     log = (folder / "run.log").open("w")

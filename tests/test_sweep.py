@@ -9,7 +9,7 @@ import tomllib
 
 import pytest
 
-from mavswarm.deploy.sweep import SweepError, parse_seeds, parse_sets, points
+from mavswarm.deploy.sweep import Point, SweepError, parse_seeds, parse_sets, points, run_args
 from mavswarm.scenario import BUILTIN, ScenarioError, dumps, load, parse, parse_setting, with_settings
 from tests.conftest import run_cli
 
@@ -47,6 +47,18 @@ def test_seeds_sets_and_points():
     for bad, words in [(["rules.Lr="], "V1,V2"), (["rules.Lr=1,x"], "finite number"), (["rules.Lr=1", "rules.Lr=2"], "twice")]:
         with pytest.raises(SweepError, match=words):
             parse_sets(bad, base)
+
+
+def test_a_point_flies_its_own_agents_duration_and_sensors(tmp_path):
+    """A sweep over the fields the run's command line carries flies each point's value (a sweep of
+    sensors.mode=images once flew every point in the base's detections), the sweep's own where it sets none."""
+    base = load("exp4").with_overrides(agents=4, duration_s=2.0)
+    mine = run_args(base, Point("p", 3, (("sensors.mode", "images"), ("swarm.agents", 6), ("run.duration_s", 1.5))), tmp_path)
+    assert mine[mine.index("--sensors") + 1] == "images" and mine[mine.index("--agents") + 1] == "6"
+    assert mine[mine.index("--duration") + 1] == "1.5" and mine[mine.index("--seed") + 1] == "3"
+    theirs = run_args(base, Point("q", 0, (("rules.Lr", 2.0),)), tmp_path)
+    assert theirs[theirs.index("--agents") + 1] == "4" and theirs[theirs.index("--duration") + 1] == "2.0"
+    assert theirs[theirs.index("--sensors") + 1] == "detections" and "Lr = 2.0" in (tmp_path / "scenario.toml").read_text()
 
 
 def test_sweep_flies_each_point_once_resumes_and_tabulates(tmp_path):

@@ -57,13 +57,23 @@ class Panels:
         return cls(np.asarray(centre, float)[None], e1[None], e2[None], np.cross(e1, e2)[None], half, radius, inner_ratio)
 
 
+_FACE = np.array([0, 0, 1, 1, 2, 2])  # the body axis each face's normal lies along, and its sign
+_FACE_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])[:, None]
+
+
 def body_panels(x: np.ndarray, R: np.ndarray, side: float, diameter: float, inner_ratio: float) -> Panels:
     """The six panels of a MAV at ``x`` with attitude ``R`` (body -> world): one on each face of its cube.
     Face (k, s) has normal s R[:, k], e1 = R[:, k+1], e2 = normal x e1 = s R[:, k+2] (indices mod 3)."""
-    k = np.array([0, 0, 1, 1, 2, 2])
-    sg = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])[:, None]
-    n = sg * R[:, k].T
-    return Panels(x + 0.5 * side * n, R[:, (k + 1) % 3].T, sg * R[:, (k + 2) % 3].T, n, 0.5 * side, 0.5 * diameter, inner_ratio)
+    return bodies_panels(x[None], R[None], side, diameter, inner_ratio)[0]
+
+
+def bodies_panels(x: np.ndarray, R: np.ndarray, side: float, diameter: float, inner_ratio: float) -> list[Panels]:
+    """``body_panels`` of MAVs at ``x`` (M, 3) with attitudes ``R`` (M, 3, 3), computed together."""
+    n = _FACE_SIGN * R[:, :, _FACE].transpose(0, 2, 1)  # (M, 6, 3)
+    c = x[:, None, :] + 0.5 * side * n
+    e1 = R[:, :, (_FACE + 1) % 3].transpose(0, 2, 1)
+    e2 = _FACE_SIGN * R[:, :, (_FACE + 2) % 3].transpose(0, 2, 1)
+    return [Panels(c[j], e1[j], e2[j], n[j], 0.5 * side, 0.5 * diameter, inner_ratio) for j in range(x.shape[0])]
 
 
 def _circle(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -431,18 +441,16 @@ class RigRenderer:
         p = self.params
         near = np.asarray(near, np.int64).reshape(-1)
         rel = x[near] - x[i]
-        bodies: dict[int, Panels] = {}
+        bodies: list[Panels] | None = None  # made for all near MAVs once one camera sees any
         out = []
         for B in self.bases:
             R_cw = B @ R[i].T  # world -> camera
             c = rel @ R_cw.T
             lim = self.tan_half * c[:, 2] + self.body_radius * 1.5
             seen = (c[:, 2] >= -self.body_radius) & (np.abs(c[:, 0]) <= lim) & (np.abs(c[:, 1]) <= lim)
-            objs = []
-            for j in near[seen].tolist():
-                if j not in bodies:
-                    bodies[j] = body_panels(x[j], R[j], p.body_side, p.pattern_diameter, p.inner_ratio)
-                objs.append(bodies[j])
+            if seen.any() and bodies is None:
+                bodies = bodies_panels(x[near], R[near], p.body_side, p.pattern_diameter, p.inner_ratio)
+            objs = [bodies[k] for k in np.flatnonzero(seen).tolist()]
             sph = None
             if len(spheres[1]):
                 cc = (spheres[0] - x[i]) @ R_cw.T
