@@ -235,10 +235,12 @@ class AgentNode:
             if c is None or c >= len(self.rig.detectors):
                 raise codec.Malformed(f"{sample.key_expr} is no camera of this rig")
             schema = codec.schema_of(sample.encoding)
-            mtype = images.RawImage if schema == images.RawImage.DESCRIPTOR.full_name else images.CompressedImage
-            msg = codec.decode(mtype, sample.payload.to_bytes(), schema, check_finite=False)
-            img = images.decode(msg, self.rig.camera)
-            stamp = msg.timestamp.ToNanoseconds()
+            if schema == images.RawImage.DESCRIPTOR.full_name:  # the pixels stay in the received bytes
+                img, stamp = images.decode_raw(sample.payload.to_bytes(), self.rig.camera)
+            else:
+                msg = codec.decode(images.CompressedImage, sample.payload.to_bytes(), schema, check_finite=False)
+                img = images.decode(msg, self.rig.camera)
+                stamp = msg.timestamp.ToNanoseconds()
         except codec.Malformed as exc:
             self.counters.bad_images += 1
             if self.counters.bad_images <= 3 or self.counters.bad_images % 100 == 0:

@@ -177,7 +177,10 @@ def run_args(base: Scenario, p: Point, folder: Path) -> list[str]:
     path = folder / "scenario.toml"
     path.write_text(sc.source)
     own = {k for k, _ in p.params}
-    pick = (lambda key, mine, theirs: mine if key in own else theirs)
+
+    def pick(key: str, mine, theirs):
+        return mine if key in own else theirs
+
     return ["run", "--scenario", str(path.resolve()), "--seed", str(p.seed),
             "--agents", str(pick("swarm.agents", sc.swarm.agents, base.swarm.agents)),
             "--duration", repr(pick("run.duration_s", sc.run.duration_s, base.run.duration_s)),

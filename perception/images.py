@@ -72,6 +72,68 @@ def serialized(img: np.ndarray, fmt: str, stamp_ns: int, frame_id: str, jpeg_qua
                      RawImage(frame_id=frame_id).SerializeToString()))
 
 
+_DATA_KEY = (6 << 3) | 2  # RawImage.data: field 6, length-delimited
+
+
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if pos >= len(buf) or shift > 63:
+            raise Malformed("RawImage: a field runs past the end")
+        b = buf[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, pos
+        shift += 7
+
+
+def parse_raw(payload: bytes) -> tuple[RawImage, memoryview]:
+    """A serialized ``foxglove.RawImage``: the message without its pixels (parsed by protobuf) and the pixels, a
+    view into ``payload`` (not copied out of it and into a message and out again: a 400 kB image three times).
+    Raises Malformed on anything protobuf would not parse."""
+    pos, n, cut = 0, len(payload), None
+    while pos < n:  # walk the fields to the pixels (the last data field, as protobuf keeps)
+        start = pos
+        key, pos = _varint(payload, pos)
+        wire = key & 7
+        if wire == 0:
+            _, pos = _varint(payload, pos)
+        elif wire == 2:
+            length, pos = _varint(payload, pos)
+            if key == _DATA_KEY:
+                cut = (start, pos, pos + length)
+            pos += length
+        elif wire in (1, 5):
+            pos += 8 if wire == 1 else 4
+        else:
+            raise Malformed(f"RawImage: wire type {wire} (field {key >> 3})")
+        if pos > n or key >> 3 == 0:
+            raise Malformed("RawImage: a field runs past the end" if pos > n else "RawImage: field number 0")
+    head = RawImage()
+    try:
+        head.ParseFromString(payload if cut is None else payload[:cut[0]] + payload[cut[2]:])
+    except (DecodeError, RuntimeError, ValueError) as exc:
+        raise Malformed(f"cannot parse foxglove.RawImage: {exc}") from None
+    return head, memoryview(payload)[cut[1]:cut[2]] if cut is not None else memoryview(b"")
+
+
+def decode_raw(payload: bytes, camera: CameraModel) -> tuple[np.ndarray, int]:
+    """``decode`` of a serialized ``foxglove.RawImage`` and its stamp [ns], the image a view into ``payload``."""
+    head, data = parse_raw(payload)
+    return _raw_image(head, data, camera), head.timestamp.ToNanoseconds()
+
+
+def _raw_image(msg: RawImage, data, camera: CameraModel) -> np.ndarray:
+    if msg.encoding != "mono8":
+        raise Malformed(f"raw image encoding {msg.encoding!r}: expected mono8")
+    if (msg.width, msg.height) != (camera.width, camera.height) or msg.step != msg.width:
+        raise Malformed(f"raw image {msg.width} x {msg.height} (step {msg.step}): expected {camera.width} x {camera.height}")
+    if len(data) != msg.width * msg.height:
+        raise Malformed(f"raw image holds {len(data)} bytes for {msg.width} x {msg.height} mono8")
+    return np.frombuffer(data, np.uint8).reshape(msg.height, msg.width)
+
+
 def raw_to_jpeg(payload: bytes, quality: int) -> bytes | None:
     """A serialized mono8 ``foxglove.RawImage`` as a serialized JPEG ``foxglove.CompressedImage`` of the same
     stamp and frame (what a recording keeps of images that flew raw); None if it is no such image."""
@@ -91,13 +153,7 @@ def decode(msg: CompressedImage | RawImage, camera: CameraModel) -> np.ndarray:
     """The mono8 image (H, W) in ``msg``; raises Malformed unless it is ``camera``'s size in mono8 (a BGR/RGB
     compressed image is converted to grey)."""
     if isinstance(msg, RawImage):
-        if msg.encoding != "mono8":
-            raise Malformed(f"raw image encoding {msg.encoding!r}: expected mono8")
-        if (msg.width, msg.height) != (camera.width, camera.height) or msg.step != msg.width:
-            raise Malformed(f"raw image {msg.width} x {msg.height} (step {msg.step}): expected {camera.width} x {camera.height}")
-        if len(msg.data) != msg.width * msg.height:
-            raise Malformed(f"raw image holds {len(msg.data)} bytes for {msg.width} x {msg.height} mono8")
-        return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width)
+        return _raw_image(msg, msg.data, camera)
     if msg.format not in ("jpeg", "png"):
         raise Malformed(f"compressed image format {msg.format!r}: expected jpeg or png")
     img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_UNCHANGED)

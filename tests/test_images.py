@@ -48,6 +48,37 @@ def test_serialized_images_are_protobufs_own_bytes():
                 assert images.serialized(img, fmt, stamp, frame, 75) == images.encode(img, fmt, stamp, frame, 75).SerializeToString()
 
 
+def test_raw_images_parsed_in_place_as_protobuf_parses_them():
+    """The agent takes a raw image's pixels where they lie in the received bytes: the same image, stamp and
+    checks as protobuf's parse, whatever order the fields come in (another sender's), with unknown or repeated
+    fields; what protobuf would refuse (cut short, garbage) is Malformed, never a crash."""
+    cam = load("exp4").with_overrides(sensors="images").sensors.camera_model()
+    rng = np.random.default_rng(7)
+    img = rng.integers(0, 256, (cam.height, cam.width)).astype(np.uint8)
+    canonical = images.serialized(img, "raw", 987_654_321, "mav2/camera4")
+    head = images.RawImage(width=cam.width, height=cam.height, encoding="mono8", step=cam.width, frame_id="f")
+    head.timestamp.FromNanoseconds(42)
+    data_field = images.RawImage(data=img.tobytes()).SerializeToString()
+    reordered = images.RawImage(frame_id="f").SerializeToString() + data_field + head.SerializeToString()
+    unknown = b"\xa0\x06\x07" + reordered + b"\xad\x06\x01\x02\x03\x04"  # fields 100 (varint), 101 (fixed32)
+    repeated = images.RawImage(data=b"old").SerializeToString() + reordered  # the last data field counts
+    for payload in (canonical, reordered, unknown, repeated):
+        got, stamp = images.decode_raw(payload, cam)
+        want = images.RawImage.FromString(payload)
+        assert np.array_equal(got, images.decode(want, cam)) and stamp == want.timestamp.ToNanoseconds()
+    for bad in (canonical[:-20], canonical[:7], b"\xff" * 12, b"\x33\x01", b"\x00\x01",
+                images.serialized(img[:10], "raw", 0, "f")):
+        with pytest.raises(codec.Malformed):
+            images.decode_raw(bad, cam)
+    cut = rng.integers(0, len(canonical), 200)
+    for k in cut:  # every truncation either parses as protobuf's does or is Malformed
+        try:
+            images.decode_raw(canonical[:k], cam)
+        except codec.Malformed:
+            continue
+        raise AssertionError(f"{k} bytes of a {len(canonical)}-byte image decoded")
+
+
 def test_image_messages_round_trip_and_bad_ones_are_malformed():
     cam = load("exp4").sensors.camera_model()
     img = (np.arange(480 * 480) % 251).astype(np.uint8).reshape(480, 480)
