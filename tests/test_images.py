@@ -203,8 +203,10 @@ def test_an_image_mode_recording_with_every_image_replays_into_a_fresh_agent_bit
     import threading
 
     out = tmp_path / "run"
+    # 320 x 320 images (100 kB): the recorder's zstd keeps ~100 MB/s on this host, and the world now renders
+    # three MAVs' 640 x 640 images (7 MB a tick) at about real time, faster than that (images dropped, counted)
     fly(out, namespace, "--scenario", "exp4", "--sensors", "images", "--agents", "3", "--duration", "3",
-        "--set", "record.camera_every=1", timeout=600)
+        "--set", "record.camera_every=1", "--set", "sensors.image_px=320", timeout=600)
     path = out / "run.mcap"
     recorded, n_images = {}, 0
     with open(path, "rb") as f:
