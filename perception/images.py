@@ -137,14 +137,13 @@ def _raw_image(msg: RawImage, data, camera: CameraModel) -> np.ndarray:
 def raw_to_jpeg(payload: bytes, quality: int) -> bytes | None:
     """A serialized mono8 ``foxglove.RawImage`` as a serialized JPEG ``foxglove.CompressedImage`` of the same
     stamp and frame (what a recording keeps of images that flew raw); None if it is no such image."""
-    msg = RawImage()
     try:
-        msg.ParseFromString(payload)
-    except (DecodeError, RuntimeError, ValueError):  # not an image
+        msg, data = parse_raw(payload)
+    except Malformed:  # not an image
         return None
-    if msg.encoding != "mono8" or msg.step != msg.width or len(msg.data) != msg.width * msg.height or not msg.width:
+    if msg.encoding != "mono8" or msg.step != msg.width or len(data) != msg.width * msg.height or not msg.width:
         return None
-    out = encode(np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width), "jpeg", 0, msg.frame_id, quality)
+    out = encode(np.frombuffer(data, np.uint8).reshape(msg.height, msg.width), "jpeg", 0, msg.frame_id, quality)
     out.timestamp.CopyFrom(msg.timestamp)
     return out.SerializeToString()
 

@@ -136,8 +136,22 @@ def _tally(row, a, b, mid, hist):
 
 
 @njit(cache=True)
-def _put_ellipse(out, base, m00, m10, m01, m20, m11, m02, x0, y0, blur_px):
-    """``moment_ellipse`` of raw moments (window pixels) into ``out[base:base + 6]``, its centre in the image's."""
+def _add_row(m, s0, s1, s2, y):
+    """Add one window row's weight sums (of w, w x, w x^2 along row ``y``) to raw moments ``m`` (m00, m10, m01,
+    m20, m11, m02)."""
+    m[0] += s0
+    m[1] += s1
+    m[2] += s0 * y
+    m[3] += s2
+    m[4] += s1 * y
+    m[5] += s0 * y * y
+
+
+@njit(cache=True)
+def _put_ellipse(out, base, m, x0, y0, blur_px):
+    """``moment_ellipse`` of raw moments ``m`` (``_add_row``'s, window pixels) into ``out[base:base + 6]``, its
+    centre in the image's."""
+    m00, m10, m01, m20, m11, m02 = m[0], m[1], m[2], m[3], m[4], m[5]
     if m00 > 0.0:
         cx, cy = m10 / m00, m01 / m00
         el = moment_ellipse(m00, m10, m01, m20 - cx * m10, m11 - cx * m01, m02 - cy * m01, blur_px)
@@ -197,8 +211,7 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, ox, oy, margin, blur_px,
     # each pixel's darkness, linear and unclipped: the outer disc is the ring's darkness (near) plus the disc's
     # brightness (its neighbourhood, where the two add up to 1)
     k = 1.0 / (paper - black)
-    o00 = o10 = o01 = o20 = o11 = o02 = 0.0
-    i00 = i10 = i01 = i20 = i11 = i02 = 0.0
+    mo, mi = np.zeros(6), np.zeros(6)  # the outer disc's raw moments, the disc's
     for y in range(H):
         a, b = dn[0, y], dn[1, y]
         s0 = s1 = s2 = t0 = t1 = t2 = 0.0
@@ -213,20 +226,10 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, ox, oy, margin, blur_px,
             s0 += d
             s1 += d * x
             s2 += d * x * x
-        o00 += s0
-        o10 += s1
-        o01 += s0 * y
-        o20 += s2
-        o11 += s1 * y
-        o02 += s0 * y * y
-        i00 += t0
-        i10 += t1
-        i01 += t0 * y
-        i20 += t2
-        i11 += t1 * y
-        i02 += t0 * y * y
-    _put_ellipse(out, OUTER, o00, o10, o01, o20, o11, o02, x0, y0, blur_px)
-    _put_ellipse(out, INNER, i00, i10, i01, i20, i11, i02, x0, y0, blur_px)
+        _add_row(mo, s0, s1, s2, y)
+        _add_row(mi, t0, t1, t2, y)
+    _put_ellipse(out, OUTER, mo, x0, y0, blur_px)
+    _put_ellipse(out, INNER, mi, x0, y0, blur_px)
     ea, eb = out[OUTER + 2], out[OUTER + 3]
     if ea == ea:  # the outline's shape against the ellipse's (every second point)
         ct, st = math.cos(out[OUTER + 4]), math.sin(out[OUTER + 4])

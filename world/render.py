@@ -4,8 +4,8 @@ A MAV is a cube of side ``body_side`` with one pattern panel on each face: a whi
 ring and white disc (outer diameter D, inner ratio) at its centre, oriented as the MAV is. An obstacle is a
 grey sphere. Everything is projected with the camera model (pinhole, OpenCV's distortion), drawn far to
 near (painter's algorithm: nearer bodies and obstacles occlude farther ones), each object anti-aliased by
-rendering it 1-4 times larger and averaging the pixels down (``cv2.INTER_AREA``), so edges land with
-sub-pixel accuracy. Then the image's look: Gaussian blur, exposure, and pixel noise drawn from a bank
+sampling it at S x S points a pixel (S = 1-4 by its size in pixels) and taking their mean (``draw_object``),
+so edges land with sub-pixel accuracy. Then the image's look: Gaussian blur, exposure, and pixel noise drawn from a bank
 made once from the seed (so lockstep runs stay deterministic and noise costs an addition, not a draw).
 """
 
@@ -86,22 +86,21 @@ _C64 = _circle(64)
 _SQ = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], float)
 _SQ_EDGES = np.concatenate([_SQ[k] + np.linspace(0, 1, 8, endpoint=False)[:, None] * (_SQ[(k + 1) % 4] - _SQ[k])
                             for k in range(4)])  # 32 points on the square's outline (edges curve with distortion)
-# a panel's outlines in its plane, unit size: the square (half side 1), the ring's rim, the disc's rim; a
-# square's corners move inwards by sqrt(2) times an edge's shift: close enough for half a canvas pixel
+# a panel's outlines in its plane, unit size: the square (half side 1), the ring's rim, the disc's rim
 _UNIT = np.concatenate([_SQ_EDGES, np.column_stack(_C96), np.column_stack(_C64)])
 _SIZES = (_SQ_EDGES.shape[0], _C96[0].size, _C64[0].size)
 _SEG = np.repeat(np.arange(3), _SIZES)  # which outline each of _UNIT's points belongs to
 
 
 @njit(cache=True)
-def project_outlines(C, A1, A2, base, shrink, K, dist, distorted, uv):
+def project_outlines(C, A1, A2, base, K, dist, distorted, uv):
     """The image (``uv`` (V, M, 2) [px]) of V panels' outlines: panel k's plane through ``C[k]`` spanned by
-    ``A1[k]``, ``A2[k]`` (camera frame), its square, rim and disc (``_UNIT``) of sizes ``base[k]`` less
-    ``shrink[k]`` [m]; through the camera (``CameraModel.project``'s model and arithmetic)."""
+    ``A1[k]``, ``A2[k]`` (camera frame), its square, rim and disc (``_UNIT``) of sizes ``base[k]`` [m]; through
+    the camera (``CameraModel.project``'s model and arithmetic)."""
     k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
     for k in range(C.shape[0]):
         for m in range(_UNIT.shape[0]):
-            s = base[k, _SEG[m]] - shrink[k]
+            s = base[k, _SEG[m]]
             su, sv = s * _UNIT[m, 0], s * _UNIT[m, 1]
             X = C[k, 0] + su * A1[k, 0] + sv * A2[k, 0]
             Y = C[k, 1] + su * A1[k, 1] + sv * A2[k, 1]
@@ -262,8 +261,7 @@ class CameraRenderer:
         else:
             self.noise_pos = self.noise_neg = None
         self.level = lambda r: float(np.clip(255.0 * r * look.exposure, 0.0, 255.0))
-        self.white, self.black = self.level(look.white), self.level(look.black)
-        self._white_u8, self._black_u8 = int(round(self.white)), int(round(self.black))
+        self._white_u8, self._black_u8 = int(round(self.level(look.white))), int(round(self.level(look.black)))
         self._level_bg = int(round(self.level(look.background)))
         self._box = np.zeros(4, np.int64)
         self._dist = np.zeros(5)
@@ -317,8 +315,7 @@ class CameraRenderer:
         """The outlines in the image of every object with something to draw, for all objects at once (one
         projection), in the order of ``objects``: (uv (V, M, 2) of the V panels that face the camera, the
         supersampling S it is drawn with, the distance from the camera to the middle of its panels). The
-        object's size in pixels picks S; fillPoly fills every pixel whose centre is within half a pixel of the
-        outline, so every outline is drawn half a canvas pixel (in metres at the panel's depth) smaller."""
+        object's size in pixels picks S."""
         if not objects:
             return []
         cam = self.camera
@@ -342,22 +339,17 @@ class CameraRenderer:
         Ck = C[keep]
         A1 = np.concatenate([o.e1 for o in objects])[keep] @ R.T
         A2 = np.concatenate([o.e2 for o in objects])[keep] @ R.T
-        shrink = np.zeros(Ck.shape[0])  # (V,) [m]: each canvas pixel is taken by its centre
         base = np.array([[o.half, o.radius, o.radius * o.inner_ratio] for o in objects])[o_k]  # (V, 3)
         uv = np.empty((Ck.shape[0], _UNIT.shape[0], 2))
-        project_outlines(Ck, A1, A2, base, shrink, cam.K, self._dist, cam.distorted, uv)
+        project_outlines(Ck, A1, A2, base, cam.K, self._dist, cam.distorted, uv)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         middles = np.add.reduceat(centres, starts) / np.array(counts)[:, None]
         dist = np.sqrt(((middles - x_cam) ** 2).sum(axis=1)).tolist()
         return [(uv[o_k == k], int(S_obj[k]), dist[k]) for k in np.unique(o_k).tolist()]
 
-    def _object(self, img: np.ndarray, uv: np.ndarray | None, S: int):
-        """One object from its outlines (``_outlines``); the box it was drawn in, or None. Drawn on its box of
-        the image enlarged S times (each pixel S x S), then averaged back (``INTER_AREA``, rounded): each pixel
-        takes what covers each part of it (the panels' white, the ring's black, the disc's white; what was
-        there before elsewhere)."""
-        if uv is None:
-            return None
+    def _object(self, img: np.ndarray, uv: np.ndarray, S: int):
+        """One object from its outlines (``_outlines``), drawn by ``draw_object`` with S x S sample points a
+        pixel; the box it was drawn in, or None."""
         box = self._box
         if not draw_object(img, uv, S, S.bit_length() - 1, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], box):
             return None
@@ -426,8 +418,8 @@ class RigRenderer:
         self.body_radius = 0.5 * math.sqrt(3.0) * params.body_side
         # a camera that sees nothing shows the background and noise: one of a few such images made once
         # (an empty camera then costs no drawing, and its encoding can be cached by whoever sends it)
-        project_outlines(np.ones((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1),
-                         self.camera.K, np.zeros(5), False, np.empty((1, _UNIT.shape[0], 2)))  # compiled (or loaded) now
+        project_outlines(np.ones((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), self.camera.K, np.zeros(5),
+                         False, np.empty((1, _UNIT.shape[0], 2)))  # compiled (or loaded) now
         self.buffers: list[np.ndarray] = []  # images(reuse=True) draws in these
         bank_rng = np.random.default_rng([seed, 78])
         self.empty = [self.renderer.render(np.eye(3), np.zeros(3), [], None, bank_rng) for _ in range(EMPTY_BANK)]
