@@ -21,6 +21,7 @@ from mavswarm.agent import rules
 from mavswarm.perception import measure
 from mavswarm.perception.circle import circle_image_centre, circle_pose, pattern_pose
 from mavswarm.perception.noise import los_cov, los_covariances
+from mavswarm.perception.vision import mav_centres
 
 
 @njit(cache=True)
@@ -189,5 +190,6 @@ def warm_up() -> None:
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
     pattern_pose(1.0, 1.0, 2.0, 1.0, 0.1, np.eye(3), 0.1, 0.4, 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2))
     measure.warm_up()
+    mav_centres(np.zeros((2, 2, 3)), np.eye(3)[:2], np.zeros(2), 0.3, 0.15, 0.3)  # the rig's patterns to MAVs
     circle_image_centre(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0]), 0.1)
     rules.warm_up()

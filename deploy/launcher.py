@@ -627,16 +627,23 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         def up() -> bool:
             return want <= alive or obs.started
 
-        while not up():
-            gone = [c for c in [world, *agents, *vehicles] if c.proc.poll() is not None]
+        def gone_before_start() -> None:
+            """Any process of the run gone before it started (the recorder or a viewer included: the world
+            awaits them, and would wait for ever) ends the launch with that process's last line."""
+            gone = [c for c in group.children if c.proc.poll() is not None]
             if gone:
                 pump(0.0)  # what already arrived: a short run on a loaded machine may have started and ended
-                if up():
-                    break
+                if obs.started:
+                    return
                 c = gone[0]
                 err = c.log.with_suffix(".err.log").read_text().strip().splitlines() if c.log else []
                 raise LaunchError(f"{c.name} exited with status {c.proc.returncode} before the run started"
                                   + (f": {err[-1]}" if err else ""))
+
+        while not up():
+            gone_before_start()
+            if up():
+                break
             if time.monotonic() > deadline:
                 missing = sorted(want - alive)
                 raise LaunchError(f"{len(missing)} processes did not come up within {args.ready_timeout:.0f} s: {', '.join(missing[:5])}")
@@ -644,6 +651,8 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         # 2. the run, until the world is done; a process that dies meanwhile is noted with the sim time
         while world.proc.poll() is None or not obs.finished:
             pump(0.05)
+            if not obs.started:
+                gone_before_start()
             if obs.started and not obs.finished and not died:
                 memory.maybe_sample(time.monotonic(), agents, others)
             c = obs.clock

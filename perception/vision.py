@@ -16,10 +16,11 @@ which is clear for near, tilted patterns and a coin toss for small ones. So:
 
 from __future__ import annotations
 
-import itertools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from mavswarm.camera import CameraModel, rig_bases
 from mavswarm.perception.detector import Detection, DetectorParams, PatternDetector
@@ -78,57 +79,83 @@ class RigDetector:
         if not seen:
             return np.zeros((0, 3)), seen
         cand = np.stack([s.candidates for s in seen])  # (K, 2, 3)
-        k = len(seen)
-        label = list(range(k))
-
-        def root(a: int) -> int:
-            while label[a] != a:
-                label[a] = label[label[a]]
-                a = label[a]
-            return a
-
-        # two patterns are faces of one MAV when their centres are no farther apart than adjacent faces of a
-        # cube (side / sqrt(2), plus noise) and some choice of their normals puts the MAV's centre in one place
         P = np.stack([s.p_body for s in seen])
-        near = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2) < self.body_side * 0.71 + self.link_m / 2
-        d = np.linalg.norm(cand[:, None, :, None, :] - cand[None, :, None, :, :], axis=4).min(axis=(2, 3))
-        for a, b in zip(*np.nonzero(np.triu((d < self.link_m) & near, 1))):
-            label[root(a)] = root(b)
-        groups: dict[int, list[int]] = {}
-        for a in range(k):
-            groups.setdefault(root(a), []).append(a)
-        centres = []
-        for g in groups.values():
-            faces = self._faces(g, seen, P)
-            if len(faces) == 1:
-                rep = faces[0][0]
-                clear = max(seen[a].detection.margin_px for a in faces[0]) >= self.clear_margin_px
-                centres.append(cand[rep, 0] if clear else cand[rep].mean(axis=0))
-                continue
-            # one normal per face: the choice that puts the faces' MAV centres together, each departure from
-            # the detector's preference costing a little (so that a tie never goes to the unlikely side)
-            reps = [f[0] for f in faces][:6]
-            margin = np.array([max(seen[a].detection.margin_px for a in f) for f in faces][:6])
-            best, best_cost = None, np.inf
-            for choice in itertools.product((0, 1), repeat=len(reps)):
-                pts = cand[reps, list(choice)]
-                cost = float(((pts - pts.mean(axis=0)) ** 2).sum()) + PREFERENCE_M2 * float(np.tanh(margin[np.array(choice) == 1]).sum())
-                if cost < best_cost:
-                    best, best_cost = pts, cost
-            centres.append(best.mean(axis=0))
-        return np.array(centres), seen
+        margin = np.array([s.detection.margin_px for s in seen], float)
+        return mav_centres(cand, P, margin, self.body_side, self.link_m, self.clear_margin_px), seen
 
-    @staticmethod
-    def _faces(group: list[int], seen: list[PatternSeen], P: np.ndarray) -> list[list[int]]:
-        """The patterns of one MAV grouped by face: where cameras overlap one face is seen twice (centres a
-        couple of centimetres apart); such detections count as one face, the first standing for it."""
-        faces: list[list[int]] = []
-        for a in group:
-            tol = max(0.03, 0.02 * float(np.linalg.norm(P[a])))
-            for f in faces:
-                if np.linalg.norm(P[a] - P[f[0]]) < tol:
-                    f.append(a)
+
+@njit(cache=True)
+def _root(label, a):
+    while label[a] != a:
+        label[a] = label[label[a]]
+        a = label[a]
+    return a
+
+
+@njit(cache=True)
+def mav_centres(cand, P, margin, side, link_m, clear_margin):  # noqa: C901 - the module's rules in one pass
+    """The MAVs' centres (M, 3) from K patterns' candidate centres ``cand`` (K, 2, 3: one per normal, preferred
+    first), their own centres ``P`` (K, 3) and the detector's margins [px] (the module's text: which patterns are
+    one MAV, which face each is, which normal each face takes)."""
+    k = cand.shape[0]
+    label = np.arange(k)
+    # two patterns are faces of one MAV when their centres are no farther apart than adjacent faces of a cube
+    # (side / sqrt(2), plus noise) and some choice of their normals puts the MAV's centre in one place
+    near = side * 0.71 + link_m / 2
+    for a in range(k):
+        for b in range(a + 1, k):
+            if math.sqrt(((P[a] - P[b]) ** 2).sum()) >= near:
+                continue
+            d = math.inf
+            for i in range(2):
+                for j in range(2):
+                    d = min(d, math.sqrt(((cand[a, i] - cand[b, j]) ** 2).sum()))
+            if d < link_m:
+                label[_root(label, a)] = _root(label, b)
+    roots = np.array([_root(label, a) for a in range(k)])
+    out = np.empty((k, 3))
+    m = 0
+    for a in range(k):
+        if (roots[:a] == roots[a]).any():
+            continue  # its MAV was placed with the group's first pattern
+        group = np.flatnonzero(roots == roots[a])
+        # the patterns grouped by face: where cameras overlap, one face is seen twice (centres a couple of
+        # centimetres apart): such detections count as one face, the first standing for it, its margin the best
+        reps = np.empty(group.size, np.int64)
+        best_margin = np.empty(group.size)
+        n = 0
+        for g in group:
+            tol = max(0.03, 0.02 * math.sqrt((P[g] ** 2).sum()))
+            for f in range(n):
+                if math.sqrt(((P[g] - P[reps[f]]) ** 2).sum()) < tol:
+                    best_margin[f] = max(best_margin[f], margin[g])
                     break
             else:
-                faces.append([a])
-        return faces
+                reps[n], best_margin[n] = g, margin[g]
+                n += 1
+        if n == 1:
+            r = reps[0]
+            out[m] = cand[r, 0] if best_margin[0] >= clear_margin else 0.5 * (cand[r, 0] + cand[r, 1])
+            m += 1
+            continue
+        # one normal per face: the choice that puts the faces' MAV centres together, each departure from the
+        # detector's preference costing a little (so that a tie never goes to the unlikely side); choices in
+        # order, the first face's the most significant bit, the first of equal costs kept
+        n = min(n, 6)
+        best_cost = math.inf
+        best = np.zeros(3)
+        pts = np.empty((n, 3))
+        for choice in range(1 << n):
+            penalty = 0.0
+            for f in range(n):
+                bit = (choice >> (n - 1 - f)) & 1
+                pts[f] = cand[reps[f], bit]
+                if bit:
+                    penalty += math.tanh(best_margin[f])
+            mean = pts.sum(axis=0) / n
+            cost = ((pts - mean) ** 2).sum() + PREFERENCE_M2 * penalty
+            if cost < best_cost:
+                best_cost, best = cost, mean
+        out[m] = best
+        m += 1
+    return out[:m]

@@ -358,3 +358,37 @@ def test_rig_detector_places_every_mav_at_its_centre():
         assert len(nb) <= 6 and hidden <= 1  # a neighbour may hide behind another
         for p in nb:
             assert np.linalg.norm(true - p, axis=1).min() < 0.02
+
+
+def test_patterns_to_mavs_overrules_a_wrong_normal_merges_a_face_seen_twice_and_splits_two_mavs():
+    """``mav_centres`` on patterns of known cubes: three faces of one MAV, the detector preferring the wrong
+    normal for one of them by a small margin (the faces agree only with their true normals: overruled), one face
+    seen again by an overlapping camera 3 cm off (one face), a second MAV 1 m away (its own centre), and a MAV
+    seen by one pattern whose ranking is not clear (placed between its two candidates)."""
+    from mavswarm.perception.vision import mav_centres
+
+    side, h = 0.3, 0.15
+
+    def face(c, n_true, n_wrong, prefer_true=True, margin=2.0):
+        p = c + h * n_true
+        true_c, wrong_c = p - h * n_true, p - h * n_wrong
+        return p, (np.array([true_c, wrong_c]) if prefer_true else np.array([wrong_c, true_c])), margin
+
+    c1, c2, c3 = np.array([2.0, 0.4, 0.2]), np.array([2.0, 1.6, 0.2]), np.array([-1.5, 0.0, 0.5])
+    ex, ey, ez = np.eye(3)
+    tilt = lambda n: n / np.linalg.norm(n)  # noqa: E731 - the circle pose's other normal: mirrored about the view
+    faces = [face(c1, -ex, tilt(-ex + 0.8 * ey)), face(c1, -ey, tilt(-ey + 0.8 * ez), prefer_true=False, margin=0.1),
+             face(c1, ez, tilt(ez - 0.8 * ex)), face(c2, -ex, tilt(-ex - 0.8 * ez)), face(c2, -ey, tilt(-ey + 0.8 * ex))]
+    p_dup, cand_dup, _ = faces[0]
+    faces.append((p_dup + [0.0, 0.03, 0.0], cand_dup + [0.0, 0.03, 0.0], 1.0))  # the first face, by another camera
+    faces.append(face(c3, ex, tilt(ex + 0.8 * ey), margin=0.05))  # alone, unclear
+    order = [0, 3, 1, 6, 5, 2, 4]  # mixed; the first face before its second sighting (the first stands for it)
+    P = np.array([faces[i][0] for i in order])
+    cand = np.array([faces[i][1] for i in order])
+    margin = np.array([faces[i][2] for i in order])
+    got = mav_centres(cand, P, margin, side, 0.15, 0.3)
+    assert got.shape == (3, 3)
+    mid = 0.5 * (c3 + (c3 + h * ex - h * tilt(ex + 0.8 * ey)))
+    for want in (c1, c2, mid):
+        assert np.linalg.norm(got - want, axis=1).min() < 0.005
+    assert mav_centres(np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros(0), side, 0.15, 0.3).shape == (0, 3)

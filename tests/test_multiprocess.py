@@ -337,6 +337,23 @@ def test_run_names_a_recorder_that_died_and_how_to_recover(tmp_path, namespace):
     assert (out / "metrics.json").exists() and leftover(namespace) == []
 
 
+def test_a_recorder_that_cannot_start_ends_the_launch_instead_of_hanging_it(tmp_path, namespace):
+    """A second run into the first one's folder: the recorder refuses to overwrite run.mcap and exits 2 before
+    the run starts. The world awaits the recorder, so the launcher must end the launch with the recorder's own
+    line (it waited for ever before), and leave no process behind."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.mcap").write_bytes(b"an earlier recording")
+    r = subprocess.run([*MAVSWARM, "run", "--scenario", "exp4", "--agents", "2", "--duration", "2", "--out", str(out),
+                        "--namespace", namespace, "--quiet", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "recorder exited with status 2 before the run started" in r.stderr, r.stderr[-2000:]
+    assert "run.mcap exists" in r.stderr
+    assert (out / "run.mcap").read_bytes() == b"an earlier recording"
+    assert leftover(namespace) == []
+
+
 def test_null_agents_answer_every_frame_with_a_hover(tmp_path, namespace):
     """--null-agents (the benchmark's transport floor): every frame answered, nothing localized, the swarm
     keeps its start grid (zero acceleration is a hover)."""
