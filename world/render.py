@@ -64,16 +64,41 @@ _FACE_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])[:, None]
 def body_panels(x: np.ndarray, R: np.ndarray, side: float, diameter: float, inner_ratio: float) -> Panels:
     """The six panels of a MAV at ``x`` with attitude ``R`` (body -> world): one on each face of its cube.
     Face (k, s) has normal s R[:, k], e1 = R[:, k+1], e2 = normal x e1 = s R[:, k+2] (indices mod 3)."""
-    return bodies_panels(x[None], R[None], side, diameter, inner_ratio)[0]
+    s = bodies_scene(x[None], R[None], side, diameter, inner_ratio)
+    return Panels(s.centre, s.e1, s.e2, s.normal, 0.5 * side, 0.5 * diameter, inner_ratio)
 
 
-def bodies_panels(x: np.ndarray, R: np.ndarray, side: float, diameter: float, inner_ratio: float) -> list[Panels]:
-    """``body_panels`` of MAVs at ``x`` (M, 3) with attitudes ``R`` (M, 3, 3), computed together."""
+@dataclass(frozen=True)
+class Scene:
+    """Objects' panels in flat arrays (world frame), as the compiled projection takes them: object k's panels
+    are rows ``first[k]:first[k + 1]``, their square's half side, ring radius and disc radius ``base[k]``."""
+
+    centre: np.ndarray  # (T, 3) [m]
+    e1: np.ndarray  # (T, 3)
+    e2: np.ndarray  # (T, 3)
+    normal: np.ndarray  # (T, 3)
+    first: np.ndarray  # (O + 1,) int64
+    base: np.ndarray  # (O, 3) [m]
+
+    @classmethod
+    def of(cls, objects: list[Panels]) -> Scene:
+        counts = [o.centre.shape[0] for o in objects]
+        cat = (lambda name: np.ascontiguousarray(np.concatenate([getattr(o, name) for o in objects]), float)) if objects \
+            else (lambda name: np.zeros((0, 3)))
+        return cls(cat("centre"), cat("e1"), cat("e2"), cat("normal"), np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+                   np.array([[o.half, o.radius, o.radius * o.inner_ratio] for o in objects], float).reshape(-1, 3))
+
+
+def bodies_scene(x: np.ndarray, R: np.ndarray, side: float, diameter: float, inner_ratio: float) -> Scene:
+    """The panels of MAVs at ``x`` (M, 3) with attitudes ``R`` (M, 3, 3) (``body_panels``), one object each."""
+    m = x.shape[0]
     n = _FACE_SIGN * R[:, :, _FACE].transpose(0, 2, 1)  # (M, 6, 3)
     c = x[:, None, :] + 0.5 * side * n
     e1 = R[:, :, (_FACE + 1) % 3].transpose(0, 2, 1)
     e2 = _FACE_SIGN * R[:, :, (_FACE + 2) % 3].transpose(0, 2, 1)
-    return [Panels(c[j], e1[j], e2[j], n[j], 0.5 * side, 0.5 * diameter, inner_ratio) for j in range(x.shape[0])]
+    flat = lambda a: np.ascontiguousarray(a.reshape(-1, 3))  # noqa: E731
+    return Scene(flat(c), flat(e1), flat(e2), flat(n), np.arange(0, 6 * m + 1, 6, dtype=np.int64),
+                 np.tile([0.5 * side, 0.5 * diameter, 0.5 * diameter * inner_ratio], (m, 1)))
 
 
 def _circle(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -93,27 +118,70 @@ _SEG = np.repeat(np.arange(3), _SIZES)  # which outline each of _UNIT's points b
 
 
 @njit(cache=True)
-def project_outlines(C, A1, A2, base, K, dist, distorted, uv):
-    """The image (``uv`` (V, M, 2) [px]) of V panels' outlines: panel k's plane through ``C[k]`` spanned by
-    ``A1[k]``, ``A2[k]`` (camera frame), its square, rim and disc (``_UNIT``) of sizes ``base[k]`` [m]; through
-    the camera (``CameraModel.project``'s model and arithmetic)."""
+def scene_outlines(centre, e1, e2, normal, first, base, sel, R, x_cam, K, dist, distorted, uv, info):
+    """The image outlines of the objects ``sel`` of a ``Scene`` (its arrays) seen by a camera at ``x_cam`` whose
+    frame is ``R`` (rows: its axes in the world): of each object the panels whose printed side faces the camera,
+    when nothing of it is nearer than the near plane; into ``uv`` (rows: panels; each the square's, rim's and
+    disc's points of ``_UNIT`` [px], through ``CameraModel.project``'s model and arithmetic) and ``info`` (one row
+    an object drawn, in the order of ``sel``: its first row in ``uv``, its number of rows, the supersampling S
+    its size in pixels picks, the distance from the camera to the middle of its panels [m]). Returns the number
+    of objects drawn."""
     k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
-    for k in range(C.shape[0]):
-        for m in range(_UNIT.shape[0]):
-            s = base[k, _SEG[m]]
-            su, sv = s * _UNIT[m, 0], s * _UNIT[m, 1]
-            X = C[k, 0] + su * A1[k, 0] + sv * A2[k, 0]
-            Y = C[k, 1] + su * A1[k, 1] + sv * A2[k, 1]
-            Z = C[k, 2] + su * A1[k, 2] + sv * A2[k, 2]
-            x = X / Z
-            y = Y / Z
-            if distorted:
-                r2 = x * x + y * y
-                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                        y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
-            uv[k, m, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
-            uv[k, m, 1] = K[1, 1] * y + K[1, 2]
+    f = K[0, 0]
+    C = np.empty(3)
+    A1 = np.empty(3)
+    A2 = np.empty(3)
+    n_obj = row = 0
+    for s in range(sel.size):
+        k = sel[s]
+        a, b = first[k], first[k + 1]
+        half = base[k, 0]
+        zmin = math.inf
+        for t in range(a, b):  # the nearest panel that faces the camera
+            cz = dot = 0.0
+            for r in range(3):
+                cr = R[r, 0] * (centre[t, 0] - x_cam[0]) + R[r, 1] * (centre[t, 1] - x_cam[1]) + R[r, 2] * (centre[t, 2] - x_cam[2])
+                dot += (R[r, 0] * normal[t, 0] + R[r, 1] * normal[t, 1] + R[r, 2] * normal[t, 2]) * cr
+                cz = cr
+            if dot < 0 and cz < zmin:
+                zmin = cz
+        if zmin == math.inf or not zmin >= NEAR + half:
+            continue
+        side = 2.0 * half * f / zmin
+        S = 4 if side <= 48 else (2 if side <= 144 else 1)  # sub-pixel edges where a pixel is a large part of the pattern
+        start = row
+        for t in range(a, b):
+            dot = 0.0
+            for r in range(3):
+                C[r] = R[r, 0] * (centre[t, 0] - x_cam[0]) + R[r, 1] * (centre[t, 1] - x_cam[1]) + R[r, 2] * (centre[t, 2] - x_cam[2])
+                dot += (R[r, 0] * normal[t, 0] + R[r, 1] * normal[t, 1] + R[r, 2] * normal[t, 2]) * C[r]
+                A1[r] = R[r, 0] * e1[t, 0] + R[r, 1] * e1[t, 1] + R[r, 2] * e1[t, 2]
+                A2[r] = R[r, 0] * e2[t, 0] + R[r, 1] * e2[t, 1] + R[r, 2] * e2[t, 2]
+            if not dot < 0:
+                continue
+            for m in range(_UNIT.shape[0]):
+                sz = base[k, _SEG[m]]
+                su, sv = sz * _UNIT[m, 0], sz * _UNIT[m, 1]
+                x = (C[0] + su * A1[0] + sv * A2[0]) / (C[2] + su * A1[2] + sv * A2[2])
+                y = (C[1] + su * A1[1] + sv * A2[1]) / (C[2] + su * A1[2] + sv * A2[2])
+                if distorted:
+                    r2 = x * x + y * y
+                    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                    x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                            y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+                uv[row, m, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+                uv[row, m, 1] = K[1, 1] * y + K[1, 2]
+            row += 1
+        mx = my = mz = 0.0
+        for t in range(a, b):
+            mx += centre[t, 0]
+            my += centre[t, 1]
+            mz += centre[t, 2]
+        mx, my, mz = mx / (b - a) - x_cam[0], my / (b - a) - x_cam[1], mz / (b - a) - x_cam[2]
+        info[n_obj, 0], info[n_obj, 1], info[n_obj, 2] = start, row - start, S
+        info[n_obj, 3] = math.sqrt(mx * mx + my * my + mz * mz)
+        n_obj += 1
+    return n_obj
 
 
 @njit(cache=True)
@@ -264,17 +332,21 @@ class CameraRenderer:
         self._white_u8, self._black_u8 = int(round(self.level(look.white))), int(round(self.level(look.black)))
         self._level_bg = int(round(self.level(look.background)))
         self._box = np.zeros(4, np.int64)
+        self._uv = np.empty((6, _UNIT.shape[0], 2))  # scene_outlines' outputs, grown to the largest scene
+        self._info = np.empty((1, 4))
         self._dist = np.zeros(5)
         self._dist[: min(5, camera.dist.size)] = np.asarray(camera.dist, float).reshape(-1)[:5]
 
-    def render(self, R_cam_world: np.ndarray, x_cam: np.ndarray, objects: list[Panels],
+    def render(self, R_cam_world: np.ndarray, x_cam: np.ndarray, objects: list[Panels] | Scene,
                spheres: tuple[np.ndarray, np.ndarray] | None = None, rng: np.random.Generator | None = None,
-               background: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
+               background: np.ndarray | None = None, out: np.ndarray | None = None,
+               select: np.ndarray | None = None) -> np.ndarray:
         """A mono8 image (H, W) of ``objects`` (each a set of panels: a MAV, or a single sheet) and
         ``spheres`` ((K, 3) centres, (K,) radii) seen by a camera at ``x_cam`` whose frame is ``R_cam_world``
         (rows: camera axes in the world). ``background``: an (H, W) radiance image instead of the flat one;
         ``rng`` picks the noise (None: no noise); ``out``: an (H, W) uint8 image to draw it in (memory already
-        touched: a fresh image's pages cost more to fault in than the drawing)."""
+        touched: a fresh image's pages cost more to fault in than the drawing). ``objects`` may be a ``Scene``,
+        of which ``select`` (object indices, int64) are drawn (default all)."""
         cam, look = self.camera, self.look
         h, w = cam.height, cam.width
         if background is None and out is not None:
@@ -284,13 +356,24 @@ class CameraRenderer:
             img = np.full((h, w), self._level_bg, np.uint8)
         else:
             img = np.clip(background.astype(np.float32) * 255.0 * look.exposure + 0.5, 0, 255).astype(np.uint8)
-        outlines = self._outlines(objects, R_cam_world, x_cam)
-        items = [(d, 0, (uv, S)) for uv, S, d in outlines]  # (distance, kind, payload), drawn farthest first
+        scene = objects if isinstance(objects, Scene) else Scene.of(objects)
+        if select is None:
+            select = np.arange(scene.first.size - 1, dtype=np.int64)
+        rows = int(scene.first[-1])
+        if self._uv.shape[0] < rows:
+            self._uv = np.empty((rows, _UNIT.shape[0], 2))
+            self._info = np.empty((scene.first.size, 4))
+        elif self._info.shape[0] < select.size:
+            self._info = np.empty((select.size, 4))
+        uv, info = self._uv, self._info
+        n = scene_outlines(scene.centre, scene.e1, scene.e2, scene.normal, scene.first, scene.base, select, R_cam_world, x_cam,
+                           cam.K, self._dist, cam.distorted, uv, info) if select.size else 0
+        items = [(d, 0, (uv[int(r0):int(r0) + int(nr)], int(S))) for r0, nr, S, d in info[:n].tolist()]  # (distance, kind, payload)
         if spheres is not None:
             for c, r in zip(*spheres):
                 cc = R_cam_world @ (c - x_cam)
                 items.append((float(np.linalg.norm(cc)) - float(r), 1, (cc, float(r))))
-        items.sort(key=lambda it: -round(it[0], 9))  # objects equally far (a lattice) in the order given, then spheres
+        items.sort(key=lambda it: -round(it[0], 9))  # drawn farthest first; equally far (a lattice) in the order given, then spheres
         drawn = None
         for _, kind, payload in items:
             box = self._sphere(img, *payload) if kind else self._object(img, *payload)
@@ -311,44 +394,8 @@ class CameraRenderer:
 
     # ---- objects -------------------------------------------------------------------------------------
 
-    def _outlines(self, objects: list[Panels], R: np.ndarray, x_cam: np.ndarray) -> list[tuple[np.ndarray, int, float]]:
-        """The outlines in the image of every object with something to draw, for all objects at once (one
-        projection), in the order of ``objects``: (uv (V, M, 2) of the V panels that face the camera, the
-        supersampling S it is drawn with, the distance from the camera to the middle of its panels). The
-        object's size in pixels picks S."""
-        if not objects:
-            return []
-        cam = self.camera
-        f = cam.focal_px
-        counts = [o.centre.shape[0] for o in objects]
-        centres = np.concatenate([o.centre for o in objects])
-        C = (centres - x_cam) @ R.T  # (T, 3) panel centres in the camera frame
-        N = np.concatenate([o.normal for o in objects]) @ R.T
-        vis = np.einsum("ij,ij->i", N, C) < 0  # the printed side faces the camera
-        owner = np.repeat(np.arange(len(objects)), counts)
-        half = np.array([o.half for o in objects])
-        zmin = np.full(len(objects), np.inf)
-        np.minimum.at(zmin, owner[vis], C[vis, 2])
-        ok = zmin >= NEAR + half  # nothing of it nearer than the near plane
-        side = 2.0 * half * f / np.where(ok, zmin, 1.0)
-        S_obj = np.where(side <= 48, 4, np.where(side <= 144, 2, 1))  # sub-pixel edges where a pixel is a large part of the pattern
-        keep = vis & ok[owner]
-        if not keep.any():
-            return []
-        o_k = owner[keep]
-        Ck = C[keep]
-        A1 = np.concatenate([o.e1 for o in objects])[keep] @ R.T
-        A2 = np.concatenate([o.e2 for o in objects])[keep] @ R.T
-        base = np.array([[o.half, o.radius, o.radius * o.inner_ratio] for o in objects])[o_k]  # (V, 3)
-        uv = np.empty((Ck.shape[0], _UNIT.shape[0], 2))
-        project_outlines(Ck, A1, A2, base, cam.K, self._dist, cam.distorted, uv)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        middles = np.add.reduceat(centres, starts) / np.array(counts)[:, None]
-        dist = np.sqrt(((middles - x_cam) ** 2).sum(axis=1)).tolist()
-        return [(uv[o_k == k], int(S_obj[k]), dist[k]) for k in np.unique(o_k).tolist()]
-
     def _object(self, img: np.ndarray, uv: np.ndarray, S: int):
-        """One object from its outlines (``_outlines``), drawn by ``draw_object`` with S x S sample points a
+        """One object from its outlines (``scene_outlines``), drawn by ``draw_object`` with S x S sample points a
         pixel; the box it was drawn in, or None."""
         box = self._box
         if not draw_object(img, uv, S, S.bit_length() - 1, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], box):
@@ -418,8 +465,8 @@ class RigRenderer:
         self.body_radius = 0.5 * math.sqrt(3.0) * params.body_side
         # a camera that sees nothing shows the background and noise: one of a few such images made once
         # (an empty camera then costs no drawing, and its encoding can be cached by whoever sends it)
-        project_outlines(np.ones((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), self.camera.K, np.zeros(5),
-                         False, np.empty((1, _UNIT.shape[0], 2)))  # compiled (or loaded) now
+        # the compiled kernels compiled (or loaded) now
+        self.renderer.render(np.eye(3), np.zeros(3), [body_panels(np.array([0.0, 0.0, 2.0]), np.eye(3), 0.3, 0.2, 0.4)])
         self.buffers: list[np.ndarray] = []  # images(reuse=True) draws in these
         bank_rng = np.random.default_rng([seed, 78])
         self.empty = [self.renderer.render(np.eye(3), np.zeros(3), [], None, bank_rng) for _ in range(EMPTY_BANK)]
@@ -432,30 +479,30 @@ class RigRenderer:
         drawn in the rig's own buffers, one a camera: valid until the next call."""
         p = self.params
         near = np.asarray(near, np.int64).reshape(-1)
-        rel = x[near] - x[i]
-        bodies: list[Panels] | None = None  # made for all near MAVs once one camera sees any
+        Rc = self.bases @ R[i].T  # (C, 3, 3) world -> each camera
+        # what each camera may see: the MAVs (and obstacles) within its field of view, widened by their size
+        c = np.einsum("cij,mj->cmi", Rc, x[near] - x[i])  # (C, M, 3)
+        lim = self.tan_half * c[:, :, 2] + self.body_radius * 1.5
+        seen = (c[:, :, 2] >= -self.body_radius) & (np.abs(c[:, :, 0]) <= lim) & (np.abs(c[:, :, 1]) <= lim)
+        sph_seen = None
+        if len(spheres[1]):
+            cc = np.einsum("cij,mj->cmi", Rc, spheres[0] - x[i])
+            lim = self.tan_half * cc[:, :, 2] + spheres[1] * 1.5
+            sph_seen = (cc[:, :, 2] > -spheres[1]) & (np.abs(cc[:, :, 0]) <= lim) & (np.abs(cc[:, :, 1]) <= lim)
+        scene = bodies_scene(x[near], R[near], p.body_side, p.pattern_diameter, p.inner_ratio) if seen.any() else None
         out = []
-        for B in self.bases:
-            R_cw = B @ R[i].T  # world -> camera
-            c = rel @ R_cw.T
-            lim = self.tan_half * c[:, 2] + self.body_radius * 1.5
-            seen = (c[:, 2] >= -self.body_radius) & (np.abs(c[:, 0]) <= lim) & (np.abs(c[:, 1]) <= lim)
-            if seen.any() and bodies is None:
-                bodies = bodies_panels(x[near], R[near], p.body_side, p.pattern_diameter, p.inner_ratio)
-            objs = [bodies[k] for k in np.flatnonzero(seen).tolist()]
+        for k in range(Rc.shape[0]):
+            sel = np.flatnonzero(seen[k])
             sph = None
-            if len(spheres[1]):
-                cc = (spheres[0] - x[i]) @ R_cw.T
-                lim = self.tan_half * cc[:, 2] + spheres[1] * 1.5
-                keep = (cc[:, 2] > -spheres[1]) & (np.abs(cc[:, 0]) <= lim) & (np.abs(cc[:, 1]) <= lim)
-                if keep.any():
-                    sph = (spheres[0][keep], spheres[1][keep])
-            if not objs and sph is None:
+            if sph_seen is not None and sph_seen[k].any():
+                sph = (spheres[0][sph_seen[k]], spheres[1][sph_seen[k]])
+            if not sel.size and sph is None:
                 out.append(int(rng.integers(0, EMPTY_BANK)))
                 continue
             if reuse and not self.buffers:
                 self.buffers = [np.empty((self.camera.height, self.camera.width), np.uint8) for _ in self.bases]
-            out.append(self.renderer.render(R_cw, x[i], objs, sph, rng, out=self.buffers[len(out)] if reuse else None))
+            out.append(self.renderer.render(Rc[k], x[i], scene if scene is not None else [], sph, rng,
+                                            out=self.buffers[len(out)] if reuse else None, select=sel if scene is not None else None))
         return out
 
     def image(self, shot: np.ndarray | int) -> np.ndarray:

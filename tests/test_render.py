@@ -1,0 +1,56 @@
+"""The renderer's compiled projection of a scene against the camera model and OpenCV (the simulated cameras)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mavswarm.camera import CameraModel
+from mavswarm.world.render import _SEG, _UNIT, NEAR, CameraRenderer, Look, Scene, body_panels, scene_outlines
+
+
+def test_scene_outlines_project_as_opencv_and_cull_back_faces_and_the_near_plane():
+    """Each drawn panel's outline points are where ``cv2.projectPoints`` puts them through a distorted lens;
+    only panels whose printed side faces the camera are drawn; an object partly nearer than the near plane is
+    left out; the distance is the camera's to the middle of the object's panels."""
+    dist = np.array([-0.12, 0.03, 0.001, -0.002, 0.0])
+    cam = CameraModel.from_fov(90.0, 480, dist=dist)
+    rng = np.random.default_rng(3)
+    R_cw = Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix()
+    x_cam = np.array([0.2, -0.1, 0.05])
+    bodies = [body_panels(x_cam + R_cw.T @ np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(1.0, 3.0)]),
+                          Rotation.random(random_state=k).as_matrix(), 0.3, 0.2, 0.41) for k in range(5)]
+    bodies.append(body_panels(x_cam + R_cw.T @ np.array([0.0, 0.0, 0.1]), np.eye(3), 0.3, 0.2, 0.41))  # through the near plane
+    scene = Scene.of(bodies)
+    uv = np.empty((36, _UNIT.shape[0], 2))
+    info = np.empty((6, 4))
+    n = scene_outlines(scene.centre, scene.e1, scene.e2, scene.normal, scene.first, scene.base, np.arange(6), R_cw, x_cam,
+                       cam.K, dist, True, uv, info)
+    assert n == 5  # the sixth is cut by the near plane
+    rvec, _ = cv2.Rodrigues(R_cw)
+    for k in range(n):
+        r0, rows = int(info[k, 0]), int(info[k, 1])
+        o = bodies[k]
+        faces = [t for t in range(6) if (R_cw @ o.normal[t]) @ (R_cw @ (o.centre[t] - x_cam)) < 0]
+        assert rows == len(faces) and 1 <= rows <= 3
+        size = np.array([o.half, o.radius, o.radius * o.inner_ratio])[_SEG]
+        for row, t in zip(range(r0, r0 + rows), faces):
+            pts = o.centre[t] + (size * _UNIT[:, 0])[:, None] * o.e1[t] + (size * _UNIT[:, 1])[:, None] * o.e2[t]
+            want, _ = cv2.projectPoints(pts, rvec, -R_cw @ x_cam, cam.K, dist)
+            np.testing.assert_allclose(uv[row], want.reshape(-1, 2), atol=1e-6)
+        assert abs(info[k, 3] - np.linalg.norm(o.centre.mean(axis=0) - x_cam)) < 1e-12
+        assert (R_cw @ (o.centre - x_cam).T)[2].min() >= NEAR
+
+
+def test_a_scene_and_its_panels_render_the_same_image_and_select_draws_a_subset():
+    """``render`` of a ``Scene`` with ``select`` is the image of just those objects given as panels."""
+    cam = CameraModel.from_fov(90.0, 320)
+    r = CameraRenderer(cam, Look(), 0)
+    bodies = [body_panels(np.array([x, 0.1, z]), Rotation.from_euler("z", 0.4 * k).as_matrix(), 0.3, 0.2, 0.41)
+              for k, (x, z) in enumerate([(-0.5, 1.5), (0.3, 1.0), (0.6, 2.5)])]
+    scene = Scene.of(bodies)
+    a = r.render(np.eye(3), np.zeros(3), scene, rng=np.random.default_rng(1), select=np.array([0, 2], np.int64))
+    b = r.render(np.eye(3), np.zeros(3), [bodies[0], bodies[2]], rng=np.random.default_rng(1))
+    c = r.render(np.eye(3), np.zeros(3), bodies, rng=np.random.default_rng(1))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
