@@ -41,7 +41,7 @@ import numpy as np
 from mavswarm.camera import CameraModel
 from mavswarm.perception import measure as M
 from mavswarm.perception.circle import circle_image_centre, circle_pose, ellipse_conic, pattern_pose
-from mavswarm.perception.measure import grey_histogram, measure_region, moment_ellipse
+from mavswarm.perception.measure import contour_stats, grey_histogram, measure_region, moment_ellipse
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
 STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels
@@ -279,6 +279,8 @@ class PatternDetector:
         contour, the disc's contour, the window's offset, box (x, y, w, h) in the image)."""
         x0, y0, x1, y1 = win
         sub = gray[y0:y1, x0:x1]
+        if cv2.minMaxLoc(sub)[0] > thr:
+            return []  # nothing at or below the threshold: no dark region (a camera that sees only background)
         _, dark = cv2.threshold(sub, thr, 255, cv2.THRESH_BINARY_INV)
         contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if hier is None:
@@ -297,7 +299,7 @@ class PatternDetector:
         for k in top:
             child = hier[k][2]
             outer = contours[k]
-            bx, by, bw, bh = cv2.boundingRect(outer)
+            bx, by, bw, bh, a_out, perim_o, *mo = contour_stats(outer.reshape(-1, 2))  # one compiled pass
             gx, gy = bx + x0, by + y0
             box = (gx, gy, bw, bh)
             if max(bw, bh) < p.min_px * 0.8:
@@ -309,7 +311,6 @@ class PatternDetector:
             if known and any(abs(gx + 0.5 * bw - f.u) < max(2.0, 0.3 * f.a) and abs(gy + 0.5 * bh - f.v) < max(2.0, 0.3 * f.a)
                              for f in known):
                 continue
-            a_out = cv2.contourArea(outer)
             if a_out < min_area:
                 continue
             # the biggest hole is the white disc; the others (print flaws, glare, a WhyCode ring's bits) small
@@ -317,7 +318,8 @@ class PatternDetector:
             while c != -1:
                 holes.append(c)
                 c = hier[c][0]
-            areas = [cv2.contourArea(contours[c]) for c in holes]
+            stats = [contour_stats(contours[c].reshape(-1, 2)) for c in holes]
+            areas = [st[4] for st in stats]
             j = max(range(len(areas)), key=areas.__getitem__)
             a_in = areas[j]
             if a_in <= 0:
@@ -327,21 +329,20 @@ class PatternDetector:
                 continue
             # contour polygons run through boundary pixel centres: half a pixel inside the outer edge, half
             # outside the hole's edge; correct both by the perimeter / 2 before comparing areas
-            perim_o, perim_i = cv2.arcLength(outer, True), cv2.arcLength(contours[holes[j]], True)
+            perim_i, mi = stats[j][5], stats[j][6:]
             a_o = a_out + 0.5 * perim_o
             a_i = max(a_in - 0.5 * perim_i, 0.5)
             ratio = math.sqrt(a_i / a_o)  # the disc's diameter over the ring's, as segmented
             if abs(ratio - p.inner_ratio) > p.ratio_tolerance + 0.1:  # segmentation moves it: refined below
                 reject(box, f"disc / ring diameter {ratio:.2f}, not {p.inner_ratio:.2f} +- {p.ratio_tolerance:.2f}")
                 continue
-            mo, mi = cv2.moments(outer), cv2.moments(contours[holes[j]])
-            if mo["m00"] <= 0 or mi["m00"] <= 0:
+            if mo[0] <= 0 or mi[0] <= 0:
                 continue
-            if math.hypot(mo["m10"] / mo["m00"] - mi["m10"] / mi["m00"], mo["m01"] / mo["m00"] - mi["m01"] / mi["m00"]) \
+            if math.hypot(mo[1] / mo[0] - mi[1] / mi[0], mo[2] / mo[0] - mi[2] / mi[0]) \
                     > p.centre_tolerance * max(bw, bh) + 1.0:
                 reject(box, "the disc is off the ring's centre")
                 continue
-            el_o = _ellipse(mo)
+            el_o = _ellipse(*mo)
             if el_o is None or abs(el_o[5] - 1.0) > p.roundness_tolerance:
                 reject(box, "the outline is not an ellipse (area)")
                 continue
@@ -450,9 +451,9 @@ class PatternDetector:
                          float(errs[1] - errs[0]), ratio)
 
 
-def _ellipse(m: dict) -> tuple[float, float, float, float, float, float] | None:
-    """``perception.measure.moment_ellipse`` of ``cv2.moments``' dict (a segmented outline's), or None."""
-    el = moment_ellipse(m["m00"], m["m10"], m["m01"], m["mu20"], m["mu11"], m["mu02"], 0.0)
+def _ellipse(m00: float, m10: float, m01: float, mu20: float, mu11: float, mu02: float) -> tuple[float, ...] | None:
+    """``perception.measure.moment_ellipse`` of a segmented outline's moments (``contour_stats``), or None."""
+    el = moment_ellipse(m00, m10, m01, mu20, mu11, mu02, 0.0)
     return None if math.isnan(el[0]) else el
 
 
@@ -499,8 +500,8 @@ def _inner_shift(cam: CameraModel, c: np.ndarray, n: np.ndarray, radius: float, 
     return np.array([ui - uo, vi - vo])
 
 
-def _round(m: dict, tol: float) -> bool:
-    el = _ellipse(m)
+def _round(m: tuple[float, ...], tol: float) -> bool:
+    el = _ellipse(*m)
     return el is not None and abs(el[5] - 1.0) <= tol
 
 

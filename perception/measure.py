@@ -50,6 +50,44 @@ def moment_ellipse(m00, m10, m01, mu20, mu11, mu02, blur_px):
 
 
 @njit(cache=True)
+def contour_stats(pts):
+    """What the region tests take of a closed contour ``pts`` (N, 2) int32 (``cv2.findContours``' points), in one
+    pass: its bounding box (x, y, w, h) as ``cv2.boundingRect``, its area as ``cv2.contourArea`` (the polygon's,
+    unsigned), its perimeter as ``cv2.arcLength(closed)`` (each edge's length in single precision, as OpenCV sums
+    them) and the polygon's moments m00, m10, m01, mu20, mu11, mu02 as ``cv2.moments`` (Green's theorem over the
+    edges, the orientation taken out)."""
+    n = pts.shape[0]
+    x_lo = x_hi = pts[0, 0]
+    y_lo = y_hi = pts[0, 1]
+    a = cx = cy = sxx = sxy = syy = 0.0
+    perim = 0.0
+    xp, yp = float(pts[n - 1, 0]), float(pts[n - 1, 1])
+    for i in range(n):
+        xi, yi = pts[i, 0], pts[i, 1]
+        x_lo, x_hi, y_lo, y_hi = min(x_lo, xi), max(x_hi, xi), min(y_lo, yi), max(y_hi, yi)
+        x, y = float(xi), float(yi)
+        d = xp * y - x * yp
+        a += d
+        cx += (xp + x) * d
+        cy += (yp + y) * d
+        sxx += (xp * xp + xp * x + x * x) * d
+        syy += (yp * yp + yp * y + y * y) * d
+        sxy += (xp * y + 2.0 * xp * yp + 2.0 * x * y + x * yp) * d
+        perim += float(np.sqrt(np.float32((x - xp) * (x - xp) + (y - yp) * (y - yp))))
+        xp, yp = x, y
+    if a < 0:
+        a, cx, cy, sxx, syy, sxy = -a, -cx, -cy, -sxx, -syy, -sxy
+    m00, m10, m01 = 0.5 * a, cx / 6.0, cy / 6.0
+    m20, m02, m11 = sxx / 12.0, syy / 12.0, sxy / 24.0
+    if m00 > 0:
+        mx, my = m10 / m00, m01 / m00
+        mu20, mu11, mu02 = m20 - mx * m10, m11 - mx * m01, m02 - my * m01
+    else:
+        m00 = m10 = m01 = mu20 = mu11 = mu02 = 0.0
+    return (x_lo, y_lo, x_hi - x_lo + 1, y_hi - y_lo + 1, 0.5 * a, perim, m00, m10, m01, mu20, mu11, mu02)
+
+
+@njit(cache=True)
 def grey_histogram(gray, step):
     """The 256 grey levels' counts over every ``step``-th pixel of every ``step``-th row of ``gray`` (uint8)."""
     hist = np.zeros(256, np.int64)
@@ -284,3 +322,4 @@ def warm_up() -> None:
     disc = np.ascontiguousarray(np.argwhere((r2 <= 16) & (r2 > 9))[:, ::-1], np.int32)
     measure_region(g, 0, 0, 24, 24, ring, disc, 0, 0, 2.0, 0.0, 30.0, np.empty(N_OUT))
     grey_histogram(g, 4)
+    contour_stats(ring)

@@ -133,3 +133,30 @@ def test_moment_ellipse_of_a_uniform_ellipse_and_what_has_none():
     assert math.degrees(theta) == pytest.approx(30.0, abs=0.5) and roundness == pytest.approx(1.0, abs=0.02)
     assert all(math.isnan(v) for v in M.moment_ellipse(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
     assert all(math.isnan(v) for v in M.moment_ellipse(1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 2.0))  # all blur, no ellipse
+
+
+def test_contour_stats_are_opencvs_box_area_perimeter_and_moments():
+    """``contour_stats`` of ``cv2.findContours``' contours (filled ellipses and boxes, their holes, single pixels
+    and lines) against ``cv2.boundingRect``, ``contourArea``, ``arcLength(closed)`` and ``moments``."""
+    from mavswarm.perception.measure import contour_stats
+
+    rng = np.random.default_rng(8)
+    n = 0
+    for k in range(200):
+        img = np.zeros((120, 120), np.uint8)
+        c = (int(rng.integers(20, 100)), int(rng.integers(20, 100)))
+        cv2.ellipse(img, c, (int(rng.integers(1, 40)), int(rng.integers(0, 30))), float(rng.uniform(0, 180)), 0, 360, 255, -1)
+        cv2.circle(img, c, int(rng.integers(0, 8)), 0, -1)  # a hole (or a notch)
+        img[int(rng.integers(0, 120)), int(rng.integers(0, 120))] = 255  # a lone pixel
+        if k % 3 == 0:
+            cv2.line(img, (2, 110), (int(rng.integers(3, 60)), 118), 255, 1)  # a line: no area
+        contours, _ = cv2.findContours(img, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        for ct in contours:
+            m = cv2.moments(ct)
+            want = (*cv2.boundingRect(ct), cv2.contourArea(ct), cv2.arcLength(ct, True),
+                    m["m00"], m["m10"], m["m01"], m["mu20"], m["mu11"], m["mu02"])
+            got = contour_stats(ct.reshape(-1, 2))
+            assert got[:4] == want[:4]
+            np.testing.assert_allclose(got[4:], want[4:], rtol=1e-9, atol=1e-6)
+            n += 1
+    assert n > 400
