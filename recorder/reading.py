@@ -134,7 +134,7 @@ class Recording:
             iters = []
             for p in self.paths:
                 _, reader = stack.enter_context(_reader(p))
-                iters.append(reader.iter_messages(start_time=start_ns, log_time_order=True))
+                iters.append(reader.iter_messages(starting_at=start_ns, log_time_order=True))
             merged = heapq.merge(*iters, key=lambda item: item[2].log_time) if len(iters) > 1 else iters[0]
             try:
                 yield from merged
