@@ -359,11 +359,9 @@ class CameraRenderer:
         scene = objects if isinstance(objects, Scene) else Scene.of(objects)
         if select is None:
             select = np.arange(scene.first.size - 1, dtype=np.int64)
-        rows = int(scene.first[-1])
-        if self._uv.shape[0] < rows:
-            self._uv = np.empty((rows, _UNIT.shape[0], 2))
-            self._info = np.empty((scene.first.size, 4))
-        elif self._info.shape[0] < select.size:
+        if self._uv.shape[0] < scene.first[-1]:  # room for every panel, and a row of info for every object
+            self._uv = np.empty((int(scene.first[-1]), _UNIT.shape[0], 2))
+        if self._info.shape[0] < select.size:
             self._info = np.empty((select.size, 4))
         uv, info = self._uv, self._info
         n = scene_outlines(scene.centre, scene.e1, scene.e2, scene.normal, scene.first, scene.base, select, R_cam_world, x_cam,
@@ -465,7 +463,7 @@ class RigRenderer:
         self.body_radius = 0.5 * math.sqrt(3.0) * params.body_side
         # a camera that sees nothing shows the background and noise: one of a few such images made once
         # (an empty camera then costs no drawing, and its encoding can be cached by whoever sends it)
-        # the compiled kernels compiled (or loaded) now
+        # one MAV drawn now: the compiled projection and drawing are compiled (or loaded from the cache) before the run
         self.renderer.render(np.eye(3), np.zeros(3), [body_panels(np.array([0.0, 0.0, 2.0]), np.eye(3), 0.3, 0.2, 0.4)])
         self.buffers: list[np.ndarray] = []  # images(reuse=True) draws in these
         bank_rng = np.random.default_rng([seed, 78])
