@@ -15,16 +15,7 @@ import numpy as np
 from mavswarm.agent.rules import Forces, RuleParams, Rules, evaluate, flight_direction
 from mavswarm.agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
 from mavswarm.params import SensorParams
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) unit quaternion -> (3, 3) rotation matrix."""
-    x, y, z, w = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+from mavswarm.wire.frames import quat_to_matrix
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,8 @@ line-of-sight covariance is ``perception.noise.los_cov``); the track lifecycle (
 duplicate merging) is tested through the tracker's behaviour. A 27-MAV crowd makes every agent run ~200 small numpy
 operations per camera frame, and on two shared cores each of them runs cold (the other 26 processes ran
 in between): ~1.3 ms of CPU per frame where a compiled pass over the same numbers takes a few tens of µs.
-The assignment itself stays with ``scipy.optimize.linear_sum_assignment``.
+The assignment itself stays with ``scipy.optimize.linear_sum_assignment`` wherever the gates leave a choice
+(``unique_pairs`` answers where they leave none); a tracker frame is two calls, ``predict_gate`` and ``correct``.
 
 Numba caches the compiled code next to this file (``cache=True``); ``warm_up()`` compiles everything once
 (the launcher calls it before starting agents, so 27 processes do not compile at the same time).
@@ -104,43 +105,103 @@ def gate(x, P, z, own_p, range_coeff, sigma_bearing, min_sigma):
 
 
 @njit(cache=True)
+def _update_track(x, P, t, z0, z1, z2, R, K, IKH, tmp, out, S, S_inv):
+    """``update`` of track ``t`` with the measurement (z0, z1, z2) of noise R (3, 3) (the rest: scratch)."""
+    for a in range(3):
+        for b in range(3):
+            S[a, b] = P[t, a, b] + R[a, b]
+    _inv3(S, S_inv)
+    for a in range(6):
+        for b in range(3):
+            s = 0.0
+            for k in range(3):
+                s += P[t, a, k] * S_inv[k, b]
+            K[a, b] = s
+    y0, y1, y2 = z0 - x[t, 0], z1 - x[t, 1], z2 - x[t, 2]
+    for a in range(6):
+        x[t, a] += K[a, 0] * y0 + K[a, 1] * y1 + K[a, 2] * y2
+    for a in range(6):
+        for b in range(6):
+            IKH[a, b] = (1.0 if a == b else 0.0) - (K[a, b] if b < 3 else 0.0)
+    _sandwich(IKH, P[t], tmp, out)
+    for a in range(6):
+        for b in range(6):
+            kr = 0.0
+            for k in range(3):
+                kk = 0.0
+                for l in range(3):
+                    kk += R[k, l] * K[b, l]
+                kr += K[a, k] * kk
+            P[t, a, b] = out[a, b] + kr
+
+
+@njit(cache=True)
 def update(x, P, rows, z, R):
     """In place, Kalman update of tracks ``rows`` with position measurements z (K, 3) of noise R (K, 3, 3):
     K = P H^T (H P H^T + R)^-1, x += K (z - H x), Joseph form P = (I - K H) P (I - K H)^T + K R K^T."""
-    K = np.empty((6, 3))
-    IKH = np.empty((6, 6))
-    tmp = np.empty((6, 6))
-    out = np.empty((6, 6))
-    S = np.empty((3, 3))
-    S_inv = np.empty((3, 3))
+    K, IKH, tmp, out = np.empty((6, 3)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
+    S, S_inv = np.empty((3, 3)), np.empty((3, 3))
     for j in range(rows.shape[0]):
-        t = rows[j]
-        for a in range(3):
-            for b in range(3):
-                S[a, b] = P[t, a, b] + R[j, a, b]
-        _inv3(S, S_inv)
-        for a in range(6):
-            for b in range(3):
-                s = 0.0
-                for k in range(3):
-                    s += P[t, a, k] * S_inv[k, b]
-                K[a, b] = s
-        y0, y1, y2 = z[j, 0] - x[t, 0], z[j, 1] - x[t, 1], z[j, 2] - x[t, 2]
-        for a in range(6):
-            x[t, a] += K[a, 0] * y0 + K[a, 1] * y1 + K[a, 2] * y2
-        for a in range(6):
-            for b in range(6):
-                IKH[a, b] = (1.0 if a == b else 0.0) - (K[a, b] if b < 3 else 0.0)
-        _sandwich(IKH, P[t], tmp, out)
-        for a in range(6):
-            for b in range(6):
-                kr = 0.0
-                for k in range(3):
-                    kk = 0.0
-                    for l in range(3):
-                        kk += R[j, k, l] * K[b, l]
-                    kr += K[a, k] * kk
-                P[t, a, b] = out[a, b] + kr
+        _update_track(x, P, rows[j], z[j, 0], z[j, 1], z[j, 2], R[j], K, IKH, tmp, out, S, S_inv)
+
+
+@njit(cache=True)
+def unique_pairs(d2, gate_chi2, rows, cols):
+    """The (track, detection) pairs within the gate (``d2 <= gate_chi2``) when each track gates at most one
+    detection and each detection at most one track: their number, written into ``rows``/``cols`` by track.
+    -1 when some track or detection gates two (an assignment problem). Where it answers, this is what
+    ``linear_sum_assignment`` on the gated costs keeps: every pair within the gate (leaving one out costs the
+    out-of-gate price) and nothing else."""
+    T, M = d2.shape
+    taken = np.zeros(M, np.bool_)
+    k = 0
+    for t in range(T):
+        c = -1
+        for m in range(M):
+            if d2[t, m] <= gate_chi2:
+                if c >= 0 or taken[m]:
+                    return -1
+                c = m
+        if c >= 0:
+            taken[c] = True
+            rows[k], cols[k] = t, c
+            k += 1
+    return k
+
+
+@njit(cache=True)
+def predict_gate(x, P, F, Q, rel, own_p, range_coeff, sigma_bearing, min_sigma, gate_chi2, rows, cols):
+    """A tracker frame's first half for tracks x (T >= 1, 6), P: ``predict``; the detections ``rel`` (M, 3),
+    relative to the MAV at odometry position ``own_p``, in the odometry frame (z); ``gate``; ``unique_pairs``
+    into ``rows``/``cols`` (room for min(T, M)). Returns (z, d2, R_t, the pairs' number or -1)."""
+    predict(x, P, F, Q)
+    M = rel.shape[0]
+    z = np.empty((M, 3))
+    for m in range(M):
+        for k in range(3):
+            z[m, k] = rel[m, k] + own_p[k]
+    d2, R_t, _ = gate(x, P, z, own_p, range_coeff, sigma_bearing, min_sigma)
+    return z, d2, R_t, unique_pairs(d2, gate_chi2, rows, cols)
+
+
+@njit(cache=True)
+def correct(x, P, rows, cols, z, R_t, extra, extra_z, has_extra, ids, hits, misses, confirmed, used,
+            confirm_hits, tentative_misses, max_misses, merge_d2):
+    """A tracker frame's second half: ``update`` each assigned track ``rows[j]`` with detection ``cols[j]``
+    (its line-of-sight noise ``R_t[rows[j]]``), filter its scalar attribute towards the detection's
+    (``has_extra``: extra += 0.2 (extra_z - extra)), mark the detections ``used``; then ``lifecycle``, whose
+    mask of tracks to keep it returns."""
+    K, IKH, tmp, out = np.empty((6, 3)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
+    S, S_inv = np.empty((3, 3)), np.empty((3, 3))
+    hit = np.zeros(x.shape[0], np.bool_)
+    for j in range(rows.shape[0]):
+        t, c = rows[j], cols[j]
+        _update_track(x, P, t, z[c, 0], z[c, 1], z[c, 2], R_t[t], K, IKH, tmp, out, S, S_inv)
+        hit[t] = True
+        used[c] = True
+        if has_extra:
+            extra[t] += 0.2 * (extra_z[c] - extra[t])
+    return lifecycle(x, ids, hits, misses, confirmed, hit, confirm_hits, tentative_misses, max_misses, merge_d2)
 
 
 @njit(cache=True)
@@ -186,6 +247,11 @@ def warm_up() -> None:
     update(x, P, np.zeros(1, np.int64), z, R_t[:1])
     ids, hits, misses = np.arange(2, dtype=np.int64), np.ones(2, np.int64), np.zeros(2, np.int64)
     lifecycle(x, ids, hits, misses, np.zeros(2, np.bool_), np.ones(2, np.bool_), 3, 2, 8, 0.01)
+    rows, cols = np.empty(1, np.int64), np.empty(1, np.int64)  # the tracker's frame: both halves
+    z, d2, R_t, k = predict_gate(x, P, F, Q, z - 1.0, own, 0.01, 1e-3, 0.01, 16.0, rows, cols)
+    unique_pairs(d2, 16.0, rows, cols)
+    correct(x, P, rows[:max(k, 0)], cols[:max(k, 0)], z, R_t, np.zeros(2), np.ones(1), True, ids, hits, misses,
+            np.zeros(2, np.bool_), np.zeros(1, np.bool_), 3, 2, 8, 0.01)
     los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
     pattern_pose(1.0, 1.0, 2.0, 1.0, 0.1, np.eye(3), 0.1, 0.4, 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2))

@@ -52,13 +52,14 @@ def sensor_input(msg: pb.SensorFrame) -> SensorInput:
         raise codec.Malformed(f"sensor frame packs {n_nb} neighbour and {n_oc} obstacle coordinates for "
                               f"{n_or} radii (3 per detection, one radius per obstacle)")
     q, v, t = msg.q_local_body, msg.v_local, msg.target.p_body
-    flat = np.array([q.x, q.y, q.z, q.w, v.x, v.y, v.z, t.x, t.y, t.z, *orad, *oc, *nb], float)
-    if not np.isfinite(flat).all():
+    qx, qy, qz, qw = q.x, q.y, q.z, q.w
+    flat = np.array([qx, qy, qz, qw, v.x, v.y, v.z, t.x, t.y, t.z, *orad, *oc, *nb], float)
+    if np.count_nonzero(np.isfinite(flat)) < flat.size:
         raise codec.Malformed("sensor frame holds a non-finite number")
-    qn = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+    qn = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if abs(qn - 1.0) > 1e-3:
         raise codec.Malformed(f"attitude quaternion has norm {qn:.3f}, not 1")
-    if any(r <= 0.0 for r in orad):
+    if n_or and min(orad) <= 0.0:
         raise codec.Malformed("obstacle with a non-positive radius")
     k = 10 + n_or
     return SensorInput(msg.header.stamp_ns * 1e-9, msg.tick, flat[:4], flat[4:7], flat[k + n_oc:].reshape(-1, 3),
@@ -275,10 +276,12 @@ class AgentNode:
         st.header.stamp_ns = stamp_ns
         st.header.frame_id = f"mav{self.id}/local"
         tv = out.tracks
-        for k in range(len(tv.ids)):
-            tr = st.tracks.add(id=int(tv.ids[k]), hits=int(tv.hits[k]))
-            _vec(tr.p_rel_local, tv.rel[k])
-            _vec(tr.v_rel_local, tv.vrel[k])
+        add = st.tracks.add
+        for i, h, (px, py, pz), (vx, vy, vz) in zip(tv.ids.tolist(), tv.hits.tolist(), tv.rel.tolist(), tv.vrel.tolist()):
+            tr = add(id=i, hits=h)  # (Python numbers: a track's eight fields without a numpy scalar each)
+            p, v = tr.p_rel_local, tr.v_rel_local
+            p.x, p.y, p.z = px, py, pz
+            v.x, v.y, v.z = vx, vy, vz
         f = out.forces
         _vec(st.f_ind, f.f_ind)
         _vec(st.f_goal, f.f_goal)

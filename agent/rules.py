@@ -311,7 +311,8 @@ _ZERO3 = np.zeros(3)  # never written: the rules write only arrays of their own
 
 def flight_direction(v: np.ndarray, previous: np.ndarray | None, p: RuleParams) -> np.ndarray | None:
     """Unit H_i from the MAV's velocity; the previous direction when slower than ``min_speed``."""
-    s = np.linalg.norm(v)
+    x, y, z = (float(c) for c in v)
+    s = math.sqrt(x * x + y * y + z * z)  # np.linalg.norm(v)'s sum, in its order, without its call
     if s >= p.min_speed:
         return v / s
     return previous

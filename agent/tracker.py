@@ -4,8 +4,10 @@ One constant-velocity Kalman filter per target, state [p, v] (6,) in the agent's
 frame axes, origin wherever its integrated velocity puts it), so the MAV's own accelerations do not enter
 the targets' motion model. Detections (relative positions, local frame axes) are shifted by the MAV's
 odometry position, gated by Mahalanobis distance (chi-square, 3 dof) and assigned with
-``scipy.optimize.linear_sum_assignment``. Tracks are born tentative, confirmed after ``confirm_hits`` hits
-and deleted after ``max_misses`` (tentative: ``tentative_misses``) consecutive misses.
+``scipy.optimize.linear_sum_assignment`` (where no track gates two detections and no detection two tracks the
+pairs are plain, and taken as they are: the same answer without the solver). Tracks are born tentative,
+confirmed after ``confirm_hits`` hits and deleted after ``max_misses`` (tentative: ``tentative_misses``)
+consecutive misses.
 
 The filters run in a bank. ``FilterpyBank`` keeps one filterpy ``KalmanFilter`` per track; ``BatchedBank``
 runs the same equations (predict x = F x, P = F P F^T + Q; update with the Joseph form, as filterpy does)
@@ -30,6 +32,7 @@ from mavswarm.params import TrackerParams
 
 H = np.hstack([np.eye(3), np.zeros((3, 3))])  # measurement model: position
 _BIG = 1e9
+_NO_EXTRA = np.zeros(0)  # a tracker without a scalar attribute per detection
 
 
 @lru_cache(maxsize=64)
@@ -162,37 +165,53 @@ class Tracker:
         m = rel.shape[0]
         if len(self) == 0 and m == 0:
             return
-        if len(self):
-            self.bank.predict(*cv_model_for(dt, p.accel_sigma))
-        z = np.ascontiguousarray(rel + own_p[None, :])
-        t_hit = np.zeros(len(self), bool)
-        m_used = np.zeros(m, bool)
-        if len(self) and m:
-            # innovation covariance, with the noise of each track's predicted line of sight
-            d2, R_t, _ = kernel.gate(self.bank.x, self.bank.P, z, own_p, self.range_coeff, self.sigma_bearing, p.min_sigma)
-            if len(self) == 1 and m == 1:
-                rows, cols = np.zeros(1, int), np.zeros(1, int)
-            else:
-                cost = np.where(d2 <= p.gate_chi2, d2, _BIG)
-                rows, cols = linear_sum_assignment(cost)
-            ok = d2[rows, cols] <= p.gate_chi2
-            rows, cols = rows[ok], cols[ok]
-            if rows.size:
-                self.bank.update(rows, z[cols], R_t[rows])
-                t_hit[rows] = True
-                m_used[cols] = True
-                if extra is not None:
-                    self.extra[rows] += 0.2 * (extra[cols] - self.extra[rows])
-        if len(self):
-            # hits, misses, confirmation; keep tracks within their miss limit and not duplicates
-            self._keep(kernel.lifecycle(self.bank.x, self.ids, self.hits, self.misses, self.confirmed, t_hit,
-                                        p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2))
-        if not m_used.all():
-            new = ~m_used
+        used = np.zeros(m, bool)
+        if len(self) and isinstance(self.bank, BatchedBank):  # the frame in two compiled calls
+            bank, n = self.bank, min(len(self), m)
+            rows, cols = np.empty(n, np.int64), np.empty(n, np.int64)
+            z, d2, R_t, k = kernel.predict_gate(bank.x, bank.P, *cv_model_for(dt, p.accel_sigma), np.ascontiguousarray(rel),
+                                                own_p, self.range_coeff, self.sigma_bearing, p.min_sigma, p.gate_chi2, rows, cols)
+            rows, cols = (rows[:k], cols[:k]) if k >= 0 else self._assign(d2)
+            self._keep(kernel.correct(bank.x, bank.P, rows, cols, z, R_t, self.extra,
+                                      _NO_EXTRA if extra is None else np.ascontiguousarray(extra, float), extra is not None,
+                                      self.ids, self.hits, self.misses, self.confirmed, used,
+                                      p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2))
+        else:
+            z = np.ascontiguousarray(rel + own_p[None, :])
+            if len(self):
+                self.bank.predict(*cv_model_for(dt, p.accel_sigma))
+                t_hit = np.zeros(len(self), bool)
+                if m:
+                    # innovation covariance, with the noise of each track's predicted line of sight
+                    d2, R_t, _ = kernel.gate(self.bank.x, self.bank.P, z, own_p, self.range_coeff, self.sigma_bearing, p.min_sigma)
+                    rows, cols = self._assign(d2)
+                    if rows.size:
+                        self.bank.update(rows, z[cols], R_t[rows])
+                        t_hit[rows] = True
+                        used[cols] = True
+                        if extra is not None:
+                            self.extra[rows] += 0.2 * (extra[cols] - self.extra[rows])
+                # hits, misses, confirmation; keep tracks within their miss limit and not duplicates
+                self._keep(kernel.lifecycle(self.bank.x, self.ids, self.hits, self.misses, self.confirmed, t_hit,
+                                            p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2))
+        if np.count_nonzero(used) < m:
+            new = ~used
             self._birth(z[new], own_v, rel[new], None if extra is None else extra[new])
 
+    def _assign(self, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tracks, detections) paired within the gate: ``kernel.unique_pairs`` where no track or detection
+        gates two, else ``linear_sum_assignment`` on the gated squared distances."""
+        n = min(d2.shape)
+        rows, cols = np.empty(n, np.int64), np.empty(n, np.int64)
+        k = kernel.unique_pairs(d2, self.params.gate_chi2, rows, cols)
+        if k >= 0:
+            return rows[:k], cols[:k]
+        rows, cols = linear_sum_assignment(np.where(d2 <= self.params.gate_chi2, d2, _BIG))
+        ok = d2[rows, cols] <= self.params.gate_chi2
+        return rows[ok], cols[ok]
+
     def _keep(self, mask: np.ndarray) -> None:
-        if mask.all():
+        if np.count_nonzero(mask) == mask.size:  # (not mask.all(): a few microseconds on a handful of tracks)
             return
         self.bank.keep(mask)
         self.ids, self.hits, self.misses = self.ids[mask], self.hits[mask], self.misses[mask]
@@ -230,6 +249,9 @@ class TargetFilter:
     bank: BatchedBank = field(default_factory=BatchedBank)
     misses: int = 0
 
+    def __post_init__(self) -> None:
+        self._R = (self.sigma**2 * np.eye(3))[None]  # (1, 3, 3) the measurement's noise, the same every frame
+
     def step(self, dt: float, own_p: np.ndarray, own_v: np.ndarray, rel: np.ndarray | None) -> None:
         """Predict by ``dt`` and update with ``rel`` (3,), the goal relative to the MAV, or None."""
         has = self.bank.x.shape[0] == 1
@@ -241,7 +263,7 @@ class TargetFilter:
                 self.bank.keep(np.zeros(1, bool))
             return
         z = (rel + own_p)[None, :]
-        R = (self.sigma**2 * np.eye(3))[None]
+        R = self._R
         if has:
             self.bank.update(np.zeros(1, int), z, R)
         else:

@@ -235,7 +235,7 @@ def test_warm_up_compiles_what_the_agent_runs():
     from mavswarm.agent import rules
     from mavswarm.perception import noise
 
-    names = ("predict", "gate", "update", "lifecycle")
+    names = ("predict", "gate", "update", "lifecycle", "predict_gate", "unique_pairs", "correct")
     before = {n: len(getattr(kernel, n).signatures) for n in names}
     before["los_covariances"] = len(noise.los_covariances.signatures)
     before["swarm_force"] = len(rules.swarm_force.signatures)
@@ -255,3 +255,31 @@ def test_warm_up_compiles_what_the_agent_runs():
     after["swarm_force"] = len(rules.swarm_force.signatures)
     after["advance"] = len(world_kernel.advance.signatures)
     assert after == before
+
+
+def test_unambiguous_gates_are_paired_as_linear_sum_assignment_pairs_them():
+    """The tracker pairs tracks and detections without the assignment solver when no track gates two detections
+    and no detection two tracks (``kernel.unique_pairs``): the same pairs as ``linear_sum_assignment`` on the
+    gated costs; any conflict goes to the solver (-1)."""
+    from scipy.optimize import linear_sum_assignment
+
+    from mavswarm.agent import kernel
+
+    rng = np.random.default_rng(7)
+    gate = TrackerParams().gate_chi2
+    unique = conflicts = 0
+    for _ in range(3000):
+        T, M = rng.integers(1, 8, size=2)
+        d2 = rng.uniform(0.0, 6.0 * gate, size=(T, M))  # most pairs outside the gate
+        rows, cols = np.empty(min(T, M), np.int64), np.empty(min(T, M), np.int64)
+        k = kernel.unique_pairs(d2, gate, rows, cols)
+        inside = d2 <= gate
+        if k < 0:
+            conflicts += 1
+            assert (inside.sum(axis=1) > 1).any() or (inside.sum(axis=0) > 1).any()
+            continue
+        unique += 1
+        r, c = linear_sum_assignment(np.where(inside, d2, 1e9))
+        ok = d2[r, c] <= gate
+        assert sorted(zip(rows[:k].tolist(), cols[:k].tolist())) == sorted(zip(r[ok].tolist(), c[ok].tolist()))
+    assert unique > 500 and conflicts > 500  # both cases were exercised

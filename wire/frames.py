@@ -113,9 +113,12 @@ def mavlink_q_from_enu_flu(q_xyzw: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) unit quaternion -> (3, 3) rotation matrix."""
-    x, y, z, w = q
+def quat_to_matrix(q) -> np.ndarray:
+    """(x, y, z, w) quaternion -> (3, 3) rotation matrix (normalized first). In plain float arithmetic: every
+    agent turns its frame's measurements with it 30 times a second (the norm summed in order, as numpy's)."""
+    x, y, z, w = (float(c) for c in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
