@@ -134,8 +134,8 @@ def _tls(root: Path, ident: str, *, listen: bool) -> dict:
 
 def _transport(tls: dict, lease: bool) -> dict:
     link: dict = {"tls": tls}
-    if lease:  # a router's (why the queue: wire.zconf.ROUTER_REAL_TIME_QUEUE)
-        link["tx"] = {"lease": LEASE_MS, "keep_alive": 4, "queue": {"size": {"real_time": zconf.ROUTER_REAL_TIME_QUEUE}}}
+    if lease:  # a router's (why the queue: wire.zconf.REAL_TIME_QUEUE)
+        link["tx"] = {"lease": LEASE_MS, "keep_alive": 4, "queue": {"size": {"real_time": zconf.REAL_TIME_QUEUE}}}
     return {"link": link, "shared_memory": {"enabled": zconf.SHARED_MEMORY}}  # why: wire.zconf.SHARED_MEMORY
 
 

@@ -74,7 +74,7 @@ def test_render_writes_configs_zenoh_accepts_with_mutual_tls_and_links(rendered)
     assert sorted(p.name for p in hosts.iterdir()) == ["ground", "mav-a", "mav-b"]
     for h in ("ground", "mav-a", "mav-b"):
         routed = zenoh.Config.from_file(str(hosts / h / "router.json5"))  # Zenoh's own parser and validation
-        # the router's links hold a tick's burst of express frames (wire.zconf.ROUTER_REAL_TIME_QUEUE)
+        # the router's links hold a tick's burst of express frames (wire.zconf.REAL_TIME_QUEUE)
         assert json.loads(routed.get_json("transport/link/tx/queue/size/real_time")) == 16
         for f in (hosts / h / "zenoh").iterdir():
             conf = zenoh.Config.from_file(str(f))
@@ -298,8 +298,29 @@ def test_made_configs_turn_zenoh_shared_memory_off_and_a_file_decides_for_itself
         conf = zconf.make_config(mode, ["tcp/127.0.0.1:7447"])
         assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
         queue = json.loads(conf.get_json("transport/link/tx/queue/size/real_time"))
-        assert queue == (zconf.ROUTER_REAL_TIME_QUEUE if mode == "router" else 2)  # a router's links only
+        assert queue == (zconf.REAL_TIME_QUEUE if mode == "router" else 2)  # a router's links only
     own = tmp_path / "own.json5"
     own.write_text('{ mode: "client", transport: { shared_memory: { enabled: true } } }')
     conf = zconf.make_config("client", None, None, own)
     assert json.loads(conf.get_json("transport/shared_memory/enabled")) is True
+
+
+def test_the_worlds_session_queues_a_ticks_burst_and_keeps_what_a_config_file_set(tmp_path):
+    """The world's links queue ``REAL_TIME_QUEUE`` real-time batches (its link to the router carries every frame of
+    a tick; not in image mode) and wait 1.5 frames before a realtime drop, where its config leaves Zenoh's defaults;
+    what a config file set stays."""
+    from mavswarm.wire import zconf
+    from mavswarm.world.node import DROP_WAIT_US, session_config
+
+    size, wait = "transport/link/tx/queue/size/real_time", "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+    for mode, want_wait in (("lockstep", 1000), ("realtime", DROP_WAIT_US)):
+        conf = session_config(zconf.make_config("peer", None, ["tcp/127.0.0.1:0"]), mode)
+        assert json.loads(conf.get_json(size)) == zconf.REAL_TIME_QUEUE
+        assert json.loads(conf.get_json(wait)) == want_wait
+    conf = session_config(zconf.make_config("peer", None, ["tcp/127.0.0.1:0"]), "lockstep", images=True)
+    assert json.loads(conf.get_json(size)) == 2  # image mode: Zenoh's own (not seen to pay there)
+    own = tmp_path / "own.json5"
+    own.write_text('{ mode: "client", transport: { link: { tx: { queue: { size: { real_time: 4 }, '
+                   'congestion_control: { drop: { wait_before_drop: 2000 } } } } } } }')
+    conf = session_config(zconf.make_config("client", None, None, own), "realtime")
+    assert json.loads(conf.get_json(size)) == 4 and json.loads(conf.get_json(wait)) == 2000

@@ -25,15 +25,20 @@ SHARED_MEMORY = False
 # expired only behind the blocked read: the world waited more than the 3 s cut of tests/test_netns.py for the
 # host that was gone (1.5 s with two threads). A fault that must be seen in time beats 6 % of CPU.
 
-# A router's links queue this many batches of real-time priority (Zenoh's default: 2). Sensor frames and
-# setpoints go out express (a batch each), so on the link to the recorder, which carries every key, a tick's
-# burst of 27 sensor frames overran two batches whenever the router's sending task was a moment late, and
+# A router's links, and the world's, queue this many batches of real-time priority (Zenoh's default: 2). Sensor
+# frames and setpoints go out express (a batch each), so on the link to the recorder, which carries every key, a
+# tick's burst of 27 sensor frames overran two batches whenever the router's sending task was a moment late, and
 # DROP congestion control dropped them after 1 ms: a 3-minute realtime sim1 recording missed 4 430 sensor
-# # frames (up to 11 % of one agent's in 30 minutes), 472 with 16, the router's RSS the same
+# frames (up to 11 % of one agent's in 30 minutes), 472 with 16, the router's RSS the same
 # (bench/long_flight.py, AMD EPYC, 2026-12-22). 16 is Zenoh 1.10's most (RBLEN): with 17 the router panics
 # on its first link. The agents' own links, one frame a tick each, never filled; a slow or dead subscriber
-# still loses its own frames, nobody else's.
-ROUTER_REAL_TIME_QUEUE = 16
+# still loses its own frames, nobody else's. The world's own link to the router carries the same burst (each
+# frame goes to its agent and, through the router, to the recorder): with two batches every put of a lockstep
+# tick waited for Zenoh's sending task (120 µs of wall time for 25 µs of CPU a frame, 48 / 16 with 16), so the
+# world's session takes 16 as well (world.node.session_config): sim1 rtf x1.05 and x1.03, the floor of 27 null
+# agents x1.12, all processes' CPU x0.90-0.95 (bench/ab_rtf.py, 2026-12-23), the world's PSS the same; in image
+# mode it was not seen to pay (exp4 x0.89, x0.99) and stays at Zenoh's 2.
+REAL_TIME_QUEUE = 16
 
 
 def add_args(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
@@ -84,7 +89,7 @@ def make_config(
         if shared_memory and not SHARED_MEMORY:
             conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
         if mode == "router":
-            conf.insert_json5("transport/link/tx/queue/size/real_time", str(ROUTER_REAL_TIME_QUEUE))
+            conf.insert_json5("transport/link/tx/queue/size/real_time", str(REAL_TIME_QUEUE))
             # peers that link to each other and to this router are not brokered by it as well (as rmw_zenoh's
             # router: gossip is off, so it could not see that they are linked); clients always are
             conf.insert_json5("routing/router/peers_failover_brokering", "false")

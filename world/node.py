@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from mavswarm.console import say
 from mavswarm.scenario import Scenario
-from mavswarm.wire import codec, keys, pb, viz
+from mavswarm.wire import codec, keys, pb, viz, zconf
 from mavswarm.wire.channel import Pump, drain, fifo
 from mavswarm.world import kernel
 from mavswarm.world.sim import AgentSensors, Contact, WorldSim
@@ -612,17 +612,31 @@ def _image_pool(size: int):
     return shm.ShmProvider.default_backend(size)
 
 
+ZENOH_REAL_TIME_QUEUE = 2  # Zenoh's own number of real-time batches a link queues
 DROP_WAIT_US = 50_000  # realtime: how long a frame may wait for room in the world's own link before it is dropped
 
 
-def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: float | None, await_tokens: tuple[str, ...],
-         mavlink: MavlinkOptions | None = None) -> int:
+def session_config(conf: zenoh.Config, mode: str, mavlink: MavlinkOptions | None = None, images: bool = False) -> zenoh.Config:
+    """The world's Zenoh ``conf`` with what its links need where ``conf`` leaves Zenoh's defaults (a value set
+    otherwise, e.g. by a config file, stays): room for a tick's burst of express frames (``wire.zconf.REAL_TIME_QUEUE``
+    real-time batches; not in image mode, where it was not seen to pay: exp4 x0.89 and x0.99 in two runs of
+    bench/ab_rtf.py, within that hour's noise), and in realtime or MAVLink mode up to 1.5 frames of wait before a
+    full link drops one."""
+    key = "transport/link/tx/queue/size/real_time"
+    if not images and json.loads(conf.get_json(key)) == ZENOH_REAL_TIME_QUEUE:
+        conf.insert_json5(key, str(zconf.REAL_TIME_QUEUE))
     key = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
     if (mode == "realtime" or mavlink is not None) and json.loads(conf.get_json(key)) == 1000:
         # Zenoh waits 1 ms by default: on a loaded machine the link to the local router is briefly full often
         # enough to lose 6-7 % of sim1's frames (measured). Up to 1.5 frames of wait keeps them; a dead remote
         # host is the routers' business (their queues drop at Zenoh's default), never this link's.
         conf.insert_json5(key, str(DROP_WAIT_US))
+    return conf
+
+
+def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: float | None, await_tokens: tuple[str, ...],
+         mavlink: MavlinkOptions | None = None) -> int:
+    conf = session_config(conf, mode, mavlink, scenario.sensors.mode == "images")
     shared_memory = json.loads(conf.get_json("transport/shared_memory/enabled")) is True
     with zenoh.open(conf) as session:
         node = WorldNode(session, scenario, ns, mode, await_tokens, mavlink, shared_memory)
