@@ -171,7 +171,7 @@ class Tracker:
             rows, cols = np.empty(n, np.int64), np.empty(n, np.int64)
             z, d2, R_t, k = kernel.predict_gate(bank.x, bank.P, *cv_model_for(dt, p.accel_sigma), np.ascontiguousarray(rel),
                                                 own_p, self.range_coeff, self.sigma_bearing, p.min_sigma, p.gate_chi2, rows, cols)
-            rows, cols = (rows[:k], cols[:k]) if k >= 0 else self._assign(d2)
+            rows, cols = (rows[:k], cols[:k]) if k >= 0 else self._solve(d2)
             self._keep(kernel.correct(bank.x, bank.P, rows, cols, z, R_t, self.extra,
                                       _NO_EXTRA if extra is None else np.ascontiguousarray(extra, float), extra is not None,
                                       self.ids, self.hits, self.misses, self.confirmed, used,
@@ -204,8 +204,11 @@ class Tracker:
         n = min(d2.shape)
         rows, cols = np.empty(n, np.int64), np.empty(n, np.int64)
         k = kernel.unique_pairs(d2, self.params.gate_chi2, rows, cols)
-        if k >= 0:
-            return rows[:k], cols[:k]
+        return (rows[:k], cols[:k]) if k >= 0 else self._solve(d2)
+
+    def _solve(self, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tracks, detections) paired within the gate by ``linear_sum_assignment`` on the gated squared distances
+        (where some track or detection gates two)."""
         rows, cols = linear_sum_assignment(np.where(d2 <= self.params.gate_chi2, d2, _BIG))
         ok = d2[rows, cols] <= self.params.gate_chi2
         return rows[ok], cols[ok]
