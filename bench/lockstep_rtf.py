@@ -119,9 +119,9 @@ def main() -> None:
               f"| {max(r['collisions'] for r in runs)} | {lost} | {_steal(runs)} |", flush=True)
         print(f"<!-- N={n}: {runs[-1]['world_line']} -->", flush=True)
     print()
-    print("| agents | CPU per sim s: world | router | recorder | agents (sum) | agent (median) | total | rtf bound "
+    print("| agents | CPU per sim s: world | router | recorder | launcher | agents (sum) | agent (median) | total | rtf bound "
           "(cores / total) | rtf / bound | wake-ups/s: world | router | agent (median) |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n, runs in done.items():
         def med(group: str, key: str, rs=runs) -> float:
             return statistics.median((r.get(group) or {}).get(key, 0.0) for r in rs)
@@ -129,7 +129,8 @@ def main() -> None:
         bound = statistics.median(r.get("rtf_cpu_bound") or 0.0 for r in runs)
         share = statistics.median(r["rtf"] / r["rtf_cpu_bound"] for r in runs if r.get("rtf_cpu_bound"))
         c = "cpu_s_per_sim_s"
-        print(f"| {n} | {med(c, 'world'):.3f} | {med(c, 'router'):.3f} | {med(c, 'recorder'):.3f} | {med(c, 'agents_sum'):.3f} "
+        print(f"| {n} | {med(c, 'world'):.3f} | {med(c, 'router'):.3f} | {med(c, 'recorder'):.3f} "
+              f"| {med(c, 'launcher'):.3f} | {med(c, 'agents_sum'):.3f} "
               f"| {med(c, 'agents_median'):.4f} | {med(c, 'total'):.3f} | {bound:.2f} | {share:.2f} "
               f"| {med('wakeups_per_s', 'world'):.0f} | {med('wakeups_per_s', 'router'):.0f} "
               f"| {med('wakeups_per_s', 'agents_median'):.0f} |", flush=True)

@@ -4,8 +4,9 @@ Lockstep cannot run faster than the machine computes: rtf <= cores / (the CPU al
 second). ``CpuSampler`` reads each process's CPU time (``/proc/PID/stat``: utime + stime, all threads) and its
 voluntary context switches (``/proc/PID/task/*/status``, summed over threads: each is a thread that blocked and
 was woken again) while the run flies, and turns the first and the last sample of each process into rates: CPU
-over the simulated time between them, wake-ups over the wall time. A process that exited keeps its last sample;
-the reads cost well under 1 % of a core.
+over the simulated time between them, wake-ups over the wall time. A process that exited keeps its last sample.
+The reads are not free (a thread's status ~20 us of the launcher's CPU, ~0.6 ms an agent of nine threads): each
+kind of read waits after a pass until what the pass cost is at most ``SAMPLING_BUDGET`` of one core.
 """
 
 from __future__ import annotations
@@ -13,11 +14,13 @@ from __future__ import annotations
 import math
 import os
 import statistics
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+SAMPLING_BUDGET = 0.001  # the share of one core that each kind of the launcher's sampling may take
 CPU_KEYS = ("cpu_s_per_sim_s", "wakeups_per_s", "cpu_cores", "rtf_cpu_bound")  # what metrics() adds: the host's, not the flight's
 
 
@@ -57,35 +60,48 @@ class Sample:
 
 @dataclass
 class CpuSampler:
-    """CPU time sampled often (one small read a process: the last sample of a process that exits is at most
-    ``cpu_period_s`` old), wake-ups less often (a read per thread)."""
+    """CPU time sampled often (one small read a process: the last sample of a process that exits is at most a
+    period old), wake-ups less often (a read per thread). Each kind's period is at least its ``*_period_s`` and
+    at least what its last pass cost (``cost_clock``, this thread's CPU time) over ``budget``: 31 processes of
+    sim1 read every 1.6 s (CPU) and every 18 s (wake-ups), 104 of 100 agents every 5 s and 60 s. With the
+    flight's ``duration_s`` (sim), both are also read the first time the flight is past each of ``MARKS`` of it,
+    so that a short flight's rates come from inside it even where its processes are gone at its end."""
+
+    MARKS = (0.5, 0.9)
 
     cpu_reader: Callable[[int], float | None] = read_cpu
     wake_reader: Callable[[int], int | None] = read_wakeups
-    cpu_period_s: float = 0.25  # at least; 5 ms more per process (100 agents: every 0.5 s)
-    wake_period_s: float = 0.5  # at least; 20 ms more per process (100 agents: every 2 s)
+    cpu_period_s: float = 0.25  # [s] at least
+    wake_period_s: float = 0.5  # [s] at least
+    budget: float = SAMPLING_BUDGET
+    cost_clock: Callable[[], float] = time.thread_time
+    duration_s: float | None = None  # [s] of sim: the flight's, for MARKS
+    marks_passed: int = 0
     cpu: tuple[dict[str, Sample], dict[str, Sample]] = field(default_factory=lambda: ({}, {}))
     wake: tuple[dict[str, Sample], dict[str, Sample]] = field(default_factory=lambda: ({}, {}))
-    cpu_at: float = -math.inf
-    wake_at: float = -math.inf
+    cpu_due: float = -math.inf  # [s] wall time of the next pass
+    wake_due: float = -math.inf
 
     def maybe_sample(self, wall_s: float, sim_s: float | None, pids: dict[str, int], force: bool = False) -> None:
         """Sample the processes of ``pids`` (name -> pid) whose period is up (all: ``force``, the run's end);
         ``sim_s`` the run's sim time now."""
         if sim_s is None:
             return
-        n = len(pids)
-        for kind, reader, period in (("cpu", self.cpu_reader, max(self.cpu_period_s, 0.005 * n)),
-                                     ("wake", self.wake_reader, max(self.wake_period_s, 0.02 * n))):
-            if not force and wall_s - getattr(self, f"{kind}_at") < period:
+        if self.duration_s is not None and self.marks_passed < len(self.MARKS) and sim_s >= self.MARKS[self.marks_passed] * self.duration_s:
+            force = True
+            while self.marks_passed < len(self.MARKS) and sim_s >= self.MARKS[self.marks_passed] * self.duration_s:
+                self.marks_passed += 1
+        for kind, reader, period in (("cpu", self.cpu_reader, self.cpu_period_s), ("wake", self.wake_reader, self.wake_period_s)):
+            if not force and wall_s < getattr(self, f"{kind}_due"):
                 continue
-            setattr(self, f"{kind}_at", wall_s)
+            c0 = self.cost_clock()
             first, last = getattr(self, kind)
             for name, pid in pids.items():
                 v = reader(pid)
                 if v is not None:
                     first.setdefault(name, Sample(v, wall_s, sim_s))
                     last[name] = Sample(v, wall_s, sim_s)
+            setattr(self, f"{kind}_due", wall_s + max(period, (self.cost_clock() - c0) / self.budget))
 
     def rates(self) -> dict[str, tuple[float, float | None]]:
         """name -> (CPU seconds per simulated second, wake-ups per wall second or None), for every process whose
@@ -134,7 +150,7 @@ def summary_line(m: dict) -> str | None:
     c = m.get("cpu_s_per_sim_s")
     if not c:
         return None
-    parts = [f"{k} {c[k]:.3f}" for k in ("world", "router", "recorder") if k in c]
+    parts = [f"{k} {c[k]:.3f}" for k in ("world", "router", "recorder", "launcher") if k in c]
     if "agents_sum" in c:
         parts.append(f"agents {c['agents_sum']:.3f} (median {c['agents_median']:.4f}, max {c['agents_max']:.4f})")
     if "vehicles_sum" in c:

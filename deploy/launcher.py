@@ -16,14 +16,16 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from multiprocessing import connection
 from pathlib import Path
 
 import zenoh
 
 from mavswarm import __version__
 from mavswarm.deploy import spawn
-from mavswarm.deploy.cpu import CPU_KEYS, CpuSampler
+from mavswarm.deploy.cpu import CPU_KEYS, SAMPLING_BUDGET, CpuSampler
 from mavswarm.deploy.cpu import summary_line as cpu_line
 from mavswarm.perception.images import wire_format
 from mavswarm.recorder.node import EXIT_CUT
@@ -120,6 +122,15 @@ class ProcessGroup:
         child = Child(name, spawner.start(argv, log, nice, name), log)
         self.children.append(child)
         return child
+
+    def exited(self) -> list[Child]:
+        """The children that have ended. A forked child's ``poll`` (multiprocessing's) builds a selector of its
+        own for its one descriptor: 100 agents polled at every pump of the launcher's loop were ~1.5 % of a
+        core; here one wait on every forked child's descriptor finds the few to poll."""
+        forked = [c for c in self.children if isinstance(c.proc, spawn.Forked)]
+        ready = set(connection.wait([c.proc.sentinel for c in forked], timeout=0)) if forked else set()
+        return [c for c in self.children
+                if (not isinstance(c.proc, spawn.Forked) or c.proc.sentinel in ready) and c.proc.poll() is not None]
 
     def stop_all(self, grace_s: float = 5.0) -> None:
         for c in reversed(self.children):  # agents first, router last
@@ -529,22 +540,34 @@ MEASURED_KEYS = (*MEMORY_KEYS, *CPU_KEYS)
 class MemorySampler:
     """Every process's PSS, sampled together while the run flies; the newest sample in which every agent
     answered is the run's figure (PSS depends on who else maps the shared pages: a sample taken while
-    processes exit would say less than the flight held). Reading smaps_rollup costs ≈ 1.5 ms a process,
-    so the period grows with the swarm to keep the launcher under 1 % of a core (5 s up to 33 agents)."""
+    processes exit would say less than the flight held). Reading smaps_rollup walks a process's mappings
+    (~3.5 ms of the launcher's CPU an agent, whose Numba and LLVM map 1.2 GB), so after a pass the next waits
+    until that pass is at most ``budget`` of a core (sim1's 31 processes: ~2 minutes); one more is taken when the
+    flight passes half its simulated duration, so that every run's figure comes from inside the flight."""
 
-    last_at: float = -math.inf
+    budget: float = SAMPLING_BUDGET
+    min_period_s: float = 5.0
+    cost_clock: Callable[[], float] = time.thread_time
+    reader: Callable[[int], float | None] = pss_mb
+    due: float = -math.inf  # [s] wall time of the next pass
+    halfway_taken: bool = False
     agents: list[float] = field(default_factory=list)
     others: dict[str, float] = field(default_factory=dict)
 
-    def maybe_sample(self, now: float, agents: list[Child], others: dict[str, int]) -> None:
-        if now - self.last_at < max(5.0, 0.15 * (len(agents) + len(others))):
+    def maybe_sample(self, now: float, agents: list[Child], others: dict[str, int], halfway: bool = False) -> None:
+        """A pass when one is due, or the first time ``halfway`` (the flight is past half its duration)."""
+        if now < self.due and not (halfway and not self.halfway_taken):
             return
-        self.last_at = now
-        got = [pss_mb(a.proc.pid) for a in agents]
-        if not got or any(v is None for v in got):
-            return
-        self.agents = got
-        self.others = {name: v for name, pid in others.items() if (v := pss_mb(pid)) is not None}
+        self.halfway_taken = self.halfway_taken or halfway
+        c0 = self.cost_clock()
+        try:
+            got = [self.reader(a.proc.pid) for a in agents]
+            if not got or any(v is None for v in got):
+                return
+            self.agents = got
+            self.others = {name: v for name, pid in others.items() if (v := self.reader(pid)) is not None}
+        finally:
+            self.due = now + max(self.min_period_s, (self.cost_clock() - c0) / self.budget)
 
     def metrics(self) -> dict[str, float]:
         if not self.agents:
@@ -574,11 +597,11 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
             vehicles: list[Child], server: int | None = None):
     n = sc.swarm.agents
     memory = MemorySampler()
-    cpu = CpuSampler()
+    cpu = CpuSampler(duration_s=sc.run.duration_s)
     others = {c.name: c.proc.pid for c in group.children if c not in agents}
     if server is not None:
         others["agent-server"] = server
-    everyone = {**{a.name: a.proc.pid for a in agents}, **others}
+    everyone = {**{a.name: a.proc.pid for a in agents}, **others, "launcher": os.getpid()}  # this process competes for the cores too
     obs = RunObserver(sc, ns)
     alive: set[str] = set()  # every process whose liveliness token was ever seen (a short run's may be gone again)
     data = [session.declare_subscriber(k, fifo(1 << 17)) for k in
@@ -630,7 +653,7 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
         def gone_before_start() -> None:
             """Any process of the run gone before it started (the recorder or a viewer included: the world
             awaits them, and would wait for ever) ends the launch with that process's last line."""
-            gone = [c for c in group.children if c.proc.poll() is not None]
+            gone = group.exited()
             if gone:
                 pump(0.0)  # what already arrived: a short run on a loaded machine may have started and ended
                 if obs.started:
@@ -653,10 +676,10 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
             pump(0.05)
             if not obs.started:
                 gone_before_start()
-            if obs.started and not obs.finished and not died:
-                memory.maybe_sample(time.monotonic(), agents, others)
             c = obs.clock
             t = None if c is None else c.header.stamp_ns * 1e-9
+            if obs.started and not obs.finished and not died:
+                memory.maybe_sample(time.monotonic(), agents, others, halfway=t is not None and t >= 0.5 * sc.run.duration_s)
             if obs.started and not obs.finished:
                 cpu.maybe_sample(time.monotonic(), t, everyone)
             if c is not None:
@@ -664,8 +687,8 @@ def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessG
                 if kill and not killed and t >= kill[1]:
                     agents[kill[0]].proc.kill()
                     killed = True
-            for child in group.children:
-                if child is not world and child.name not in died and child.proc.poll() is not None \
+            for child in group.exited():
+                if child is not world and child.name not in died \
                         and not (killed and child is agents[kill[0]]) and not obs.finished and world.proc.poll() is None:
                     died[child.name] = (t, child.proc.returncode)
             if world.proc.poll() is not None and not obs.finished:

@@ -71,6 +71,11 @@ class Forked:
     def poll(self) -> int | None:
         return self._p.exitcode
 
+    @property
+    def sentinel(self) -> int:
+        """A descriptor that becomes readable when the process ends (multiprocessing's)."""
+        return self._p.sentinel
+
     def wait(self, timeout: float | None = None) -> int:
         self._p.join(timeout)
         if self._p.exitcode is None:

@@ -63,3 +63,77 @@ def test_the_runs_end_is_sampled_whatever_the_period():
     assert s.metrics() == {}
     s.maybe_sample(0.8, 3.0, {"world": "world"}, force=True)
     assert s.metrics(cores=1)["cpu_s_per_sim_s"]["world"] == 0.2
+
+
+def test_a_pass_that_cost_much_waits_until_its_cost_is_within_the_budget():
+    """Each kind of read waits after a pass until the pass was at most ``budget`` of a core: on an injected
+    cost clock a wake-up read costs 10 ms and a CPU read 1 ms, so with 10 processes and a budget of 1 % the
+    wake-ups are read again after 10 s, the CPU after 1 s; the run's end is read whatever is due."""
+    spent = [0.0]
+
+    def cpu_read(pid):
+        spent[0] += 0.001
+        return float(len(passes["cpu"]))
+
+    def wake_read(pid):
+        spent[0] += 0.010
+        return len(passes["wake"])
+
+    passes = {"cpu": [], "wake": []}
+    s = CpuSampler(cpu_reader=cpu_read, wake_reader=wake_read, cpu_period_s=0.25, wake_period_s=0.5, budget=0.01,
+                   cost_clock=lambda: spent[0])
+    pids = {f"agent{i}": i for i in range(10)}
+    for wall in (0.0, 0.5, 0.99, 1.01, 5.0, 5.5, 9.99, 10.01):
+        before = (s.cpu_due, s.wake_due)
+        s.maybe_sample(wall, 2.0 * wall, pids)
+        passes["cpu"] += [wall] if s.cpu_due != before[0] else []
+        passes["wake"] += [wall] if s.wake_due != before[1] else []
+    assert passes["cpu"] == [0.0, 1.01, 5.0, 9.99] and passes["wake"] == [0.0, 10.01]
+    s.maybe_sample(10.6, 21.2, pids, force=True)
+    assert s.cpu[1]["agent0"].wall_s == 10.6 and s.wake[1]["agent0"].wall_s == 10.6
+
+
+def test_memory_is_sampled_within_the_budget_and_once_past_half_the_flight():
+    """PSS reads are dear (smaps_rollup walks every mapping): after a pass the next waits until the pass is
+    within the budget (here 4 reads of 50 ms at 1 %: 20 s), but the first moment the flight is past half its
+    duration is sampled whatever is due, so a short run's figure comes from inside its flight."""
+    from types import SimpleNamespace
+
+    from mavswarm.deploy.launcher import MemorySampler
+
+    spent, pss = [0.0], {1: 10.0, 2: 11.0, 3: 12.0, 4: 50.0}
+
+    def read(pid):
+        spent[0] += 0.05
+        return pss[pid]
+
+    m = MemorySampler(budget=0.01, cost_clock=lambda: spent[0], reader=read)
+    agents = [SimpleNamespace(proc=SimpleNamespace(pid=p)) for p in (1, 2, 3)]
+    m.maybe_sample(0.0, agents, {"world": 4})
+    assert m.agents == [10.0, 11.0, 12.0] and m.due == pytest.approx(20.0)
+    pss[1] = 13.0
+    m.maybe_sample(10.0, agents, {"world": 4})  # not due
+    assert m.agents[0] == 10.0
+    m.maybe_sample(12.0, agents, {"world": 4}, halfway=True)  # half the flight: taken
+    assert m.agents[0] == 13.0 and m.due == pytest.approx(32.0)
+    pss[1] = 14.0
+    m.maybe_sample(13.0, agents, {"world": 4}, halfway=True)  # halfway only once
+    assert m.agents[0] == 13.0
+    m.maybe_sample(32.1, agents, {"world": 4}, halfway=True)
+    assert m.agents[0] == 14.0
+    assert m.metrics()["agent_pss_mb_max"] == 14.0 and m.metrics()["processes_pss_mb"] == {"world": 50.0}
+
+
+def test_a_short_flight_is_read_inside_it_past_half_and_nine_tenths_of_its_duration():
+    """Its processes may be gone when the run's end is read: past 50 % and 90 % of the flight's sim duration
+    both kinds are read whatever their period (once each mark; a jump over both reads once)."""
+    reads = []
+    s = CpuSampler(cpu_reader=lambda pid: reads.append(pid) or 1.0, wake_reader=lambda pid: 1, cpu_period_s=100.0,
+                   wake_period_s=100.0, duration_s=10.0)
+    for wall, sim in ((0.0, 0.1), (1.0, 4.9), (1.1, 5.0), (1.2, 6.0), (2.0, 9.5), (2.1, 9.9)):
+        s.maybe_sample(wall, sim, {"world": "world"})
+    assert len(reads) == 3 and s.cpu[1]["world"].sim_s == 9.5 and s.wake[1]["world"].sim_s == 9.5
+    t = CpuSampler(cpu_reader=lambda pid: 1.0, wake_reader=lambda pid: 1, cpu_period_s=100.0, wake_period_s=100.0, duration_s=10.0)
+    t.maybe_sample(0.0, 0.1, {"world": "world"})
+    t.maybe_sample(1.0, 9.6, {"world": "world"})
+    assert t.marks_passed == 2 and t.cpu[1]["world"].sim_s == 9.6

@@ -34,7 +34,7 @@ def test_run_four_agents_lockstep(tmp_path, namespace):
     assert m["processes_measured"] == 4 + 4  # agents, world, router, recorder, the agents' server
     # where the time went: every process's CPU per simulated second, and the bound it sets (no speed asserted)
     cpu = m["cpu_s_per_sim_s"]
-    assert {"world", "router", "recorder", "agents_sum", "agents_median", "agents_max", "total"} <= set(cpu)
+    assert {"world", "router", "recorder", "launcher", "agents_sum", "agents_median", "agents_max", "total"} <= set(cpu)
     assert cpu["agents_median"] <= cpu["agents_max"] <= cpu["agents_sum"] <= cpu["total"]
     assert cpu["world"] > 0 and cpu["agents_median"] > 0 and m["rtf_cpu_bound"] == pytest.approx(m["cpu_cores"] / cpu["total"], rel=2e-3)
     assert m["wakeups_per_s"]["world"] > 0 and "CPU per simulated second: world" in r.stdout
@@ -491,3 +491,32 @@ def test_the_end_of_a_run_is_the_worlds_not_who_exits_first():
     assert lines == ["  vehicle 1 never flew: its bridge ended in phase pilot (mode changed)",
                      "  vehicle 2 was not flying when the run ended: phase link_lost (no heartbeat)"]
     assert vehicle_lines({"agents": 1, "vehicles": {"0": flying}}) == []
+
+
+def test_the_launcher_finds_which_children_ended_forked_or_started():
+    """`ProcessGroup.exited`: forked children (multiprocessing processes, as the preloaded server's agents)
+    through one wait on their descriptors, started ones by their exit status; a child still running is not
+    among them, and is once it ends."""
+    import multiprocessing
+    import sys
+
+    from mavswarm.deploy.launcher import Child, ProcessGroup
+    from mavswarm.deploy.spawn import Forked
+
+    ctx = multiprocessing.get_context("spawn")  # fork and exec: this process may hold Zenoh sessions
+    quick, slow = ctx.Process(target=time.sleep, args=(0.0,)), ctx.Process(target=time.sleep, args=(120.0,))
+    g = ProcessGroup()
+    started = subprocess.Popen([sys.executable, "-c", "pass"])
+    try:
+        for p in (quick, slow):
+            p.start()
+        g.children += [Child("agent0", Forked(quick), None), Child("agent1", Forked(slow), None), Child("world", started, None)]
+        quick.join(60)
+        started.wait(60)
+        assert {c.name for c in g.exited()} == {"agent0", "world"}
+        assert quick.exitcode == 0
+    finally:
+        slow.kill()
+        slow.join(60)
+        started.wait(60)
+    assert {c.name for c in g.exited()} == {"agent0", "agent1", "world"}
