@@ -91,14 +91,13 @@ class SensorModel:
             hit = (perp2o < rad2) & (to > 0) & (entry < r[:, :, None])
             ok &= ~hit.any(axis=2)
         ok &= rng.random((n, m)) >= p.dropout
-        noisy = np.zeros_like(L_body)
-        noisy[ok] = self.add_noise(L_body[ok], rng)
+        noisy = self.add_noise(L_body[ok], rng)  # every observer's detections, observer by observer
         shuffle = rng.random((n, m))
-        out = []
-        for i in range(n):
-            sel = np.flatnonzero(ok[i])
-            out.append(noisy[i, sel[np.argsort(shuffle[i, sel])]])
-        return out
+        # each observer's in a random order: one sort for all, by observer and then by its shuffle key (the
+        # keys are distinct doubles, so the order within each is argsort's of that observer's keys alone)
+        rows = np.nonzero(ok)[0]
+        noisy = noisy[np.lexsort((shuffle[ok], rows))]
+        return np.split(noisy, np.cumsum(np.bincount(rows, minlength=n))[:-1])
 
     def add_noise(self, L_body: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """WhyCon-style range and bearing noise on (M, 3) relative positions."""
@@ -125,4 +124,6 @@ class SensorModel:
         rel = obstacles.centres(t)[None, :, :] - x[:, None, :]  # (N, K, 3) world
         near = np.linalg.norm(rel, axis=2) - obstacles.radius[None, :] <= self.params.obstacle_range
         rel_body = rel @ R + self.params.obstacle_sigma * rng.standard_normal(rel.shape)
-        return [(rel_body[i, near[i]], obstacles.radius[near[i]]) for i in range(n)]
+        rows, cols = np.nonzero(near)
+        cut = np.cumsum(np.bincount(rows, minlength=n))[:-1]
+        return list(zip(np.split(rel_body[near], cut), np.split(obstacles.radius[cols], cut)))
