@@ -8,6 +8,7 @@ Realtime: advance with the wall clock and apply the newest setpoint each agent s
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -650,6 +651,11 @@ def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: flo
             print(f"mavswarm world: error: only {len(node.alive)} of {node.n} agents came up within {wait_s} s", file=sys.stderr)
             node.close()
             return 3
+        # every object made so far (numpy, scipy, Numba, Zenoh, the scene: ~120 000) out of the collector's sight:
+        # a full collection of them stalled the tick it came in by ~40 ms (once per ~20 s of sim1 offline), a
+        # slipped frame in realtime and a pause of the whole swarm in lockstep; with them frozen none came in 600 ticks
+        gc.collect()
+        gc.freeze()
         stats = node.run()
         node.close()
         if node.fleet is not None:
