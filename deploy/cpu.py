@@ -87,10 +87,10 @@ class CpuSampler:
         ``sim_s`` the run's sim time now."""
         if sim_s is None:
             return
-        if self.duration_s is not None and self.marks_passed < len(self.MARKS) and sim_s >= self.MARKS[self.marks_passed] * self.duration_s:
+        while self.duration_s is not None and self.marks_passed < len(self.MARKS) \
+                and sim_s >= self.MARKS[self.marks_passed] * self.duration_s:
+            self.marks_passed += 1  # a mark passed (one pass for several passed at once)
             force = True
-            while self.marks_passed < len(self.MARKS) and sim_s >= self.MARKS[self.marks_passed] * self.duration_s:
-                self.marks_passed += 1
         for kind, reader, period in (("cpu", self.cpu_reader, self.cpu_period_s), ("wake", self.wake_reader, self.wake_period_s)):
             if not force and wall_s < getattr(self, f"{kind}_due"):
                 continue

@@ -96,8 +96,7 @@ class SensorModel:
         # each observer's in a random order: one sort for all, by observer and then by its shuffle key (the
         # keys are distinct doubles, so the order within each is argsort's of that observer's keys alone)
         rows = np.nonzero(ok)[0]
-        noisy = noisy[np.lexsort((shuffle[ok], rows))]
-        return np.split(noisy, np.cumsum(np.bincount(rows, minlength=n))[:-1])
+        return _per_observer(rows, n, noisy[np.lexsort((shuffle[ok], rows))])[0]
 
     def add_noise(self, L_body: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """WhyCon-style range and bearing noise on (M, 3) relative positions."""
@@ -125,5 +124,10 @@ class SensorModel:
         near = np.linalg.norm(rel, axis=2) - obstacles.radius[None, :] <= self.params.obstacle_range
         rel_body = rel @ R + self.params.obstacle_sigma * rng.standard_normal(rel.shape)
         rows, cols = np.nonzero(near)
-        cut = np.cumsum(np.bincount(rows, minlength=n))[:-1]
-        return list(zip(np.split(rel_body[near], cut), np.split(obstacles.radius[cols], cut)))
+        return list(zip(*_per_observer(rows, n, rel_body[near], obstacles.radius[cols])))
+
+
+def _per_observer(rows: np.ndarray, n: int, *flat: np.ndarray) -> list[list[np.ndarray]]:
+    """Each of ``flat`` (items grouped by their observer, ``rows`` ascending) cut into one piece per observer 0..n-1."""
+    cut = np.cumsum(np.bincount(rows, minlength=n))[:-1]
+    return [np.split(a, cut) for a in flat]
