@@ -166,19 +166,24 @@ def flight_rows(fmt: str, ticks: int = 60) -> dict[str, float]:
         sim.advance()
     world_ms, frames = [], []
     empty = [images.serialized(im, fmt, 0, "", se.jpeg_quality) for im in sim.rig.empty]  # compressed once (world)
+    cam = se.camera_model()
+    raw = [[images.RawBuffer(cam.width, cam.height, "f") for _ in sim.rig.bases] for _ in range(sim.n)]
 
-    def encode(i: int, shots: list) -> list[bytes]:  # as the world: each vehicle's serialized at once
-        return [empty[s] if isinstance(s, int) and fmt != "raw" else
-                images.serialized(sim.rig.image(s), fmt, 0, "f", se.jpeg_quality) for s in shots]
+    def encode(i: int, shots: list) -> list[bytes | bytearray]:  # as the world: raw drawn in the messages, else encoded at once
+        if fmt == "raw":
+            for b, s in zip(raw[i], shots):
+                if isinstance(s, int):
+                    b.image[:] = sim.rig.empty[s]
+            return [b.data for b in raw[i]]
+        return [empty[s] if isinstance(s, int) else images.serialized(s, fmt, 0, "f", se.jpeg_quality) for s in shots]
 
     for _ in range(ticks):
         sim.advance()
         t0 = time.perf_counter()
-        msgs = sim.render(None, encode)
+        msgs = sim.render(None, encode, (lambda i: [b.pixels(sim.stamp_ns) for b in raw[i]]) if fmt == "raw" else None)
         world_ms.append(1e3 * (time.perf_counter() - t0) / sum(len(v) for v in msgs.values()))
-        frames.append(msgs)
+        frames.append({i: [bytes(m) for m in v] for i, v in msgs.items()})  # kept for the agents' side, not timed
     rigs = {i: RigDetector.for_sensors(se) for i in frames[0]}
-    cam = se.camera_model()
     per: dict[int, list[float]] = {i: [] for i in rigs}
     det_ms: dict[int, list[float]] = {i: [] for i in rigs}
     patterns: dict[int, int] = {i: 0 for i in rigs}

@@ -58,18 +58,53 @@ def serialized(img: np.ndarray, fmt: str, stamp_ns: int, frame_id: str, jpeg_qua
     if fmt != "raw":
         return encode(img, fmt, stamp_ns, frame_id, jpeg_quality).SerializeToString()
     h, w = img.shape
-    head = RawImage(width=w, height=h, encoding="mono8", step=w)
+    return b"".join((_raw_head(w, h, stamp_ns), np.ascontiguousarray(img, np.uint8).data, _raw_tail(frame_id)))
+
+
+def _raw_head(width: int, height: int, stamp_ns: int) -> bytes:
+    """A serialized mono8 RawImage up to its pixels: fields in number order, as protobuf writes them (1-5), then
+    data's tag and length (field 6); frame_id (7) follows the pixels (``_raw_tail``)."""
+    head = RawImage(width=width, height=height, encoding="mono8", step=width)
     head.timestamp.FromNanoseconds(int(stamp_ns))
-    # fields in number order, as protobuf writes them: 1-5, then data (6: its tag and length), then frame_id (7)
-    n = w * h
+    n = width * height
     length = bytearray()
     while True:
         byte, n = n & 0x7F, n >> 7
         length.append(byte | (0x80 if n else 0))
         if not n:
             break
-    return b"".join((head.SerializeToString(), b"\x32", bytes(length), np.ascontiguousarray(img, np.uint8).data,
-                     RawImage(frame_id=frame_id).SerializeToString()))
+    return head.SerializeToString() + b"\x32" + bytes(length)
+
+
+def _raw_tail(frame_id: str) -> bytes:
+    return RawImage(frame_id=frame_id).SerializeToString()
+
+
+class RawBuffer:
+    """One camera's serialized mono8 ``foxglove.RawImage`` in a buffer of its own, used again frame after frame:
+    the image is drawn straight into it (``pixels``), so that sending it costs no serializing and no fresh
+    memory (a new 400 kB bytes object a camera and frame is fresh pages from the kernel: ~150 us to fault in,
+    more than copying it). ``data`` is the message, the bytes of ``serialized(image, "raw", stamp, frame_id)``."""
+
+    def __init__(self, width: int, height: int, frame_id: str):
+        self.width, self.height = width, height
+        self.tail = _raw_tail(frame_id)
+        self.data = bytearray()
+        self.image: np.ndarray | None = None
+        self.shows: int | None = None  # what the caller last put in the pixels (e.g. which background image)
+
+    def pixels(self, stamp_ns: int) -> np.ndarray:
+        """The image (H, W) of the message stamped ``stamp_ns``, a view into ``data`` to draw in; what the
+        previous frame left in it stays until drawn over."""
+        head = _raw_head(self.width, self.height, stamp_ns)
+        if self.image is None or len(head) + self.image.size + len(self.tail) != len(self.data):
+            # the stamp's length changed (or the first frame): a new buffer (one a view is into cannot be resized)
+            self.data = bytearray(len(head) + self.width * self.height + len(self.tail))
+            self.data[len(self.data) - len(self.tail):] = self.tail
+            self.image = np.frombuffer(self.data, np.uint8, self.width * self.height, len(head)).reshape(self.height, self.width)
+            self.shows = None
+        self.data[:len(head)] = head
+        return self.image
 
 
 _DATA_KEY = (6 << 3) | 2  # RawImage.data: field 6, length-delimited

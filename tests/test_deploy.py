@@ -306,8 +306,8 @@ def test_made_configs_turn_zenoh_shared_memory_off_and_a_file_decides_for_itself
 
 
 def test_the_worlds_session_queues_a_ticks_burst_and_keeps_what_a_config_file_set(tmp_path):
-    """The world's links queue ``REAL_TIME_QUEUE`` real-time batches (its link to the router carries every frame of
-    a tick; not in image mode) and wait 1.5 frames before a realtime drop, where its config leaves Zenoh's defaults;
+    """The world's links queue ``REAL_TIME_QUEUE`` real-time batches (its link to the router carries every frame and
+    image of a tick) and wait 1.5 frames before a realtime drop, where its config leaves Zenoh's defaults;
     what a config file set stays."""
     from mavswarm.wire import zconf
     from mavswarm.world.node import DROP_WAIT_US, session_config
@@ -317,8 +317,6 @@ def test_the_worlds_session_queues_a_ticks_burst_and_keeps_what_a_config_file_se
         conf = session_config(zconf.make_config("peer", None, ["tcp/127.0.0.1:0"]), mode)
         assert json.loads(conf.get_json(size)) == zconf.REAL_TIME_QUEUE
         assert json.loads(conf.get_json(wait)) == want_wait
-    conf = session_config(zconf.make_config("peer", None, ["tcp/127.0.0.1:0"]), "lockstep", images=True)
-    assert json.loads(conf.get_json(size)) == 2  # image mode: Zenoh's own (not seen to pay there)
     own = tmp_path / "own.json5"
     own.write_text('{ mode: "client", transport: { link: { tx: { queue: { size: { real_time: 4 }, '
                    'congestion_control: { drop: { wait_before_drop: 2000 } } } } } } }')

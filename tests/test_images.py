@@ -37,6 +37,31 @@ def test_images_are_deterministic_and_independent_of_who_else_is_rendered():
     assert a.sense()[0].neighbours_body.shape == (0, 3)  # no detections from the world in image mode
 
 
+def test_images_drawn_into_their_messages_are_the_images_rendered():
+    """As the world sends raw images: each drawn straight into its camera's message (``RawBuffer``), used again
+    tick after tick, a camera that sees nothing given its background image; the messages hold exactly the
+    images a fresh render gives, every tick."""
+    sc = load("exp4").with_overrides(agents=4, sensors="images")
+    a, b = WorldSim(sc), WorldSim(sc)
+    cam = sc.sensors.camera_model()
+    bufs = [[images.RawBuffer(cam.width, cam.height, f"mav{i}/camera{c}") for c in range(6)] for i in range(4)]
+
+    def then(i, shots):
+        for buf, s in zip(bufs[i], shots):
+            if isinstance(s, int):
+                buf.image[:] = a.rig.empty[s]
+        return [bytes(buf.data) for buf in bufs[i]]
+
+    for tick in range(12):
+        sent = a.render(None, then, lambda i: [buf.pixels(a.stamp_ns) for buf in bufs[i]])
+        want = b.render()
+        for i in range(4):
+            for c in range(6):
+                assert sent[i][c] == images.serialized(want[i][c], "raw", a.stamp_ns, f"mav{i}/camera{c}"), (tick, i, c)
+        for sim in (a, b):
+            sim.advance()
+
+
 def test_serialized_images_are_protobufs_own_bytes():
     """The world serializes a raw image by writing the message's other fields around the pixels (copied once):
     the bytes are protobuf's own, for every format, size, stamp and frame name."""
@@ -46,6 +71,22 @@ def test_serialized_images_are_protobufs_own_bytes():
         for fmt in ("raw", "jpeg", "png"):
             for stamp, frame in ((0, ""), (123_456_789_012, "mav3/camera2"), (5, "x" * 300)):
                 assert images.serialized(img, fmt, stamp, frame, 75) == images.encode(img, fmt, stamp, frame, 75).SerializeToString()
+
+
+def test_a_raw_buffer_holds_protobufs_own_bytes_frame_after_frame():
+    """The world draws each raw image straight into its message (``RawBuffer``): whatever the stamp (its
+    length changes the layout), the buffer's bytes are protobuf's own for the image drawn in it; what a frame
+    does not draw over stays from the last one."""
+    rng = np.random.default_rng(5)
+    buf = images.RawBuffer(64, 48, "mav3/camera2")
+    for stamp in (0, 5, 1_000_000_000, 1_000_000_007, 123_456_789_012, 123_456_789_012, 4, 0):
+        img = rng.integers(0, 256, (48, 64)).astype(np.uint8)
+        px = buf.pixels(stamp)
+        assert px.shape == (48, 64) and px.dtype == np.uint8
+        px[:] = img
+        assert bytes(buf.data) == images.encode(img, "raw", stamp, "mav3/camera2").SerializeToString()
+    kept = buf.pixels(0).copy()
+    assert np.array_equal(buf.pixels(0), kept)  # same layout: the last frame's pixels are still there
 
 
 def test_raw_images_parsed_in_place_as_protobuf_parses_them():

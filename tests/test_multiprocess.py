@@ -145,22 +145,30 @@ def test_realtime_mode_and_killed_agent_via_launcher(tmp_path, namespace):
     assert leftover(namespace) == []
 
 
-@pytest.mark.parametrize("pipeline", [True, False], ids=["pipelined", "plain"])
-def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path, pipeline):
-    """A frame an agent does not answer is sent again after 1 s with the same content; answering it goes on.
-    Pipelined, the world has published the next frame meanwhile (answered early, kept for its tick)."""
+@pytest.mark.parametrize(("pipeline", "raw_images"), [(True, False), (False, False), (True, True)],
+                         ids=["pipelined", "plain", "pipelined-raw-images"])
+def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path, pipeline, raw_images):
+    """A frame an agent does not answer (tick 5's) is sent again after 1 s with the same content; answering it
+    goes on. Pipelined, the world has published the next frame meanwhile (answered early, kept for its tick).
+    In image mode with raw images (drawn straight into their messages) the images of the frame sent again
+    are the same bytes, although the next tick's were drawn meanwhile."""
+    from mavswarm.perception import images
     from mavswarm.scenario import load, with_settings
 
     scenario = tmp_path / "exp4.toml"
-    scenario.write_text(with_settings(load("exp4"), [("run", "pipeline", pipeline)]).source)
+    settings = [("run", "pipeline", pipeline)]
+    if raw_images:
+        settings += [("sensors", "mode", "images"), ("sensors", "image_format", "raw")]
+    scenario.write_text(with_settings(load("exp4"), settings).source)
     endpoint = start_router(procs)
     common = ["--connect", endpoint, "--namespace", namespace]
     world = procs.start(["world", "--scenario", str(scenario), "--agents", "2", "--duration", "0.5"] + common)
     procs.start(["agent", "--id", "0", "--scenario", str(scenario), "--agents", "2"] + common)
     conf = zconf.make_config("client", [endpoint])
-    frames = []
+    frames, shots = [], []
     with zenoh.open(conf) as s:
         sub = s.declare_subscriber(keys.sensors(namespace, 1), zenoh.handlers.FifoChannel(64))
+        cams = [s.declare_subscriber(keys.camera(namespace, 1, c), zenoh.handlers.FifoChannel(64)) for c in range(6)]
         pub = codec.declare(s, keys.setpoint(namespace, 1), pb.Setpoint, realtime=True)
         token = s.liveliness().declare_token(keys.alive_agent(namespace, 1))  # we play agent 1
         while True:
@@ -170,23 +178,32 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path,
                 break
             f = pb.SensorFrame.FromString(sample.payload.to_bytes())
             frames.append(f)
-            if len(frames) == 1:
-                continue  # ignore tick 0 once: the world must send it again
+            if f.tick == 5 and sum(g.tick == 5 for g in frames) == 1:
+                continue  # ignore tick 5 once: the world must send it again
             sp = pb.Setpoint(agent_id=1, tick=f.tick, frame=pb.SETPOINT_FRAME_LOCAL)
             sp.header.stamp_ns = f.header.stamp_ns
             pub.put(sp)
             if f.tick == 14:  # the last tick of 0.5 s at 30 Hz
                 break
+        for c, cam in enumerate(cams):  # every image came before its frame
+            while (got := cam.try_recv()) is not None:
+                shots.append((c, got.payload.to_bytes()))
+            cam.undeclare()
         token.undeclare()
         sub.undeclare()
     assert world.wait(timeout=60) == 0
-    first = frames[0]
-    again = [f for f in frames[1:] if f.tick == 0]
-    assert first.tick == 0 and len(again) == 1
-    assert list(first.neighbours_p_body) == list(again[0].neighbours_p_body) and first.q_local_body == again[0].q_local_body
-    assert again[0].header.seq > first.header.seq
-    # plain: the world waited for tick 0 before anything else; pipelined: tick 1 was out before the re-send
-    assert [f.tick for f in frames[1:]] == ([1, 0] + list(range(2, 15)) if pipeline else list(range(15)))
+    first, again = [f for f in frames if f.tick == 5]
+    assert list(first.neighbours_p_body) == list(again.neighbours_p_body) and first.q_local_body == again.q_local_body
+    assert again.header.seq > first.header.seq
+    # plain: the world waited for tick 5 before anything else; pipelined: tick 6 was out before the re-send
+    assert [f.tick for f in frames] == list(range(6)) + ([6, 5] if pipeline else [5, 6]) + list(range(7, 15))
+    if raw_images:
+        stamp = lambda data: images.parse_raw(data)[0].timestamp.ToNanoseconds()  # noqa: E731
+        for c in range(6):
+            resent = [data for k, data in shots if k == c and stamp(data) == first.header.stamp_ns]
+            later = [data for k, data in shots if k == c and stamp(data) != first.header.stamp_ns]
+            assert len(resent) == 2 and resent[0] == resent[1], f"camera {c}: tick 5's image sent again changed"
+            assert len(later) == 14 and all(images.parse_raw(d)[0].frame_id == f"mav1/camera{c}" for d in later)
 
 
 def _statuses(mcap_path: Path) -> list[pb.VehicleStatus]:

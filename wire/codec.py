@@ -103,12 +103,12 @@ class SeqPublisher:
     def put(self, msg: Message | bytes, stamp_ns: int | None = None, shm=None) -> int:
         """Serialise and put ``msg``; if it has a ``header`` its ``seq`` is set and its stamp goes into the
         attachment (else ``stamp_ns``, for Foxglove types; ``msg`` may be such a message serialized already,
-        bytes). With ``shm`` (a ``zenoh.shm.ShmProvider``) the
+        bytes, or a bytearray the caller writes again: it is copied). With ``shm`` (a ``zenoh.shm.ShmProvider``) the
         bytes go in one of its buffers (a subscriber of the same host maps it instead of receiving a copy);
         when the pool has no room left they are put as usual (counted in ``shm_misses``). Returns the
         sequence number."""
         self.seq += 1
-        if isinstance(msg, bytes):
+        if isinstance(msg, (bytes, bytearray)):
             data = msg
         else:
             if "header" in msg.DESCRIPTOR.fields_by_name:
@@ -124,7 +124,7 @@ class SeqPublisher:
                 self.publisher.put(buf, attachment=pack_seq(self.seq, stamp_ns))
                 return self.seq
             self.shm_misses += 1
-        self.publisher.put(data, attachment=pack_seq(self.seq, stamp_ns))
+        self.publisher.put(bytes(data) if isinstance(data, bytearray) else data, attachment=pack_seq(self.seq, stamp_ns))
         return self.seq
 
     def undeclare(self) -> None:

@@ -199,6 +199,7 @@ class WorldNode:
         self.pub_calib: list[list[codec.SeqPublisher]] = []
         self.sent_images: dict[int, list] = {}
         self.empty_encoded: list = []
+        self.raw_buffers: list = []  # raw images: [tick % 2][agent][camera] images.RawBuffer
         self.camera_q = None
         self.shm = None  # image mode, raw images over shared memory: the pool they are put from
         self.image_format = "jpeg"  # image mode: what the images are sent as (``[sensors] image_format``, "auto" resolved)
@@ -402,26 +403,39 @@ class WorldNode:
         raw = self.image_format == "raw"
         if not self.empty_encoded and not raw:  # an empty camera's image is one of a few: compressed once
             self.empty_encoded = [images.encode(img, self.image_format, 0, "", se.jpeg_quality) for img in sim.rig.empty]
+        into = None
+        if raw:  # drawn straight into the messages: two ticks' worth, as a late agent is sent the previous tick's again
+            cam = sim.rig.camera
+            if not self.raw_buffers:
+                self.raw_buffers = [[[images.RawBuffer(cam.width, cam.height, viz.camera_frame(i, c)) for c in range(len(sim.rig.bases))]
+                                     for i in range(self.n)] for _ in range(2)]
+            buffers = self.raw_buffers[sim.tick % 2]
+            into = lambda i: [b.pixels(stamp) for b in buffers[i]]  # noqa: E731
 
-        def encode(i: int, shots: list) -> list[bytes]:
+        def encode(i: int, shots: list) -> list[bytes | bytearray]:
             out = []
             for c, shot in enumerate(shots):
-                if isinstance(shot, int) and not raw:
+                if raw:
+                    b = buffers[i][c]
+                    if isinstance(shot, int) and b.shows != shot:
+                        b.image[:] = sim.rig.empty[shot]
+                    b.shows = shot if isinstance(shot, int) else None
+                    out.append(b.data)
+                elif isinstance(shot, int):
                     msg = type(self.empty_encoded[shot])()
                     msg.CopyFrom(self.empty_encoded[shot])
                     msg.frame_id = viz.camera_frame(i, c)
                     msg.timestamp.FromNanoseconds(stamp)
                     out.append(msg.SerializeToString())
-                else:  # serialized at once: the image may be the rig's buffer, drawn again for the next vehicle
-                    out.append(images.serialized(sim.rig.image(shot), self.image_format, stamp, viz.camera_frame(i, c),
-                                                 se.jpeg_quality))
+                else:  # encoded at once: the image is the rig's buffer, drawn again for the next vehicle
+                    out.append(images.serialized(shot, self.image_format, stamp, viz.camera_frame(i, c), se.jpeg_quality))
             for pub, m in zip(self.pub_images[i], out):
                 pub.put(m, stamp, self.shm)
             if then is not None:
                 then(i)
             return out
 
-        self.sent_images = sim.render(active, encode)
+        self.sent_images = sim.render(active, encode, into)
         return self.sent_images
 
     def _resend(self, agents: set[int], frames: dict[int, pb.SensorFrame], images: dict[int, list], stamp_ns: int) -> None:
@@ -617,14 +631,14 @@ ZENOH_REAL_TIME_QUEUE = 2  # Zenoh's own number of real-time batches a link queu
 DROP_WAIT_US = 50_000  # realtime: how long a frame may wait for room in the world's own link before it is dropped
 
 
-def session_config(conf: zenoh.Config, mode: str, mavlink: MavlinkOptions | None = None, images: bool = False) -> zenoh.Config:
+def session_config(conf: zenoh.Config, mode: str, mavlink: MavlinkOptions | None = None) -> zenoh.Config:
     """The world's Zenoh ``conf`` with what its links need where ``conf`` leaves Zenoh's defaults (a value set
-    otherwise, e.g. by a config file, stays): room for a tick's burst of express frames (``wire.zconf.REAL_TIME_QUEUE``
-    real-time batches; not in image mode, where it was not seen to pay: exp4 x0.89 and x0.99 in two runs of
-    bench/ab_rtf.py, within that hour's noise), and in realtime or MAVLink mode up to 1.5 frames of wait before a
-    full link drops one."""
+    otherwise, e.g. by a config file, stays): room for a tick's burst of express frames and images
+    (``wire.zconf.REAL_TIME_QUEUE`` real-time batches; in image mode exp4 x1.03 and x1.05 in two runs of
+    bench/ab_rtf.py, 8 pairs of 8), and in realtime or MAVLink mode up to 1.5 frames of wait before a full link
+    drops one."""
     key = "transport/link/tx/queue/size/real_time"
-    if not images and json.loads(conf.get_json(key)) == ZENOH_REAL_TIME_QUEUE:
+    if json.loads(conf.get_json(key)) == ZENOH_REAL_TIME_QUEUE:
         conf.insert_json5(key, str(zconf.REAL_TIME_QUEUE))
     key = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
     if (mode == "realtime" or mavlink is not None) and json.loads(conf.get_json(key)) == 1000:
@@ -637,7 +651,7 @@ def session_config(conf: zenoh.Config, mode: str, mavlink: MavlinkOptions | None
 
 def main(conf: zenoh.Config, scenario: Scenario, ns: str, mode: str, wait_s: float | None, await_tokens: tuple[str, ...],
          mavlink: MavlinkOptions | None = None) -> int:
-    conf = session_config(conf, mode, mavlink, scenario.sensors.mode == "images")
+    conf = session_config(conf, mode, mavlink)
     shared_memory = json.loads(conf.get_json("transport/shared_memory/enabled")) is True
     with zenoh.open(conf) as session:
         node = WorldNode(session, scenario, ns, mode, await_tokens, mavlink, shared_memory)

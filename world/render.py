@@ -238,15 +238,16 @@ def draw_object(img, uv, S, shift, white, black, n_sq, n_out, box):  # noqa: C90
         _spans(uv[k, n_out:], x0, y0, S, W, first[3 * k + 2], last[3 * k + 2])
     A = S * S
     cnt = np.zeros((3, W + 1), np.int64)  # a pixel row's sample counts (a difference array along the row)
-    events = np.empty(12 * V * S + 2, np.int64)  # the columns where they change
+    mark = np.zeros(W + 1, np.bool_)  # the columns where they change
     for y in range(H):
-        n_ev = 0
+        touched = False
         for p in range(3 * V):
             kind = p % 3
             for j in range(y * S, y * S + S):
                 i0, i1 = first[p, j], last[p, j]
                 if i0 > i1:
                     continue
+                touched = True
                 p0, p1 = i0 >> shift, i1 >> shift
                 if p0 == p1:
                     cnt[kind, p0] += i1 - i0 + 1
@@ -257,43 +258,29 @@ def draw_object(img, uv, S, shift, white, black, n_sq, n_out, box):  # noqa: C90
                     cnt[kind, p0 + 1] += S - a
                     cnt[kind, p1] += b - S
                     cnt[kind, p1 + 1] -= b
-                events[n_ev], events[n_ev + 1], events[n_ev + 2], events[n_ev + 3] = p0, p0 + 1, p1, p1 + 1
-                n_ev += 4
-        if n_ev == 0:
+                mark[p0] = mark[p0 + 1] = mark[p1] = mark[p1 + 1] = True
+        if not touched:
             continue
-        ev = events[:n_ev]  # sorted (insertion: a few dozen, mostly in order)
-        for q in range(1, n_ev):
-            key = ev[q]
-            r = q - 1
-            while r >= 0 and ev[r] > key:
-                ev[r + 1] = ev[r]
-                r -= 1
-            ev[r + 1] = key
         row = img[y0 + y, x0:x1]
         n_sq_ = n_ring = n_disc = 0
-        for e in range(n_ev):  # runs of columns between changes: nothing of the object, all of it, or a mix
-            x = ev[e]
-            if e > 0 and x == ev[e - 1]:
+        x = -1
+        for c in range(W + 1):  # runs of columns between changes: nothing of the object, all of it, or a mix
+            if not mark[c]:
                 continue
-            n_sq_ += cnt[0, x]
-            n_ring += cnt[1, x]
-            n_disc += cnt[2, x]
-            cnt[0, x] = cnt[1, x] = cnt[2, x] = 0
-            end = W
-            for f in range(e + 1, n_ev):
-                if ev[f] != x:
-                    end = ev[f]
-                    break
-            end = min(end, W)
-            if n_sq_ == 0 or x >= W:
-                continue
-            sq = min(n_sq_, A)  # two faces' squares meet on an edge
-            t = (sq - n_ring + n_disc) * white + (n_ring - n_disc) * black
-            if sq == A:
-                row[x:end] = (t + (A >> 1)) >> (2 * shift)
-            else:
-                for c in range(x, end):
-                    row[c] = ((A - sq) * row[c] + t + (A >> 1)) >> (2 * shift)
+            mark[c] = False
+            if x >= 0 and n_sq_ > 0:
+                sq = min(n_sq_, A)  # two faces' squares meet on an edge
+                t = (sq - n_ring + n_disc) * white + (n_ring - n_disc) * black
+                if sq == A:
+                    row[x:c] = (t + (A >> 1)) >> (2 * shift)
+                else:
+                    for k in range(x, c):
+                        row[k] = ((A - sq) * row[k] + t + (A >> 1)) >> (2 * shift)
+            n_sq_ += cnt[0, c]
+            n_ring += cnt[1, c]
+            n_disc += cnt[2, c]
+            cnt[0, c] = cnt[1, c] = cnt[2, c] = 0
+            x = c
     return True
 
 
@@ -465,16 +452,17 @@ class RigRenderer:
         # (an empty camera then costs no drawing, and its encoding can be cached by whoever sends it)
         # one MAV drawn now: the compiled projection and drawing are compiled (or loaded from the cache) before the run
         self.renderer.render(np.eye(3), np.zeros(3), [body_panels(np.array([0.0, 0.0, 2.0]), np.eye(3), 0.3, 0.2, 0.4)])
-        self.buffers: list[np.ndarray] = []  # images(reuse=True) draws in these
+        self._buffers: list[np.ndarray] = []  # own_buffers(): the rig's images to draw in
         bank_rng = np.random.default_rng([seed, 78])
         self.empty = [self.renderer.render(np.eye(3), np.zeros(3), [], None, bank_rng) for _ in range(EMPTY_BANK)]
 
     def images(self, i: int, x: np.ndarray, R: np.ndarray, near: np.ndarray, spheres: tuple[np.ndarray, np.ndarray],
-               rng: np.random.Generator, reuse: bool = False) -> list[np.ndarray | int]:
+               rng: np.random.Generator, out: list[np.ndarray] | None = None) -> list[np.ndarray | int]:
         """MAV ``i``'s camera images; ``x`` (N, 3), ``R`` (N, 3, 3) every MAV's pose, ``near`` the indices of
         the MAVs within ``draw_range`` of it (i excluded), ``spheres`` the obstacles (centres, radii). A camera
-        with nothing in view gets an index into ``self.empty`` instead of an image. With ``reuse`` the images are
-        drawn in the rig's own buffers, one a camera: valid until the next call."""
+        with nothing in view gets an index into ``self.empty`` instead of an image (and its buffer is left as it
+        was). ``out``: an (H, W) uint8 image a camera to draw in (e.g. ``own_buffers()``, or the messages'
+        buffers) instead of new ones."""
         p = self.params
         near = np.asarray(near, np.int64).reshape(-1)
         Rc = self.bases @ R[i].T  # (C, 3, 3) world -> each camera
@@ -488,20 +476,24 @@ class RigRenderer:
             lim = self.tan_half * cc[:, :, 2] + spheres[1] * 1.5
             sph_seen = (cc[:, :, 2] > -spheres[1]) & (np.abs(cc[:, :, 0]) <= lim) & (np.abs(cc[:, :, 1]) <= lim)
         scene = bodies_scene(x[near], R[near], p.body_side, p.pattern_diameter, p.inner_ratio) if seen.any() else None
-        out = []
+        shots: list[np.ndarray | int] = []
         for k in range(Rc.shape[0]):
             sel = np.flatnonzero(seen[k])
             sph = None
             if sph_seen is not None and sph_seen[k].any():
                 sph = (spheres[0][sph_seen[k]], spheres[1][sph_seen[k]])
             if not sel.size and sph is None:
-                out.append(int(rng.integers(0, EMPTY_BANK)))
+                shots.append(int(rng.integers(0, EMPTY_BANK)))
                 continue
-            if reuse and not self.buffers:
-                self.buffers = [np.empty((self.camera.height, self.camera.width), np.uint8) for _ in self.bases]
-            out.append(self.renderer.render(Rc[k], x[i], scene if scene is not None else [], sph, rng,
-                                            out=self.buffers[len(out)] if reuse else None, select=sel if scene is not None else None))
-        return out
+            shots.append(self.renderer.render(Rc[k], x[i], scene if scene is not None else [], sph, rng,
+                                              out=None if out is None else out[k], select=sel if scene is not None else None))
+        return shots
+
+    def own_buffers(self) -> list[np.ndarray]:
+        """An image a camera, the rig's own, to draw in again and again (``images(out=...)``)."""
+        if not self._buffers:
+            self._buffers = [np.empty((self.camera.height, self.camera.width), np.uint8) for _ in self.bases]
+        return self._buffers
 
     def image(self, shot: np.ndarray | int) -> np.ndarray:
         """What ``images`` gave for a camera, as an image."""

@@ -121,11 +121,12 @@ class WorldSim:
             out.append(AgentSensors(i, self.tick, self.stamp_ns, q[i], vs.W[i], v_local[i], det[i], obst[i][0], obst[i][1], tb))
         return out
 
-    def render(self, active: np.ndarray | None = None, then=None) -> dict[int, object]:
+    def render(self, active: np.ndarray | None = None, then=None, into=None) -> dict[int, object]:
         """Image mode: every camera image (mono8) of each vehicle (``active`` marks whose), this tick; with
         ``then`` what ``then(i, shots)`` returns instead (the encoded messages), a shot being an image or, for a
-        camera with nothing in view, the index of the rig's background image it shows (``rig.empty``; with ``then``
-        the images are the rig's buffers, drawn again for the next vehicle: ``then`` uses them before it returns). The noise of vehicle i's
+        camera with nothing in view, the index of the rig's background image it shows (``rig.empty``). With
+        ``then`` the images are drawn in ``into(i)`` (vehicle i's images to draw in, one a camera), by default
+        the rig's own buffers, drawn again for the next vehicle: ``then`` uses them before it returns. The noise of vehicle i's
         images comes from its own generator seeded by (seed, tick, i): who else is rendered changes nothing.
         (Rendering vehicles in threads was measured 2x slower: the per-object numpy work holds the GIL.)"""
         vs, rig = self.vs, self.rig
@@ -137,7 +138,8 @@ class WorldSim:
                 continue
             near = [j for j in tree.query_ball_point(vs.x[i], rig.draw_range) if j != i]
             rng = np.random.default_rng([self.scenario.run.seed, 3, self.tick, i])
-            shots = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, rng, reuse=then is not None)  # then: used at once
+            buffers = None if then is None else (into(i) if into is not None else rig.own_buffers())
+            shots = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, rng, out=buffers)
             out[i] = [rig.image(s) for s in shots] if then is None else then(i, shots)
         return out
 
