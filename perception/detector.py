@@ -171,7 +171,7 @@ class PatternDetector:
             found.extend(new)
         found = found[: p.max_patterns]
         if found:
-            self.threshold = float(np.mean([d.threshold for d in found]))
+            self.threshold = _mean([d.threshold for d in found])
         self.tracks = [_Track(d.box, d.threshold) for d in found]
         return found
 
@@ -503,6 +503,17 @@ def _inner_shift(cam: CameraModel, c: np.ndarray, n: np.ndarray, radius: float, 
 def _round(m: tuple[float, ...], tol: float) -> bool:
     el = _ellipse(*m)
     return el is not None and abs(el[5] - 1.0) <= tol
+
+
+def _mean(values: list[float]) -> float:
+    """``float(np.mean(values))``, the same number: numpy adds fewer than 8 values one after another (pairwise
+    beyond), so those are added here in order, without making an array of them (a few microseconds a frame)."""
+    if len(values) >= 8:
+        return float(np.mean(values))
+    total = 0.0
+    for v in values:
+        total += v
+    return total / len(values)
 
 
 def _duplicate(d: Detection, found: list[Detection]) -> bool:

@@ -90,11 +90,21 @@ def contour_stats(pts):
 @njit(cache=True)
 def grey_histogram(gray, step):
     """The 256 grey levels' counts over every ``step``-th pixel of every ``step``-th row of ``gray`` (uint8)."""
-    hist = np.zeros(256, np.int64)
+    hist = np.zeros((4, 256), np.int64)  # four interleaved counts: a run of equal levels is no chain of waits
+    w = gray.shape[1]
     for y in range(0, gray.shape[0], step):
-        for x in range(0, gray.shape[1], step):
-            hist[gray[y, x]] += 1
-    return hist
+        row = gray[y]
+        x = 0
+        while x + 3 * step < w:
+            hist[0, row[x]] += 1
+            hist[1, row[x + step]] += 1
+            hist[2, row[x + 2 * step]] += 1
+            hist[3, row[x + 3 * step]] += 1
+            x += 4 * step
+        while x < w:
+            hist[0, row[x]] += 1
+            x += step
+    return hist[0] + hist[1] + hist[2] + hist[3]
 
 
 @njit(cache=True)

@@ -392,3 +392,13 @@ def test_patterns_to_mavs_overrules_a_wrong_normal_merges_a_face_seen_twice_and_
     for want in (c1, c2, mid):
         assert np.linalg.norm(got - want, axis=1).min() < 0.005
     assert mav_centres(np.zeros((0, 2, 3)), np.zeros((0, 3)), np.zeros(0), side, 0.15, 0.3).shape == (0, 3)
+
+
+def test_the_detectors_mean_threshold_is_numpys_to_the_last_bit():
+    from mavswarm.perception.detector import _mean
+
+    rng = np.random.default_rng(11)
+    for n in range(1, 20):
+        for _ in range(200):
+            values = (rng.uniform(20, 240, n) + rng.normal(0, 1e-9, n)).tolist()
+            assert _mean(values) == float(np.mean(values))
