@@ -33,6 +33,7 @@ when a tracked pattern is lost, or when there is none.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import cv2
@@ -203,17 +204,13 @@ class PatternDetector:
         # at the middle of the thresholds it was segmented at (a pattern segments as a ring between its black
         # and its white, so near its midpoint), then at the one nearest the midpoint that measurement gives
         h, w = gray.shape
-        groups: list[list[tuple[float, tuple]]] = []  # one per place: (threshold, candidate, (u, v))
-        for thr in STILL_THRESHOLDS:
-            for cand in self._candidates(gray, float(thr), (0, 0, w, h)):
-                gx, gy, bw, bh = cand[3]
-                u, v, r = gx + 0.5 * bw, gy + 0.5 * bh, 0.5 * max(bw, bh)
-                g = next((g for g in groups if abs(g[0][2][0] - u) < max(2.0, 0.3 * r)
-                          and abs(g[0][2][1] - v) < max(2.0, 0.3 * r)), None)
-                if g is None:
-                    groups.append([(float(thr), cand, (u, v))])
-                else:
-                    g.append((float(thr), cand, (u, v)))
+        places = _Places()
+        # the thresholds' segmentations side by side (OpenCV lets go of the GIL), taken in the ladder's order
+        for thr, cands in zip(STILL_THRESHOLDS, _pool().map(lambda t: self._candidates(gray, float(t), (0, 0, w, h)),
+                                                            STILL_THRESHOLDS)):
+            for cand in cands:
+                places.add(float(thr), cand)
+        groups = places.groups
         found: list[Detection] = []
         for g in groups:
             det = self._measure_once(gray, g)
@@ -503,6 +500,51 @@ def _inner_shift(cam: CameraModel, c: np.ndarray, n: np.ndarray, radius: float, 
 def _round(m: tuple[float, ...], tol: float) -> bool:
     el = _ellipse(*m)
     return el is not None and abs(el[5] - 1.0) <= tol
+
+
+PLACE_CELL = 16.0  # [px] the grid ``_Places`` files its groups in
+
+
+class _Places:
+    """``detect_still``'s candidates grouped by place: one joins the first group (in the order they were made)
+    whose first member lies nearer than max(2, 0.3 r) px to it along both axes (r: half the candidate's larger
+    side), else it starts a group. A grid of ``PLACE_CELL`` cells finds the groups near it (a photograph's
+    ladder gives hundreds of candidates: a walk through every group for each took a sixth of its time)."""
+
+    def __init__(self):
+        self.groups: list[list[tuple[float, tuple, tuple[float, float]]]] = []  # (threshold, candidate, (u, v))
+        self.cells: dict[tuple[int, int], list[int]] = {}
+
+    def add(self, thr: float, cand: tuple) -> None:
+        gx, gy, bw, bh = cand[3]
+        u, v, r = gx + 0.5 * bw, gy + 0.5 * bh, 0.5 * max(bw, bh)
+        tol = max(2.0, 0.3 * r)
+        best = None
+        for cx in range(math.floor((u - tol) / PLACE_CELL), math.floor((u + tol) / PLACE_CELL) + 1):
+            for cy in range(math.floor((v - tol) / PLACE_CELL), math.floor((v + tol) / PLACE_CELL) + 1):
+                for k in self.cells.get((cx, cy), ()):
+                    gu, gv = self.groups[k][0][2]
+                    if abs(gu - u) < tol and abs(gv - v) < tol and (best is None or k < best):
+                        best = k
+        if best is None:
+            self.cells.setdefault((math.floor(u / PLACE_CELL), math.floor(v / PLACE_CELL)), []).append(len(self.groups))
+            self.groups.append([(thr, cand, (u, v))])
+        else:
+            self.groups[best].append((thr, cand, (u, v)))
+
+
+_POOL = None
+
+
+def _pool():
+    """Threads for a still's segmentations: two (what OpenCV gains from its GIL-free calls; more cores
+    share them with the rest of the ladder's Python)."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1), thread_name_prefix="still")
+    return _POOL
 
 
 def _mean(values: list[float]) -> float:
