@@ -145,8 +145,8 @@ def test_realtime_mode_and_killed_agent_via_launcher(tmp_path, namespace):
     assert leftover(namespace) == []
 
 
-@pytest.mark.parametrize(("pipeline", "raw_images"), [(True, False), (False, False), (True, True)],
-                         ids=["pipelined", "plain", "pipelined-raw-images"])
+@pytest.mark.parametrize(("pipeline", "raw_images"), [(True, False), (False, False), (True, True), (False, True)],
+                         ids=["pipelined", "plain", "pipelined-raw-images", "plain-raw-images"])
 def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path, pipeline, raw_images):
     """A frame an agent does not answer (tick 5's) is sent again after 1 s with the same content; answering it
     goes on. Pipelined, the world has published the next frame meanwhile (answered early, kept for its tick).

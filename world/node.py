@@ -199,7 +199,7 @@ class WorldNode:
         self.pub_calib: list[list[codec.SeqPublisher]] = []
         self.sent_images: dict[int, list] = {}
         self.empty_encoded: list = []
-        self.raw_buffers: list = []  # raw images: [tick % 2][agent][camera] images.RawBuffer
+        self.raw_buffers: list = []  # raw images: [tick % 1 or 2 (pipelined)][agent][camera] images.RawBuffer
         self.camera_q = None
         self.shm = None  # image mode, raw images over shared memory: the pool they are put from
         self.image_format = "jpeg"  # image mode: what the images are sent as (``[sensors] image_format``, "auto" resolved)
@@ -404,12 +404,12 @@ class WorldNode:
         if not self.empty_encoded and not raw:  # an empty camera's image is one of a few: compressed once
             self.empty_encoded = [images.encode(img, self.image_format, 0, "", se.jpeg_quality) for img in sim.rig.empty]
         into = None
-        if raw:  # drawn straight into the messages: two ticks' worth, as a late agent is sent the previous tick's again
+        if raw:  # drawn straight into the messages; pipelined, two ticks' worth (a late agent is sent the previous tick's again)
             cam = sim.rig.camera
             if not self.raw_buffers:
                 self.raw_buffers = [[[images.RawBuffer(cam.width, cam.height, viz.camera_frame(i, c)) for c in range(len(sim.rig.bases))]
-                                     for i in range(self.n)] for _ in range(2)]
-            buffers = self.raw_buffers[sim.tick % 2]
+                                     for i in range(self.n)] for _ in range(2 if self.sc.run.pipeline else 1)]
+            buffers = self.raw_buffers[sim.tick % len(self.raw_buffers)]
             into = lambda i: [b.pixels(stamp) for b in buffers[i]]  # noqa: E731
 
         def encode(i: int, shots: list) -> list[bytes | bytearray]:
