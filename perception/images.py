@@ -82,9 +82,10 @@ def _raw_tail(frame_id: str) -> bytes:
 
 class RawBuffer:
     """One camera's serialized mono8 ``foxglove.RawImage`` in a buffer of its own, used again frame after frame:
-    the image is drawn straight into it (``pixels``), so that sending it costs no serializing and no fresh
-    memory (a new 400 kB bytes object a camera and frame is fresh pages from the kernel: ~150 us to fault in,
-    more than copying it). ``data`` is the message, the bytes of ``serialized(image, "raw", stamp, frame_id)``."""
+    the image is drawn straight into it (``pixels``), so that sending it costs no serializing: no new 400 kB
+    bytes object a camera and frame to copy the image into (in flight ~5 % of the world's CPU in exp4; where
+    such objects are fresh pages from the kernel, ~150 us more each to fault them in). ``data`` is the message,
+    the bytes of ``serialized(image, "raw", stamp, frame_id)``."""
 
     def __init__(self, width: int, height: int, frame_id: str):
         self.width, self.height = width, height
