@@ -213,7 +213,7 @@ def _spans(pts, ox, oy, S, W, first, last):
 
 
 @njit(cache=True)
-def draw_object(img, uv, S, shift, white, black, n_sq, n_out, box):  # noqa: C901 - one pass: spans, counts, levels
+def draw_object(img, uv, S, shift, white, black, n_sq, n_out, box):
     """One object's panels (``uv`` (V, M, 2): each panel's square, ring and disc outlines [px]) drawn into ``img``
     (uint8) as S x S sample points a pixel (S = 2^``shift``): a point inside a disc is white, else inside a ring
     black, else inside a square white, else what the pixel was; each pixel the mean of its points (rounded).
@@ -238,7 +238,8 @@ def draw_object(img, uv, S, shift, white, black, n_sq, n_out, box):  # noqa: C90
         _spans(uv[k, n_out:], x0, y0, S, W, first[3 * k + 2], last[3 * k + 2])
     A = S * S
     cnt = np.zeros((3, W + 1), np.int64)  # a pixel row's sample counts (a difference array along the row)
-    mark = np.zeros(W + 1, np.bool_)  # the columns where they change
+    words = (W + 64) >> 6
+    bits = np.zeros(words, np.uint64)  # the columns where they change, a bit each
     for y in range(H):
         touched = False
         for p in range(3 * V):
@@ -258,30 +259,48 @@ def draw_object(img, uv, S, shift, white, black, n_sq, n_out, box):  # noqa: C90
                     cnt[kind, p0 + 1] += S - a
                     cnt[kind, p1] += b - S
                     cnt[kind, p1 + 1] -= b
-                mark[p0] = mark[p0 + 1] = mark[p1] = mark[p1 + 1] = True
+                for c in (p0, p0 + 1, p1, p1 + 1):
+                    bits[c >> 6] |= _ONE << np.uint64(c & 63)
         if not touched:
             continue
         row = img[y0 + y, x0:x1]
         n_sq_ = n_ring = n_disc = 0
         x = -1
-        for c in range(W + 1):  # runs of columns between changes: nothing of the object, all of it, or a mix
-            if not mark[c]:
-                continue
-            mark[c] = False
-            if x >= 0 and n_sq_ > 0:
-                sq = min(n_sq_, A)  # two faces' squares meet on an edge
-                t = (sq - n_ring + n_disc) * white + (n_ring - n_disc) * black
-                if sq == A:
-                    row[x:c] = (t + (A >> 1)) >> (2 * shift)
-                else:
-                    for k in range(x, c):
-                        row[k] = ((A - sq) * row[k] + t + (A >> 1)) >> (2 * shift)
-            n_sq_ += cnt[0, c]
-            n_ring += cnt[1, c]
-            n_disc += cnt[2, c]
-            cnt[0, c] = cnt[1, c] = cnt[2, c] = 0
-            x = c
+        for wi in range(words):  # runs of columns between changes, in order: nothing of the object, all of it, or a mix
+            word = bits[wi]
+            bits[wi] = 0
+            while word:
+                low = word & (~word + _ONE)  # the lowest column left
+                word ^= low
+                c = (wi << 6) + _BIT_INDEX[(low * _DE_BRUIJN) >> np.uint64(58)]
+                x = _run(row, x, c, n_sq_, n_ring, n_disc, A, shift, white, black)
+                n_sq_ += cnt[0, c]
+                n_ring += cnt[1, c]
+                n_disc += cnt[2, c]
+                cnt[0, c] = cnt[1, c] = cnt[2, c] = 0
     return True
+
+
+@njit(cache=True, inline="always")
+def _run(row, x, c, n_sq_, n_ring, n_disc, A, shift, white, black):
+    """``draw_object``'s pixels x..c-1 of a row, where its counts are as given (none: left as they were); returns
+    c, where the next run begins."""
+    if x >= 0 and n_sq_ > 0:
+        sq = min(n_sq_, A)  # two faces' squares meet on an edge
+        t = (sq - n_ring + n_disc) * white + (n_ring - n_disc) * black
+        if sq == A:
+            row[x:c] = (t + (A >> 1)) >> (2 * shift)
+        else:
+            for k in range(x, c):
+                row[k] = ((A - sq) * row[k] + t + (A >> 1)) >> (2 * shift)
+    return c
+
+
+_ONE = np.uint64(1)
+_DE_BRUIJN = np.uint64(0x03F79D71B4CB0A89)  # its 64 rotations' top 6 bits are 0..63, each once
+_BIT_INDEX = np.zeros(64, np.int64)  # the bit (1 << i) * _DE_BRUIJN's top 6 bits name
+for _i in range(64):
+    _BIT_INDEX[((1 << _i) * 0x03F79D71B4CB0A89 % (1 << 64)) >> 58] = _i
 
 
 def _shrink(pts: np.ndarray, d: float) -> np.ndarray:
