@@ -303,6 +303,26 @@ for _i in range(64):
     _BIT_INDEX[((1 << _i) * 0x03F79D71B4CB0A89 % (1 << 64)) >> 58] = _i
 
 
+@njit(cache=True)
+def draw_objects(img, uv, info, order, white, black, n_sq, n_out, box):
+    """``draw_object`` for the objects ``order`` (rows of ``scene_outlines``' ``info``: first row in ``uv``, rows,
+    S), one after another; ``box`` receives the union of the boxes they were drawn in. Returns whether any was."""
+    one = np.empty(4, np.int64)
+    drawn = False
+    for q in range(order.size):
+        k = order[q]
+        r0, nr, S = int(info[k, 0]), int(info[k, 1]), int(info[k, 2])
+        if not draw_object(img, uv[r0:r0 + nr], S, 0 if S == 1 else (1 if S == 2 else 2), white, black, n_sq, n_out, one):
+            continue
+        if drawn:
+            box[0], box[1] = min(box[0], one[0]), min(box[1], one[1])
+            box[2], box[3] = max(box[2], one[2]), max(box[3], one[3])
+        else:
+            box[:] = one
+        drawn = True
+    return drawn
+
+
 def _shrink(pts: np.ndarray, d: float) -> np.ndarray:
     """Move a convex polygon's vertices ``d`` px inwards: cv2.fillPoly fills every pixel whose centre is on
     or within half a pixel of the outline, i.e. the polygon grown by half a pixel."""
@@ -372,15 +392,25 @@ class CameraRenderer:
         uv, info = self._uv, self._info
         n = scene_outlines(scene.centre, scene.e1, scene.e2, scene.normal, scene.first, scene.base, select, R_cam_world, x_cam,
                            cam.K, self._dist, cam.distorted, uv, info) if select.size else 0
-        items = [(d, 0, (uv[int(r0):int(r0) + int(nr)], int(S))) for r0, nr, S, d in info[:n].tolist()]  # (distance, kind, payload)
+        items = [(d, 0, k) for k, d in enumerate(info[:n, 3].tolist())]  # (distance, kind, payload)
         if spheres is not None:
             for c, r in zip(*spheres):
                 cc = R_cam_world @ (c - x_cam)
                 items.append((float(np.linalg.norm(cc)) - float(r), 1, (cc, float(r))))
         items.sort(key=lambda it: -round(it[0], 9))  # drawn farthest first; equally far (a lattice) in the order given, then spheres
         drawn = None
-        for _, kind, payload in items:
-            box = self._sphere(img, *payload) if kind else self._object(img, *payload)
+        k = 0
+        while k < len(items):
+            if items[k][1]:
+                box = self._sphere(img, *items[k][2])
+                k += 1
+            else:  # the objects up to the next sphere, in one compiled call
+                j = k
+                while j < len(items) and not items[j][1]:
+                    j += 1
+                order = np.array([it[2] for it in items[k:j]], np.int64)
+                box = self._objects(img, uv, info, order)
+                k = j
             if box is not None:
                 drawn = box if drawn is None else (min(drawn[0], box[0]), min(drawn[1], box[1]),
                                                    max(drawn[2], box[2]), max(drawn[3], box[3]))
@@ -398,11 +428,11 @@ class CameraRenderer:
 
     # ---- objects -------------------------------------------------------------------------------------
 
-    def _object(self, img: np.ndarray, uv: np.ndarray, S: int):
-        """One object from its outlines (``scene_outlines``), drawn by ``draw_object`` with S x S sample points a
-        pixel; the box it was drawn in, or None."""
+    def _objects(self, img: np.ndarray, uv: np.ndarray, info: np.ndarray, order: np.ndarray):
+        """Objects from their outlines (``scene_outlines``' ``uv`` and ``info``), the rows ``order`` of ``info`` one
+        after another (``draw_objects``); the box they were drawn in, or None."""
         box = self._box
-        if not draw_object(img, uv, S, S.bit_length() - 1, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], box):
+        if not draw_objects(img, uv, info, order, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], box):
             return None
         return (int(box[0]), int(box[1]), int(box[2]), int(box[3]))
 
