@@ -297,8 +297,8 @@ def _run(row, x, c, n_sq_, n_ring, n_disc, A, shift, white, black):
 
 
 _ONE = np.uint64(1)
-_DE_BRUIJN = np.uint64(0x03F79D71B4CB0A89)  # its 64 rotations' top 6 bits are 0..63, each once
-_BIT_INDEX = np.zeros(64, np.int64)  # the bit (1 << i) * _DE_BRUIJN's top 6 bits name
+_DE_BRUIJN = np.uint64(0x03F79D71B4CB0A89)  # (1 << i) times it has top 6 bits of their own for each i < 64
+_BIT_INDEX = np.zeros(64, np.int64)  # those top 6 bits -> i
 for _i in range(64):
     _BIT_INDEX[((1 << _i) * 0x03F79D71B4CB0A89 % (1 << 64)) >> 58] = _i
 
