@@ -171,10 +171,7 @@ def flight_rows(fmt: str, ticks: int = 60) -> dict[str, float]:
 
     def encode(i: int, shots: list) -> list[bytes | bytearray]:  # as the world: raw drawn in the messages, else encoded at once
         if fmt == "raw":
-            for b, s in zip(raw[i], shots):
-                if isinstance(s, int):
-                    b.image[:] = sim.rig.empty[s]
-            return [b.data for b in raw[i]]
+            return [b.message(s, sim.rig.empty) for b, s in zip(raw[i], shots)]
         return [empty[s] if isinstance(s, int) else images.serialized(s, fmt, 0, "f", se.jpeg_quality) for s in shots]
 
     for _ in range(ticks):

@@ -92,7 +92,7 @@ class RawBuffer:
         self.tail = _raw_tail(frame_id)
         self.data = bytearray()
         self.image: np.ndarray | None = None
-        self.shows: int | None = None  # what the caller last put in the pixels (e.g. which background image)
+        self._shows: int | None = None  # the background image the pixels hold (None: a drawn one, or nothing yet)
 
     def pixels(self, stamp_ns: int) -> np.ndarray:
         """The image (H, W) of the message stamped ``stamp_ns``, a view into ``data`` to draw in; what the
@@ -103,9 +103,20 @@ class RawBuffer:
             self.data = bytearray(len(head) + self.width * self.height + len(self.tail))
             self.data[len(self.data) - len(self.tail):] = self.tail
             self.image = np.frombuffer(self.data, np.uint8, self.width * self.height, len(head)).reshape(self.height, self.width)
-            self.shows = None
+            self._shows = None
         self.data[:len(head)] = head
         return self.image
+
+    def message(self, shot: np.ndarray | int, backgrounds: list[np.ndarray]) -> bytearray:
+        """The message of what the renderer gave this camera after ``pixels``: an image drawn in the pixels, or the
+        index of one of ``backgrounds`` (a camera that sees nothing), copied in unless the pixels hold it already."""
+        if isinstance(shot, int):
+            if self._shows != shot:
+                self.image[:] = backgrounds[shot]
+            self._shows = shot
+        else:
+            self._shows = None
+        return self.data
 
 
 _DATA_KEY = (6 << 3) | 2  # RawImage.data: field 6, length-delimited

@@ -47,10 +47,7 @@ def test_images_drawn_into_their_messages_are_the_images_rendered():
     bufs = [[images.RawBuffer(cam.width, cam.height, f"mav{i}/camera{c}") for c in range(6)] for i in range(4)]
 
     def then(i, shots):
-        for buf, s in zip(bufs[i], shots):
-            if isinstance(s, int):
-                buf.image[:] = a.rig.empty[s]
-        return [bytes(buf.data) for buf in bufs[i]]
+        return [bytes(buf.message(s, a.rig.empty)) for buf, s in zip(bufs[i], shots)]
 
     for tick in range(12):
         sent = a.render(None, then, lambda i: [buf.pixels(a.stamp_ns) for buf in bufs[i]])

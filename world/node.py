@@ -416,11 +416,7 @@ class WorldNode:
             out = []
             for c, shot in enumerate(shots):
                 if raw:
-                    b = buffers[i][c]
-                    if isinstance(shot, int) and b.shows != shot:
-                        b.image[:] = sim.rig.empty[shot]
-                    b.shows = shot if isinstance(shot, int) else None
-                    out.append(b.data)
+                    out.append(buffers[i][c].message(shot, sim.rig.empty))
                 elif isinstance(shot, int):
                     msg = type(self.empty_encoded[shot])()
                     msg.CopyFrom(self.empty_encoded[shot])
