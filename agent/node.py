@@ -23,7 +23,7 @@ import zenoh
 from mavswarm.agent import kernel
 from mavswarm.agent.core import AgentOutput, SensorInput, SwarmAgent
 from mavswarm.scenario import Scenario
-from mavswarm.wire import codec, keys, pb
+from mavswarm.wire import codec, keys, pb, tracks
 from mavswarm.wire.channel import Pump, drain, fifo, ring
 
 log = logging.getLogger("mavswarm.agent")
@@ -276,12 +276,7 @@ class AgentNode:
         st.header.stamp_ns = stamp_ns
         st.header.frame_id = f"mav{self.id}/local"
         tv = out.tracks
-        add = st.tracks.add
-        for i, h, (px, py, pz), (vx, vy, vz) in zip(tv.ids.tolist(), tv.hits.tolist(), tv.rel.tolist(), tv.vrel.tolist()):
-            tr = add(id=i, hits=h)  # (Python numbers: a track's eight fields without a numpy scalar each)
-            p, v = tr.p_rel_local, tr.v_rel_local
-            p.x, p.y, p.z = px, py, pz
-            v.x, v.y, v.z = vx, vy, vz
+        tracks.put(st, tv.ids, tv.hits, tv.rel, tv.vrel)
         f = out.forces
         _vec(st.f_ind, f.f_ind)
         _vec(st.f_goal, f.f_goal)
@@ -295,7 +290,7 @@ class AgentNode:
         if self.rig is not None:
             st.rx_bad_images = self.counters.bad_images
             st.missing_images = self.counters.missing_images
-            st.patterns_p_body.extend(self.patterns.ravel().tolist())
+            codec.extend_arrays(st, patterns_p_body=self.patterns)
         return st
 
     def spin(self) -> None:

@@ -16,6 +16,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
 
 from mavswarm.camera import CameraModel
+from mavswarm.wire import codec
 from mavswarm.wire.codec import Malformed
 
 FORMATS = ("jpeg", "png", "raw")
@@ -66,14 +67,7 @@ def _raw_head(width: int, height: int, stamp_ns: int) -> bytes:
     data's tag and length (field 6); frame_id (7) follows the pixels (``_raw_tail``)."""
     head = RawImage(width=width, height=height, encoding="mono8", step=width)
     head.timestamp.FromNanoseconds(int(stamp_ns))
-    n = width * height
-    length = bytearray()
-    while True:
-        byte, n = n & 0x7F, n >> 7
-        length.append(byte | (0x80 if n else 0))
-        if not n:
-            break
-    return head.SerializeToString() + b"\x32" + bytes(length)
+    return head.SerializeToString() + b"\x32" + codec.varint(width * height)
 
 
 def _raw_tail(frame_id: str) -> bytes:

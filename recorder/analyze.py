@@ -21,11 +21,11 @@ class AnalyzeError(Exception):
     """A file that is not a complete mavswarm recording."""
 
 
-def observe(paths: list[Path], on_status: Callable[[object], None] | None = None,
+def observe(paths: list[Path], on_status: Callable[[object, tuple], None] | None = None,
             ) -> tuple[RunObserver, float | None, dict | None]:
     """The run's observer fed with every recorded message, the recorded wall time of the run, and where and
     why the recording was cut short (None for a whole one). ``on_status`` is given every agent status the
-    observer decoded."""
+    observer decoded, with its tracks (``wire.tracks.of``)."""
     try:
         rec = Recording.open(paths)
         name = ", ".join(map(str, paths))

@@ -70,11 +70,10 @@ def read(path: str | Path) -> Flight:
     paths = recording_paths(Path(path))
     rows: list[tuple] = []
 
-    def keep(st) -> None:
+    def keep(st, tracks) -> None:
         t = st.header.stamp_ns * 1e-9
-        for tr in st.tracks:
-            p, v = tr.p_rel_local, tr.v_rel_local
-            rows.append((t, st.agent_id, tr.id, tr.hits, (p.x, p.y, p.z), (v.x, v.y, v.z)))
+        for i, h, p, v in zip(*(a.tolist() for a in tracks)):
+            rows.append((t, st.agent_id, i, h, p, v))
 
     obs, wall, cut = observe(paths, on_status=keep)
     metrics = obs.report(wall)

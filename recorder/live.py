@@ -30,7 +30,7 @@ import zenoh
 from mavswarm.console import say
 from mavswarm.recorder.mcap_writer import LIVELINESS_SCHEMA, message_encoding, schema_data
 from mavswarm.scenario import Scenario
-from mavswarm.wire import codec, keys, pb, viz
+from mavswarm.wire import codec, keys, pb, tracks, viz
 from mavswarm.wire.channel import drain, observing, ring
 
 BACKLOG = 1024  # messages buffered per client before its oldest are dropped
@@ -90,8 +90,12 @@ class LiveView:
         ch = self.channel(f"{self.ns}/live/agent/{i}/tracks", SCENE)
         if not ch.has_sinks():  # nobody subscribed: drawing them was 45 % of the view's CPU (sim1, 27 agents)
             return
-        msg = viz.tracks(st.header.stamp_ns, i, [(t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z) for t in st.tracks],
-                         TRACK_DIAMETER)
+        try:
+            rel = tracks.of(st)[2]
+        except codec.Malformed:
+            self.malformed += 1
+            return
+        msg = viz.tracks(st.header.stamp_ns, i, rel.tolist(), TRACK_DIAMETER)
         ch.log(msg.SerializeToString(), log_time=t_ns)
 
     def token(self, key: str, alive: bool, t_ns: int) -> None:

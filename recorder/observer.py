@@ -11,7 +11,7 @@ from mavswarm import __version__
 from mavswarm.recorder.mcap_writer import message_class
 from mavswarm.recorder.metrics import MetricsAccumulator
 from mavswarm.scenario import Scenario
-from mavswarm.wire import codec, pb
+from mavswarm.wire import codec, pb, tracks
 from mavswarm.wire.viz import truth_attitudes, truth_positions
 
 
@@ -59,7 +59,7 @@ class RunObserver:
     vehicles: dict[int, object] = field(default_factory=dict)  # newest VehicleStatus of each vehicle bridge
     vehicle_phase: dict[int, str] = field(default_factory=dict)  # each bridge's last phase before "stopped"
     vehicles_flew: set = field(default_factory=set)  # bridges that handed their vehicle to the agent at some time
-    on_status: Callable[[object], None] | None = None  # called with each decoded AgentStatus (recorder.flight keeps its tracks)
+    on_status: Callable[[object, tuple], None] | None = None  # each decoded AgentStatus and its tracks (wire.tracks.of)
 
     def __post_init__(self) -> None:
         self.metrics = accumulator_for(self.scenario)
@@ -85,12 +85,10 @@ class RunObserver:
                     self.metrics.add_attitudes(stamp, truth_attitudes(msg))
             elif key.startswith(f"{ns}/agent/") and key.endswith("/status"):
                 st = self._decode("mavswarm.v1.AgentStatus", payload, schema, check_finite=False)
-                rel = np.array([[t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z] for t in st.tracks], float).reshape(-1, 3)
-                if not np.isfinite(rel).all():
-                    raise codec.Malformed("status track with a non-finite position")
+                ids, hits, rel, vrel = tracks.of(st)
                 self.metrics.add_status(st.agent_id, st.header.stamp_ns, rel)
                 if self.on_status is not None:
-                    self.on_status(st)
+                    self.on_status(st, (ids, hits, rel, vrel))
                 self.step_us.append(st.step_time_us)
                 self.agent_malformed[st.agent_id] = st.rx_malformed
                 self.agent_bad_images[st.agent_id] = st.rx_bad_images

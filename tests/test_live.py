@@ -15,6 +15,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.conftest import MAVSWARM, ROOT, free_port, leftover
@@ -92,9 +93,11 @@ def test_view_names_a_port_it_cannot_serve_on(tmp_path, namespace):
     assert Path(tmp_path).exists()
 
 
-def test_the_view_draws_each_agents_tracks_in_its_own_frame_and_counts_a_malformed_status(namespace, monkeypatch):
+@pytest.mark.parametrize("form", ["packed", "a message a track"])
+def test_the_view_draws_each_agents_tracks_in_its_own_frame_and_counts_a_malformed_status(namespace, monkeypatch, form):
     """LiveView alone (no server, no Zenoh): a status becomes the agent's tracks as spheres in mav<i>/local,
-    every key a channel with its schema, a status that does not parse is counted, not drawn."""
+    every key a channel with its schema, a status that does not parse is counted, not drawn. The tracks packed
+    as agents send them, or one message each as in older recordings."""
     import foxglove
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
@@ -106,9 +109,14 @@ def test_the_view_draws_each_agents_tracks_in_its_own_frame_and_counts_a_malform
     view = LiveView(namespace, ctx)
     st = pb.AgentStatus(agent_id=2, tick=7)
     st.header.stamp_ns = 7_000_000
-    for x in (1.0, -0.5):
-        t = st.tracks.add(id=1)
-        t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z = x, 0.25, 0.0
+    if form == "packed":
+        from mavswarm.wire import tracks
+
+        tracks.put(st, np.array([1, 1]), np.array([3, 4]), np.array([[1.0, 0.25, 0.0], [-0.5, 0.25, 0.0]]), np.zeros((2, 3)))
+    else:
+        for x in (1.0, -0.5):
+            t = st.tracks.add(id=1)
+            t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z = x, 0.25, 0.0
     monkeypatch.setattr(foxglove.Channel, "log", lambda self, msg, **kw: got.append((self.topic(), msg)))
     view.sample(f"{namespace}/agent/2/status", st.SerializeToString(), "mavswarm.v1.AgentStatus", 0)
     # nobody subscribed to the tracks: the channel is there (advertised), nothing drawn

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from mavswarm.wire import codec, keys, pb, zconf
+from mavswarm.wire import codec, keys, pb, tracks, zconf
 from tests.conftest import MAVSWARM, ROOT, fly, free_port, leftover, newest, run_cli, start_router
 
 
@@ -447,7 +447,7 @@ def test_a_recorded_frame_sent_again_is_not_believed_and_a_restarted_world_is_fo
                     recorded = payload
             elif kind == "status0":
                 st = pb.AgentStatus.FromString(payload)
-                hits = max((t.hits for t in st.tracks), default=0)
+                hits = int(tracks.of(st)[1].max(initial=0))
                 if replayed:
                     hits_after = max(hits_after, hits)
                 else:

@@ -12,7 +12,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from mavswarm.recorder.mcap_writer import RunWriter
-from mavswarm.wire import codec, keys, pb, zconf
+from mavswarm.wire import codec, keys, pb, tracks, zconf
 from tests.conftest import run_cli, start_router
 
 T0 = 1_700_000_000_000_000_000  # log times: wall-clock ns, as the recorder writes them
@@ -169,7 +169,7 @@ def test_replayed_sensor_frames_rerun_an_agent_open_loop(exp4_run, procs):
                 recorded_sp[sp.header.stamp_ns] = (sp.accel.x, sp.accel.y, sp.accel.z)
             else:
                 st = pb.AgentStatus.FromString(message.data)
-                recorded_st[st.header.stamp_ns] = [(t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z) for t in st.tracks]
+                recorded_st[st.header.stamp_ns] = tracks.of(st)[2].tolist()
     endpoint = start_router(procs)
     with zenoh.open(zconf.make_config("client", [endpoint])) as s:
         sps, sts = {}, {}
@@ -177,7 +177,7 @@ def test_replayed_sensor_frames_rerun_an_agent_open_loop(exp4_run, procs):
             (m := pb.Setpoint.FromString(smp.payload.to_bytes())).header.stamp_ns, (m.accel.x, m.accel.y, m.accel.z)))
         s.declare_subscriber(keys.status(ns, 0), lambda smp: sts.setdefault(
             (m := pb.AgentStatus.FromString(smp.payload.to_bytes())).header.stamp_ns,
-            [(t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z) for t in m.tracks]))
+            tracks.of(m)[2].tolist()))
         seen = threading.Event()
         s.liveliness().declare_subscriber(keys.alive_agent(ns, 0), lambda smp: seen.set(), history=True)
         # --every-frame: frames that queue up (a lockstep run recorded them faster than real time, and a

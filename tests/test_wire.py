@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-from mavswarm.wire import codec, keys, pb, viz, zconf
+from mavswarm.wire import codec, keys, pb, tracks, viz, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -91,6 +91,71 @@ def test_malformed_payloads_are_rejected():
     bad.accel.x = float("nan")
     with pytest.raises(codec.Malformed, match="non-finite"):
         codec.decode(pb.Setpoint, bad.SerializeToString(), "mavswarm.v1.Setpoint")
+
+
+def test_varints_and_packed_fields_are_protobufs_own_bytes():
+    assert codec.varint(0) == b"\x00"
+    for n in (1, 127, 128, 300, 2**32 - 1, 2**63 + 5):
+        head = pb.AgentStatus(tick=n).SerializeToString()  # tick: field 3, a varint
+        assert codec.varint(n) == head[1:]
+    st = pb.AgentStatus()
+    st.tracks_p_rel_local.extend([1.5, -2.0, 1e-300])
+    number = pb.AgentStatus.DESCRIPTOR.fields_by_name["tracks_p_rel_local"].number
+    assert codec.packed(number, np.array([1.5, -2.0, 1e-300]).astype("<f8").tobytes()) == st.SerializeToString()
+    assert codec.packed(number, b"") == b""
+
+
+def test_arrays_extend_repeated_fields_as_protobufs_extend_does():
+    """``codec.extend_arrays``: the bytes of a frame built from arrays are those of one built number by number (a
+    second call appends, as ``extend``); a field that is not a repeated fixed-width number is refused."""
+    rng = np.random.default_rng(3)
+    nb, oc, rad = rng.normal(size=(5, 3)), rng.normal(size=(2, 3)), np.array([0.5, 1.25])
+    by_list = pb.SensorFrame(agent_id=2)
+    by_list.neighbours_p_body.extend(nb.ravel().tolist() * 2)
+    by_list.obstacles_center_body.extend(oc.ravel().tolist())
+    by_list.obstacles_radius.extend(rad.tolist())
+    by_arrays = pb.SensorFrame(agent_id=2)
+    codec.extend_arrays(by_arrays, neighbours_p_body=nb, obstacles_center_body=oc, obstacles_radius=rad)
+    codec.extend_arrays(by_arrays, neighbours_p_body=nb, obstacles_radius=np.zeros(0))
+    assert by_arrays.SerializeToString() == by_list.SerializeToString()
+    with pytest.raises(TypeError, match="not a repeated fixed-width number"):
+        codec.extend_arrays(pb.WorldEvent(), agents=np.array([1, 2]))
+    with pytest.raises(TypeError, match="not a repeated fixed-width number"):
+        codec.extend_arrays(pb.AgentStatus(), step_time_us=np.array([1.0]))
+
+
+def test_status_tracks_packed_read_back_and_read_from_older_recordings():
+    """An agent status's tracks: packed as protobuf would pack them (the same bytes), read back as they were
+    given; a status of an older recording (a Track message each) is read the same; packed arrays of lengths
+    that disagree, or a non-finite number, are Malformed (the observer counts and drops such a status)."""
+    rng = np.random.default_rng(1)
+    ids, hits = np.array([3, 7, 2**31 + 1]), np.array([12, 1, 400])
+    rel, vrel = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    st = pb.AgentStatus(agent_id=4, tick=9)
+    tracks.put(st, ids, hits, rel, vrel)
+    by_api = pb.AgentStatus(agent_id=4, tick=9)
+    by_api.track_ids.extend(ids.tolist())
+    by_api.track_hits.extend(hits.tolist())
+    by_api.tracks_p_rel_local.extend(rel.ravel().tolist())
+    by_api.tracks_v_rel_local.extend(vrel.ravel().tolist())
+    assert st.SerializeToString() == by_api.SerializeToString()
+    old = pb.AgentStatus(agent_id=4, tick=9)
+    for i, h, p, v in zip(ids.tolist(), hits.tolist(), rel.tolist(), vrel.tolist()):
+        t = old.tracks.add(id=i, hits=h)
+        (t.p_rel_local.x, t.p_rel_local.y, t.p_rel_local.z), (t.v_rel_local.x, t.v_rel_local.y, t.v_rel_local.z) = p, v
+    for msg in (pb.AgentStatus.FromString(st.SerializeToString()), old):
+        got = tracks.of(msg)
+        for a, b in zip(got, (ids, hits, rel, vrel)):
+            assert np.array_equal(a, b)
+    assert [a.shape for a in tracks.of(pb.AgentStatus())] == [(0,), (0,), (0, 3), (0, 3)]
+    short = pb.AgentStatus.FromString(st.SerializeToString())
+    del short.tracks_v_rel_local[-1]
+    with pytest.raises(codec.Malformed, match="3 a track"):
+        tracks.of(short)
+    bad = pb.AgentStatus.FromString(st.SerializeToString())
+    bad.tracks_v_rel_local[4] = float("nan")
+    with pytest.raises(codec.Malformed, match="non-finite"):
+        tracks.of(bad)
 
 
 def test_sequence_attachment():

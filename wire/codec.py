@@ -15,7 +15,9 @@ import struct
 from dataclasses import dataclass
 from typing import TypeVar
 
+import numpy as np
 import zenoh
+from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError, Message
 
 _SEQ = struct.Struct("<Q")
@@ -86,6 +88,46 @@ def decode(msg_type: type[M], payload: bytes, schema: str | None, *, check_finit
     if check_finite and not _all_finite(msg):
         raise Malformed(f"{msg_type.DESCRIPTOR.full_name} holds a non-finite number")
     return msg
+
+
+def varint(n: int) -> bytes:
+    """``n`` >= 0 as a protobuf varint (7 bits a byte, lowest first)."""
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def packed(field: int, raw: bytes) -> bytes:
+    """A packed repeated field of fixed-width numbers, serialized as protobuf writes it: field ``field``'s tag
+    and length, then ``raw`` (the numbers little-endian, e.g. ``ndarray.astype("<f8").tobytes()`` for doubles);
+    nothing for no numbers (proto3 writes no empty field). Appended to a serialized message it sets the field
+    (protobuf's concatenation is a merge), without a Python number an element."""
+    return varint((field << 3) | 2) + varint(len(raw)) + raw if raw else b""
+
+
+_FIXED = {FieldDescriptor.TYPE_DOUBLE: "<f8", FieldDescriptor.TYPE_FLOAT: "<f4", FieldDescriptor.TYPE_FIXED32: "<u4",
+          FieldDescriptor.TYPE_FIXED64: "<u8", FieldDescriptor.TYPE_SFIXED32: "<i4", FieldDescriptor.TYPE_SFIXED64: "<i8"}
+_ARRAY_FIELDS: dict[tuple[str, str], tuple[int, str]] = {}
+
+
+def extend_arrays(msg: Message, **arrays) -> None:
+    """Append numpy arrays to repeated fixed-width fields of ``msg`` (double, float, fixed32/64, sfixed32/64), by
+    name: their bytes in the field's width, merged in (``packed``), instead of ``extend`` with a Python number an
+    element (a SensorFrame of 73 neighbours built in 13 instead of 19 us). Values beyond a field's range wrap."""
+    parts = []
+    for name, values in arrays.items():
+        key = (msg.DESCRIPTOR.full_name, name)
+        if key not in _ARRAY_FIELDS:
+            f = msg.DESCRIPTOR.fields_by_name[name]
+            if not f.is_repeated or f.type not in _FIXED:
+                raise TypeError(f"{key[0]}.{name}: not a repeated fixed-width number")
+            _ARRAY_FIELDS[key] = (f.number, _FIXED[f.type])
+        number, dtype = _ARRAY_FIELDS[key]
+        parts.append(packed(number, np.ascontiguousarray(values).astype(dtype, copy=False).tobytes()))
+    msg.MergeFromString(b"".join(parts))
 
 
 def decode_sample(msg_type: type[M], sample: zenoh.Sample) -> M:

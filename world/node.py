@@ -143,9 +143,8 @@ def sensor_message(s: AgentSensors, frame_id: str) -> pb.SensorFrame:
 
 def _detections(msg: pb.SensorFrame | pb.CameraDetections, s: AgentSensors) -> None:
     """The camera's detections, packed (the same fields in both messages)."""
-    msg.neighbours_p_body.extend(s.neighbours_body.ravel().tolist())
-    msg.obstacles_center_body.extend(s.obstacles_body.ravel().tolist())
-    msg.obstacles_radius.extend(s.obstacle_radius.tolist())
+    codec.extend_arrays(msg, neighbours_p_body=s.neighbours_body, obstacles_center_body=s.obstacles_body,
+                        obstacles_radius=s.obstacle_radius)
 
 
 def detections_message(s: AgentSensors, frame_id: str) -> pb.CameraDetections:

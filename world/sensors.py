@@ -128,6 +128,8 @@ class SensorModel:
 
 
 def _per_observer(rows: np.ndarray, n: int, *flat: np.ndarray) -> list[list[np.ndarray]]:
-    """Each of ``flat`` (items grouped by their observer, ``rows`` ascending) cut into one piece per observer 0..n-1."""
-    cut = np.cumsum(np.bincount(rows, minlength=n))[:-1]
-    return [np.split(a, cut) for a in flat]
+    """Each of ``flat`` (items grouped by their observer, ``rows`` ascending) cut into one piece per observer 0..n-1
+    (views, as ``np.split``'s, by slicing: np.split took 5 us a piece, 1.5 ms a tick at 100 MAVs)."""
+    ends = np.cumsum(np.bincount(rows, minlength=n)).tolist()
+    starts = [0, *ends[:-1]]
+    return [[a[s:e] for s, e in zip(starts, ends)] for a in flat]

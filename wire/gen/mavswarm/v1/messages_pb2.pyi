@@ -171,7 +171,7 @@ class Track(_message.Message):
     def __init__(self, id: _Optional[int] = ..., p_rel_local: _Optional[_Union[Vector3, _Mapping]] = ..., v_rel_local: _Optional[_Union[Vector3, _Mapping]] = ..., hits: _Optional[int] = ...) -> None: ...
 
 class AgentStatus(_message.Message):
-    __slots__ = ("header", "agent_id", "tick", "tracks", "f_ind", "f_goal", "f_obs", "f_swarm", "accel_cmd", "step_time_us", "rx_frames", "rx_malformed", "rx_duplicates", "tentative_tracks", "rx_bad_images", "patterns_p_body", "missing_images", "rx_stale")
+    __slots__ = ("header", "agent_id", "tick", "tracks", "f_ind", "f_goal", "f_obs", "f_swarm", "accel_cmd", "step_time_us", "rx_frames", "rx_malformed", "rx_duplicates", "tentative_tracks", "rx_bad_images", "patterns_p_body", "missing_images", "rx_stale", "track_ids", "track_hits", "tracks_p_rel_local", "tracks_v_rel_local")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
@@ -190,6 +190,10 @@ class AgentStatus(_message.Message):
     PATTERNS_P_BODY_FIELD_NUMBER: _ClassVar[int]
     MISSING_IMAGES_FIELD_NUMBER: _ClassVar[int]
     RX_STALE_FIELD_NUMBER: _ClassVar[int]
+    TRACK_IDS_FIELD_NUMBER: _ClassVar[int]
+    TRACK_HITS_FIELD_NUMBER: _ClassVar[int]
+    TRACKS_P_REL_LOCAL_FIELD_NUMBER: _ClassVar[int]
+    TRACKS_V_REL_LOCAL_FIELD_NUMBER: _ClassVar[int]
     header: Header
     agent_id: int
     tick: int
@@ -208,7 +212,11 @@ class AgentStatus(_message.Message):
     patterns_p_body: _containers.RepeatedScalarFieldContainer[float]
     missing_images: int
     rx_stale: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., tracks: _Optional[_Iterable[_Union[Track, _Mapping]]] = ..., f_ind: _Optional[_Union[Vector3, _Mapping]] = ..., f_goal: _Optional[_Union[Vector3, _Mapping]] = ..., f_obs: _Optional[_Union[Vector3, _Mapping]] = ..., f_swarm: _Optional[_Union[Vector3, _Mapping]] = ..., accel_cmd: _Optional[_Union[Vector3, _Mapping]] = ..., step_time_us: _Optional[float] = ..., rx_frames: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., rx_duplicates: _Optional[int] = ..., tentative_tracks: _Optional[int] = ..., rx_bad_images: _Optional[int] = ..., patterns_p_body: _Optional[_Iterable[float]] = ..., missing_images: _Optional[int] = ..., rx_stale: _Optional[int] = ...) -> None: ...
+    track_ids: _containers.RepeatedScalarFieldContainer[int]
+    track_hits: _containers.RepeatedScalarFieldContainer[int]
+    tracks_p_rel_local: _containers.RepeatedScalarFieldContainer[float]
+    tracks_v_rel_local: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., agent_id: _Optional[int] = ..., tick: _Optional[int] = ..., tracks: _Optional[_Iterable[_Union[Track, _Mapping]]] = ..., f_ind: _Optional[_Union[Vector3, _Mapping]] = ..., f_goal: _Optional[_Union[Vector3, _Mapping]] = ..., f_obs: _Optional[_Union[Vector3, _Mapping]] = ..., f_swarm: _Optional[_Union[Vector3, _Mapping]] = ..., accel_cmd: _Optional[_Union[Vector3, _Mapping]] = ..., step_time_us: _Optional[float] = ..., rx_frames: _Optional[int] = ..., rx_malformed: _Optional[int] = ..., rx_duplicates: _Optional[int] = ..., tentative_tracks: _Optional[int] = ..., rx_bad_images: _Optional[int] = ..., patterns_p_body: _Optional[_Iterable[float]] = ..., missing_images: _Optional[int] = ..., rx_stale: _Optional[int] = ..., track_ids: _Optional[_Iterable[int]] = ..., track_hits: _Optional[_Iterable[int]] = ..., tracks_p_rel_local: _Optional[_Iterable[float]] = ..., tracks_v_rel_local: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class WorldEvent(_message.Message):
     __slots__ = ("header", "kind", "agents", "obstacle", "distance_m", "detail", "local_origin_world", "local_yaw_world")
