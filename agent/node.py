@@ -74,8 +74,14 @@ class Shutdown(BaseException):
     """Raised by the SIGINT/SIGTERM handler to leave the blocking receive."""
 
 
+_SHUTTING_DOWN = []  # the first signal is taken: a second one (the launcher's SIGTERM after a Ctrl-C, say) arriving
+# while the cleanup sets the handlers aside must not raise into it
+
+
 def _raise_shutdown(*_: object) -> None:
-    raise Shutdown
+    if not _SHUTTING_DOWN:
+        _SHUTTING_DOWN.append(True)
+        raise Shutdown
 
 
 @dataclass

@@ -537,3 +537,14 @@ def test_the_launcher_finds_which_children_ended_forked_or_started():
         slow.join(60)
         started.wait(60)
     assert {c.name for c in g.exited()} == {"agent0", "agent1", "world"}
+
+
+def test_an_agent_takes_only_the_first_stop_signal(monkeypatch):
+    """The first SIGINT/SIGTERM leaves the agent's receive loop; one more arriving while it cleans up (the launcher's
+    SIGTERM after a Ctrl-C) is not raised into the cleanup (it printed a traceback in the agent's log)."""
+    from mavswarm.agent import node
+
+    monkeypatch.setattr(node, "_SHUTTING_DOWN", [])
+    with pytest.raises(node.Shutdown):
+        node._raise_shutdown(15, None)
+    node._raise_shutdown(15, None)  # nothing raised

@@ -108,26 +108,32 @@ def packed(field: int, raw: bytes) -> bytes:
     return varint((field << 3) | 2) + varint(len(raw)) + raw if raw else b""
 
 
-_FIXED = {FieldDescriptor.TYPE_DOUBLE: "<f8", FieldDescriptor.TYPE_FLOAT: "<f4", FieldDescriptor.TYPE_FIXED32: "<u4",
-          FieldDescriptor.TYPE_FIXED64: "<u8", FieldDescriptor.TYPE_SFIXED32: "<i4", FieldDescriptor.TYPE_SFIXED64: "<i8"}
-_ARRAY_FIELDS: dict[tuple[str, str], tuple[int, str]] = {}
+_FIXED = {t: np.dtype(d) for t, d in ((FieldDescriptor.TYPE_DOUBLE, "<f8"), (FieldDescriptor.TYPE_FLOAT, "<f4"),
+                                       (FieldDescriptor.TYPE_FIXED32, "<u4"), (FieldDescriptor.TYPE_FIXED64, "<u8"),
+                                       (FieldDescriptor.TYPE_SFIXED32, "<i4"), (FieldDescriptor.TYPE_SFIXED64, "<i8"))}
+_ARRAY_FIELDS: dict[tuple[str, str], tuple[bytes, np.dtype]] = {}  # (message, field) -> (its packed tag, numpy dtype)
 
 
 def extend_arrays(msg: Message, **arrays) -> None:
     """Append numpy arrays to repeated fixed-width fields of ``msg`` (double, float, fixed32/64, sfixed32/64), by
-    name: their bytes in the field's width, merged in (``packed``), instead of ``extend`` with a Python number an
-    element (a SensorFrame of 73 neighbours built in 13 instead of 19 us). Values beyond a field's range wrap."""
+    name: their bytes in the field's width, merged in (as ``packed``), instead of ``extend`` with a Python number
+    an element. Values beyond a field's range wrap. (A status of 72 tracks in 16 instead of 142 us; a frame of 73
+    neighbours 11 instead of 13, and of 20 the same 6.)"""
     parts = []
     for name, values in arrays.items():
         key = (msg.DESCRIPTOR.full_name, name)
-        if key not in _ARRAY_FIELDS:
+        spec = _ARRAY_FIELDS.get(key)
+        if spec is None:
             f = msg.DESCRIPTOR.fields_by_name[name]
             if not f.is_repeated or f.type not in _FIXED:
                 raise TypeError(f"{key[0]}.{name}: not a repeated fixed-width number")
-            _ARRAY_FIELDS[key] = (f.number, _FIXED[f.type])
-        number, dtype = _ARRAY_FIELDS[key]
-        parts.append(packed(number, np.ascontiguousarray(values).astype(dtype, copy=False).tobytes()))
-    msg.MergeFromString(b"".join(parts))
+            spec = _ARRAY_FIELDS[key] = (varint((f.number << 3) | 2), _FIXED[f.type])
+        raw = np.asarray(values, spec[1]).tobytes()  # (C order, whatever the layout)
+        if raw:
+            n = len(raw)
+            parts += (spec[0], bytes((n,)) if n < 0x80 else varint(n), raw)
+    if parts:
+        msg.MergeFromString(b"".join(parts))
 
 
 def decode_sample(msg_type: type[M], sample: zenoh.Sample) -> M:
