@@ -165,18 +165,21 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path,
     world = procs.start(["world", "--scenario", str(scenario), "--agents", "2", "--duration", "0.5"] + common)
     procs.start(["agent", "--id", "0", "--scenario", str(scenario), "--agents", "2"] + common)
     conf = zconf.make_config("client", [endpoint])
-    frames, shots = [], []
+    frames, shots, inbox = [], [], queue.Queue()
     with zenoh.open(conf) as s:
-        sub = s.declare_subscriber(keys.sensors(namespace, 1), zenoh.handlers.FifoChannel(64))
+        sub = s.declare_subscriber(keys.sensors(namespace, 1), lambda smp: inbox.put(smp.payload.to_bytes()))
         cams = [s.declare_subscriber(keys.camera(namespace, 1, c), zenoh.handlers.FifoChannel(64)) for c in range(6)]
         pub = codec.declare(s, keys.setpoint(namespace, 1), pb.Setpoint, realtime=True)
         token = s.liveliness().declare_token(keys.alive_agent(namespace, 1))  # we play agent 1
-        while True:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
             try:
-                sample = sub.recv()
-            except Exception:  # pragma: no cover - the session closes under us
-                break
-            f = pb.SensorFrame.FromString(sample.payload.to_bytes())
+                data = inbox.get(timeout=1.0)
+            except queue.Empty:
+                if world.poll() is not None:
+                    break  # pipelined, the world does not wait for the last frame's answers: it may close before that frame left
+                continue
+            f = pb.SensorFrame.FromString(data)
             frames.append(f)
             if f.tick == 5 and sum(g.tick == 5 for g in frames) == 1:
                 continue  # ignore tick 5 once: the world must send it again
@@ -185,25 +188,28 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path,
             pub.put(sp)
             if f.tick == 14:  # the last tick of 0.5 s at 30 Hz
                 break
+        sub.undeclare()
         for c, cam in enumerate(cams):  # every image came before its frame
             while (got := cam.try_recv()) is not None:
                 shots.append((c, got.payload.to_bytes()))
             cam.undeclare()
         token.undeclare()
-        sub.undeclare()
     assert world.wait(timeout=60) == 0
     first, again = [f for f in frames if f.tick == 5]
     assert list(first.neighbours_p_body) == list(again.neighbours_p_body) and first.q_local_body == again.q_local_body
     assert again.header.seq > first.header.seq
     # plain: the world waited for tick 5 before anything else; pipelined: tick 6 was out before the re-send
-    assert [f.tick for f in frames] == list(range(6)) + ([6, 5] if pipeline else [5, 6]) + list(range(7, 15))
+    want = list(range(6)) + ([6, 5] if pipeline else [5, 6]) + list(range(7, 15))
+    ticks = [f.tick for f in frames]
+    assert ticks == want or (pipeline and ticks == want[:-1]), ticks
     if raw_images:
         stamp = lambda data: images.parse_raw(data)[0].timestamp.ToNanoseconds()  # noqa: E731
         for c in range(6):
             resent = [data for k, data in shots if k == c and stamp(data) == first.header.stamp_ns]
             later = [data for k, data in shots if k == c and stamp(data) != first.header.stamp_ns]
             assert len(resent) == 2 and resent[0] == resent[1], f"camera {c}: tick 5's image sent again changed"
-            assert len(later) == 14 and all(images.parse_raw(d)[0].frame_id == f"mav1/camera{c}" for d in later)
+            assert len(later) in ((13, 14) if pipeline else (14,)), len(later)
+            assert all(images.parse_raw(d)[0].frame_id == f"mav1/camera{c}" for d in later)
 
 
 def _statuses(mcap_path: Path) -> list[pb.VehicleStatus]:
