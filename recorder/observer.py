@@ -85,10 +85,10 @@ class RunObserver:
                     self.metrics.add_attitudes(stamp, truth_attitudes(msg))
             elif key.startswith(f"{ns}/agent/") and key.endswith("/status"):
                 st = self._decode("mavswarm.v1.AgentStatus", payload, schema, check_finite=False)
-                ids, hits, rel, vrel = tracks.of(st)
-                self.metrics.add_status(st.agent_id, st.header.stamp_ns, rel)
+                tr = tracks.of(st)  # (ids, hits, positions, velocities)
+                self.metrics.add_status(st.agent_id, st.header.stamp_ns, tr[2])
                 if self.on_status is not None:
-                    self.on_status(st, (ids, hits, rel, vrel))
+                    self.on_status(st, tr)
                 self.step_us.append(st.step_time_us)
                 self.agent_malformed[st.agent_id] = st.rx_malformed
                 self.agent_bad_images[st.agent_id] = st.rx_bad_images

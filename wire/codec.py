@@ -117,8 +117,8 @@ _ARRAY_FIELDS: dict[tuple[str, str], tuple[bytes, np.dtype]] = {}  # (message, f
 def extend_arrays(msg: Message, **arrays) -> None:
     """Append numpy arrays to repeated fixed-width fields of ``msg`` (double, float, fixed32/64, sfixed32/64), by
     name: their bytes in the field's width, merged in (as ``packed``), instead of ``extend`` with a Python number
-    an element. Values beyond a field's range wrap. (A status of 72 tracks in 16 instead of 142 us; a frame of 73
-    neighbours 11 instead of 13, and of 20 the same 6.)"""
+    an element. Values beyond a field's range wrap. (A frame of 73 neighbours in 7.7 instead of 13.5 us, of 20 in
+    6.3 against 5.9; a status of 73 tracks 21 against 144.)"""
     parts = []
     for name, values in arrays.items():
         key = (msg.DESCRIPTOR.full_name, name)

@@ -11,7 +11,7 @@ from mavswarm.wire import codec, pb
 
 def put(st: pb.AgentStatus, ids: np.ndarray, hits: np.ndarray, rel: np.ndarray, vrel: np.ndarray) -> None:
     """N tracks into status ``st``: ``ids``, ``hits`` (N,) non-negative integers (kept as 32 bits), ``rel``, ``vrel``
-    (N, 3) (a status of 70 tracks in 4 us, against 115 with a message each)."""
+    (N, 3), as the arrays' bytes (a 72-track status built in 23-26 us, against 135-161 with a message a track)."""
     codec.extend_arrays(st, track_ids=ids, track_hits=hits, tracks_p_rel_local=rel, tracks_v_rel_local=vrel)
 
 
