@@ -177,7 +177,7 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path,
                 data = inbox.get(timeout=1.0)
             except queue.Empty:
                 if world.poll() is not None:
-                    break  # pipelined, the world does not wait for the last frame's answers: it may close before that frame left
+                    break  # the world has ended: what is missing fails below
                 continue
             f = pb.SensorFrame.FromString(data)
             frames.append(f)
@@ -201,14 +201,14 @@ def test_world_resends_an_unanswered_frame_unchanged(procs, namespace, tmp_path,
     # plain: the world waited for tick 5 before anything else; pipelined: tick 6 was out before the re-send
     want = list(range(6)) + ([6, 5] if pipeline else [5, 6]) + list(range(7, 15))
     ticks = [f.tick for f in frames]
-    assert ticks == want or (pipeline and ticks == want[:-1]), ticks
+    assert ticks == want, ticks
     if raw_images:
         stamp = lambda data: images.parse_raw(data)[0].timestamp.ToNanoseconds()  # noqa: E731
         for c in range(6):
             resent = [data for k, data in shots if k == c and stamp(data) == first.header.stamp_ns]
             later = [data for k, data in shots if k == c and stamp(data) != first.header.stamp_ns]
             assert len(resent) == 2 and resent[0] == resent[1], f"camera {c}: tick 5's image sent again changed"
-            assert len(later) in ((13, 14) if pipeline else (14,)), len(later)
+            assert len(later) == 14, len(later)
             assert all(images.parse_raw(d)[0].frame_id == f"mav1/camera{c}" for d in later)
 
 
@@ -385,8 +385,8 @@ def test_null_agents_answer_every_frame_with_a_hover(tmp_path, namespace):
     m = json.loads((out / "metrics.json").read_text())
     line = (out / "logs" / "world.err.log").read_text().strip().splitlines()[-1]
     ticks = int(re.search(r"world: (\d+) ticks", line).group(1))
-    # every frame answered (pipelined, the answers to the last one may come after the world stopped counting)
-    assert 3 * (ticks - 1) <= int(re.search(r"setpoints (\d+)", line).group(1)) <= 3 * ticks and ticks == 60
+    # every frame answered once, the last one too
+    assert int(re.search(r"setpoints (\d+)", line).group(1)) == 3 * ticks and ticks == 60
     assert m["collisions"] == 0 and abs(m["min_pair_distance_m"] - 0.5) < 0.01
     assert m["localization_samples"] == 0
     assert leftover(namespace) == []

@@ -190,8 +190,8 @@ def test_replayed_sensor_frames_rerun_an_agent_open_loop(exp4_run, procs):
         deadline = time.monotonic() + 10
         while len(sps) < len(recorded_sp) and time.monotonic() < deadline:
             time.sleep(0.05)
-    # pipelined lockstep (the default): the world does not wait for the answers to its last frame (they
-    # would act after the flight's end), so the recording may lack those; the re-run answers every frame
+    # the recording may end before the answers to the last frames (the recorder is stopped when the world
+    # has ended); the re-run answers every frame
     last = max(recorded_sp)
     assert len(recorded_sp) > 80 and set(recorded_sp) <= set(sps) and all(t > last for t in set(sps) - set(recorded_sp))
     # bit for bit: the same frames give the same localization and rules

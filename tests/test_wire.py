@@ -93,16 +93,11 @@ def test_malformed_payloads_are_rejected():
         codec.decode(pb.Setpoint, bad.SerializeToString(), "mavswarm.v1.Setpoint")
 
 
-def test_varints_and_packed_fields_are_protobufs_own_bytes():
+def test_varints_are_protobufs_own_bytes():
     assert codec.varint(0) == b"\x00"
     for n in (1, 127, 128, 300, 2**32 - 1, 2**63 + 5):
         head = pb.AgentStatus(tick=n).SerializeToString()  # tick: field 3, a varint
         assert codec.varint(n) == head[1:]
-    st = pb.AgentStatus()
-    st.tracks_p_rel_local.extend([1.5, -2.0, 1e-300])
-    number = pb.AgentStatus.DESCRIPTOR.fields_by_name["tracks_p_rel_local"].number
-    assert codec.packed(number, np.array([1.5, -2.0, 1e-300]).astype("<f8").tobytes()) == st.SerializeToString()
-    assert codec.packed(number, b"") == b""
 
 
 def test_arrays_extend_repeated_fields_as_protobufs_extend_does():
@@ -118,6 +113,10 @@ def test_arrays_extend_repeated_fields_as_protobufs_extend_does():
     codec.extend_arrays(by_arrays, neighbours_p_body=nb, obstacles_center_body=oc, obstacles_radius=rad)
     codec.extend_arrays(by_arrays, neighbours_p_body=nb, obstacles_radius=np.zeros(0))
     assert by_arrays.SerializeToString() == by_list.SerializeToString()
+    one = pb.AgentStatus()  # a length of one byte (8) and of two (16 * 8 = 128)
+    codec.extend_arrays(one, tracks_p_rel_local=np.array([1e-300]), tracks_v_rel_local=np.arange(16.0))
+    assert one.SerializeToString() == pb.AgentStatus(tracks_p_rel_local=[1e-300],
+                                                     tracks_v_rel_local=list(np.arange(16.0))).SerializeToString()
     with pytest.raises(TypeError, match="not a repeated fixed-width number"):
         codec.extend_arrays(pb.WorldEvent(), agents=np.array([1, 2]))
     with pytest.raises(TypeError, match="not a repeated fixed-width number"):

@@ -100,14 +100,6 @@ def varint(n: int) -> bytes:
             return bytes(out)
 
 
-def packed(field: int, raw: bytes) -> bytes:
-    """A packed repeated field of fixed-width numbers, serialized as protobuf writes it: field ``field``'s tag
-    and length, then ``raw`` (the numbers little-endian, e.g. ``ndarray.astype("<f8").tobytes()`` for doubles);
-    nothing for no numbers (proto3 writes no empty field). Appended to a serialized message it sets the field
-    (protobuf's concatenation is a merge), without a Python number an element."""
-    return varint((field << 3) | 2) + varint(len(raw)) + raw if raw else b""
-
-
 _FIXED = {t: np.dtype(d) for t, d in ((FieldDescriptor.TYPE_DOUBLE, "<f8"), (FieldDescriptor.TYPE_FLOAT, "<f4"),
                                        (FieldDescriptor.TYPE_FIXED32, "<u4"), (FieldDescriptor.TYPE_FIXED64, "<u8"),
                                        (FieldDescriptor.TYPE_SFIXED32, "<i4"), (FieldDescriptor.TYPE_SFIXED64, "<i8"))}
@@ -116,9 +108,10 @@ _ARRAY_FIELDS: dict[tuple[str, str], tuple[bytes, np.dtype]] = {}  # (message, f
 
 def extend_arrays(msg: Message, **arrays) -> None:
     """Append numpy arrays to repeated fixed-width fields of ``msg`` (double, float, fixed32/64, sfixed32/64), by
-    name: their bytes in the field's width, merged in (as ``packed``), instead of ``extend`` with a Python number
-    an element. Values beyond a field's range wrap. (A frame of 73 neighbours in 7.7 instead of 13.5 us, of 20 in
-    6.3 against 5.9; a status of 73 tracks 21 against 144.)"""
+    name: their bytes in the field's width, merged in, instead of ``extend`` with a Python number an element. Each
+    field is written as protobuf packs it (its tag, the bytes' length, the numbers little-endian; nothing for no
+    numbers), and protobuf's parse of a concatenation is a merge, so a repeated field grows. Values beyond a
+    field's range wrap. (A frame of 73 neighbours in 7.7 instead of 13.5 us, of 20 in 6.3 against 5.9.)"""
     parts = []
     for name, values in arrays.items():
         key = (msg.DESCRIPTOR.full_name, name)

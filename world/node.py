@@ -520,20 +520,8 @@ class WorldNode:
             self._publish_sensors(published)
             current = (self.sent_frames, self.sent_images, self.sim.stamp_ns)
             waited = prev if pipelined else current  # what a late agent is sent again
-            sent = t1 = time.monotonic()
-            c1 = time.thread_time()
-            while pending and not self.stop.is_set():
-                if self._poll(pending):
-                    continue
-                sample = self.setpoints.get(WAKE_S)
-                if sample is not None:
-                    self._handle("sp", sample, pending)
-                    continue
-                if time.monotonic() - sent > resend_s:
-                    # an agent has not answered: send its frame again (it answers a repeat from its cache)
-                    self.stats.resends += len(pending)
-                    self._resend(pending, *waited)
-                    sent = time.monotonic()
+            t1, c1 = time.monotonic(), time.thread_time()
+            self._await(pending, waited, resend_s)
             prev = current
             t2, c2 = time.monotonic(), time.thread_time()
             self._after_advance(*self.sim.advance())
@@ -543,6 +531,36 @@ class WorldNode:
             st.publish_cpu_s += c1 - c0
             st.wait_cpu_s += c2 - c1
             st.physics_cpu_s += time.thread_time() - c2
+        if pipelined and prev is not None:
+            # the last frame's answers steer nothing more, but the run is over only when every agent has
+            # answered it (and the recorder has its setpoints), as in plain lockstep; a late agent is sent
+            # it again
+            self.awaited_tick = self.sim.tick - 1
+            pending = (set(prev[0]) & self.alive) - set(self.early)
+            for i in self.early:
+                self.last_tick_applied[i] = self.awaited_tick
+            self.early = {}
+            t1, c1 = time.monotonic(), time.thread_time()
+            self._await(pending, prev, resend_s)
+            st.wait_s += time.monotonic() - t1
+            st.wait_cpu_s += time.thread_time() - c1
+
+    def _await(self, pending: set[int], waited: tuple[dict, dict, int], resend_s: float) -> None:
+        """Take setpoints and liveliness changes until every agent in ``pending`` has answered the frame
+        ``awaited_tick`` (or left); one that has not within ``resend_s`` is sent ``waited`` again."""
+        sent = time.monotonic()
+        while pending and not self.stop.is_set():
+            if self._poll(pending):
+                continue
+            sample = self.setpoints.get(WAKE_S)
+            if sample is not None:
+                self._handle("sp", sample, pending)
+                continue
+            if time.monotonic() - sent > resend_s:
+                # an agent has not answered: send its frame again (it answers a repeat from its cache)
+                self.stats.resends += len(pending)
+                self._resend(pending, *waited)
+                sent = time.monotonic()
 
     def _realtime(self, n_ticks: int) -> None:
         schedule = FrameSchedule(self.sim.dt_frame)
