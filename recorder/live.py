@@ -55,11 +55,15 @@ class LiveView:
     observer: object | None = None
 
     def __post_init__(self) -> None:
+        self._decoded: tuple | None = None  # the status the observer has just decoded, and its tracks
         if self.scenario is not None:
             from mavswarm.recorder.observer import RunObserver
 
-            self.observer = RunObserver(self.scenario, self.ns)
+            self.observer = RunObserver(self.scenario, self.ns, on_status=self._took)
         self.metrics = foxglove.Channel(f"{self.ns}/live/metrics", message_encoding="json", context=self.context)
+
+    def _took(self, st, tr: tuple) -> None:
+        self._decoded = (st, tr)
 
     def channel(self, key: str, schema: str) -> foxglove.Channel:
         ch = self.channels.get(key)
@@ -73,29 +77,31 @@ class LiveView:
     def sample(self, key: str, payload: bytes, schema: str, t_ns: int) -> None:
         self.channel(key, schema).log(payload, log_time=t_ns)
         self.forwarded += 1
+        self._decoded = None
         if self.observer is not None:
             self.observer.feed(key, payload, schema)
         if schema == STATUS:
             self._tracks(key, payload, t_ns)
 
     def _tracks(self, key: str, payload: bytes, t_ns: int) -> None:
+        """The agent's confirmed tracks as spheres, for a client subscribed to them: the status decoded once (by
+        the observer, where the view computes metrics); one that does not parse is counted, not drawn."""
         i = keys.agent_id_from_key(key, self.ns)
-        try:
-            st = pb.AgentStatus.FromString(payload)
-        except Exception:  # (protobuf's DecodeError and friends) a malformed status: counted, not drawn
-            self.malformed += 1
-            return
         if i is None:
             return
         ch = self.channel(f"{self.ns}/live/agent/{i}/tracks", SCENE)
         if not ch.has_sinks():  # nobody subscribed: drawing them was 45 % of the view's CPU (sim1, 27 agents)
             return
-        try:
-            rel = tracks.of(st)[2]
-        except codec.Malformed:
-            self.malformed += 1
-            return
-        msg = viz.tracks(st.header.stamp_ns, i, rel.tolist(), TRACK_DIAMETER)
+        if self._decoded is not None:
+            st, tr = self._decoded
+        else:
+            try:
+                st = pb.AgentStatus.FromString(payload)
+                tr = tracks.of(st)
+            except Exception:  # (protobuf's DecodeError and friends, codec.Malformed) counted, not drawn
+                self.malformed += 1
+                return
+        msg = viz.tracks(st.header.stamp_ns, i, tr[2].tolist(), TRACK_DIAMETER)
         ch.log(msg.SerializeToString(), log_time=t_ns)
 
     def token(self, key: str, alive: bool, t_ns: int) -> None:

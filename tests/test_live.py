@@ -133,3 +133,27 @@ def test_the_view_draws_each_agents_tracks_in_its_own_frame_and_counts_a_malform
     assert e.frame_id == "mav2/local" and [round(s.pose.position.x, 3) for s in e.spheres] == [1.0, -0.5]
     assert view.malformed == 1 and view.forwarded == 2
     assert view.channels[f"{namespace}/agent/2/status"].schema_name() == "mavswarm.v1.AgentStatus"
+
+
+def test_a_view_that_computes_metrics_decodes_each_status_once(namespace, monkeypatch):
+    """With a scenario the view computes the run's metrics: its observer decodes each status, and the tracks are
+    drawn from that decode (not parsed a second time); a malformed status is still counted, not drawn."""
+    import foxglove
+
+    from mavswarm.recorder.live import LiveView
+    from mavswarm.scenario import load
+    from mavswarm.wire import pb, tracks
+
+    calls = []
+    real = tracks.of
+    monkeypatch.setattr(tracks, "of", lambda st: calls.append(st.agent_id) or real(st))
+    monkeypatch.setattr(foxglove.Channel, "has_sinks", lambda self: True)
+    got: list[str] = []
+    monkeypatch.setattr(foxglove.Channel, "log", lambda self, msg, **kw: got.append(self.topic()))
+    view = LiveView(namespace, foxglove.Context(), load("exp4"))
+    st = pb.AgentStatus(agent_id=1, tick=3)
+    tracks.put(st, np.array([4]), np.array([5]), np.array([[0.5, 1.0, 0.0]]), np.zeros((1, 3)))
+    view.sample(f"{namespace}/agent/1/status", st.SerializeToString(), "mavswarm.v1.AgentStatus", 0)
+    assert calls == [1] and got == [f"{namespace}/agent/1/status", f"{namespace}/live/agent/1/tracks"]
+    view.sample(f"{namespace}/agent/1/status", b"\xff\xff", "mavswarm.v1.AgentStatus", 1)
+    assert view.malformed == 1 and view.observer.malformed == 1
