@@ -7,7 +7,8 @@ duplicate merging) is tested through the tracker's behaviour. A 27-MAV crowd mak
 operations per camera frame, and on two shared cores each of them runs cold (the other 26 processes ran
 in between): ~1.3 ms of CPU per frame where a compiled pass over the same numbers takes a few tens of µs.
 The assignment itself stays with ``scipy.optimize.linear_sum_assignment`` wherever the gates leave a choice
-(``unique_pairs`` answers where they leave none); a tracker frame is two calls, ``predict_gate`` and ``correct``.
+(``unique_pairs`` answers where they leave none); a tracker frame is one call, ``track_frame`` (two, ``predict_gate``
+and ``correct``, around the solver).
 
 Numba caches the compiled code next to this file (``cache=True``); ``warm_up()`` compiles everything once
 (the launcher calls it before starting agents, so 27 processes do not compile at the same time).
@@ -205,6 +206,24 @@ def correct(x, P, rows, cols, z, R_t, extra, extra_z, has_extra, ids, hits, miss
 
 
 @njit(cache=True)
+def track_frame(x, P, F, Q, rel, own_p, range_coeff, sigma_bearing, min_sigma, gate_chi2, extra, extra_z, has_extra,
+                ids, hits, misses, confirmed, confirm_hits, tentative_misses, max_misses, merge_d2):
+    """A tracker frame in one call where the gates leave no choice: ``predict_gate``, then ``correct`` with its
+    pairs. Returns (the mask of tracks to keep, the detections used, z, d2, R_t, the pairs' number); where some
+    track or detection gates two (number -1) nothing is corrected and the mask is empty: the caller solves the
+    assignment on d2 and calls ``correct``."""
+    n = min(x.shape[0], rel.shape[0])
+    rows, cols = np.empty(n, np.int64), np.empty(n, np.int64)
+    used = np.zeros(rel.shape[0], np.bool_)
+    z, d2, R_t, k = predict_gate(x, P, F, Q, rel, own_p, range_coeff, sigma_bearing, min_sigma, gate_chi2, rows, cols)
+    if k < 0:
+        return np.zeros(0, np.bool_), used, z, d2, R_t, k
+    keep = correct(x, P, rows[:k], cols[:k], z, R_t, extra, extra_z, has_extra, ids, hits, misses, confirmed, used,
+                   confirm_hits, tentative_misses, max_misses, merge_d2)
+    return keep, used, z, d2, R_t, k
+
+
+@njit(cache=True)
 def lifecycle(x, ids, hits, misses, confirmed, t_hit, confirm_hits, tentative_misses, max_misses, merge_d2):
     """Count hits and misses (in place), confirm, and return the tracks to keep: within their miss limit and
     not the weaker (fewer hits, then younger) of two tracks closer than sqrt(merge_d2)."""
@@ -232,6 +251,39 @@ def lifecycle(x, ids, hits, misses, confirmed, t_hit, confirm_hits, tentative_mi
     return keep
 
 
+@njit(cache=True)
+def view(x, confirmed, ids, hits, extra, own_p, own_v):
+    """The confirmed tracks relative to the MAV at odometry position ``own_p`` and velocity ``own_v``: their
+    (ids, positions x[:3] - own_p (M, 3), velocities x[3:] - own_v (M, 3), hits, extra), in one pass instead of
+    five masked copies and two subtractions (in flight each numpy call runs cold: sim1, 27 agents, 28 us of the
+    agent's thread a frame)."""
+    n = 0
+    for t in range(confirmed.shape[0]):
+        if confirmed[t]:
+            n += 1
+    out_ids, out_hits, out_extra = np.empty(n, ids.dtype), np.empty(n, hits.dtype), np.empty(n)
+    rel, vrel = np.empty((n, 3)), np.empty((n, 3))
+    k = 0
+    for t in range(confirmed.shape[0]):
+        if confirmed[t]:
+            out_ids[k], out_hits[k], out_extra[k] = ids[t], hits[t], extra[t]
+            for a in range(3):
+                rel[k, a] = x[t, a] - own_p[a]
+                vrel[k, a] = x[t, 3 + a] - own_v[a]
+            k += 1
+    return out_ids, rel, vrel, out_hits, out_extra
+
+
+@njit(cache=True)
+def predict_update_one(x, P, F, Q, rel, own_p, R):
+    """One filter (x (1, 6), P (1, 6, 6)), in place: ``predict``, then ``update`` with the measurement
+    rel + own_p of noise R (3, 3): the target filter's frame in one call."""
+    predict(x, P, F, Q)
+    K, IKH, tmp, out = np.empty((6, 3)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
+    S, S_inv = np.empty((3, 3)), np.empty((3, 3))
+    _update_track(x, P, 0, rel[0] + own_p[0], rel[1] + own_p[1], rel[2] + own_p[2], R, K, IKH, tmp, out, S, S_inv)
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel with the types the agent uses."""
     x = np.zeros((2, 6))
@@ -252,6 +304,11 @@ def warm_up() -> None:
     unique_pairs(d2, 16.0, rows, cols)
     correct(x, P, rows[:max(k, 0)], cols[:max(k, 0)], z, R_t, np.zeros(2), np.ones(1), True, ids, hits, misses,
             np.zeros(2, np.bool_), np.zeros(1, np.bool_), 3, 2, 8, 0.01)
+    view(x, np.ones(2, np.bool_), ids, hits, np.zeros(2), own, own)
+    predict_update_one(x[:1].copy(), P[:1].copy(), F, Q, own, own, np.eye(3))
+    for has_extra in (False, True):
+        track_frame(x, P, F, Q, z - 1.0, own, 0.01, 1e-3, 0.01, 16.0, np.zeros(2), np.ones(1), has_extra, ids, hits,
+                    misses, np.zeros(2, np.bool_), 3, 2, 8, 0.01)
     los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
     pattern_pose(1.0, 1.0, 2.0, 1.0, 0.1, np.eye(3), 0.1, 0.4, 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2))

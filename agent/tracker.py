@@ -165,18 +165,21 @@ class Tracker:
         m = rel.shape[0]
         if len(self) == 0 and m == 0:
             return
-        used = np.zeros(m, bool)
-        if len(self) and isinstance(self.bank, BatchedBank):  # the frame in two compiled calls
-            bank, n = self.bank, min(len(self), m)
-            rows, cols = np.empty(n, np.int64), np.empty(n, np.int64)
-            z, d2, R_t, k = kernel.predict_gate(bank.x, bank.P, *cv_model_for(dt, p.accel_sigma), np.ascontiguousarray(rel),
-                                                own_p, self.range_coeff, self.sigma_bearing, p.min_sigma, p.gate_chi2, rows, cols)
-            rows, cols = (rows[:k], cols[:k]) if k >= 0 else self._solve(d2)
-            self._keep(kernel.correct(bank.x, bank.P, rows, cols, z, R_t, self.extra,
-                                      _NO_EXTRA if extra is None else np.ascontiguousarray(extra, float), extra is not None,
-                                      self.ids, self.hits, self.misses, self.confirmed, used,
-                                      p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2))
+        if len(self) and isinstance(self.bank, BatchedBank):  # the frame in one compiled call (two around the solver)
+            bank = self.bank
+            extra_z = _NO_EXTRA if extra is None else np.ascontiguousarray(extra, float)
+            lifecycle = (p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2)
+            keep, used, z, d2, R_t, k = kernel.track_frame(
+                bank.x, bank.P, *cv_model_for(dt, p.accel_sigma), np.ascontiguousarray(rel), own_p, self.range_coeff,
+                self.sigma_bearing, p.min_sigma, p.gate_chi2, self.extra, extra_z, extra is not None, self.ids, self.hits,
+                self.misses, self.confirmed, *lifecycle)
+            if k < 0:
+                rows, cols = self._solve(d2)
+                keep = kernel.correct(bank.x, bank.P, rows, cols, z, R_t, self.extra, extra_z, extra is not None,
+                                      self.ids, self.hits, self.misses, self.confirmed, used, *lifecycle)
+            self._keep(keep)
         else:
+            used = np.zeros(m, bool)
             z = np.ascontiguousarray(rel + own_p[None, :])
             if len(self):
                 self.bank.predict(*cv_model_for(dt, p.accel_sigma))
@@ -236,9 +239,7 @@ class Tracker:
 
     def view(self, own_p: np.ndarray, own_v: np.ndarray) -> TrackView:
         """Confirmed tracks relative to the MAV at odometry position ``own_p`` and velocity ``own_v``."""
-        c = self.confirmed
-        x = self.bank.x[c] if len(self) else np.zeros((0, 6))
-        return TrackView(self.ids[c], x[:, :3] - own_p, x[:, 3:] - own_v, self.hits[c], self.extra[c])
+        return TrackView(*kernel.view(self.bank.x, self.confirmed, self.ids, self.hits, self.extra, own_p, own_v))
 
 
 @dataclass
@@ -254,22 +255,23 @@ class TargetFilter:
 
     def __post_init__(self) -> None:
         self._R = (self.sigma**2 * np.eye(3))[None]  # (1, 3, 3) the measurement's noise, the same every frame
+        self._R0 = self._R[0]
 
     def step(self, dt: float, own_p: np.ndarray, own_v: np.ndarray, rel: np.ndarray | None) -> None:
         """Predict by ``dt`` and update with ``rel`` (3,), the goal relative to the MAV, or None."""
         has = self.bank.x.shape[0] == 1
-        if has:
-            self.bank.predict(*cv_model_for(dt, self.accel_sigma))
         if rel is None:
+            if has:
+                self.bank.predict(*cv_model_for(dt, self.accel_sigma))
             self.misses += 1
             if has and self.misses > self.max_misses:
                 self.bank.keep(np.zeros(1, bool))
             return
-        z = (rel + own_p)[None, :]
         R = self._R
         if has:
-            self.bank.update(np.zeros(1, int), z, R)
+            kernel.predict_update_one(self.bank.x, self.bank.P, *cv_model_for(dt, self.accel_sigma), rel, own_p, self._R0)
         else:
+            z = (rel + own_p)[None, :]
             P0 = np.zeros((1, 6, 6))
             P0[0, :3, :3] = R[0]
             P0[0, 3:, 3:] = np.eye(3)
