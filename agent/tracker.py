@@ -168,15 +168,15 @@ class Tracker:
         if len(self) and isinstance(self.bank, BatchedBank):  # the frame in one compiled call (two around the solver)
             bank = self.bank
             extra_z = _NO_EXTRA if extra is None else np.ascontiguousarray(extra, float)
-            lifecycle = (p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2)
+            limits = (p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2)  # the lifecycle's
             keep, used, z, d2, R_t, k = kernel.track_frame(
                 bank.x, bank.P, *cv_model_for(dt, p.accel_sigma), np.ascontiguousarray(rel), own_p, self.range_coeff,
                 self.sigma_bearing, p.min_sigma, p.gate_chi2, self.extra, extra_z, extra is not None, self.ids, self.hits,
-                self.misses, self.confirmed, *lifecycle)
+                self.misses, self.confirmed, *limits)
             if k < 0:
                 rows, cols = self._solve(d2)
                 keep = kernel.correct(bank.x, bank.P, rows, cols, z, R_t, self.extra, extra_z, extra is not None,
-                                      self.ids, self.hits, self.misses, self.confirmed, used, *lifecycle)
+                                      self.ids, self.hits, self.misses, self.confirmed, used, *limits)
             self._keep(keep)
         else:
             used = np.zeros(m, bool)
