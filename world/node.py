@@ -508,12 +508,7 @@ class WorldNode:
                 # what the previous tick published is what is waited on now (nothing before the first frame)
                 pending = set(prev[0]) & self.alive if prev is not None else set()
                 self.awaited_tick = self.sim.tick - 1
-                early, self.early = self.early, {}
-                for i, a in early.items():
-                    if i in pending:
-                        pending.discard(i)
-                        self.last_tick_applied[i] = self.awaited_tick
-                        self.sim.set_setpoint(i, a)
+                self._take_early(pending)
             else:
                 pending = published
                 self.awaited_tick = self.sim.tick
@@ -536,14 +531,22 @@ class WorldNode:
             # answered it (and the recorder has its setpoints), as in plain lockstep; a late agent is sent
             # it again
             self.awaited_tick = self.sim.tick - 1
-            pending = (set(prev[0]) & self.alive) - set(self.early)
-            for i in self.early:
-                self.last_tick_applied[i] = self.awaited_tick
-            self.early = {}
+            pending = set(prev[0]) & self.alive
+            self._take_early(pending)
             t1, c1 = time.monotonic(), time.thread_time()
             self._await(pending, prev, resend_s)
             st.wait_s += time.monotonic() - t1
             st.wait_cpu_s += time.thread_time() - c1
+
+    def _take_early(self, pending: set[int]) -> None:
+        """Pipelined: the answers to frame ``awaited_tick`` that came while it was not yet waited on, taken as if
+        they came now (``pending`` loses their agents)."""
+        early, self.early = self.early, {}
+        for i, a in early.items():
+            if i in pending:
+                pending.discard(i)
+                self.last_tick_applied[i] = self.awaited_tick
+                self.sim.set_setpoint(i, a)
 
     def _await(self, pending: set[int], waited: tuple[dict, dict, int], resend_s: float) -> None:
         """Take setpoints and liveliness changes until every agent in ``pending`` has answered the frame
