@@ -254,8 +254,7 @@ class TargetFilter:
     misses: int = 0
 
     def __post_init__(self) -> None:
-        self._R = (self.sigma**2 * np.eye(3))[None]  # (1, 3, 3) the measurement's noise, the same every frame
-        self._R0 = self._R[0]
+        self._R = self.sigma**2 * np.eye(3)  # (3, 3) the measurement's noise, the same every frame
 
     def step(self, dt: float, own_p: np.ndarray, own_v: np.ndarray, rel: np.ndarray | None) -> None:
         """Predict by ``dt`` and update with ``rel`` (3,), the goal relative to the MAV, or None."""
@@ -267,13 +266,12 @@ class TargetFilter:
             if has and self.misses > self.max_misses:
                 self.bank.keep(np.zeros(1, bool))
             return
-        R = self._R
         if has:
-            kernel.predict_update_one(self.bank.x, self.bank.P, *cv_model_for(dt, self.accel_sigma), rel, own_p, self._R0)
+            kernel.predict_update_one(self.bank.x, self.bank.P, *cv_model_for(dt, self.accel_sigma), rel, own_p, self._R)
         else:
             z = (rel + own_p)[None, :]
             P0 = np.zeros((1, 6, 6))
-            P0[0, :3, :3] = R[0]
+            P0[0, :3, :3] = self._R
             P0[0, 3:, 3:] = np.eye(3)
             self.bank.add(np.hstack([z, np.zeros((1, 3))]), P0)  # a goal is assumed still until seen moving
         self.misses = 0
