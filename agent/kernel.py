@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from mavswarm.agent import rules
-from mavswarm.perception import measure
+from mavswarm.perception import checks
 from mavswarm.perception.circle import circle_image_centre, circle_pose, pattern_pose
 from mavswarm.perception.noise import los_cov, los_covariances
 from mavswarm.perception.vision import mav_centres
@@ -312,7 +312,7 @@ def warm_up() -> None:
     los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
     pattern_pose(1.0, 1.0, 2.0, 1.0, 0.1, np.eye(3), 0.1, 0.4, 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2))
-    measure.warm_up()
+    checks.warm_up()  # the image detector's tests and measurement
     mav_centres(np.zeros((2, 2, 3)), np.eye(3)[:2], np.zeros(2), 0.3, 0.15, 0.3)  # the rig's patterns to MAVs
     circle_image_centre(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0]), 0.1)
     rules.warm_up()

@@ -21,13 +21,18 @@ For one mono8 image it returns each pattern's 3D position in the camera frame:
    cone through the pattern's rim; its circular sections of diameter D give the centre and the normal of
    the pattern (the circle-pose solution, two-fold: both normals are returned).
 
+Steps 2 to 4 are compiled (``perception.checks``: one call a window for the region tests, one a candidate for
+the measurement, its tests and the pose); each failed test returns a code, said in words by ``--explain``.
+
 The tolerances were set on real photographs (``tests/test_real_images.py``: printed patterns photographed
 by others, under their light and through their lenses, and those photographs scaled, tilted and blurred)
 and on rendered clutter, not on our renderer alone.
 
 Like WhyCon the detector keeps the previous frame's patterns: it looks for each in a window around where it
 was (with the threshold that segmented it) and scans the whole image only every ``full_every`` frames,
-when a tracked pattern is lost, or when there is none.
+when a tracked pattern is lost, or when there is none. With none, each frame tries the next threshold of a
+ladder that cuts the image's grey levels; an image whose levels span less than ``min_contrast`` (sky, a wall,
+a camera that sees nothing but background) is not segmented at all.
 """
 
 from __future__ import annotations
@@ -40,9 +45,10 @@ import cv2
 import numpy as np
 
 from mavswarm.camera import CameraModel
+from mavswarm.perception import checks as C
 from mavswarm.perception import measure as M
-from mavswarm.perception.circle import circle_image_centre, circle_pose, ellipse_conic, pattern_pose
-from mavswarm.perception.measure import contour_stats, grey_histogram, measure_region, moment_ellipse
+from mavswarm.perception.circle import circle_image_centre, circle_pose, ellipse_conic
+from mavswarm.perception.measure import grey_histogram
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
 STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels
@@ -53,8 +59,9 @@ _THRESHOLDS = (128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208)  # tr
 # its black and its white, lies where only edges are
 SEARCH_BAND = 3  # [grey levels] either side of the threshold
 SEARCH_PEAK = 0.25  # the part of the image within the band that makes it a peak
-EDGE_ON_MARGIN = 0.85  # an outline whose (minor + 1 px) / (major + 1 px) lies below this x min_axis_ratio is not measured:
-# in exp4 flight 81 % of the edge-on faces rejected before their measurement, no pattern lost (measured)
+WINDOW_SHARE, WINDOW_PX = 8, 6  # a tracked pattern is looked for within (its box's larger side / 8 + 6) px of its box:
+# at 30 Hz exp4's and sim1's patterns move by at most 1 px a frame (p99 2-4 % of their size; measured), and one that
+# moved farther is lost, which makes the whole-image scan of the same frame find it
 
 
 @dataclass(frozen=True)
@@ -135,6 +142,11 @@ class PatternDetector:
     threshold: float = 128.0
     full_scans: int = 0
     _measured: np.ndarray = field(default_factory=lambda: np.empty(M.N_OUT), repr=False)
+    _res: np.ndarray = field(default_factory=lambda: np.empty(C.N_RES), repr=False)
+    _P: np.ndarray = field(init=False, repr=False)  # the params as the compiled tests read them
+
+    def __post_init__(self) -> None:
+        self._P = C.params_vector(self.params)
 
     def reset(self) -> None:
         self.tracks = []
@@ -153,7 +165,7 @@ class PatternDetector:
         lost = False
         for tr in self.tracks:
             x, y, bw, bh = tr.box
-            m = max(bw, bh) // 2 + 6  # the pattern may have moved by half its size
+            m = max(bw, bh) // WINDOW_SHARE + WINDOW_PX  # how far the pattern may have moved
             x0, y0 = max(x - m, 0), max(y - m, 0)
             x1, y1 = min(x + bw + m, w), min(y + bh + m, h)
             dets = self._scan(gray, tr.threshold, (x0, y0, x1, y1))
@@ -164,28 +176,41 @@ class PatternDetector:
                 lost = True
         self.frames += 1
         if not self.tracks or lost or self.frames % max(p.full_every, 1) == 0:
-            self.full_scans += 1
             thr = self.threshold if found or self.tracks else self._search_threshold(gray)
-            new = [d for d in self._scan(gray, thr, (0, 0, w, h), found) if not _duplicate(d, found)]
-            if not new and not found:
-                self._thr_index += 1  # WhyCon: nothing found, try another threshold next time
-            found.extend(new)
+            if thr is not None:  # None: nothing in the image can be a pattern
+                self.full_scans += 1
+                new = [d for d in self._scan(gray, thr, (0, 0, w, h), found) if not _duplicate(d, found)]
+                if not new and not found:
+                    self._thr_index += 1  # WhyCon: nothing found, try another threshold next time
+                found.extend(new)
         found = found[: p.max_patterns]
         if found:
             self.threshold = _mean([d.threshold for d in found])
         self.tracks = [_Track(d.box, d.threshold) for d in found]
         return found
 
-    def _search_threshold(self, gray: np.ndarray) -> float:
-        """While nothing is found (WhyCon: another threshold each frame): the next of the ladder that is not on
-        a peak of ``gray``'s histogram (if all are, the next)."""
+    def _search_threshold(self, gray: np.ndarray) -> float | None:
+        """While nothing is found (WhyCon: another threshold each frame): the next of the ladder that cuts the
+        image's grey levels (some pixel at or below it, some above) and is not on a peak of its histogram (if
+        all that cut it are, the next of those). None when the image's grey levels span less than a pattern's
+        black to white (``min_contrast``: a camera that sees only sky, a wall or a flat floor), or none cuts them:
+        no pattern can be segmented, and none is looked for."""
+        lo, hi = cv2.minMaxLoc(gray)[:2]
+        if hi - lo < self.params.min_contrast:
+            return None
+        cuts = [lo <= t < hi for t in _THRESHOLDS]
+        if not any(cuts):
+            return None
         cum = np.concatenate([[0], np.cumsum(grey_histogram(gray, 4))]).tolist()  # every 16th pixel
-        for _ in range(len(_THRESHOLDS)):
-            t = _THRESHOLDS[self._thr_index % len(_THRESHOLDS)]
-            if cum[min(t + SEARCH_BAND + 1, 256)] - cum[max(t - SEARCH_BAND, 0)] <= SEARCH_PEAK * cum[-1]:
+        n = len(_THRESHOLDS)
+        for k in range(2 * n):  # a first round skips the histogram's peaks, a second takes the next that cuts
+            i = self._thr_index % n
+            t = _THRESHOLDS[i]
+            if cuts[i] and (k >= n or cum[min(t + SEARCH_BAND + 1, 256)] - cum[max(t - SEARCH_BAND, 0)]
+                            <= SEARCH_PEAK * cum[-1]):
                 break
             self._thr_index += 1
-        return float(_THRESHOLDS[self._thr_index % len(_THRESHOLDS)])
+        return float(_THRESHOLDS[self._thr_index % n])
 
     def detect_still(self, gray: np.ndarray, why: list | None = None) -> list[Detection]:
         """Patterns in one photograph, with nothing known of earlier frames: the whole image is segmented at
@@ -270,7 +295,7 @@ class PatternDetector:
                 out.append(det)
         return out
 
-    def _candidates(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],  # noqa: C901 - the region tests in order, each a condition and its reason (--explain)
+    def _candidates(self, gray: np.ndarray, thr: float, win: tuple[int, int, int, int],
                     known: list[Detection] = (), why: list | None = None) -> list[tuple]:
         """The regions of ``win`` segmented at ``thr`` that pass the region tests, to be measured: (outer
         contour, the disc's contour, the window's offset, box (x, y, w, h) in the image)."""
@@ -282,194 +307,51 @@ class PatternDetector:
         contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if hier is None:
             return []
-        hier = hier[0].tolist()
-        top = [k for k, (_, _, child, parent) in enumerate(hier) if parent == -1 and child != -1]  # outer, with a hole
-        p = self.params
-        min_area = 0.25 * math.pi * p.min_px**2 * (1.0 - p.inner_ratio**2) * 0.3
+        n = len(contours)
+        starts = np.zeros(n + 1, np.int64)
+        np.cumsum(np.fromiter(map(len, contours), np.int64, n), out=starts[1:])
+        kn = np.array([(f.u, f.v, f.a) for f in known]) if known else _NO_KNOWN
+        cands = np.empty((n, 6), np.int64)
+        rej = np.empty((n if why is not None else 0, 7))
         h, w = gray.shape
-        out = []
+        nc, nr = C.ring_candidates(np.concatenate(contours).reshape(-1, 2), starts, hier[0], x0, y0, x1, y1, w, h,
+                                   self._P, kn, cands, rej)
+        for gx, gy, bw, bh, code, v1, v2 in rej[:nr].tolist():
+            why.append((int(gx), int(gy), int(bw), int(bh), f"{C.reason(int(code), v1, v2, self.params)} (threshold {thr:.0f})"))
+        return [(contours[k], contours[j], (x0, y0), (gx, gy, bw, bh)) for k, j, gx, gy, bw, bh in cands[:nc].tolist()]
 
-        def reject(box, reason: str) -> None:
-            if why is not None:
-                why.append((*box, f"{reason} (threshold {thr:.0f})"))
-
-        for k in top:
-            child = hier[k][2]
-            outer = contours[k]
-            bx, by, bw, bh, a_out, perim_o, *mo = contour_stats(outer.reshape(-1, 2))  # one compiled pass
-            gx, gy = bx + x0, by + y0
-            box = (gx, gy, bw, bh)
-            if max(bw, bh) < p.min_px * 0.8:
-                continue
-            if bx <= 0 or by <= 0 or bx + bw >= x1 - x0 or by + bh >= y1 - y0:
-                if gx <= 0 or gy <= 0 or gx + bw >= w or gy + bh >= h:
-                    reject(box, "cut by the image border")
-                continue  # cut by the window: the whole-image scan finds it
-            if known and any(abs(gx + 0.5 * bw - f.u) < max(2.0, 0.3 * f.a) and abs(gy + 0.5 * bh - f.v) < max(2.0, 0.3 * f.a)
-                             for f in known):
-                continue
-            if a_out < min_area:
-                continue
-            # the biggest hole is the white disc; the others (print flaws, glare, a WhyCode ring's bits) small
-            holes, c = [], child
-            while c != -1:
-                holes.append(c)
-                c = hier[c][0]
-            stats = [contour_stats(contours[c].reshape(-1, 2)) for c in holes]
-            areas = [st[4] for st in stats]
-            j = max(range(len(areas)), key=areas.__getitem__)
-            a_in = areas[j]
-            if a_in <= 0:
-                continue
-            if sum(areas) - a_in > 0.5 * a_in:
-                reject(box, "the ring has holes beside the disc")
-                continue
-            # contour polygons run through boundary pixel centres: half a pixel inside the outer edge, half
-            # outside the hole's edge; correct both by the perimeter / 2 before comparing areas
-            perim_i, mi = stats[j][5], stats[j][6:]
-            a_o = a_out + 0.5 * perim_o
-            a_i = max(a_in - 0.5 * perim_i, 0.5)
-            ratio = math.sqrt(a_i / a_o)  # the disc's diameter over the ring's, as segmented
-            if abs(ratio - p.inner_ratio) > p.ratio_tolerance + 0.1:  # segmentation moves it: refined below
-                reject(box, f"disc / ring diameter {ratio:.2f}, not {p.inner_ratio:.2f} +- {p.ratio_tolerance:.2f}")
-                continue
-            if mo[0] <= 0 or mi[0] <= 0:
-                continue
-            if math.hypot(mo[1] / mo[0] - mi[1] / mi[0], mo[2] / mo[0] - mi[2] / mi[0]) \
-                    > p.centre_tolerance * max(bw, bh) + 1.0:
-                reject(box, "the disc is off the ring's centre")
-                continue
-            el_o = _ellipse(*mo)
-            if el_o is None or abs(el_o[5] - 1.0) > p.roundness_tolerance:
-                reject(box, "the outline is not an ellipse (area)")
-                continue
-            # seen too nearly edge-on to measure, already in the segmented outline (a margin below the test on
-            # the grey levels: the outline runs half a pixel inside the edge, its axes' ratio lies lower)
-            if (el_o[3] + 1.0) / (el_o[2] + 1.0) < EDGE_ON_MARGIN * p.min_axis_ratio:
-                reject(box, f"seen edge-on (axes of the outline {el_o[3] / el_o[2]:.2f}, below min_axis_ratio "
-                            f"{p.min_axis_ratio:.2f})")
-                continue
-            if not _round(mi, p.disc_roundness_tolerance):
-                reject(box, "the disc is not round (area)")
-                continue
-            out.append((outer, contours[holes[j]], (x0, y0), box))
-        return out
-
-    def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],  # noqa: C901 - the measurement's tests in order, each a condition and its reason (--explain)
+    def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],
                 box: tuple[int, int, int, int], reject=None) -> Detection | None:
-        """Sub-pixel ellipse of the outer disc from grey-level moments (``perception.measure``), the tests on
-        it, then the 3D position. ``outer``, ``hole``: the region's and its disc's contours, offset by ``off``."""
-        p = self.params
-        gx, gy, bw, bh = box
-        h, w = gray.shape
-
-        def fail(reason: str) -> None:
-            if reject is not None:
-                reject(reason)
-
-        m = max(2, int(0.08 * max(bw, bh)))  # [px] the white margin looked at around the ring
-        pad = m + 2
-        rx0, ry0 = max(gx - pad, 0), max(gy - pad, 0)
-        rx1, ry1 = min(gx + bw + pad, w), min(gy + bh + pad, h)
-        r = self._measured
-        measure_region(gray, rx0, ry0, rx1, ry1, outer.reshape(-1, 2), hole.reshape(-1, 2), off[0], off[1], float(m),
-                       p.blur_px, p.min_contrast, r)
-        r = r.tolist()
-        black, paper = r[M.BLACK], r[M.PAPER]
-        if math.isnan(black) or math.isnan(paper):
-            return fail("too thin to measure")
-        if paper - black < p.min_contrast:
-            return fail(f"contrast {paper - black:.0f} grey levels, below {p.min_contrast:.0f}")
-        cx, cy, a, b, theta, roundness = r[M.OUTER:M.OUTER + 6]
-        el_in = r[M.INNER:M.INNER + 6]
-        if math.isnan(a) or math.isnan(el_in[2]):
-            return fail("no ellipse in the grey levels")
-        if 2 * a < p.min_px:
-            return fail(f"{2 * a:.0f} px across, below min_px {p.min_px:.0f}")
-        if abs(roundness - 1.0) > 0.5 * p.roundness_tolerance:
-            return fail(f"the grey levels fill {roundness:.2f} of their ellipse")
-        if b < p.min_axis_ratio * a:
-            return fail(f"seen edge-on (axes {b / a:.2f}, below min_axis_ratio {p.min_axis_ratio:.2f})")
-        # the region's outline must be one ellipse all round: a ring partly hidden behind something is not
-        # measured (its moments would place it wrongly). Its scale follows the threshold (a blurred edge
-        # segments wider or narrower), so the outline's shape is compared, not its size.
-        dev = r[M.OUTLINE_DEV]
-        if dev > max(p.outline_tolerance, 1.6 / b):
-            return fail(f"the outline departs {100 * dev:.0f} % from the ellipse")
-        # WhyCon: the disc is the ring's inner rim, concentric, so both axes shrink by one ratio
-        ra, rb = el_in[2] / a, el_in[3] / b
-        if abs(ra / rb - 1.0) > p.axis_tolerance + 2.0 / b:
-            return fail(f"the disc's axes shrink by {ra:.2f} and {rb:.2f}: not the ring's inner ellipse")
-        # a pattern's disc is its ring's outline scaled down: the anisotropic part of the disc's second moments
-        # is ratio^2 times the ring's, and blur (adding the same variance along every axis) leaves it alone
-        # while making the disc look rounder. So the disc may be rounder than the scaled outline along the
-        # outline's own axes, never longer and never turned: a letter "o" or "0" (one stroke width, its hole
-        # longer than its outline) or a hole elongated across the ring is not a pattern.
-        longer, across = _disc_shape(a, b, theta, el_in[2], el_in[3], el_in[4])
-        if longer > p.disc_shape_tolerance + 0.3 / b:
-            return fail(f"the disc is longer than the ring's outline ({longer:.3f})")
-        if across > p.disc_turn_tolerance + 0.3 / b:
-            return fail(f"the disc is turned against the ring's outline ({across:.3f})")
-        ratio = 0.5 * (ra + rb)
-        if abs(ratio - p.inner_ratio) > p.ratio_tolerance:
-            return fail(f"disc / ring diameter {ratio:.2f}, not {p.inner_ratio:.2f} +- {p.ratio_tolerance:.2f}")
-        # printed on white: the paper around the ring is bright all round (a glyph or a hole in clutter is not,
-        # nor a letter "o" between its neighbours); where the image ends, nothing is asked of it
-        n_rim = r[M.RIM_N]
-        if n_rim:
-            if r[M.RIM_DARK] > p.margin_dark_fraction * n_rim:
-                return fail(f"no white margin around the ring ({100 * r[M.RIM_DARK] / n_rim:.0f} % of it dark)")
-            margin = r[M.RIM_MEDIAN]
-            if margin < paper - p.margin_tolerance * (paper - black):
-                return fail(f"the margin ({margin:.0f}) is not the disc's white ({paper:.0f})")
-        cam = self.camera
+        """Sub-pixel ellipse of the outer disc from grey-level moments, the tests on it, then the 3D position
+        (``perception.checks.examine``: one compiled call). ``outer``, ``hole``: the region's and its disc's
+        contours, offset by ``off``; ``reject`` receives the reason of a failed test."""
+        p, cam, res = self.params, self.camera, self._res
         cs, ns, errs = np.empty((2, 3)), np.empty((2, 3)), np.empty(2)
-        # the two-fold solution: the one whose concentric inner circle projects where the disc is comes first
-        su, sv = el_in[0] - cx, el_in[1] - cy
-        if not cam.distorted:
-            if not pattern_pose(cx, cy, a, b, theta, cam.K, 0.5 * p.diameter, ratio, su, sv, cs, ns, errs):
-                return fail("no circle pose")
-        else:
+        code = C.examine(gray, outer.reshape(-1, 2), hole.reshape(-1, 2), off[0], off[1], *box, self._P, cam.K,
+                         cam.distorted, self._measured, res, cs, ns, errs)
+        if code > C.NEEDS_POSE:
+            if reject is not None:
+                reject(C.reason(code, res[C.V1], res[C.V2], p))
+            return None
+        cx, cy, a, b, theta, ratio, quality, thr, su, sv = res[C.CX:C.SHIFT_V + 1].tolist()
+        if code == C.NEEDS_POSE:  # through the lens: the conic of the undistorted rim's points
             Q = fit_conic(cam.normalize(_ellipse_points(cx, cy, a, b, theta, 24)))
             if not np.isfinite(Q).all() or not circle_pose(Q, 0.5 * p.diameter, cs, ns):
-                return fail("no circle pose")
+                return _failed(reject, C.NO_POSE, p)
             for k in range(2):
                 errs[k] = np.linalg.norm(_inner_shift(cam, cs[k], ns[k], 0.5 * p.diameter, ratio) - (su, sv))
             if errs[1] < errs[0]:
                 cs, ns, errs = cs[::-1].copy(), ns[::-1].copy(), errs[::-1].copy()
-        centres, normals = (cs[0], cs[1]), (ns[0], ns[1])
-        pos = centres[0]
-        if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])) or pos[2] <= 0:
-            return fail("no circle pose in front of the camera")
-        quality = max(0.0, 1.0 - abs(roundness - 1.0) / p.roundness_tolerance
-                      - abs(ratio - p.inner_ratio) / max(p.ratio_tolerance, 1e-9) * 0.5)
-        thr = 0.5 * (black + paper)
-        return Detection(cx, cy, a, b, math.degrees(theta), pos, normals, centres, quality, thr, (gx, gy, bw, bh),
+            pos = cs[0]
+            if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])) or pos[2] <= 0:
+                return _failed(reject, C.BEHIND, p)
+        return Detection(cx, cy, a, b, math.degrees(theta), cs[0], (ns[0], ns[1]), (cs[0], cs[1]), quality, thr, box,
                          float(errs[1] - errs[0]), ratio)
 
 
-def _ellipse(m00: float, m10: float, m01: float, mu20: float, mu11: float, mu02: float) -> tuple[float, ...] | None:
-    """``perception.measure.moment_ellipse`` of a segmented outline's moments (``contour_stats``), or None."""
-    el = moment_ellipse(m00, m10, m01, mu20, mu11, mu02, 0.0)
-    return None if math.isnan(el[0]) else el
-
-
-def _disc_shape(a: float, b: float, theta: float, ai: float, bi: float, thi: float) -> tuple[float, float]:
-    """How the inner ellipse (``ai``, ``bi``, ``thi``) departs from the outer one (``a``, ``b``, ``theta``) scaled
-    by their area ratio r2, compared in the anisotropic part of their moments (the vector (a^2 - b^2) / 2 at
-    angle 2 theta) over a^2 / 2: (how much longer along the outer's elongation than r2 times it; how much
-    of the inner's elongation lies elsewhere: across it, or against it). Blur only lowers the first."""
-    r2 = ai * bi / (a * b)
-    do = 0.5 * (a * a - b * b)
-    di = 0.5 * (ai * ai - bi * bi)
-    dix, diy = di * math.cos(2 * thi), di * math.sin(2 * thi)
-    s = 2.0 / (a * a)
-    if do < 1e-9 * a * a:  # a round outline: any elongation of the disc is off
-        return 0.0, s * di
-    ux, uy = math.cos(2 * theta), math.sin(2 * theta)
-    along = dix * ux + diy * uy  # the inner's elongation along the outer's
-    across = abs(-dix * uy + diy * ux)
-    return s * (along - r2 * do), s * math.hypot(across, min(along, 0.0))
+def _failed(reject, code: int, p: DetectorParams) -> None:
+    if reject is not None:
+        reject(C.reason(code, 0.0, 0.0, p))
 
 
 def _ellipse_points(cx: float, cy: float, a: float, b: float, theta: float, n: int) -> np.ndarray:
@@ -495,11 +377,6 @@ def _inner_shift(cam: CameraModel, c: np.ndarray, n: np.ndarray, radius: float, 
     ui, vi = _centre_px(cam, c, n, radius * ratio)
     uo, vo = _centre_px(cam, c, n, radius)
     return np.array([ui - uo, vi - vo])
-
-
-def _round(m: tuple[float, ...], tol: float) -> bool:
-    el = _ellipse(*m)
-    return el is not None and abs(el[5] - 1.0) <= tol
 
 
 PLACE_CELL = 16.0  # [px] the grid ``_Places`` files its groups in
@@ -545,6 +422,9 @@ def _pool():
 
         _POOL = ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1), thread_name_prefix="still")
     return _POOL
+
+
+_NO_KNOWN = np.zeros((0, 3))
 
 
 def _mean(values: list[float]) -> float:

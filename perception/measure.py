@@ -9,7 +9,8 @@ of pixels a row: a contour polygon's row is the span between its leftmost and ri
 (exact for a region whose rows are each one run, as a pattern's are; anything else is the rows' hull, and
 the outline test rejects it). Erosion is then the rows' intersection, dilation their hull, and the chamfer
 distance of a pixel the shortest 3 x 3 path to the nearest run: all per row, not per pixel; only the means
-and the moments touch each pixel once. The tests on the figures, each with its reason, stay in the detector.
+and the moments touch each pixel once. The tests on the figures, each with the code of its reason, are
+``perception.checks``.
 """
 
 from __future__ import annotations
@@ -174,13 +175,33 @@ def _within(lo, hi, y, reach):
 
 @njit(cache=True)
 def _tally(row, a, b, mid, hist):
-    """Count ``row[a:b + 1]``'s grey levels into ``hist``; returns how many lie below ``mid``."""
+    """Count ``row[a:b + 1]``'s grey levels into ``hist`` (4, 256): four interleaved counts, so that a run of equal
+    levels (white paper) is no chain of waits on one counter; returns how many lie below ``mid``."""
     dark = 0
-    for x in range(a, b + 1):
+    x = a
+    while x + 3 <= b:
+        v0, v1, v2, v3 = row[x], row[x + 1], row[x + 2], row[x + 3]
+        hist[0, v0] += 1
+        hist[1, v1] += 1
+        hist[2, v2] += 1
+        hist[3, v3] += 1
+        dark += (v0 < mid) + (v1 < mid) + (v2 < mid) + (v3 < mid)
+        x += 4
+    while x <= b:
         v = row[x]
-        hist[v] += 1
+        hist[0, v] += 1
         dark += v < mid
+        x += 1
     return dark
+
+
+@njit(cache=True)
+def _grey(row, a, b):
+    """The sum of ``row[a:b + 1]``'s grey levels (an integer: exact, whatever the order)."""
+    s = 0
+    for x in range(a, b + 1):
+        s += np.int64(row[x])
+    return s
 
 
 @njit(cache=True)
@@ -197,8 +218,8 @@ def _add_row(m, s0, s1, s2, y):
 
 @njit(cache=True)
 def _put_ellipse(out, base, m, x0, y0, blur_px):
-    """``moment_ellipse`` of raw moments ``m`` (``_add_row``'s, window pixels) into ``out[base:base + 6]``, its
-    centre in the image's."""
+    """``moment_ellipse`` of raw moments ``m`` (m00, m10, m01, m20, m11, m02; window pixels) into
+    ``out[base:base + 6]``, its centre in the image's."""
     m00, m10, m01, m20, m11, m02 = m[0], m[1], m[2], m[3], m[4], m[5]
     if m00 > 0.0:
         cx, cy = m10 / m00, m01 / m00
@@ -214,10 +235,12 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, ox, oy, margin, blur_px,
     pixels: the region and a few pixels around it): ``outline`` (N, 2) its outer contour, ``hole`` (M, 2) its
     white disc's contour (pixels of an image window at (``ox``, ``oy``) of ``gray``); ``margin`` [px] the width
     of white paper looked at around the ring.
-    Writes the figures into ``out`` (``N_OUT``,), NaN where there is none (see the indices above)."""
+    Writes the figures into ``out`` (``N_OUT``,), NaN where there is none (see the indices above).
+
+    The means add integers (exact in any order); the moments add floats, in the order that gives the figures
+    their last bits."""
     out[:] = math.nan
-    g = gray[y0:y1, x0:x1]
-    H, W = g.shape
+    H, W = y1 - y0, x1 - x0  # each window row is taken as a contiguous slice of one image row (its loops vectorize)
     runs = np.empty((12, H), np.int64)
     flo, fhi, hlo, hhi, dlo, dhi, ilo, ihi, nlo, nhi, clo, chi = (runs[0], runs[1], runs[2], runs[3], runs[4],
                                                                   runs[5], runs[6], runs[7], runs[8], runs[9],
@@ -239,18 +262,21 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, ox, oy, margin, blur_px,
     _erode(dlo, dhi, W, clo, chi)  # the disc's core
     dn = np.empty((2, H), np.int64)  # the disc and up to 2 px of ring around it, short of the rim
     _dilate(dlo, dhi, W, dn[0], dn[1])
-    s_black = n_black = s_paper = n_paper = 0.0
+    s_black = n_black = s_paper = n_paper = 0
     for y in range(H):
         a, b = max(dn[0, y], ilo[y]), min(dn[1, y], ihi[y])
-        dn[0, y], dn[1, y] = (a, b) if a <= b else (_NONE, -_NONE)
-        for x in range(ilo[y], ihi[y] + 1):  # the ring's core: inside, off the disc's neighbourhood
-            if x < a or x > b:
-                s_black += g[y, x]
-                n_black += 1.0
-        for x in range(clo[y], chi[y] + 1):
-            s_paper += g[y, x]
-            n_paper += 1.0
-    if n_black == 0.0 or n_paper == 0.0:
+        row = gray[y0 + y, x0:x1]
+        if a <= b:  # the ring's core: inside, off the disc's neighbourhood
+            dn[0, y], dn[1, y] = a, b
+            s_black += _grey(row, ilo[y], a - 1) + _grey(row, b + 1, ihi[y])
+            n_black += max(a - ilo[y], 0) + max(ihi[y] - b, 0)
+        else:
+            dn[0, y], dn[1, y] = _NONE, -_NONE
+            s_black += _grey(row, ilo[y], ihi[y])
+            n_black += max(ihi[y] - ilo[y] + 1, 0)
+        s_paper += _grey(row, clo[y], chi[y])
+        n_paper += max(chi[y] - clo[y] + 1, 0)
+    if n_black == 0 or n_paper == 0:
         return
     black, paper = s_black / n_black, s_paper / n_paper
     out[BLACK], out[PAPER] = black, paper
@@ -262,9 +288,10 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, ox, oy, margin, blur_px,
     mo, mi = np.zeros(6), np.zeros(6)  # the outer disc's raw moments, the disc's
     for y in range(H):
         a, b = dn[0, y], dn[1, y]
+        row = gray[y0 + y, x0:x1]
         s0 = s1 = s2 = t0 = t1 = t2 = 0.0
         for x in range(nlo[y], nhi[y] + 1):
-            d = (paper - g[y, x]) * k
+            d = (paper - row[x]) * k
             if a <= x <= b:
                 e = 1.0 - d
                 t0 += e
@@ -293,19 +320,22 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, ox, oy, margin, blur_px,
             dev = max(dev, abs(rr[j] / med - 1.0))
         out[OUTLINE_DEV] = dev
     # the paper around the ring: more than 1.5 px and at most ``margin`` from it
-    hist = np.zeros(256, np.int64)  # the margin's grey levels
+    hist4 = np.zeros((4, 256), np.int64)  # the margin's grey levels
     mid = 0.5 * (black + paper)
     rows = int(margin / 0.955) + 2
     far, near15 = chamfer_reach(int(margin * 65536), rows), chamfer_reach(98304, rows)  # m px, 1.5 px
+    far, near15 = far[:(far >= 0).sum()], near15[:(near15 >= 0).sum()]  # the rows within reach (the rest none)
     n_dark = 0
     for y in range(H):
         a, b = _within(flo, fhi, y, far)
         c, d = _within(flo, fhi, y, near15)
         a, b = max(a, 0), min(b, W - 1)
+        row = gray[y0 + y, x0:x1]
         if c > d:
-            n_dark += _tally(g[y], a, b, mid, hist)
+            n_dark += _tally(row, a, b, mid, hist4)
         else:
-            n_dark += _tally(g[y], a, min(c - 1, b), mid, hist) + _tally(g[y], max(d + 1, a), b, mid, hist)
+            n_dark += _tally(row, a, min(c - 1, b), mid, hist4) + _tally(row, max(d + 1, a), b, mid, hist4)
+    hist = hist4[0] + hist4[1] + hist4[2] + hist4[3]
     n_rim = hist.sum()
     out[RIM_N], out[RIM_DARK] = n_rim, n_dark
     if n_rim:

@@ -190,6 +190,37 @@ def test_no_false_positives_on_pattern_free_clutter():
     assert false == 0
 
 
+def test_every_rejection_is_said_in_its_own_sentence():
+    """The compiled tests (``perception.checks``) give each failure a code; ``--explain`` says it in words with its
+    figures. Every code reads as a sentence, and clutter and a cut pattern, explained, give sentences of those codes
+    only, of several kinds, each at the threshold that gave it."""
+    import re
+    from dataclasses import fields
+
+    from mavswarm.perception import checks as C
+
+    assert set(C.PARAMS) <= {f.name for f in fields(DetectorParams)}
+    for code in C.REASONS:
+        text = C.reason(code, 1.25, 2.5, PARAMS)
+        assert text and "{" not in text
+    pattern = re.compile("|".join("^" + re.sub(r"\\{[^}]*\\}", ".+", re.escape(t)) + r" \(threshold \d+\)$"
+                                  for t in C.REASONS.values()))
+    rng = np.random.default_rng(31)
+    why: list = []
+    det = PatternDetector(CAM, PARAMS)
+    for _ in range(20):
+        det.detect_still(textured_background(rng), why)
+    x = (-CAM.K[0, 2]) / CAM.focal_px * 1.5  # a pattern's centre on the image's first column
+    cut = CameraRenderer(CAM, LOOK, seed=9).render(np.eye(3), np.zeros(3), [Panels.sheet(
+        [x, 0.0, 1.5], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)], rng=np.random.default_rng(10))
+    det.detect_still(cut, why)
+    texts = [w[4] for w in why]
+    assert all(pattern.match(t) for t in texts), [t for t in texts if not pattern.match(t)][:3]
+    kinds = {t.split(" (threshold")[0].split(" (")[0].split(":")[0][:20] for t in texts}
+    assert len(kinds) >= 6 and any(t.startswith("cut by the image border") for t in texts)
+    assert all(isinstance(v, int) for w in why for v in w[:4])
+
+
 def test_found_in_clutter_and_uneven_light():
     """A pattern on a cluttered background, lit unevenly (a gradient from 45 % to 120 % across the image)."""
     rng = np.random.default_rng(12)
@@ -218,6 +249,13 @@ def test_tracking_searches_near_the_last_patterns_and_scans_the_image_now_and_th
         dets = det.detect(r.render(np.eye(3), np.zeros(3), [p], rng=rng))
         assert len(dets) == 1 and np.linalg.norm(dets[0].p_cam - p.centre[0]) < 0.01 * np.linalg.norm(p.centre[0])
     assert det.full_scans == 1 + 30 // 5  # the first frame, then every fifth
+    # it jumps farther than its window reaches (a fast turn, a dropped frame): lost there, found by the whole-image
+    # scan of the same frame
+    jump = Panels.sheet([0.4 - 0.02 * 29 + 0.3, 0.1, 1.5 + 0.02 * 29], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)
+    scans = det.full_scans
+    dets = det.detect(r.render(np.eye(3), np.zeros(3), [jump], rng=rng))
+    assert len(dets) == 1 and np.linalg.norm(dets[0].p_cam - jump.centre[0]) < 0.01 * np.linalg.norm(jump.centre[0])
+    assert det.full_scans == scans + 1
     # a second pattern appears: found at the next whole-image scan at the latest
     q = Panels.sheet([-0.5, -0.2, 2.0], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)
     seen = [len(det.detect(r.render(np.eye(3), np.zeros(3), [p, q], rng=rng))) for _ in range(5)]
@@ -225,9 +263,10 @@ def test_tracking_searches_near_the_last_patterns_and_scans_the_image_now_and_th
 
 
 def test_searching_skips_thresholds_on_the_backgrounds_level():
-    """While nothing is found each frame tries another threshold of the ladder (WhyCon), but none on a peak
-    of the image's histogram: a camera that sees only sky or a wall is not cut into thousands of specks of
-    its own noise. Then a pattern that comes into view is still found."""
+    """While nothing is found each frame tries another threshold of the ladder (WhyCon), but only one that cuts
+    the image's grey levels and none on a peak of its histogram: a camera that sees sky or a wall is not cut into
+    thousands of specks of its own noise. An image whose grey levels span less than a pattern's black to white
+    (``min_contrast``) is not segmented at all. Then a pattern that comes into view is still found."""
     from mavswarm.perception.detector import _THRESHOLDS, SEARCH_BAND
 
     r = CameraRenderer(CAM, Look(background=160 / 255, noise_px=2.0), seed=21)
@@ -236,13 +275,21 @@ def test_searching_skips_thresholds_on_the_backgrounds_level():
     tried = []
     scan = det._scan
     det._scan = lambda gray, thr, *a, **k: (tried.append(thr), scan(gray, thr, *a, **k))[1]
-    empty = r.render(np.eye(3), np.zeros(3), [], rng=rng)
-    level = float(np.median(empty))
+    flat = r.render(np.eye(3), np.zeros(3), [], rng=rng)
+    assert int(flat.max()) - int(flat.min()) < PARAMS.min_contrast
+    for _ in range(len(_THRESHOLDS)):
+        assert det.detect(flat) == []
+    assert tried == [] and det.full_scans == 0  # nothing to segment: no pattern has so little contrast
+    clutter = flat.copy()
+    clutter[100:140, 50:300] = 40  # a dark bar, not a pattern: the image now spans 40 .. ~168
+    lo, hi, level = int(clutter.min()), int(clutter.max()), float(np.median(clutter))
     for _ in range(2 * len(_THRESHOLDS)):
-        assert det.detect(empty) == []
-    assert len(tried) == 2 * len(_THRESHOLDS)
-    assert 160 in _THRESHOLDS and 160.0 not in tried and all(abs(t - level) > SEARCH_BAND for t in tried)
-    assert len(set(tried)) == len(_THRESHOLDS) - 1  # every other step of the ladder, in turn
+        assert det.detect(clutter) == []
+    cutting = [t for t in _THRESHOLDS if lo <= t < hi and abs(t - level) > SEARCH_BAND]
+    assert 160 in _THRESHOLDS and lo <= 160 < hi and 160.0 not in tried
+    assert len(cutting) >= 5 and set(tried) == set(map(float, cutting))  # every one that cuts, none that cannot
+    assert tried[:len(cutting)] == [float(t) for t in _THRESHOLDS if t in cutting]  # in the ladder's order, in turn
+    assert len(tried) == 2 * len(_THRESHOLDS)  # one each frame
     p = Panels.sheet([0.1, 0.0, 1.5], [1, 0, 0], [0, -1, 0], 0.15, D / 2, RATIO)
     found = [len(det.detect(r.render(np.eye(3), np.zeros(3), [p], rng=rng))) for _ in range(len(_THRESHOLDS))]
     assert found[-1] == 1

@@ -1,0 +1,312 @@
+"""The detector's tests of a segmented region, compiled, each failure a code for its reason.
+
+``perception.detector`` segments an image window (``cv2.findContours``) and hands its contours over here, in two
+stages as it takes them:
+
+- ``ring_candidates``: every dark region with a hole, tested on its contours (``measure.contour_stats``: box,
+  polygon area, perimeter and moments): not cut by the image border, one disc and no other large hole, the disc /
+  ring diameter near the expected one, the disc at the ring's centre, the outline an ellipse by its area, not seen
+  edge-on, the disc round. What passes is written into a table of candidates.
+- ``examine``: one candidate measured on the grey levels (``measure.measure_region``), the tests on its figures (the
+  module text of ``perception.detector``), then its pose through a pinhole camera (``circle.pattern_pose``); a lens
+  with distortion leaves the pose to the detector.
+
+Each test that fails returns (or, with ``explain``, files) a code; ``reason`` turns a code and its figures into the
+sentence ``mavswarm detect --explain`` writes. One compiled call a window and one a candidate instead of ~70 Python
+operations each (a third of an image-mode agent's detector time, 2026-12-24).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+
+import numpy as np
+from numba import njit
+
+from mavswarm.perception import measure as M
+from mavswarm.perception.circle import pattern_pose
+from mavswarm.perception.measure import contour_stats, measure_region, moment_ellipse
+
+EDGE_ON_MARGIN = 0.85  # an outline whose (minor + 1 px) / (major + 1 px) lies below this x min_axis_ratio is not measured:
+# in exp4 flight 81 % of the edge-on faces rejected before their measurement, no pattern lost (measured)
+
+# the detector's parameters as the compiled tests read them: ``params_vector(DetectorParams)[i]``
+PARAMS = ("diameter", "inner_ratio", "min_px", "ratio_tolerance", "roundness_tolerance", "disc_roundness_tolerance",
+          "disc_shape_tolerance", "disc_turn_tolerance", "margin_dark_fraction", "margin_tolerance", "min_contrast",
+          "centre_tolerance", "min_axis_ratio", "outline_tolerance", "axis_tolerance", "blur_px")
+(DIAMETER, INNER_RATIO, MIN_PX, RATIO_TOL, ROUND_TOL, DISC_ROUND_TOL, DISC_SHAPE_TOL, DISC_TURN_TOL, MARGIN_DARK,
+ MARGIN_TOL, MIN_CONTRAST, CENTRE_TOL, MIN_AXIS_RATIO, OUTLINE_TOL, AXIS_TOL, BLUR_PX) = range(len(PARAMS))
+
+# codes: 0 a pattern, NEEDS_POSE measured (its pose through the lens is the caller's), the rest the reasons
+OK, NEEDS_POSE = 0, 1
+REASONS = {  # code: the sentence, from the figures v1, v2 and the detector's parameters
+    2: "cut by the image border",
+    3: "the ring has holes beside the disc",
+    4: "disc / ring diameter {v1:.2f}, not {inner_ratio:.2f} +- {ratio_tolerance:.2f}",
+    5: "the disc is off the ring's centre",
+    6: "the outline is not an ellipse (area)",
+    7: "seen edge-on (axes of the outline {v1:.2f}, below min_axis_ratio {min_axis_ratio:.2f})",
+    8: "the disc is not round (area)",
+    10: "too thin to measure",
+    11: "contrast {v1:.0f} grey levels, below {min_contrast:.0f}",
+    12: "no ellipse in the grey levels",
+    13: "{v1:.0f} px across, below min_px {min_px:.0f}",
+    14: "the grey levels fill {v1:.2f} of their ellipse",
+    15: "seen edge-on (axes {v1:.2f}, below min_axis_ratio {min_axis_ratio:.2f})",
+    16: "the outline departs {v1:.0f} % from the ellipse",
+    17: "the disc's axes shrink by {v1:.2f} and {v2:.2f}: not the ring's inner ellipse",
+    18: "the disc is longer than the ring's outline ({v1:.3f})",
+    19: "the disc is turned against the ring's outline ({v1:.3f})",
+    20: "disc / ring diameter {v1:.2f}, not {inner_ratio:.2f} +- {ratio_tolerance:.2f}",
+    21: "no white margin around the ring ({v1:.0f} % of it dark)",
+    22: "the margin ({v1:.0f}) is not the disc's white ({v2:.0f})",
+    23: "no circle pose",
+    24: "no circle pose in front of the camera",
+}
+(BORDER, HOLES, SEGMENTED_RATIO, OFF_CENTRE, NOT_ELLIPSE, OUTLINE_EDGE_ON, DISC_NOT_ROUND) = range(2, 9)
+(THIN, CONTRAST, NO_ELLIPSE, SMALL, FILL, EDGE_ON, OUTLINE, AXES, LONGER, TURNED, RATIO, NO_MARGIN, MARGIN, NO_POSE,
+ BEHIND) = range(10, 25)
+
+# what ``examine`` writes into its ``res`` (N_RES,)
+V1, V2 = 0, 1  # the figures of a failed test
+CX, CY, A, B, THETA, INNER, QUALITY, THRESHOLD, SHIFT_U, SHIFT_V = range(2, 12)  # INNER: disc / ring diameter
+N_RES = 12
+
+
+def params_vector(p) -> np.ndarray:
+    """A ``DetectorParams``' numbers in the order ``PARAMS`` names them."""
+    return np.array([float(getattr(p, name)) for name in PARAMS])
+
+
+def reason(code: int, v1: float, v2: float, p) -> str:
+    """The sentence for a test's ``code`` with its figures and the detector's parameters ``p``."""
+    return REASONS[code].format(v1=v1, v2=v2, **asdict(p))
+
+
+@njit(cache=True)
+def _reject(rej, n, gx, gy, bw, bh, code, v1):
+    if rej.shape[0]:
+        rej[n, 0], rej[n, 1], rej[n, 2], rej[n, 3] = gx, gy, bw, bh
+        rej[n, 4], rej[n, 5], rej[n, 6] = code, v1, 0.0
+        return n + 1
+    return n
+
+
+@njit(cache=True)
+def _round(m, tol):
+    el = moment_ellipse(m[0], m[1], m[2], m[3], m[4], m[5], 0.0)
+    return not math.isnan(el[0]) and abs(el[5] - 1.0) <= tol
+
+
+@njit(cache=True)
+def ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, P, known, cands, rej):  # noqa: C901 - the region tests in order
+    """The regions of a window (x0, y0)-(x1, y1) of a w x h image that pass the region tests. ``pts`` (N, 2) int32
+    holds every contour's points, contour i at ``starts[i]:starts[i + 1]``; ``hier`` (n, 4) is findContours'
+    RETR_CCOMP hierarchy; ``P`` the ``params_vector``; ``known`` (K, 3) the u, v, a [px] of patterns found already
+    (their places are not measured again). Writes (outer contour, disc contour, x, y, w, h) into ``cands`` (n, 6)
+    and, when ``rej`` has rows, (x, y, w, h, code, v1, v2) for each ring-like region not taken; returns how many
+    of each."""
+    min_px, ir = P[MIN_PX], P[INNER_RATIO]
+    min_area = 0.25 * math.pi * min_px ** 2 * (1.0 - ir ** 2) * 0.3
+    nc = nr = 0
+    areas = np.empty(hier.shape[0])
+    holes = np.empty(hier.shape[0], np.int64)
+    for k in range(hier.shape[0]):
+        child = hier[k, 2]
+        if hier[k, 3] != -1 or child == -1:
+            continue  # only an outer contour with a hole
+        st = contour_stats(pts[starts[k]:starts[k + 1]])
+        bx, by, bw, bh, a_out, perim_o = st[0], st[1], st[2], st[3], st[4], st[5]
+        gx, gy = bx + x0, by + y0
+        if max(bw, bh) < min_px * 0.8:
+            continue
+        if bx <= 0 or by <= 0 or bx + bw >= x1 - x0 or by + bh >= y1 - y0:
+            if gx <= 0 or gy <= 0 or gx + bw >= w or gy + bh >= h:
+                nr = _reject(rej, nr, gx, gy, bw, bh, BORDER, 0.0)
+            continue  # cut by the window: the whole-image scan finds it
+        seen = False
+        for f in range(known.shape[0]):
+            tol = max(2.0, 0.3 * known[f, 2])
+            if abs(gx + 0.5 * bw - known[f, 0]) < tol and abs(gy + 0.5 * bh - known[f, 1]) < tol:
+                seen = True
+                break
+        if seen or a_out < min_area:
+            continue
+        # the biggest hole is the white disc; the others (print flaws, glare, a WhyCode ring's bits) small
+        nh, c = 0, child
+        while c != -1:
+            holes[nh] = c
+            areas[nh] = contour_stats(pts[starts[c]:starts[c + 1]])[4]
+            nh += 1
+            c = hier[c, 0]
+        j = 0
+        for i in range(1, nh):
+            if areas[i] > areas[j]:
+                j = i
+        a_in = areas[j]
+        if a_in <= 0:
+            continue
+        total = 0.0
+        for i in range(nh):
+            total += areas[i]
+        if total - a_in > 0.5 * a_in:
+            nr = _reject(rej, nr, gx, gy, bw, bh, HOLES, 0.0)
+            continue
+        si = contour_stats(pts[starts[holes[j]]:starts[holes[j] + 1]])
+        # contour polygons run through boundary pixel centres: half a pixel inside the outer edge, half outside the
+        # hole's edge; correct both by the perimeter / 2 before comparing areas
+        a_o = a_out + 0.5 * perim_o
+        a_i = max(a_in - 0.5 * si[5], 0.5)
+        ratio = math.sqrt(a_i / a_o)  # the disc's diameter over the ring's, as segmented
+        if abs(ratio - ir) > P[RATIO_TOL] + 0.1:  # segmentation moves it: refined by the measurement
+            nr = _reject(rej, nr, gx, gy, bw, bh, SEGMENTED_RATIO, ratio)
+            continue
+        mo = st[6:]
+        mi = si[6:]
+        if mo[0] <= 0 or mi[0] <= 0:
+            continue
+        if math.hypot(mo[1] / mo[0] - mi[1] / mi[0], mo[2] / mo[0] - mi[2] / mi[0]) > P[CENTRE_TOL] * max(bw, bh) + 1.0:
+            nr = _reject(rej, nr, gx, gy, bw, bh, OFF_CENTRE, 0.0)
+            continue
+        el_o = moment_ellipse(mo[0], mo[1], mo[2], mo[3], mo[4], mo[5], 0.0)
+        if math.isnan(el_o[0]) or abs(el_o[5] - 1.0) > P[ROUND_TOL]:
+            nr = _reject(rej, nr, gx, gy, bw, bh, NOT_ELLIPSE, 0.0)
+            continue
+        # seen too nearly edge-on to measure, already in the segmented outline (a margin below the test on the grey
+        # levels: the outline runs half a pixel inside the edge, its axes' ratio lies lower)
+        if (el_o[3] + 1.0) / (el_o[2] + 1.0) < EDGE_ON_MARGIN * P[MIN_AXIS_RATIO]:
+            nr = _reject(rej, nr, gx, gy, bw, bh, OUTLINE_EDGE_ON, el_o[3] / el_o[2])
+            continue
+        if not _round(mi, P[DISC_ROUND_TOL]):
+            nr = _reject(rej, nr, gx, gy, bw, bh, DISC_NOT_ROUND, 0.0)
+            continue
+        cands[nc, 0], cands[nc, 1], cands[nc, 2], cands[nc, 3], cands[nc, 4], cands[nc, 5] = k, holes[j], gx, gy, bw, bh
+        nc += 1
+    return nc, nr
+
+
+@njit(cache=True)
+def disc_shape(a, b, theta, ai, bi, thi):
+    """How the inner ellipse (``ai``, ``bi``, ``thi``) departs from the outer one (``a``, ``b``, ``theta``) scaled
+    by their area ratio r2, compared in the anisotropic part of their moments (the vector (a^2 - b^2) / 2 at
+    angle 2 theta) over a^2 / 2: (how much longer along the outer's elongation than r2 times it; how much
+    of the inner's elongation lies elsewhere: across it, or against it). Blur only lowers the first."""
+    r2 = ai * bi / (a * b)
+    do = 0.5 * (a * a - b * b)
+    di = 0.5 * (ai * ai - bi * bi)
+    dix, diy = di * math.cos(2 * thi), di * math.sin(2 * thi)
+    s = 2.0 / (a * a)
+    if do < 1e-9 * a * a:  # a round outline: any elongation of the disc is off
+        return 0.0, s * di
+    ux, uy = math.cos(2 * theta), math.sin(2 * theta)
+    along = dix * ux + diy * uy  # the inner's elongation along the outer's
+    across = abs(-dix * uy + diy * ux)
+    return s * (along - r2 * do), s * math.hypot(across, min(along, 0.0))
+
+
+@njit(cache=True)
+def _fail(res, code, v1, v2):
+    res[V1], res[V2] = v1, v2
+    return code
+
+
+@njit(cache=True)
+def examine(gray, outer, hole, ox, oy, gx, gy, bw, bh, P, K, distorted, measured, res, cs, ns, errs):  # noqa: C901 - the measurement's tests in order
+    """One candidate of ``ring_candidates`` (``outer``, ``hole``: its contours, of a window at (``ox``, ``oy``); box
+    ``gx``, ``gy``, ``bw``, ``bh`` in ``gray``) measured and tested. Returns ``OK`` with ``res`` (``N_RES``,) and the
+    two-fold pose (centres ``cs``, normals ``ns`` (2, 3), misfits ``errs`` (2,) [px], the better first) written;
+    ``NEEDS_POSE`` with ``res`` written when the lens is ``distorted``; otherwise the code of the test that failed,
+    its figures in ``res[V1]``, ``res[V2]``. ``measured`` (``measure.N_OUT``,) receives the measurement."""
+    h, w = gray.shape
+    m = max(2, int(0.08 * max(bw, bh)))  # [px] the white margin looked at around the ring
+    pad = m + 2
+    rx0, ry0 = max(gx - pad, 0), max(gy - pad, 0)
+    rx1, ry1 = min(gx + bw + pad, w), min(gy + bh + pad, h)
+    r = measured
+    measure_region(gray, rx0, ry0, rx1, ry1, outer, hole, ox, oy, float(m), P[BLUR_PX], P[MIN_CONTRAST], r)
+    black, paper = r[M.BLACK], r[M.PAPER]
+    if math.isnan(black) or math.isnan(paper):
+        return _fail(res, THIN, 0.0, 0.0)
+    if paper - black < P[MIN_CONTRAST]:
+        return _fail(res, CONTRAST, paper - black, 0.0)
+    cx, cy, a, b, theta, roundness = r[M.OUTER], r[M.OUTER + 1], r[M.OUTER + 2], r[M.OUTER + 3], r[M.OUTER + 4], r[M.OUTER + 5]
+    icx, icy, ia, ib, ith = r[M.INNER], r[M.INNER + 1], r[M.INNER + 2], r[M.INNER + 3], r[M.INNER + 4]
+    if math.isnan(a) or math.isnan(ia):
+        return _fail(res, NO_ELLIPSE, 0.0, 0.0)
+    if 2 * a < P[MIN_PX]:
+        return _fail(res, SMALL, 2 * a, 0.0)
+    if abs(roundness - 1.0) > 0.5 * P[ROUND_TOL]:
+        return _fail(res, FILL, roundness, 0.0)
+    if b < P[MIN_AXIS_RATIO] * a:
+        return _fail(res, EDGE_ON, b / a, 0.0)
+    # the region's outline must be one ellipse all round: a ring partly hidden behind something is not measured
+    # (its moments would place it wrongly). Its scale follows the threshold (a blurred edge segments wider or
+    # narrower), so the outline's shape is compared, not its size.
+    dev = r[M.OUTLINE_DEV]
+    if dev > max(P[OUTLINE_TOL], 1.6 / b):
+        return _fail(res, OUTLINE, 100 * dev, 0.0)
+    # WhyCon: the disc is the ring's inner rim, concentric, so both axes shrink by one ratio
+    ra, rb = ia / a, ib / b
+    if abs(ra / rb - 1.0) > P[AXIS_TOL] + 2.0 / b:
+        return _fail(res, AXES, ra, rb)
+    # a pattern's disc is its ring's outline scaled down: the anisotropic part of the disc's second moments is
+    # ratio^2 times the ring's, and blur (adding the same variance along every axis) leaves it alone while making the
+    # disc look rounder. So the disc may be rounder than the scaled outline along the outline's own axes, never
+    # longer and never turned: a letter "o" or "0" (one stroke width, its hole longer than its outline) or a hole
+    # elongated across the ring is not a pattern.
+    longer, across = disc_shape(a, b, theta, ia, ib, ith)
+    if longer > P[DISC_SHAPE_TOL] + 0.3 / b:
+        return _fail(res, LONGER, longer, 0.0)
+    if across > P[DISC_TURN_TOL] + 0.3 / b:
+        return _fail(res, TURNED, across, 0.0)
+    ratio = 0.5 * (ra + rb)
+    if abs(ratio - P[INNER_RATIO]) > P[RATIO_TOL]:
+        return _fail(res, RATIO, ratio, 0.0)
+    # printed on white: the paper around the ring is bright all round (a glyph or a hole in clutter is not, nor a
+    # letter "o" between its neighbours); where the image ends, nothing is asked of it
+    n_rim = r[M.RIM_N]
+    if n_rim:
+        if r[M.RIM_DARK] > P[MARGIN_DARK] * n_rim:
+            return _fail(res, NO_MARGIN, 100 * r[M.RIM_DARK] / n_rim, 0.0)
+        margin = r[M.RIM_MEDIAN]
+        if margin < paper - P[MARGIN_TOL] * (paper - black):
+            return _fail(res, MARGIN, margin, paper)
+    q = 1.0 - abs(roundness - 1.0) / P[ROUND_TOL] - abs(ratio - P[INNER_RATIO]) / max(P[RATIO_TOL], 1e-9) * 0.5
+    res[CX], res[CY], res[A], res[B], res[THETA], res[INNER] = cx, cy, a, b, theta, ratio
+    res[QUALITY], res[THRESHOLD] = q if q > 0.0 else 0.0, 0.5 * (black + paper)
+    su, sv = icx - cx, icy - cy  # where the disc lies against the ring: which of the two poses it is
+    res[SHIFT_U], res[SHIFT_V] = su, sv
+    if distorted:
+        return NEEDS_POSE
+    # the two-fold solution: the one whose concentric inner circle projects where the disc is comes first
+    if not pattern_pose(cx, cy, a, b, theta, K, 0.5 * P[DIAMETER], ratio, su, sv, cs, ns, errs):
+        return _fail(res, NO_POSE, 0.0, 0.0)
+    if not (math.isfinite(cs[0, 0]) and math.isfinite(cs[0, 1]) and math.isfinite(cs[0, 2])) or cs[0, 2] <= 0:
+        return _fail(res, BEHIND, 0.0, 0.0)
+    return OK
+
+
+def warm_up() -> None:
+    """Compile the tests (and the measurement they call) for the detector's argument types: a ring drawn on a small
+    image, segmented as the detector segments."""
+    import cv2
+
+    M.warm_up()
+    g = np.full((64, 64), 220, np.uint8)
+    yy, xx = np.mgrid[:64, :64]
+    r2 = (xx - 32) ** 2 + (yy - 32) ** 2
+    g[(r2 <= 400) & (r2 > 64)] = 20
+    _, dark = cv2.threshold(g, 120, 255, cv2.THRESH_BINARY_INV)
+    contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    n = len(contours)
+    starts = np.zeros(n + 1, np.int64)
+    np.cumsum(np.fromiter(map(len, contours), np.int64, n), out=starts[1:])
+    P = np.array([0.2, 0.41, 10.0, 0.12, 0.2, 0.4, 0.035, 0.12, 0.1, 0.35, 30.0, 0.15, 0.4, 0.08, 0.12, 0.0])
+    cands, rej = np.empty((n, 6), np.int64), np.empty((n, 7))
+    nc, _ = ring_candidates(np.concatenate(contours).reshape(-1, 2), starts, hier[0], 0, 0, 64, 64, 64, 64, P,
+                            np.zeros((0, 3)), cands, rej)
+    K = np.array([[32.0, 0.0, 32.0], [0.0, 32.0, 32.0], [0.0, 0.0, 1.0]])
+    for k, j, gx, gy, bw, bh in cands[:nc].tolist():
+        examine(g, contours[k].reshape(-1, 2), contours[j].reshape(-1, 2), 0, 0, gx, gy, bw, bh, P, K, False,
+                np.empty(M.N_OUT), np.empty(N_RES), np.empty((2, 3)), np.empty((2, 3)), np.empty(2))
