@@ -176,6 +176,12 @@ class WorldNode:
         self.await_tokens = await_tokens
         self.mavlink = mavlink
         self.fleet = None
+        if scenario.sensors.mode == "images":
+            import cv2
+
+            # no OpenCV thread pool: with 2 workers on 2 cores a tick renders in the same wall time for twice the
+            # CPU (exp4: 15.5 ms a tick, 30.9 ms of CPU against 15.8), and the workers' spin is taken from the agents
+            cv2.setNumThreads(1)
         self.sim = WorldSim(scenario, ground=mavlink is not None)
         kernel.warm_up()  # compiled physics loaded before the token is declared
         self.n = self.sim.n
