@@ -300,10 +300,7 @@ class PatternDetector:
         """The regions of ``win`` segmented at ``thr`` that pass the region tests, to be measured: (outer
         contour, the disc's contour, the window's offset, box (x, y, w, h) in the image)."""
         x0, y0, x1, y1 = win
-        sub = gray[y0:y1, x0:x1]
-        if cv2.minMaxLoc(sub)[0] > thr:
-            return []  # nothing at or below the threshold: no dark region (a camera that sees only background)
-        _, dark = cv2.threshold(sub, thr, 255, cv2.THRESH_BINARY_INV)
+        _, dark = cv2.threshold(gray[y0:y1, x0:x1], thr, 255, cv2.THRESH_BINARY_INV)  # nothing dark: no contour
         contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if hier is None:
             return []
