@@ -145,8 +145,10 @@ class PatternDetector:
     _res: np.ndarray = field(default_factory=lambda: np.empty(C.N_RES), repr=False)
     _P: np.ndarray = field(init=False, repr=False)  # the params as the compiled tests read them
 
-    def __post_init__(self) -> None:
-        self._P = C.params_vector(self.params)
+    def __setattr__(self, name: str, value) -> None:
+        super().__setattr__(name, value)
+        if name == "params":  # at construction and whenever they are replaced: never stale
+            super().__setattr__("_P", C.params_vector(value))
 
     def reset(self) -> None:
         self.tracks = []

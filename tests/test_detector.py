@@ -200,6 +200,10 @@ def test_every_rejection_is_said_in_its_own_sentence():
     from mavswarm.perception import checks as C
 
     assert set(C.PARAMS) <= {f.name for f in fields(DetectorParams)}
+    det = PatternDetector(CAM, PARAMS)
+    assert det._P.tolist() == [float(getattr(PARAMS, n)) for n in C.PARAMS]
+    det.params = DetectorParams(diameter=D, min_contrast=200.0)  # replaced: the compiled tests read the new ones
+    assert det._P[C.MIN_CONTRAST] == 200.0 and det._P[C.DIAMETER] == D
     for code in C.REASONS:
         text = C.reason(code, 1.25, 2.5, PARAMS)
         assert text and "{" not in text
