@@ -40,33 +40,34 @@ PARAMS = ("diameter", "inner_ratio", "min_px", "ratio_tolerance", "roundness_tol
 
 # codes: 0 a pattern, NEEDS_POSE measured (its pose through the lens is the caller's), the rest the reasons
 OK, NEEDS_POSE = 0, 1
-REASONS = {  # code: the sentence, from the figures v1, v2 and the detector's parameters
-    2: "cut by the image border",
-    3: "the ring has holes beside the disc",
-    4: "disc / ring diameter {v1:.2f}, not {inner_ratio:.2f} +- {ratio_tolerance:.2f}",
-    5: "the disc is off the ring's centre",
-    6: "the outline is not an ellipse (area)",
-    7: "seen edge-on (axes of the outline {v1:.2f}, below min_axis_ratio {min_axis_ratio:.2f})",
-    8: "the disc is not round (area)",
-    10: "too thin to measure",
-    11: "contrast {v1:.0f} grey levels, below {min_contrast:.0f}",
-    12: "no ellipse in the grey levels",
-    13: "{v1:.0f} px across, below min_px {min_px:.0f}",
-    14: "the grey levels fill {v1:.2f} of their ellipse",
-    15: "seen edge-on (axes {v1:.2f}, below min_axis_ratio {min_axis_ratio:.2f})",
-    16: "the outline departs {v1:.0f} % from the ellipse",
-    17: "the disc's axes shrink by {v1:.2f} and {v2:.2f}: not the ring's inner ellipse",
-    18: "the disc is longer than the ring's outline ({v1:.3f})",
-    19: "the disc is turned against the ring's outline ({v1:.3f})",
-    20: "disc / ring diameter {v1:.2f}, not {inner_ratio:.2f} +- {ratio_tolerance:.2f}",
-    21: "no white margin around the ring ({v1:.0f} % of it dark)",
-    22: "the margin ({v1:.0f}) is not the disc's white ({v2:.0f})",
-    23: "no circle pose",
-    24: "no circle pose in front of the camera",
-}
-(BORDER, HOLES, SEGMENTED_RATIO, OFF_CENTRE, NOT_ELLIPSE, OUTLINE_EDGE_ON, DISC_NOT_ROUND) = range(2, 9)
+(BORDER, HOLES, SEGMENTED_RATIO, OFF_CENTRE, NOT_ELLIPSE, OUTLINE_EDGE_ON, DISC_NOT_ROUND) = range(2, 9)  # the regions'
 (THIN, CONTRAST, NO_ELLIPSE, SMALL, FILL, EDGE_ON, OUTLINE, AXES, LONGER, TURNED, RATIO, NO_MARGIN, MARGIN, NO_POSE,
- BEHIND) = range(10, 25)
+ BEHIND) = range(10, 25)  # the measurements'
+_RATIO_SENTENCE = "disc / ring diameter {v1:.2f}, not {inner_ratio:.2f} +- {ratio_tolerance:.2f}"
+REASONS = {  # code: the sentence, from the figures v1, v2 and the detector's parameters
+    BORDER: "cut by the image border",
+    HOLES: "the ring has holes beside the disc",
+    SEGMENTED_RATIO: _RATIO_SENTENCE,
+    OFF_CENTRE: "the disc is off the ring's centre",
+    NOT_ELLIPSE: "the outline is not an ellipse (area)",
+    OUTLINE_EDGE_ON: "seen edge-on (axes of the outline {v1:.2f}, below min_axis_ratio {min_axis_ratio:.2f})",
+    DISC_NOT_ROUND: "the disc is not round (area)",
+    THIN: "too thin to measure",
+    CONTRAST: "contrast {v1:.0f} grey levels, below {min_contrast:.0f}",
+    NO_ELLIPSE: "no ellipse in the grey levels",
+    SMALL: "{v1:.0f} px across, below min_px {min_px:.0f}",
+    FILL: "the grey levels fill {v1:.2f} of their ellipse",
+    EDGE_ON: "seen edge-on (axes {v1:.2f}, below min_axis_ratio {min_axis_ratio:.2f})",
+    OUTLINE: "the outline departs {v1:.0f} % from the ellipse",
+    AXES: "the disc's axes shrink by {v1:.2f} and {v2:.2f}: not the ring's inner ellipse",
+    LONGER: "the disc is longer than the ring's outline ({v1:.3f})",
+    TURNED: "the disc is turned against the ring's outline ({v1:.3f})",
+    RATIO: _RATIO_SENTENCE,
+    NO_MARGIN: "no white margin around the ring ({v1:.0f} % of it dark)",
+    MARGIN: "the margin ({v1:.0f}) is not the disc's white ({v2:.0f})",
+    NO_POSE: "no circle pose",
+    BEHIND: "no circle pose in front of the camera",
+}
 
 # what ``examine`` writes into its ``res`` (N_RES,)
 V1, V2 = 0, 1  # the figures of a failed test
