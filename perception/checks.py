@@ -111,8 +111,6 @@ def ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, P, known, cands, re
     min_px, ir = P[MIN_PX], P[INNER_RATIO]
     min_area = 0.25 * math.pi * min_px ** 2 * (1.0 - ir ** 2) * 0.3
     nc = nr = 0
-    areas = np.empty(hier.shape[0])
-    holes = np.empty(hier.shape[0], np.int64)
     for k in range(hier.shape[0]):
         child = hier[k, 2]
         if hier[k, 3] != -1 or child == -1:
@@ -134,27 +132,23 @@ def ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, P, known, cands, re
                 break
         if seen or a_out < min_area:
             continue
-        # the biggest hole is the white disc; the others (print flaws, glare, a WhyCode ring's bits) small
-        nh, c = 0, child
+        # the biggest hole is the white disc (the first of equal ones); the others (print flaws, glare, a WhyCode
+        # ring's bits) small
+        disc, si = child, contour_stats(pts[starts[child]:starts[child + 1]])  # the disc so far, its stats
+        total = si[4]  # every hole's area, added in the hierarchy's order
+        c = hier[child, 0]
         while c != -1:
-            holes[nh] = c
-            areas[nh] = contour_stats(pts[starts[c]:starts[c + 1]])[4]
-            nh += 1
+            st_c = contour_stats(pts[starts[c]:starts[c + 1]])
+            total += st_c[4]
+            if st_c[4] > si[4]:
+                disc, si = c, st_c
             c = hier[c, 0]
-        j = 0
-        for i in range(1, nh):
-            if areas[i] > areas[j]:
-                j = i
-        a_in = areas[j]
+        a_in = si[4]
         if a_in <= 0:
             continue
-        total = 0.0
-        for i in range(nh):
-            total += areas[i]
         if total - a_in > 0.5 * a_in:
             nr = _reject(rej, nr, gx, gy, bw, bh, HOLES, 0.0)
             continue
-        si = contour_stats(pts[starts[holes[j]]:starts[holes[j] + 1]])
         # contour polygons run through boundary pixel centres: half a pixel inside the outer edge, half outside the
         # hole's edge; correct both by the perimeter / 2 before comparing areas
         a_o = a_out + 0.5 * perim_o
@@ -182,7 +176,7 @@ def ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, P, known, cands, re
         if not _round(mi, P[DISC_ROUND_TOL]):
             nr = _reject(rej, nr, gx, gy, bw, bh, DISC_NOT_ROUND, 0.0)
             continue
-        cands[nc, 0], cands[nc, 1], cands[nc, 2], cands[nc, 3], cands[nc, 4], cands[nc, 5] = k, holes[j], gx, gy, bw, bh
+        cands[nc, 0], cands[nc, 1], cands[nc, 2], cands[nc, 3], cands[nc, 4], cands[nc, 5] = k, disc, gx, gy, bw, bh
         nc += 1
     return nc, nr
 
