@@ -129,13 +129,17 @@ def main(conf: zenoh.Config, ns: str, host: str, port: int, scenario: Scenario |
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     context = foxglove.Context()
+    # the channels known from the start exist before a client can connect: foxglove-sdk 0.30 can advertise a
+    # channel made while a client connects and then refuse that client's subscription to it ("unknown channel";
+    # one channel in about six connections when a channel is made every 3 ms). The metrics channel was made
+    # after the server started, behind the observer's set-up, and a client connecting then never got metrics.
+    view = LiveView(ns, context, scenario)
     try:
         server = foxglove.start_server(name=f"mavswarm {ns}", host=host, port=port, context=context,
                                        message_backlog_size=BACKLOG)
     except Exception as exc:  # (foxglove-sdk raises its own error types: a port in use, an address not here)
         say(f"mavswarm view: error: cannot serve on {host}:{port}: {exc}")
         return 2
-    view = LiveView(ns, context, scenario)
     t0 = time.monotonic()
     try:
         with zenoh.open(conf) as session, observing(session, ns, "viewer", ring(1 << 14), ring(4096)) as (sub, live):

@@ -157,3 +157,32 @@ def test_a_view_that_computes_metrics_decodes_each_status_once(namespace, monkey
     assert calls == [1] and got == [f"{namespace}/agent/1/status", f"{namespace}/live/agent/1/tracks"]
     view.sample(f"{namespace}/agent/1/status", b"\xff\xff", "mavswarm.v1.AgentStatus", 1)
     assert view.malformed == 1 and view.observer.malformed == 1
+
+
+def test_the_metrics_channel_is_made_before_a_client_can_connect(namespace, monkeypatch):
+    """foxglove-sdk can refuse a client's subscription to a channel made while that client connects (seen with
+    0.30: "attempted to subscribe to unknown channel"), and that client then never gets it. The view makes its
+    metrics channel (and the observer behind it, which takes a while) before its server listens, so no client can
+    connect in between."""
+    import foxglove
+
+    from mavswarm.recorder import live
+    from mavswarm.scenario import load
+
+    order: list[str] = []
+    real = live.LiveView
+
+    def view(*a, **kw):
+        v = real(*a, **kw)
+        order.append(f"view {v.metrics.topic()}")
+        return v
+
+    def server(**kw):
+        order.append("server")
+        raise OSError("stop here")  # main names the port it cannot serve on and returns before opening Zenoh
+
+    monkeypatch.setattr(live.signal, "signal", lambda *a: None)  # (main's handlers would outlive the test in pytest)
+    monkeypatch.setattr(live, "LiveView", view)
+    monkeypatch.setattr(foxglove, "start_server", server)
+    assert live.main(None, namespace, "127.0.0.1", 0, load("exp4")) == 2
+    assert order == [f"view {namespace}/live/metrics", "server"]
