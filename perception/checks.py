@@ -14,6 +14,10 @@ stages as it takes them:
 Each test that fails returns (or, with ``explain``, files) a code; ``reason`` turns a code and its figures into the
 sentence ``mavswarm detect --explain`` writes. One compiled call a window and one a candidate instead of ~70 Python
 operations each (a third of an image-mode agent's detector time, 2026-12-24).
+
+``track_windows`` runs both stages over every tracked window of an image in one call, and chooses each window's
+pattern as the detector's loop over its windows does (the loop stays for a lens, whose pose is the detector's):
+OpenCV's segmentation is all that is left per window in Python (a tracked pattern 0.13 -> 0.10 ms, exp4 flight).
 """
 
 from __future__ import annotations
@@ -282,6 +286,65 @@ def examine(gray, outer, hole, ox, oy, gx, gy, bw, bh, P, K, distorted, measured
     return OK
 
 
+@njit(cache=True)
+def track_windows(gray, pts, starts, hier, first, wins, near, P, K, res_out, cs_out, ns_out, errs_out, box_out):
+    """The tracked patterns' windows of one image (a pinhole camera's: no pose is left to the caller), in one call:
+    window ``i`` (``wins[i]``: x0, y0, x1, y1) has its contours at ``first[i]:first[i + 1]`` of the image's
+    (``pts``, ``starts`` as ``ring_candidates`` takes them, ``hier`` the windows' RETR_CCOMP hierarchies one after
+    another, each indexing its own window's contours). As ``PatternDetector.detect`` does, window by window: its
+    candidates (``ring_candidates``, nothing known) examined; of those that pass, not at the place of a pattern
+    found in an earlier window, the one whose box corner lies nearest ``near[i]`` (x, y; the first of equal ones)
+    is the window's pattern: its ``res``, pose, misfits and box written into row ``i`` of the outputs. Returns
+    (n,) bools: which windows found their pattern."""
+    h, w = gray.shape
+    n = wins.shape[0]
+    got = np.zeros(n, np.bool_)
+    most = 0
+    for i in range(n):
+        most = max(most, first[i + 1] - first[i])
+    cands = np.empty((most, 6), np.int64)
+    none, no_rej = np.zeros((0, 3)), np.empty((0, 7))
+    measured, res = np.empty(M.N_OUT), np.empty(N_RES)
+    cs, ns, errs = np.empty((2, 3)), np.empty((2, 3)), np.empty(2)
+    found = np.empty((n, 3))  # u, v, a of each pattern found so far
+    nf = 0
+    for i in range(n):
+        c0, c1 = first[i], first[i + 1]
+        if c1 == c0:
+            continue
+        x0, y0, x1, y1 = wins[i, 0], wins[i, 1], wins[i, 2], wins[i, 3]
+        nc, _ = ring_candidates(pts, starts[c0:c1 + 1], hier[c0:c1], x0, y0, x1, y1, w, h, P, none, cands, no_rej)
+        best_d = -1  # the nearest candidate's distance so far (-1: none yet)
+        for j in range(nc):
+            k, q, gx, gy, bw, bh = cands[j, 0], cands[j, 1], cands[j, 2], cands[j, 3], cands[j, 4], cands[j, 5]
+            code = examine(gray, pts[starts[c0 + k]:starts[c0 + k + 1]], pts[starts[c0 + q]:starts[c0 + q + 1]], x0, y0,
+                           gx, gy, bw, bh, P, K, False, measured, res, cs, ns, errs)
+            if code != OK:
+                continue
+            u, v = res[CX], res[CY]
+            dup = False
+            for f in range(nf):
+                tol = max(2.0, 0.3 * found[f, 2])
+                if abs(u - found[f, 0]) < tol and abs(v - found[f, 1]) < tol:
+                    dup = True
+                    break
+            if dup:
+                continue
+            d = abs(gx - near[i, 0]) + abs(gy - near[i, 1])
+            if best_d < 0 or d < best_d:
+                best_d = d
+                res_out[i] = res
+                cs_out[i] = cs
+                ns_out[i] = ns
+                errs_out[i] = errs
+                box_out[i, 0], box_out[i, 1], box_out[i, 2], box_out[i, 3] = gx, gy, bw, bh
+        if best_d >= 0:
+            found[nf, 0], found[nf, 1], found[nf, 2] = res_out[i, CX], res_out[i, CY], res_out[i, A]
+            nf += 1
+            got[i] = True
+    return got
+
+
 def warm_up() -> None:
     """Compile the tests (and the measurement they call) for the detector's argument types: a ring drawn on a small
     image, segmented as the detector segments."""
@@ -305,3 +368,6 @@ def warm_up() -> None:
     for k, j, gx, gy, bw, bh in cands[:nc].tolist():
         examine(g, contours[k].reshape(-1, 2), contours[j].reshape(-1, 2), 0, 0, gx, gy, bw, bh, P, K, False,
                 np.empty(M.N_OUT), np.empty(N_RES), np.empty((2, 3)), np.empty((2, 3)), np.empty(2))
+    track_windows(g, np.concatenate(contours).reshape(-1, 2), starts, hier[0], np.array([0, n]), np.array([[0, 0, 64, 64]]),
+                  np.zeros((1, 2), np.int64), P, K, np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)),
+                  np.empty((1, 2)), np.empty((1, 4), np.int64))

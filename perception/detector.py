@@ -22,7 +22,8 @@ For one mono8 image it returns each pattern's 3D position in the camera frame:
    the pattern (the circle-pose solution, two-fold: both normals are returned).
 
 Steps 2 to 4 are compiled (``perception.checks``: one call a window for the region tests, one a candidate for
-the measurement, its tests and the pose); each failed test returns a code, said in words by ``--explain``.
+the measurement, its tests and the pose; through a pinhole camera the tracked windows of an image all in one call,
+``track_windows``); each failed test returns a code, said in words by ``--explain``.
 
 The tolerances were set on real photographs (``tests/test_real_images.py``: printed patterns photographed
 by others, under their light and through their lenses, and those photographs scaled, tilted and blurred)
@@ -163,19 +164,9 @@ class PatternDetector:
         gray = np.ascontiguousarray(gray)  # the compiled measurement's layout
         p = self.params
         h, w = gray.shape
-        found: list[Detection] = []
-        lost = False
-        for tr in self.tracks:
-            x, y, bw, bh = tr.box
-            m = max(bw, bh) // WINDOW_SHARE + WINDOW_PX  # how far the pattern may have moved
-            x0, y0 = max(x - m, 0), max(y - m, 0)
-            x1, y1 = min(x + bw + m, w), min(y + bh + m, h)
-            dets = self._scan(gray, tr.threshold, (x0, y0, x1, y1))
-            dets = [d for d in dets if not _duplicate(d, found)]
-            if dets:
-                found.append(min(dets, key=lambda d: abs(d.box[0] - x) + abs(d.box[1] - y)))
-            else:
-                lost = True
+        # each tracked pattern looked for in its window; through a lens each pose is the detector's own (``_refine``)
+        found = self._track_each(gray) if self.camera.distorted else self._track(gray)
+        lost = len(found) < len(self.tracks)
         self.frames += 1
         if not self.tracks or lost or self.frames % max(p.full_every, 1) == 0:
             thr = self.threshold if found or self.tracks else self._search_threshold(gray)
@@ -189,6 +180,56 @@ class PatternDetector:
         if found:
             self.threshold = _mean([d.threshold for d in found])
         self.tracks = [_Track(d.box, d.threshold) for d in found]
+        return found
+
+    def _track_each(self, gray: np.ndarray) -> list[Detection]:
+        """The tracked patterns looked for, each in its window (``_window``) at its own threshold, window by window:
+        of the patterns a window holds that are not at the place of one found in an earlier window, the one whose
+        box corner lies nearest the track's. The patterns found, in the tracks' order."""
+        h, w = gray.shape
+        found: list[Detection] = []
+        for tr in self.tracks:
+            x, y = tr.box[:2]
+            dets = [d for d in self._scan(gray, tr.threshold, _window(tr.box, w, h)) if not _duplicate(d, found)]
+            if dets:
+                found.append(min(dets, key=lambda d: abs(d.box[0] - x) + abs(d.box[1] - y)))
+        return found
+
+    def _track(self, gray: np.ndarray) -> list[Detection]:
+        """``_track_each`` through a pinhole camera, the same patterns: each window segmented by OpenCV, then every
+        window's regions tested, measured and chosen in one compiled call (``checks.track_windows``), without the
+        ~60 Python operations a pattern of the loop over ``_scan`` (a quarter of the tracked detector's time)."""
+        h, w = gray.shape
+        n = len(self.tracks)
+        if not n:
+            return []
+        wins = np.empty((n, 4), np.int64)
+        near = np.empty((n, 2), np.int64)
+        first = np.zeros(n + 1, np.int64)
+        contours, hiers = [], []
+        for i, tr in enumerate(self.tracks):
+            x0, y0, x1, y1 = wins[i] = _window(tr.box, w, h)
+            near[i] = tr.box[:2]
+            _, dark = cv2.threshold(gray[y0:y1, x0:x1], tr.threshold, 255, cv2.THRESH_BINARY_INV)
+            cs, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+            first[i + 1] = first[i] + (0 if hier is None else len(cs))
+            if hier is not None:
+                contours.extend(cs)
+                hiers.append(hier[0])
+        if not contours:
+            return []
+        starts = np.zeros(len(contours) + 1, np.int64)
+        np.cumsum(np.fromiter(map(len, contours), np.int64, len(contours)), out=starts[1:])
+        res, cs, ns, errs = np.empty((n, C.N_RES)), np.empty((n, 2, 3)), np.empty((n, 2, 3)), np.empty((n, 2))
+        boxes = np.empty((n, 4), np.int64)
+        got = C.track_windows(gray, np.concatenate(contours).reshape(-1, 2), starts, np.concatenate(hiers), first, wins, near,
+                              self._P, self.camera.K, res, cs, ns, errs, boxes)
+        found = []
+        for i in np.flatnonzero(got).tolist():
+            cx, cy, a, b, theta, ratio, quality, thr, _, _ = res[i, C.CX:C.SHIFT_V + 1].tolist()
+            c, nrm = cs[i], ns[i]
+            found.append(Detection(cx, cy, a, b, math.degrees(theta), c[0], (nrm[0], nrm[1]), (c[0], c[1]), quality, thr,
+                                   tuple(boxes[i].tolist()), float(errs[i, 1] - errs[i, 0]), ratio))
         return found
 
     def _search_threshold(self, gray: np.ndarray) -> float | None:
@@ -346,6 +387,13 @@ class PatternDetector:
                 return _failed(reject, C.BEHIND, p)
         return Detection(cx, cy, a, b, math.degrees(theta), cs[0], (ns[0], ns[1]), (cs[0], cs[1]), quality, thr, box,
                          float(errs[1] - errs[0]), ratio)
+
+
+def _window(box: tuple[int, int, int, int], w: int, h: int) -> tuple[int, int, int, int]:
+    """Where a tracked pattern (its last box x, y, w, h) is looked for in a w x h image: x0, y0, x1, y1."""
+    x, y, bw, bh = box
+    m = max(bw, bh) // WINDOW_SHARE + WINDOW_PX  # how far the pattern may have moved
+    return max(x - m, 0), max(y - m, 0), min(x + bw + m, w), min(y + bh + m, h)
 
 
 def _failed(reject, code: int, p: DetectorParams) -> None:

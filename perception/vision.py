@@ -66,11 +66,14 @@ class RigDetector:
         half = 0.5 * self.body_side
         out = []
         for c, img in images.items():
-            B = self.bases[c]
-            for d in self.detectors[c].detect(img):
-                p = B.T @ d.p_cam
-                cand = np.array([p - half * (B.T @ n) for n in d.normals])  # (2, 3) the MAV's centre per normal
-                out.append(PatternSeen(c, d, p, cand))
+            dets = self.detectors[c].detect(img)
+            if not dets:
+                continue
+            # each pattern's centre and its two normals into the body frame, for all of the camera's at once (the
+            # rows of V @ B are B.T @ v, the same numbers)
+            X = np.array([(d.p_cam, *d.normals) for d in dets]) @ self.bases[c]  # (K, 3, 3)
+            cand = X[:, :1] - half * X[:, 1:]  # (K, 2, 3) the MAV's centre per normal
+            out.extend(PatternSeen(c, d, X[k, 0], cand[k]) for k, d in enumerate(dets))
         return out
 
     def neighbours(self, images: dict[int, np.ndarray]) -> tuple[np.ndarray, list[PatternSeen]]:

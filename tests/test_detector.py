@@ -473,3 +473,61 @@ def test_a_stills_candidates_are_grouped_as_a_walk_through_every_group_would():
             (walk.append([(float(k % 14), cand, (u, v))]) if g is None else g.append((float(k % 14), cand, (u, v))))
         assert places.groups == walk
         assert any(len(g) > 1 for g in walk) and len(walk) > 10
+
+
+def test_the_compiled_tracking_finds_what_the_loop_over_windows_finds():
+    """Through a pinhole camera the tracked windows of an image are tested, measured and chosen in one compiled call
+    (``checks.track_windows``); a lens takes the loop over the windows (``_track_each``). On exp4's flight images
+    (ten MAVs, neighbours' patterns side by side, faces seen twice) both give the same patterns, to the last bit."""
+    from mavswarm.perception.vision import RigDetector
+    from mavswarm.scenario import load
+    from mavswarm.world.sim import WorldSim
+
+    def same(d):
+        return (d.u, d.v, d.a, d.b, d.angle_deg, d.p_cam.tobytes(), np.array(d.normals).tobytes(), np.array(d.centres).tobytes(),
+                d.quality, d.threshold, d.box, d.margin_px, d.inner_ratio)
+
+    sc = load("exp4").with_overrides(sensors="images")
+    sim = WorldSim(sc)
+    for _ in range(45):
+        sim.advance()
+    rigs, compared, most = None, 0, 0
+    for _ in range(6):
+        sim.advance()
+        shots = sim.render()
+        rigs = rigs or {i: RigDetector.for_sensors(sc.sensors) for i in shots}
+        for i, ims in shots.items():
+            for det, img in zip(rigs[i].detectors, ims):
+                assert not det.camera.distorted
+                a, b = det._track(img), det._track_each(img)
+                assert [same(d) for d in a] == [same(d) for d in b]
+                compared += len(a)
+                most = max(most, len(det.tracks))
+                det.detect(img)
+    assert compared > 300 and most >= 4, (compared, most)
+
+
+def test_a_tracked_window_takes_its_nearest_pattern_not_found_already():
+    """Two patterns side by side, looked for with windows that hold both: a window takes the pattern whose box
+    corner lies nearest its track's, skipping one an earlier window found; the compiled path and the loop over
+    windows alike."""
+    from mavswarm.perception.detector import _Track
+
+    r = CameraRenderer(CAM, LOOK, seed=3)
+    left = Panels.sheet([-0.14, 0.0, 1.5], [1, 0, 0], [0, -1, 0], 0.12, D / 2, RATIO)
+    right = Panels.sheet([0.14, 0.0, 1.5], [1, 0, 0], [0, -1, 0], 0.12, D / 2, RATIO)
+    img = r.render(np.eye(3), np.zeros(3), [left, right], rng=np.random.default_rng(4))
+    det = PatternDetector(CAM, PARAMS)
+    L, R = sorted(det.detect(img), key=lambda d: d.u)
+    both = (L.box[0], L.box[1], R.box[0] + R.box[2] - L.box[0], max(L.box[3], R.box[3]))  # a box over the two
+    cases = {  # tracks: the patterns each finds
+        "each its own": ([L.box, R.box], "LR"),
+        "both in one window, the nearest": ([both], "L"),
+        "the nearest found already: the other": ([L.box, both], "LR"),
+        "both found already: none": ([L.box, R.box, both], "LR"),
+    }
+    for name, (boxes, want) in cases.items():
+        det.tracks = [_Track(b, L.threshold) for b in boxes]
+        compiled, loop = det._track(img), det._track_each(img)
+        assert "".join("L" if abs(d.u - L.u) < 2 else "R" for d in compiled) == want, name
+        assert [(d.u, d.v, d.box, d.p_cam.tobytes()) for d in compiled] == [(d.u, d.v, d.box, d.p_cam.tobytes()) for d in loop], name

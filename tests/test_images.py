@@ -155,14 +155,15 @@ def test_exp4_flies_on_its_cameras_and_the_recording_shows_them(tmp_path, namesp
     assert m["collisions"] == 0 and m["min_pair_distance_m"] > 0.4 and m["final_components"] == 1
     assert m["localization_rmse_2m_m"] is not None and m["localization_rmse_2m_m"] <= 0.05
     assert m["agent_bad_images"] == 0 and m["agent_missing_images"] == 0
-    seen_topics, decoded, stamps, frames = set(), 0, {}, 0
+    seen_topics, decoded, stamps, ticks, sends = set(), 0, {}, set(), 0
     with open(out / "run.mcap", "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(topics=[keys.camera(namespace, 3, c) for c in range(6)]
                                                               + [keys.camera_calibration(namespace, 3, 0), keys.sensors(namespace, 3)]):
             seen_topics.add(channel.topic)
-            if channel.topic == keys.sensors(namespace, 3):
-                frames += 1
+            if channel.topic == keys.sensors(namespace, 3):  # a frame an agent did not answer in time is sent again,
+                ticks.add(pb.SensorFrame.FromString(message.data).tick)  # its images too (with their next sequence numbers)
+                sends += 1
             elif schema.name == "foxglove.CompressedImage":
                 msg = CompressedImage.FromString(message.data)
                 stamps.setdefault(msg.timestamp.ToNanoseconds(), set()).add(channel.topic)
@@ -171,8 +172,10 @@ def test_exp4_flies_on_its_cameras_and_the_recording_shows_them(tmp_path, namesp
                     assert img.shape == (640, 640)  # image mode's rig: 120 deg, 640 px
                     decoded += 1
     assert len(seen_topics) == 8 and decoded == 20
-    # recorded by default: one image in 10 of each camera, whole frames of the rig; every sensor frame
-    assert frames >= 359 and abs(len(stamps) - frames / 10) <= 2 and all(len(v) == 6 for v in stamps.values())
+    # recorded by default: one image in 10 of each camera (by sequence number), whole frames of the rig; every
+    # sensor frame
+    assert len(ticks) >= 359 and len(ticks) / 10 - 2 <= len(stamps) <= sends / 10 + 2, (len(ticks), sends, len(stamps))
+    assert all(len(v) == 6 for v in stamps.values())
     # the shipped Foxglove layout's image panel shows a camera this recording holds
     from pathlib import Path
 

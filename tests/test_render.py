@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from mavswarm.camera import CameraModel
@@ -54,3 +57,63 @@ def test_a_scene_and_its_panels_render_the_same_image_and_select_draws_a_subset(
     b = r.render(np.eye(3), np.zeros(3), [bodies[0], bodies[2]], rng=np.random.default_rng(1))
     c = r.render(np.eye(3), np.zeros(3), bodies, rng=np.random.default_rng(1))
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("sigma", [0.3, 0.6, 1.0, 1.7])
+def test_the_compiled_blur_is_opencvs_to_the_last_bit(sigma):
+    """``blur_boxes`` with ``gaussian_taps``: each region as OpenCV's 8-bit GaussianBlur of that region alone, on
+    random images and regions of every shape down to one pixel (the renderer blurs what it drew with it)."""
+    from mavswarm.world.render import blur_boxes, gaussian_taps
+
+    taps = gaussian_taps(sigma)
+    assert taps is not None and taps.size == (int(round(sigma * 6 + 1)) | 1) and int(taps.sum()) == 256
+    rng = np.random.default_rng(int(sigma * 10))
+    for _ in range(300):
+        h, w = (int(v) for v in rng.integers(1, 60, 2))
+        img = rng.integers(0, 256, (h, w)).astype(np.uint8)
+        if rng.random() < 0.5:  # flat with a few drawn blocks, as a render is
+            img = np.full((h, w), 158, np.uint8)
+            for _ in range(3):
+                y, x = rng.integers(0, h), rng.integers(0, w)
+                img[y:y + rng.integers(1, 20), x:x + rng.integers(1, 20)] = rng.integers(0, 256)
+        x0, x1 = sorted(int(v) for v in rng.integers(0, w + 1, 2))
+        y0, y1 = sorted(int(v) for v in rng.integers(0, h + 1, 2))
+        if x1 == x0 or y1 == y0:
+            continue
+        want = img.copy()
+        want[y0:y1, x0:x1] = cv2.GaussianBlur(img[y0:y1, x0:x1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+        blur_boxes(img, np.array([[x0, y0, x1, y1]], np.int64), taps, np.empty(w + taps.size, np.int32),
+                   np.empty((taps.size + 1, w + taps.size), np.int32))
+        assert np.array_equal(img, want), (h, w, x0, y0, x1, y1)
+
+
+def test_blurring_what_was_drawn_cluster_by_cluster_is_blurring_it_all_at_once():
+    """On a flat background, the clusters of drawn boxes grown by the blur's margin (``blur_regions``), each blurred
+    on its own, give the image one blur of their common box gives, and the flat level stays where nothing was drawn."""
+    from mavswarm.world.render import blur_regions
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        h, w = 120, 160
+        img = np.full((h, w), 158, np.uint8)
+        boxes = []
+        for _ in range(int(rng.integers(1, 7))):
+            x, y = int(rng.integers(-10, w)), int(rng.integers(-10, h))
+            bw, bh = int(rng.integers(1, 40)), int(rng.integers(1, 40))
+            x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + bw, w), min(y + bh, h)
+            if x1 > x0 and y1 > y0:
+                img[y0:y1, x0:x1] = rng.integers(0, 256, (y1 - y0, x1 - x0))
+                boxes.append((x0, y0, x1, y1))
+        if not boxes:
+            continue
+        m = int(math.ceil(3 * 0.6)) + 1
+        X0, Y0 = max(min(b[0] for b in boxes) - m, 0), max(min(b[1] for b in boxes) - m, 0)
+        X1, Y1 = min(max(b[2] for b in boxes) + m, w), min(max(b[3] for b in boxes) + m, h)
+        want = img.copy()
+        want[Y0:Y1, X0:X1] = cv2.GaussianBlur(img[Y0:Y1, X0:X1], (0, 0), 0.6, borderType=cv2.BORDER_REPLICATE)
+        regions = blur_regions(boxes, m, w, h)
+        for i, a in enumerate(regions):  # none overlaps another
+            assert all(not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]) for b in regions[i + 1:])
+        for x0, y0, x1, y1 in regions:
+            img[y0:y1, x0:x1] = cv2.GaussianBlur(img[y0:y1, x0:x1], (0, 0), 0.6, borderType=cv2.BORDER_REPLICATE)
+        assert np.array_equal(img, want)

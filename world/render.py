@@ -304,23 +304,103 @@ for _i in range(64):
 
 
 @njit(cache=True)
-def draw_objects(img, uv, info, order, white, black, n_sq, n_out, box):
+def draw_objects(img, uv, info, order, white, black, n_sq, n_out, boxes):
     """``draw_object`` for the objects ``order`` (rows of ``scene_outlines``' ``info``: first row in ``uv``, rows,
-    S), one after another; ``box`` receives the union of the boxes they were drawn in. Returns whether any was."""
-    one = np.empty(4, np.int64)
-    drawn = False
+    S), one after another; ``boxes`` (order.size, 4) receives the box (x0, y0, x1, y1) of each that was drawn, one
+    row after another. Returns how many were."""
+    n = 0
     for q in range(order.size):
         k = order[q]
         r0, nr, S = int(info[k, 0]), int(info[k, 1]), int(info[k, 2])
-        if not draw_object(img, uv[r0:r0 + nr], S, 0 if S == 1 else (1 if S == 2 else 2), white, black, n_sq, n_out, one):
-            continue
-        if drawn:
-            box[0], box[1] = min(box[0], one[0]), min(box[1], one[1])
-            box[2], box[3] = max(box[2], one[2]), max(box[3], one[3])
-        else:
-            box[:] = one
-        drawn = True
-    return drawn
+        if draw_object(img, uv[r0:r0 + nr], S, 0 if S == 1 else (1 if S == 2 else 2), white, black, n_sq, n_out, boxes[n]):
+            n += 1
+    return n
+
+
+def blur_regions(boxes: list[tuple[int, int, int, int]], margin: int, w: int, h: int) -> list[tuple[int, int, int, int]]:
+    """Where a blur of radius below ``margin`` px changes an image that is flat but for what was drawn in ``boxes``
+    (x0, y0, x1, y1): each box grown by ``margin`` (within the w x h image), those that meet merged, until none do.
+    Blurred each on its own, the regions give the image a blur of the whole gives: a pixel outside them has only
+    the flat level within its kernel, and one inside only what its region holds and that level."""
+    out = [(max(x0 - margin, 0), max(y0 - margin, 0), min(x1 + margin, w), min(y1 + margin, h)) for x0, y0, x1, y1 in boxes]
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [r for r in out if r[2] > r[0] and r[3] > r[1]]
+
+
+@njit(cache=True)
+def blur_boxes(img, regions, taps, pad, ring):
+    """Each region (x0, y0, x1, y1) of ``regions`` (n, 4) of ``img`` (uint8) blurred in place, as OpenCV's 8-bit
+    ``GaussianBlur`` of that region alone (``BORDER_REPLICATE``) does it, to the last bit: the separable kernel
+    ``taps`` (k,) in 8 fractional bits each way, a row's sums exact in int32, rounded once at the end. ``pad``
+    (>= width + k,) and ``ring`` (k + 1, >= width + k) int32 are scratch. The regions must not overlap. (Unsigned
+    indices: Numba tests a signed one for a negative value at every pixel, and the loops do not vectorize.)"""
+    k = taps.size
+    r = k // 2
+    ru = np.uint64(r)
+    acc = ring[k]  # the output row's sums
+    for q in range(regions.shape[0]):
+        x0, y0, x1, y1 = regions[q, 0], regions[q, 1], regions[q, 2], regions[q, 3]
+        W, x0u = np.uint64(x1 - x0), np.uint64(x0)
+        for tt in range(y0 - r, y1 + r):
+            row = img[min(max(tt, y0), y1 - 1)]
+            for i in range(r):  # the row, its ends repeated
+                pad[i] = row[x0]
+                pad[W + ru + np.uint64(i)] = row[x1 - 1]
+            for i in range(W):
+                pad[ru + i] = row[x0u + i]
+            hs = ring[(tt - y0 + r) % k]  # the row's horizontal sums
+            c = taps[0]
+            for i in range(W):
+                hs[i] = c * pad[i]
+            for j in range(1, k):
+                c, ju = taps[j], np.uint64(j)
+                for i in range(W):
+                    hs[i] += c * pad[i + ju]
+            y = tt - r  # the output row whose rows are all in now
+            if y < y0:
+                continue
+            for i in range(W):
+                acc[i] = 32768
+            for j in range(k):
+                c, rs = taps[j], ring[(y - y0 + j) % k]
+                for i in range(W):
+                    acc[i] += c * rs[i]
+            out = img[y]
+            for i in range(W):
+                out[x0u + i] = acc[i] >> 16
+    return 0
+
+
+def gaussian_taps(sigma: float) -> np.ndarray | None:
+    """The 8-bit fixed-point taps of OpenCV's ``GaussianBlur`` for ``sigma`` (its own kernel size), read off its
+    blur of a line, or None when ``blur_boxes`` with them does not give OpenCV's result on a random image."""
+    k = int(round(sigma * 6 + 1)) | 1  # OpenCV's kernel size for 8-bit images
+    r = k // 2
+    line = np.zeros((2 * k + 1, 4 * k + 1), np.uint8)
+    line[:, 2 * k] = 255  # a vertical line: each output is round(255 / 256 * tap) in a row
+    got = cv2.GaussianBlur(line, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)[k, 2 * k - r:2 * k + r + 1].astype(np.int64)
+    taps = got.copy()
+    big = taps > 128
+    taps[big] += 1  # a tap above 128 loses one in round(255 / 256 tap)
+    taps = taps.astype(np.int32)
+    rng = np.random.default_rng(0)
+    probe = rng.integers(0, 256, (37, 53)).astype(np.uint8)
+    want = probe.copy()
+    want[3:30, 5:41] = cv2.GaussianBlur(probe[3:30, 5:41], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    blur_boxes(probe, np.array([[5, 3, 41, 30]], np.int64), taps, np.empty(53 + k, np.int32), np.empty((k + 1, 53 + k), np.int32))
+    return taps if int(taps.sum()) == 256 and np.array_equal(probe, want) else None
 
 
 def _shrink(pts: np.ndarray, d: float) -> np.ndarray:
@@ -357,7 +437,11 @@ class CameraRenderer:
         self.level = lambda r: float(np.clip(255.0 * r * look.exposure, 0.0, 255.0))
         self._white_u8, self._black_u8 = int(round(self.level(look.white))), int(round(self.level(look.black)))
         self._level_bg = int(round(self.level(look.background)))
-        self._box = np.zeros(4, np.int64)
+        self._boxes = np.zeros((1, 4), np.int64)  # draw_objects' boxes, grown to the largest scene
+        self._taps = gaussian_taps(look.blur_px) if look.blur_px > 0 else None  # None: OpenCV blurs
+        if self._taps is not None:
+            k = self._taps.size
+            self._pad, self._ring = np.empty(w + k, np.int32), np.empty((k + 1, w + k), np.int32)
         self._uv = np.empty((6, _UNIT.shape[0], 2))  # scene_outlines' outputs, grown to the largest scene
         self._info = np.empty((1, 4))
         self._dist = np.zeros(5)
@@ -398,43 +482,53 @@ class CameraRenderer:
                 cc = R_cam_world @ (c - x_cam)
                 items.append((float(np.linalg.norm(cc)) - float(r), 1, (cc, float(r))))
         items.sort(key=lambda it: -round(it[0], 9))  # drawn farthest first; equally far (a lattice) in the order given, then spheres
-        drawn = None
+        drawn: list[tuple[int, int, int, int]] = []  # the box of each thing drawn
         k = 0
         while k < len(items):
             if items[k][1]:
                 box = self._sphere(img, *items[k][2])
+                if box is not None:
+                    drawn.append(box)
                 k += 1
             else:  # the objects up to the next sphere, in one compiled call
                 j = k
                 while j < len(items) and not items[j][1]:
                     j += 1
                 order = np.array([it[2] for it in items[k:j]], np.int64)
-                box = self._objects(img, uv, info, order)
+                drawn.extend(self._objects(img, uv, info, order))
                 k = j
-            if box is not None:
-                drawn = box if drawn is None else (min(drawn[0], box[0]), min(drawn[1], box[1]),
-                                                   max(drawn[2], box[2]), max(drawn[3], box[3]))
-        if look.blur_px > 0 and drawn is not None:
-            m = int(math.ceil(3 * look.blur_px)) + 1
-            x0, y0 = max(drawn[0] - m, 0), max(drawn[1] - m, 0)
-            x1, y1 = min(drawn[2] + m, w), min(drawn[3] + m, h)
-            if x1 > x0 and y1 > y0:
-                img[y0:y1, x0:x1] = cv2.GaussianBlur(img[y0:y1, x0:x1], (0, 0), look.blur_px, borderType=cv2.BORDER_REPLICATE)
+        if look.blur_px > 0 and drawn:
+            self._blur(img, drawn, background is None)
         if self.noise_pos is not None and rng is not None:
             dx, dy = (int(v) for v in rng.integers(0, self.bank_pad, 2))
             cv2.add(img, self.noise_pos[dy:dy + h, dx:dx + w], dst=img)
             cv2.subtract(img, self.noise_neg[dy:dy + h, dx:dx + w], dst=img)
         return img
 
+    def _blur(self, img: np.ndarray, drawn: list[tuple[int, int, int, int]], flat: bool) -> None:
+        """The camera's blur of what was drawn in the boxes ``drawn``. Its kernel reaches 3 sigma: beyond that margin
+        around what was drawn the image is unchanged. On a ``flat`` background each cluster of things drawn is blurred
+        on its own (in exp4's flight a third of their common box), on a background image that common box."""
+        h, w = img.shape
+        sigma = self.look.blur_px
+        m = int(math.ceil(3 * sigma)) + 1
+        whole = [(min(b[0] for b in drawn), min(b[1] for b in drawn), max(b[2] for b in drawn), max(b[3] for b in drawn))]
+        regions = blur_regions(drawn if flat else whole, m, w, h)
+        if self._taps is not None:  # compiled, all in one call (OpenCV's costs ~10-25 us a call on a small region)
+            blur_boxes(img, np.array(regions, np.int64).reshape(-1, 4), self._taps, self._pad, self._ring)
+        else:
+            for x0, y0, x1, y1 in regions:
+                img[y0:y1, x0:x1] = cv2.GaussianBlur(img[y0:y1, x0:x1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+
     # ---- objects -------------------------------------------------------------------------------------
 
-    def _objects(self, img: np.ndarray, uv: np.ndarray, info: np.ndarray, order: np.ndarray):
+    def _objects(self, img: np.ndarray, uv: np.ndarray, info: np.ndarray, order: np.ndarray) -> list[tuple[int, int, int, int]]:
         """Objects from their outlines (``scene_outlines``' ``uv`` and ``info``), the rows ``order`` of ``info`` one
-        after another (``draw_objects``); the box they were drawn in, or None."""
-        box = self._box
-        if not draw_objects(img, uv, info, order, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], box):
-            return None
-        return (int(box[0]), int(box[1]), int(box[2]), int(box[3]))
+        after another (``draw_objects``); the box each was drawn in (those in the image)."""
+        if self._boxes.shape[0] < order.size:
+            self._boxes = np.empty((order.size, 4), np.int64)
+        n = draw_objects(img, uv, info, order, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], self._boxes)
+        return [tuple(b) for b in self._boxes[:n].tolist()]
 
     def _sphere(self, img: np.ndarray, c: np.ndarray, r: float):
         """A sphere's silhouette (the cone of its tangents), clipped to the near plane."""
