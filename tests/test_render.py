@@ -117,3 +117,30 @@ def test_blurring_what_was_drawn_cluster_by_cluster_is_blurring_it_all_at_once()
         for x0, y0, x1, y1 in regions:
             img[y0:y1, x0:x1] = cv2.GaussianBlur(img[y0:y1, x0:x1], (0, 0), 0.6, borderType=cv2.BORDER_REPLICATE)
         assert np.array_equal(img, want)
+
+
+def test_the_noise_on_what_was_drawn_and_the_noisy_background_elsewhere_is_opencvs():
+    """``add_noise``: on a flat image but for some regions, the regions' pixels with the noise added and the rest
+    copied from the noisy flat background give what OpenCV's saturating add and subtract over the whole image give."""
+    from mavswarm.world.render import add_noise
+
+    rng = np.random.default_rng(8)
+    h, w, pad, level = 90, 120, 16, 158
+    pos = rng.integers(0, 8, (h + pad, w + pad)).astype(np.uint8)
+    neg = rng.integers(0, 8, (h + pad, w + pad)).astype(np.uint8)
+    pos[0, :] = 255  # saturating both ways
+    neg[1, :] = 255
+    noisy = cv2.subtract(cv2.add(np.full(pos.shape, level, np.uint8), pos), neg)
+    for _ in range(200):
+        img = np.full((h, w), level, np.uint8)
+        regions = []
+        for _ in range(int(rng.integers(0, 5))):
+            x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
+            box = (x0, y0, min(x0 + int(rng.integers(1, 50)), w), min(y0 + int(rng.integers(1, 50)), h))
+            if all(not (box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3]) for b in regions):
+                regions.append(box)
+                img[box[1]:box[3], box[0]:box[2]] = rng.integers(0, 256, (box[3] - box[1], box[2] - box[0]))
+        dx, dy = (int(v) for v in rng.integers(0, pad, 2))
+        want = cv2.subtract(cv2.add(img, pos[dy:dy + h, dx:dx + w]), neg[dy:dy + h, dx:dx + w])
+        add_noise(img, np.array(regions, np.int64).reshape(-1, 4), pos, neg, noisy, dx, dy)
+        assert np.array_equal(img, want)

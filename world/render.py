@@ -383,6 +383,40 @@ def blur_boxes(img, regions, taps, pad, ring):
     return 0
 
 
+@njit(cache=True)
+def add_noise(img, regions, pos, neg, noisy, dx, dy):
+    """The camera's noise on an image that is flat but for ``regions`` (n, 4: x0, y0, x1, y1, none overlapping), as
+    OpenCV's saturating ``add`` of ``pos`` then ``subtract`` of ``neg`` (windows at dx, dy of the noise banks) gives
+    it: the regions' pixels computed, every other pixel the noisy flat background's (``noisy``: the flat level with
+    that noise added), copied."""
+    h, w = img.shape
+    n = regions.shape[0]
+    order = np.argsort(regions[:, 0])
+    dxu = np.uint64(dx)
+    for q in range(n):
+        x0, y0, x1, y1 = regions[q, 0], regions[q, 1], regions[q, 2], regions[q, 3]
+        for y in range(y0, y1):
+            row, p, m = img[y], pos[dy + y], neg[dy + y]
+            for x in range(np.uint64(x0), np.uint64(x1)):  # in 8 bits, saturating (as the loop vectorizes)
+                a = row[x]
+                v = np.uint8(a + p[dxu + x])
+                v = v if v >= a else np.uint8(255)
+                b = m[dxu + x]
+                row[x] = v - b if v >= b else np.uint8(0)
+    for y in range(h):
+        row, src = img[y], noisy[dy + y]
+        x = 0
+        for o in range(n):  # the row's stretches between the regions that cross it, left to right
+            q = order[o]
+            if regions[q, 1] <= y < regions[q, 3]:
+                for c in range(np.uint64(x), np.uint64(regions[q, 0])):
+                    row[c] = src[dxu + c]
+                x = regions[q, 2]
+        for c in range(np.uint64(x), np.uint64(w)):
+            row[c] = src[dxu + c]
+    return 0
+
+
 def gaussian_taps(sigma: float) -> np.ndarray | None:
     """The 8-bit fixed-point taps of OpenCV's ``GaussianBlur`` for ``sigma`` (its own kernel size), read off its
     blur of a line, or None when ``blur_boxes`` with them does not give OpenCV's result on a random image."""
@@ -437,6 +471,9 @@ class CameraRenderer:
         self.level = lambda r: float(np.clip(255.0 * r * look.exposure, 0.0, 255.0))
         self._white_u8, self._black_u8 = int(round(self.level(look.white))), int(round(self.level(look.black)))
         self._level_bg = int(round(self.level(look.background)))
+        if self.noise_pos is not None:  # the flat background with the noise added, as the images get it
+            self._noisy_bg = cv2.subtract(cv2.add(np.full(self.noise_pos.shape, self._level_bg, np.uint8), self.noise_pos),
+                                          self.noise_neg)
         self._boxes = np.zeros((1, 4), np.int64)  # draw_objects' boxes, grown to the largest scene
         self._taps = gaussian_taps(look.blur_px) if look.blur_px > 0 else None  # None: OpenCV blurs
         if self._taps is not None:
@@ -497,23 +534,27 @@ class CameraRenderer:
                 order = np.array([it[2] for it in items[k:j]], np.int64)
                 drawn.extend(self._objects(img, uv, info, order))
                 k = j
-        if look.blur_px > 0 and drawn:
-            self._blur(img, drawn, background is None)
+        # the blur's kernel reaches 3 sigma: beyond that margin around what was drawn the image is unchanged. On the
+        # flat background each cluster of things drawn is blurred on its own (in exp4's flight a third of their common
+        # box), on a background image that common box; outside the clusters the flat background's noisy image is known
+        flat = background is None
+        m = int(math.ceil(3 * look.blur_px)) + 1 if look.blur_px > 0 else 0
+        whole = [(min(b[0] for b in drawn), min(b[1] for b in drawn), max(b[2] for b in drawn), max(b[3] for b in drawn))] if drawn else []
+        regions = blur_regions(drawn if flat else whole, m, w, h)
+        if look.blur_px > 0 and regions:
+            self._blur(img, regions)
         if self.noise_pos is not None and rng is not None:
             dx, dy = (int(v) for v in rng.integers(0, self.bank_pad, 2))
-            cv2.add(img, self.noise_pos[dy:dy + h, dx:dx + w], dst=img)
-            cv2.subtract(img, self.noise_neg[dy:dy + h, dx:dx + w], dst=img)
+            if flat:  # the clusters' pixels noisy, the rest the noisy background's: one compiled call
+                add_noise(img, np.array(regions, np.int64).reshape(-1, 4), self.noise_pos, self.noise_neg, self._noisy_bg, dx, dy)
+            else:
+                cv2.add(img, self.noise_pos[dy:dy + h, dx:dx + w], dst=img)
+                cv2.subtract(img, self.noise_neg[dy:dy + h, dx:dx + w], dst=img)
         return img
 
-    def _blur(self, img: np.ndarray, drawn: list[tuple[int, int, int, int]], flat: bool) -> None:
-        """The camera's blur of what was drawn in the boxes ``drawn``. Its kernel reaches 3 sigma: beyond that margin
-        around what was drawn the image is unchanged. On a ``flat`` background each cluster of things drawn is blurred
-        on its own (in exp4's flight a third of their common box), on a background image that common box."""
-        h, w = img.shape
+    def _blur(self, img: np.ndarray, regions: list[tuple[int, int, int, int]]) -> None:
+        """The camera's blur of the ``regions`` (x0, y0, x1, y1; none overlapping), each on its own."""
         sigma = self.look.blur_px
-        m = int(math.ceil(3 * sigma)) + 1
-        whole = [(min(b[0] for b in drawn), min(b[1] for b in drawn), max(b[2] for b in drawn), max(b[3] for b in drawn))]
-        regions = blur_regions(drawn if flat else whole, m, w, h)
         if self._taps is not None:  # compiled, all in one call (OpenCV's costs ~10-25 us a call on a small region)
             blur_boxes(img, np.array(regions, np.int64).reshape(-1, 4), self._taps, self._pad, self._ring)
         else:
