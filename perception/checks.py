@@ -347,7 +347,7 @@ def track_windows(gray, pts, starts, hier, first, wins, near, P, K, res_out, cs_
 
 def warm_up() -> None:
     """Compile the tests (and the measurement they call) for the detector's argument types: a ring drawn on a small
-    image, segmented as the detector segments."""
+    image, segmented as the detector segments, writable (a photograph) and read-only (an agent's image)."""
     import cv2
 
     M.warm_up()
@@ -365,9 +365,12 @@ def warm_up() -> None:
     nc, _ = ring_candidates(np.concatenate(contours).reshape(-1, 2), starts, hier[0], 0, 0, 64, 64, 64, 64, P,
                             np.zeros((0, 3)), cands, rej)
     K = np.array([[32.0, 0.0, 32.0], [0.0, 32.0, 32.0], [0.0, 0.0, 1.0]])
-    for k, j, gx, gy, bw, bh in cands[:nc].tolist():
-        examine(g, contours[k].reshape(-1, 2), contours[j].reshape(-1, 2), 0, 0, gx, gy, bw, bh, P, K, False,
-                np.empty(M.N_OUT), np.empty(N_RES), np.empty((2, 3)), np.empty((2, 3)), np.empty(2))
-    track_windows(g, np.concatenate(contours).reshape(-1, 2), starts, hier[0], np.array([0, n]), np.array([[0, 0, 64, 64]]),
-                  np.zeros((1, 2), np.int64), P, K, np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)),
-                  np.empty((1, 2)), np.empty((1, 4), np.int64))
+    frozen = g.copy()
+    frozen.setflags(write=False)  # an agent's images are read-only (Zenoh's bytes): Numba's other type for them
+    for img in (g, frozen):
+        for k, j, gx, gy, bw, bh in cands[:nc].tolist():
+            examine(img, contours[k].reshape(-1, 2), contours[j].reshape(-1, 2), 0, 0, gx, gy, bw, bh, P, K, False,
+                    np.empty(M.N_OUT), np.empty(N_RES), np.empty((2, 3)), np.empty((2, 3)), np.empty(2))
+        track_windows(img, np.concatenate(contours).reshape(-1, 2), starts, hier[0], np.array([0, n]),
+                      np.array([[0, 0, 64, 64]]), np.zeros((1, 2), np.int64), P, K, np.empty((1, N_RES)), np.empty((1, 2, 3)),
+                      np.empty((1, 2, 3)), np.empty((1, 2)), np.empty((1, 4), np.int64))

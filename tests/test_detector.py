@@ -531,3 +531,35 @@ def test_a_tracked_window_takes_its_nearest_pattern_not_found_already():
         compiled, loop = det._track(img), det._track_each(img)
         assert "".join("L" if abs(d.u - L.u) < 2 else "R" for d in compiled) == want, name
         assert [(d.u, d.v, d.box, d.p_cam.tobytes()) for d in compiled] == [(d.u, d.v, d.box, d.p_cam.tobytes()) for d in loop], name
+
+
+def test_warm_up_compiles_what_an_image_mode_agent_runs():
+    """After the agent's warm_up() its image frames need no further compilation: the images come read-only out of
+    Zenoh, a type of their own for Numba. Compiled at the first image, in every agent apart, the image detector cost
+    each agent 5-8 MB of memory of its own (exp4: 46 -> 54 MB) besides the time, instead of code loaded once
+    before the agents were forked and shared."""
+    from mavswarm.agent import kernel
+    from mavswarm.perception import checks, measure, vision
+    from mavswarm.scenario import load
+    from mavswarm.world.sim import WorldSim
+
+    kernel.warm_up()
+    fns = {"track_windows": checks.track_windows, "examine": checks.examine, "ring_candidates": checks.ring_candidates,
+           "measure_region": measure.measure_region, "grey_histogram": measure.grey_histogram,
+           "mav_centres": vision.mav_centres}
+    before = {n: len(f.signatures) for n, f in fns.items()}
+    sc = load("exp4").with_overrides(sensors="images")
+    sim = WorldSim(sc)
+    for _ in range(30):
+        sim.advance()
+    rig = vision.RigDetector.for_sensors(sc.sensors)
+    seen = 0
+    for _ in range(4):
+        sim.advance()
+        shots = sim.render()
+        for i in (0, 3):
+            frozen = {c: np.frombuffer(im.tobytes(), np.uint8).reshape(im.shape) for c, im in enumerate(shots[i])}
+            assert not frozen[0].flags.writeable  # as an agent gets them
+            seen += len(rig.neighbours(frozen)[1])
+    assert seen > 0
+    assert {n: len(f.signatures) for n, f in fns.items()} == before
