@@ -211,10 +211,10 @@ class PatternDetector:
             x0, y0, x1, y1 = wins[i] = _window(tr.box, w, h)
             near[i] = tr.box[:2]
             _, dark = cv2.threshold(gray[y0:y1, x0:x1], tr.threshold, 255, cv2.THRESH_BINARY_INV)
-            cs, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-            first[i + 1] = first[i] + (0 if hier is None else len(cs))
+            window, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+            first[i + 1] = first[i] + (0 if hier is None else len(window))
             if hier is not None:
-                contours.extend(cs)
+                contours.extend(window)
                 hiers.append(hier[0])
         if not contours:
             return []
