@@ -534,31 +534,38 @@ class CameraRenderer:
                 order = np.array([it[2] for it in items[k:j]], np.int64)
                 drawn.extend(self._objects(img, uv, info, order))
                 k = j
-        # the blur's kernel reaches 3 sigma: beyond that margin around what was drawn the image is unchanged. On the
-        # flat background each cluster of things drawn is blurred on its own (in exp4's flight a third of their common
-        # box), on a background image that common box; outside the clusters the flat background's noisy image is known
         flat = background is None
-        m = int(math.ceil(3 * look.blur_px)) + 1 if look.blur_px > 0 else 0
-        whole = [(min(b[0] for b in drawn), min(b[1] for b in drawn), max(b[2] for b in drawn), max(b[3] for b in drawn))] if drawn else []
-        regions = blur_regions(drawn if flat else whole, m, w, h)
-        if look.blur_px > 0 and regions:
+        regions = self._regions(drawn, flat, w, h)
+        if look.blur_px > 0 and regions.size:
             self._blur(img, regions)
         if self.noise_pos is not None and rng is not None:
             dx, dy = (int(v) for v in rng.integers(0, self.bank_pad, 2))
             if flat:  # the clusters' pixels noisy, the rest the noisy background's: one compiled call
-                add_noise(img, np.array(regions, np.int64).reshape(-1, 4), self.noise_pos, self.noise_neg, self._noisy_bg, dx, dy)
+                add_noise(img, regions, self.noise_pos, self.noise_neg, self._noisy_bg, dx, dy)
             else:
                 cv2.add(img, self.noise_pos[dy:dy + h, dx:dx + w], dst=img)
                 cv2.subtract(img, self.noise_neg[dy:dy + h, dx:dx + w], dst=img)
         return img
 
-    def _blur(self, img: np.ndarray, regions: list[tuple[int, int, int, int]]) -> None:
-        """The camera's blur of the ``regions`` (x0, y0, x1, y1; none overlapping), each on its own."""
+    def _regions(self, drawn: list[tuple[int, int, int, int]], flat: bool, w: int, h: int) -> np.ndarray:
+        """Where the blur and the noise are computed ((n, 4) x0, y0, x1, y1; none overlapping). The blur's kernel
+        reaches 3 sigma: beyond that margin around what was drawn (the boxes ``drawn``) the image is unchanged. On the
+        ``flat`` background each cluster of things drawn is a region of its own (in exp4's flight a third of their
+        common box), and outside them the flat background's noisy image is known; on a background image the region
+        is their common box."""
+        sigma = self.look.blur_px
+        m = int(math.ceil(3 * sigma)) + 1 if sigma > 0 else 0
+        if not flat and drawn:
+            drawn = [(min(b[0] for b in drawn), min(b[1] for b in drawn), max(b[2] for b in drawn), max(b[3] for b in drawn))]
+        return np.array(blur_regions(drawn, m, w, h), np.int64).reshape(-1, 4)
+
+    def _blur(self, img: np.ndarray, regions: np.ndarray) -> None:
+        """The camera's blur of the ``regions`` ((n, 4) x0, y0, x1, y1; none overlapping), each on its own."""
         sigma = self.look.blur_px
         if self._taps is not None:  # compiled, all in one call (OpenCV's costs ~10-25 us a call on a small region)
-            blur_boxes(img, np.array(regions, np.int64).reshape(-1, 4), self._taps, self._pad, self._ring)
+            blur_boxes(img, regions, self._taps, self._pad, self._ring)
         else:
-            for x0, y0, x1, y1 in regions:
+            for x0, y0, x1, y1 in regions.tolist():
                 img[y0:y1, x0:x1] = cv2.GaussianBlur(img[y0:y1, x0:x1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
 
     # ---- objects -------------------------------------------------------------------------------------
