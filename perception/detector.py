@@ -224,13 +224,7 @@ class PatternDetector:
         boxes = np.empty((n, 4), np.int64)
         got = C.track_windows(gray, np.concatenate(contours).reshape(-1, 2), starts, np.concatenate(hiers), first, wins, near,
                               self._P, self.camera.K, res, cs, ns, errs, boxes)
-        found = []
-        for i in np.flatnonzero(got).tolist():
-            cx, cy, a, b, theta, ratio, quality, thr, _, _ = res[i, C.CX:C.SHIFT_V + 1].tolist()
-            c, nrm = cs[i], ns[i]
-            found.append(Detection(cx, cy, a, b, math.degrees(theta), c[0], (nrm[0], nrm[1]), (c[0], c[1]), quality, thr,
-                                   tuple(boxes[i].tolist()), float(errs[i, 1] - errs[i, 0]), ratio))
-        return found
+        return [_detection(res[i], cs[i], ns[i], errs[i], tuple(boxes[i].tolist())) for i in np.flatnonzero(got).tolist()]
 
     def _search_threshold(self, gray: np.ndarray) -> float | None:
         """While nothing is found (WhyCon: another threshold each frame): the next of the ladder that cuts the
@@ -385,8 +379,15 @@ class PatternDetector:
             pos = cs[0]
             if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])) or pos[2] <= 0:
                 return _failed(reject, C.BEHIND, p)
-        return Detection(cx, cy, a, b, math.degrees(theta), cs[0], (ns[0], ns[1]), (cs[0], cs[1]), quality, thr, box,
-                         float(errs[1] - errs[0]), ratio)
+        return _detection(res, cs, ns, errs, box)
+
+
+def _detection(res: np.ndarray, cs: np.ndarray, ns: np.ndarray, errs: np.ndarray, box: tuple[int, int, int, int]) -> Detection:
+    """A pattern from ``examine``'s figures ``res`` and its two-fold pose: centres ``cs`` and normals ``ns`` (2, 3),
+    misfits ``errs`` (2,) [px], the better first; ``box`` its region's."""
+    cx, cy, a, b, theta, ratio, quality, thr = res[C.CX:C.THRESHOLD + 1].tolist()
+    return Detection(cx, cy, a, b, math.degrees(theta), cs[0], (ns[0], ns[1]), (cs[0], cs[1]), quality, thr, box,
+                     float(errs[1] - errs[0]), ratio)
 
 
 def _window(box: tuple[int, int, int, int], w: int, h: int) -> tuple[int, int, int, int]:
