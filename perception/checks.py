@@ -1,6 +1,6 @@
 """The detector's tests of a segmented region, compiled, each failure a code for its reason.
 
-``perception.detector`` segments an image window (``cv2.findContours``) and hands its contours over here, in two
+``perception.detector`` segments an image window (``perception.contours``) and hands its contours over here, in two
 stages as it takes them:
 
 - ``ring_candidates``: every dark region with a hole, tested on its contours (``measure.contour_stats``: box,
@@ -346,31 +346,28 @@ def track_windows(gray, pts, starts, hier, first, wins, near, P, K, res_out, cs_
 
 
 def warm_up() -> None:
-    """Compile the tests (and the measurement they call) for the detector's argument types: a ring drawn on a small
-    image, segmented as the detector segments, writable (a photograph) and read-only (an agent's image)."""
-    import cv2
+    """Compile the segmentation, the tests (and the measurement they call) for the detector's argument types: a ring
+    drawn on a small image, segmented as the detector segments, writable (a photograph) and read-only (an agent's
+    image)."""
+    from mavswarm.perception import contours
 
     M.warm_up()
     g = np.full((64, 64), 220, np.uint8)
     yy, xx = np.mgrid[:64, :64]
     r2 = (xx - 32) ** 2 + (yy - 32) ** 2
     g[(r2 <= 400) & (r2 > 64)] = 20
-    _, dark = cv2.threshold(g, 120, 255, cv2.THRESH_BINARY_INV)
-    contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-    n = len(contours)
-    starts = np.zeros(n + 1, np.int64)
-    np.cumsum(np.fromiter(map(len, contours), np.int64, n), out=starts[1:])
-    P = np.array([0.2, 0.41, 10.0, 0.12, 0.2, 0.4, 0.035, 0.12, 0.1, 0.35, 30.0, 0.15, 0.4, 0.08, 0.12, 0.0])
-    cands, rej = np.empty((n, 6), np.int64), np.empty((n, 7))
-    nc, _ = ring_candidates(np.concatenate(contours).reshape(-1, 2), starts, hier[0], 0, 0, 64, 64, 64, 64, P,
-                            np.zeros((0, 3)), cands, rej)
-    K = np.array([[32.0, 0.0, 32.0], [0.0, 32.0, 32.0], [0.0, 0.0, 1.0]])
     frozen = g.copy()
     frozen.setflags(write=False)  # an agent's images are read-only (Zenoh's bytes): Numba's other type for them
+    P = np.array([0.2, 0.41, 10.0, 0.12, 0.2, 0.4, 0.035, 0.12, 0.1, 0.35, 30.0, 0.15, 0.4, 0.08, 0.12, 0.0])
+    K = np.array([[32.0, 0.0, 32.0], [0.0, 32.0, 32.0], [0.0, 0.0, 1.0]])
     for img in (g, frozen):
+        pts, starts, hier = contours.find_contours(img, 120.0)
+        n = len(hier)
+        cands, rej = np.empty((n, 6), np.int64), np.empty((n, 7))
+        nc, _ = ring_candidates(pts, starts, hier, 0, 0, 64, 64, 64, 64, P, np.zeros((0, 3)), cands, rej)
         for k, j, gx, gy, bw, bh in cands[:nc].tolist():
-            examine(img, contours[k].reshape(-1, 2), contours[j].reshape(-1, 2), 0, 0, gx, gy, bw, bh, P, K, False,
+            examine(img, pts[starts[k]:starts[k + 1]], pts[starts[j]:starts[j + 1]], 0, 0, gx, gy, bw, bh, P, K, False,
                     np.empty(M.N_OUT), np.empty(N_RES), np.empty((2, 3)), np.empty((2, 3)), np.empty(2))
-        track_windows(img, np.concatenate(contours).reshape(-1, 2), starts, hier[0], np.array([0, n]),
-                      np.array([[0, 0, 64, 64]]), np.zeros((1, 2), np.int64), P, K, np.empty((1, N_RES)), np.empty((1, 2, 3)),
-                      np.empty((1, 2, 3)), np.empty((1, 2)), np.empty((1, 4), np.int64))
+        track_windows(img, pts, starts, hier, np.array([0, n]), np.array([[0, 0, 64, 64]]), np.zeros((1, 2), np.int64), P, K,
+                      np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)), np.empty((1, 2)),
+                      np.empty((1, 4), np.int64))

@@ -3,8 +3,9 @@ J. Intell. Robot. Syst. 2014): a black ring with a concentric white disc, on whi
 
 For one mono8 image it returns each pattern's 3D position in the camera frame:
 
-1. Segment: the image thresholded (dark = below ``threshold``) and the boundaries of the dark regions and
-   of their holes traced (``cv2.findContours``, two-level hierarchy). A photograph with nothing known of it
+1. Segment: the image thresholded (dark = at or below ``threshold``) and the boundaries of the dark regions and
+   of their holes traced (``perception.contours``: what ``cv2.findContours`` gives, two-level hierarchy, compiled:
+   every window of a frame in one call). A photograph with nothing known of it
    (``detect_still``) is segmented at a ladder of thresholds, each pattern measured from the segmentation
    nearest its own black and white.
 2. Accept a dark region only with one concentric hole (the white disc; other holes small), round (area
@@ -47,6 +48,7 @@ import numpy as np
 
 from mavswarm.camera import CameraModel
 from mavswarm.perception import checks as C
+from mavswarm.perception import contours as CT
 from mavswarm.perception import measure as M
 from mavswarm.perception.circle import circle_image_centre, circle_pose, ellipse_conic
 from mavswarm.perception.measure import grey_histogram
@@ -196,34 +198,26 @@ class PatternDetector:
         return found
 
     def _track(self, gray: np.ndarray) -> list[Detection]:
-        """``_track_each`` through a pinhole camera, the same patterns: each window segmented by OpenCV, then every
-        window's regions tested, measured and chosen in one compiled call (``checks.track_windows``), without the
-        ~60 Python operations a pattern of the loop over ``_scan`` (a quarter of the tracked detector's time)."""
+        """``_track_each`` through a pinhole camera, the same patterns: every window segmented in one compiled call
+        (``contours.segment``), then every window's regions tested, measured and chosen in another
+        (``checks.track_windows``), without the ~60 Python operations a pattern of the loop over ``_scan``."""
         h, w = gray.shape
         n = len(self.tracks)
         if not n:
             return []
         wins = np.empty((n, 4), np.int64)
         near = np.empty((n, 2), np.int64)
-        first = np.zeros(n + 1, np.int64)
-        contours, hiers = [], []
+        thrs = np.empty(n)
         for i, tr in enumerate(self.tracks):
-            x0, y0, x1, y1 = wins[i] = _window(tr.box, w, h)
+            wins[i] = _window(tr.box, w, h)
             near[i] = tr.box[:2]
-            _, dark = cv2.threshold(gray[y0:y1, x0:x1], tr.threshold, 255, cv2.THRESH_BINARY_INV)
-            window, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-            first[i + 1] = first[i] + (0 if hier is None else len(window))
-            if hier is not None:
-                contours.extend(window)
-                hiers.append(hier[0])
-        if not contours:
+            thrs[i] = tr.threshold
+        pts, starts, hier, first = CT.segment(gray, wins, thrs)
+        if not len(hier):
             return []
-        starts = np.zeros(len(contours) + 1, np.int64)
-        np.cumsum(np.fromiter(map(len, contours), np.int64, len(contours)), out=starts[1:])
         res, cs, ns, errs = np.empty((n, C.N_RES)), np.empty((n, 2, 3)), np.empty((n, 2, 3)), np.empty((n, 2))
         boxes = np.empty((n, 4), np.int64)
-        got = C.track_windows(gray, np.concatenate(contours).reshape(-1, 2), starts, np.concatenate(hiers), first, wins, near,
-                              self._P, self.camera.K, res, cs, ns, errs, boxes)
+        got = C.track_windows(gray, pts, starts, hier, first, wins, near, self._P, self.camera.K, res, cs, ns, errs, boxes)
         return [_detection(res[i], cs[i], ns[i], errs[i], tuple(boxes[i].tolist())) for i in np.flatnonzero(got).tolist()]
 
     def _search_threshold(self, gray: np.ndarray) -> float | None:
@@ -337,22 +331,19 @@ class PatternDetector:
         """The regions of ``win`` segmented at ``thr`` that pass the region tests, to be measured: (outer
         contour, the disc's contour, the window's offset, box (x, y, w, h) in the image)."""
         x0, y0, x1, y1 = win
-        _, dark = cv2.threshold(gray[y0:y1, x0:x1], thr, 255, cv2.THRESH_BINARY_INV)  # nothing dark: no contour
-        contours, hier = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-        if hier is None:
+        pts, starts, hier = CT.find_contours(gray, thr, win)
+        n = len(hier)
+        if not n:
             return []
-        n = len(contours)
-        starts = np.zeros(n + 1, np.int64)
-        np.cumsum(np.fromiter(map(len, contours), np.int64, n), out=starts[1:])
         kn = np.array([(f.u, f.v, f.a) for f in known]) if known else _NO_KNOWN
         cands = np.empty((n, 6), np.int64)
         rej = np.empty((n if why is not None else 0, 7))
         h, w = gray.shape
-        nc, nr = C.ring_candidates(np.concatenate(contours).reshape(-1, 2), starts, hier[0], x0, y0, x1, y1, w, h,
-                                   self._P, kn, cands, rej)
+        nc, nr = C.ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, self._P, kn, cands, rej)
         for gx, gy, bw, bh, code, v1, v2 in rej[:nr].tolist():
             why.append((int(gx), int(gy), int(bw), int(bh), f"{C.reason(int(code), v1, v2, self.params)} (threshold {thr:.0f})"))
-        return [(contours[k], contours[j], (x0, y0), (gx, gy, bw, bh)) for k, j, gx, gy, bw, bh in cands[:nc].tolist()]
+        return [(pts[starts[k]:starts[k + 1]], pts[starts[j]:starts[j + 1]], (x0, y0), (gx, gy, bw, bh))
+                for k, j, gx, gy, bw, bh in cands[:nc].tolist()]
 
     def _refine(self, gray: np.ndarray, outer: np.ndarray, hole: np.ndarray, off: tuple[int, int],
                 box: tuple[int, int, int, int], reject=None) -> Detection | None:

@@ -539,12 +539,13 @@ def test_warm_up_compiles_what_an_image_mode_agent_runs():
     each agent 5-8 MB of memory of its own (exp4: 46 -> 54 MB) besides the time, instead of code loaded once
     before the agents were forked and shared."""
     from mavswarm.agent import kernel
-    from mavswarm.perception import checks, measure, vision
+    from mavswarm.perception import checks, contours, measure, vision
     from mavswarm.scenario import load
     from mavswarm.world.sim import WorldSim
 
     kernel.warm_up()
-    fns = {"track_windows": checks.track_windows, "examine": checks.examine, "ring_candidates": checks.ring_candidates,
+    fns = {"windows_contours": contours.windows_contours, "track_windows": checks.track_windows, "examine": checks.examine,
+           "ring_candidates": checks.ring_candidates,
            "measure_region": measure.measure_region, "grey_histogram": measure.grey_histogram,
            "mav_centres": vision.mav_centres}
     before = {n: len(f.signatures) for n, f in fns.items()}
