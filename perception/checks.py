@@ -104,7 +104,7 @@ def _round(m, tol):
     return not math.isnan(el[0]) and abs(el[5] - 1.0) <= tol
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # a photograph's thresholds are tested side by side, in threads
 def ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, P, known, cands, rej):  # noqa: C901 - the region tests in order
     """The regions of a window (x0, y0)-(x1, y1) of a w x h image that pass the region tests. ``pts`` (N, 2) int32
     holds every contour's points, contour i at ``starts[i]:starts[i + 1]``; ``hier`` (n, 4) is findContours'

@@ -15,7 +15,7 @@ border following", CVGIP 30, 1985), as OpenCV implements it for these modes:
 - the raster scan starts a region's outer border at a dark pixel whose left neighbour is light, and a hole's
   border at a dark pixel, not yet marked as the right end of a border, whose right neighbour is light;
 - each border is followed from its start, counter-clockwise around its pixels, every pixel visited listed
-  (a pixel may come twice: a line one pixel wide is walked along both sides);
+  (a pixel may come more than once: a line one pixel wide is walked along both sides);
 - a hole belongs to the outer border that the last border met on its row belongs to (Suzuki's LNBD), as
   OpenCV's ``RETR_CCOMP``: outer borders on the top level, each followed by its holes;
 - the order is OpenCV's: the outer borders from the last found to the first, each followed by its holes, also
@@ -40,6 +40,7 @@ _DY = np.array([0, -1, -1, -1, 0, 1, 1, 1], np.int64)
 
 LIGHT, DARK, SEEN, RIGHT = 0, 1, 2, 3  # a pixel's state: light; dark, not on a border followed yet; on one; its right end
 ALL_ONES = np.uint64(0x0101010101010101)  # times a state: eight pixels of that state in a word
+_U1, _U3, _U7, _U8 = np.uint64(1), np.uint64(3), np.uint64(7), np.uint64(8)
 
 
 @njit(cache=True, nogil=True)
@@ -57,43 +58,49 @@ def _follow(S, owner, p0, s, ws, cid, pts, npts, d):
     """Follows the border that starts at pixel ``p0`` of the framed state image ``S`` (flat, rows of ``ws``),
     whose first neighbour looked at (clockwise from there) is direction ``s`` + 7: marks its pixels (``SEEN``,
     or ``RIGHT`` where its right neighbour is light and was looked at) as border ``cid``'s and appends them,
-    in window coordinates, to ``pts`` from row ``npts``. Returns (pts, the new count)."""
+    in window coordinates, to ``pts`` from row ``npts``. Returns (pts, the new count). ``d``: each direction's step
+    in ``S``, as uint64 (a step back wraps round): unsigned indices skip Numba's test for a negative one, and the
+    point's coordinates follow its steps, without a division a point."""
+    q0 = np.uint64(p0)
+    x, y = p0 % ws - 1, p0 // ws - 1
     found = False
     for _ in range(8):  # clockwise from the start's light neighbour, for the border's first step
         s = (s - 1) & 7
-        if S[p0 + d[s]] != LIGHT:
+        if S[q0 + d[np.uint64(s)]] != LIGHT:
             found = True
             break
     if not found:  # a pixel alone
-        S[p0] = RIGHT
-        owner[p0] = cid
+        S[q0] = RIGHT
+        owner[q0] = cid
         if npts >= pts.shape[0]:
             pts = _grow(pts, npts + 1)
-        pts[npts, 0], pts[npts, 1] = p0 % ws - 1, p0 // ws - 1
+        pts[npts, 0], pts[npts, 1] = x, y
         return pts, npts + 1
-    p1 = p0 + d[s]  # the border's last pixel: back there from p0, the border is closed
-    p3 = p0
+    q1 = q0 + d[np.uint64(s)]  # the border's last pixel: back there from p0, the border is closed
+    q3 = q0
     while True:
-        back = s  # the direction of the pixel we came from
-        k = back + 1
-        while S[p3 + d[k & 7]] == LIGHT:  # counter-clockwise from the one after it, to the next border pixel
-            k += 1
-        s = k & 7
-        if 1 <= s <= back:  # turned through direction 0: the right neighbour is light
-            S[p3] = RIGHT
-            owner[p3] = cid
-        elif S[p3] == DARK:
-            S[p3] = SEEN
-            owner[p3] = cid
+        back = np.uint64(s)  # the direction of the pixel we came from
+        k = back + _U1
+        while S[q3 + d[k & _U7]] == LIGHT:  # counter-clockwise from the one after it, to the next border pixel
+            k += _U1
+        su = k & _U7
+        if _U1 <= su <= back:  # turned through direction 0: the right neighbour is light
+            S[q3] = RIGHT
+            owner[q3] = cid
+        elif S[q3] == DARK:
+            S[q3] = SEEN
+            owner[q3] = cid
         if npts >= pts.shape[0]:  # (the call only when it must grow: passing an array costs its reference counts)
             pts = _grow(pts, npts + 1)
-        pts[npts, 0], pts[npts, 1] = p3 % ws - 1, p3 // ws - 1
+        pts[npts, 0], pts[npts, 1] = x, y
         npts += 1
-        p4 = p3 + d[s]
-        if p4 == p0 and p3 == p1:
+        q4 = q3 + d[su]
+        if q4 == q0 and q3 == q1:
             return pts, npts
-        p3 = p4
-        s = (s + 4) & 7
+        q3 = q4
+        x += _DX[su]
+        y += _DY[su]
+        s = (np.int64(su) + 4) & 7
 
 
 @njit(cache=True, nogil=True)
@@ -147,7 +154,7 @@ def _trace(gray, thr, x0, y0, x1, y1, words, owner, pts, npts, info, ni):
     S = words.view(np.uint8)  # the framed states, 8 a word for the skips below
     _states(gray, t, x0, y0, x1, y1, S)
     darkest = _darkest(gray, x0, y0, x1, y1)
-    d = _DY * ws + _DX
+    d = (_DY * ws + _DX).astype(np.uint64)  # each direction's step in S (a step back wraps round)
     first = ni
     for r in range(1, hh + 1):
         if darkest[r] > t:
@@ -158,15 +165,19 @@ def _trace(gray, thr, x0, y0, x1, y1, words, owner, pts, npts, info, ni):
         prev = LIGHT  # the state of the run that ends before q (the frame's, first)
         outer_at = -1  # where the last outer border started: no hole starts at the same pixel
         while True:
-            # the run of ``prev`` goes on to the next pixel that differs (8 at a time where aligned) or the row's end
-            while q < end and q & 7 and S[q] == prev:
-                q += 1
-            run = ALL_ONES * np.uint64(prev)  # (uint64 times int64 would be a float in numba)
-            while q + 8 <= end and words[q >> 3] == run:
-                q += 8
-            while q < end and S[q] == prev:
-                q += 1
-            v = S[q]  # LIGHT at the row's end
+            # the run of ``prev`` goes on to the next pixel that differs (8 at a time where aligned) or the row's end;
+            # unsigned, so that Numba does not test each index for a negative value (and all of one type: an
+            # unsigned and a signed integer make a float in Numba)
+            uq, uend, pv = np.uint64(q), np.uint64(end), np.uint8(prev)
+            while uq < uend and uq & _U7 and S[uq] == pv:
+                uq += _U1
+            run = ALL_ONES * np.uint64(pv)
+            while uq + _U8 <= uend and words[uq >> _U3] == run:
+                uq += _U8
+            while uq < uend and S[uq] == pv:
+                uq += _U1
+            q = np.int64(uq)
+            v = S[uq]  # LIGHT at the row's end
             if prev >= SEEN:
                 lpos = q - 1
             if v == LIGHT and prev in (DARK, SEEN) and q - 1 != outer_at:

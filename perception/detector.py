@@ -89,7 +89,7 @@ class DetectorParams:
     blur_px: float = 0.0  # [px] sigma of the camera's blur: it adds sigma^2 to the moments, taken off again
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: a frozen one costs 4 us to make against 0.7, and an agent makes ~19 a frame
 class Detection:
     """One pattern. Pixel quantities in the (distorted) image, 3D ones in the camera frame."""
 

@@ -28,7 +28,7 @@ from mavswarm.perception.detector import Detection, DetectorParams, PatternDetec
 PREFERENCE_M2 = 4e-4  # [m^2] the cost of overruling the detector's choice of normal for one face (2 cm squared)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: cheaper to make (0.7 against 4 us), as ``Detection``
 class PatternSeen:
     camera: int
     detection: Detection

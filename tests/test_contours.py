@@ -2,15 +2,12 @@
 (``RETR_CCOMP``, ``CHAIN_APPROX_NONE``): the same points in the same order and the same hierarchy, on random images
 and on the real photographs of ``../shared/data/whycon-real/``."""
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
+from test_real_images import DATA as REAL  # where the real photographs are (beside the checkout, or named)
 
 from mavswarm.perception.contours import find_contours, segment
-
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "whycon-real"
 
 
 def opencv(gray, thr, win=None):
