@@ -45,9 +45,7 @@ _U1, _U3, _U7, _U8 = np.uint64(1), np.uint64(3), np.uint64(7), np.uint64(8)
 
 @njit(cache=True, nogil=True)
 def _grow(a, need):
-    """``a`` with room for ``need`` rows (twice as many when it must grow)."""
-    if need <= a.shape[0]:
-        return a
+    """``a`` copied into an array with room for ``need`` rows, at least twice as many (called only when it must grow)."""
     b = np.empty((max(need, 2 * a.shape[0]),) + a.shape[1:], a.dtype)
     b[:a.shape[0]] = a
     return b
@@ -260,7 +258,7 @@ def _ordered(pts, info, i0, i1, out_pts, n_out, starts, s0, hier, h0):
             par = info[i0 + k, 3]
             hier[row, 3] = pos[par]
             hier[row, 2] = -1
-            hier[row, 1] = pos[order[j - 1]] if j > pos[par] + 1 else -1
+            hier[row, 1] = j - 1 if j > pos[par] + 1 else -1  # the hole before, unless it is the first
             hier[row, 0] = j + 1 if j + 1 < n and info[i0 + order[j + 1], 2] == 1 else -1
     return m - n_out
 
