@@ -144,3 +144,40 @@ def test_the_noise_on_what_was_drawn_and_the_noisy_background_elsewhere_is_openc
         want = cv2.subtract(cv2.add(img, pos[dy:dy + h, dx:dx + w]), neg[dy:dy + h, dx:dx + w])
         add_noise(img, np.array(regions, np.int64).reshape(-1, 4), pos, neg, noisy, dx, dy)
         assert np.array_equal(img, want)
+
+
+def test_a_rig_drawn_in_one_call_is_the_rig_drawn_step_by_step():
+    """``RigRenderer.images`` draws the cameras that see MAVs and no obstacle in one compiled call (``render_rig``):
+    the same images, to the bit, and the same draws of the noise generator, as ``CameraRenderer.render``'s steps one
+    by one (objects in order, the clusters' regions, their blur, the noise) - crowds, lattices of equally far MAVs,
+    tilted MAVs, obstacles in some cameras, MAVs at the edge of the view; into given buffers and into new images."""
+    from mavswarm.params import SensorParams
+    from mavswarm.world.render import RigRenderer
+
+    params = SensorParams(mode="images")
+    one, steps = RigRenderer(params, seed=4), RigRenderer(params, seed=4)
+    steps.renderer.one_call = False
+    rng = np.random.default_rng(21)
+    drawn_together = 0
+    for case in range(60):
+        n = int(rng.integers(2, 14))
+        if case % 4 == 0:  # a lattice: many MAVs equally far from the observer
+            g = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3) * float(rng.uniform(0.5, 1.5))
+            x = g[:n]
+        else:
+            x = rng.uniform(-3, 3, (n, 3))
+        R = Rotation.from_rotvec(rng.normal(0, 0.3 if case % 2 else 0.0, (n, 3))).as_matrix()
+        spheres = (rng.uniform(-3, 3, (1, 3)), np.array([0.5])) if case % 3 == 0 else (np.zeros((0, 3)), np.zeros(0))
+        near = np.arange(1, n)
+        seed = int(rng.integers(1 << 30))
+        buffers = [np.full((params.camera_model().height, params.camera_model().width), 7, np.uint8) for _ in one.bases]
+        a_rng, b_rng = np.random.default_rng(seed), np.random.default_rng(seed)
+        a = one.images(0, x, R, near, spheres, a_rng, out=buffers if case % 2 else None)
+        b = steps.images(0, x, R, near, spheres, b_rng)
+        assert len(a) == len(b)
+        for sa, sb in zip(a, b):
+            assert type(sa) is type(sb)
+            assert np.array_equal(one.image(sa), steps.image(sb)), case
+            drawn_together += isinstance(sa, np.ndarray)
+        assert a_rng.integers(1 << 62) == b_rng.integers(1 << 62)  # as many draws of the noise generator
+    assert drawn_together > 100

@@ -317,6 +317,36 @@ def draw_objects(img, uv, info, order, white, black, n_sq, n_out, boxes):
     return n
 
 
+@njit(cache=True)
+def merge_regions(boxes, margin, w, h, out):
+    """``blur_regions`` of the boxes ``boxes`` (n, 4) into ``out`` (>= n, 4), compiled; returns how many regions."""
+    n = boxes.shape[0]
+    for i in range(n):
+        out[i, 0], out[i, 1] = max(boxes[i, 0] - margin, 0), max(boxes[i, 1] - margin, 0)
+        out[i, 2], out[i, 3] = min(boxes[i, 2] + margin, w), min(boxes[i, 3] + margin, h)
+    merged = True
+    while merged:
+        merged = False
+        for i in range(n):
+            for j in range(i + 1, n):
+                if out[i, 0] < out[j, 2] and out[j, 0] < out[i, 2] and out[i, 1] < out[j, 3] and out[j, 1] < out[i, 3]:
+                    out[i, 0], out[i, 1] = min(out[i, 0], out[j, 0]), min(out[i, 1], out[j, 1])
+                    out[i, 2], out[i, 3] = max(out[i, 2], out[j, 2]), max(out[i, 3], out[j, 3])
+                    for q in range(j, n - 1):  # as ``del`` of row j
+                        out[q] = out[q + 1]
+                    n -= 1
+                    merged = True
+                    break
+            if merged:
+                break
+    m = 0
+    for i in range(n):
+        if out[i, 2] > out[i, 0] and out[i, 3] > out[i, 1]:
+            out[m] = out[i]
+            m += 1
+    return m
+
+
 def blur_regions(boxes: list[tuple[int, int, int, int]], margin: int, w: int, h: int) -> list[tuple[int, int, int, int]]:
     """Where a blur of radius below ``margin`` px changes an image that is flat but for what was drawn in ``boxes``
     (x0, y0, x1, y1): each box grown by ``margin`` (within the w x h image), those that meet merged, until none do.
@@ -347,6 +377,8 @@ def blur_boxes(img, regions, taps, pad, ring):
     (>= width + k,) and ``ring`` (k + 1, >= width + k) int32 are scratch. The regions must not overlap. (Unsigned
     indices: Numba tests a signed one for a negative value at every pixel, and the loops do not vectorize.)"""
     k = taps.size
+    if k == 5 and taps[0] == taps[4] and taps[1] == taps[3]:  # the default blur's (sigma 0.6): each row's taps in one pass
+        return _blur5(img, regions, taps[0], taps[1], taps[2], pad, ring)
     r = k // 2
     ru = np.uint64(r)
     acc = ring[k]  # the output row's sums
@@ -384,6 +416,34 @@ def blur_boxes(img, regions, taps, pad, ring):
 
 
 @njit(cache=True)
+def _blur5(img, regions, t0, t1, t2, pad, ring):
+    """``blur_boxes`` for a symmetric 5-tap kernel (t0, t1, t2, t1, t0): the same integer sums (exact in any
+    order), each output row's in one pass instead of one a tap (a pass loads and stores every sum again)."""
+    for q in range(regions.shape[0]):
+        x0, y0, x1, y1 = regions[q, 0], regions[q, 1], regions[q, 2], regions[q, 3]
+        W, x0u = np.uint64(x1 - x0), np.uint64(x0)
+        for tt in range(y0 - 2, y1 + 2):
+            row = img[min(max(tt, y0), y1 - 1)]
+            pad[0], pad[1] = row[x0], row[x0]
+            pad[W + np.uint64(2)], pad[W + np.uint64(3)] = row[x1 - 1], row[x1 - 1]
+            for i in range(W):
+                pad[np.uint64(2) + i] = row[x0u + i]
+            hs = ring[(tt - y0 + 2) % 5]  # the row's horizontal sums
+            for i in range(W):
+                hs[i] = t2 * pad[i + np.uint64(2)] + t1 * (pad[i + np.uint64(1)] + pad[i + np.uint64(3)]) \
+                    + t0 * (pad[i] + pad[i + np.uint64(4)])
+            y = tt - 2  # the output row whose rows are all in now
+            if y < y0:
+                continue
+            j = y - y0
+            r0, r1, r2, r3, r4 = ring[j % 5], ring[(j + 1) % 5], ring[(j + 2) % 5], ring[(j + 3) % 5], ring[(j + 4) % 5]
+            out = img[y]
+            for i in range(W):
+                out[x0u + i] = (32768 + t2 * r2[i] + t1 * (r1[i] + r3[i]) + t0 * (r0[i] + r4[i])) >> 16
+    return 0
+
+
+@njit(cache=True)
 def add_noise(img, regions, pos, neg, noisy, dx, dy):
     """The camera's noise on an image that is flat but for ``regions`` (n, 4: x0, y0, x1, y1, none overlapping), as
     OpenCV's saturating ``add`` of ``pos`` then ``subtract`` of ``neg`` (windows at dx, dy of the noise banks) gives
@@ -415,6 +475,51 @@ def add_noise(img, regions, pos, neg, noisy, dx, dy):
         for c in range(np.uint64(x), np.uint64(w)):
             row[c] = src[dxu + c]
     return 0
+
+
+@njit(cache=True)
+def render_flat(img, uv, info, n, white, black, n_sq, n_out, boxes, regions, margin, taps, pad, ring,
+                pos, neg, noisy, dx, dy):
+    """A camera's image of objects on the flat background (``img``, filled with its level), in one call: the ``n``
+    objects of ``scene_outlines``' ``uv`` and ``info`` drawn farthest first (equally far to 1e-9 m in the order
+    given: ``draw_key``), then the clusters of what was drawn (``merge_regions``, into ``regions``) blurred
+    (``blur_boxes``) and the noise at (dx, dy) of the banks added (``add_noise``) - what ``CameraRenderer.render``'s
+    steps give one by one, to the bit. ``boxes`` (>= n, 4) and ``regions`` (>= n, 4) are scratch."""
+    keys = np.empty(n)
+    for k in range(n):
+        keys[k] = draw_key(info[k, 3])
+    order = np.argsort(keys, kind="mergesort")  # stable
+    drawn = draw_objects(img, uv, info, order, white, black, n_sq, n_out, boxes)
+    h, w = img.shape
+    m = merge_regions(boxes[:drawn], margin, w, h, regions)
+    if m:
+        blur_boxes(img, regions[:m], taps, pad, ring)
+    add_noise(img, regions[:m], pos, neg, noisy, dx, dy)
+
+
+@njit(cache=True)
+def render_rig(imgs, draw, seen, dxy, centre, e1, e2, normal, first, base, Rc, x_cam, K, dist, distorted, uv, info, boxes,
+               regions, level, white, black, n_sq, n_out, margin, taps, pad, ring, pos, neg, noisy):
+    """One MAV's cameras ``k`` with ``draw[k]`` in one call: camera k's image ``imgs[k]`` filled with ``level``, the
+    objects ``seen[k]`` of a ``Scene`` (its arrays) projected (``scene_outlines``, ``Rc[k]`` its frame, at ``x_cam``)
+    and ``render_flat`` with the noise at ``dxy[k]``. The others are left as they are."""
+    for k in range(len(imgs)):
+        if not draw[k]:
+            continue
+        img = imgs[k]
+        img[:] = level
+        sel = np.flatnonzero(seen[k])
+        n = scene_outlines(centre, e1, e2, normal, first, base, sel, Rc[k], x_cam, K, dist, distorted, uv, info) if sel.size else 0
+        render_flat(img, uv, info, n, white, black, n_sq, n_out, boxes, regions, margin, taps, pad, ring, pos, neg, noisy,
+                    dxy[k, 0], dxy[k, 1])
+    return 0
+
+
+@njit(cache=True)
+def draw_key(d):
+    """The order things are drawn in, farthest first: the distance [m] to 1e-9 m (things equally far, as in a
+    lattice, keep the order they come in)."""
+    return -np.round(d, 9)
 
 
 def gaussian_taps(sigma: float) -> np.ndarray | None:
@@ -475,6 +580,10 @@ class CameraRenderer:
             self._noisy_bg = cv2.subtract(cv2.add(np.full(self.noise_pos.shape, self._level_bg, np.uint8), self.noise_pos),
                                           self.noise_neg)
         self._boxes = np.zeros((1, 4), np.int64)  # draw_objects' boxes, grown to the largest scene
+        self._region_rows = np.zeros((1, 4), np.int64)  # render_flat's regions, as large
+        self._spare = np.zeros((1, 1), np.uint8)  # render_rig's image of a camera it does not draw
+        self.one_call = True  # False: every image drawn step by step (the same images: tests/test_render.py)
+        self._margin = int(math.ceil(3 * look.blur_px)) + 1 if look.blur_px > 0 else 0  # the blur's reach [px]
         self._taps = gaussian_taps(look.blur_px) if look.blur_px > 0 else None  # None: OpenCV blurs
         if self._taps is not None:
             k = self._taps.size
@@ -506,19 +615,22 @@ class CameraRenderer:
         scene = objects if isinstance(objects, Scene) else Scene.of(objects)
         if select is None:
             select = np.arange(scene.first.size - 1, dtype=np.int64)
-        if self._uv.shape[0] < scene.first[-1]:  # room for every panel, and a row of info for every object
-            self._uv = np.empty((int(scene.first[-1]), _UNIT.shape[0], 2))
-        if self._info.shape[0] < select.size:
-            self._info = np.empty((select.size, 4))
+        self._room(int(scene.first[-1]), select.size)
         uv, info = self._uv, self._info
         n = scene_outlines(scene.centre, scene.e1, scene.e2, scene.normal, scene.first, scene.base, select, R_cam_world, x_cam,
                            cam.K, self._dist, cam.distorted, uv, info) if select.size else 0
+        if (spheres is None or not len(spheres[1])) and background is None and rng is not None and self.flat_ready():
+            dx, dy = (int(v) for v in rng.integers(0, self.bank_pad, 2))  # the common image, all in one compiled call
+            render_flat(img, uv, info, n, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1],
+                        self._boxes, self._region_rows, self._margin, self._taps, self._pad, self._ring, self.noise_pos,
+                        self.noise_neg, self._noisy_bg, dx, dy)
+            return img
         items = [(d, 0, k) for k, d in enumerate(info[:n, 3].tolist())]  # (distance, kind, payload)
         if spheres is not None:
             for c, r in zip(*spheres):
                 cc = R_cam_world @ (c - x_cam)
                 items.append((float(np.linalg.norm(cc)) - float(r), 1, (cc, float(r))))
-        items.sort(key=lambda it: -round(it[0], 9))  # drawn farthest first; equally far (a lattice) in the order given, then spheres
+        items.sort(key=lambda it: draw_key(it[0]))  # drawn farthest first; equally far (a lattice) in the order given, then spheres
         drawn: list[tuple[int, int, int, int]] = []  # the box of each thing drawn
         k = 0
         while k < len(items):
@@ -547,14 +659,42 @@ class CameraRenderer:
                 cv2.subtract(img, self.noise_neg[dy:dy + h, dx:dx + w], dst=img)
         return img
 
+    def _room(self, panels: int, objects: int) -> None:
+        """The scratch arrays grown to a scene's ``panels`` and ``objects`` (outlines, their info, boxes, regions)."""
+        if self._uv.shape[0] < panels:
+            self._uv = np.empty((panels, _UNIT.shape[0], 2))
+        if self._info.shape[0] < objects:
+            self._info = np.empty((objects, 4))
+        if self._boxes.shape[0] < objects:
+            self._boxes = np.empty((objects, 4), np.int64)
+        if self._region_rows.shape[0] < objects:
+            self._region_rows = np.empty((objects, 4), np.int64)
+
+    def flat_ready(self) -> bool:
+        """Whether ``render_rig`` can draw this camera model's images (the default look: a blur of ``gaussian_taps``
+        and noise); otherwise ``render`` does, step by step."""
+        return self.one_call and self._taps is not None and self.noise_pos is not None
+
+    def render_rig(self, shots: list, draw: np.ndarray, seen: np.ndarray, dxy: np.ndarray, scene: Scene, Rc: np.ndarray,
+                   x_cam: np.ndarray) -> None:
+        """The images ``shots[k]`` of the cameras ``k`` with ``draw[k]`` (a rig's, frames ``Rc`` (C, 3, 3), at ``x_cam``),
+        as ``render`` of the objects ``seen[k]`` of ``scene`` on the flat background with the noise at ``dxy[k]``
+        would draw them, all in one compiled call (``render_rig``)."""
+        self._room(int(scene.first[-1]), seen.shape[1])
+        cam = self.camera
+        imgs = tuple(s if isinstance(s, np.ndarray) else self._spare for s in shots)  # one type: the cameras not drawn too
+        render_rig(imgs, draw, seen, dxy, scene.centre, scene.e1, scene.e2, scene.normal, scene.first, scene.base, Rc, x_cam,
+                   cam.K, self._dist, cam.distorted, self._uv, self._info, self._boxes, self._region_rows, self._level_bg,
+                   self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], self._margin, self._taps, self._pad,
+                   self._ring, self.noise_pos, self.noise_neg, self._noisy_bg)
+
     def _regions(self, drawn: list[tuple[int, int, int, int]], flat: bool, w: int, h: int) -> np.ndarray:
         """Where the blur and the noise are computed ((n, 4) x0, y0, x1, y1; none overlapping). The blur's kernel
         reaches 3 sigma: beyond that margin around what was drawn (the boxes ``drawn``) the image is unchanged. On the
         ``flat`` background each cluster of things drawn is a region of its own (in exp4's flight a third of their
         common box), and outside them the flat background's noisy image is known; on a background image the region
         is their common box."""
-        sigma = self.look.blur_px
-        m = int(math.ceil(3 * sigma)) + 1 if sigma > 0 else 0
+        m = self._margin
         if not flat and drawn:
             drawn = [(min(b[0] for b in drawn), min(b[1] for b in drawn), max(b[2] for b in drawn), max(b[3] for b in drawn))]
         return np.array(blur_regions(drawn, m, w, h), np.int64).reshape(-1, 4)
@@ -573,8 +713,6 @@ class CameraRenderer:
     def _objects(self, img: np.ndarray, uv: np.ndarray, info: np.ndarray, order: np.ndarray) -> list[tuple[int, int, int, int]]:
         """Objects from their outlines (``scene_outlines``' ``uv`` and ``info``), the rows ``order`` of ``info`` one
         after another (``draw_objects``); the box each was drawn in (those in the image)."""
-        if self._boxes.shape[0] < order.size:
-            self._boxes = np.empty((order.size, 4), np.int64)
         n = draw_objects(img, uv, info, order, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], self._boxes)
         return [tuple(b) for b in self._boxes[:n].tolist()]
 
@@ -646,6 +784,10 @@ class RigRenderer:
         self._buffers: list[np.ndarray] = []  # own_buffers(): the rig's images to draw in
         bank_rng = np.random.default_rng([seed, 78])
         self.empty = [self.renderer.render(np.eye(3), np.zeros(3), [], None, bank_rng) for _ in range(EMPTY_BANK)]
+        # and a MAV's rig in one call (render_rig), every camera seeing a neighbour
+        around = np.vstack([np.zeros(3), 2.0 * np.eye(3), -2.0 * np.eye(3)])
+        self.images(0, around, np.tile(np.eye(3), (7, 1, 1)), np.arange(1, 7), (np.zeros((0, 3)), np.zeros(0)),
+                    np.random.default_rng(0), out=self.own_buffers())
 
     def images(self, i: int, x: np.ndarray, R: np.ndarray, near: np.ndarray, spheres: tuple[np.ndarray, np.ndarray],
                rng: np.random.Generator, out: list[np.ndarray] | None = None) -> list[np.ndarray | int]:
@@ -667,17 +809,28 @@ class RigRenderer:
             lim = self.tan_half * cc[:, :, 2] + spheres[1] * 1.5
             sph_seen = (cc[:, :, 2] > -spheres[1]) & (np.abs(cc[:, :, 0]) <= lim) & (np.abs(cc[:, :, 1]) <= lim)
         scene = bodies_scene(x[near], R[near], p.body_side, p.pattern_diameter, p.inner_ratio) if seen.any() else None
+        r = self.renderer
+        together = r.flat_ready()  # the cameras that see MAVs and no obstacle: drawn below, in one compiled call
+        C = Rc.shape[0]
+        draw, dxy = np.zeros(C, np.bool_), np.zeros((C, 2), np.int64)
         shots: list[np.ndarray | int] = []
-        for k in range(Rc.shape[0]):
-            sel = np.flatnonzero(seen[k])
+        for k in range(C):
+            any_mav = bool(seen[k].any())
             sph = None
             if sph_seen is not None and sph_seen[k].any():
                 sph = (spheres[0][sph_seen[k]], spheres[1][sph_seen[k]])
-            if not sel.size and sph is None:
+            if not any_mav and sph is None:
                 shots.append(int(rng.integers(0, EMPTY_BANK)))
-                continue
-            shots.append(self.renderer.render(Rc[k], x[i], scene if scene is not None else [], sph, rng,
-                                              out=None if out is None else out[k], select=sel if scene is not None else None))
+            elif together and sph is None:  # its noise drawn now, in the order of the cameras, as render() draws it
+                draw[k] = True
+                dxy[k] = rng.integers(0, r.bank_pad, 2)
+                shots.append(out[k] if out is not None else np.empty((self.camera.height, self.camera.width), np.uint8))
+            else:
+                sel = np.flatnonzero(seen[k])
+                shots.append(r.render(Rc[k], x[i], scene if scene is not None else [], sph, rng,
+                                      out=None if out is None else out[k], select=sel if scene is not None else None))
+        if draw.any():
+            r.render_rig(shots, draw, seen, dxy, scene, Rc, x[i])
         return shots
 
     def own_buffers(self) -> list[np.ndarray]:
