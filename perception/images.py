@@ -8,6 +8,8 @@ expects (size, encoding, depth) and raises :class:`wire.codec.Malformed` otherwi
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -62,9 +64,11 @@ def serialized(img: np.ndarray, fmt: str, stamp_ns: int, frame_id: str, jpeg_qua
     return b"".join((_raw_head(w, h, stamp_ns), np.ascontiguousarray(img, np.uint8).data, _raw_tail(frame_id)))
 
 
+@functools.lru_cache(maxsize=8)
 def _raw_head(width: int, height: int, stamp_ns: int) -> bytes:
     """A serialized mono8 RawImage up to its pixels: fields in number order, as protobuf writes them (1-5), then
-    data's tag and length (field 6); frame_id (7) follows the pixels (``_raw_tail``)."""
+    data's tag and length (field 6); frame_id (7) follows the pixels (``_raw_tail``). Kept for the last few stamps:
+    every camera of a tick has the same head."""
     head = RawImage(width=width, height=height, encoding="mono8", step=width)
     head.timestamp.FromNanoseconds(int(stamp_ns))
     return head.SerializeToString() + b"\x32" + codec.varint(width * height)

@@ -133,10 +133,11 @@ class WorldSim:
         tree = cKDTree(vs.x)
         spheres = (self.obstacles.centres(self.t), self.obstacles.radius) if len(self.obstacles) else (np.zeros((0, 3)), np.zeros(0))
         out = {}
+        within = tree.query_ball_point(vs.x, rig.draw_range, return_sorted=False)  # each as a query of its own gives it
         for i in range(self.n):
             if active is not None and not active[i]:
                 continue
-            near = [j for j in tree.query_ball_point(vs.x[i], rig.draw_range) if j != i]
+            near = [j for j in within[i] if j != i]
             rng = np.random.default_rng([self.scenario.run.seed, 3, self.tick, i])
             buffers = None if then is None else (into(i) if into is not None else rig.own_buffers())
             shots = rig.images(i, vs.x, vs.R, np.asarray(near, int), spheres, rng, out=buffers)
