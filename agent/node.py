@@ -247,7 +247,7 @@ class AgentNode:
             else:
                 msg = codec.decode(images.CompressedImage, sample.payload.to_bytes(), schema, check_finite=False)
                 img = images.decode(msg, self.rig.camera)
-                stamp = msg.timestamp.ToNanoseconds()
+                stamp = images.stamp_ns(msg.timestamp)
         except codec.Malformed as exc:
             self.counters.bad_images += 1
             if self.counters.bad_images <= 3 or self.counters.bad_images % 100 == 0:

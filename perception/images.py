@@ -140,12 +140,20 @@ def parse_raw(payload: bytes) -> tuple[RawImage, memoryview]:
     pos, n, cut = 0, len(payload), None
     while pos < n:  # walk the fields to the pixels (the last data field, as protobuf keeps)
         start = pos
-        key, pos = _varint(payload, pos)
+        key = payload[pos]  # a key of one byte (every field's of RawImage) read inline: a call a field fewer
+        if key < 0x80:
+            pos += 1
+        else:
+            key, pos = _varint(payload, pos)
         wire = key & 7
         if wire == 0:
             _, pos = _varint(payload, pos)
         elif wire == 2:
-            length, pos = _varint(payload, pos)
+            length = payload[pos] if pos < n else 0x80
+            if length < 0x80:
+                pos += 1
+            else:
+                length, pos = _varint(payload, pos)
             if key == _DATA_KEY:
                 cut = (start, pos, pos + length)
             pos += length
@@ -166,7 +174,16 @@ def parse_raw(payload: bytes) -> tuple[RawImage, memoryview]:
 def decode_raw(payload: bytes, camera: CameraModel) -> tuple[np.ndarray, int]:
     """``decode`` of a serialized ``foxglove.RawImage`` and its stamp [ns], the image a view into ``payload``."""
     head, data = parse_raw(payload)
-    return _raw_image(head, data, camera), head.timestamp.ToNanoseconds()
+    return _raw_image(head, data, camera), stamp_ns(head.timestamp)
+
+
+def stamp_ns(ts) -> int:
+    """A ``google.protobuf.Timestamp`` (an image's) in ns; raises Malformed on one out of protobuf's range (nanos
+    beyond 0..999 999 999, seconds beyond the years 1..9999), which protobuf parses but will not convert."""
+    try:
+        return ts.ToNanoseconds()
+    except ValueError as exc:
+        raise Malformed(f"image stamp: {exc}") from None
 
 
 def _raw_image(msg: RawImage, data, camera: CameraModel) -> np.ndarray:

@@ -104,8 +104,10 @@ def test_raw_images_parsed_in_place_as_protobuf_parses_them():
         got, stamp = images.decode_raw(payload, cam)
         want = images.RawImage.FromString(payload)
         assert np.array_equal(got, images.decode(want, cam)) and stamp == want.timestamp.ToNanoseconds()
+    late = images.RawImage.FromString(canonical)
+    late.timestamp.nanos = 2_000_000_000  # parsed by protobuf, refused by its conversion
     for bad in (canonical[:-20], canonical[:7], b"\xff" * 12, b"\x33\x01", b"\x00\x01",
-                images.serialized(img[:10], "raw", 0, "f")):
+                images.serialized(img[:10], "raw", 0, "f"), late.SerializeToString()):
         with pytest.raises(codec.Malformed):
             images.decode_raw(bad, cam)
     cut = rng.integers(0, len(canonical), 200)
@@ -115,6 +117,14 @@ def test_raw_images_parsed_in_place_as_protobuf_parses_them():
         except codec.Malformed:
             continue
         raise AssertionError(f"{k} bytes of a {len(canonical)}-byte image decoded")
+    for _ in range(3000):  # bytes of the head changed at random: an image or Malformed, nothing else
+        b = bytearray(canonical)
+        for p in rng.integers(0, 40, int(rng.integers(1, 4))):
+            b[int(p)] = int(rng.integers(0, 256))
+        try:
+            images.decode_raw(bytes(b), cam)
+        except codec.Malformed:
+            pass
 
 
 def test_image_messages_round_trip_and_bad_ones_are_malformed():
@@ -228,12 +238,17 @@ def test_bad_camera_messages_are_counted_and_dropped(procs, namespace):
                 s.put(key, images.encode(np.zeros((100, 100), np.uint8), "jpeg", 0, "x").SerializeToString(), encoding=comp)
                 s.put(keys.camera(namespace, 0, 9), images.encode(np.zeros((480, 480), np.uint8), "png", 0, "x").SerializeToString(),
                       encoding=comp)  # no camera 9 on this rig
+                cam = load("exp4").with_overrides(sensors="images").sensors.camera_model()
+                for fmt, enc in (("raw", raw), ("jpeg", comp)):  # the rig's size, a stamp protobuf parses but will not convert
+                    late = images.encode(np.zeros((cam.height, cam.width), np.uint8), fmt, 0, "x")
+                    late.timestamp.nanos = 2_000_000_000
+                    s.put(key, late.SerializeToString(), encoding=enc)
         last = newest(inbox, "status", pb.AgentStatus.FromString, last)
         token.undeclare()
         for sub in subs:
             sub.undeclare()
     assert world.wait(timeout=60) == 0
-    assert injected and last.rx_bad_images == 5 and last.tick >= 80 and last.missing_images == 0
+    assert injected and last.rx_bad_images == 7 and last.tick >= 80 and last.missing_images == 0
 
 
 def test_an_image_mode_recording_with_every_image_replays_into_a_fresh_agent_bit_for_bit(tmp_path, namespace, procs):
