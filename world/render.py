@@ -713,6 +713,8 @@ class CameraRenderer:
     def _objects(self, img: np.ndarray, uv: np.ndarray, info: np.ndarray, order: np.ndarray) -> list[tuple[int, int, int, int]]:
         """Objects from their outlines (``scene_outlines``' ``uv`` and ``info``), the rows ``order`` of ``info`` one
         after another (``draw_objects``); the box each was drawn in (those in the image)."""
+        if self._boxes.shape[0] < order.size:  # (compiled code writes without a bounds check)
+            self._boxes = np.empty((order.size, 4), np.int64)
         n = draw_objects(img, uv, info, order, self._white_u8, self._black_u8, _SIZES[0], _SIZES[0] + _SIZES[1], self._boxes)
         return [tuple(b) for b in self._boxes[:n].tolist()]
 
