@@ -64,7 +64,7 @@ def detector_rows(n: int) -> list[tuple[str, float, float, int]]:
     for _ in range(60):
         sim.advance()
     crowd = max((im for ims in sim.render().values() for im in ims),
-                key=lambda im: len(PatternDetector(cam, params).detect(im)))  # the busiest camera of exp4
+                key=lambda im: len(PatternDetector(cam, params).detect(im)))  # the busiest camera of exp4's start block
     rows = []
     for name, img in (("one pattern", one), ("busiest exp4 camera", crowd), ("no pattern", empty)):
         det = PatternDetector(cam, params)
@@ -82,12 +82,37 @@ def detector_rows(n: int) -> list[tuple[str, float, float, int]]:
     return rows
 
 
+class Flight:
+    """exp4 flown in this process by its agents (the same rules, on the detections model: an image-mode flight's
+    states differ from it only by the detector's noise), and an image-mode world that renders the states it reaches.
+    Without agents the MAVs would hover where they start, in one block, for ever."""
+
+    def __init__(self, name: str = "exp4"):
+        from mavswarm.agent.core import SensorInput
+        from mavswarm.agent.node import make_agent
+
+        sc = load(name)
+        self.fly, self.sim = WorldSim(sc), WorldSim(sc.with_overrides(sensors="images"))
+        self.agents = [make_agent(sc) for _ in range(self.fly.n)]
+        self._input = SensorInput
+
+    def advance(self) -> None:
+        """One tick of the flight; the image-mode world at its new state."""
+        for s in self.fly.sense():
+            frame = self._input(s.stamp_ns * 1e-9, s.tick, s.q_local_body, s.v_local, s.neighbours_body, s.obstacles_body,
+                                s.obstacle_radius, s.target_body)
+            self.fly.set_setpoint(s.agent_id, self.agents[s.agent_id].step(frame).accel)
+        self.fly.advance()
+        self.sim.vs, self.sim.tick = self.fly.vs, self.fly.tick
+
+
 def codec_rows(n: int) -> tuple[float, list[tuple[str, float, float, float]]]:
     """The rig image mode flies (120 deg, 640 x 640)."""
     sc = load("exp4").with_overrides(sensors="images")
-    sim = WorldSim(sc)
+    flight = Flight()
     for _ in range(60):
-        sim.advance()
+        flight.advance()
+    sim = flight.sim
     t0 = time.perf_counter()
     shots = sim.render()
     render_ms = 1e3 * (time.perf_counter() - t0) / sum(len(v) for v in shots.values())
@@ -154,16 +179,17 @@ def photo_row(n: int) -> tuple[float, int, int] | None:
 
 
 def flight_rows(fmt: str, ticks: int = 60) -> dict[str, float]:
-    """exp4 in image mode, flown in this process from 2 s on: the world's render + encode in ``fmt`` per camera
+    """exp4 in image mode, flown in this process (``Flight``) from 2 s on: the world's render + encode in ``fmt`` per camera
     image (empty cameras included: their image is encoded once), and the busiest MAV's frame as its agent
     handles it (six images parsed and decoded, the detector on each, patterns to MAVs), with the detector's
     time per pattern it measured. Raw is what flies on one host (through shared memory), JPEG what goes to
     other hosts."""
     sc = load("exp4").with_overrides(sensors="images")
     se = sc.sensors
-    sim = WorldSim(sc)
+    flight = Flight()
     for _ in range(60):
-        sim.advance()
+        flight.advance()
+    sim = flight.sim
     world_ms, frames = [], []
     empty = [images.serialized(im, fmt, 0, "", se.jpeg_quality) for im in sim.rig.empty]  # compressed once (world)
     cam = se.camera_model()
@@ -175,7 +201,7 @@ def flight_rows(fmt: str, ticks: int = 60) -> dict[str, float]:
         return [empty[s] if isinstance(s, int) else images.serialized(s, fmt, 0, "f", se.jpeg_quality) for s in shots]
 
     for _ in range(ticks):
-        sim.advance()
+        flight.advance()
         t0 = time.perf_counter()
         msgs = sim.render(None, encode, (lambda i: [b.pixels(sim.stamp_ns) for b in raw[i]]) if fmt == "raw" else None)
         world_ms.append(1e3 * (time.perf_counter() - t0) / sum(len(v) for v in msgs.values()))
