@@ -32,7 +32,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from lockstep_rtf import cpu_model, cpu_times, steal_percent  # noqa: E402
 
+from mavswarm.agent.node import make_agent  # noqa: E402
 from mavswarm.camera import CameraModel  # noqa: E402
+from mavswarm.deploy.harness import sensor_input  # noqa: E402
 from mavswarm.perception import images  # noqa: E402
 from mavswarm.perception.detector import DetectorParams, PatternDetector  # noqa: E402
 from mavswarm.perception.vision import RigDetector  # noqa: E402
@@ -82,26 +84,20 @@ def detector_rows(n: int) -> list[tuple[str, float, float, int]]:
     return rows
 
 
-class Flight:
+class Flown:
     """exp4 flown in this process by its agents (the same rules, on the detections model: an image-mode flight's
     states differ from it only by the detector's noise), and an image-mode world that renders the states it reaches.
     Without agents the MAVs would hover where they start, in one block, for ever."""
 
     def __init__(self, name: str = "exp4"):
-        from mavswarm.agent.core import SensorInput
-        from mavswarm.agent.node import make_agent
-
         sc = load(name)
         self.fly, self.sim = WorldSim(sc), WorldSim(sc.with_overrides(sensors="images"))
         self.agents = [make_agent(sc) for _ in range(self.fly.n)]
-        self._input = SensorInput
 
     def advance(self) -> None:
         """One tick of the flight; the image-mode world at its new state."""
         for s in self.fly.sense():
-            frame = self._input(s.stamp_ns * 1e-9, s.tick, s.q_local_body, s.v_local, s.neighbours_body, s.obstacles_body,
-                                s.obstacle_radius, s.target_body)
-            self.fly.set_setpoint(s.agent_id, self.agents[s.agent_id].step(frame).accel)
+            self.fly.set_setpoint(s.agent_id, self.agents[s.agent_id].step(sensor_input(s)).accel)
         self.fly.advance()
         self.sim.vs, self.sim.tick = self.fly.vs, self.fly.tick
 
@@ -109,7 +105,7 @@ class Flight:
 def codec_rows(n: int) -> tuple[float, list[tuple[str, float, float, float]]]:
     """The rig image mode flies (120 deg, 640 x 640)."""
     sc = load("exp4").with_overrides(sensors="images")
-    flight = Flight()
+    flight = Flown()
     for _ in range(60):
         flight.advance()
     sim = flight.sim
@@ -179,14 +175,14 @@ def photo_row(n: int) -> tuple[float, int, int] | None:
 
 
 def flight_rows(fmt: str, ticks: int = 60) -> dict[str, float]:
-    """exp4 in image mode, flown in this process (``Flight``) from 2 s on: the world's render + encode in ``fmt`` per camera
+    """exp4 in image mode, flown in this process (``Flown``) from 2 s on: the world's render + encode in ``fmt`` per camera
     image (empty cameras included: their image is encoded once), and the busiest MAV's frame as its agent
     handles it (six images parsed and decoded, the detector on each, patterns to MAVs), with the detector's
     time per pattern it measured. Raw is what flies on one host (through shared memory), JPEG what goes to
     other hosts."""
     sc = load("exp4").with_overrides(sensors="images")
     se = sc.sensors
-    flight = Flight()
+    flight = Flown()
     for _ in range(60):
         flight.advance()
     sim = flight.sim

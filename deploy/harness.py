@@ -14,7 +14,13 @@ from scipy.spatial import cKDTree
 from mavswarm.agent.core import SensorInput, SwarmAgent
 from mavswarm.agent.node import make_agent
 from mavswarm.scenario import Scenario
-from mavswarm.world.sim import WorldSim
+from mavswarm.world.sim import AgentSensors, WorldSim
+
+
+def sensor_input(s: AgentSensors) -> SensorInput:
+    """What an agent's core takes of a vehicle's sensor data, as its node decodes it from the world's frame."""
+    return SensorInput(s.stamp_ns * 1e-9, s.tick, s.q_local_body, s.v_local, s.neighbours_body, s.obstacles_body,
+                       s.obstacle_radius, s.target_body)
 
 
 @dataclass(frozen=True)
@@ -49,8 +55,7 @@ def fly(sc: Scenario, make: Callable[[Scenario], SwarmAgent] = make_agent,
                     continue
                 if agents[s.agent_id] is None:
                     agents[s.agent_id] = make(sc)  # restarted: a fresh process
-            out = agents[s.agent_id].step(SensorInput(s.stamp_ns * 1e-9, s.tick, s.q_local_body, s.v_local, s.neighbours_body,
-                                                      s.obstacles_body, s.obstacle_radius, s.target_body))
+            out = agents[s.agent_id].step(sensor_input(s))
             answers[s.agent_id] = out.accel
         # plain: the answers act in the integration that follows their own frame; pipelined: a frame later
         for i, a in (previous if sc.run.pipeline else answers).items():
