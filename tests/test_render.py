@@ -88,9 +88,9 @@ def test_the_compiled_blur_is_opencvs_to_the_last_bit(sigma):
 
 
 def test_blurring_what_was_drawn_cluster_by_cluster_is_blurring_it_all_at_once():
-    """On a flat background, the clusters of drawn boxes grown by the blur's margin (``blur_regions``), each blurred
+    """On a flat background, the clusters of drawn boxes grown by the blur's margin (``merge_regions``), each blurred
     on its own, give the image one blur of their common box gives, and the flat level stays where nothing was drawn."""
-    from mavswarm.world.render import blur_regions
+    from mavswarm.world.render import merge_regions
 
     rng = np.random.default_rng(3)
     for _ in range(200):
@@ -111,7 +111,9 @@ def test_blurring_what_was_drawn_cluster_by_cluster_is_blurring_it_all_at_once()
         X1, Y1 = min(max(b[2] for b in boxes) + m, w), min(max(b[3] for b in boxes) + m, h)
         want = img.copy()
         want[Y0:Y1, X0:X1] = cv2.GaussianBlur(img[Y0:Y1, X0:X1], (0, 0), 0.6, borderType=cv2.BORDER_REPLICATE)
-        regions = blur_regions(boxes, m, w, h)
+        b = np.array(boxes, np.int64)
+        out = np.empty_like(b)
+        regions = out[:merge_regions(b, m, w, h, out)].tolist()
         for i, a in enumerate(regions):  # none overlaps another
             assert all(not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]) for b in regions[i + 1:])
         for x0, y0, x1, y1 in regions:

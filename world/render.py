@@ -319,7 +319,11 @@ def draw_objects(img, uv, info, order, white, black, n_sq, n_out, boxes):
 
 @njit(cache=True)
 def merge_regions(boxes, margin, w, h, out):
-    """``blur_regions`` of the boxes ``boxes`` (n, 4) into ``out`` (>= n, 4), compiled; returns how many regions."""
+    """Where a blur of radius below ``margin`` px changes an image that is flat but for what was drawn in ``boxes``
+    (n, 4: x0, y0, x1, y1): each box grown by ``margin`` (within the w x h image), those that meet merged, until none
+    do; into ``out`` (>= n, 4), returns how many regions. Blurred each on its own, the regions give the image a blur of
+    the whole gives: a pixel outside them has only the flat level within its kernel, and one inside only what its
+    region holds and that level."""
     n = boxes.shape[0]
     for i in range(n):
         out[i, 0], out[i, 1] = max(boxes[i, 0] - margin, 0), max(boxes[i, 1] - margin, 0)
@@ -345,28 +349,6 @@ def merge_regions(boxes, margin, w, h, out):
             out[m] = out[i]
             m += 1
     return m
-
-
-def blur_regions(boxes: list[tuple[int, int, int, int]], margin: int, w: int, h: int) -> list[tuple[int, int, int, int]]:
-    """Where a blur of radius below ``margin`` px changes an image that is flat but for what was drawn in ``boxes``
-    (x0, y0, x1, y1): each box grown by ``margin`` (within the w x h image), those that meet merged, until none do.
-    Blurred each on its own, the regions give the image a blur of the whole gives: a pixel outside them has only
-    the flat level within its kernel, and one inside only what its region holds and that level."""
-    out = [(max(x0 - margin, 0), max(y0 - margin, 0), min(x1 + margin, w), min(y1 + margin, h)) for x0, y0, x1, y1 in boxes]
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(out)):
-            for j in range(i + 1, len(out)):
-                a, b = out[i], out[j]
-                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
-                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
-                    del out[j]
-                    merged = True
-                    break
-            if merged:
-                break
-    return [r for r in out if r[2] > r[0] and r[3] > r[1]]
 
 
 @njit(cache=True)
@@ -697,7 +679,9 @@ class CameraRenderer:
         m = self._margin
         if not flat and drawn:
             drawn = [(min(b[0] for b in drawn), min(b[1] for b in drawn), max(b[2] for b in drawn), max(b[3] for b in drawn))]
-        return np.array(blur_regions(drawn, m, w, h), np.int64).reshape(-1, 4)
+        b = np.array(drawn, np.int64).reshape(-1, 4)
+        out = np.empty_like(b)
+        return out[:merge_regions(b, m, w, h, out)]
 
     def _blur(self, img: np.ndarray, regions: np.ndarray) -> None:
         """The camera's blur of the ``regions`` ((n, 4) x0, y0, x1, y1; none overlapping), each on its own."""
