@@ -16,8 +16,9 @@ sentence ``mavswarm detect --explain`` writes. One compiled call a window and on
 operations each (a third of an image-mode agent's detector time, 2026-12-24).
 
 ``track_windows`` runs both stages over every tracked window of an image in one call, and chooses each window's
-pattern as the detector's loop over its windows does (the loop stays for a lens, whose pose is the detector's):
-OpenCV's segmentation is all that is left per window in Python (a tracked pattern 0.13 -> 0.10 ms, exp4 flight).
+pattern as the detector's loop over its windows does (the loop stays for a lens, whose pose is the detector's); a
+tracked pattern 0.13 -> 0.10 ms, exp4 flight. ``track_image`` makes the windows and segments them in the same call,
+so that a camera's tracked patterns take one call and the Python around it no more than their detections.
 """
 
 from __future__ import annotations
@@ -30,8 +31,12 @@ import numpy as np
 from mavswarm.jit import njit
 from mavswarm.perception import measure as M
 from mavswarm.perception.circle import pattern_pose
+from mavswarm.perception.contours import windows_contours
 from mavswarm.perception.measure import contour_stats, measure_region, moment_ellipse
 
+WINDOW_SHARE, WINDOW_PX = 8, 6  # a tracked pattern is looked for within (its box's larger side / 8 + 6) px of its box:
+# at 30 Hz exp4's and sim1's patterns move by at most 1 px a frame (p99 2-4 % of their size; measured), and one that
+# moved farther is lost, which makes the whole-image scan of the same frame find it
 EDGE_ON_MARGIN = 0.85  # an outline whose (minor + 1 px) / (major + 1 px) lies below this x min_axis_ratio is not measured:
 # in exp4 flight 81 % of the edge-on faces rejected before their measurement, no pattern lost (measured)
 
@@ -345,6 +350,32 @@ def track_windows(gray, pts, starts, hier, first, wins, near, P, K, res_out, cs_
     return got
 
 
+@njit(cache=True)
+def window(x, y, bw, bh, w, h):
+    """Where a tracked pattern (its last box x, y, w, h) is looked for in a w x h image: x0, y0, x1, y1."""
+    m = max(bw, bh) // WINDOW_SHARE + WINDOW_PX  # how far the pattern may have moved
+    return max(x - m, 0), max(y - m, 0), min(x + bw + m, w), min(y + bh + m, h)
+
+
+@njit(cache=True)
+def track_image(gray, tracked, thrs, P, K, words, owner, res_out, cs_out, ns_out, errs_out, box_out):
+    """The tracked patterns of one image (a pinhole camera's) in one call: pattern ``i``, whose last box was
+    ``tracked[i]`` (x, y, w, h), looked for in its ``window``, segmented at ``thrs[i]`` (``windows_contours``, with the
+    scratch ``words`` and ``owner``), then ``track_windows``, whose outputs it writes. Returns (n,) bools: which
+    windows found their pattern."""
+    h, w = gray.shape
+    n = tracked.shape[0]
+    wins, near = np.empty((n, 4), np.int64), np.empty((n, 2), np.int64)
+    for i in range(n):
+        x, y = tracked[i, 0], tracked[i, 1]
+        wins[i, 0], wins[i, 1], wins[i, 2], wins[i, 3] = window(x, y, tracked[i, 2], tracked[i, 3], w, h)
+        near[i, 0], near[i, 1] = x, y
+    pts, starts, hier, first = windows_contours(gray, wins, thrs, words, owner)
+    if hier.shape[0] == 0:
+        return np.zeros(n, np.bool_)
+    return track_windows(gray, pts, starts, hier, first, wins, near, P, K, res_out, cs_out, ns_out, errs_out, box_out)
+
+
 def warm_up() -> None:
     """Compile the segmentation, the tests (and the measurement they call) for the detector's argument types: a ring
     drawn on a small image, segmented as the detector segments, writable (a photograph) and read-only (an agent's
@@ -371,3 +402,5 @@ def warm_up() -> None:
         track_windows(img, pts, starts, hier, np.array([0, n]), np.array([[0, 0, 64, 64]]), np.zeros((1, 2), np.int64), P, K,
                       np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)), np.empty((1, 2)),
                       np.empty((1, 4), np.int64))
+        track_image(img, np.array([[12, 12, 41, 41]]), np.array([120.0]), P, K, *contours.scratch(64, 64),
+                    np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)), np.empty((1, 2)), np.empty((1, 4), np.int64))

@@ -22,9 +22,10 @@ For one mono8 image it returns each pattern's 3D position in the camera frame:
    cone through the pattern's rim; its circular sections of diameter D give the centre and the normal of
    the pattern (the circle-pose solution, two-fold: both normals are returned).
 
-Steps 2 to 4 are compiled (``perception.checks``: one call a window for the region tests, one a candidate for
-the measurement, its tests and the pose; through a pinhole camera the tracked windows of an image all in one call,
-``track_windows``); each failed test returns a code, said in words by ``--explain``.
+Steps 1 to 4 are compiled (``perception.checks``: one call a window for the region tests, one a candidate for
+the measurement, its tests and the pose; through a pinhole camera the tracked patterns of an image all in one call,
+``track_image``: their windows made, segmented, tested and measured); each failed test returns a code, said in words
+by ``--explain``.
 
 The tolerances were set on real photographs (``tests/test_real_images.py``: printed patterns photographed
 by others, under their light and through their lenses, and those photographs scaled, tilted and blurred)
@@ -62,9 +63,7 @@ _THRESHOLDS = (128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208)  # tr
 # its black and its white, lies where only edges are
 SEARCH_BAND = 3  # [grey levels] either side of the threshold
 SEARCH_PEAK = 0.25  # the part of the image within the band that makes it a peak
-WINDOW_SHARE, WINDOW_PX = 8, 6  # a tracked pattern is looked for within (its box's larger side / 8 + 6) px of its box:
-# at 30 Hz exp4's and sim1's patterns move by at most 1 px a frame (p99 2-4 % of their size; measured), and one that
-# moved farther is lost, which makes the whole-image scan of the same frame find it
+WINDOW_SHARE, WINDOW_PX = C.WINDOW_SHARE, C.WINDOW_PX  # how far from its last box a tracked pattern is looked for
 
 
 @dataclass(frozen=True)
@@ -146,12 +145,16 @@ class PatternDetector:
     full_scans: int = 0
     _measured: np.ndarray = field(default_factory=lambda: np.empty(M.N_OUT), repr=False)
     _res: np.ndarray = field(default_factory=lambda: np.empty(C.N_RES), repr=False)
-    _P: np.ndarray = field(init=False, repr=False)  # the params as the compiled tests read them
+    _vector: np.ndarray | None = field(default=None, init=False, repr=False)
+    _vector_of: DetectorParams | None = field(default=None, init=False, repr=False)
 
-    def __setattr__(self, name: str, value) -> None:
-        super().__setattr__(name, value)
-        if name == "params":  # at construction and whenever they are replaced: never stale
-            super().__setattr__("_P", C.params_vector(value))
+    @property
+    def _P(self) -> np.ndarray:
+        """The params as the compiled tests read them, made again whenever the params are replaced (they are frozen:
+        never stale). Not made in ``__setattr__``: a Python ``__setattr__`` runs at every assignment, a few each frame."""
+        if self._vector_of is not self.params:
+            self._vector, self._vector_of = C.params_vector(self.params), self.params
+        return self._vector
 
     def reset(self) -> None:
         self.tracks = []
@@ -198,27 +201,18 @@ class PatternDetector:
         return found
 
     def _track(self, gray: np.ndarray) -> list[Detection]:
-        """``_track_each`` through a pinhole camera, the same patterns: every window segmented in one compiled call
-        (``contours.segment``), then every window's regions tested, measured and chosen in another
-        (``checks.track_windows``), without the ~60 Python operations a pattern of the loop over ``_scan``."""
-        h, w = gray.shape
+        """``_track_each`` through a pinhole camera, the same patterns: the windows made, segmented, their regions
+        tested, measured and chosen in one compiled call (``checks.track_image``), without the ~60 Python operations
+        a pattern of the loop over ``_scan``."""
         n = len(self.tracks)
         if not n:
             return []
-        wins = np.empty((n, 4), np.int64)
-        near = np.empty((n, 2), np.int64)
-        thrs = np.empty(n)
-        for i, tr in enumerate(self.tracks):
-            wins[i] = _window(tr.box, w, h)
-            near[i] = tr.box[:2]
-            thrs[i] = tr.threshold
-        pts, starts, hier, first = CT.segment(gray, wins, thrs)
-        if not len(hier):
-            return []
-        res, cs, ns, errs = np.empty((n, C.N_RES)), np.empty((n, 2, 3)), np.empty((n, 2, 3)), np.empty((n, 2))
-        boxes = np.empty((n, 4), np.int64)
-        got = C.track_windows(gray, pts, starts, hier, first, wins, near, self._P, self.camera.K, res, cs, ns, errs, boxes)
-        return [_detection(res[i], cs[i], ns[i], errs[i], tuple(boxes[i].tolist())) for i in np.flatnonzero(got).tolist()]
+        tracked = np.array([tr.box for tr in self.tracks], np.int64)
+        thrs = np.array([tr.threshold for tr in self.tracks])
+        res, cs, ns = np.empty((n, C.N_RES)), np.empty((n, 2, 3)), np.empty((n, 2, 3))
+        errs, boxes = np.zeros((n, 2)), np.empty((n, 4), np.int64)  # (zeros: every row's difference is taken)
+        got = C.track_image(gray, tracked, thrs, self._P, self.camera.K, *CT.scratch(*gray.shape), res, cs, ns, errs, boxes)
+        return _detections(res, cs, ns, errs, boxes, np.flatnonzero(got))
 
     def _search_threshold(self, gray: np.ndarray) -> float | None:
         """While nothing is found (WhyCon: another threshold each frame): the next of the ladder that cuts the
@@ -381,11 +375,27 @@ def _detection(res: np.ndarray, cs: np.ndarray, ns: np.ndarray, errs: np.ndarray
                      float(errs[1] - errs[0]), ratio)
 
 
+def _detections(res: np.ndarray, cs: np.ndarray, ns: np.ndarray, errs: np.ndarray, boxes: np.ndarray,
+                rows: np.ndarray) -> list[Detection]:
+    """``_detection`` of each row ``rows`` of the outputs of ``checks.track_image``, the figures of all rows taken out of
+    the arrays at once (6.6 against 8.7 us for three patterns; with the rows picked by fancy indexing, 16)."""
+    figures = res[:, C.CX:C.THRESHOLD + 1].tolist()
+    margins = (errs[:, 1] - errs[:, 0]).tolist()
+    bx = boxes.tolist()
+    out = []
+    for i in rows.tolist():
+        cx, cy, a, b, theta, ratio, quality, thr = figures[i]
+        c, n = cs[i], ns[i]
+        p = c[0]
+        out.append(Detection(cx, cy, a, b, math.degrees(theta), p, (n[0], n[1]), (p, c[1]), quality, thr, tuple(bx[i]),
+                             margins[i], ratio))
+    return out
+
+
 def _window(box: tuple[int, int, int, int], w: int, h: int) -> tuple[int, int, int, int]:
-    """Where a tracked pattern (its last box x, y, w, h) is looked for in a w x h image: x0, y0, x1, y1."""
-    x, y, bw, bh = box
-    m = max(bw, bh) // WINDOW_SHARE + WINDOW_PX  # how far the pattern may have moved
-    return max(x - m, 0), max(y - m, 0), min(x + bw + m, w), min(y + bh + m, h)
+    """Where a tracked pattern (its last box x, y, w, h) is looked for in a w x h image: x0, y0, x1, y1
+    (``checks.window``, which the compiled tracking calls)."""
+    return C.window(*box, w, h)
 
 
 def _failed(reject, code: int, p: DetectorParams) -> None:
