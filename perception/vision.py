@@ -63,28 +63,32 @@ class RigDetector:
 
     def patterns(self, images: dict[int, np.ndarray]) -> list[PatternSeen]:
         """Every pattern in the images of cameras ``images`` (index -> mono8 image)."""
-        half = 0.5 * self.body_side
-        out = []
-        for c, img in images.items():
-            dets = self.detectors[c].detect(img)
-            if not dets:
-                continue
-            # each pattern's centre and its two normals into the body frame, for all of the camera's at once (the
-            # rows of V @ B are B.T @ v, the same numbers)
-            X = np.array([(d.p_cam, *d.normals) for d in dets]) @ self.bases[c]  # (K, 3, 3)
-            cand = X[:, :1] - half * X[:, 1:]  # (K, 2, 3) the MAV's centre per normal
-            out.extend(PatternSeen(c, d, X[k, 0], cand[k]) for k, d in enumerate(dets))
-        return out
+        return self._seen(images)[0]
 
     def neighbours(self, images: dict[int, np.ndarray]) -> tuple[np.ndarray, list[PatternSeen]]:
         """((M, 3) neighbour centres in the body frame, the patterns they come from)."""
-        seen = self.patterns(images)
+        seen, P, cand = self._seen(images)
         if not seen:
             return np.zeros((0, 3)), seen
-        cand = np.stack([s.candidates for s in seen])  # (K, 2, 3)
-        P = np.stack([s.p_body for s in seen])
         margin = np.array([s.detection.margin_px for s in seen], float)
         return mav_centres(cand, P, margin, self.body_side, self.link_m, self.clear_margin_px), seen
+
+    def _seen(self, images: dict[int, np.ndarray]) -> tuple[list[PatternSeen], np.ndarray | None, np.ndarray | None]:
+        """The patterns of ``images``, with their centres (K, 3) and their MAV's centre for each normal (K, 2, 3) in
+        the body frame: every camera's detections first, then all into the body frame at once (the rows of V @ B are
+        B.T @ v, the same numbers, each pattern's by its camera's B)."""
+        dets: list[Detection] = []
+        cams: list[int] = []
+        for c, img in images.items():
+            found = self.detectors[c].detect(img)
+            dets += found
+            cams += [c] * len(found)
+        if not dets:
+            return [], None, None
+        X = np.array([(d.p_cam, *d.normals) for d in dets]) @ self.bases[cams]  # (K, 3, 3)
+        cand = X[:, :1] - (0.5 * self.body_side) * X[:, 1:]  # (K, 2, 3) the MAV's centre per normal
+        P = np.ascontiguousarray(X[:, 0])  # (the layout the compiled mav_centres was made for)
+        return [PatternSeen(c, d, P[k], cand[k]) for k, (c, d) in enumerate(zip(cams, dets))], P, cand
 
 
 @njit(cache=True)
