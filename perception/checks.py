@@ -18,7 +18,8 @@ operations each (a third of an image-mode agent's detector time, 2026-12-24).
 ``track_windows`` runs both stages over every tracked window of an image in one call, and chooses each window's
 pattern as the detector's loop over its windows does (the loop stays for a lens, whose pose is the detector's); a
 tracked pattern 0.13 -> 0.10 ms, exp4 flight. ``track_image`` makes the windows and segments them in the same call,
-so that a camera's tracked patterns take one call and the Python around it no more than their detections.
+so that a camera's tracked patterns take one call and the Python around it no more than their detections;
+``scan_image`` does the same for a whole-image scan (segmentation, candidates, their measurement).
 """
 
 from __future__ import annotations
@@ -376,6 +377,38 @@ def track_image(gray, tracked, thrs, P, K, words, owner, res_out, cs_out, ns_out
     return track_windows(gray, pts, starts, hier, first, wins, near, P, K, res_out, cs_out, ns_out, errs_out, box_out)
 
 
+@njit(cache=True)
+def scan_image(gray, thr, x0, y0, x1, y1, known, P, K, words, owner):
+    """The patterns of window (x0, y0)-(x1, y1) of ``gray`` (a pinhole camera's) segmented at ``thr``, in one call, as
+    the detector's ``_scan`` finds them: the window segmented (``windows_contours``, with the scratch ``words`` and
+    ``owner``), its candidates (``ring_candidates``; none at the places of the ``known`` patterns' (u, v, a))
+    examined. Returns (count, res (count, N_RES), cs, ns (count, 2, 3), errs (count, 2), boxes (count, 4)): the
+    patterns in the order of their candidates."""
+    h, w = gray.shape
+    wins = np.empty((1, 4), np.int64)
+    wins[0, 0], wins[0, 1], wins[0, 2], wins[0, 3] = x0, y0, x1, y1
+    thrs = np.full(1, thr)
+    pts, starts, hier, _ = windows_contours(gray, wins, thrs, words, owner)
+    n = hier.shape[0]
+    cands = np.empty((n, 6), np.int64)
+    nc, _ = ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, P, known, cands, np.empty((0, 7)))
+    res_out, cs_out, ns_out = np.empty((nc, N_RES)), np.empty((nc, 2, 3)), np.empty((nc, 2, 3))
+    errs_out, box_out = np.zeros((nc, 2)), np.empty((nc, 4), np.int64)
+    measured, res = np.empty(M.N_OUT), np.empty(N_RES)
+    cs, ns, errs = np.empty((2, 3)), np.empty((2, 3)), np.empty(2)
+    m = 0
+    for j in range(nc):
+        k, q, gx, gy, bw, bh = cands[j, 0], cands[j, 1], cands[j, 2], cands[j, 3], cands[j, 4], cands[j, 5]
+        code = examine(gray, pts[starts[k]:starts[k + 1]], pts[starts[q]:starts[q + 1]], x0, y0, gx, gy, bw, bh, P, K,
+                       False, measured, res, cs, ns, errs)
+        if code != OK:
+            continue
+        res_out[m], cs_out[m], ns_out[m], errs_out[m] = res, cs, ns, errs
+        box_out[m, 0], box_out[m, 1], box_out[m, 2], box_out[m, 3] = gx, gy, bw, bh
+        m += 1
+    return m, res_out, cs_out, ns_out, errs_out, box_out
+
+
 def warm_up() -> None:
     """Compile the segmentation, the tests (and the measurement they call) for the detector's argument types: a ring
     drawn on a small image, segmented as the detector segments, writable (a photograph) and read-only (an agent's
@@ -404,3 +437,5 @@ def warm_up() -> None:
                       np.empty((1, 4), np.int64))
         track_image(img, np.array([[12, 12, 41, 41]]), np.array([120.0]), P, K, *contours.scratch(64, 64),
                     np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)), np.empty((1, 2)), np.empty((1, 4), np.int64))
+        for known in (np.zeros((0, 3)), np.array([[32.0, 32.0, 20.0]])):
+            scan_image(img, 120.0, 0, 0, 64, 64, known, P, K, *contours.scratch(64, 64))

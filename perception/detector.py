@@ -177,7 +177,7 @@ class PatternDetector:
             thr = self.threshold if found or self.tracks else self._search_threshold(gray)
             if thr is not None:  # None: nothing in the image can be a pattern
                 self.full_scans += 1
-                new = [d for d in self._scan(gray, thr, (0, 0, w, h), found) if not _duplicate(d, found)]
+                new = [d for d in self._scan_all(gray, thr, found) if not _duplicate(d, found)]
                 if not new and not found:
                     self._thr_index += 1  # WhyCon: nothing found, try another threshold next time
                 found.extend(new)
@@ -213,6 +213,17 @@ class PatternDetector:
         errs, boxes = np.zeros((n, 2)), np.empty((n, 4), np.int64)  # (zeros: every row's difference is taken)
         got = C.track_image(gray, tracked, thrs, self._P, self.camera.K, *CT.scratch(*gray.shape), res, cs, ns, errs, boxes)
         return _detections(res, cs, ns, errs, boxes, np.flatnonzero(got))
+
+    def _scan_all(self, gray: np.ndarray, thr: float, known: list[Detection]) -> list[Detection]:
+        """``_scan`` of the whole image; through a pinhole camera in one compiled call (``checks.scan_image``), the
+        same patterns."""
+        h, w = gray.shape
+        if self.camera.distorted:
+            return self._scan(gray, thr, (0, 0, w, h), known)
+        kn = np.array([(f.u, f.v, f.a) for f in known]) if known else _NO_KNOWN
+        n, res, cs, ns, errs, boxes = C.scan_image(gray, float(thr), 0, 0, w, h, kn, self._P, self.camera.K,
+                                                   *CT.scratch(h, w))
+        return _detections(res, cs, ns, errs, boxes, np.arange(n)) if n else []
 
     def _search_threshold(self, gray: np.ndarray) -> float | None:
         """While nothing is found (WhyCon: another threshold each frame): the next of the ladder that cuts the
@@ -377,7 +388,7 @@ def _detection(res: np.ndarray, cs: np.ndarray, ns: np.ndarray, errs: np.ndarray
 
 def _detections(res: np.ndarray, cs: np.ndarray, ns: np.ndarray, errs: np.ndarray, boxes: np.ndarray,
                 rows: np.ndarray) -> list[Detection]:
-    """``_detection`` of each row ``rows`` of the outputs of ``checks.track_image``, the figures of all rows taken out of
+    """``_detection`` of each row ``rows`` of the outputs of ``checks.track_image`` or ``scan_image``, the figures of all rows taken out of
     the arrays at once (6.6 against 8.7 us for three patterns; with the rows picked by fancy indexing, 16)."""
     figures = res[:, C.CX:C.THRESHOLD + 1].tolist()
     margins = (errs[:, 1] - errs[:, 0]).tolist()

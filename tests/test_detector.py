@@ -476,9 +476,11 @@ def test_a_stills_candidates_are_grouped_as_a_walk_through_every_group_would():
 
 
 def test_the_compiled_tracking_finds_what_the_loop_over_windows_finds():
-    """Through a pinhole camera the tracked windows of an image are tested, measured and chosen in one compiled call
-    (``checks.track_windows``); a lens takes the loop over the windows (``_track_each``). On exp4's flight images
-    (ten MAVs, neighbours' patterns side by side, faces seen twice) both give the same patterns, to the last bit."""
+    """Through a pinhole camera the tracked windows of an image are made, segmented, tested, measured and chosen in
+    one compiled call (``checks.track_image``), and a whole-image scan is one call too (``checks.scan_image``); a lens
+    takes the loop over the windows (``_track_each``) and the scan's loop over its candidates (``_scan``). On exp4's
+    flight images (ten MAVs, neighbours' patterns side by side, faces seen twice) both give the same patterns, to the
+    last bit, the scan also with the tracked patterns known (not measured again)."""
     from mavswarm.perception.vision import RigDetector
     from mavswarm.scenario import load
     from mavswarm.world.sim import WorldSim
@@ -491,7 +493,7 @@ def test_the_compiled_tracking_finds_what_the_loop_over_windows_finds():
     sim = WorldSim(sc)
     for _ in range(45):
         sim.advance()
-    rigs, compared, most = None, 0, 0
+    rigs, compared, most, scanned, skipped = None, 0, 0, 0, 0
     for _ in range(6):
         sim.advance()
         shots = sim.render()
@@ -503,8 +505,14 @@ def test_the_compiled_tracking_finds_what_the_loop_over_windows_finds():
                 assert [same(d) for d in a] == [same(d) for d in b]
                 compared += len(a)
                 most = max(most, len(det.tracks))
+                h, w = img.shape
+                for thr, known in ((128.0, []), (det.threshold, a)):
+                    c, d = det._scan_all(img, thr, known), det._scan(img, thr, (0, 0, w, h), known)
+                    assert [same(x) for x in c] == [same(x) for x in d]
+                    scanned += len(c)
+                    skipped += len(known) > 0 and len(c) < len(det._scan_all(img, thr, []))
                 det.detect(img)
-    assert compared > 300 and most >= 4, (compared, most)
+    assert compared > 300 and most >= 4 and scanned > 300 and skipped > 30, (compared, most, scanned, skipped)
 
 
 def test_a_tracked_window_takes_its_nearest_pattern_not_found_already():
