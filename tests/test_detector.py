@@ -277,8 +277,8 @@ def test_searching_skips_thresholds_on_the_backgrounds_level():
     rng = np.random.default_rng(22)
     det = PatternDetector(CAM, PARAMS)
     tried = []
-    scan = det._scan
-    det._scan = lambda gray, thr, *a, **k: (tried.append(thr), scan(gray, thr, *a, **k))[1]
+    scan = det._scan_all  # the whole-image scan
+    det._scan_all = lambda gray, thr, *a, **k: (tried.append(thr), scan(gray, thr, *a, **k))[1]
     flat = r.render(np.eye(3), np.zeros(3), [], rng=rng)
     assert int(flat.max()) - int(flat.min()) < PARAMS.min_contrast
     for _ in range(len(_THRESHOLDS)):
