@@ -63,7 +63,6 @@ _THRESHOLDS = (128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208)  # tr
 # its black and its white, lies where only edges are
 SEARCH_BAND = 3  # [grey levels] either side of the threshold
 SEARCH_PEAK = 0.25  # the part of the image within the band that makes it a peak
-WINDOW_SHARE, WINDOW_PX = C.WINDOW_SHARE, C.WINDOW_PX  # how far from its last box a tracked pattern is looked for
 
 
 @dataclass(frozen=True)
@@ -188,14 +187,14 @@ class PatternDetector:
         return found
 
     def _track_each(self, gray: np.ndarray) -> list[Detection]:
-        """The tracked patterns looked for, each in its window (``_window``) at its own threshold, window by window:
+        """The tracked patterns looked for, each in its window (``checks.window``) at its own threshold, window by window:
         of the patterns a window holds that are not at the place of one found in an earlier window, the one whose
         box corner lies nearest the track's. The patterns found, in the tracks' order."""
         h, w = gray.shape
         found: list[Detection] = []
         for tr in self.tracks:
             x, y = tr.box[:2]
-            dets = [d for d in self._scan(gray, tr.threshold, _window(tr.box, w, h)) if not _duplicate(d, found)]
+            dets = [d for d in self._scan(gray, tr.threshold, C.window(*tr.box, w, h)) if not _duplicate(d, found)]
             if dets:
                 found.append(min(dets, key=lambda d: abs(d.box[0] - x) + abs(d.box[1] - y)))
         return found
@@ -375,38 +374,26 @@ class PatternDetector:
             pos = cs[0]
             if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])) or pos[2] <= 0:
                 return _failed(reject, C.BEHIND, p)
-        return _detection(res, cs, ns, errs, box)
+        return _detection(res[C.CX:C.THRESHOLD + 1].tolist(), cs, ns, float(errs[1] - errs[0]), box)
 
 
-def _detection(res: np.ndarray, cs: np.ndarray, ns: np.ndarray, errs: np.ndarray, box: tuple[int, int, int, int]) -> Detection:
-    """A pattern from ``examine``'s figures ``res`` and its two-fold pose: centres ``cs`` and normals ``ns`` (2, 3),
-    misfits ``errs`` (2,) [px], the better first; ``box`` its region's."""
-    cx, cy, a, b, theta, ratio, quality, thr = res[C.CX:C.THRESHOLD + 1].tolist()
-    return Detection(cx, cy, a, b, math.degrees(theta), cs[0], (ns[0], ns[1]), (cs[0], cs[1]), quality, thr, box,
-                     float(errs[1] - errs[0]), ratio)
+def _detection(figures: list[float], cs: np.ndarray, ns: np.ndarray, margin: float, box: tuple[int, int, int, int]) -> Detection:
+    """A pattern from ``examine``'s figures ``res[CX:THRESHOLD + 1]`` (as floats) and its two-fold pose: centres ``cs``
+    and normals ``ns`` (2, 3), the better first; ``margin`` [px] how much better the first explains the disc's offset
+    (the misfits' difference); ``box`` its region's."""
+    cx, cy, a, b, theta, ratio, quality, thr = figures
+    p = cs[0]
+    return Detection(cx, cy, a, b, math.degrees(theta), p, (ns[0], ns[1]), (p, cs[1]), quality, thr, box, margin, ratio)
 
 
 def _detections(res: np.ndarray, cs: np.ndarray, ns: np.ndarray, errs: np.ndarray, boxes: np.ndarray,
                 rows: np.ndarray) -> list[Detection]:
-    """``_detection`` of each row ``rows`` of the outputs of ``checks.track_image`` or ``scan_image``, the figures of all rows taken out of
-    the arrays at once (6.6 against 8.7 us for three patterns; with the rows picked by fancy indexing, 16)."""
+    """``_detection`` of each row ``rows`` of the outputs of ``checks.track_image`` or ``scan_image``, the figures of
+    all rows taken out of the arrays at once (three patterns 6.8 µs, against 7.2 row by row)."""
     figures = res[:, C.CX:C.THRESHOLD + 1].tolist()
     margins = (errs[:, 1] - errs[:, 0]).tolist()
     bx = boxes.tolist()
-    out = []
-    for i in rows.tolist():
-        cx, cy, a, b, theta, ratio, quality, thr = figures[i]
-        c, n = cs[i], ns[i]
-        p = c[0]
-        out.append(Detection(cx, cy, a, b, math.degrees(theta), p, (n[0], n[1]), (p, c[1]), quality, thr, tuple(bx[i]),
-                             margins[i], ratio))
-    return out
-
-
-def _window(box: tuple[int, int, int, int], w: int, h: int) -> tuple[int, int, int, int]:
-    """Where a tracked pattern (its last box x, y, w, h) is looked for in a w x h image: x0, y0, x1, y1
-    (``checks.window``, which the compiled tracking calls)."""
-    return C.window(*box, w, h)
+    return [_detection(figures[i], cs[i], ns[i], margins[i], tuple(bx[i])) for i in rows.tolist()]
 
 
 def _failed(reject, code: int, p: DetectorParams) -> None:
