@@ -321,7 +321,8 @@ def _run(args, sc: Scenario, scenario_arg: str, listen: str, ns: str, out: Path,
                      "sensors": sc.sensors.mode,
                      "duration_s": sc.run.duration_s, "mavswarm_version": __version__, "host": socket.gethostname()}
             rec_cmd = _python_cmd() + ["record", "--out", str(out / "run.mcap"), "--attach", str(out / "scenario.toml"),
-                                       "--camera-every", str(sc.record.camera_every), "--camera-jpeg", str(sc.record.camera_jpeg)]
+                                       "--camera-every", str(sc.record.camera_every), "--camera-jpeg", str(sc.record.camera_jpeg),
+                                       "--compression", sc.record.compression]
             rec_cmd += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
             group.start("recorder", rec_cmd + common("recorder"), logs / "recorder.log")
             awaited += ["--await", "recorder"]

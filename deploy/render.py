@@ -178,7 +178,7 @@ def commands(inv: Inventory, host: Host, root: Path, mavswarm: list[str], record
         facts = {"scenario": scen.name, "seed": scen.run.seed, "agents": inv.agents, "mode": inv.mode, "vehicles": "sim",
                  "duration_s": scen.run.duration_s, "inventory": inv.path.name}
         rec = mavswarm + ["record", "--attach", str(root / "scenario.toml"), "--camera-every", str(scen.record.camera_every),
-                          "--camera-jpeg", str(scen.record.camera_jpeg)]
+                          "--camera-jpeg", str(scen.record.camera_jpeg), "--compression", scen.record.compression]
         rec += [a for k, v in facts.items() for a in ("--meta", f"{k}={v}")]
         rec += ["--out", record_out] if record_out else []
         out["recorder"] = rec + common + conf("recorder")

@@ -265,6 +265,8 @@ def build_parser() -> Parser:
     record.add_argument("--camera-jpeg", type=int, choices=range(0, 101), default=75, metavar="Q",
                         help="a kept raw camera image (foxglove.RawImage) is recorded as JPEG of quality Q when not every "
                              "image is (--camera-every other than 1); 0: raw (default 75)")
+    record.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                        help="the MCAP chunks' compression (default zstd; lz4: a fraction of its CPU, larger files)")
     record.add_argument("--queue-mb", type=positive_float, default=256.0, metavar="MB",
                         help="the writer's queue; what does not fit is dropped and counted (default 256)")
     record.add_argument("--min-free-mb", type=nonnegative_float, default=64.0, metavar="MB",
@@ -515,7 +517,7 @@ def _record(args: argparse.Namespace) -> int:
                      split_bytes=None if args.split_size is None else int(args.split_size * 1e6),
                      split_s=args.split_duration, queue_bytes=int(args.queue_mb * (1 << 20)),
                      min_free_bytes=int(args.min_free_mb * (1 << 20)), camera_every=args.camera_every,
-                     camera_jpeg=args.camera_jpeg)
+                     camera_jpeg=args.camera_jpeg, compression=args.compression)
 
 
 def _view(args: argparse.Namespace) -> int:

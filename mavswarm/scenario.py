@@ -86,6 +86,9 @@ class MavlinkConfig:
     prearm_failures: tuple[int, ...] = ()
 
 
+COMPRESSIONS = ("zstd", "lz4", "none")  # a recording's chunk compressions (MCAP's own: every reader knows them)
+
+
 @dataclass(frozen=True)
 class RecordConfig:
     """What ``mavswarm run`` records of image mode's cameras (everything else is always recorded in full)."""
@@ -97,6 +100,9 @@ class RecordConfig:
     # a kept image that flew raw (``[sensors] image_format = "raw"``, through shared memory) is recorded as
     # JPEG of this quality unless every image is (camera_every = 1: what the agents saw, bit for bit); 0: raw
     camera_jpeg: int = spec(75, ge=0, le=100)
+    # the MCAP chunks' compression: zstd (smaller files), lz4 (a fraction of zstd's CPU: the recorder's own
+    # 2-13 % less, files 7-28 % larger), or none
+    compression: str = spec("zstd", choices=COMPRESSIONS)
 
 
 @dataclass(frozen=True)

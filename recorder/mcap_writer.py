@@ -36,9 +36,11 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from mavswarm import __version__
+from mavswarm.scenario import COMPRESSIONS
 from mavswarm.wire import pb  # noqa: F401  (registers mavswarm.v1 types)
 
 PROFILE = "mavswarm"
+_COMPRESSION = dict(zip(COMPRESSIONS, (CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE)))
 CUT_METADATA = "mavswarm.cut"  # a recording stopped before the run ended (a full disk): why, and where
 LIVELINESS_SCHEMA = "mavswarm.Liveliness"
 _LIVELINESS_JSONSCHEMA = json.dumps({
@@ -196,12 +198,15 @@ class RunWriter:
     split_bytes: int | None = None
     split_s: float | None = None
     chunk_size: int = 1 << 20
+    compression: str = "zstd"  # the chunks': "zstd", "lz4" or "none" (COMPRESSIONS)
     files: list[Path] = field(default_factory=list)
     totals: dict[str, KeyCounts] = field(default_factory=dict)
     last_stamp_ns: int = -1  # the newest sim stamp written (where a cut recording ends, in sim time)
     cut_record: dict[str, str] | None = None  # the mavswarm.cut record, once cut
 
     def __post_init__(self) -> None:
+        if self.compression not in _COMPRESSION:
+            raise ValueError(f"compression {self.compression!r}: allowed {', '.join(COMPRESSIONS)}")
         self.path = Path(self.path)
         self._index = 0
         self._f = None
@@ -225,7 +230,7 @@ class RunWriter:
         if self.current.exists():  # never truncate what an earlier writer finished
             raise FileExistsError(f"{self.current} exists; choose another name")
         self._f = open(self.active, "xb")  # ... nor what a killed one left (mavswarm recover reads it)
-        self._w = Writer(self._f, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
+        self._w = Writer(self._f, chunk_size=self.chunk_size, compression=_COMPRESSION[self.compression])
         self._spool = spool_chunk_indexes(self._w, self.active.parent)
         self._w.start(profile=PROFILE, library=f"mavswarm {__version__}")
         self._schemas: dict[str, int] = {}

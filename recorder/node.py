@@ -177,7 +177,7 @@ def _writer_loop(w: RunWriter, q: Queue, ledger: Ledger, errors: list[BaseExcept
 def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: list[Path], *,
          split_bytes: int | None = None, split_s: float | None = None, queue_bytes: int = 256 << 20,
          min_free_bytes: int = int(MIN_FREE_MB * (1 << 20)), camera_every: int = 1,
-         camera_jpeg: int = 0) -> int:
+         camera_jpeg: int = 0, compression: str = "zstd") -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -185,7 +185,8 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     now = time.time_ns()
     facts = {"mavswarm_version": __version__, "host": socket.gethostname(),
              "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now / 1e9)), **meta, "namespace": ns,
-             "camera_every": str(camera_every), "camera_jpeg": str(camera_jpeg if camera_every != 1 else 0)}
+             "camera_every": str(camera_every), "camera_jpeg": str(camera_jpeg if camera_every != 1 else 0),
+             "compression": compression}
     guard = DiskGuard(out.parent, min_free_bytes)
     if (reason := guard.short(0)) is not None:
         _say(f"error: not recording: {reason}")
@@ -193,7 +194,7 @@ def main(conf: zenoh.Config, ns: str, out: Path, meta: dict[str, str], attach: l
     try:
         w = RunWriter(out, metadata={"mavswarm.run": facts},
                       attachments=[(p.name, p.read_bytes(), _media(p), now) for p in attach],
-                      split_bytes=split_bytes, split_s=split_s)
+                      split_bytes=split_bytes, split_s=split_s, compression=compression)
     except FileExistsError as exc:
         _say(f"error: {exc} (an earlier recording; a killed one's .active is rebuilt by mavswarm recover)")
         return 2

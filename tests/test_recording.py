@@ -14,6 +14,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from mcap.decoder import DecoderFactory as McapDecoderFactory
@@ -25,6 +26,7 @@ from mavswarm.recorder.mcap_writer import RunWriter, parse_counts
 from mavswarm.recorder.node import EXIT_CUT
 from mavswarm.recorder.reading import Recording, recording_paths
 from mavswarm.recorder.recover import RecoverError, recover
+from mavswarm.scenario import ScenarioError, load, parse_setting, with_settings
 from mavswarm.wire import codec, pb, zconf
 from tests.conftest import ROOT, leftover, run_cli, start_router
 
@@ -80,6 +82,11 @@ def test_run_records_every_key_with_embedded_schemas(exp4_run, tmp_path):
     run = meta["mavswarm.run"]
     assert run["scenario"] == "exp4" and run["agents"] == "3" and run["seed"] == "0" and run["namespace"] == namespace
     assert run["mavswarm_version"] and run["host"]
+    # the scenario's [record] compression (default zstd) on every chunk, as MCAP's reader sees it
+    assert run["compression"] == "zstd"
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert chunks and {c.compression for c in chunks} == {"zstd"}
     assert leftover(namespace) == []
     # the report `mavswarm run` writes next to metrics.json
     assert (out / "report.md").exists() and (out / "snapshots.png").stat().st_size > 10_000
@@ -358,6 +365,37 @@ def _sample_recording(path: Path, n: int = 600) -> Path:
     w.liveliness("ns/alive/world", True, 5)
     w.close()
     return path
+
+
+def test_the_chunks_are_compressed_as_asked_and_read_back_by_mcaps_reader(tmp_path):
+    """``[record] compression`` / ``mavswarm record --compression``: lz4, zstd or none on every chunk (MCAP's own
+    names for them: every reader knows them), the same messages read back; anything else is refused naming
+    what is allowed, by the writer, the scenario and the command line."""
+    sizes, read = {}, {}
+    for name, in_file in (("lz4", "lz4"), ("zstd", "zstd"), ("none", "")):
+        path = tmp_path / f"{name}.mcap"
+        w = RunWriter(path, compression=name, chunk_size=4096)
+        for k in range(1, 301):
+            msg = pb.AgentStatus(agent_id=k % 3, step_time_us=float(k))
+            msg.header.stamp_ns = k
+            codec.extend_arrays(msg, patterns_p_body=np.random.default_rng(k).normal(size=(4, 3)))
+            w.write(f"ns/key{k % 3}", msg.SerializeToString(), "mavswarm.v1.AgentStatus", 1_000_000 * k, k, k)
+        w.close()
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            chunks = reader.get_summary().chunk_indexes
+            read[name] = [(c.topic, m.sequence, m.data) for _, c, m in reader.iter_messages()]
+        assert len(chunks) > 5 and {c.compression for c in chunks} == {in_file}, name
+        sizes[name] = path.stat().st_size
+    assert read["lz4"] == read["zstd"] == read["none"] and len(read["none"]) == 300
+    assert sizes["zstd"] < sizes["none"] and sizes["lz4"] < sizes["none"]
+    with pytest.raises(ValueError, match="'gzip'.*zstd, lz4, none"):
+        RunWriter(tmp_path / "bad.mcap", compression="gzip")
+    assert not (tmp_path / "bad.mcap.active").exists()
+    with pytest.raises(ScenarioError, match=r"compression.*zstd.*lz4.*none"):
+        with_settings(load("exp4"), [parse_setting("record.compression=gzip")])
+    r = run_cli("record", "--compression", "gzip", "--out", str(tmp_path / "x.mcap"))
+    assert r.returncode == 2 and "--compression" in r.stderr and "lz4" in r.stderr
 
 
 def test_truncated_at_any_offset_recovers_or_fails_clearly(tmp_path):
