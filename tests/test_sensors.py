@@ -1,6 +1,9 @@
 """The detections-mode sensor model: range, field of view, occlusion, noise statistics."""
 
 import dataclasses
+import platform
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -182,3 +185,36 @@ def test_compiled_occlusion_equals_the_tensor_test(layout):
     # both searches, whatever the crowd's size: every candidate against every nearer one, and by direction bins
     assert np.array_equal(kernel.occluded(L, r, mask, 0.15, mask, 1 << 30), want)
     assert np.array_equal(kernel.occluded(L, r, mask, 0.15, mask, 0), want)
+
+
+
+_TICKS = """
+import resource, sys
+import numpy as np
+from mavswarm.world.node import keep_freed_memory
+if sys.argv[1] == "keep":
+    assert keep_freed_memory()
+def tick():  # what a world's tick at 100 MAVs makes and lets go: the sensor model's (N, M, 3) pairs, ~240 kB each
+    arrays = [np.ones((100, 99, 3)) for _ in range(8)]
+    return sum(float(a[0, 0, 0]) for a in arrays)
+for _ in range(5):
+    tick()
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    tick()
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 50)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
+def test_a_worlds_ticks_reuse_their_memory_instead_of_faulting_it_in_again():
+    """``keep_freed_memory`` (the world calls it before its first tick): a tick's large arrays come from memory
+    glibc kept from the tick before. By default glibc gives the heap's top back when they are freed and faults
+    the pages in again on the next tick (at 100 MAVs in flight: 4 500 page faults a second, 490 with it)."""
+    faults = {}
+    for how in ("default", "keep"):
+        r = subprocess.run([sys.executable, "-c", _TICKS, how], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        faults[how] = float(r.stdout.split()[-1])
+    assert faults["default"] > 100, faults  # 8 arrays of 58 pages: most of them faulted in again every tick
+    assert faults["keep"] < 5, faults
