@@ -44,8 +44,11 @@ def lead_s(sc: Scenario, lockstep: bool = True) -> float:
 def sensor_input(msg: pb.SensorFrame) -> SensorInput:
     """Decode a SensorFrame into arrays; raises codec.Malformed on non-finite or degenerate content.
 
-    Every number goes into one array (one conversion, one finiteness check: a frame is decoded 30 times a
-    second by every agent); the fields are views of it."""
+    Every number goes into one array (one conversion: a frame is decoded 30 times a second by every agent); the
+    fields are views of it. The numbers are finite when their sum is (a NaN or an infinity makes it so; so
+    would numbers near 1e308, which no frame holds): Python's sum of the list before it becomes an array,
+    instead of numpy's isfinite and a count (in flight, where every call runs cold: 115 -> 95 us a frame of
+    60 neighbours)."""
     nb, oc, orad = msg.neighbours_p_body, msg.obstacles_center_body, msg.obstacles_radius
     n_nb, n_oc, n_or = len(nb), len(oc), len(orad)
     if n_nb % 3 or n_oc != 3 * n_or:
@@ -53,9 +56,10 @@ def sensor_input(msg: pb.SensorFrame) -> SensorInput:
                               f"{n_or} radii (3 per detection, one radius per obstacle)")
     q, v, t = msg.q_local_body, msg.v_local, msg.target.p_body
     qx, qy, qz, qw = q.x, q.y, q.z, q.w
-    flat = np.array([qx, qy, qz, qw, v.x, v.y, v.z, t.x, t.y, t.z, *orad, *oc, *nb], float)
-    if np.count_nonzero(np.isfinite(flat)) < flat.size:
+    values = [qx, qy, qz, qw, v.x, v.y, v.z, t.x, t.y, t.z, *orad, *oc, *nb]
+    if not math.isfinite(sum(values)):
         raise codec.Malformed("sensor frame holds a non-finite number")
+    flat = np.array(values, float)
     qn = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if abs(qn - 1.0) > 1e-3:
         raise codec.Malformed(f"attitude quaternion has norm {qn:.3f}, not 1")

@@ -57,10 +57,28 @@ def test_sensor_input_unpacks_frames_and_refuses_bad_packing():
     bad.obstacles_radius[0] = -1.0
     with pytest.raises(codec.Malformed, match="non-positive radius"):
         sensor_input(bad)
-    bad.CopyFrom(msg)
-    bad.neighbours_p_body[4] = float("nan")
-    with pytest.raises(codec.Malformed, match="non-finite"):
-        sensor_input(bad)
+    # NaN or an infinity anywhere (the check is on the numbers' sum: +inf and -inf together make a NaN)
+    def neighbour(m, x):
+        m.neighbours_p_body[4] = x
+
+    def velocity(m, x):
+        m.v_local.y = x
+
+    def obstacle(m, x):
+        m.obstacles_center_body[2] = x
+
+    def target(m, x):
+        m.target.p_body.z = x
+
+    def opposite(m, x):
+        m.neighbours_p_body[0], m.neighbours_p_body[5] = x, -x
+
+    for where in (neighbour, velocity, obstacle, target, opposite):
+        for x in (float("nan"), float("inf"), -float("inf")):
+            bad.CopyFrom(msg)
+            where(bad, x)
+            with pytest.raises(codec.Malformed, match="non-finite"):
+                sensor_input(bad)
     bad.CopyFrom(msg)
     bad.q_local_body.w = 2.0
     with pytest.raises(codec.Malformed, match="norm"):

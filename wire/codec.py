@@ -133,6 +133,21 @@ def decode_sample(msg_type: type[M], sample: zenoh.Sample) -> M:
     return decode(msg_type, sample.payload.to_bytes(), schema_of(sample.encoding))
 
 
+_HEADERS: dict[type, tuple[bool, bool]] = {}
+
+
+def _header_of(msg_type: type[Message]) -> tuple[bool, bool]:
+    """(whether ``msg_type`` has a ``header``, whether that header has a ``seq``), looked up in its descriptor once
+    (every put asked the descriptors again: 6.5 us of an agent's frame in flight, where each call runs cold)."""
+    got = _HEADERS.get(msg_type)
+    if got is None:
+        fields = msg_type.DESCRIPTOR.fields_by_name
+        header = fields.get("header")
+        got = _HEADERS[msg_type] = (header is not None,
+                                    header is not None and header.message_type is not None and "seq" in header.message_type.fields_by_name)
+    return got
+
+
 @dataclass
 class SeqPublisher:
     """A Zenoh publisher that stamps every put with its own sequence number (1, 2, 3, ...)."""
@@ -152,9 +167,10 @@ class SeqPublisher:
         if isinstance(msg, (bytes, bytearray)):
             data = msg
         else:
-            if "header" in msg.DESCRIPTOR.fields_by_name:
+            has_header, has_seq = _header_of(type(msg))
+            if has_header:
                 header = msg.header
-                if "seq" in header.DESCRIPTOR.fields_by_name:
+                if has_seq:
                     header.seq = self.seq
                 if stamp_ns is None:
                     stamp_ns = header.stamp_ns
