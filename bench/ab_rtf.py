@@ -2,7 +2,8 @@
 the host's mood hits both alike. Each install is a Python interpreter whose environment has mavswarm installed,
 e.g. a clone of the commit before a change with its own ``make`` venv (``/tmp/before/.venv/bin/python``) against
 this tree's. Prints each run, the medians, the ratio B / A, the CPU all processes spent per simulated second where
-both installs report it (less at the host's mercy than rtf), the CPU model and the host's steal. Not a test.
+both installs report it (less at the host's mercy than rtf) and each kind's (world, agents, router, recorder,
+launcher), the CPU model and the host's steal. Not a test.
 
     .venv/bin/python bench/ab_rtf.py --a /tmp/before/.venv/bin/python --b .venv/bin/python [--scenario sim1]
         [--duration 20] [--repeat 5] [--sensors images] [--a-args ARGS] [--b-args ARGS]
@@ -24,7 +25,7 @@ from lockstep_rtf import cpu_model, cpu_times, steal_percent
 
 
 def one(python: str, scenario: str, duration: float, sensors: str = "detections",
-        extra: tuple[str, ...] = ()) -> tuple[float, float | None, float | None]:
+        extra: tuple[str, ...] = ()) -> tuple[float, float | None, dict[str, float]]:
     before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
@@ -34,7 +35,7 @@ def one(python: str, scenario: str, duration: float, sensors: str = "detections"
         if r.returncode != 0:
             raise SystemExit(f"{python}: run failed: {r.stderr[-1000:]}")
         m = json.loads((out / "metrics.json").read_text())
-        return float(m["rtf"]), steal_percent(before, cpu_times()), (m.get("cpu_s_per_sim_s") or {}).get("total")
+        return float(m["rtf"]), steal_percent(before, cpu_times()), m.get("cpu_s_per_sim_s") or {}
 
 
 def main() -> None:
@@ -55,13 +56,18 @@ def main() -> None:
     extra = {"A": tuple(shlex.split(a.a_args)), "B": tuple(shlex.split(a.b_args))}
     rtf: dict[str, list[float]] = {"A": [], "B": []}
     cpu: dict[str, list[float]] = {"A": [], "B": []}
+    kinds: dict[str, dict[str, list[float]]] = {"A": {}, "B": {}}  # each kind of process's CPU per simulated second
     steal: list[float] = []
     for k in range(a.repeat):
         for name, py in (("A", a.a), ("B", a.b)):
-            r, s, c = one(py, a.scenario, a.duration, a.sensors, extra[name])
+            r, s, per = one(py, a.scenario, a.duration, a.sensors, extra[name])
+            c = per.get("total")
             rtf[name].append(r)
             if c is not None:
                 cpu[name].append(c)
+            for kind in ("world", "agents_sum", "router", "recorder", "launcher"):
+                if kind in per:
+                    kinds[name].setdefault(kind, []).append(per[kind])
             if s is not None:
                 steal.append(s)
             cpu_text = "" if c is None else f", CPU {c:.3f} s per simulated second"
@@ -72,6 +78,9 @@ def main() -> None:
         ca, cb = statistics.median(cpu["A"]), statistics.median(cpu["B"])
         print(f"median CPU per simulated second (all processes, where the install reports it) A {ca:.3f}, B {cb:.3f}; "
               f"B / A = {cb / ca:.3f}")
+        for kind in kinds["A"].keys() & kinds["B"].keys():
+            ka, kb = statistics.median(kinds["A"][kind]), statistics.median(kinds["B"][kind])
+            print(f"  {kind}: A {ka:.3f}, B {kb:.3f}; B / A = {kb / ka:.3f}" if ka else f"  {kind}: A {ka:.3f}, B {kb:.3f}")
     print(f"median rtf A {ma:.3f}, B {mb:.3f}; B / A = {mb / ma:.3f}; host steal {lo:.0f}..{hi:.0f} %")
 
 
