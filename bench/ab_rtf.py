@@ -23,6 +23,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lockstep_rtf import cpu_model, cpu_times, steal_percent
 
+KINDS = ("world", "agents_sum", "router", "recorder", "launcher")  # metrics.json's cpu_s_per_sim_s, printed per kind
+
 
 def one(python: str, scenario: str, duration: float, sensors: str = "detections",
         extra: tuple[str, ...] = ()) -> tuple[float, float | None, dict[str, float]]:
@@ -65,7 +67,7 @@ def main() -> None:
             rtf[name].append(r)
             if c is not None:
                 cpu[name].append(c)
-            for kind in ("world", "agents_sum", "router", "recorder", "launcher"):
+            for kind in KINDS:
                 if kind in per:
                     kinds[name].setdefault(kind, []).append(per[kind])
             if s is not None:
@@ -78,7 +80,7 @@ def main() -> None:
         ca, cb = statistics.median(cpu["A"]), statistics.median(cpu["B"])
         print(f"median CPU per simulated second (all processes, where the install reports it) A {ca:.3f}, B {cb:.3f}; "
               f"B / A = {cb / ca:.3f}")
-        for kind in kinds["A"].keys() & kinds["B"].keys():
+        for kind in (k for k in KINDS if k in kinds["A"] and k in kinds["B"]):
             ka, kb = statistics.median(kinds["A"][kind]), statistics.median(kinds["B"][kind])
             print(f"  {kind}: A {ka:.3f}, B {kb:.3f}; B / A = {kb / ka:.3f}" if ka else f"  {kind}: A {ka:.3f}, B {kb:.3f}")
     print(f"median rtf A {ma:.3f}, B {mb:.3f}; B / A = {mb / ma:.3f}; host steal {lo:.0f}..{hi:.0f} %")

@@ -40,7 +40,7 @@ from mavswarm.scenario import COMPRESSIONS
 from mavswarm.wire import pb  # noqa: F401  (registers mavswarm.v1 types)
 
 PROFILE = "mavswarm"
-_COMPRESSION = dict(zip(COMPRESSIONS, (CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE)))
+_COMPRESSION = {name: CompressionType[name.upper()] for name in COMPRESSIONS}  # MCAP's names, mcap's members
 CUT_METADATA = "mavswarm.cut"  # a recording stopped before the run ended (a full disk): why, and where
 LIVELINESS_SCHEMA = "mavswarm.Liveliness"
 _LIVELINESS_JSONSCHEMA = json.dumps({

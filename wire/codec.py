@@ -10,6 +10,7 @@ count and drop.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from dataclasses import dataclass
@@ -133,19 +134,12 @@ def decode_sample(msg_type: type[M], sample: zenoh.Sample) -> M:
     return decode(msg_type, sample.payload.to_bytes(), schema_of(sample.encoding))
 
 
-_HEADERS: dict[type, tuple[bool, bool]] = {}
-
-
+@functools.cache
 def _header_of(msg_type: type[Message]) -> tuple[bool, bool]:
     """(whether ``msg_type`` has a ``header``, whether that header has a ``seq``), looked up in its descriptor once
     (every put asked the descriptors again: 6.5 us of an agent's frame in flight, where each call runs cold)."""
-    got = _HEADERS.get(msg_type)
-    if got is None:
-        fields = msg_type.DESCRIPTOR.fields_by_name
-        header = fields.get("header")
-        got = _HEADERS[msg_type] = (header is not None,
-                                    header is not None and header.message_type is not None and "seq" in header.message_type.fields_by_name)
-    return got
+    header = msg_type.DESCRIPTOR.fields_by_name.get("header")
+    return header is not None, header is not None and "seq" in header.message_type.fields_by_name
 
 
 @dataclass
