@@ -225,8 +225,7 @@ class AgentNode:
         self.agent.lead_s = lead_s(self.sc, msg.clock == pb.CLOCK_MODE_LOCKSTEP)  # the world's clock says
         t0 = time.perf_counter()  # the step: detection (image mode), localization and rules
         if imgs is not None:
-            nb, seen = self.rig.neighbours(imgs)
-            self.patterns = np.array([p.p_body for p in seen]).reshape(-1, 3)
+            nb, self.patterns = self.rig.neighbours(imgs)  # the neighbours and the patterns seen, body frame
             frame = dataclasses.replace(frame, neighbours_body=nb)
         out = self.agent.step(frame)
         step_us = (time.perf_counter() - t0) * 1e6

@@ -20,6 +20,12 @@ pattern as the detector's loop over its windows does (the loop stays for a lens,
 tracked pattern 0.13 -> 0.10 ms, exp4 flight. ``track_image`` makes the windows and segments them in the same call,
 so that a camera's tracked patterns take one call and the Python around it no more than their detections;
 ``scan_image`` does the same for a whole-image scan (segmentation, candidates, their measurement).
+
+``camera_frame`` is a pinhole camera's whole frame in one call: ``track_image``, then when it is due the threshold
+search (``search_threshold``) and ``scan_image``, the tracking state passed in and out. The detector's Python around
+its compiled calls had become ~40 % of an image-mode agent's detector time (2026-12-25: ~60 operations a pattern,
+~50 a frame); the detector's loop over windows (``PatternDetector._detect_each``, a lens's) is the reference it is
+held to, bit for bit.
 """
 
 from __future__ import annotations
@@ -409,6 +415,178 @@ def scan_image(gray, thr, x0, y0, x1, y1, known, P, K, words, owner):
     return m, res_out, cs_out, ns_out, errs_out, box_out
 
 
+# the thresholds a camera that tracks nothing tries in turn, one a frame (WhyCon) ...
+LADDER = np.array((128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208), np.int64)
+# ... but not one on a peak of the image's histogram: that many pixels this near it (a flat background and
+# its noise) would be cut into thousands of specks (a 640 x 640 frame segmented at its background's level:
+# 21 515 contours, 37 ms, against 35 and 0.19 ms a few levels away); a pattern's threshold, midway between
+# its black and its white, lies where only edges are
+SEARCH_BAND = 3  # [grey levels] either side of the threshold
+SEARCH_PEAK = 0.25  # the part of the image within the band that makes it a peak
+
+
+@njit(cache=True)
+def grey_range(gray):
+    """The darkest and the brightest grey level of ``gray`` (uint8), as ints (``cv2.minMaxLoc``'s first two)."""
+    lo, hi = np.uint8(255), np.uint8(0)
+    for y in range(gray.shape[0]):
+        row = gray[y]
+        for x in range(row.shape[0]):
+            v = row[x]
+            lo = min(lo, v)
+            hi = max(hi, v)
+    return int(lo), int(hi)
+
+
+@njit(cache=True)
+def search_threshold(gray, thr_index, min_contrast):
+    """While a camera tracks nothing: the next threshold of the ``LADDER`` from ``thr_index`` on that cuts the
+    image's grey levels (some pixel at or below it, some above) and is not on a peak of its histogram (if all
+    that cut it are, the next of those). Returns (the threshold, the ladder's index moved past the ones skipped),
+    the threshold -1 when the grey levels span less than ``min_contrast`` (a pattern's black to white: a camera
+    that sees only sky, a wall or a flat floor) or none cuts them: no pattern can be segmented."""
+    lo, hi = grey_range(gray)
+    if hi - lo < min_contrast:
+        return -1.0, thr_index
+    n = LADDER.shape[0]
+    cuts = np.empty(n, np.bool_)
+    for i in range(n):
+        cuts[i] = lo <= LADDER[i] < hi
+    if not cuts.any():
+        return -1.0, thr_index
+    cum = np.zeros(257, np.int64)
+    cum[1:] = np.cumsum(M.grey_histogram(gray, 4))  # every 16th pixel
+    for k in range(2 * n):  # a first round skips the histogram's peaks, a second takes the next that cuts
+        i = thr_index % n
+        t = LADDER[i]
+        if cuts[i] and (k >= n or cum[min(t + SEARCH_BAND + 1, 256)] - cum[max(t - SEARCH_BAND, 0)]
+                        <= SEARCH_PEAK * cum[256]):
+            break
+        thr_index += 1
+    return float(LADDER[thr_index % n]), thr_index
+
+
+@njit(cache=True)
+def _block_sum(x, a, n):
+    """numpy's pairwise sum of x[a:a + n], n <= 128: in order below 8, else eight interleaved sums added in a tree,
+    then the rest in order."""
+    if n < 8:
+        s = 0.0
+        for i in range(a, a + n):
+            s += x[i]
+        return s
+    r = x[a:a + 8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += x[a + i + j]
+        i += 8
+    s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        s += x[a + i]
+        i += 1
+    return s
+
+
+@njit(cache=True)
+def mean(x):
+    """``np.mean`` of a 1-D float64 array to the last bit (Numba's own adds in order). numpy sums pairwise: a run
+    longer than 128 is halved (the first half a multiple of 8), each half summed, the halves added; blocks of at
+    most 128 by ``_block_sum``. The halving is walked here with a stack: Numba's cached code must not recurse (a
+    cached recursive function crashed when loaded again)."""
+    n = x.shape[0]
+    sa, sn, phase, left = np.empty(64, np.int64), np.empty(64, np.int64), np.zeros(64, np.int64), np.empty(64)
+    top, ret = 0, 0.0
+    sa[0], sn[0] = 0, n
+    while top >= 0:
+        if sn[top] <= 128:
+            ret = _block_sum(x, sa[top], sn[top])
+            top -= 1
+            continue
+        n2 = sn[top] // 2
+        n2 -= n2 % 8
+        if phase[top] == 0:  # the first half next
+            phase[top] = 1
+            sa[top + 1], sn[top + 1], phase[top + 1] = sa[top], n2, 0
+            top += 1
+        elif phase[top] == 1:  # the first half's sum in: the second half next
+            left[top], phase[top] = ret, 2
+            sa[top + 1], sn[top + 1], phase[top + 1] = sa[top] + n2, sn[top] - n2, 0
+            top += 1
+        else:
+            ret = left[top] + ret
+            top -= 1
+    return ret / n
+
+
+@njit(cache=True)
+def _near(u, v, found, nf):
+    """Whether (u, v) lies at the place of one of the first ``nf`` patterns ``found`` (u, v, a): within
+    max(2, 0.3 a) px along both axes."""
+    for f in range(nf):
+        tol = max(2.0, 0.3 * found[f, 2])
+        if abs(u - found[f, 0]) < tol and abs(v - found[f, 1]) < tol:
+            return True
+    return False
+
+
+@njit(cache=True)
+def camera_frame(gray, boxes, thrs, frames, thr_index, threshold, full_every, max_patterns, P, K, words, owner):
+    """One frame of a pinhole camera's ``PatternDetector`` in one call, as its loop (``_detect_each``) takes it.
+    The tracked patterns (last boxes ``boxes`` (n, 4), thresholds ``thrs``) looked for in their windows
+    (``track_image``); the whole image scanned (``scan_image``, not measuring the places of those found) when
+    nothing is tracked, when a tracked pattern is lost, or every ``full_every``-th frame: at the last frame's
+    mean ``threshold`` when something was tracked, else at the next of the ladder (``search_threshold``: the
+    ladder moves on when the scan finds nothing); the patterns found by the scan at the place of a tracked
+    one dropped. Returns (res (k, N_RES), cs, ns (k, 2, 3), errs (k, 2), boxes (k, 4): the k patterns, the tracked
+    first, at most ``max_patterns``; their thresholds (k,) (the next frame's ``thrs``); frames + 1; the ladder's
+    index; the mean threshold (``threshold`` when none); the scan's threshold, -1 when there was none)."""
+    h, w = gray.shape
+    n = boxes.shape[0]
+    res, cs, ns = np.empty((n, N_RES)), np.empty((n, 2, 3)), np.empty((n, 2, 3))
+    errs, bx = np.zeros((n, 2)), np.empty((n, 4), np.int64)  # (zeros: every row's difference is taken)
+    got = track_image(gray, boxes, thrs, P, K, words, owner, res, cs, ns, errs, bx) if n else np.zeros(0, np.bool_)
+    rows = np.flatnonzero(got)
+    nf = rows.shape[0]
+    found = np.empty((nf, 3))  # u, v, a of the tracked patterns found
+    for j in range(nf):
+        found[j, 0], found[j, 1], found[j, 2] = res[rows[j], CX], res[rows[j], CY], res[rows[j], A]
+    frames += 1
+    scan_thr = -1.0
+    m = 0
+    keep = np.zeros(0, np.int64)
+    sres, scs, sns = np.empty((0, N_RES)), np.empty((0, 2, 3)), np.empty((0, 2, 3))
+    serrs, sbx = np.zeros((0, 2)), np.empty((0, 4), np.int64)
+    if n == 0 or nf < n or frames % max(full_every, 1) == 0:
+        if n:
+            thr = threshold
+        else:
+            thr, thr_index = search_threshold(gray, thr_index, P[MIN_CONTRAST])
+        if thr >= 0.0:
+            scan_thr = thr
+            ms, sres, scs, sns, serrs, sbx = scan_image(gray, thr, 0, 0, w, h, found, P, K, words, owner)
+            keep = np.empty(ms, np.int64)
+            for j in range(ms):
+                if not _near(sres[j, CX], sres[j, CY], found, nf):
+                    keep[m] = j
+                    m += 1
+            if m == 0 and nf == 0:
+                thr_index += 1  # WhyCon: nothing found, try another threshold next time
+    k = min(nf + m, max_patterns)
+    o_res, o_cs, o_ns = np.empty((k, N_RES)), np.empty((k, 2, 3)), np.empty((k, 2, 3))
+    o_errs, o_bx, o_thrs = np.empty((k, 2)), np.empty((k, 4), np.int64), np.empty(k)
+    for j in range(k):
+        if j < nf:
+            r, src_res, src_cs, src_ns, src_errs, src_bx = rows[j], res, cs, ns, errs, bx
+        else:
+            r, src_res, src_cs, src_ns, src_errs, src_bx = keep[j - nf], sres, scs, sns, serrs, sbx
+        o_res[j], o_cs[j], o_ns[j], o_errs[j], o_bx[j] = src_res[r], src_cs[r], src_ns[r], src_errs[r], src_bx[r]
+        o_thrs[j] = src_res[r, THRESHOLD]
+    if k:
+        threshold = mean(o_thrs)
+    return o_res, o_cs, o_ns, o_errs, o_bx, o_thrs, frames, thr_index, threshold, scan_thr
+
+
 def warm_up() -> None:
     """Compile the segmentation, the tests (and the measurement they call) for the detector's argument types: a ring
     drawn on a small image, segmented as the detector segments, writable (a photograph) and read-only (an agent's
@@ -439,3 +617,5 @@ def warm_up() -> None:
                     np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)), np.empty((1, 2)), np.empty((1, 4), np.int64))
         for known in (np.zeros((0, 3)), np.array([[32.0, 32.0, 20.0]])):
             scan_image(img, 120.0, 0, 0, 64, 64, known, P, K, *contours.scratch(64, 64))
+        for boxes, thrs in ((np.empty((0, 4), np.int64), np.empty(0)), (np.array([[12, 12, 41, 41]]), np.array([120.0]))):
+            camera_frame(img, boxes, thrs, 0, 0, 128.0, 3, 64, P, K, *contours.scratch(64, 64))

@@ -23,9 +23,9 @@ For one mono8 image it returns each pattern's 3D position in the camera frame:
    the pattern (the circle-pose solution, two-fold: both normals are returned).
 
 Steps 1 to 4 are compiled (``perception.checks``: one call a window for the region tests, one a candidate for
-the measurement, its tests and the pose; through a pinhole camera the tracked patterns of an image all in one call,
-``track_image``: their windows made, segmented, tested and measured); each failed test returns a code, said in words
-by ``--explain``.
+the measurement, its tests and the pose; through a pinhole camera a whole frame in one call, ``camera_frame``: the
+tracked patterns' windows made, segmented, tested and measured, the whole-image scan when it is due, the tracking
+state); each failed test returns a code, said in words by ``--explain``.
 
 The tolerances were set on real photographs (``tests/test_real_images.py``: printed patterns photographed
 by others, under their light and through their lenses, and those photographs scaled, tilted and blurred)
@@ -52,17 +52,9 @@ from mavswarm.perception import checks as C
 from mavswarm.perception import contours as CT
 from mavswarm.perception import measure as M
 from mavswarm.perception.circle import circle_image_centre, circle_pose, ellipse_conic
-from mavswarm.perception.measure import grey_histogram
 
 WHYCON_INNER_RATIO = 50.0 / 122.0  # inner (white) / outer (black) diameter of WhyCon's printed pattern
 STILL_THRESHOLDS = tuple(range(24, 240, 16))  # a photograph is segmented at each of these grey levels
-_THRESHOLDS = (128, 64, 192, 96, 160, 32, 224, 80, 176, 112, 144, 48, 208)  # tried in turn while nothing is found
-# ... but not one on a peak of the image's histogram: that many pixels this near it (a flat background and
-# its noise) would be cut into thousands of specks (a 640 x 640 frame segmented at its background's level:
-# 21 515 contours, 37 ms, against 35 and 0.19 ms a few levels away); a pattern's threshold, midway between
-# its black and its white, lies where only edges are
-SEARCH_BAND = 3  # [grey levels] either side of the threshold
-SEARCH_PEAK = 0.25  # the part of the image within the band that makes it a peak
 
 
 @dataclass(frozen=True)
@@ -138,10 +130,13 @@ class PatternDetector:
     camera: CameraModel
     params: DetectorParams = field(default_factory=DetectorParams)
     frames: int = 0
-    tracks: list[_Track] = field(default_factory=list)
     _thr_index: int = 0
     threshold: float = 128.0
     full_scans: int = 0
+    scan_threshold: float | None = None  # the threshold of the last frame's whole-image scan (None: no scan)
+    # the tracked patterns: their last boxes (n, 4) and thresholds (n,), as the compiled frame takes them
+    _boxes: np.ndarray = field(default_factory=lambda: np.empty((0, 4), np.int64), repr=False)
+    _thrs: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     _measured: np.ndarray = field(default_factory=lambda: np.empty(M.N_OUT), repr=False)
     _res: np.ndarray = field(default_factory=lambda: np.empty(C.N_RES), repr=False)
     _vector: np.ndarray | None = field(default=None, init=False, repr=False)
@@ -155,34 +150,78 @@ class PatternDetector:
             self._vector, self._vector_of = C.params_vector(self.params), self.params
         return self._vector
 
+    @property
+    def tracks(self) -> list[_Track]:
+        """The patterns of the last frame, looked for in the next: their boxes and thresholds."""
+        return [_Track(tuple(b), t) for b, t in zip(self._boxes.tolist(), self._thrs.tolist())]
+
+    @tracks.setter
+    def tracks(self, tracks: list[_Track]) -> None:
+        self._boxes = np.array([tr.box for tr in tracks], np.int64).reshape(-1, 4)
+        self._thrs = np.array([tr.threshold for tr in tracks], float)
+
     def reset(self) -> None:
         self.tracks = []
         self.frames = 0
 
     def detect(self, gray: np.ndarray) -> list[Detection]:
         """Patterns in ``gray`` (H, W) uint8 (a BGR image is converted)."""
-        if gray.ndim == 3:
-            gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
-        if gray.dtype != np.uint8:
-            raise ValueError(f"image dtype {gray.dtype}: expected uint8")
-        gray = np.ascontiguousarray(gray)  # the compiled measurement's layout
+        gray = _gray(gray)
+        if self.camera.distorted:  # through a lens each pose is the detector's own (``_refine``)
+            return self._detect_each(gray)
+        return _detections(*self._frame(gray))
+
+    def poses(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``detect``'s patterns as arrays: (K, 3, 3) each one's centre and its two normals (the better first, camera
+        frame), and (K,) its ``margin_px``. Through a pinhole camera no ``Detection`` is made."""
+        gray = _gray(gray)
+        if self.camera.distorted:
+            dets = self._detect_each(gray)
+            return (np.array([(d.p_cam, *d.normals) for d in dets]).reshape(-1, 3, 3),
+                    np.array([d.margin_px for d in dets], float))
+        _, cs, ns, errs = self._frame(gray)[:4]
+        return np.concatenate((cs[:, :1], ns), axis=1), errs[:, 1] - errs[:, 0]
+
+    def _frame(self, gray: np.ndarray) -> tuple[np.ndarray, ...]:
+        """One frame through a pinhole camera in one compiled call (``checks.camera_frame``: what ``_detect_each``
+        does, the same patterns, without its ~60 Python operations a pattern and ~50 a frame); the tracking state
+        kept. Returns ``camera_frame``'s res, cs, ns, errs and boxes."""
+        p = self.params
+        res, cs, ns, errs, boxes, self._thrs, self.frames, self._thr_index, self.threshold, thr = C.camera_frame(
+            gray, self._boxes, self._thrs, self.frames, self._thr_index, self.threshold, p.full_every, p.max_patterns,
+            self._P, self.camera.K, *CT.scratch(*gray.shape))
+        self._boxes = boxes
+        self.scan_threshold = thr if thr >= 0.0 else None
+        self.full_scans += thr >= 0.0
+        return res, cs, ns, errs, boxes
+
+    def _detect_each(self, gray: np.ndarray) -> list[Detection]:
+        """One frame, the tracked patterns and the whole-image scan each window and candidate by a Python loop: a
+        lens's (whose poses are the detector's own), and the reference ``_frame`` is held to. Each tracked pattern
+        looked for in its window; the whole image scanned when nothing is tracked, a tracked pattern was lost, or
+        every ``full_every`` frames: at the last frame's threshold, or with nothing tracked at the next of the
+        ladder (``checks.search_threshold``), which moves on when nothing is found."""
         p = self.params
         h, w = gray.shape
-        # each tracked pattern looked for in its window; through a lens each pose is the detector's own (``_refine``)
-        found = self._track_each(gray) if self.camera.distorted else self._track(gray)
-        lost = len(found) < len(self.tracks)
+        found = self._track_each(gray)
+        tracked = len(self._thrs)
         self.frames += 1
-        if not self.tracks or lost or self.frames % max(p.full_every, 1) == 0:
-            thr = self.threshold if found or self.tracks else self._search_threshold(gray)
-            if thr is not None:  # None: nothing in the image can be a pattern
+        self.scan_threshold = None
+        if not tracked or len(found) < tracked or self.frames % max(p.full_every, 1) == 0:
+            if tracked:
+                thr = self.threshold
+            else:
+                thr, self._thr_index = C.search_threshold(gray, self._thr_index, p.min_contrast)
+            if thr >= 0.0:  # -1: nothing in the image can be a pattern
                 self.full_scans += 1
-                new = [d for d in self._scan_all(gray, thr, found) if not _duplicate(d, found)]
+                self.scan_threshold = thr
+                new = [d for d in self._scan(gray, thr, (0, 0, w, h), found) if not _duplicate(d, found)]
                 if not new and not found:
                     self._thr_index += 1  # WhyCon: nothing found, try another threshold next time
                 found.extend(new)
         found = found[: p.max_patterns]
         if found:
-            self.threshold = _mean([d.threshold for d in found])
+            self.threshold = C.mean(np.array([d.threshold for d in found]))
         self.tracks = [_Track(d.box, d.threshold) for d in found]
         return found
 
@@ -199,65 +238,13 @@ class PatternDetector:
                 found.append(min(dets, key=lambda d: abs(d.box[0] - x) + abs(d.box[1] - y)))
         return found
 
-    def _track(self, gray: np.ndarray) -> list[Detection]:
-        """``_track_each`` through a pinhole camera, the same patterns: the windows made, segmented, their regions
-        tested, measured and chosen in one compiled call (``checks.track_image``), without the ~60 Python operations
-        a pattern of the loop over ``_scan``."""
-        n = len(self.tracks)
-        if not n:
-            return []
-        tracked = np.array([tr.box for tr in self.tracks], np.int64)
-        thrs = np.array([tr.threshold for tr in self.tracks])
-        res, cs, ns = np.empty((n, C.N_RES)), np.empty((n, 2, 3)), np.empty((n, 2, 3))
-        errs, boxes = np.zeros((n, 2)), np.empty((n, 4), np.int64)  # (zeros: every row's difference is taken)
-        got = C.track_image(gray, tracked, thrs, self._P, self.camera.K, *CT.scratch(*gray.shape), res, cs, ns, errs, boxes)
-        return _detections(res, cs, ns, errs, boxes, np.flatnonzero(got))
-
-    def _scan_all(self, gray: np.ndarray, thr: float, known: list[Detection]) -> list[Detection]:
-        """``_scan`` of the whole image; through a pinhole camera in one compiled call (``checks.scan_image``), the
-        same patterns."""
-        h, w = gray.shape
-        if self.camera.distorted:
-            return self._scan(gray, thr, (0, 0, w, h), known)
-        kn = np.array([(f.u, f.v, f.a) for f in known]) if known else _NO_KNOWN
-        n, res, cs, ns, errs, boxes = C.scan_image(gray, float(thr), 0, 0, w, h, kn, self._P, self.camera.K,
-                                                   *CT.scratch(h, w))
-        return _detections(res, cs, ns, errs, boxes, np.arange(n)) if n else []
-
-    def _search_threshold(self, gray: np.ndarray) -> float | None:
-        """While nothing is found (WhyCon: another threshold each frame): the next of the ladder that cuts the
-        image's grey levels (some pixel at or below it, some above) and is not on a peak of its histogram (if
-        all that cut it are, the next of those). None when the image's grey levels span less than a pattern's
-        black to white (``min_contrast``: a camera that sees only sky, a wall or a flat floor), or none cuts them:
-        no pattern can be segmented, and none is looked for."""
-        lo, hi = cv2.minMaxLoc(gray)[:2]
-        if hi - lo < self.params.min_contrast:
-            return None
-        cuts = [lo <= t < hi for t in _THRESHOLDS]
-        if not any(cuts):
-            return None
-        cum = np.concatenate([[0], np.cumsum(grey_histogram(gray, 4))]).tolist()  # every 16th pixel
-        n = len(_THRESHOLDS)
-        for k in range(2 * n):  # a first round skips the histogram's peaks, a second takes the next that cuts
-            i = self._thr_index % n
-            t = _THRESHOLDS[i]
-            if cuts[i] and (k >= n or cum[min(t + SEARCH_BAND + 1, 256)] - cum[max(t - SEARCH_BAND, 0)]
-                            <= SEARCH_PEAK * cum[-1]):
-                break
-            self._thr_index += 1
-        return float(_THRESHOLDS[self._thr_index % n])
-
     def detect_still(self, gray: np.ndarray, why: list | None = None) -> list[Detection]:
         """Patterns in one photograph, with nothing known of earlier frames: the whole image is segmented at
         every threshold of the ladder (patterns under uneven light, or printed on different paper, are
         separated at different grey levels) and each pattern is measured from the segmentation whose
         threshold lies nearest its own black and white's midpoint. The tracking state is not touched.
         ``why`` receives the regions not taken (see ``_scan``)."""
-        if gray.ndim == 3:
-            gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
-        if gray.dtype != np.uint8:
-            raise ValueError(f"image dtype {gray.dtype}: expected uint8")
-        gray = np.ascontiguousarray(gray)  # the compiled measurement's layout
+        gray = _gray(gray)
         if why is not None:  # --explain: every region measured at every threshold, each failure said
             return self._still_explained(gray, why)
         # each region that looks like a ring at several thresholds is measured once or twice, not at each: first
@@ -387,13 +374,15 @@ def _detection(figures: list[float], cs: np.ndarray, ns: np.ndarray, margin: flo
 
 
 def _detections(res: np.ndarray, cs: np.ndarray, ns: np.ndarray, errs: np.ndarray, boxes: np.ndarray,
-                rows: np.ndarray) -> list[Detection]:
-    """``_detection`` of each row ``rows`` of the outputs of ``checks.track_image`` or ``scan_image``, the figures of
-    all rows taken out of the arrays at once (three patterns 6.8 µs, against 7.2 row by row)."""
+                rows: np.ndarray | None = None) -> list[Detection]:
+    """``_detection`` of each row ``rows`` (None: every row) of the outputs of ``checks.camera_frame``, ``track_image``
+    or ``scan_image``, the figures of all rows taken out of the arrays at once (three patterns 6.8 µs, against 7.2
+    row by row)."""
     figures = res[:, C.CX:C.THRESHOLD + 1].tolist()
     margins = (errs[:, 1] - errs[:, 0]).tolist()
     bx = boxes.tolist()
-    return [_detection(figures[i], cs[i], ns[i], margins[i], tuple(bx[i])) for i in rows.tolist()]
+    return [_detection(figures[i], cs[i], ns[i], margins[i], tuple(bx[i]))
+            for i in (range(len(figures)) if rows is None else rows.tolist())]
 
 
 def _failed(reject, code: int, p: DetectorParams) -> None:
@@ -474,15 +463,13 @@ def _pool():
 _NO_KNOWN = np.zeros((0, 3))
 
 
-def _mean(values: list[float]) -> float:
-    """``float(np.mean(values))``, the same number: numpy adds fewer than 8 values one after another (pairwise
-    beyond), so those are added here in order, without making an array of them (a few microseconds a frame)."""
-    if len(values) >= 8:
-        return float(np.mean(values))
-    total = 0.0
-    for v in values:
-        total += v
-    return total / len(values)
+def _gray(img: np.ndarray) -> np.ndarray:
+    """A mono8 image as the compiled segmentation and measurement take it (a BGR image converted, C-contiguous)."""
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        raise ValueError(f"image dtype {img.dtype}: expected uint8")
+    return np.ascontiguousarray(img)
 
 
 def _duplicate(d: Detection, found: list[Detection]) -> bool:

@@ -62,21 +62,7 @@ class RigDetector:
             d.reset()
 
     def patterns(self, images: dict[int, np.ndarray]) -> list[PatternSeen]:
-        """Every pattern in the images of cameras ``images`` (index -> mono8 image)."""
-        return self._seen(images)[0]
-
-    def neighbours(self, images: dict[int, np.ndarray]) -> tuple[np.ndarray, list[PatternSeen]]:
-        """((M, 3) neighbour centres in the body frame, the patterns they come from)."""
-        seen, P, cand = self._seen(images)
-        if not seen:
-            return np.zeros((0, 3)), seen
-        margin = np.array([s.detection.margin_px for s in seen], float)
-        return mav_centres(cand, P, margin, self.body_side, self.link_m, self.clear_margin_px), seen
-
-    def _seen(self, images: dict[int, np.ndarray]) -> tuple[list[PatternSeen], np.ndarray | None, np.ndarray | None]:
-        """The patterns of ``images``, with their centres (K, 3) and their MAV's centre for each normal (K, 2, 3) in
-        the body frame: every camera's detections first, then all into the body frame at once (the rows of V @ B are
-        B.T @ v, the same numbers, each pattern's by its camera's B)."""
+        """Every pattern in the images of cameras ``images`` (index -> mono8 image), with its ``Detection``."""
         dets: list[Detection] = []
         cams: list[int] = []
         for c, img in images.items():
@@ -84,11 +70,32 @@ class RigDetector:
             dets += found
             cams += [c] * len(found)
         if not dets:
-            return [], None, None
-        X = np.array([(d.p_cam, *d.normals) for d in dets]) @ self.bases[cams]  # (K, 3, 3)
+            return []
+        P, cand = self._body(np.array([(d.p_cam, *d.normals) for d in dets]), cams)
+        return [PatternSeen(c, d, P[k], cand[k]) for k, (c, d) in enumerate(zip(cams, dets))]
+
+    def neighbours(self, images: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """((M, 3) neighbour centres, (K, 3) the centres of the patterns they come from), body frame. Each camera's
+        patterns come as arrays (``PatternDetector.poses``): no ``Detection`` is made through a pinhole camera."""
+        poses, margins, cams = [], [], []
+        for c, img in images.items():
+            X, margin = self.detectors[c].poses(img)
+            if len(margin):
+                poses.append(X)
+                margins.append(margin)
+                cams += [c] * len(margin)
+        if not cams:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        P, cand = self._body(np.concatenate(poses), cams)
+        return mav_centres(cand, P, np.concatenate(margins), self.body_side, self.link_m, self.clear_margin_px), P
+
+    def _body(self, X: np.ndarray, cams: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Patterns' (K, 3, 3) centres and two normals, each in its camera's frame (``cams``), into the body frame
+        at once (the rows of V @ B are B.T @ v, each pattern's by its camera's B): their centres (K, 3) and their
+        MAV's centre for each normal (K, 2, 3)."""
+        X = X @ self.bases[cams]
         cand = X[:, :1] - (0.5 * self.body_side) * X[:, 1:]  # (K, 2, 3) the MAV's centre per normal
-        P = np.ascontiguousarray(X[:, 0])  # (the layout the compiled mav_centres was made for)
-        return [PatternSeen(c, d, P[k], cand[k]) for k, (c, d) in enumerate(zip(cams, dets))], P, cand
+        return np.ascontiguousarray(X[:, 0]), cand  # (the layout the compiled mav_centres was made for)
 
 
 @njit(cache=True)

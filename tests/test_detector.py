@@ -271,24 +271,30 @@ def test_searching_skips_thresholds_on_the_backgrounds_level():
     the image's grey levels and none on a peak of its histogram: a camera that sees sky or a wall is not cut into
     thousands of specks of its own noise. An image whose grey levels span less than a pattern's black to white
     (``min_contrast``) is not segmented at all. Then a pattern that comes into view is still found."""
-    from mavswarm.perception.detector import _THRESHOLDS, SEARCH_BAND
+    from mavswarm.perception.checks import LADDER, SEARCH_BAND
 
+    _THRESHOLDS = LADDER.tolist()
     r = CameraRenderer(CAM, Look(background=160 / 255, noise_px=2.0), seed=21)
     rng = np.random.default_rng(22)
     det = PatternDetector(CAM, PARAMS)
-    tried = []
-    scan = det._scan_all  # the whole-image scan
-    det._scan_all = lambda gray, thr, *a, **k: (tried.append(thr), scan(gray, thr, *a, **k))[1]
+    tried = []  # the whole-image scans' thresholds
+
+    def detect(img):
+        found = det.detect(img)
+        if det.scan_threshold is not None:
+            tried.append(det.scan_threshold)
+        return found
+
     flat = r.render(np.eye(3), np.zeros(3), [], rng=rng)
     assert int(flat.max()) - int(flat.min()) < PARAMS.min_contrast
     for _ in range(len(_THRESHOLDS)):
-        assert det.detect(flat) == []
+        assert detect(flat) == []
     assert tried == [] and det.full_scans == 0  # nothing to segment: no pattern has so little contrast
     clutter = flat.copy()
     clutter[100:140, 50:300] = 40  # a dark bar, not a pattern: the image now spans 40 .. ~168
     lo, hi, level = int(clutter.min()), int(clutter.max()), float(np.median(clutter))
     for _ in range(2 * len(_THRESHOLDS)):
-        assert det.detect(clutter) == []
+        assert detect(clutter) == []
     cutting = [t for t in _THRESHOLDS if lo <= t < hi and abs(t - level) > SEARCH_BAND]
     assert 160 in _THRESHOLDS and lo <= 160 < hi and 160.0 not in tried
     assert len(cutting) >= 5 and set(tried) == set(map(float, cutting))  # every one that cuts, none that cannot
@@ -446,13 +452,14 @@ def test_patterns_to_mavs_overrules_a_wrong_normal_merges_a_face_seen_twice_and_
 
 
 def test_the_detectors_mean_threshold_is_numpys_to_the_last_bit():
-    from mavswarm.perception.detector import _mean
+    """The compiled mean of the patterns' thresholds is numpy's pairwise sum, also where numpy halves a long run."""
+    from mavswarm.perception.checks import mean
 
     rng = np.random.default_rng(11)
-    for n in range(1, 20):
-        for _ in range(200):
-            values = (rng.uniform(20, 240, n) + rng.normal(0, 1e-9, n)).tolist()
-            assert _mean(values) == float(np.mean(values))
+    for n in [*range(1, 140), 255, 256, 257, 300, 1031]:
+        for _ in range(40):
+            values = rng.uniform(20, 240, n) * rng.choice([1.0, 1e-3, 1e3], n) + rng.normal(0, 1e-9, n)
+            assert mean(values) == np.mean(values), n
 
 
 def test_a_stills_candidates_are_grouped_as_a_walk_through_every_group_would():
@@ -475,44 +482,67 @@ def test_a_stills_candidates_are_grouped_as_a_walk_through_every_group_would():
         assert any(len(g) > 1 for g in walk) and len(walk) > 10
 
 
-def test_the_compiled_tracking_finds_what_the_loop_over_windows_finds():
-    """Through a pinhole camera the tracked windows of an image are made, segmented, tested, measured and chosen in
-    one compiled call (``checks.track_image``), and a whole-image scan is one call too (``checks.scan_image``); a lens
-    takes the loop over the windows (``_track_each``) and the scan's loop over its candidates (``_scan``). On exp4's
-    flight images (ten MAVs, neighbours' patterns side by side, faces seen twice) both give the same patterns, to the
-    last bit, the scan also with the tracked patterns known (not measured again)."""
+def _same(d):
+    """A detection's every figure, to the last bit."""
+    return (d.u, d.v, d.a, d.b, d.angle_deg, d.p_cam.tobytes(), np.array(d.normals).tobytes(), np.array(d.centres).tobytes(),
+            d.quality, d.threshold, d.box, d.margin_px, d.inner_ratio)
+
+
+def _state(det):
+    return (det.frames, det._thr_index, det.threshold, det.full_scans, det.scan_threshold, det._boxes.tobytes(),
+            det._thrs.tobytes())
+
+
+def _compiled_track(det, img):
+    """The tracked windows of ``det`` in ``img`` by ``checks.track_image`` alone (no scan, the state left)."""
+    from mavswarm.perception import checks as C
+    from mavswarm.perception import contours as CT
+    from mavswarm.perception.detector import _detections
+
+    n = len(det._thrs)
+    res, cs, ns = np.empty((n, C.N_RES)), np.empty((n, 2, 3)), np.empty((n, 2, 3))
+    errs, boxes = np.zeros((n, 2)), np.empty((n, 4), np.int64)
+    got = C.track_image(img, det._boxes, det._thrs, det._P, det.camera.K, *CT.scratch(*img.shape), res, cs, ns, errs, boxes)
+    return _detections(res, cs, ns, errs, boxes, np.flatnonzero(got))
+
+
+def test_the_compiled_frame_finds_what_the_loop_over_windows_finds():
+    """Through a pinhole camera a frame is one compiled call (``checks.camera_frame``: the tracked windows made,
+    segmented, tested, measured and chosen, the whole-image scan when it is due, the threshold search, the tracking
+    state); a lens takes the loop (``_detect_each``: each window and candidate by Python). On exp4's flight images
+    (ten MAVs, neighbours' patterns side by side, faces seen twice, patterns coming into and out of view) a
+    detector of each kind on every camera, fed the same frames, gives the same patterns to the last bit and keeps
+    the same state; the rig's arrays (``poses``) are its ``Detection``s' figures."""
     from mavswarm.perception.vision import RigDetector
     from mavswarm.scenario import load
     from mavswarm.world.sim import WorldSim
 
-    def same(d):
-        return (d.u, d.v, d.a, d.b, d.angle_deg, d.p_cam.tobytes(), np.array(d.normals).tobytes(), np.array(d.centres).tobytes(),
-                d.quality, d.threshold, d.box, d.margin_px, d.inner_ratio)
-
     sc = load("exp4").with_overrides(sensors="images")
     sim = WorldSim(sc)
-    for _ in range(45):
+    for _ in range(40):
         sim.advance()
-    rigs, compared, most, scanned, skipped = None, 0, 0, 0, 0
-    for _ in range(6):
+    rigs = None
+    compared = most = scans_known = searched = 0
+    for _ in range(12):
         sim.advance()
         shots = sim.render()
-        rigs = rigs or {i: RigDetector.for_sensors(sc.sensors) for i in shots}
+        rigs = rigs or {i: (RigDetector.for_sensors(sc.sensors), RigDetector.for_sensors(sc.sensors),
+                            RigDetector.for_sensors(sc.sensors)) for i in shots}
         for i, ims in shots.items():
-            for det, img in zip(rigs[i].detectors, ims):
-                assert not det.camera.distorted
-                a, b = det._track(img), det._track_each(img)
-                assert [same(d) for d in a] == [same(d) for d in b]
+            for fast, loop, arrays, img in zip(*(r.detectors for r in rigs[i]), ims):
+                assert not fast.camera.distorted
+                tracked = len(fast._thrs)
+                a, b = fast.detect(img), loop._detect_each(img)
+                assert [_same(d) for d in a] == [_same(d) for d in b]
+                assert _state(fast) == _state(loop)
+                X, margin = arrays.poses(img)
+                assert X.tobytes() == np.array([(d.p_cam, *d.normals) for d in a]).reshape(-1, 3, 3).tobytes()
+                assert margin.tobytes() == np.array([d.margin_px for d in a], float).tobytes()
                 compared += len(a)
-                most = max(most, len(det.tracks))
-                h, w = img.shape
-                for thr, known in ((128.0, []), (det.threshold, a)):
-                    c, d = det._scan_all(img, thr, known), det._scan(img, thr, (0, 0, w, h), known)
-                    assert [same(x) for x in c] == [same(x) for x in d]
-                    scanned += len(c)
-                    skipped += len(known) > 0 and len(c) < len(det._scan_all(img, thr, []))
-                det.detect(img)
-    assert compared > 300 and most >= 4 and scanned > 300 and skipped > 30, (compared, most, scanned, skipped)
+                most = max(most, len(a))
+                scans_known += fast.scan_threshold is not None and tracked > 0 and len(a) > 0
+                searched += fast.scan_threshold is not None and tracked == 0
+    assert compared > 900 and most >= 4 and scans_known > 100 and searched > 100, (compared, most, scans_known, searched)
 
 
 def test_a_tracked_window_takes_its_nearest_pattern_not_found_already():
@@ -536,7 +566,7 @@ def test_a_tracked_window_takes_its_nearest_pattern_not_found_already():
     }
     for name, (boxes, want) in cases.items():
         det.tracks = [_Track(b, L.threshold) for b in boxes]
-        compiled, loop = det._track(img), det._track_each(img)
+        compiled, loop = _compiled_track(det, img), det._track_each(img)
         assert "".join("L" if abs(d.u - L.u) < 2 else "R" for d in compiled) == want, name
         assert [(d.u, d.v, d.box, d.p_cam.tobytes()) for d in compiled] == [(d.u, d.v, d.box, d.p_cam.tobytes()) for d in loop], name
 
@@ -553,7 +583,8 @@ def test_warm_up_compiles_what_an_image_mode_agent_runs():
 
     kernel.warm_up()
     fns = {"windows_contours": contours.windows_contours, "track_windows": checks.track_windows, "examine": checks.examine,
-           "ring_candidates": checks.ring_candidates,
+           "ring_candidates": checks.ring_candidates, "camera_frame": checks.camera_frame,
+           "search_threshold": checks.search_threshold, "track_image": checks.track_image, "scan_image": checks.scan_image,
            "measure_region": measure.measure_region, "grey_histogram": measure.grey_histogram,
            "mav_centres": vision.mav_centres}
     before = {n: len(f.signatures) for n, f in fns.items()}
