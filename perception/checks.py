@@ -587,6 +587,126 @@ def camera_frame(gray, boxes, thrs, frames, thr_index, threshold, full_every, ma
     return o_res, o_cs, o_ns, o_errs, o_bx, o_thrs, frames, thr_index, threshold, scan_thr
 
 
+# a photograph's candidates (``still_candidates``), one row each: threshold, outer contour [o0, o1), disc [d0, d1)
+# (rows of the points), box
+(S_THR, S_O0, S_O1, S_D0, S_D1, S_GX, S_GY, S_BW, S_BH) = range(9)
+
+
+@njit(cache=True, nogil=True)  # a photograph's thresholds are segmented side by side, in threads
+def still_candidates(gray, thr, P, words, owner):
+    """The whole of ``gray`` segmented at ``thr`` and its regions tested (``ring_candidates``, nothing known): (pts
+    (N, 2) of every contour, the candidates (k, 9): ``thr``, their outer contour's and disc's rows of ``pts`` and
+    their box, by the ``S_*`` columns)."""
+    h, w = gray.shape
+    wins = np.empty((1, 4), np.int64)
+    wins[0, 0], wins[0, 1], wins[0, 2], wins[0, 3] = 0, 0, w, h
+    pts, starts, hier, _ = windows_contours(gray, wins, np.full(1, thr), words, owner)
+    n = hier.shape[0]
+    cands = np.empty((n, 6), np.int64)
+    nc, _ = ring_candidates(pts, starts, hier, 0, 0, w, h, w, h, P, np.zeros((0, 3)), cands, np.empty((0, 7)))
+    out = np.empty((nc, 9), np.int64)
+    for j in range(nc):
+        k, q = cands[j, 0], cands[j, 1]
+        out[j, S_THR], out[j, S_O0], out[j, S_O1], out[j, S_D0], out[j, S_D1] = int(thr), starts[k], starts[k + 1], starts[q], starts[q + 1]
+        out[j, S_GX], out[j, S_GY], out[j, S_BW], out[j, S_BH] = cands[j, 2], cands[j, 3], cands[j, 4], cands[j, 5]
+    return pts, out
+
+
+@njit(cache=True)
+def places(boxes):
+    """A photograph's candidates (boxes (n, 4): x, y, w, h, in the order made) grouped by place: each joins the first
+    group (in the order they were made) whose first member's box centre lies nearer than max(2, 0.3 r) px to its own
+    along both axes (r: half its box's larger side), else it starts one. Returns (each candidate's group, the
+    number of groups)."""
+    n = boxes.shape[0]
+    group = np.empty(n, np.int64)
+    fu, fv = np.empty(n), np.empty(n)  # each group's first member's centre
+    ng = 0
+    for i in range(n):
+        bw, bh = boxes[i, 2], boxes[i, 3]
+        u, v = boxes[i, 0] + 0.5 * bw, boxes[i, 1] + 0.5 * bh
+        tol = max(2.0, 0.3 * (0.5 * max(bw, bh)))
+        g = -1
+        for k in range(ng):
+            if abs(fu[k] - u) < tol and abs(fv[k] - v) < tol:
+                g = k
+                break
+        if g < 0:
+            g = ng
+            fu[g], fv[g] = u, v
+            ng += 1
+        group[i] = g
+    return group, ng
+
+
+@njit(cache=True, nogil=True)  # a photograph's places are measured side by side, in threads
+def still_measure(gray, pts, table, members, first, part, parts, P, K, res_out, cs_out, ns_out, errs_out, pick):
+    """The places ``part``, ``part + parts``, ... of a photograph measured through a pinhole camera, as the detector's
+    loop (``PatternDetector._measure_once``) measures one: place ``g``'s candidates are the rows ``members[first[g]:
+    first[g + 1]]`` of ``table`` (``still_candidates``' rows of every threshold, their contours in ``pts``), in the
+    order made. Each is measured (``examine``) in the order of its threshold's distance from the middle of the
+    place's first and last one (the first of equal ones first) until one passes; then the candidate whose threshold
+    lies nearest that pattern's own (its black and white's midpoint: the first of equal ones), unless its threshold
+    was tried, is measured too, and kept if its threshold lies nearer its own midpoint. Writes place ``g``'s
+    pattern into row ``g`` of the outputs and the table row it came from into ``pick[g]`` (-1: none)."""
+    measured, res = np.empty(M.N_OUT), np.empty(N_RES)
+    cs, ns, errs = np.empty((2, 3)), np.empty((2, 3)), np.empty(2)
+    ng = first.shape[0] - 1
+    for g in range(part, ng, parts):
+        rows = members[first[g]:first[g + 1]]
+        m = rows.shape[0]
+        thr = np.empty(m)
+        for j in range(m):
+            thr[j] = float(table[rows[j], S_THR])
+        mid = 0.5 * (thr[0] + thr[m - 1])
+        order = np.argsort(np.abs(thr - mid), kind="mergesort")
+        tried = np.empty(m)
+        nt = 0
+        pick[g] = -1
+        got_thr = 0.0
+        for j in order:
+            r = rows[j]
+            tried[nt] = thr[j]
+            nt += 1
+            code = examine(gray, pts[table[r, S_O0]:table[r, S_O1]], pts[table[r, S_D0]:table[r, S_D1]], 0, 0,
+                           table[r, S_GX], table[r, S_GY], table[r, S_BW], table[r, S_BH], P, K, False, measured, res, cs, ns, errs)
+            if code == OK:
+                res_out[g], cs_out[g], ns_out[g], errs_out[g] = res, cs, ns, errs
+                pick[g], got_thr = r, thr[j]
+                break
+        if pick[g] < 0:
+            continue
+        own = res_out[g, THRESHOLD]
+        near = 0
+        for j in range(1, m):
+            if abs(thr[j] - own) < abs(thr[near] - own):
+                near = j
+        if (tried[:nt] == thr[near]).any():
+            continue
+        r = rows[near]
+        code = examine(gray, pts[table[r, S_O0]:table[r, S_O1]], pts[table[r, S_D0]:table[r, S_D1]], 0, 0,
+                       table[r, S_GX], table[r, S_GY], table[r, S_BW], table[r, S_BH], P, K, False, measured, res, cs, ns, errs)
+        if code == OK and abs(thr[near] - res[THRESHOLD]) < abs(got_thr - own):
+            res_out[g], cs_out[g], ns_out[g], errs_out[g] = res, cs, ns, errs
+            pick[g] = r
+
+
+@njit(cache=True)
+def distinct(res, pick):
+    """The places (rows of ``still_measure``'s outputs, in order) whose pattern is not at the place of an earlier
+    one kept: within max(2, 0.3 a) px of its centre along both axes."""
+    n = pick.shape[0]
+    kept = np.empty(n, np.int64)
+    found = np.empty((n, 3))
+    m = 0
+    for g in range(n):
+        if pick[g] < 0 or _near(res[g, CX], res[g, CY], found, m):
+            continue
+        found[m, 0], found[m, 1], found[m, 2] = res[g, CX], res[g, CY], res[g, A]
+        kept[m] = g
+        m += 1
+    return kept[:m]
+
 def warm_up() -> None:
     """Compile the segmentation, the tests (and the measurement they call) for the detector's argument types: a ring
     drawn on a small image, segmented as the detector segments, writable (a photograph) and read-only (an agent's

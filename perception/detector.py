@@ -250,36 +250,67 @@ class PatternDetector:
         # each region that looks like a ring at several thresholds is measured once or twice, not at each: first
         # at the middle of the thresholds it was segmented at (a pattern segments as a ring between its black
         # and its white, so near its midpoint), then at the one nearest the midpoint that measurement gives
+        pts, table, members, first = self._still_places(gray)
+        if self.camera.distorted:  # through a lens each pose is the detector's own
+            return self._still_each(gray, pts, table, members, first)
+        ng = len(first) - 1
+        res, cs, ns = np.empty((ng, C.N_RES)), np.empty((ng, 2, 3)), np.empty((ng, 2, 3))
+        errs, pick = np.zeros((ng, 2)), np.empty(ng, np.int64)
+        P, K = self._P, self.camera.K
+        # the places measured side by side (compiled, without the GIL), then kept in their order
+        list(_pool().map(lambda part: C.still_measure(gray, pts, table, members, first, part, STILL_THREADS, P, K,
+                                                      res, cs, ns, errs, pick), range(STILL_THREADS)))
+        rows = C.distinct(res, pick)[: self.params.max_patterns]
+        boxes = table[np.maximum(pick, 0)][:, C.S_GX:]
+        return _detections(res, cs, ns, errs, boxes, rows)
+
+    def _still_places(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A photograph segmented at every threshold of the ladder, its candidates grouped by place: (the points of
+        every contour, the candidates (``checks.still_candidates``' rows, threshold after threshold), the
+        candidates' rows place by place, each in the order made, and where each place's start: place ``g``'s are
+        ``members[first[g]:first[g + 1]]``)."""
         h, w = gray.shape
-        places = _Places()
-        # the thresholds' segmentations side by side (OpenCV lets go of the GIL), taken in the ladder's order
-        for thr, cands in zip(STILL_THRESHOLDS, _pool().map(lambda t: self._candidates(gray, float(t), (0, 0, w, h)),
-                                                            STILL_THRESHOLDS)):
-            for cand in cands:
-                places.add(float(thr), cand)
-        groups = places.groups
+        P = self._P
+        # the thresholds' segmentations side by side (compiled, without the GIL), taken in the ladder's order
+        segs = list(_pool().map(lambda t: C.still_candidates(gray, float(t), P, *CT.scratch(h, w)), STILL_THRESHOLDS))
+        sizes = np.cumsum([0] + [len(pts) for pts, _ in segs])
+        for (_, table), off in zip(segs, sizes.tolist()):
+            table[:, C.S_O0:C.S_D1 + 1] += off  # rows of the points of every threshold, one after another
+        pts, table = np.concatenate([pts for pts, _ in segs]), np.concatenate([table for _, table in segs])
+        group, ng = C.places(np.ascontiguousarray(table[:, C.S_GX:]))
+        members = np.argsort(group, kind="stable")  # each place's candidates together, in the order made
+        return pts, table, members, np.searchsorted(group[members], np.arange(ng + 1))
+
+    def _still_each(self, gray: np.ndarray, pts: np.ndarray, table: np.ndarray, members: np.ndarray,
+                    first: np.ndarray) -> list[Detection]:
+        """``detect_still``'s places measured one candidate at a time by Python (``_measure_once``): a lens's, and
+        the reference the compiled ``checks.still_measure`` is held to."""
         found: list[Detection] = []
-        for g in groups:
-            det = self._measure_once(gray, g)
+        for g in range(len(first) - 1):
+            group = []
+            for r in members[first[g]:first[g + 1]].tolist():
+                thr, o0, o1, d0, d1, gx, gy, bw, bh = table[r].tolist()
+                group.append((float(thr), (pts[o0:o1], pts[d0:d1], (0, 0), (gx, gy, bw, bh))))
+            det = self._measure_once(gray, group)
             if det is not None and not _duplicate(det, found):
                 found.append(det)
         return found[: self.params.max_patterns]
 
-    def _measure_once(self, gray: np.ndarray, group: list[tuple[float, tuple, tuple]]) -> Detection | None:
+    def _measure_once(self, gray: np.ndarray, group: list[tuple[float, tuple]]) -> Detection | None:
         """One place's region, segmented at several thresholds: measured at the thresholds nearest their middle
         until a measurement succeeds, then again at the threshold nearest the pattern's midpoint if that one
         was not tried; the measurement from the threshold nearer its own midpoint is kept."""
         mid = 0.5 * (group[0][0] + group[-1][0])
         tried: set[float] = set()
         det, thr = None, 0.0
-        for thr, cand, _ in sorted(group, key=lambda it: abs(it[0] - mid)):
+        for thr, cand in sorted(group, key=lambda it: abs(it[0] - mid)):
             tried.add(thr)
             det = self._refine(gray, *cand)
             if det is not None:
                 break
         if det is None:
             return None
-        t_near, cand, _ = min(group, key=lambda it: abs(it[0] - det.threshold))
+        t_near, cand = min(group, key=lambda it: abs(it[0] - det.threshold))
         if t_near not in tried:
             again = self._refine(gray, *cand)
             if again is not None and abs(t_near - again.threshold) < abs(thr - det.threshold):
@@ -415,48 +446,18 @@ def _inner_shift(cam: CameraModel, c: np.ndarray, n: np.ndarray, radius: float, 
     return np.array([ui - uo, vi - vo])
 
 
-PLACE_CELL = 16.0  # [px] the grid ``_Places`` files its groups in
-
-
-class _Places:
-    """``detect_still``'s candidates grouped by place: one joins the first group (in the order they were made)
-    whose first member lies nearer than max(2, 0.3 r) px to it along both axes (r: half the candidate's larger
-    side), else it starts a group. A grid of ``PLACE_CELL`` cells finds the groups near it (a photograph's
-    ladder gives hundreds of candidates: a walk through every group for each took a sixth of its time)."""
-
-    def __init__(self):
-        self.groups: list[list[tuple[float, tuple, tuple[float, float]]]] = []  # (threshold, candidate, (u, v))
-        self.cells: dict[tuple[int, int], list[int]] = {}
-
-    def add(self, thr: float, cand: tuple) -> None:
-        gx, gy, bw, bh = cand[3]
-        u, v, r = gx + 0.5 * bw, gy + 0.5 * bh, 0.5 * max(bw, bh)
-        tol = max(2.0, 0.3 * r)
-        best = None
-        for cx in range(math.floor((u - tol) / PLACE_CELL), math.floor((u + tol) / PLACE_CELL) + 1):
-            for cy in range(math.floor((v - tol) / PLACE_CELL), math.floor((v + tol) / PLACE_CELL) + 1):
-                for k in self.cells.get((cx, cy), ()):
-                    gu, gv = self.groups[k][0][2]
-                    if abs(gu - u) < tol and abs(gv - v) < tol and (best is None or k < best):
-                        best = k
-        if best is None:
-            self.cells.setdefault((math.floor(u / PLACE_CELL), math.floor(v / PLACE_CELL)), []).append(len(self.groups))
-            self.groups.append([(thr, cand, (u, v))])
-        else:
-            self.groups[best].append((thr, cand, (u, v)))
-
-
 _POOL = None
+STILL_THREADS = min(2, os.cpu_count() or 1)  # a still's segmentations and measurements side by side: two (more cores
+# share them with the rest of the ladder's Python)
 
 
 def _pool():
-    """Threads for a still's segmentations: two (what OpenCV gains from its GIL-free calls; more cores
-    share them with the rest of the ladder's Python)."""
+    """The threads of a still's compiled, GIL-free segmentations and measurements."""
     global _POOL
     if _POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1), thread_name_prefix="still")
+        _POOL = ThreadPoolExecutor(max_workers=STILL_THREADS, thread_name_prefix="still")
     return _POOL
 
 

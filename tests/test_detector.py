@@ -463,22 +463,26 @@ def test_the_detectors_mean_threshold_is_numpys_to_the_last_bit():
 
 
 def test_a_stills_candidates_are_grouped_as_a_walk_through_every_group_would():
-    """``detect_still`` files its candidates in a grid of places: each joins the first group it is near (both
-    axes within max(2, 0.3 r) of the group's first member), as a walk through all of them finds it."""
-    from mavswarm.perception.detector import _Places
+    """``detect_still`` groups its candidates by place (``checks.places``): each joins the first group it is near (both
+    axes within max(2, 0.3 r) of the group's first member), else starts one, as a walk through all of them finds."""
+    from mavswarm.perception.checks import places
 
     rng = np.random.default_rng(3)
     for trial in range(20):
-        places, walk = _Places(), []
-        for k in range(400):
-            bw, bh = (int(v) for v in rng.integers(1, 120 if trial % 2 else 12, 2))
-            cand = (k, None, None, (int(rng.integers(-5, 300)), int(rng.integers(-5, 200)), bw, bh))
-            places.add(float(k % 14), cand)
-            gx, gy, bw, bh = cand[3]
+        boxes = np.column_stack([rng.integers(-5, 300, 400), rng.integers(-5, 200, 400),
+                                 rng.integers(1, 120 if trial % 2 else 12, (400, 2))]).astype(np.int64)
+        walk: list[list] = []  # each group: its members' (u, v)
+        want = []
+        for gx, gy, bw, bh in boxes.tolist():
             u, v, r = gx + 0.5 * bw, gy + 0.5 * bh, 0.5 * max(bw, bh)
-            g = next((g for g in walk if abs(g[0][2][0] - u) < max(2.0, 0.3 * r) and abs(g[0][2][1] - v) < max(2.0, 0.3 * r)), None)
-            (walk.append([(float(k % 14), cand, (u, v))]) if g is None else g.append((float(k % 14), cand, (u, v))))
-        assert places.groups == walk
+            g = next((k for k, g in enumerate(walk) if abs(g[0][0] - u) < max(2.0, 0.3 * r) and abs(g[0][1] - v) < max(2.0, 0.3 * r)), None)
+            if g is None:
+                g = len(walk)
+                walk.append([])
+            walk[g].append((u, v))
+            want.append(g)
+        group, n = places(boxes)
+        assert group.tolist() == want and n == len(walk)
         assert any(len(g) > 1 for g in walk) and len(walk) > 10
 
 

@@ -68,6 +68,46 @@ def test_every_clean_pattern_of_the_photographs_is_found_and_nothing_else():
         assert len(dets) == len(centres), (name, [(d.u, d.v) for d in dets])
 
 
+
+def crowd(n: int = 24, size: tuple[int, int] = (1280, 720)) -> np.ndarray:
+    """``n`` copies of the e-Yantra print (rings of 20-80 px, tilts to 50 deg, with its paper) on the pattern-free
+    arena: a photograph of many real prints (as ``bench/vision.py``'s)."""
+    bg, src = gray(NEGATIVE), gray("eyantra_swift_drone_whycon_closeup.jpg")
+    w, h = size
+    out = cv2.resize(bg, (w, h), interpolation=cv2.INTER_AREA)
+    centre, ring = np.array([2023.0, 1439.0]), 1195.0
+    mask = np.zeros(src.shape, np.uint8)
+    cv2.circle(mask, (int(centre[0]), int(centre[1])), int(0.62 * ring), 255, -1)
+    for k in range(n):
+        px, tilt, az = (20, 30, 45, 60, 80)[k % 5], math.radians((0, 30, 45, 50)[k % 4]), 0.7 * k
+        R = np.array([[math.cos(az), -math.sin(az)], [math.sin(az), math.cos(az)]])
+        F = R @ np.diag([1.0, math.cos(tilt)]) @ R.T * (px / ring)
+        A = np.eye(3)
+        A[:2, :2] = F
+        A[:2, 2] = np.array([(k % 6 + 0.5) * w / 6, (k // 6 + 0.5) * h / math.ceil(n / 6)]) - F @ centre
+        view = cv2.warpPerspective(src, A, (w, h), flags=cv2.INTER_AREA)
+        m = cv2.warpPerspective(mask, A, (w, h), flags=cv2.INTER_AREA)
+        out = ((out.astype(np.uint16) * (255 - m) + view.astype(np.uint16) * m) // 255).astype(np.uint8)
+    return out
+
+
+def test_a_stills_compiled_measurement_is_the_loops_to_the_last_bit():
+    """Through a pinhole camera ``detect_still`` measures a photograph's places in compiled code, side by side
+    (``checks.still_measure``); a lens takes the loop over them (``_still_each``: ``_measure_once`` a place). On
+    the real photographs and on a crowd of real prints both give the same patterns to the last bit."""
+    def same(d):
+        return (d.u, d.v, d.a, d.b, d.angle_deg, d.p_cam.tobytes(), np.array(d.normals).tobytes(),
+                np.array(d.centres).tobytes(), d.quality, d.threshold, d.box, d.margin_px, d.inner_ratio)
+
+    total = 0
+    for img in [gray(name) for name in CLEAN] + [gray(OVERLAY[0]), crowd()]:
+        det = detector(img.shape[1], img.shape[0])
+        fast = det.detect_still(img)
+        loop = det._still_each(img, *det._still_places(img))
+        assert [same(d) for d in fast] == [same(d) for d in loop]
+        total += len(fast)
+    assert total >= 24, total
+
 def test_no_pattern_in_real_clutter():
     """The arena without a pattern (checkerboard, a tape roll, people, lights), the overlay frame away from its
     drawn-over pattern, the field away from its pad, and the clean photographs' backgrounds (above)."""
