@@ -730,12 +730,7 @@ def warm_up() -> None:
         for k, j, gx, gy, bw, bh in cands[:nc].tolist():
             examine(img, pts[starts[k]:starts[k + 1]], pts[starts[j]:starts[j + 1]], 0, 0, gx, gy, bw, bh, P, K, False,
                     np.empty(M.N_OUT), np.empty(N_RES), np.empty((2, 3)), np.empty((2, 3)), np.empty(2))
-        track_windows(img, pts, starts, hier, np.array([0, n]), np.array([[0, 0, 64, 64]]), np.zeros((1, 2), np.int64), P, K,
-                      np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)), np.empty((1, 2)),
-                      np.empty((1, 4), np.int64))
-        track_image(img, np.array([[12, 12, 41, 41]]), np.array([120.0]), P, K, *contours.scratch(64, 64),
-                    np.empty((1, N_RES)), np.empty((1, 2, 3)), np.empty((1, 2, 3)), np.empty((1, 2)), np.empty((1, 4), np.int64))
-        for known in (np.zeros((0, 3)), np.array([[32.0, 32.0, 20.0]])):
-            scan_image(img, 120.0, 0, 0, 64, 64, known, P, K, *contours.scratch(64, 64))
-        for boxes, thrs in ((np.empty((0, 4), np.int64), np.empty(0)), (np.array([[12, 12, 41, 41]]), np.array([120.0]))):
-            camera_frame(img, boxes, thrs, 0, 0, 128.0, 3, 64, P, K, *contours.scratch(64, 64))
+    # a frame through a pinhole camera: the detector hands every image over read-only (one type to compile), and
+    # the windows' tracking and the scan are compiled as what this one call calls
+    for boxes, thrs in ((np.empty((0, 4), np.int64), np.empty(0)), (np.array([[12, 12, 41, 41]]), np.array([120.0]))):
+        camera_frame(frozen, boxes, thrs, 0, 0, 128.0, 3, 64, P, K, *contours.scratch(64, 64))

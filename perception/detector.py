@@ -187,6 +187,9 @@ class PatternDetector:
         does, the same patterns, without its ~60 Python operations a pattern and ~50 a frame); the tracking state
         kept. Returns ``camera_frame``'s res, cs, ns, errs and boxes."""
         p = self.params
+        if gray.flags.writeable:  # one compiled type for every image (a received one is read-only): compiled once
+            gray = gray.view()
+            gray.flags.writeable = False
         res, cs, ns, errs, boxes, self._thrs, self.frames, self._thr_index, self.threshold, thr = C.camera_frame(
             gray, self._boxes, self._thrs, self.frames, self._thr_index, self.threshold, p.full_every, p.max_patterns,
             self._P, self.camera.K, *CT.scratch(*gray.shape))
