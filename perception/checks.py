@@ -116,6 +116,17 @@ def _round(m, tol):
     return not math.isnan(el[0]) and abs(el[5] - 1.0) <= tol
 
 
+@njit(cache=True)
+def _near(u, v, found, nf):
+    """Whether (u, v) lies at the place of one of the first ``nf`` patterns ``found`` (u, v, a): within
+    max(2, 0.3 a) px along both axes."""
+    for f in range(nf):
+        tol = max(2.0, 0.3 * found[f, 2])
+        if abs(u - found[f, 0]) < tol and abs(v - found[f, 1]) < tol:
+            return True
+    return False
+
+
 @njit(cache=True, nogil=True)  # a photograph's thresholds are tested side by side, in threads
 def ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, P, known, cands, rej):  # noqa: C901 - the region tests in order
     """The regions of a window (x0, y0)-(x1, y1) of a w x h image that pass the region tests. ``pts`` (N, 2) int32
@@ -140,13 +151,7 @@ def ring_candidates(pts, starts, hier, x0, y0, x1, y1, w, h, P, known, cands, re
             if gx <= 0 or gy <= 0 or gx + bw >= w or gy + bh >= h:
                 nr = _reject(rej, nr, gx, gy, bw, bh, BORDER, 0.0)
             continue  # cut by the window: the whole-image scan finds it
-        seen = False
-        for f in range(known.shape[0]):
-            tol = max(2.0, 0.3 * known[f, 2])
-            if abs(gx + 0.5 * bw - known[f, 0]) < tol and abs(gy + 0.5 * bh - known[f, 1]) < tol:
-                seen = True
-                break
-        if seen or a_out < min_area:
+        if _near(gx + 0.5 * bw, gy + 0.5 * bh, known, known.shape[0]) or a_out < min_area:
             continue
         # the biggest hole is the white disc (the first of equal ones); the others (print flaws, glare, a WhyCode
         # ring's bits) small
@@ -334,13 +339,7 @@ def track_windows(gray, pts, starts, hier, first, wins, near, P, K, res_out, cs_
             if code != OK:
                 continue
             u, v = res[CX], res[CY]
-            dup = False
-            for f in range(nf):
-                tol = max(2.0, 0.3 * found[f, 2])
-                if abs(u - found[f, 0]) < tol and abs(v - found[f, 1]) < tol:
-                    dup = True
-                    break
-            if dup:
+            if _near(u, v, found, nf):
                 continue
             d = abs(gx - near[i, 0]) + abs(gy - near[i, 1])
             if best_d < 0 or d < best_d:
@@ -520,17 +519,6 @@ def mean(x):
 
 
 @njit(cache=True)
-def _near(u, v, found, nf):
-    """Whether (u, v) lies at the place of one of the first ``nf`` patterns ``found`` (u, v, a): within
-    max(2, 0.3 a) px along both axes."""
-    for f in range(nf):
-        tol = max(2.0, 0.3 * found[f, 2])
-        if abs(u - found[f, 0]) < tol and abs(v - found[f, 1]) < tol:
-            return True
-    return False
-
-
-@njit(cache=True)
 def camera_frame(gray, boxes, thrs, frames, thr_index, threshold, full_every, max_patterns, P, K, words, owner):
     """One frame of a pinhole camera's ``PatternDetector`` in one call, as its loop (``_detect_each``) takes it.
     The tracked patterns (last boxes ``boxes`` (n, 4), thresholds ``thrs``) looked for in their windows
@@ -639,6 +627,13 @@ def places(boxes):
     return group, ng
 
 
+@njit(cache=True, nogil=True)
+def _examine_row(gray, pts, table, r, P, K, measured, res, cs, ns, errs):
+    """``examine`` of the photograph's candidate ``table[r]`` (``still_candidates``' row, its contours in ``pts``)."""
+    return examine(gray, pts[table[r, S_O0]:table[r, S_O1]], pts[table[r, S_D0]:table[r, S_D1]], 0, 0, table[r, S_GX],
+                   table[r, S_GY], table[r, S_BW], table[r, S_BH], P, K, False, measured, res, cs, ns, errs)
+
+
 @njit(cache=True, nogil=True)  # a photograph's places are measured side by side, in threads
 def still_measure(gray, pts, table, members, first, part, parts, P, K, res_out, cs_out, ns_out, errs_out, pick):
     """The places ``part``, ``part + parts``, ... of a photograph measured through a pinhole camera, as the detector's
@@ -668,8 +663,7 @@ def still_measure(gray, pts, table, members, first, part, parts, P, K, res_out, 
             r = rows[j]
             tried[nt] = thr[j]
             nt += 1
-            code = examine(gray, pts[table[r, S_O0]:table[r, S_O1]], pts[table[r, S_D0]:table[r, S_D1]], 0, 0,
-                           table[r, S_GX], table[r, S_GY], table[r, S_BW], table[r, S_BH], P, K, False, measured, res, cs, ns, errs)
+            code = _examine_row(gray, pts, table, r, P, K, measured, res, cs, ns, errs)
             if code == OK:
                 res_out[g], cs_out[g], ns_out[g], errs_out[g] = res, cs, ns, errs
                 pick[g], got_thr = r, thr[j]
@@ -684,8 +678,7 @@ def still_measure(gray, pts, table, members, first, part, parts, P, K, res_out, 
         if (tried[:nt] == thr[near]).any():
             continue
         r = rows[near]
-        code = examine(gray, pts[table[r, S_O0]:table[r, S_O1]], pts[table[r, S_D0]:table[r, S_D1]], 0, 0,
-                       table[r, S_GX], table[r, S_GY], table[r, S_BW], table[r, S_BH], P, K, False, measured, res, cs, ns, errs)
+        code = _examine_row(gray, pts, table, r, P, K, measured, res, cs, ns, errs)
         if code == OK and abs(thr[near] - res[THRESHOLD]) < abs(got_thr - own):
             res_out[g], cs_out[g], ns_out[g], errs_out[g] = res, cs, ns, errs
             pick[g] = r
