@@ -284,8 +284,9 @@ def predict_update_one(x, P, F, Q, rel, own_p, R):
     _update_track(x, P, 0, rel[0] + own_p[0], rel[1] + own_p[1], rel[2] + own_p[2], R, K, IKH, tmp, out, S, S_inv)
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel with the types the agent uses."""
+def warm_up(detector: bool = True) -> None:
+    """Compile (or load from the cache) every kernel with the types the agent uses (``detector=False``: all but the
+    image detector's tests and measurement, ``checks.warm_up``)."""
     x = np.zeros((2, 6))
     x[1, :3] = 1.0
     P = np.tile(np.eye(6), (2, 1, 1))
@@ -312,7 +313,8 @@ def warm_up() -> None:
     los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
     pattern_pose(1.0, 1.0, 2.0, 1.0, 0.1, np.eye(3), 0.1, 0.4, 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2))
-    checks.warm_up()  # the image detector's tests and measurement
+    if detector:
+        checks.warm_up()  # the image detector's tests and measurement
     mav_centres(np.zeros((2, 2, 3)), np.eye(3)[:2], np.zeros(2), 0.3, 0.15, 0.3)  # the rig's patterns to MAVs
     circle_image_centre(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0]), 0.1)
     rules.warm_up()

@@ -6,8 +6,8 @@ caching": "changes in other files are not detected"). Ours call across files: th
 measurement, the agent's and the world's kernels call the rules and the vehicle model. An edited or upgraded
 callee would go on running as before in every cached caller, silently (measured: ``checks.examine`` kept the
 old ``measure.measure_region`` until its cache files were deleted). So every function compiled through
-``njit`` here is cached in a directory named by a digest of the source of every file of ours that compiles:
-any change to any of them starts afresh.
+``njit`` here is cached in a directory named by a digest of the source of every file of ours that compiles, and of
+this one (how they compile): any change to any of them starts afresh.
 
 The directories go into ``NUMBA_CACHE_DIR`` when it is set (the systemd units and the compose file set it),
 otherwise into the user's cache directory (``$XDG_CACHE_HOME`` or ``~/.cache``); the ``KEEP`` used last stay,
@@ -23,6 +23,8 @@ import shutil
 from pathlib import Path
 
 import numba
+from numba.core import types
+from numba.core.dispatcher import Dispatcher
 
 KEEP = 4  # digests' caches kept in the cache directory: the ones used last
 PREFIX = "mavswarm-"
@@ -46,11 +48,10 @@ def roots() -> list[Path]:
 
 def sources(folders: list[Path] | None = None) -> list[Path]:
     """Every source file under ``folders`` (default: ours, ``roots()``) that compiles with numba, in a fixed order."""
-    me = Path(__file__).resolve()
     out = set()
     for root in roots() if folders is None else folders:
         for f in root.rglob("*.py"):
-            if f.resolve() != me and "njit" in f.read_text(encoding="utf-8", errors="replace"):
+            if "njit" in f.read_text(encoding="utf-8", errors="replace"):  # this file too: it says how they compile
                 out.add(f.resolve())
     return sorted(out, key=lambda f: (f.parent.name, f.name))
 
@@ -102,8 +103,36 @@ def cache_dir(files: list[Path] | None = None) -> Path:
     return _dir
 
 
+def cached(name: str) -> bool:
+    """Whether this code's cache holds compiled code of ``name``, a function as "module.function" (e.g.
+    "checks.camera_frame")."""
+    return any(cache_dir().rglob(f"{name}-*.nbi"))
+
+
+def _typed_by_kind(d):
+    """``d``, called from compiled code, compiled for its arguments' kinds, never for a constant's value.
+
+    Numba types a constant argument of a call from compiled code by its value (``Literal[int](0)``) and compiles
+    the callee once more for each such value: ``examine(..., 0, 0, ...)`` was compiled twice over and the
+    one-line ``_fail(res, CODE, ...)`` once for each of its 15 codes, 44 of 115 compiled versions in all and a
+    large share of a cold start. ``get_call_template`` is where a call's argument types reach the dispatcher
+    (``types.Dispatcher.get_call_type``); here they arrive as their kinds (``types.unliteral``), so every caller
+    shares one version and the constants are converted to it, as a call from Python converts them."""
+    plain = type(d).get_call_template
+
+    def get_call_template(args, kws):
+        return plain(d, tuple(types.unliteral(a) for a in args), {k: types.unliteral(v) for k, v in kws.items()})
+
+    d.get_call_template = get_call_template
+    return d
+
+
 def njit(*args, **kwargs):
-    """``numba.njit``, its cache (``cache=True``) in this code's own directory (``cache_dir``)."""
+    """``numba.njit``, its cache (``cache=True``) in this code's own directory (``cache_dir``), compiled once for
+    the kinds of its arguments whatever the constants a compiled caller passes (``_typed_by_kind``)."""
     if kwargs.get("cache"):
         cache_dir()
-    return numba.njit(*args, **kwargs)
+    made = numba.njit(*args, **kwargs)
+    if isinstance(made, Dispatcher):
+        return _typed_by_kind(made)
+    return lambda f: _typed_by_kind(made(f))

@@ -702,28 +702,25 @@ def distinct(res, pick):
 
 def warm_up() -> None:
     """Compile the segmentation, the tests (and the measurement they call) for the detector's argument types: a ring
-    drawn on a small image, segmented as the detector segments, writable (a photograph) and read-only (an agent's
-    image)."""
+    drawn on a small image, segmented as the detector segments, read-only as the detector hands over every image
+    (``contours.read_only``)."""
     from mavswarm.perception import contours
 
-    M.warm_up()
     g = np.full((64, 64), 220, np.uint8)
     yy, xx = np.mgrid[:64, :64]
     r2 = (xx - 32) ** 2 + (yy - 32) ** 2
     g[(r2 <= 400) & (r2 > 64)] = 20
-    frozen = g.copy()
-    frozen.setflags(write=False)  # an agent's images are read-only (Zenoh's bytes): Numba's other type for them
+    g.setflags(write=False)
     P = np.array([0.2, 0.41, 10.0, 0.12, 0.2, 0.4, 0.035, 0.12, 0.1, 0.35, 30.0, 0.15, 0.4, 0.08, 0.12, 0.0])
     K = np.array([[32.0, 0.0, 32.0], [0.0, 32.0, 32.0], [0.0, 0.0, 1.0]])
-    for img in (g, frozen):
-        pts, starts, hier = contours.find_contours(img, 120.0)
-        n = len(hier)
-        cands, rej = np.empty((n, 6), np.int64), np.empty((n, 7))
-        nc, _ = ring_candidates(pts, starts, hier, 0, 0, 64, 64, 64, 64, P, np.zeros((0, 3)), cands, rej)
-        for k, j, gx, gy, bw, bh in cands[:nc].tolist():
-            examine(img, pts[starts[k]:starts[k + 1]], pts[starts[j]:starts[j + 1]], 0, 0, gx, gy, bw, bh, P, K, False,
-                    np.empty(M.N_OUT), np.empty(N_RES), np.empty((2, 3)), np.empty((2, 3)), np.empty(2))
-    # a frame through a pinhole camera: the detector hands every image over read-only (one type to compile), and
-    # the windows' tracking and the scan are compiled as what this one call calls
+    pts, starts, hier = contours.find_contours(g, 120.0)
+    n = len(hier)
+    cands, rej = np.empty((n, 6), np.int64), np.empty((n, 7))
+    nc, _ = ring_candidates(pts, starts, hier, 0, 0, 64, 64, 64, 64, P, np.zeros((0, 3)), cands, rej)
+    M.warm_up()  # (after the segmentation: a cold start compiles the measurement beside it, in another process)
+    for k, j, gx, gy, bw, bh in cands[:nc].tolist():
+        examine(g, pts[starts[k]:starts[k + 1]], pts[starts[j]:starts[j + 1]], 0, 0, gx, gy, bw, bh, P, K, False,
+                np.empty(M.N_OUT), np.empty(N_RES), np.empty((2, 3)), np.empty((2, 3)), np.empty(2))
+    # a frame through a pinhole camera: the windows' tracking and the scan are compiled as what this one call calls
     for boxes, thrs in ((np.empty((0, 4), np.int64), np.empty(0)), (np.array([[12, 12, 41, 41]]), np.array([120.0]))):
-        camera_frame(frozen, boxes, thrs, 0, 0, 128.0, 3, 64, P, K, *contours.scratch(64, 64))
+        camera_frame(g, boxes, thrs, 0, 0, 128.0, 3, 64, P, K, *contours.scratch(64, 64))

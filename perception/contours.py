@@ -305,9 +305,20 @@ def scratch(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     return _local.words, owner
 
 
+def read_only(gray: np.ndarray) -> np.ndarray:
+    """``gray`` as every compiled function of the detector takes an image: read-only (a view of a writable one).
+    Numba compiles a function once for each kind of array, and a writable array is another kind than a read-only
+    one; an agent's received images are read-only, so a photograph is handed over read-only too, and each
+    function is compiled once."""
+    if gray.flags.writeable:
+        gray = gray.view()
+        gray.flags.writeable = False
+    return gray
+
+
 def segment(gray: np.ndarray, wins: np.ndarray, thrs: np.ndarray):
     """``windows_contours`` with this thread's scratch."""
-    return windows_contours(gray, wins, thrs, *scratch(*gray.shape))
+    return windows_contours(read_only(gray), wins, thrs, *scratch(*gray.shape))
 
 
 def find_contours(gray: np.ndarray, thr: float, win: tuple[int, int, int, int] | None = None):

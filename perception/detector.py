@@ -187,9 +187,6 @@ class PatternDetector:
         does, the same patterns, without its ~60 Python operations a pattern and ~50 a frame); the tracking state
         kept. Returns ``camera_frame``'s res, cs, ns, errs and boxes."""
         p = self.params
-        if gray.flags.writeable:  # one compiled type for every image (a received one is read-only): compiled once
-            gray = gray.view()
-            gray.flags.writeable = False
         res, cs, ns, errs, boxes, self._thrs, self.frames, self._thr_index, self.threshold, thr = C.camera_frame(
             gray, self._boxes, self._thrs, self.frames, self._thr_index, self.threshold, p.full_every, p.max_patterns,
             self._P, self.camera.K, *CT.scratch(*gray.shape))
@@ -468,12 +465,13 @@ _NO_KNOWN = np.zeros((0, 3))
 
 
 def _gray(img: np.ndarray) -> np.ndarray:
-    """A mono8 image as the compiled segmentation and measurement take it (a BGR image converted, C-contiguous)."""
+    """A mono8 image as the compiled segmentation and measurement take it (a BGR image converted, C-contiguous,
+    read-only: ``contours.read_only``)."""
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     if img.dtype != np.uint8:
         raise ValueError(f"image dtype {img.dtype}: expected uint8")
-    return np.ascontiguousarray(img)
+    return CT.read_only(np.ascontiguousarray(img))
 
 
 def _duplicate(d: Detection, found: list[Detection]) -> bool:

@@ -355,17 +355,15 @@ def measure_region(gray, x0, y0, x1, y1, outline, hole, ox, oy, margin, blur_px,
 
 def warm_up() -> None:
     """Compile ``measure_region`` and ``grey_histogram`` for the detector's argument types (a ring drawn on a
-    small image, writable as a photograph's and read-only as an agent's: loaded in the process that warms up, a
-    forked agent shares them instead of loading its own copy at its first image)."""
+    small image, read-only as the detector hands over every image: loaded in the process that warms up, a forked
+    agent shares them instead of loading its own copy at its first image)."""
     g = np.full((24, 24), 200, np.uint8)
     yy, xx = np.mgrid[:24, :24]
     r2 = (xx - 12) ** 2 + (yy - 12) ** 2
     g[(r2 <= 64) & (r2 > 9)] = 20
     ring = np.ascontiguousarray(np.argwhere((r2 <= 64) & (r2 > 49))[:, ::-1], np.int32)
     disc = np.ascontiguousarray(np.argwhere((r2 <= 16) & (r2 > 9))[:, ::-1], np.int32)
-    frozen = g.copy()
-    frozen.setflags(write=False)  # an agent's images are read-only (Zenoh's bytes): Numba's other type for them
-    for img in (g, frozen):
-        measure_region(img, 0, 0, 24, 24, ring, disc, 0, 0, 2.0, 0.0, 30.0, np.empty(N_OUT))
-        grey_histogram(img, 4)
+    g.setflags(write=False)  # the detector hands every image over read-only (contours.read_only)
+    measure_region(g, 0, 0, 24, 24, ring, disc, 0, 0, 2.0, 0.0, 30.0, np.empty(N_OUT))
+    grey_histogram(g, 4)
     contour_stats(ring)

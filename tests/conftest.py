@@ -38,6 +38,15 @@ class Procs:
 
     def __init__(self):
         self.procs: list[subprocess.Popen] = []
+        self.dirs: list[Path] = []  # scratch folders of what was started (a router's log): removed at teardown
+
+    def scratch(self, prefix: str) -> Path:
+        """A fresh folder, removed with the processes at teardown."""
+        import tempfile
+
+        d = Path(tempfile.mkdtemp(prefix=prefix))
+        self.dirs.append(d)
+        return d
 
     def start(self, args, *, wrap: list[str] | None = None, **kw) -> subprocess.Popen:
         """`mavswarm ARGS` in a process group of its own (``wrap``: a command that runs it, e.g. ip netns exec)."""
@@ -61,6 +70,10 @@ class Procs:
             for f in (p.stdout, p.stderr):
                 if f:
                     f.close()
+        import shutil
+
+        for d in self.dirs:
+            shutil.rmtree(d, ignore_errors=True)
 
 
 @pytest.fixture
@@ -92,10 +105,8 @@ def wait_ready_line(p: subprocess.Popen, log: Path, timeout: float = 30.0) -> st
 def start_router(procs: Procs, args: list[str] | None = None, log: Path | None = None) -> str:
     """Start a router (on a free loopback port unless ``args`` say otherwise) and wait for its ready line;
     returns the endpoint it listens on."""
-    import tempfile
-
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    log = log or Path(tempfile.mkdtemp(prefix="router")) / "router.log"
+    log = log or procs.scratch("router") / "router.log"
     with open(log, "wb") as out:
         p = procs.start(["router", *(args or ["--listen", endpoint])], stdout=out)
     text = wait_ready_line(p, log)

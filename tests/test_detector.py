@@ -577,9 +577,9 @@ def test_a_tracked_window_takes_its_nearest_pattern_not_found_already():
 
 def test_warm_up_compiles_what_an_image_mode_agent_runs():
     """After the agent's warm_up() its image frames need no further compilation: the images come read-only out of
-    Zenoh, a type of their own for Numba. Compiled at the first image, in every agent apart, the image detector cost
-    each agent 5-8 MB of memory of its own (exp4: 46 -> 54 MB) besides the time, instead of code loaded once
-    before the agents were forked and shared."""
+    Zenoh, and the detector hands a writable one over read-only too (one type for Numba). Compiled at the first
+    image, in every agent apart, the image detector cost each agent 5-8 MB of memory of its own (exp4: 46 -> 54 MB)
+    besides the time, instead of code loaded once before the agents were forked and shared."""
     from mavswarm.agent import kernel
     from mavswarm.perception import checks, contours, measure, vision
     from mavswarm.scenario import load
@@ -605,5 +605,6 @@ def test_warm_up_compiles_what_an_image_mode_agent_runs():
             frozen = {c: np.frombuffer(im.tobytes(), np.uint8).reshape(im.shape) for c, im in enumerate(shots[i])}
             assert not frozen[0].flags.writeable  # as an agent gets them
             seen += len(rig.neighbours(frozen)[1])
+            seen += len(rig.neighbours(dict(enumerate(shots[i])))[1])  # writable (a vehicle bridge's camera): handed over read-only
     assert seen > 0
     assert {n: len(f.signatures) for n, f in fns.items()} == before

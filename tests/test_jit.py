@@ -86,3 +86,43 @@ def test_an_edited_callee_in_another_file_is_compiled_afresh(tmp_path):
         (mods / "callee.py").write_text(f"{imp}\n\n@njit(cache=True)\ndef f():\n    return 222\n")
     assert _run(tmp_path, True) == "232"  # ours: the caller compiled again with the new callee
     assert _run(tmp_path, False) == "11"  # numba's cache alone: the caller runs the old callee
+
+
+def test_a_callee_is_compiled_once_whatever_constants_its_compiled_callers_pass():
+    """Numba alone types a constant argument of a call from compiled code by its value and compiles the callee once
+    for each value (``Literal[int](3)``, ``Literal[int](7)``, ...); through ``mavswarm.jit.njit`` it is compiled once,
+    for the arguments' kinds, and every call still computes with its own constants."""
+    import numba
+    import numpy as np
+
+    def callee(a, k, flag):
+        a[k] += 1.0 if flag else 2.0
+        return k
+
+    ours, theirs = jit.njit(callee), numba.njit(callee)
+    a, b = np.zeros(4), np.zeros(4)
+    assert jit.njit(lambda a: ours(a, 3, True) + ours(a, 1, False) + ours(a, 3, False))(a) == 7
+    assert numba.njit(lambda a: theirs(a, 3, True) + theirs(a, 1, False) + theirs(a, 3, False))(b) == 7
+    assert a.tolist() == b.tolist() == [0.0, 2.0, 0.0, 3.0]
+    kinds = [str(t) for t in ours.signatures[0]]
+    assert len(ours.signatures) == 1 and kinds[1:] == ["int64", "bool"], ours.signatures
+    assert len(theirs.signatures) == 3 and all("Literal" in str(s) for s in theirs.signatures)  # what it spares
+
+
+def test_no_cached_function_of_ours_is_compiled_for_a_constants_value():
+    """Every version of our kernels in the cache (the session's warm-up filled it) is compiled for its arguments'
+    kinds: 66 versions, where 115 were, 44 of them for a constant's value (``examine``'s twice over) and 11 for
+    writable images beside read-only ones (the detector hands every image over read-only)."""
+    import pickle
+
+    from mavswarm.deploy.launcher import warm_up_kernels
+
+    warm_up_kernels()
+    found = {}
+    for f in jit.cache_dir().rglob("*.nbi"):
+        with open(f, "rb") as fh:
+            pickle.load(fh)  # numba's version
+            _, overloads = pickle.loads(fh.read())
+        found[f.name] = [str(key[0]) for key in overloads]
+    assert len(found) > 40, sorted(found)
+    assert {n: sigs for n, sigs in found.items() if any("Literal" in s for s in sigs)} == {}
