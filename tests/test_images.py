@@ -248,7 +248,8 @@ def test_bad_camera_messages_are_counted_and_dropped(procs, namespace):
         for sub in subs:
             sub.undeclare()
     assert world.wait(timeout=60) == 0
-    assert injected and last.rx_bad_images == 7 and last.tick >= 80 and last.missing_images == 0
+    assert injected and last.rx_bad_images == 7 and last.tick >= 80 and last.missing_images == 0, \
+        (injected, last.rx_bad_images, last.tick, last.missing_images)
 
 
 def test_an_image_mode_recording_with_every_image_replays_into_a_fresh_agent_bit_for_bit(tmp_path, namespace, procs):
