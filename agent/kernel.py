@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from mavswarm import jit
 from mavswarm.agent import rules
 from mavswarm.jit import njit
-from mavswarm.perception import checks
+from mavswarm.perception import checks, measure
 from mavswarm.perception.circle import circle_image_centre, circle_pose, pattern_pose
 from mavswarm.perception.noise import los_cov, los_covariances
 from mavswarm.perception.vision import mav_centres
@@ -282,6 +283,23 @@ def predict_update_one(x, P, F, Q, rel, own_p, R):
     K, IKH, tmp, out = np.empty((6, 3)), np.empty((6, 6)), np.empty((6, 6)), np.empty((6, 6))
     S, S_inv = np.empty((3, 3)), np.empty((3, 3))
     _update_track(x, P, 0, rel[0] + own_p[0], rel[1] + own_p[1], rel[2] + own_p[2], R, K, IKH, tmp, out, S, S_inv)
+
+
+# the image detector's kernels, about half of a cold compile: ``warm_up_all`` compiles them in a child process
+DETECTOR_WARM_UP = "from mavswarm.perception import checks; checks.warm_up()"
+
+
+def warm_up_all(also=None) -> None:
+    """``warm_up()``, with an empty cache and more than one core compiled on two: the image detector's kernels
+    (``DETECTOR_WARM_UP``) in a child process while this one compiles the rest and ``also()`` (e.g. the world's
+    kernels), then all loaded (``jit.beside``). With a warm cache this only loads them."""
+    with jit.beside("checks.camera_frame", DETECTOR_WARM_UP) as split:
+        if split:
+            measure.warm_up()  # first: the detector's tests call it
+            warm_up(detector=False)
+            if also is not None:
+                also()
+    warm_up()
 
 
 def warm_up(detector: bool = True) -> None:

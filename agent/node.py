@@ -112,7 +112,7 @@ class AgentNode:
         self.sc = scenario
         self.ns = ns
         self.agent = make_agent(scenario)
-        kernel.warm_up()  # compiled code loaded before the token is declared, not on the first frame
+        kernel.warm_up_all()  # compiled code loaded before the token is declared, not on the first frame
         self.counters = Counters()
         self.last_tick: int | None = None
         # the world session followed (pb.SensorFrame.epoch): the first one heard, then one announced by its

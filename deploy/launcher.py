@@ -583,36 +583,15 @@ class MemorySampler:
 FINISH_WAIT_S = 5.0  # [s] how long the world's last messages may take after it exited
 
 
-# the image detector's kernels, about half of a cold compile: compiled in a child process beside the rest
-DETECTOR_WARM_UP = "from mavswarm.perception import checks; checks.warm_up()"
-
-
 def warm_up_kernels() -> None:
     """Compile the agent's and the world's Numba kernels once, here, before any process starts (and before
     this process opens Zenoh): with an empty cache 27 agents would otherwise each compile the same code at
-    the same time; with a warm cache this only loads it. Compiling holds a core, one function after another:
-    with an empty cache and more than one core the image detector's kernels (``DETECTOR_WARM_UP``) compile in a
-    child process while this one compiles the rest, and then loads them (a child that failed leaves its part to
-    be compiled here)."""
-    from mavswarm import jit
+    the same time; with a warm cache this only loads it. An empty cache's compile runs on two cores
+    (``agent.kernel.warm_up_all``: the image detector in a child process, the rest and the world's here)."""
     from mavswarm.agent import kernel as agent_kernel
-    from mavswarm.perception import measure
     from mavswarm.world import kernel as world_kernel
 
-    child = None
-    if len(os.sched_getaffinity(0)) > 1 and not jit.cached("checks.camera_frame"):
-        child = subprocess.Popen([sys.executable, "-c", DETECTOR_WARM_UP], stdin=subprocess.DEVNULL,
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        try:
-            measure.warm_up()  # first: the detector's tests call it
-            agent_kernel.warm_up(detector=False)
-            world_kernel.warm_up()
-        finally:
-            err = child.communicate()[1]
-        if child.returncode:
-            print(f"mavswarm: compiling the image detector in a child process failed (exit {child.returncode}); "
-                  f"compiling it here: {err.decode(errors='replace')[-2000:]}", file=sys.stderr)
-    agent_kernel.warm_up()
+    agent_kernel.warm_up_all(also=world_kernel.warm_up)
     world_kernel.warm_up()
 
 

@@ -16,10 +16,14 @@ so that two builds run side by side (an A/B benchmark) do not compile on every s
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.util
+import logging
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numba
@@ -107,6 +111,33 @@ def cached(name: str) -> bool:
     """Whether this code's cache holds compiled code of ``name``, a function as "module.function" (e.g.
     "checks.camera_frame")."""
     return any(cache_dir().rglob(f"{name}-*.nbi"))
+
+
+@contextlib.contextmanager
+def beside(marker: str, code: str):
+    """Compile in two processes at once: ``code`` (Python that compiles some of our functions) in a child process
+    while the body compiles the rest, when this code's cache holds no ``marker`` (a function, "module.function", of
+    the child's part) and this process may run on more than one core. Compiling holds a core, one function after
+    another, and both processes write the one cache (numba replaces its files whole), so whoever loads after finds
+    both parts. Yields whether the child runs; a child that failed leaves its part to whoever loads after (it
+    compiles it then), and is said in the log."""
+    child = None
+    if len(os.sched_getaffinity(0)) > 1 and not cached(marker):
+        child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE)
+    try:
+        yield child is not None
+    except BaseException:
+        if child is not None:
+            child.kill()
+            child.communicate()
+        raise
+    if child is not None:
+        err = child.communicate()[1]
+        if child.returncode:
+            logging.getLogger("mavswarm.jit").warning("compiling %r in a child process failed (exit %d), compiled here "
+                                                      "instead: %s", code, child.returncode,
+                                                      err.decode(errors="replace")[-2000:])
 
 
 def _typed_by_kind(d):

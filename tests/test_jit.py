@@ -126,3 +126,46 @@ def test_no_cached_function_of_ours_is_compiled_for_a_constants_value():
         found[f.name] = [str(key[0]) for key in overloads]
     assert len(found) > 40, sorted(found)
     assert {n: sigs for n, sigs in found.items() if any("Literal" in s for s in sigs)} == {}
+
+
+BESIDE = """
+import sys
+sys.path.insert(0, {mods!r})
+from pathlib import Path
+from mavswarm import jit
+jit.cache_dir(jit.sources([Path({mods!r})]))
+SETUP = "import sys; sys.path.insert(0, {mods!r}); from pathlib import Path; from mavswarm import jit; " \\
+        "jit.cache_dir(jit.sources([Path({mods!r})])); "
+with jit.beside("child.f", SETUP + {child!r}) as split:
+    import body
+    body.g()
+print(split, jit.cached("child.f"), jit.cached("body.g"))
+"""
+
+
+def test_a_cold_compile_is_split_over_two_processes_and_a_warm_one_is_not(tmp_path):
+    """``jit.beside``: with the child's part not in the cache, a child process compiles it (into the same cache) while
+    the body compiles its own; once it is cached, no child runs; a child that fails is said and changes nothing."""
+    import os
+
+    if len(os.sched_getaffinity(0)) < 2:
+        import pytest
+
+        pytest.skip("one core: nothing is compiled beside")
+    mods = tmp_path / "mods"
+    mods.mkdir()
+    for name, fn in (("child", "f"), ("body", "g")):
+        (mods / f"{name}.py").write_text(f"from mavswarm.jit import njit\n\n@njit(cache=True)\ndef {fn}():\n    return 1\n")
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
+
+    def run(child: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", BESIDE.format(mods=str(mods), child=child)], capture_output=True,
+                              text=True, env=env, timeout=300, cwd=ROOT)
+
+    failed = run("raise SystemExit(3)")
+    assert failed.returncode == 0 and failed.stdout.split() == ["True", "False", "True"], failed.stderr
+    assert "failed (exit 3)" in failed.stderr
+    cold = run("import child; child.f()")
+    assert cold.returncode == 0 and cold.stdout.split() == ["True", "True", "True"], cold.stderr
+    warm = run("raise SystemExit(3)")  # (not run: the child's part is cached)
+    assert warm.returncode == 0 and warm.stdout.split() == ["False", "True", "True"] and "failed" not in warm.stderr
