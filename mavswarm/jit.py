@@ -121,8 +121,8 @@ def beside(marker: str, code: str):
     another, and both processes write the one cache (numba replaces its files whole), so whoever loads after finds
     both parts. Yields whether the child runs; a child that failed leaves its part to whoever loads after (it
     compiles it then), and is said in the log."""
-    child = None
-    if len(os.sched_getaffinity(0)) > 1 and not cached(marker):
+    child = None  # (no child where nothing can be cached: it would compile for nobody)
+    if len(os.sched_getaffinity(0)) > 1 and os.access(cache_dir(), os.W_OK) and not cached(marker):
         child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE)
     try:
