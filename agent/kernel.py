@@ -290,15 +290,15 @@ DETECTOR_WARM_UP = "from mavswarm.perception import checks; checks.warm_up()"
 
 
 def warm_up_all(also=None) -> None:
-    """``warm_up()``, with an empty cache and more than one core compiled on two: the image detector's kernels
-    (``DETECTOR_WARM_UP``) in a child process while this one compiles the rest and ``also()`` (e.g. the world's
-    kernels), then all loaded (``jit.beside``). With a warm cache this only loads them."""
+    """``warm_up()`` and ``also()`` (e.g. the world's kernels), with an empty cache and more than one core compiled
+    on two: the image detector's kernels (``DETECTOR_WARM_UP``) in a child process while this one compiles the rest,
+    then all loaded (``jit.beside``). With a warm cache this only loads them."""
     with jit.beside("checks.camera_frame", DETECTOR_WARM_UP) as split:
         if split:
             measure.warm_up()  # first: the detector's tests call it
             warm_up(detector=False)
-            if also is not None:
-                also()
+        if also is not None:
+            also()
     warm_up()
 
 

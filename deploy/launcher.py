@@ -592,7 +592,6 @@ def warm_up_kernels() -> None:
     from mavswarm.world import kernel as world_kernel
 
     agent_kernel.warm_up_all(also=world_kernel.warm_up)
-    world_kernel.warm_up()
 
 
 def _follow(args, sc: Scenario, session: zenoh.Session, ns: str, group: ProcessGroup, world: Child, agents: list[Child], kill,  # noqa: C901 - the run's stages in one loop over one set of pumps (start-up, flight, the bridges' exit, the last messages)

@@ -1,8 +1,10 @@
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -42,8 +44,6 @@ class Procs:
 
     def scratch(self, prefix: str) -> Path:
         """A fresh folder, removed with the processes at teardown."""
-        import tempfile
-
         d = Path(tempfile.mkdtemp(prefix=prefix))
         self.dirs.append(d)
         return d
@@ -70,8 +70,6 @@ class Procs:
             for f in (p.stdout, p.stderr):
                 if f:
                     f.close()
-        import shutil
-
         for d in self.dirs:
             shutil.rmtree(d, ignore_errors=True)
 
