@@ -4,6 +4,9 @@
 2. Integrate the MAV's velocity into an odometry position (the trackers' frame).
 3. Track neighbours, obstacles and the target.
 4. Apply eqs. (2)-(11) and saturate.
+
+With the compiled tracker (the default) the frame is one call, ``kernel.agent_frame``; filterpy's filters are
+Python's, so that backend runs the same compiled stages one by one around them.
 """
 
 from __future__ import annotations
@@ -12,8 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavswarm.agent.rules import Forces, RuleParams, Rules, evaluate, flight_direction
-from mavswarm.agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView
+from mavswarm.agent import kernel
+from mavswarm.agent.rules import Forces, RuleParams, Rules
+from mavswarm.agent.tracker import TargetFilter, Tracker, TrackerParams, TrackView, models_for
 from mavswarm.params import SensorParams
 from mavswarm.wire.frames import quat_to_matrix
 
@@ -48,8 +52,9 @@ class SwarmAgent:
     p_odom: np.ndarray = field(default_factory=lambda: np.zeros(3))
     t_last: float | None = None
     v_last: np.ndarray | None = None
-    H_prev: np.ndarray | None = None
-    lead_s: float = 0.0  # [s] the rules act on the relative positions this far ahead (the setpoint's delay, see _ahead)
+    has_H: bool = False  # whether there is a flight direction H_prev yet
+    H_prev: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    lead_s: float = 0.0  # [s] the rules act on the relative positions this far ahead (the setpoint's delay, see kernel.act)
 
     def __post_init__(self) -> None:
         self.neighbours = Tracker(self.tracker_params, self.camera.range_coeff, self.camera.sigma_bearing)
@@ -61,49 +66,42 @@ class SwarmAgent:
         self.obstacles = Tracker(obst, 0.0, 0.0)  # no range-dependent part
         self.target = TargetFilter(sigma=max(cam.target_sigma, 1e-3))
         self._rules = Rules.of(self.rules)
+        self._sigmas = (self.tracker_params.accel_sigma, obst.accel_sigma, self.target.accel_sigma)
+        self._one_call = backend == "batched"  # the whole frame compiled; filterpy's filters are Python's
 
     def step(self, s: SensorInput) -> AgentOutput:
+        """One frame: ``kernel.agent_frame`` (odometry, rotation, the three trackers, the rules) in one compiled
+        call; with the filterpy backend its stages one by one around filterpy's filters."""
         dt = 0.0 if self.t_last is None else max(s.t - self.t_last, 0.0)
         self.t_last = s.t
         R_lb = quat_to_matrix(s.q_local_body)
         v = s.v_local
-        # odometry: trapezoidal integration of the velocity (an end-point rule would bias every track's
-        # velocity by a dt / 2 and feed the MAV's own acceleration back through the damper of eq. 3)
         v_prev = v if self.v_last is None else self.v_last
-        self.p_odom = self.p_odom + 0.5 * (v_prev + v) * dt
         self.v_last = v
+        has_tg = s.target_body is not None
+        tg = s.target_body if has_tg else _ZERO3
+        nb, ob, target = self.neighbours, self.obstacles, self.target
+        if self._one_call:
+            out = kernel.agent_frame(R_lb, v, v_prev, self.p_odom, dt, s.neighbours_body, s.obstacles_body,
+                                     s.obstacle_radius, has_tg, tg, models_for(dt, self._sigmas), *nb.state(), nb.record,
+                                     *ob.state(), ob.record, target.bank.x, target.bank.P, target.misses, target.R,
+                                     target.max_misses, self.lead_s, self.has_H, self.H_prev, self._rules)
+            self.p_odom = out[0]
+            nb.set_state(out[1:9])
+            ob.set_state(out[9:17])
+            target.bank.x, target.bank.P, target.misses, self.has_H, self.H_prev, rows = out[17:23]
+            view = out[23:]
+        else:
+            self.p_odom, nb_local, ob_local, tg_local = kernel.odometry(R_lb, v, v_prev, self.p_odom, dt, s.neighbours_body,
+                                                                        s.obstacles_body, tg)
+            nb.step(dt, self.p_odom, v, nb_local)
+            ob.step(dt, self.p_odom, v, ob_local, extra=s.obstacle_radius)
+            target.step(dt, self.p_odom, v, tg_local if has_tg else None)
+            rows, self.has_H, self.H_prev, *view = kernel.act(
+                nb.bank.x, nb.confirmed, nb.ids, nb.hits, nb.extra, ob.bank.x, ob.confirmed, ob.ids, ob.hits, ob.extra,
+                target.bank.x, self.p_odom, v, self.lead_s, self.has_H, self.H_prev, self._rules)
+        tracks = TrackView(*view)
+        return AgentOutput(rows[4], Forces.of(rows), tracks, len(nb) - len(tracks.ids))
 
-        # 1. body -> local level frame: rel_local = R_local_body rel_body (row-wise: rel @ R^T)
-        nb = s.neighbours_body @ R_lb.T
-        ob = s.obstacles_body @ R_lb.T
-        tg = None if s.target_body is None else R_lb @ s.target_body
 
-        # 2.-3. tracking in the odometry frame
-        self.neighbours.step(dt, self.p_odom, v, nb)
-        self.obstacles.step(dt, self.p_odom, v, ob, extra=s.obstacle_radius)
-        self.target.step(dt, self.p_odom, v, tg)
-
-        nb_view = self.neighbours.view(self.p_odom, v)
-        L, dL = nb_view.rel, nb_view.vrel
-        ob_view = self.obstacles.view(self.p_odom, v)
-        L_oi, dL_oi = -ob_view.rel, -ob_view.vrel  # obstacle -> MAV
-        L_ig, dL_ig = self.target.relative(self.p_odom, v)
-        if self.lead_s > 0.0:
-            L, L_oi, L_ig = self._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig)
-
-        # 4. eqs. (2)-(11)
-        H = flight_direction(v, self.H_prev, self.rules)
-        self.H_prev = H
-        forces = evaluate(L, dL, L_ig, dL_ig, L_oi, dL_oi, ob_view.extra, H, v, self._rules)
-        tentative = len(self.neighbours) - len(nb_view.ids)
-        return AgentOutput(forces.accel, forces, nb_view, tentative)
-
-    def _ahead(self, L, dL, L_oi, dL_oi, L_ig, dL_ig):
-        """The relative positions ``lead_s`` ahead, when this step's setpoint starts to act (pipelined
-        lockstep: one frame), each carried on by its relative velocity; the velocities stay as measured.
-        Measured over 10 seeds of sim1 and sim2 pipelined: also carrying the MAV's own velocity (and every
-        relative one) on by the setpoint it flies meanwhile — the neighbours' accelerations unknown, taken
-        as zero — cost sim1 a collision (seed 8, 0.328 m) for the one it saved in sim2; this form keeps both
-        (worst 0.485 / 0.435 m)."""
-        tau = self.lead_s
-        return L + tau * dL, L_oi + tau * dL_oi, None if L_ig is None else L_ig + tau * dL_ig
+_ZERO3 = np.zeros(3)  # no target in this frame (never written)

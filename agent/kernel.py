@@ -1,14 +1,16 @@
-"""The agent's per-frame tracking arithmetic compiled with Numba: Kalman bank, gating, track lifecycle (the swarm
-rules are compiled in ``agent.rules``, one function per equation).
+"""The agent's per-frame arithmetic compiled with Numba: Kalman bank, gating, track lifecycle, and the whole frame
+(``agent_frame``: odometry, rotation, the three trackers, the swarm rules, whose equations are compiled in
+``agent.rules``, one function each).
 
 The tests hold the Kalman bank to ``FilterpyBank``, the gating to numpy's inverse (the
-line-of-sight covariance is ``perception.noise.los_cov``); the track lifecycle (hits, misses,
-duplicate merging) is tested through the tracker's behaviour. A 27-MAV crowd makes every agent run ~200 small numpy
-operations per camera frame, and on two shared cores each of them runs cold (the other 26 processes ran
-in between): ~1.3 ms of CPU per frame where a compiled pass over the same numbers takes a few tens of µs.
+line-of-sight covariance is ``perception.noise.los_cov``), the one-call frame to its stages called one by one; the
+track lifecycle (hits, misses, duplicate merging) is tested through the tracker's behaviour. In a crowd every
+agent's Python call runs cold (the other processes ran in between on the same two cores): ~200 small numpy
+operations a frame cost ~1.3 ms of CPU where a compiled pass over the same numbers takes a few tens of µs, and the
+~40 Python calls that were left around the compiled stages still cost ~100 µs at 100 MAVs. So a frame is one call.
 The assignment itself stays with ``scipy.optimize.linear_sum_assignment`` wherever the gates leave a choice
-(``unique_pairs`` answers where they leave none); a tracker frame is one call, ``track_frame`` (two, ``predict_gate``
-and ``correct``, around the solver).
+(``unique_pairs`` answers where they leave none; at 100 MAVs one frame in ten): the compiled frame calls it in
+object mode (``assignment``).
 
 Numba caches the compiled code (``cache=True``, in ``mavswarm.jit``'s folder); ``warm_up()`` compiles everything once
 (the launcher calls it before starting agents, so 27 processes do not compile at the same time).
@@ -17,6 +19,8 @@ Numba caches the compiled code (``cache=True``, in ``mavswarm.jit``'s folder); `
 from __future__ import annotations
 
 import numpy as np
+from numba import objmode
+from scipy.optimize import linear_sum_assignment
 
 from mavswarm import jit
 from mavswarm.agent import rules
@@ -285,6 +289,186 @@ def predict_update_one(x, P, F, Q, rel, own_p, R):
     _update_track(x, P, 0, rel[0] + own_p[0], rel[1] + own_p[1], rel[2] + own_p[2], R, K, IKH, tmp, out, S, S_inv)
 
 
+# A tracker's constants as its compiled frame reads them (``Tracker.record``): one record, one argument.
+TRACKER = np.dtype([("range_coeff", np.float64), ("sigma_bearing", np.float64), ("min_sigma", np.float64),
+                    ("gate_chi2", np.float64), ("merge_d2", np.float64), ("init_speed_var", np.float64),
+                    ("confirm_hits", np.int64), ("tentative_misses", np.int64), ("max_misses", np.int64)], align=True)
+_BIG = 1e9  # the assignment's price of a pair outside the gate
+
+
+def assignment(d2: np.ndarray, gate_chi2: float) -> tuple[np.ndarray, np.ndarray]:
+    """(tracks, detections) paired within the gate by ``linear_sum_assignment`` on the gated squared distances
+    (T, M): where some track or detection gates two and ``unique_pairs`` leaves the choice to the solver."""
+    rows, cols = linear_sum_assignment(np.where(d2 <= gate_chi2, d2, _BIG))
+    ok = d2[rows, cols] <= gate_chi2
+    return rows[ok].astype(np.int64), cols[ok].astype(np.int64)
+
+
+@njit(cache=True)
+def track(x, P, F, Q, rel, own_p, own_v, extra, extra_z, has_extra, ids, hits, misses, confirmed, next_id, prm):
+    """A tracker's whole frame for tracks x (T, 6), P (T, 6, 6) and detections ``rel`` (M, 3) relative to the MAV
+    at odometry position ``own_p``, velocity ``own_v``: ``track_frame`` (``correct`` after the solver,
+    ``assignment``, where the gates leave a choice), then ``_kept_and_born``. ``prm`` is ``Tracker.record``.
+    Returns the tracks' (x, P, ids, hits, misses, confirmed, extra, next_id): the arrays given where none was
+    dropped or born."""
+    p = prm[0]
+    T, M = x.shape[0], rel.shape[0]
+    if T == 0 and M == 0:
+        return x, P, ids, hits, misses, confirmed, extra, next_id
+    if T:
+        keep, used, z, d2, R_t, k = track_frame(x, P, F, Q, rel, own_p, p.range_coeff, p.sigma_bearing, p.min_sigma,
+                                                p.gate_chi2, extra, extra_z, has_extra, ids, hits, misses, confirmed,
+                                                p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_d2)
+        if k < 0:
+            gate_chi2 = p.gate_chi2
+            with objmode(rows="int64[:]", cols="int64[:]"):
+                rows, cols = assignment(d2, gate_chi2)
+            keep = correct(x, P, rows, cols, z, R_t, extra, extra_z, has_extra, ids, hits, misses, confirmed, used,
+                           p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_d2)
+    else:
+        keep, used = np.zeros(0, np.bool_), np.zeros(M, np.bool_)
+        z = np.empty((M, 3))
+        for m in range(M):
+            for a in range(3):
+                z[m, a] = rel[m, a] + own_p[a]
+    return _kept_and_born(x, P, ids, hits, misses, confirmed, extra, next_id, keep, used, z, rel, own_v, extra_z,
+                          has_extra, p)
+
+
+@njit(cache=True)
+def _kept_and_born(x, P, ids, hits, misses, confirmed, extra, next_id, keep, used, z, rel, own_v, extra_z, has_extra, p):
+    """The tracks that ``keep`` keeps, in order, then a tentative track born at each detection not ``used`` (at z,
+    moving with the MAV, with the detection's line-of-sight noise and ``init_speed_var`` on its velocity)."""
+    T, M = x.shape[0], rel.shape[0]
+    kept = 0
+    for t in range(T):
+        if keep[t]:
+            kept += 1
+    born = 0
+    for m in range(M):
+        if not used[m]:
+            born += 1
+    if kept == T and born == 0:
+        return x, P, ids, hits, misses, confirmed, extra, next_id
+    n = kept + born
+    x2, P2 = np.zeros((n, 6)), np.zeros((n, 6, 6))
+    ids2, hits2, misses2 = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    confirmed2, extra2 = np.empty(n, np.bool_), np.empty(n)
+    R0 = np.empty((3, 3))
+    j = 0
+    for t in range(T):
+        if keep[t]:
+            x2[j] = x[t]
+            P2[j] = P[t]
+            ids2[j], hits2[j], misses2[j], confirmed2[j], extra2[j] = ids[t], hits[t], misses[t], confirmed[t], extra[t]
+            j += 1
+    for m in range(M):
+        if used[m]:
+            continue
+        los_cov(rel[m, 0], rel[m, 1], rel[m, 2], p.range_coeff, p.sigma_bearing, p.min_sigma, R0)
+        for a in range(3):
+            x2[j, a] = z[m, a]
+            x2[j, 3 + a] = own_v[a]
+            P2[j, 3 + a, 3 + a] = p.init_speed_var
+            for b in range(3):
+                P2[j, a, b] = R0[a, b]
+        ids2[j], hits2[j], misses2[j], confirmed2[j] = next_id, 1, 0, p.confirm_hits <= 1
+        extra2[j] = extra_z[m] if has_extra else 0.0
+        next_id += 1
+        j += 1
+    return x2, P2, ids2, hits2, misses2, confirmed2, extra2, next_id
+
+
+@njit(cache=True)
+def target_step(x, P, F, Q, has_rel, rel, own_p, R, misses, max_misses):
+    """The target filter's frame (x (1, 6) or (0, 6) without a target yet, P): predicted, and updated with ``rel``
+    (3,), the goal relative to the MAV, when ``has_rel``; born at the first one, still and of noise R (3, 3),
+    dropped after ``max_misses`` frames without one. Returns (x, P, misses)."""
+    has = x.shape[0] == 1
+    if not has_rel:
+        if has:
+            predict(x, P, F, Q)
+        misses += 1
+        if has and misses > max_misses:
+            return np.zeros((0, 6)), np.zeros((0, 6, 6)), misses
+        return x, P, misses
+    if has:
+        predict_update_one(x, P, F, Q, rel, own_p, R)
+        return x, P, 0
+    x, P = np.zeros((1, 6)), np.zeros((1, 6, 6))
+    for a in range(3):
+        x[0, a] = rel[a] + own_p[a]
+        P[0, 3 + a, 3 + a] = 1.0
+        for b in range(3):
+            P[0, a, b] = R[a, b]
+    return x, P, 0
+
+
+@njit(cache=True)
+def odometry(R, v, v_prev, p_odom, dt, nb_body, ob_body, tg_body):
+    """A frame's first stage: the odometry position integrated by the trapezoidal rule (an end-point rule would
+    bias every track's velocity by dt / 2 and feed the MAV's own acceleration back through the damper of eq. 3),
+    and the body-frame detections turned into the local level frame by the MAV's attitude R (3, 3):
+    rel_local = R rel_body (row-wise rel @ R^T, through BLAS as numpy's ``@``). Returns (p_odom, nb, ob, tg)."""
+    p = np.empty(3)
+    for a in range(3):
+        p[a] = p_odom[a] + 0.5 * (v_prev[a] + v[a]) * dt
+    Rt = R.T
+    nb = np.dot(np.ascontiguousarray(nb_body), Rt) if nb_body.shape[0] else np.zeros((0, 3))
+    ob = np.dot(np.ascontiguousarray(ob_body), Rt) if ob_body.shape[0] else np.zeros((0, 3))
+    return p, nb, ob, np.dot(R, np.ascontiguousarray(tg_body))
+
+
+@njit(cache=True)
+def act(nx, nconf, nids, nhits, nextra, ox, oconf, oids, ohits, oextra, tx, p_odom, v, lead_s, has_H, H_prev, prm):
+    """A frame's last stage, from the filters to the setpoint: the confirmed neighbours and obstacles relative to
+    the MAV (``view``), the target's (L_ig, dL_ig), each position carried ``lead_s`` ahead on its relative velocity
+    (when the setpoint starts to act: pipelined lockstep's frame, a camera pipeline's delay; the velocities stay
+    as measured), the flight direction (``rules.heading``) and eqs. (2)-(11) (``rules.swarm_force``). Returns
+    (the (5, 3) rows of ``swarm_force``, the flight direction's (has_H, H), the neighbours' view (ids, rel,
+    vrel, hits, extra) as measured)."""
+    ids, L0, dL, hits, extra = view(nx, nconf, nids, nhits, nextra, p_odom, v)
+    _, orel, ovrel, _, radius = view(ox, oconf, oids, ohits, oextra, p_odom, v)
+    L_oi, dL_oi = -orel, -ovrel  # obstacle -> MAV
+    has_goal = tx.shape[0] == 1
+    L_ig, dL_ig = np.zeros(3), np.zeros(3)
+    if has_goal:
+        for a in range(3):
+            L_ig[a] = tx[0, a] - p_odom[a]
+            dL_ig[a] = tx[0, 3 + a] - v[a]
+    L = L0
+    if lead_s > 0.0:
+        L = L0 + lead_s * dL
+        L_oi = L_oi + lead_s * dL_oi
+        if has_goal:
+            L_ig = L_ig + lead_s * dL_ig
+    has_H, H = rules.heading(v, has_H, H_prev, prm[0])
+    rows = rules.swarm_force(L, dL, has_goal, L_ig, dL_ig, L_oi, dL_oi, radius, has_H, H, v, prm)
+    return rows, has_H, H, ids, L0, dL, hits, extra
+
+
+@njit(cache=True)
+def agent_frame(R, v, v_prev, p_odom, dt, nb_body, ob_body, ob_radius, has_tg, tg_body, models,
+                nx, nP, nids, nhits, nmisses, nconf, nextra, n_next, nprm,
+                ox, oP, oids, ohits, omisses, oconf, oextra, o_next, oprm,
+                tx, tP, t_misses, t_R, t_max_misses, lead_s, has_H, H_prev, rprm):
+    """An agent's frame (``SwarmAgent.step``) in one call: ``odometry``; the neighbours' and the obstacles' ``track``
+    and the ``target_step`` (``models`` (3, 2, 6, 6): each one's (F, Q) for this dt); ``act``. Returns the new
+    state (p_odom, the neighbours' and obstacles' tracks as ``track`` gives them, the target's (x, P, misses), the
+    flight direction's (has_H, H)) and ``act``'s rows and view."""
+    p, nb, ob, tg = odometry(R, v, v_prev, p_odom, dt, nb_body, ob_body, tg_body)
+    _NO = np.zeros(0)
+    nx, nP, nids, nhits, nmisses, nconf, nextra, n_next = track(
+        nx, nP, models[0, 0], models[0, 1], nb, p, v, nextra, _NO, False, nids, nhits, nmisses, nconf, n_next, nprm)
+    ox, oP, oids, ohits, omisses, oconf, oextra, o_next = track(
+        ox, oP, models[1, 0], models[1, 1], ob, p, v, oextra, ob_radius, True, oids, ohits, omisses, oconf, o_next, oprm)
+    tx, tP, t_misses = target_step(tx, tP, models[2, 0], models[2, 1], has_tg, tg, p, t_R, t_misses, t_max_misses)
+    rows, has_H, H, ids, L, dL, hits, extra = act(nx, nconf, nids, nhits, nextra, ox, oconf, oids, ohits, oextra, tx,
+                                                 p, v, lead_s, has_H, H_prev, rprm)
+    return (p, nx, nP, nids, nhits, nmisses, nconf, nextra, n_next, ox, oP, oids, ohits, omisses, oconf, oextra, o_next,
+            tx, tP, t_misses, has_H, H, rows, ids, L, dL, hits, extra)
+
+
 # the image detector's kernels, about half of a cold compile: ``warm_up_all`` compiles them in a child process
 DETECTOR_WARM_UP = "from mavswarm.perception import checks; checks.warm_up()"
 
@@ -328,6 +512,23 @@ def warm_up(detector: bool = True) -> None:
     for has_extra in (False, True):
         track_frame(x, P, F, Q, z - 1.0, own, 0.01, 1e-3, 0.01, 16.0, np.zeros(2), np.ones(1), has_extra, ids, hits,
                     misses, np.zeros(2, np.bool_), 3, 2, 8, 0.01)
+    # the agent's frame, with the types its node gives it: every array C-contiguous and writable, the models read-only
+    models = np.array([[np.eye(6), np.eye(6) * 0.01]] * 3)
+    models.setflags(write=False)
+    prm = np.zeros(1, TRACKER)
+    prm["gate_chi2"], prm["confirm_hits"], prm["max_misses"] = 16.0, 3, 8
+    none_int, none_bool = np.zeros(0, np.int64), np.zeros(0, np.bool_)
+    frame = [np.eye(3), np.ones(3), np.ones(3), np.zeros(3), 0.03, np.ones((2, 3)), np.ones((1, 3)), np.ones(1), True,
+             np.ones(3), models]
+    tracks = [np.zeros((0, 6)), np.zeros((0, 6, 6)), none_int, none_int, none_int, none_bool, np.zeros(0), 1, prm]
+    for _ in range(2):  # born, then tracked
+        out = agent_frame(*frame, *tracks, *tracks, np.zeros((0, 6)), np.zeros((0, 6, 6)), 0, np.eye(3), 30, 0.03, False,
+                          np.zeros(3), rules.Rules.of(rules.RuleParams()))
+        tracks = [*out[1:9], prm]
+    odometry(*frame[:6], frame[6], frame[9])  # the filterpy backend's stages
+    n, o = out[1:9], out[9:17]
+    act(n[0], n[5], n[2], n[3], n[6], o[0], o[5], o[2], o[3], o[6], out[17], own, own, 0.0, False, own,
+        rules.Rules.of(rules.RuleParams()))
     los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
     pattern_pose(1.0, 1.0, 2.0, 1.0, 0.1, np.eye(3), 0.1, 0.4, 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2))

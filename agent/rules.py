@@ -267,6 +267,16 @@ def saturate(f, a_max):
     return f * s
 
 
+# The flight direction H_i of eqs. (8)-(9): the MAV's velocity v (3,), unit; below min_speed the previous
+# direction (has_prev, prev (3,)) stays, the course a hovering MAV last flew. Returns (has_H, H).
+@njit(cache=True, inline="always")
+def heading(v, has_prev, prev, p):
+    s = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])  # np.linalg.norm's sum, in its order
+    if s >= p.min_speed:
+        return True, v / s
+    return has_prev, prev
+
+
 # Eq. (11): F_swarm = F_ind + F_goal + F_obs, and the acceleration setpoint: (5, 3) rows f_ind, f_goal, f_obs,
 # f_swarm, accel. Prioritized: close neighbours, obstacles, the other neighbours, the goal; with keep_clear the
 # last two never pull towards a close neighbour.
@@ -310,12 +320,10 @@ _ZERO3 = np.zeros(3)  # never written: the rules write only arrays of their own
 
 
 def flight_direction(v: np.ndarray, previous: np.ndarray | None, p: RuleParams) -> np.ndarray | None:
-    """Unit H_i from the MAV's velocity; the previous direction when slower than ``min_speed``."""
-    x, y, z = (float(c) for c in v)
-    s = math.sqrt(x * x + y * y + z * z)  # np.linalg.norm(v)'s sum, in its order, without its call
-    if s >= p.min_speed:
-        return v / s
-    return previous
+    """``heading`` from Python's point of view: H_i, or None while there is none."""
+    has, H = heading(np.ascontiguousarray(v, dtype=np.float64), previous is not None,
+                     _ZERO3 if previous is None else np.ascontiguousarray(previous, dtype=np.float64), Rules.of(p)[0])
+    return H if has else None
 
 
 def warm_up() -> None:

@@ -25,14 +25,14 @@ from typing import Protocol
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
-from scipy.optimize import linear_sum_assignment
 
 from mavswarm.agent import kernel
 from mavswarm.params import TrackerParams
 
 H = np.hstack([np.eye(3), np.zeros((3, 3))])  # measurement model: position
-_BIG = 1e9
 _NO_EXTRA = np.zeros(0)  # a tracker without a scalar attribute per detection
+_NO_INT = np.zeros(0, np.int64)
+_NO_TARGET = np.zeros(3)  # never written
 
 
 @lru_cache(maxsize=64)
@@ -46,6 +46,19 @@ def _cv_model_cached(dt_key: float, accel_sigma: float) -> tuple[np.ndarray, np.
 def cv_model_for(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """``cv_model`` for a frame period, cached (frames mostly share one dt); the arrays are read-only."""
     return _cv_model_cached(round(dt, 9), accel_sigma)
+
+
+@lru_cache(maxsize=64)
+def _models_cached(dt_key: float, accel_sigmas: tuple[float, ...]) -> np.ndarray:
+    out = np.array([cv_model_for(dt_key, s) for s in accel_sigmas])
+    out.setflags(write=False)
+    return out
+
+
+def models_for(dt: float, accel_sigmas: tuple[float, ...]) -> np.ndarray:
+    """``cv_model_for`` of each process noise, stacked: (len(accel_sigmas), 2, 6, 6), read-only (an agent's three
+    trackers' models for the frame's dt, one argument of ``kernel.agent_frame``)."""
+    return _models_cached(round(dt, 9), accel_sigmas)
 
 
 def cv_model(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -154,6 +167,13 @@ class Tracker:
             self.bank = FilterpyBank()
         else:
             raise ValueError(f"tracker backend {self.params.backend!r}: allowed 'batched', 'filterpy'")
+        p = self.params
+        self.record = np.zeros(1, kernel.TRACKER)  # the constants as the compiled frame reads them
+        for name, value in (("range_coeff", self.range_coeff), ("sigma_bearing", self.sigma_bearing),
+                            ("min_sigma", p.min_sigma), ("gate_chi2", p.gate_chi2), ("merge_d2", p.merge_distance**2),
+                            ("init_speed_var", p.init_speed_sigma**2), ("confirm_hits", p.confirm_hits),
+                            ("tentative_misses", p.tentative_misses), ("max_misses", p.max_misses)):
+            self.record[name] = value
 
     def __len__(self) -> int:
         return self.ids.shape[0]
@@ -162,80 +182,66 @@ class Tracker:
         """Predict all tracks by ``dt`` [s] and update them with detections ``rel`` (M, 3) relative to the
         MAV (local frame axes). ``own_p``/``own_v`` (3,) are the MAV's odometry position and velocity."""
         p = self.params
-        m = rel.shape[0]
-        if len(self) == 0 and m == 0:
+        rel = np.ascontiguousarray(rel, dtype=np.float64)
+        has_extra = extra is not None
+        extra_z = np.ascontiguousarray(extra, dtype=np.float64) if has_extra else _NO_EXTRA
+        if isinstance(self.bank, BatchedBank):  # the frame in one compiled call
+            self.set_state(kernel.track(self.bank.x, self.bank.P, *cv_model_for(dt, p.accel_sigma), rel, own_p, own_v,
+                                        self.extra, extra_z, has_extra, self.ids, self.hits, self.misses, self.confirmed,
+                                        self._next_id, self.record))
             return
-        if len(self) and isinstance(self.bank, BatchedBank):  # the frame in one compiled call (two around the solver)
-            bank = self.bank
-            extra_z = _NO_EXTRA if extra is None else np.ascontiguousarray(extra, float)
-            limits = (p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2)  # the lifecycle's
-            keep, used, z, d2, R_t, k = kernel.track_frame(
-                bank.x, bank.P, *cv_model_for(dt, p.accel_sigma), np.ascontiguousarray(rel), own_p, self.range_coeff,
-                self.sigma_bearing, p.min_sigma, p.gate_chi2, self.extra, extra_z, extra is not None, self.ids, self.hits,
-                self.misses, self.confirmed, *limits)
-            if k < 0:
-                rows, cols = self._solve(d2)
-                keep = kernel.correct(bank.x, bank.P, rows, cols, z, R_t, self.extra, extra_z, extra is not None,
-                                      self.ids, self.hits, self.misses, self.confirmed, used, *limits)
-            self._keep(keep)
-        else:
-            used = np.zeros(m, bool)
-            z = np.ascontiguousarray(rel + own_p[None, :])
-            if len(self):
-                self.bank.predict(*cv_model_for(dt, p.accel_sigma))
-                t_hit = np.zeros(len(self), bool)
-                if m:
-                    # innovation covariance, with the noise of each track's predicted line of sight
-                    d2, R_t, _ = kernel.gate(self.bank.x, self.bank.P, z, own_p, self.range_coeff, self.sigma_bearing, p.min_sigma)
-                    rows, cols = self._assign(d2)
-                    if rows.size:
-                        self.bank.update(rows, z[cols], R_t[rows])
-                        t_hit[rows] = True
-                        used[cols] = True
-                        if extra is not None:
-                            self.extra[rows] += 0.2 * (extra[cols] - self.extra[rows])
-                # hits, misses, confirmation; keep tracks within their miss limit and not duplicates
-                self._keep(kernel.lifecycle(self.bank.x, self.ids, self.hits, self.misses, self.confirmed, t_hit,
-                                            p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2))
-        if np.count_nonzero(used) < m:
+        m = rel.shape[0]
+        used = np.zeros(m, bool)
+        if len(self):
+            self.bank.predict(*cv_model_for(dt, p.accel_sigma))
+            t_hit = np.zeros(len(self), bool)
+            if m:
+                # innovation covariance, with the noise of each track's predicted line of sight
+                z = np.ascontiguousarray(rel + own_p[None, :])
+                d2, R_t, _ = kernel.gate(self.bank.x, self.bank.P, z, own_p, self.range_coeff, self.sigma_bearing, p.min_sigma)
+                rows, cols = self._assign(d2)
+                if rows.size:
+                    self.bank.update(rows, z[cols], R_t[rows])
+                    t_hit[rows] = True
+                    used[cols] = True
+                    if has_extra:
+                        self.extra[rows] += 0.2 * (extra_z[cols] - self.extra[rows])
+            # hits, misses, confirmation; keep tracks within their miss limit and not duplicates
+            self._keep(kernel.lifecycle(self.bank.x, self.ids, self.hits, self.misses, self.confirmed, t_hit,
+                                        p.confirm_hits, p.tentative_misses, p.max_misses, p.merge_distance**2))
+        if np.count_nonzero(used) < m:  # born as the compiled tracker bears them: its frame without tracks
             new = ~used
-            self._birth(z[new], own_v, rel[new], None if extra is None else extra[new])
+            x0, P0, ids, hits, misses, confirmed, extra0, self._next_id = kernel.track(
+                np.zeros((0, 6)), np.zeros((0, 6, 6)), *cv_model_for(dt, p.accel_sigma), np.ascontiguousarray(rel[new]),
+                own_p, own_v, np.zeros(0), np.ascontiguousarray(extra_z[new]) if has_extra else _NO_EXTRA, has_extra,
+                _NO_INT, _NO_INT, _NO_INT, np.zeros(0, bool), self._next_id, self.record)
+            self.bank.add(x0, P0)
+            self.ids, self.hits = np.concatenate([self.ids, ids]), np.concatenate([self.hits, hits])
+            self.misses, self.confirmed = np.concatenate([self.misses, misses]), np.concatenate([self.confirmed, confirmed])
+            self.extra = np.concatenate([self.extra, extra0])
+
+    def state(self) -> tuple:
+        """What ``kernel.track`` takes of the tracks and gives back: (x, P, ids, hits, misses, confirmed, extra,
+        the next track's id)."""
+        return (self.bank.x, self.bank.P, self.ids, self.hits, self.misses, self.confirmed, self.extra, self._next_id)
+
+    def set_state(self, state: tuple) -> None:
+        self.bank.x, self.bank.P, self.ids, self.hits, self.misses, self.confirmed, self.extra, self._next_id = state
 
     def _assign(self, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(tracks, detections) paired within the gate: ``kernel.unique_pairs`` where no track or detection
-        gates two, else ``linear_sum_assignment`` on the gated squared distances."""
+        gates two, else ``kernel.assignment`` (``linear_sum_assignment``) on the gated squared distances."""
         n = min(d2.shape)
         rows, cols = np.empty(n, np.int64), np.empty(n, np.int64)
         k = kernel.unique_pairs(d2, self.params.gate_chi2, rows, cols)
-        return (rows[:k], cols[:k]) if k >= 0 else self._solve(d2)
-
-    def _solve(self, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(tracks, detections) paired within the gate by ``linear_sum_assignment`` on the gated squared distances
-        (where some track or detection gates two)."""
-        rows, cols = linear_sum_assignment(np.where(d2 <= self.params.gate_chi2, d2, _BIG))
-        ok = d2[rows, cols] <= self.params.gate_chi2
-        return rows[ok], cols[ok]
+        return (rows[:k], cols[:k]) if k >= 0 else kernel.assignment(d2, self.params.gate_chi2)
 
     def _keep(self, mask: np.ndarray) -> None:
-        if np.count_nonzero(mask) == mask.size:  # (not mask.all(): a few microseconds on a handful of tracks)
+        if np.count_nonzero(mask) == mask.size:
             return
         self.bank.keep(mask)
         self.ids, self.hits, self.misses = self.ids[mask], self.hits[mask], self.misses[mask]
         self.confirmed, self.extra = self.confirmed[mask], self.extra[mask]
-
-    def _birth(self, z: np.ndarray, own_v: np.ndarray, rel: np.ndarray, extra: np.ndarray | None) -> None:
-        """New tentative tracks at measurements z (K, 3), moving with the MAV, position noise of the detection."""
-        k = z.shape[0]
-        P0 = np.zeros((k, 6, 6))
-        P0[:, :3, :3] = kernel.los_covariances(np.ascontiguousarray(rel), self.range_coeff, self.sigma_bearing, self.params.min_sigma)
-        P0[:, 3:, 3:] = self.params.init_speed_sigma**2 * np.eye(3)
-        self.bank.add(np.hstack([z, np.tile(own_v, (k, 1))]), P0)
-        self.ids = np.concatenate([self.ids, np.arange(self._next_id, self._next_id + k)])
-        self.hits = np.concatenate([self.hits, np.ones(k, int)])
-        self.misses = np.concatenate([self.misses, np.zeros(k, int)])
-        self.confirmed = np.concatenate([self.confirmed, np.full(k, self.params.confirm_hits <= 1)])
-        self.extra = np.concatenate([self.extra, np.zeros(k) if extra is None else np.asarray(extra, float)])
-        self._next_id += k
 
     def view(self, own_p: np.ndarray, own_v: np.ndarray) -> TrackView:
         """Confirmed tracks relative to the MAV at odometry position ``own_p`` and velocity ``own_v``."""
@@ -254,27 +260,14 @@ class TargetFilter:
     misses: int = 0
 
     def __post_init__(self) -> None:
-        self._R = self.sigma**2 * np.eye(3)  # (3, 3) the measurement's noise, the same every frame
+        self.R = self.sigma**2 * np.eye(3)  # (3, 3) the measurement's noise, the same every frame
 
     def step(self, dt: float, own_p: np.ndarray, own_v: np.ndarray, rel: np.ndarray | None) -> None:
         """Predict by ``dt`` and update with ``rel`` (3,), the goal relative to the MAV, or None."""
-        has = self.bank.x.shape[0] == 1
-        if rel is None:
-            if has:
-                self.bank.predict(*cv_model_for(dt, self.accel_sigma))
-            self.misses += 1
-            if has and self.misses > self.max_misses:
-                self.bank.keep(np.zeros(1, bool))
-            return
-        if has:
-            kernel.predict_update_one(self.bank.x, self.bank.P, *cv_model_for(dt, self.accel_sigma), rel, own_p, self._R)
-        else:
-            z = (rel + own_p)[None, :]
-            P0 = np.zeros((1, 6, 6))
-            P0[0, :3, :3] = self._R
-            P0[0, 3:, 3:] = np.eye(3)
-            self.bank.add(np.hstack([z, np.zeros((1, 3))]), P0)  # a goal is assumed still until seen moving
-        self.misses = 0
+        has = rel is not None
+        self.bank.x, self.bank.P, self.misses = kernel.target_step(
+            self.bank.x, self.bank.P, *cv_model_for(dt, self.accel_sigma), has,
+            np.ascontiguousarray(rel, dtype=np.float64) if has else _NO_TARGET, own_p, self.R, self.misses, self.max_misses)
 
     def relative(self, own_p: np.ndarray, own_v: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(L_ig, dL_ig/dt) relative to the MAV, or (None, None) without a target."""

@@ -235,7 +235,8 @@ def test_warm_up_compiles_what_the_agent_runs():
     from mavswarm.agent import rules
     from mavswarm.perception import noise
 
-    names = ("predict", "gate", "update", "lifecycle", "predict_gate", "unique_pairs", "correct")
+    names = ("predict", "gate", "update", "lifecycle", "predict_gate", "unique_pairs", "correct", "track", "target_step",
+             "odometry", "act", "agent_frame")
     before = {n: len(getattr(kernel, n).signatures) for n in names}
     before["los_covariances"] = len(noise.los_covariances.signatures)
     before["swarm_force"] = len(rules.swarm_force.signatures)
@@ -255,6 +256,49 @@ def test_warm_up_compiles_what_the_agent_runs():
     after["swarm_force"] = len(rules.swarm_force.signatures)
     after["advance"] = len(world_kernel.advance.signatures)
     assert after == before
+
+
+def test_the_one_call_frame_is_the_stages_bit_for_bit():
+    """``kernel.agent_frame`` (the agent's frame in one compiled call) computes what its stages compute called one by
+    one from Python (``odometry``, each tracker's ``track``, ``target_step``, ``act``): every output and the trackers'
+    state equal bit for bit over a crowded flight (sim2 scaled to 40 MAVs, its obstacles in view: tracks born, dropped, and the solver
+    called where gates overlap), with and without a lead."""
+    from mavswarm.agent import kernel
+    from mavswarm.agent.node import make_agent, sensor_input
+    from mavswarm.scenario import load
+    from mavswarm.world.node import sensor_message
+    from mavswarm.world.sim import WorldSim
+
+    sc = load("sim2").with_overrides(agents=40, duration_s=3.0)
+    sim = WorldSim(sc)
+    one, staged = make_agent(sc), make_agent(sc)
+    staged._one_call = False
+    others = [make_agent(sc) for _ in range(sim.n)]
+    solved = []
+    real = kernel.assignment
+    kernel.assignment = lambda d2, gate: (solved.append(1), real(d2, gate))[1]
+    try:
+        for k in range(sc.n_ticks):
+            for a in (one, staged):
+                a.lead_s = 0.05 if k % 2 else 0.0
+            frames = sim.sense()
+            s = sensor_input(sensor_message(frames[0], "x"))
+            a, b = one.step(s), staged.step(s)
+            for x, y in [(a.accel, b.accel), (np.array(a.forces), np.array(b.forces)), (a.tracks.ids, b.tracks.ids),
+                         (a.tracks.rel, b.tracks.rel), (a.tracks.vrel, b.tracks.vrel), (a.tracks.hits, b.tracks.hits),
+                         (one.p_odom, staged.p_odom), (one.H_prev, staged.H_prev), (one.target.bank.x, staged.target.bank.x)]:
+                assert x.dtype == y.dtype and np.array_equal(x, y), k
+            assert a.tentative == b.tentative
+            for t1, t2 in ((one.neighbours, staged.neighbours), (one.obstacles, staged.obstacles)):
+                for x, y in zip(t1.state(), t2.state()):
+                    assert np.array_equal(x, y), k
+            for f in frames[1:]:
+                sim.set_setpoint(f.agent_id, others[f.agent_id].step(sensor_input(sensor_message(f, "x"))).accel)
+            sim.set_setpoint(0, a.accel)
+            sim.advance()
+    finally:
+        kernel.assignment = real
+    assert len(one.neighbours) > 5 and len(one.obstacles) and solved, (len(one.neighbours), len(one.obstacles), len(solved))
 
 
 def test_unambiguous_gates_are_paired_as_linear_sum_assignment_pairs_them():
