@@ -1,8 +1,8 @@
 """``mavswarm record``: every message under ``<ns>/**`` and every liveliness token into MCAP, as it came.
 
 Two threads. The main thread drains Zenoh's own FIFO (Rust side, so the network never waits on Python),
-stamps each sample's arrival, counts sequence gaps per key and hands the sample to a bounded queue; when
-the queue is full the sample is dropped and counted, never blocking the swarm behind the recorder. The
+stamps each sample's arrival, counts sequence gaps per key and hands what it drained to a bounded queue; when
+the queue is full a sample is dropped and counted, never blocking the swarm behind the recorder. The
 writer thread empties the queue into the ``mcap`` writer and flushes a chunk at least every
 ``FLUSH_S`` seconds, so a killed recorder loses at most that much (``mavswarm recover`` reads the rest).
 SIGINT and SIGTERM finalise the file.
@@ -63,7 +63,12 @@ class Ledger:
         if seq is None:
             return
         last = self.last_seq.get(key)
-        holes = self.holes.setdefault(key, set())
+        if last is not None and seq == last + 1:  # the next one, as nearly every sample is: nothing to count
+            self.last_seq[key] = seq
+            return
+        holes = self.holes.get(key)
+        if holes is None:
+            holes = self.holes[key] = set()
         gaps = dups = 0
         if last is None or seq > last or seq <= last - REORDER_WINDOW:
             if last is not None and seq <= last - REORDER_WINDOW:
@@ -98,7 +103,7 @@ class Ledger:
 
 @dataclass
 class Queue:
-    """Bounded by bytes: ``offer`` refuses (and the caller counts a drop) instead of blocking."""
+    """Bounded by bytes: ``offer_all`` refuses what does not fit (and the caller counts a drop) instead of blocking."""
 
     max_bytes: int
     items: deque = field(default_factory=deque)
@@ -106,15 +111,20 @@ class Queue:
     closed: bool = False
     cond: threading.Condition = field(default_factory=threading.Condition)
 
-    def offer(self, item: tuple, nbytes: int) -> bool:
+    def offer_all(self, items: list[tuple[tuple, int]]) -> list[tuple]:
+        """Each of (item, nbytes) queued while it fits, under one lock for the whole batch Zenoh had (a lock per
+        sample was ~2 µs of the reader's ~16 per sample); returns the items refused (the caller counts them)."""
+        refused = []
         with self.cond:
-            if self.size + nbytes > self.max_bytes:
-                return False
-            self.items.append((item, nbytes))
-            self.size += nbytes
-            if self.size >= WAKE_BYTES:  # else the writer takes the batch on its next round (WRITER_ROUND_S)
+            for item, nbytes in items:
+                if self.size + nbytes > self.max_bytes:
+                    refused.append(item)
+                    continue
+                self.items.append((item, nbytes))
+                self.size += nbytes
+            if self.size >= WAKE_BYTES:
                 self.cond.notify()
-            return True
+        return refused
 
     def take_all(self, timeout: float) -> list[tuple]:
         with self.cond:
@@ -235,15 +245,13 @@ def _take(live, sub, q: Queue, ledger: Ledger, camera_every: int = 1, camera_jpe
     images of one frame share their number, so what is kept is whole frames of every MAV's rig. Its number
     is still counted (gaps are the link's, not the decimation's). With ``camera_jpeg`` a raw camera image
     kept is recorded as a JPEG of that quality (a raw image that does not parse is recorded as it came)."""
-    got = False
+    batch = []
     for s in drain(live):
-        got = True
         kind = "alive" if s.kind == zenoh.SampleKind.PUT else "gone"
-        item = (kind, str(s.key_expr), b"", "", time.time_ns(), None, None)
-        if not q.offer(item, 64):
-            ledger.drop(item[1])
-    for s in drain(sub, 4096):
-        got = True
+        batch.append(((kind, str(s.key_expr), b"", "", time.time_ns(), None, None), 64))
+    samples = drain(sub, 4096)
+    got = bool(batch or samples)
+    for s in samples:
         key = str(s.key_expr)
         seq, stamp = codec.unpack_attachment(s.attachment)
         ledger.see(key, seq)
@@ -255,8 +263,10 @@ def _take(live, sub, q: Queue, ledger: Ledger, camera_every: int = 1, camera_jpe
             jpeg = images.raw_to_jpeg(payload, camera_jpeg)
             if jpeg is not None:
                 payload, schema = jpeg, images.CompressedImage.DESCRIPTOR.full_name
-        if not q.offer(("data", key, payload, schema, time.time_ns(), seq, stamp), len(payload) + 128):
-            ledger.drop(key)
+        batch.append((("data", key, payload, schema, time.time_ns(), seq, stamp), len(payload) + 128))
+    if batch:
+        for item in q.offer_all(batch):
+            ledger.drop(item[1])
     return got
 
 
