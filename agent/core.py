@@ -36,12 +36,24 @@ class SensorInput:
     target_body: np.ndarray | None  # (3,) [m] or None
 
 
-@dataclass(frozen=True)
 class AgentOutput:
-    accel: np.ndarray  # (3,) local frame [m/s^2]
-    forces: Forces
-    tracks: TrackView  # confirmed neighbour tracks relative to the MAV, local frame axes
-    tentative: int
+    """A frame's answer: ``accel`` (3,), the setpoint in the local frame [m/s^2]; ``forces``, the rules' terms;
+    ``tracks``, the confirmed neighbour tracks relative to the MAV (local frame axes); ``tentative``, how many
+    tracks are not confirmed yet. ``forces`` and ``tracks`` are made when asked for (the node asks on the frames
+    that carry a status, one in three): in a crowd every Python object made runs cold."""
+
+    __slots__ = ("accel", "rows", "view", "tentative")
+
+    def __init__(self, rows: np.ndarray, view: tuple, tentative: int):
+        self.accel, self.rows, self.view, self.tentative = rows[4], rows, view, tentative
+
+    @property
+    def forces(self) -> Forces:
+        return Forces.of(self.rows)
+
+    @property
+    def tracks(self) -> TrackView:
+        return TrackView(*self.view)
 
 
 @dataclass
@@ -100,8 +112,7 @@ class SwarmAgent:
             rows, self.has_H, self.H_prev, *view = kernel.act(
                 nb.bank.x, nb.confirmed, nb.ids, nb.hits, nb.extra, ob.bank.x, ob.confirmed, ob.ids, ob.hits, ob.extra,
                 target.bank.x, self.p_odom, v, self.lead_s, self.has_H, self.H_prev, self._rules)
-        tracks = TrackView(*view)
-        return AgentOutput(rows[4], Forces.of(rows), tracks, len(nb) - len(tracks.ids))
+        return AgentOutput(rows, tuple(view), len(nb) - len(view[0]))
 
 
 _ZERO3 = np.zeros(3)  # no target in this frame (never written)
