@@ -134,7 +134,7 @@ class RuleParams:
     obstacle_rule: str = spec("relative", choices=("paper", "relative"))
     obstacle_radial: float = 1.0  # [-] relative rule: weight of "straight away" for an obstacle at >= 1 m/s
     # [s] the setpoint's delay to make up for: the rules act on the relative state predicted this far ahead
-    # (agent.core.SwarmAgent._ahead); pipelined lockstep adds its one frame by itself (agent.node.lead_s)
+    # (agent.kernel.act); pipelined lockstep adds its one frame by itself (agent.node.lead_s)
     lead_s: float = spec(0.0, ge=0)
 
 

@@ -59,23 +59,29 @@ def test_the_former_crowd_scaling_oscillates_with_one_frame_of_latency():
 
 
 def test_the_lead_predicts_the_relative_positions_by_hand():
-    """SwarmAgent._ahead: every relative position carried on by its relative velocity for lead_s; the
-    velocities as measured."""
-    from mavswarm.agent.core import SwarmAgent
+    """``kernel.act`` with ``lead_s``: the rules act on every relative position carried on by its relative velocity for
+    lead_s (neighbours, obstacles, the target), the velocities as measured; the view it returns is as measured."""
+    from mavswarm.agent import kernel, rules
 
-    ag = SwarmAgent(lead_s=0.1)
-    L, dL = np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]])
-    L_oi, dL_oi = np.array([[2.0, 0.0, 0.0]]), np.array([[-1.0, 0.0, 0.0]])
-    L_ig, dL_ig = np.array([5.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0])
-    before = [a.copy() for a in (L, dL, L_oi, dL_oi, L_ig, dL_ig)]
-    L2, L_oi2, L_ig2 = ag._ahead(L, dL, L_oi, dL_oi, L_ig, dL_ig)
-    assert L2[0].tolist() == pytest.approx([1.0, 0.1, 0.0])
-    assert L_oi2[0].tolist() == pytest.approx([1.9, 0.0, 0.0])
-    assert L_ig2.tolist() == pytest.approx([4.9, 0.0, 0.0])
-    # the velocities stay as measured (nothing it was given is changed)
-    assert all(np.array_equal(a, b) for a, b in zip((L, dL, L_oi, dL_oi, L_ig, dL_ig), before))
-    _, _, none = ag._ahead(L, dL, L_oi, dL_oi, None, None)
-    assert none is None
+    prm = rules.Rules.of(rules.RuleParams())
+    one = np.ones(1, bool)
+    nx = np.array([[1.0, 0.0, 0.0, 0.0, 1.0, 0.0]])  # L = (1, 0, 0), dL = (0, 1, 0): the MAV at rest at the origin
+    ox = np.array([[-2.0, 0.0, 0.0, 1.0, 0.0, 0.0]])  # L_oi = (2, 0, 0) (obstacle -> MAV), dL_oi = (-1, 0, 0)
+    tx = np.array([[5.0, 0.0, 0.0, -1.0, 0.0, 0.0]])  # L_ig = (5, 0, 0), dL_ig = (-1, 0, 0)
+    ids, hits, radius = np.array([1]), np.array([5]), np.array([0.5])
+    own, H = np.zeros(3), np.array([1.0, 0.0, 0.0])
+    for target in (tx, np.zeros((0, 6))):
+        rows, _, _, _, L, dL, _, _ = kernel.act(nx, one, ids, hits, np.zeros(1), ox, one, ids, hits, radius, target, own,
+                                                own, 0.1, True, H, prm)
+        has = target.shape[0] == 1
+        by_hand = rules.swarm_force(np.array([[1.0, 0.1, 0.0]]), np.array([[0.0, 1.0, 0.0]]), has,
+                                    np.array([4.9, 0.0, 0.0]) if has else own, np.array([-1.0, 0.0, 0.0]) if has else own,
+                                    np.array([[1.9, 0.0, 0.0]]), np.array([[-1.0, 0.0, 0.0]]), radius, True, H, own, prm)
+        assert np.allclose(rows, by_hand, rtol=1e-12, atol=1e-12) and np.abs(rows[:4]).max() > 0
+        assert L.tolist() == [[1.0, 0.0, 0.0]] and dL.tolist() == [[0.0, 1.0, 0.0]]  # the view as measured
+        unled = kernel.act(nx, one, ids, hits, np.zeros(1), ox, one, ids, hits, radius, target, own, own, 0.0, True, H,
+                           prm)[0]
+        assert not np.allclose(unled, rows)  # the lead changes what the rules see
 
 
 def test_pipelined_lockstep_keeps_sim2s_margins_with_the_lead():
