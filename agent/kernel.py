@@ -425,8 +425,8 @@ def act(nx, nconf, nids, nhits, nextra, ox, oconf, oids, ohits, oextra, tx, p_od
     the MAV (``view``), the target's (L_ig, dL_ig), each position carried ``lead_s`` ahead on its relative velocity
     (when the setpoint starts to act: pipelined lockstep's frame, a camera pipeline's delay; the velocities stay
     as measured: the form measured to keep sim1's and sim2's margins, docs/rules.md), the flight direction
-    (``rules.heading``) and eqs. (2)-(11) (``rules.swarm_force``). Returns (the (5, 3) rows of ``swarm_force``, the flight direction's (has_H, H), the neighbours' view (ids, rel,
-    vrel, hits, extra) as measured)."""
+    (``rules.heading``) and eqs. (2)-(11) (``rules.swarm_force``). Returns (the (5, 3) rows of ``swarm_force``,
+    the flight direction's (has_H, H), the neighbours' view (ids, rel, vrel, hits, extra) as measured)."""
     ids, L0, dL, hits, extra = view(nx, nconf, nids, nhits, nextra, p_odom, v)
     _, orel, ovrel, _, radius = view(ox, oconf, oids, ohits, oextra, p_odom, v)
     L_oi, dL_oi = -orel, -ovrel  # obstacle -> MAV
