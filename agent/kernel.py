@@ -27,7 +27,7 @@ from mavswarm.agent import rules
 from mavswarm.jit import njit
 from mavswarm.perception import checks, measure
 from mavswarm.perception.circle import circle_image_centre, circle_pose, pattern_pose
-from mavswarm.perception.noise import los_cov, los_covariances
+from mavswarm.perception.noise import los_cov
 from mavswarm.perception.vision import mav_centres
 
 
@@ -492,27 +492,16 @@ def warm_up(detector: bool = True) -> None:
     x = np.zeros((2, 6))
     x[1, :3] = 1.0
     P = np.tile(np.eye(6), (2, 1, 1))
-    F, Q = np.eye(6), np.eye(6) * 0.01
-    F.setflags(write=False)  # the tracker's cached models are read-only: a type of their own to Numba
-    Q.setflags(write=False)
     z = np.ones((1, 3)) * 2.0
     own = np.zeros(3)
-    predict(x, P, F, Q)
+    # what the filterpy backend calls from Python around filterpy's filters (its stages ``odometry`` and ``act``
+    # below); the compiled frame's own stages (predict, track_frame, ...) are compiled as part of it
     d2, R_t, S_inv = gate(x, P, z, own, 0.01, 1e-3, 0.01)
-    update(x, P, np.zeros(1, np.int64), z, R_t[:1])
     ids, hits, misses = np.arange(2, dtype=np.int64), np.ones(2, np.int64), np.zeros(2, np.int64)
     lifecycle(x, ids, hits, misses, np.zeros(2, np.bool_), np.ones(2, np.bool_), 3, 2, 8, 0.01)
-    rows, cols = np.empty(1, np.int64), np.empty(1, np.int64)  # the tracker's frame: both halves
-    z, d2, R_t, k = predict_gate(x, P, F, Q, z - 1.0, own, 0.01, 1e-3, 0.01, 16.0, rows, cols)
-    unique_pairs(d2, 16.0, rows, cols)
-    correct(x, P, rows[:max(k, 0)], cols[:max(k, 0)], z, R_t, np.zeros(2), np.ones(1), True, ids, hits, misses,
-            np.zeros(2, np.bool_), np.zeros(1, np.bool_), 3, 2, 8, 0.01)
-    view(x, np.ones(2, np.bool_), ids, hits, np.zeros(2), own, own)
-    predict_update_one(x[:1].copy(), P[:1].copy(), F, Q, own, own, np.eye(3))
-    for has_extra in (False, True):
-        track_frame(x, P, F, Q, z - 1.0, own, 0.01, 1e-3, 0.01, 16.0, np.zeros(2), np.ones(1), has_extra, ids, hits,
-                    misses, np.zeros(2, np.bool_), 3, 2, 8, 0.01)
+    unique_pairs(d2, 16.0, np.empty(1, np.int64), np.empty(1, np.int64))
     # the agent's frame, with the types its node gives it: every array C-contiguous and writable, the models read-only
+    # (the tracker's cached models are: a type of their own to Numba)
     models = np.array([[np.eye(6), np.eye(6) * 0.01]] * 3)
     models.setflags(write=False)
     prm = np.zeros(1, TRACKER)
@@ -529,7 +518,6 @@ def warm_up(detector: bool = True) -> None:
     n, o = out[1:9], out[9:17]
     act(n[0], n[5], n[2], n[3], n[6], o[0], o[5], o[2], o[3], o[6], out[17], own, own, 0.0, False, own,
         rules.Rules.of(rules.RuleParams()))
-    los_covariances(z, 0.01, 1e-3, 0.01)
     circle_pose(np.diag([1.0, 1.0, -0.01]), 0.1, np.zeros((2, 3)), np.zeros((2, 3)))  # the image detector's
     pattern_pose(1.0, 1.0, 2.0, 1.0, 0.1, np.eye(3), 0.1, 0.4, 0.0, 0.0, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2))
     if detector:
