@@ -112,8 +112,9 @@ class Queue:
     cond: threading.Condition = field(default_factory=threading.Condition)
 
     def offer_all(self, items: list[tuple[tuple, int]]) -> list[tuple]:
-        """Each of (item, nbytes) queued while it fits, under one lock for the whole batch Zenoh had (a lock per
-        sample was ~2 µs of the reader's ~16 per sample); returns the items refused (the caller counts them)."""
+        """Each of (item, nbytes) queued while it fits, under one lock for the whole batch Zenoh had (with a lock per
+        sample, and the ledger's holes looked up for every one, the reader took 4.0 µs a small sample in one process;
+        3.0 now); returns the items refused (the caller counts them)."""
         refused = []
         with self.cond:
             for item, nbytes in items:
